@@ -1,0 +1,1 @@
+"""City models: the Scene type, readers and the synthetic city generator."""
