@@ -1,0 +1,55 @@
+"""Write a Scene as OBJ + MTL in model-CRS coordinates (x east, y north, z up; metres).
+
+Material names are the class names, so any reader (``semvps`` included) recovers the
+classes from ``usemtl``. Written by hand rather than with trimesh because trimesh's
+exporter works in float32-precision defaults and renames materials; OBJ is text and this
+keeps full float64 coordinates (HK1980-size eastings need ~mm precision).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .scene import Scene
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=path.suffix + ".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_obj(scene: Scene, path: str | Path) -> Path:
+    """Save ``scene`` as ``path`` (.obj) + a sibling .mtl; faces grouped by class name."""
+    path = Path(path)
+    if path.suffix.lower() != ".obj":
+        raise ValueError(f"save_obj writes .obj files, got {path}")
+    mtl = path.with_suffix(".mtl")
+    cs = scene.class_set
+    lines = [f"# semvps scene {scene.name}; CRS {scene.crs or 'none'}; x east, y north, z up (m)", f"mtllib {mtl.name}"]
+    v = scene.to_model(scene.vertices_m)
+    lines.extend(f"v {x:.4f} {y:.4f} {z:.4f}" for x, y, z in v)
+    for cid in np.unique(scene.face_class):
+        name = cs.names[cid] if cid < cs.n else "void"
+        lines.append(f"g {name}")
+        lines.append(f"usemtl {name}")
+        f = scene.faces[scene.face_class == cid] + 1
+        lines.extend(f"f {a} {b} {c}" for a, b, c in f)
+    mlines = []
+    for i, name in enumerate(cs.names):
+        r, g, b = (c / 255.0 for c in cs.colors_rgb[i])
+        mlines += [f"newmtl {name}", f"Kd {r:.4f} {g:.4f} {b:.4f}", ""]
+    mlines += ["newmtl void", "Kd 1 1 1", ""]
+    _atomic_write(mtl, "\n".join(mlines))
+    _atomic_write(path, "\n".join(lines) + "\n")
+    return path

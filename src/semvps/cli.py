@@ -1,0 +1,277 @@
+"""Command line: thin typer wrappers over the stage functions.
+
+Every user-facing error is one line ``error: ...`` and exit code 2.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="semvps: semantic visual positioning against labelled 3D city models.")
+console = Console(stderr=True)
+out_console = Console()
+
+
+class UserError(Exception):
+    pass
+
+
+def fail(msg: str) -> None:
+    console.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True)
+    raise typer.Exit(2)
+
+
+@contextmanager
+def user_errors():
+    """Turn the project's input errors into a one-line message and exit code 2."""
+    try:
+        yield
+    except typer.Exit:
+        raise
+    except (UserError, ValueError, FileNotFoundError, KeyError, OSError) as e:
+        msg = str(e) if not isinstance(e, KeyError) else str(e.args[0])
+        fail(msg)
+
+
+@contextmanager
+def progress_bar(label: str):
+    with Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TextColumn("positions"),
+                  TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=False) as prog:
+        task = prog.add_task(label, total=None)
+
+        def update(done: int, total: int) -> None:
+            prog.update(task, completed=done, total=total)
+
+        yield update
+
+
+def _floats(text: str, n_min: int, n_max: int, what: str) -> list[float]:
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise UserError(f"{what} {text!r}: expected {n_min}-{n_max} comma-separated numbers") from None
+    if not (n_min <= len(vals) <= n_max):
+        raise UserError(f"{what} {text!r}: expected {n_min}-{n_max} comma-separated numbers, got {len(vals)}")
+    if not all(math.isfinite(v) for v in vals):
+        raise UserError(f"{what} {text!r}: values must be finite")
+    return vals
+
+
+def _angle(value: float, name: str, lo: float = -360.0, hi: float = 360.0) -> float:
+    if not math.isfinite(value) or not lo <= value <= hi:
+        raise UserError(f"{name} = {value}: must be a finite angle in [{lo}, {hi}] degrees")
+    return float(value)
+
+
+def load_scene(spec: str, crs: str | None = None, lod: str | None = None):
+    """A model file/folder, or ``synthetic:PRESET[:SEED][:model|reality]``."""
+    from .citymodel.scene import Scene
+
+    if spec.startswith("synthetic:"):
+        from .citymodel import synthetic
+
+        parts = spec.split(":")
+        preset = parts[1] if len(parts) > 1 else "street"
+        try:
+            seed = int(parts[2]) if len(parts) > 2 else 0
+        except ValueError:
+            raise UserError(f"scene {spec!r}: seed must be an integer") from None
+        which = parts[3] if len(parts) > 3 else "model"
+        if which not in ("model", "reality"):
+            raise UserError(f"scene {spec!r}: last part must be 'model' or 'reality'")
+        city = synthetic.make_city(preset, seed)
+        return getattr(city, which)
+    path = Path(spec)
+    if not path.exists():
+        raise UserError(f"model {spec!r} not found")
+    from .citymodel.load import load_model
+
+    return load_model(path, crs=crs, lod=lod).scene
+
+
+def _prior_position(scene, prior_latlon: str | None, prior_position: str | None):
+    from .demo import scene_geo
+
+    if (prior_latlon is None) == (prior_position is None):
+        raise UserError("give exactly one of --prior-latlon LAT,LON[,H] or --prior-position E,N[,U]")
+    if prior_latlon is not None:
+        v = _floats(prior_latlon, 2, 3, "--prior-latlon")
+        geo = scene_geo(scene)
+        if geo is None:
+            raise UserError("--prior-latlon needs a scene with a CRS (pass --crs EPSG:N)")
+        p = geo.local_from_latlon(v[0], v[1], v[2] if len(v) > 2 else None)
+        return p, len(v) > 2
+    v = _floats(prior_position, 2, 3, "--prior-position")
+    p = scene.to_local(np.array([v[0], v[1], v[2] if len(v) > 2 else scene.origin_m[2]]))
+    return p, len(v) > 2
+
+
+@app.command()
+def demo(
+    scenario: str = typer.Option("street", help="street | foliage | alley"),
+    seed: int = typer.Option(0, help="seed of the city and of the query"),
+    out: Path = typer.Option(Path("out/demo"), help="output folder for PNGs and result.json"),
+    preset: str = typer.Option("demo", help="search preset"),
+    save_model: Optional[Path] = typer.Option(None, help="also save the generated model as OBJ+MTL (class names as materials)"),
+):
+    """Generate a city, render a phone-like query from its reality, localize it on its model."""
+    from .demo import run_demo
+    from .search.candidates import get_preset
+
+    with user_errors():
+        p = get_preset(preset)
+        console.print(f"[bold]semvps demo[/]: scenario [cyan]{scenario}[/], seed {seed}, preset [cyan]{p.name}[/] "
+                      f"(radius {p.radius_m} m at {p.spacing_m} m, yaw ±{p.yaw_range_deg}° at {p.yaw_step_deg}°)")
+        with progress_bar("exact search") as upd:
+            r = run_demo(scenario, seed, out, preset=p, save_model=save_model, progress=upd)
+    t, pr, est = r.case.truth, r.case.prior, r.result
+    tab = Table(title=f"semvps demo — {scenario}, seed {seed}")
+    for c in ("", "east (m)", "north (m)", "up (m)", "yaw (°)", "pitch (°)", "roll (°)", "horiz. error (m)", "yaw error (°)"):
+        tab.add_column(c, justify="right")
+
+    def row(name, p, e, ye):
+        tab.add_row(name, f"{p.position_m[0]:.2f}", f"{p.position_m[1]:.2f}", f"{p.position_m[2]:.2f}", f"{p.yaw_deg:.1f}",
+                    f"{p.pitch_deg:.1f}", f"{p.roll_deg:.1f}", e, ye)
+
+    row("truth", t, "", "")
+    row("prior (GNSS/IMU)", pr, f"{r.prior_error_m:.2f}", f"{r.prior_yaw_error_deg:.1f}")
+    row("estimate", est.pose, f"{r.horizontal_error_m:.2f}", f"{r.yaw_error_deg:.1f}")
+    out_console.print(tab)
+    lat, lon, h = est.latlon_h
+    out_console.print(f"estimate WGS84: {lat:.7f}, {lon:.7f}, h {h:.2f} m ({est.crs}); status {est.status} {est.reason}")
+    out_console.print(f"scores: dice {est.scores['dice']:.3f}  jaccard {est.scores['jaccard']:.3f}  bf {est.scores['bf']:.3f}  "
+                      f"likelihood {est.scores['likelihood']:.4f}; {est.candidates_evaluated} candidates in {est.timing_s['total_s']:.1f} s")
+    if r.case.clipped:
+        out_console.print("note: the drawn GNSS error was clipped to fit inside the search radius")
+    for k, v in r.files.items():
+        out_console.print(f"wrote {k}: {v}")
+
+
+@app.command()
+def render(
+    scene: str = typer.Argument(..., help="model file/folder or synthetic:PRESET[:SEED][:model|reality]"),
+    out: Path = typer.Option(..., "--out", help="output PNG (paper palette)"),
+    position: Optional[str] = typer.Option(None, help="E,N[,U] in the model CRS (U default: ground + 1.5 m)"),
+    latlon: Optional[str] = typer.Option(None, help="LAT,LON[,H] WGS84"),
+    yaw_deg: float = typer.Option(0.0), pitch_deg: float = typer.Option(0.0), roll_deg: float = typer.Option(0.0),
+    camera: Optional[str] = typer.Option(None, help="fov_deg=120,width=1000,height=750 | fx=..,fy=..,cx=..,cy=..,width=..,height=.."),
+    panorama: bool = typer.Option(False, help="render an equirectangular panorama instead"),
+    pano_height_px: int = typer.Option(720, help="panorama height (width = 2x)"),
+    ids: bool = typer.Option(False, help="write class ids (8-bit) instead of palette colours"),
+    crs: Optional[str] = typer.Option(None, help="CRS of the model where the file has none, e.g. EPSG:2326"),
+):
+    """Render a label image (perspective or panorama) of a scene at a pose."""
+    from .camera import parse_camera
+    from .frames import Pose
+    from .render import RayCaster
+    from .search.candidates import ground_below
+    from .viz import save_png_atomic
+
+    with user_errors():
+        yaw, pitch, roll = _angle(yaw_deg, "--yaw-deg"), _angle(pitch_deg, "--pitch-deg", -90, 90), _angle(roll_deg, "--roll-deg")
+        sc = load_scene(scene, crs)
+        p, has_z = _prior_position(sc, latlon, position)
+        with RayCaster(sc) as rc:
+            if not has_z:
+                zg, ok = ground_below(rc, p[None, :2])
+                p[2] = (zg[0] if ok[0] else 0.0) + 1.5
+            pose = Pose(tuple(float(v) for v in p), yaw, pitch, roll)
+            if panorama:
+                labels = rc.panorama(pose.position_m, pano_height_px).labels
+            else:
+                labels = rc.perspective(pose, parse_camera(camera)).labels
+        save_png_atomic(out, labels if ids else sc.class_set.colorize(labels))
+    out_console.print(f"wrote {out} ({labels.shape[1]}x{labels.shape[0]})")
+
+
+@app.command()
+def localize(
+    model: str = typer.Option(..., help="model file/folder or synthetic:PRESET[:SEED]"),
+    query: Path = typer.Option(..., help="label PNG: 8-bit class ids or RGB in the paper palette"),
+    json_out: Path = typer.Option(..., "--json", help="output JSON"),
+    prior_latlon: Optional[str] = typer.Option(None, help="LAT,LON[,H] WGS84"),
+    prior_position: Optional[str] = typer.Option(None, help="E,N[,U] in the model CRS"),
+    prior_yaw_deg: float = typer.Option(..., help="IMU yaw, clockwise from grid north"),
+    prior_pitch_deg: float = typer.Option(0.0), prior_roll_deg: float = typer.Option(0.0),
+    camera: Optional[str] = typer.Option(None, help="camera spec (default: 120° diagonal, query's size)"),
+    preset: str = typer.Option("demo", help="search preset: " + ", ".join(["paper-full", "paper-imu", "demo", "small", "tiny"])),
+    working_width_px: int = typer.Option(250, help="match at this width (0 = full resolution)"),
+    plots: Optional[Path] = typer.Option(None, help="folder for match / heatmap / map PNGs"),
+    crs: Optional[str] = typer.Option(None, help="CRS where the model file has none, e.g. EPSG:2326"),
+):
+    """Localize a segmented photo against a city model."""
+    from .camera import Intrinsics, parse_camera
+    from .demo import scene_geo
+    from .frames import Pose
+    from .localize import localize as run_localize
+    from .render import RayCaster
+    from .search.candidates import get_preset
+    from .query_io import read_query_labels
+    from . import viz
+
+    with user_errors():
+        yaw, pitch, roll = _angle(prior_yaw_deg, "--prior-yaw-deg"), _angle(prior_pitch_deg, "--prior-pitch-deg", -90, 90), _angle(prior_roll_deg, "--prior-roll-deg")
+        pr = get_preset(preset)
+        sc = load_scene(model, crs)
+        labels = read_query_labels(query, sc.class_set)
+        k = parse_camera(camera) if camera else Intrinsics.from_fov(120.0, labels.shape[1], labels.shape[0])
+        p, has_z = _prior_position(sc, prior_latlon, prior_position)
+        if pr.altitude == "prior" and not has_z:
+            raise UserError(f"preset {pr.name!r} takes the altitude from the prior: give H in --prior-latlon or U in --prior-position")
+        prior = Pose(tuple(float(v) for v in p), yaw, pitch, roll)
+        with RayCaster(sc) as rc, progress_bar("exact search") as upd:
+            res = run_localize(rc, labels, k, prior, pr, geo=scene_geo(sc), working_width_px=working_width_px or None, progress=upd)
+            if plots:
+                kk = k.scaled(res.working_size_px[0] / k.width)
+                from .localize import resize_labels_nearest
+
+                q = resize_labels_nearest(labels, kk.width, kk.height)
+                viz.plot_match(plots / "match.png", q, rc.perspective(res.pose, kk).labels, sc.class_set)
+                c = res.search.candidates
+                viz.plot_heatmap(plots / "heatmap.png", c.grid_ij, c.spacing_m, res.search.position_likelihood())
+                viz.plot_map(plots / "map.png", sc, prior=prior, estimate=res.pose, radius_m=pr.radius_m,
+                             positions_m=c.positions_m, values=res.search.position_likelihood())
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = json_out.with_suffix(json_out.suffix + ".tmp")
+        tmp.write_text(json.dumps(res.to_json(), indent=2))
+        tmp.replace(json_out)
+    pose = res.to_json()["pose"]
+    out_console.print(f"pose: lat {pose['lat']}, lon {pose['lon']}, h {pose['h']:.2f} m, yaw {pose['yaw_deg']:.1f}°, "
+                      f"pitch {pose['pitch_deg']:.1f}°, roll {pose['roll_deg']:.1f}°; status {res.status}; wrote {json_out}")
+
+
+@app.command()
+def synth(
+    out: Path = typer.Option(..., "--out", help="output .obj (a .mtl is written beside it)"),
+    scenario: str = typer.Option("street", help="street | foliage | alley"),
+    seed: int = typer.Option(0),
+    reality: bool = typer.Option(False, help="save the reality (with trees, people, vehicles) instead of the model"),
+):
+    """Save a generated city as OBJ+MTL in HK1980 Grid coordinates (EPSG:2326), material names = class names."""
+    from .citymodel import synthetic
+    from .citymodel.export import save_obj
+
+    with user_errors():
+        city = synthetic.make_city(scenario, seed)
+        sc = city.reality if reality else city.model
+        save_obj(sc, out)
+    out_console.print(f"wrote {out} ({sc.n_faces} triangles, CRS {sc.crs}; load with --crs {sc.crs})")
+
+
+def main() -> None:  # pragma: no cover
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(app())

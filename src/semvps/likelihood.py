@@ -1,0 +1,80 @@
+"""Scores -> likelihood (paper §3.10, eq. 19-20) and the pose solution (eq. 21).
+
+Each metric's score goes through the CDF of a Gaussian fitted to scores at the true pose
+(Table I); the likelihood is the product of the three probabilities.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.special import ndtr
+
+
+@dataclass(frozen=True)
+class Gaussian:
+    mean: float
+    std: float
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.mean) and math.isfinite(self.std) and self.std > 0):
+            raise ValueError(f"Gaussian needs a finite mean and a std > 0, got mean={self.mean}, std={self.std}")
+
+
+@dataclass(frozen=True)
+class LikelihoodParams:
+    """Per-metric Gaussians of eq. 19. Default: the paper's Table I."""
+
+    dice: Gaussian = Gaussian(0.6686, 0.1813)
+    jaccard: Gaussian = Gaussian(0.5399, 0.1567)
+    bf: Gaussian = Gaussian(0.4275, 0.1387)
+    source: str = "paper Table I"
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict, source: str = "file") -> "LikelihoodParams":
+        try:
+            return cls(
+                Gaussian(float(d["dice"]["mean"]), float(d["dice"]["std"])),
+                Gaussian(float(d["jaccard"]["mean"]), float(d["jaccard"]["std"])),
+                Gaussian(float(d["bf"]["mean"]), float(d["bf"]["std"])),
+                d.get("source", source),
+            )
+        except (KeyError, TypeError) as e:
+            raise ValueError(f"likelihood parameters need dice/jaccard/bf each with mean and std: missing {e}") from None
+
+    @classmethod
+    def load(cls, path: str | Path) -> "LikelihoodParams":
+        p = Path(path)
+        try:
+            d = json.loads(p.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"cannot read likelihood parameters {p}: {e}") from None
+        return cls.from_dict(d, source=str(p))
+
+
+PAPER_TABLE_I = LikelihoodParams()
+
+
+def metric_probabilities(scores: np.ndarray, params: LikelihoodParams = PAPER_TABLE_I) -> np.ndarray:
+    """(N, 3) [dice, jaccard, bf] scores -> (N, 3) Gaussian CDF values (eq. 19)."""
+    s = np.asarray(scores, dtype=np.float64)
+    mu = np.array([params.dice.mean, params.jaccard.mean, params.bf.mean])
+    sd = np.array([params.dice.std, params.jaccard.std, params.bf.std])
+    return ndtr((s - mu) / sd)
+
+
+def likelihood(scores: np.ndarray, params: LikelihoodParams = PAPER_TABLE_I, metrics: tuple[str, ...] = ("dice", "jaccard", "bf")) -> np.ndarray:
+    """(N, 3) scores -> (N,) likelihood = product of the chosen metrics' CDFs (eq. 20)."""
+    idx = {"dice": 0, "jaccard": 1, "bf": 2}
+    bad = [m for m in metrics if m not in idx]
+    if bad or not metrics:
+        raise ValueError(f"unknown metrics {bad} (choose from dice, jaccard, bf)")
+    p = metric_probabilities(scores, params)
+    return np.prod(p[:, [idx[m] for m in metrics]], axis=1)

@@ -1,0 +1,161 @@
+"""The online stage as one function: query labels + camera + prior -> pose (paper §3.5-3.11)."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .camera import Intrinsics
+from .citymodel.scene import Scene
+from .classes import VOID
+from .frames import Pose, wrap_deg
+from .geo import GeoFrame
+from .likelihood import PAPER_TABLE_I, LikelihoodParams
+from .render import RayCaster
+from .search.candidates import SearchPreset, make_candidates
+from .search.exact import Progress, SearchResult, exact_search
+
+#: Share of disagreeing pixels between query and best candidate above which the match is
+#: not trusted: the paper finds positioning breaks down at 20-25 % segmentation error (§4.4).
+LOW_CONFIDENCE_DISAGREEMENT = 0.25
+
+
+class LocalizeError(ValueError):
+    """Bad localization input (names the problem)."""
+
+
+@dataclass
+class LocalizationResult:
+    pose: Pose  # best pose, local frame
+    position_model_m: np.ndarray  # (3,) in the model CRS
+    latlon_h: tuple[float, float, float] | None  # WGS84 lat, lon (deg) and height (m, model datum)
+    crs: str | None
+    scores: dict[str, float]
+    status: str  # ok | low_confidence | failed
+    reason: str
+    disagreement: float  # share of valid pixels where query and best candidate differ
+    candidates_evaluated: int
+    search: SearchResult
+    timing_s: dict[str, float] = field(default_factory=dict)
+    preset: str = ""
+    working_size_px: tuple[int, int] = (0, 0)
+
+    def to_json(self) -> dict:
+        lat, lon, h = self.latlon_h if self.latlon_h else (None, None, float(self.position_model_m[2]))
+        return {
+            "pose": {
+                "lat": lat,
+                "lon": lon,
+                "h": h,
+                "yaw_deg": self.pose.yaw_deg,
+                "pitch_deg": self.pose.pitch_deg,
+                "roll_deg": self.pose.roll_deg,
+                "position_model": [float(v) for v in self.position_model_m],
+                "crs": self.crs,
+            },
+            "status": self.status,
+            "reason": self.reason,
+            "scores": self.scores,
+            "disagreement": self.disagreement,
+            "candidates_evaluated": self.candidates_evaluated,
+            "positions_evaluated": int(len(self.search.candidates.positions_m)),
+            "preset": self.preset,
+            "working_size_px": list(self.working_size_px),
+            "timing_s": self.timing_s,
+        }
+
+
+def resize_labels_nearest(labels: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Nearest-neighbour resample of a label image by pixel centres (labels stay labels)."""
+    h, w = labels.shape
+    rows = np.minimum(((np.arange(height) + 0.5) * h / height).astype(np.int64), h - 1)
+    cols = np.minimum(((np.arange(width) + 0.5) * w / width).astype(np.int64), w - 1)
+    return labels[rows[:, None], cols[None, :]]
+
+
+def check_prior(prior: Pose, scene: Scene, margin_m: float = 0.0) -> None:
+    lo, hi = scene.bounds_m()
+    x, y, _ = prior.position_m
+    if not (lo[0] - margin_m <= x <= hi[0] + margin_m and lo[1] - margin_m <= y <= hi[1] + margin_m):
+        o = scene.origin_m
+        raise LocalizeError(
+            f"prior position ({x + o[0]:.1f}, {y + o[1]:.1f}) is outside the scene "
+            f"{scene.name!r} (E {lo[0] + o[0]:.1f}..{hi[0] + o[0]:.1f}, N {lo[1] + o[1]:.1f}..{hi[1] + o[1]:.1f})"
+        )
+
+
+def localize(
+    caster: RayCaster,
+    query: np.ndarray,
+    intrinsics: Intrinsics,
+    prior: Pose,
+    preset: SearchPreset,
+    *,
+    geo: GeoFrame | None = None,
+    working_width_px: int | None = 250,
+    bf_threshold_px: float | None = None,
+    params: LikelihoodParams = PAPER_TABLE_I,
+    render: str = "panorama",
+    pano_res_deg: float = 0.25,
+    progress: Progress | None = None,
+) -> LocalizationResult:
+    """Localize one query label image (uint8 class ids, 255 void) around a prior pose."""
+    t0 = time.perf_counter()
+    scene = caster.scene
+    query = np.asarray(query)
+    if query.ndim != 2 or query.dtype != np.uint8:
+        raise LocalizeError(f"query must be a 2-D uint8 label image, got shape {query.shape} dtype {query.dtype}")
+    if query.shape != intrinsics.size:
+        raise LocalizeError(
+            f"query is {query.shape[1]}x{query.shape[0]} px but the camera is {intrinsics.width}x{intrinsics.height} px"
+        )
+    n = scene.class_set.n
+    bad = np.setdiff1d(np.unique(query), np.r_[np.arange(n), VOID])
+    if bad.size:
+        raise LocalizeError(f"query has labels {bad.tolist()} not in class set {scene.class_set.name!r} (0..{n - 1}, 255 void)")
+    check_prior(prior, scene)
+    if working_width_px and working_width_px < intrinsics.width:
+        k = intrinsics.scaled(working_width_px / intrinsics.width)
+        q = resize_labels_nearest(query, k.width, k.height)
+    else:
+        k, q = intrinsics, query
+    cands = make_candidates(caster, prior, preset)
+    if len(cands.positions_m) == 0:
+        raise LocalizeError(f"no free candidate positions within {preset.radius_m} m of the prior (inside buildings or off the model)")
+    t_cand = time.perf_counter() - t0
+    res = exact_search(
+        caster, q, k, cands, n_classes=n, bf_threshold_px=bf_threshold_px, params=params,
+        render=render, pano_res_deg=pano_res_deg, progress=progress,
+    )
+    best = res.best_pose
+    img = caster.perspective(best, k).labels
+    valid = (q != VOID) & (img != VOID)
+    disagreement = float((q[valid] != img[valid]).mean()) if valid.any() else 1.0
+    status, reason = "ok", ""
+    if not valid.any():
+        status, reason = "failed", "query has no labelled pixels"
+    elif disagreement > LOW_CONFIDENCE_DISAGREEMENT:
+        status = "low_confidence"
+        reason = f"best candidate disagrees with the query on {disagreement:.0%} of pixels (> {LOW_CONFIDENCE_DISAGREEMENT:.0%})"
+    pos_model = scene.to_model(np.asarray(best.position_m))
+    latlon = geo.latlon_from_local(best.position_m) if geo is not None else None
+    s = res.best_scores
+    timing = {"candidates_s": t_cand, **res.timing_s, "total_s": time.perf_counter() - t0}
+    return LocalizationResult(
+        pose=best, position_model_m=pos_model, latlon_h=latlon, crs=scene.crs,
+        scores={"dice": float(s[0]), "jaccard": float(s[1]), "bf": float(s[2]), "likelihood": res.best_likelihood},
+        status=status, reason=reason, disagreement=disagreement,
+        candidates_evaluated=int(cands.n_candidates), search=res, timing_s=timing,
+        preset=str(preset.name), working_size_px=(k.width, k.height),
+    )
+
+
+def horizontal_error_m(a: Pose, b: Pose) -> float:
+    return math.hypot(a.position_m[0] - b.position_m[0], a.position_m[1] - b.position_m[1])
+
+
+def yaw_error_deg(a: Pose, b: Pose) -> float:
+    return abs(float(wrap_deg(a.yaw_deg - b.yaw_deg)))

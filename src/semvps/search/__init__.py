@@ -1,0 +1,1 @@
+"""Candidate poses (§3.6) and the searches over them."""

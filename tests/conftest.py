@@ -1,0 +1,42 @@
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from semvps.citymodel.scene import Scene
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+
+
+def shared_path(*parts: str) -> Path:
+    """A file under ../shared; fails (not skips) naming the path when it is missing."""
+    p = SHARED.joinpath(*parts)
+    if not p.exists():
+        pytest.fail(f"shared test data missing: {p} (CI and developers have ../shared beside the checkout)")
+    return p
+
+
+def box_scene(half_x: float = 5.0, half_y: float = 4.0, height: float = 6.0, origin=(0.0, 0.0, 0.0)) -> Scene:
+    """A closed box room [-hx, hx] x [-hy, hy] x [0, h], inward-facing; class per side:
+    floor 5 (others), ceiling 3 (metal), north wall 2 (glass), south 1 (stone), east 4 (foliage), west 0 (sky)."""
+    hx, hy, h = half_x, half_y, height
+    v = np.array([[-hx, -hy, 0], [hx, -hy, 0], [hx, hy, 0], [-hx, hy, 0], [-hx, -hy, h], [hx, -hy, h], [hx, hy, h], [-hx, hy, h]], float)
+    quads = {
+        5: (0, 1, 2, 3),  # floor z=0
+        3: (4, 5, 6, 7),  # ceiling z=h
+        2: (3, 2, 6, 7),  # north y=+hy
+        1: (0, 1, 5, 4),  # south y=-hy
+        4: (1, 2, 6, 5),  # east x=+hx
+        0: (0, 3, 7, 4),  # west x=-hx
+    }
+    faces, cls = [], []
+    for c, (a, b, cc, d) in quads.items():
+        faces += [(a, b, cc), (a, cc, d)]
+        cls += [c, c]
+    return Scene(v, np.array(faces), np.array(cls, np.uint8), origin_m=np.array(origin, float), name="box")
+
+
+@pytest.fixture
+def box():
+    return box_scene()
