@@ -40,3 +40,30 @@ def box_scene(half_x: float = 5.0, half_y: float = 4.0, height: float = 6.0, ori
 @pytest.fixture
 def box():
     return box_scene()
+
+
+def block_scene(ground_z: float = 0.0) -> Scene:
+    """A 200 m ground quad (others) with one closed 10x10x20 m building (stone) at x, y in [0, 10],
+    and a 3 m-deep overhang (metal slab at z = 4-4.5 m) in front of its south face (y in [-3, 0])."""
+    verts, faces, cls = [], [], []
+
+    def quad(a, b, c, d, k):
+        i = len(verts)
+        verts.extend([a, b, c, d])
+        faces.extend([(i, i + 1, i + 2), (i, i + 2, i + 3)])
+        cls.extend([k, k])
+
+    g = ground_z
+    quad((-100, -100, g), (100, -100, g), (100, 100, g), (-100, 100, g), 5)
+
+    def box(x0, y0, z0, x1, y1, z1, k):
+        quad((x0, y0, z0), (x1, y0, z0), (x1, y0, z1), (x0, y0, z1), k)
+        quad((x1, y0, z0), (x1, y1, z0), (x1, y1, z1), (x1, y0, z1), k)
+        quad((x1, y1, z0), (x0, y1, z0), (x0, y1, z1), (x1, y1, z1), k)
+        quad((x0, y1, z0), (x0, y0, z0), (x0, y0, z1), (x0, y1, z1), k)
+        quad((x0, y0, z1), (x1, y0, z1), (x1, y1, z1), (x0, y1, z1), k)
+        quad((x0, y0, z0), (x0, y1, z0), (x1, y1, z0), (x1, y0, z0), k)
+
+    box(0, 0, g, 10, 10, g + 20, 1)
+    box(0, -3, g + 4, 10, 0, g + 4.5, 3)
+    return Scene(np.array(verts, float), np.array(faces), np.array(cls, np.uint8), name="block")

@@ -47,7 +47,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Iterable
+from collections.abc import Iterable
 
 import cv2
 import numpy as np
@@ -94,24 +94,30 @@ def default_bf_threshold_px(height: int, width: int) -> float:
     return 0.0075 * math.hypot(height, width)
 
 
-def _max_sq_below(threshold_px: float) -> int:
-    """Largest integer ``m >= 0`` with ``sqrt(m) < threshold_px`` (-1 if none)."""
+def _max_sq_below(threshold_px: float, cap: int) -> int:
+    """Largest integer ``m`` with ``sqrt(m) < threshold_px``, at most ``cap`` (-1 if none).
+
+    ``cap`` is the largest squared distance that can occur (the squared image diagonal):
+    every larger threshold matches the same pixels.
+    """
     t = float(threshold_px)
     if not math.isfinite(t) or t <= 0:
         raise ValueError(f"threshold_px must be a positive finite number of pixels, got {threshold_px!r}")
+    if t > math.sqrt(cap) + 1:
+        return cap
     m = math.floor(t * t)
     while m >= 0 and not math.sqrt(m) < t:
         m -= 1
     while math.sqrt(m + 1) < t:
         m += 1
-    return m
+    return min(m, cap)
 
 
 def _resolve_threshold(threshold_px: float | None, shape: tuple[int, int]) -> int:
     """Threshold -> the largest matching integer squared distance, capped at the diagonal."""
     h, w = shape
     t = default_bf_threshold_px(h, w) if threshold_px is None else threshold_px
-    return min(_max_sq_below(t), (h - 1) ** 2 + (w - 1) ** 2)
+    return _max_sq_below(t, (h - 1) ** 2 + (w - 1) ** 2)
 
 
 def _check_n_classes(n_classes: int) -> int:
@@ -353,7 +359,7 @@ def bfscore_per_class(
         raise ValueError(f"gt is {g.shape[0]}x{g.shape[1]} but pred is {p.shape[0]}x{p.shape[1]}")
     if p.dtype.kind not in "iu" or g.dtype.kind not in "iu":
         raise ValueError(f"pred and gt must hold integer labels, got dtypes {p.dtype} and {g.dtype}")
-    m_max = _max_sq_below(threshold_px)
+    m_max = _max_sq_below(threshold_px, (p.shape[0] - 1) ** 2 + (p.shape[1] - 1) ** 2)
     skip = {int(v) for v in ignore}
     out: dict[int, float] = {}
     for k in np.union1d(np.unique(p), np.unique(g)).tolist():
@@ -368,7 +374,7 @@ def bfscore_per_class(
             continue
         prec = np.count_nonzero(b_p & _within(b_g, m_max)) / n_p
         rec = np.count_nonzero(b_g & _within(b_p, m_max)) / n_g
-        out[int(k)] = 0.0 if prec + rec == 0 else 2 * prec * rec / (prec + rec)
+        out[int(k)] = 0.0 if prec + rec == 0 else float(2 * prec * rec / (prec + rec))
     return out
 
 
@@ -425,29 +431,28 @@ def _within_bits(idx: np.ndarray, cls: np.ndarray, shape: tuple[int, int], nbyte
             out[inside, k >> 3] |= np.uint8(1 << (k & 7))
         return out.reshape(h, wb)
     y, x = np.divmod(idx, w)
-    pad = np.zeros((h + 2 * r, (w + 2 * r) * nbytes), np.uint8)
-    pad[y + r, (x + r) * nbytes + byte] = bit
-    # rows with a 2-D bounding box: only the slab holding boundary pixels (+- r) can be set
+    # padded horizontally only; vertically just the slab of rows holding boundary pixels
+    pad = np.zeros((h, (w + 2 * r) * nbytes), np.uint8)
+    pad[y, (x + r) * nbytes + byte] = bit
     y0 = int(y.min())
-    y1 = int(y.max()) + 2 * r + 1
+    y1 = int(y.max()) + 1
+    slab = pad[y0:y1]
     half = [math.isqrt(m_max - dy * dy) for dy in range(r + 1)]  # disk half-width per |dy|
     by_width: dict[int, list[int]] = {}
     for dy, hw in enumerate(half):
         by_width.setdefault(hw, []).append(dy)
     out = np.zeros((h, wb), np.uint8)
-    slab = pad[y0:y1]
-    cur = slab[:, r * nbytes : r * nbytes + wb].copy()
+    cur = slab[:, r * nbytes : r * nbytes + wb].copy()  # OR over |dx| <= hw, grown below
     for hw in range(r + 1):
         if hw:
             cur |= slab[:, (r + hw) * nbytes : (r + hw) * nbytes + wb]
             cur |= slab[:, (r - hw) * nbytes : (r - hw) * nbytes + wb]
         for dy in by_width.get(hw, ()):
-            # out[yo] |= cur at padded row yo + r + dy (and yo + r - dy); cur row i = pad row y0 + i
-            for s in {dy, -dy}:
-                lo = max(0, y0 - r - s)
-                hi = min(h, y1 - r - s)
+            for s in {dy, -dy}:  # out[yo] |= row yo + s of the image, i.e. cur[yo + s - y0]
+                lo = max(0, y0 - s)
+                hi = min(h, y1 - s)
                 if lo < hi:
-                    out[lo:hi] |= cur[lo + r + s - y0 : hi + r + s - y0]
+                    out[lo:hi] |= cur[lo + s - y0 : hi + s - y0]
     return out
 
 
@@ -468,9 +473,9 @@ class QueryScorer:
     >>> s = QueryScorer(q, n_classes=2, threshold_px=2)
     >>> s.score(q)
     Scores(dice=1.0, jaccard=1.0, bf=1.0)
-    >>> c = np.roll(q, 1, axis=1)  # edge 1 px right, plus a wrapped-around column 0
+    >>> c = np.roll(q, 1, axis=1)  # edge 1 px right, and a new class-1 column 0 (P = 1/2, R = 1)
     >>> s.score_many(np.stack([q, c])).round(4).tolist()
-    [[1.0, 1.0, 1.0], [0.875, 0.7812, 0.6944]]
+    [[1.0, 1.0, 1.0], [0.75, 0.6, 0.6667]]
     """
 
     def __init__(self, query: np.ndarray, n_classes: int, threshold_px: float | None = None) -> None:
@@ -487,7 +492,6 @@ class QueryScorer:
         # void the candidate there with one np.maximum
         self._q_hist = np.where(qvoid, n, q).astype(np.uint8)
         self._q_void255 = np.where(qvoid, VOID, 0).astype(np.uint8)
-        self._q_void_n = np.where(qvoid, n, 0).astype(np.uint8)  # for the bincount fallback
         self._q_side = self._query_side(self._q)
 
     @property
@@ -521,6 +525,7 @@ class QueryScorer:
         """(n+1, 256) int64 joint histogram: rows query id (n = void), columns candidate label."""
         n = self._n
         if c.size <= _CALCHIST_MAX_PIXELS:
+            # measured at 1000x750: 2-D calcHist 1.5 ms vs code add + np.bincount 2.6 ms (+0.9 ms LUT)
             hist = cv2.calcHist([self._q_hist, c], [0, 1], None, [n + 1, 256], [0, n + 1, 0, 256])
             m = np.rint(hist).astype(np.int64)
         else:
@@ -577,8 +582,8 @@ class QueryScorer:
         """``(N, H, W)`` candidate label images -> ``(N, 3)`` float64 ``[dice, jaccard, bf]``.
 
         >>> s = QueryScorer(np.array([[0, 0, 1, 1], [0, 0, 1, 1]], np.uint8), 2)
-        >>> s.score_many(np.zeros((2, 2, 4), np.uint8)).tolist()
-        [[0.5, 0.5, 0.0], [0.5, 0.5, 0.0]]
+        >>> s.score_many(np.zeros((2, 2, 4), np.uint8)).round(4).tolist()  # all class 0: bf 0
+        [[0.6667, 0.5, 0.0], [0.6667, 0.5, 0.0]]
         """
         cs = _as_uint8_labels(candidates, "candidates", ndim=3)
         if cs.shape[1:] != self._shape:

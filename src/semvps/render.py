@@ -19,6 +19,7 @@ from __future__ import annotations
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -44,6 +45,14 @@ class Hits:
 class Rendering:
     labels: np.ndarray  # (H, W) uint8
     range_m: np.ndarray | None  # (H, W) float32, inf = sky
+
+
+@lru_cache(maxsize=8)
+def _pano_dirs(height_px: int, width_px: int) -> np.ndarray:
+    """Panorama ray directions, float32, cached: they depend only on the resolution."""
+    d = np.ascontiguousarray(projection.equirect_dirs(height_px, width_px), dtype=np.float32)
+    d.setflags(write=False)
+    return d
 
 
 def _n_threads() -> int:
@@ -154,7 +163,7 @@ class RayCaster:
     def panorama(self, position_m, height_px: int, width_px: int | None = None, with_range: bool = False) -> Rendering:
         """Equirectangular label panorama (H, 2H by default) at a position."""
         width_px = width_px or 2 * height_px
-        return self.render_dirs(position_m, projection.equirect_dirs(height_px, width_px), with_range)
+        return self.render_dirs(position_m, _pano_dirs(height_px, width_px), with_range)
 
     def perspective(self, pose: Pose, intrinsics: Intrinsics, with_range: bool = False) -> Rendering:
         """Pinhole label image at a pose; range_m is the distance along each pixel's ray."""

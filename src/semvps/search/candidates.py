@@ -139,10 +139,15 @@ def ground_below(caster: RayCaster, xy_m: np.ndarray, max_surfaces: int = 16) ->
 
 
 def free_space(caster: RayCaster, points_m: np.ndarray, wall_clearance_m: float = 0.5, n_dirs: int = 16, up_check_m: float = 1e4) -> np.ndarray:
-    """True where a camera can stand: nothing straight above (no roof, no overhang) and no wall within the clearance."""
+    """True where a camera can stand: nothing above it or within the clearance of it (no roof,
+    no overhang: five vertical rays, at the point and ``wall_clearance_m`` east/west/north/south)
+    and no wall within the clearance (``n_dirs`` horizontal rays)."""
     pts = np.asarray(points_m, dtype=float).reshape(-1, 3)
-    up = caster.cast(pts, np.broadcast_to([0.0, 0.0, 1.0], pts.shape))
-    ok = ~(up.t < up_check_m)
+    c = wall_clearance_m
+    ring = np.array([[0, 0, 0], [c, 0, 0], [-c, 0, 0], [0, c, 0], [0, -c, 0]], float)
+    up_o = (pts[:, None, :] + ring[None]).reshape(-1, 3)
+    up = caster.cast(up_o, np.broadcast_to([0.0, 0.0, 1.0], up_o.shape))
+    ok = ~(up.t.reshape(len(pts), len(ring)) < up_check_m).any(axis=1)
     a = np.linspace(0, 2 * np.pi, n_dirs, endpoint=False)
     dirs = np.column_stack([np.sin(a), np.cos(a), np.zeros_like(a)])
     o = np.repeat(pts, n_dirs, axis=0)
