@@ -406,10 +406,17 @@ def read(path: Path, rules, lod=None) -> PolygonSoup:
     path = Path(path)
     text = _read_text(path)
     name = path.name.lower()
-    if name.endswith((".jsonl", ".jsonl.gz")) or (text.lstrip().startswith("{") and "\n{" in text.strip() and '"CityJSONFeature"' in text[:100000] and _is_jsonl(text)):
+    if name.endswith((".jsonl", ".jsonl.gz")):
         return _read_jsonl(path, text, rules, lod)
     where = str(path)
-    doc = _load_json(path, text, where)
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as e:
+        if e.msg == "Extra data" and _is_jsonl(text):
+            return _read_jsonl(path, text, rules, lod)
+        raise ModelError(f"{where}: not valid JSON: {e.msg} at line {e.lineno} column {e.colno}") from None
+    except RecursionError:
+        raise ModelError(f"{where}: JSON nested too deeply") from None
     del text
     r = _Reader(path, rules, lod)
     soup = r.soup

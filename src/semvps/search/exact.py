@@ -24,6 +24,7 @@ from ..metrics import QueryScorer
 from ..projection import perspective_lut
 from ..render import RayCaster
 from .candidates import CandidateSet
+from .panoramas import PanoramaProvider, RenderedPanoramas
 
 Progress = Callable[[int, int], None]
 
@@ -81,8 +82,13 @@ def exact_search(
     pano_res_deg: float = 0.25,
     lut_cache_limit: int = 512,
     progress: Progress | None = None,
+    panoramas: PanoramaProvider | None = None,
 ) -> SearchResult:
-    """Score every candidate pose against the query label image; argmax of eq. 20 (eq. 21)."""
+    """Score every candidate pose against the query label image; argmax of eq. 20 (eq. 21).
+
+    ``panoramas`` (render="panorama" only) supplies the stored panoramas (a PanoramaDB);
+    by default they are ray-cast from ``caster``'s scene.
+    """
     if query.shape != intrinsics.size:
         raise ValueError(f"query is {query.shape[1]}x{query.shape[0]} but the camera is {intrinsics.width}x{intrinsics.height}")
     if render not in ("panorama", "direct"):
@@ -101,9 +107,10 @@ def exact_search(
         cache_luts = NR <= lut_cache_limit
         luts = [_flat_lut(intrinsics, r, ph, pw) for r in rots] if cache_luts else None
         t_lut = time.perf_counter() - t0
+        source = panoramas if panoramas is not None else RenderedPanoramas(caster, cache_size=1)
         for p in range(P):
             a = time.perf_counter()
-            pano = caster.panorama(candidates.positions_m[p], ph, pw).labels.ravel()
+            pano = source.panoramas(candidates.positions_m[p : p + 1], ph)[0].ravel()
             b = time.perf_counter()
             for s in range(0, NR, _BATCH):
                 e = min(NR, s + _BATCH)

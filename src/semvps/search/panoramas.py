@@ -1,0 +1,49 @@
+"""Where candidate panoramas come from: rendered on demand (cached) or read from a PanoramaDB.
+
+Both implement :class:`PanoramaProvider`, so the exact and fast searches never care which.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from typing import Protocol
+
+import numpy as np
+
+from ..render import RayCaster
+
+
+class PanoramaProvider(Protocol):
+    def panoramas(self, positions_m: np.ndarray, height_px: int) -> np.ndarray:
+        """(N, 3) local-frame positions -> (N, H, 2H) uint8 label panoramas at height H."""
+        ...
+
+
+class RenderedPanoramas:
+    """Ray-cast panoramas on demand, keeping the most recent ``cache_size`` in memory.
+
+    ``localize --model`` without a DB renders only what its search needs through this.
+    """
+
+    def __init__(self, caster: RayCaster, cache_size: int = 4096):
+        self.caster = caster
+        self.cache_size = cache_size
+        self._cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
+        self.rendered = 0
+
+    def panorama(self, position_m, height_px: int) -> np.ndarray:
+        key = (round(float(position_m[0]), 4), round(float(position_m[1]), 4), round(float(position_m[2]), 4), int(height_px))
+        hit = self._cache.get(key)
+        if hit is not None:
+            self._cache.move_to_end(key)
+            return hit
+        img = self.caster.panorama(position_m, height_px).labels
+        self.rendered += 1
+        self._cache[key] = img
+        if len(self._cache) > self.cache_size:
+            self._cache.popitem(last=False)
+        return img
+
+    def panoramas(self, positions_m: np.ndarray, height_px: int) -> np.ndarray:
+        pos = np.asarray(positions_m, dtype=float).reshape(-1, 3)
+        return np.stack([self.panorama(p, height_px) for p in pos]) if len(pos) else np.zeros((0, height_px, 2 * height_px), np.uint8)
