@@ -123,8 +123,7 @@ def _warp(src: np.ndarray, k_src: Intrinsics, k_dst: Intrinsics, dst_from_src: n
     else:
         bv = fill
     out = cv2.remap(img, mx, my, flags[interpolation], borderMode=cv2.BORDER_CONSTANT, borderValue=bv)
-    if interpolation == "nearest" or img.ndim == 2:
-        out[~inside] = fill
+    out[~inside] = fill
     return out, inside
 
 
