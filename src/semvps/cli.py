@@ -100,19 +100,21 @@ def load_scene(spec: str, crs: str | None = None, lod: str | None = None):
     return load_model(path, crs=crs, lod=lod).scene
 
 
-def _prior_position(scene, prior_latlon: str | None, prior_position: str | None):
+def _prior_position(scene, latlon: str | None, position: str | None, names=("--prior-latlon", "--prior-position")):
+    """Local-frame position from LAT,LON[,H] or E,N[,U] (model CRS), and whether a height was given."""
     from .demo import scene_geo
 
-    if (prior_latlon is None) == (prior_position is None):
-        raise UserError("give exactly one of --prior-latlon LAT,LON[,H] or --prior-position E,N[,U]")
-    if prior_latlon is not None:
-        v = _floats(prior_latlon, 2, 3, "--prior-latlon")
+    n_ll, n_pos = names
+    if (latlon is None) == (position is None):
+        raise UserError(f"give exactly one of {n_ll} LAT,LON[,H] or {n_pos} E,N[,U]")
+    if latlon is not None:
+        v = _floats(latlon, 2, 3, n_ll)
         geo = scene_geo(scene)
         if geo is None:
-            raise UserError("--prior-latlon needs a scene with a CRS (pass --crs EPSG:N)")
+            raise UserError(f"{n_ll} needs a scene with a CRS (pass --crs EPSG:N)")
         p = geo.local_from_latlon(v[0], v[1], v[2] if len(v) > 2 else None)
         return p, len(v) > 2
-    v = _floats(prior_position, 2, 3, "--prior-position")
+    v = _floats(position, 2, 3, n_pos)
     p = scene.to_local(np.array([v[0], v[1], v[2] if len(v) > 2 else scene.origin_m[2]]))
     return p, len(v) > 2
 
@@ -137,15 +139,15 @@ def demo(
             r = run_demo(scenario, seed, out, preset=p, save_model=save_model, progress=upd)
     t, pr, est = r.case.truth, r.case.prior, r.result
     tab = Table(title=f"semvps demo — {scenario}, seed {seed}")
-    for c in ("", "east (m)", "north (m)", "up (m)", "yaw (°)", "pitch (°)", "roll (°)", "horiz. error (m)", "yaw error (°)"):
-        tab.add_column(c, justify="right")
+    for c in ("", "E (m)", "N (m)", "U (m)", "yaw°", "pitch°", "roll°", "err (m)", "yaw err°"):
+        tab.add_column(c, justify="right", no_wrap=True)
 
     def row(name, p, e, ye):
         tab.add_row(name, f"{p.position_m[0]:.2f}", f"{p.position_m[1]:.2f}", f"{p.position_m[2]:.2f}", f"{p.yaw_deg:.1f}",
                     f"{p.pitch_deg:.1f}", f"{p.roll_deg:.1f}", e, ye)
 
     row("truth", t, "", "")
-    row("prior (GNSS/IMU)", pr, f"{r.prior_error_m:.2f}", f"{r.prior_yaw_error_deg:.1f}")
+    row("prior", pr, f"{r.prior_error_m:.2f}", f"{r.prior_yaw_error_deg:.1f}")
     row("estimate", est.pose, f"{r.horizontal_error_m:.2f}", f"{r.yaw_error_deg:.1f}")
     out_console.print(tab)
     lat, lon, h = est.latlon_h
@@ -181,7 +183,7 @@ def render(
     with user_errors():
         yaw, pitch, roll = _angle(yaw_deg, "--yaw-deg"), _angle(pitch_deg, "--pitch-deg", -90, 90), _angle(roll_deg, "--roll-deg")
         sc = load_scene(scene, crs)
-        p, has_z = _prior_position(sc, latlon, position)
+        p, has_z = _prior_position(sc, latlon, position, names=("--latlon", "--position"))
         with RayCaster(sc) as rc:
             if not has_z:
                 zg, ok = ground_below(rc, p[None, :2])
@@ -209,23 +211,26 @@ def localize(
     working_width_px: int = typer.Option(250, help="match at this width (0 = full resolution)"),
     plots: Optional[Path] = typer.Option(None, help="folder for match / heatmap / map PNGs"),
     crs: Optional[str] = typer.Option(None, help="CRS where the model file has none, e.g. EPSG:2326"),
+    palette: str = typer.Option("auto", help="query palette: auto | ids | materials | cityscapes | ade20k | mapping.toml"),
+    unknown: str = typer.Option("error", help="unknown query colours: error | void"),
 ):
     """Localize a segmented photo against a city model."""
-    from .camera import Intrinsics, parse_camera
     from .demo import scene_geo
     from .frames import Pose
     from .localize import localize as run_localize
     from .render import RayCaster
     from .search.candidates import get_preset
-    from .query_io import read_query_labels
+    from .query import load_query
     from . import viz
 
     with user_errors():
         yaw, pitch, roll = _angle(prior_yaw_deg, "--prior-yaw-deg"), _angle(prior_pitch_deg, "--prior-pitch-deg", -90, 90), _angle(prior_roll_deg, "--prior-roll-deg")
         pr = get_preset(preset)
         sc = load_scene(model, crs)
-        labels = read_query_labels(query, sc.class_set)
-        k = parse_camera(camera) if camera else Intrinsics.from_fov(120.0, labels.shape[1], labels.shape[0])
+        q_in = load_query(query, palette=palette, unknown=unknown, camera_spec=camera, class_set=sc.class_set)
+        for w in q_in.warnings:
+            console.print(f"[yellow]warning:[/] {w}", highlight=False)
+        labels, k = q_in.labels, q_in.intrinsics
         p, has_z = _prior_position(sc, prior_latlon, prior_position)
         if pr.altitude == "prior" and not has_z:
             raise UserError(f"preset {pr.name!r} takes the altitude from the prior: give H in --prior-latlon or U in --prior-position")

@@ -118,11 +118,9 @@ def _warp(src: np.ndarray, k_src: Intrinsics, k_dst: Intrinsics, dst_from_src: n
     my = np.where(front & np.isfinite(v), v - 0.5, far).astype(np.float32)
     np.clip(mx, far, -far, out=mx)
     np.clip(my, far, -far, out=my)
-    if img.ndim == 3:
-        bv = tuple([fill] * img.shape[2]) if np.isscalar(fill) else tuple(fill)
-    else:
-        bv = fill
-    out = cv2.remap(img, mx, my, flags[interpolation], borderMode=cv2.BORDER_CONSTANT, borderValue=bv)
+    # replicate, not the fill, at the border: linear interpolation must not blend the fill into
+    # edge pixels (outside pixels are set to the fill below)
+    out = cv2.remap(img, mx, my, flags[interpolation], borderMode=cv2.BORDER_REPLICATE)
     out[~inside] = fill
     return out, inside
 

@@ -118,12 +118,12 @@ def resolve_crs(value: str, where: str) -> str:
         for c in candidates:
             try:
                 crs_objs.append(CRS.from_epsg(c))
-            except CRSError:
+            except (CRSError, OverflowError, ValueError, TypeError):
                 raise ModelError(f"{where}: unknown CRS EPSG:{c} (in {s!r})") from None
     else:
         try:
             crs_objs = [CRS.from_user_input(s)]
-        except CRSError as e:
+        except (CRSError, OverflowError, ValueError, TypeError) as e:
             raise ModelError(f"{where}: unknown CRS {s!r}: {e}") from None
     for c in crs_objs:
         if c.is_compound and c.sub_crs_list:
@@ -236,7 +236,7 @@ class PolygonSoup:
             missing = not p.is_file()
             self.texture_missing.append(missing)
             if missing:
-                self.warnings.add("missing-texture", f"{self.path}: object {obj!r}: texture {ref!r} not found ({p})")
+                self.warnings.add("missing-texture", f"{self.path}: " + (f"object {obj!r}: " if obj else "") + f"texture {ref!r} not found ({p})")
         return i
 
     def new_entity(self) -> int:
@@ -394,7 +394,7 @@ class _Packed:
         # UV indices out of range: drop the UVs, keep the polygon
         uv_bad = (self.ruv >= len(self.UV)) | (self.ruv < -1)
         if len(self.UV):
-            uvnf = ~np.all(np.isfinite(self.UV), axis=1)
+            uvnf = ~np.all(np.isfinite(self.UV), axis=1) | np.any(np.abs(np.nan_to_num(self.UV)) > 1e6, axis=1)
             uv_bad |= (self.ruv >= 0) & uvnf[np.clip(self.ruv, 0, len(self.UV) - 1)]
         if uv_bad.any():
             puv = np.logical_or.reduceat(uv_bad, vstart)

@@ -230,12 +230,10 @@ class OnnxSegmenter:
     # --- pipeline ---------------------------------------------------------------------
 
     def preprocess(self, rgb: np.ndarray) -> np.ndarray:
-        import cv2
-
+        """(H, W, 3) uint8 RGB -> the network's input tensor (resized, normalised, laid out)."""
         c = self.config
         h, w = c.input_size
-        img = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_LINEAR) if rgb.shape[:2] != (h, w) else rgb
-        x = img.astype(np.float32)
+        x = _resize(rgb, w, h).astype(np.float32)
         if c.channel_order == "BGR":
             x = x[..., ::-1]
         x = (x * np.float32(c.scale) - np.asarray(c.mean, np.float32)) / np.asarray(c.std, np.float32)
@@ -279,15 +277,53 @@ class OnnxSegmenter:
         rgb = read_photo(photo, max_pixels)
         if rectify_with is None:
             return self._segment_rgb(rgb)
+        k, pitch, roll = _rectify_args(rectify_with)
+        return self._segment_rectified(rgb, fit_intrinsics(k, rgb.shape[1], rgb.shape[0]), pitch, roll)
+
+    def _segment_rectified(self, rgb: np.ndarray, k: Intrinsics, pitch: float, roll: float) -> np.ndarray:
+        """Rectify straight into the network's input grid (no full-size canvas), segment,
+        and de-rectify from the output grid to the photo's pixels."""
+        from scipy import ndimage
+
         from ..rectify import derectify, rectified_intrinsics, rectify_with_mask
 
-        k, pitch, roll = _rectify_args(rectify_with)
-        k = fit_intrinsics(k, rgb.shape[1], rgb.shape[0])
-        kr = rectified_intrinsics(k, pitch, roll)
-        rect, valid = rectify_with_mask(rgb, k, pitch, roll, "linear", kr, 0)
-        lab = self._segment_rgb(rect)
-        lab[~valid] = VOID
-        return derectify(lab, k, pitch, roll, kr)
+        kr = rectified_intrinsics(k, pitch, roll)  # level camera holding the whole photo
+        h_in, w_in = self.config.input_size
+        k_in = _resize_camera(kr, w_in, h_in)
+        # shrink the photo first (area averaging) to about the input's scale, so the warp
+        # does not alias; then one warp into the input grid
+        s = min(1.0, max(w_in / kr.width, h_in / kr.height) * 1.5)
+        if s < 1.0:
+            ws, hs = max(1, round(rgb.shape[1] * s)), max(1, round(rgb.shape[0] * s))
+            small, ks = _resize(rgb, ws, hs), _resize_camera(k, ws, hs)
+        else:
+            small, ks = rgb, k
+        rect, valid = rectify_with_mask(small, ks, pitch, roll, "linear", k_in, 0)
+        if not valid.any():
+            return np.full(rgb.shape[:2], VOID, np.uint8)
+        if not valid.all():  # the network sees the nearest photo pixel, not a black border
+            _, (ii, jj) = ndimage.distance_transform_edt(~valid, return_indices=True)
+            rect = rect[ii, jj]
+        idx = self.class_indices(rect)
+        ho, wo = idx.shape
+        lab = self._lut[idx]
+        lab[~resample_labels_nearest(valid, wo, ho)] = VOID
+        return derectify(lab, k, pitch, roll, _resize_camera(kr, wo, ho))
+
+
+def _resize(rgb: np.ndarray, w: int, h: int) -> np.ndarray:
+    import cv2
+
+    if rgb.shape[:2] == (h, w):
+        return rgb
+    shrink = w < rgb.shape[1] and h < rgb.shape[0]
+    return cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
+def _resize_camera(k: Intrinsics, w: int, h: int) -> Intrinsics:
+    """The camera of an image stretched to w x h (pixel-centre convention: scale u, v)."""
+    sx, sy = w / k.width, h / k.height
+    return Intrinsics(k.fx * sx, k.fy * sy, k.cx * sx, k.cy * sy, int(w), int(h))
 
 
 def read_photo(photo, max_pixels: int = DEFAULT_MAX_PIXELS) -> np.ndarray:

@@ -1,0 +1,88 @@
+"""The CLI contract: demo / render / localize / synth, JSON fields, one-line errors with exit code 2."""
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+from typer.testing import CliRunner
+
+from semvps.classes import MATERIALS
+from semvps.cli import app
+
+runner = CliRunner()
+
+
+def run(*args):
+    r = runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
+    return r
+
+
+def test_demo_small(tmp_path):
+    r = run("demo", "--preset", "tiny", "--out", tmp_path / "d", "--seed", "3")
+    assert r.exit_code == 0, r.output
+    assert "estimate" in r.output and "horiz" in r.output
+    data = json.loads((tmp_path / "d" / "result.json").read_text())
+    for k in ("match", "heatmap", "map", "query"):
+        assert (tmp_path / "d" / f"{k}.png").stat().st_size > 1000
+    assert set(data["estimate"]["pose"]) >= {"lat", "lon", "h", "yaw_deg", "pitch_deg", "roll_deg", "position_model", "crs"}
+    assert 22.2 < data["estimate"]["pose"]["lat"] < 22.4  # synthetic cities sit in Hong Kong (EPSG:2326)
+
+
+def test_render_then_localize_roundtrip(tmp_path):
+    """Render a query from the model with the CLI, localize it with the CLI: the pose comes back."""
+    from semvps.citymodel import synthetic
+    from semvps.geo import GeoFrame
+
+    city = synthetic.make_city("street", 2)
+    xy = city.sample_street_position(np.random.default_rng(1), margin_m=4.0)
+    e, n = city.model.to_model(np.array([xy[0], xy[1], 0.0]))[:2]
+    q = tmp_path / "q.png"
+    r = run("render", "synthetic:street:2", "--position", f"{e},{n}", "--yaw-deg", "40", "--camera", "fov_deg=120,width=400,height=300", "--out", q)
+    assert r.exit_code == 0, r.output
+    rgb = np.asarray(Image.open(q))
+    assert rgb.shape == (300, 400, 3)
+    out = tmp_path / "r.json"
+    r = run("localize", "--model", "synthetic:street:2", "--query", q, "--prior-position", f"{e + 1.0},{n - 1.0}",
+            "--prior-yaw-deg", "44", "--preset", "tiny", "--json", out, "--plots", tmp_path / "plots")
+    assert r.exit_code == 0, r.output
+    d = json.loads(out.read_text())
+    assert d["pose"]["position_model"][0] == pytest.approx(e, abs=0.01)
+    assert d["pose"]["position_model"][1] == pytest.approx(n, abs=0.01)
+    assert d["pose"]["yaw_deg"] == pytest.approx(40.0)
+    assert d["status"] == "ok" and d["candidates_evaluated"] > 0 and d["timing_s"]["total_s"] > 0
+    lat, lon, _ = GeoFrame(city.model.crs, tuple(city.model.origin_m)).latlon_from_local(np.array([xy[0], xy[1], 0.0]))
+    assert d["pose"]["lat"] == pytest.approx(lat, abs=1e-6) and d["pose"]["lon"] == pytest.approx(lon, abs=1e-6)
+    assert (tmp_path / "plots" / "heatmap.png").exists()
+
+
+@pytest.fixture
+def query_png(tmp_path):
+    p = tmp_path / "q.png"
+    Image.fromarray(MATERIALS.colorize(np.full((30, 40), 1, np.uint8))).save(p)
+    return p
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["demo", "--preset", "nope"], "unknown search preset 'nope'"),
+        (["demo", "--scenario", "desert"], "desert"),
+        (["localize", "--model", "synthetic:street:0", "--query", "{q}", "--prior-position", "1e7,1e7", "--prior-yaw-deg", "0", "--json", "{t}/o.json"], "outside the scene"),
+        (["localize", "--model", "synthetic:street:0", "--query", "{q}", "--prior-position", "836000,818500", "--prior-yaw-deg", "nan", "--json", "{t}/o.json"], "--prior-yaw-deg"),
+        (["localize", "--model", "synthetic:street:0", "--query", "{q}", "--prior-position", "836000,818500", "--prior-yaw-deg", "0", "--camera", "fov_deg=120,width=100,height=100", "--json", "{t}/o.json"], "100x100"),
+        (["localize", "--model", "synthetic:street:0", "--query", "{bad}", "--prior-position", "836000,818500", "--prior-yaw-deg", "0", "--json", "{t}/o.json"], "(7, 7, 7)"),
+        (["localize", "--model", "missing.obj", "--query", "{q}", "--prior-position", "1,2", "--prior-yaw-deg", "0", "--json", "{t}/o.json"], "missing.obj"),
+        (["render", "synthetic:street:0", "--position", "a,b", "--out", "{t}/x.png"], "--position"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2(args, message, tmp_path, query_png):
+    bad = tmp_path / "bad.png"
+    img = MATERIALS.colorize(np.full((30, 40), 1, np.uint8))
+    img[:5, :5] = 7
+    Image.fromarray(img).save(bad)
+    args = [a.format(q=query_png, t=tmp_path, bad=bad) for a in args]
+    r = runner.invoke(app, args)
+    assert r.exit_code == 2, r.output
+    assert message in r.output, r.output
+    assert "Traceback" not in r.output
