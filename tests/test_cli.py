@@ -21,7 +21,7 @@ def run(*args):
 def test_demo_small(tmp_path):
     r = run("demo", "--preset", "tiny", "--out", tmp_path / "d", "--seed", "3")
     assert r.exit_code == 0, r.output
-    assert "estimate" in r.output and "horiz" in r.output
+    assert "estimate" in r.output and "err (m)" in r.output
     data = json.loads((tmp_path / "d" / "result.json").read_text())
     for k in ("match", "heatmap", "map", "query"):
         assert (tmp_path / "d" / f"{k}.png").stat().st_size > 1000

@@ -141,10 +141,20 @@ def test_derectification_brings_labels_back_to_the_photo(tmp_path, in_h, in_w, s
 
 def test_output_class_count_must_fit_the_mapping(tmp_path):
     Wt, b = np.eye(5, 3), np.zeros(5)
-    seg = OnnxSegmenter(make(tmp_path, weights=(Wt, b)))
-    with pytest.raises(QueryError) as e:
-        seg.segment(quadrant_photo())
+    with pytest.raises(QueryError) as e:  # static output shape: refused when loading
+        OnnxSegmenter(make(tmp_path, weights=(Wt, b)))
     assert "5 classes" in str(e.value) and "19" in str(e.value) and "cityscapes" in str(e.value)
+
+
+def test_class_count_checked_at_run_time_too(tmp_path):
+    """Outputs whose class axis is only known when run are checked on the real output."""
+    import onnxruntime as ort
+
+    seg = OnnxSegmenter(make(tmp_path))
+    five = make(tmp_path, weights=(np.eye(5, 3), np.zeros(5)), name="five.onnx")
+    seg.session = ort.InferenceSession(str(five), providers=["CPUExecutionProvider"])
+    with pytest.raises(QueryError, match=r"outputs 5 classes .* has 19"):
+        seg.segment(quadrant_photo())
 
 
 def test_custom_label_set_toml_sidecar(tmp_path):

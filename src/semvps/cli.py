@@ -138,6 +138,8 @@ def demo(
         with progress_bar("exact search") as upd:
             r = run_demo(scenario, seed, out, preset=p, save_model=save_model, progress=upd)
     t, pr, est = r.case.truth, r.case.prior, r.result
+    if not out_console.is_terminal:
+        out_console.width = 120  # logs and pipes: don't squeeze the table to 80 columns
     tab = Table(title=f"semvps demo — {scenario}, seed {seed}")
     for c in ("", "E (m)", "N (m)", "U (m)", "yaw°", "pitch°", "roll°", "err (m)", "yaw err°"):
         tab.add_column(c, justify="right", no_wrap=True)
@@ -213,6 +215,8 @@ def localize(
     crs: Optional[str] = typer.Option(None, help="CRS where the model file has none, e.g. EPSG:2326"),
     palette: str = typer.Option("auto", help="query palette: auto | ids | materials | cityscapes | ade20k | mapping.toml"),
     unknown: str = typer.Option("error", help="unknown query colours: error | void"),
+    exif: Optional[Path] = typer.Option(None, help="photo whose EXIF gives the camera (default: the query file's own EXIF)"),
+    distortion: Optional[str] = typer.Option(None, help="lens distortion to remove first, e.g. k1=-0.12,k2=0.03"),
 ):
     """Localize a segmented photo against a city model."""
     from .demo import scene_geo
@@ -227,7 +231,8 @@ def localize(
         yaw, pitch, roll = _angle(prior_yaw_deg, "--prior-yaw-deg"), _angle(prior_pitch_deg, "--prior-pitch-deg", -90, 90), _angle(prior_roll_deg, "--prior-roll-deg")
         pr = get_preset(preset)
         sc = load_scene(model, crs)
-        q_in = load_query(query, palette=palette, unknown=unknown, camera_spec=camera, class_set=sc.class_set)
+        q_in = load_query(query, palette=palette, unknown=unknown, camera_spec=camera, exif=exif or True,
+                          distortion=distortion, class_set=sc.class_set)
         for w in q_in.warnings:
             console.print(f"[yellow]warning:[/] {w}", highlight=False)
         labels, k = q_in.labels, q_in.intrinsics
@@ -238,11 +243,7 @@ def localize(
         with RayCaster(sc) as rc, progress_bar("exact search") as upd:
             res = run_localize(rc, labels, k, prior, pr, geo=scene_geo(sc), working_width_px=working_width_px or None, progress=upd)
             if plots:
-                kk = k.scaled(res.working_size_px[0] / k.width)
-                from .localize import resize_labels_nearest
-
-                q = resize_labels_nearest(labels, kk.width, kk.height)
-                viz.plot_match(plots / "match.png", q, rc.perspective(res.pose, kk).labels, sc.class_set)
+                viz.plot_match(plots / "match.png", res.query_labels, res.best_labels, sc.class_set)
                 c = res.search.candidates
                 viz.plot_heatmap(plots / "heatmap.png", c.grid_ij, c.spacing_m, res.search.position_likelihood())
                 viz.plot_map(plots / "map.png", sc, prior=prior, estimate=res.pose, radius_m=pr.radius_m,

@@ -122,13 +122,8 @@ def run_demo(scenario: str = "street", seed: int = 0, out_dir: str | Path = "out
                        working_width_px=working_width_px, pano_res_deg=pano_res_deg, progress=progress)
         files: dict[str, str] = {}
         if plots:
-            k = intrinsics.scaled(res.working_size_px[0] / intrinsics.width)
-            from .localize import resize_labels_nearest
-
-            q = resize_labels_nearest(case.query_full, k.width, k.height)
-            best_img = model_caster.perspective(res.pose, k).labels
             err = horizontal_error_m(res.pose, case.truth)
-            files["match"] = str(viz.plot_match(out / "match.png", q, best_img, city.model.class_set,
+            files["match"] = str(viz.plot_match(out / "match.png", res.query_labels, res.best_labels, city.model.class_set,
                                                 title=f"{scenario}: query from reality vs best candidate from the model (error {err:.1f} m, {yaw_error_deg(res.pose, case.truth):.1f}°)"))
             c = res.search.candidates
             vals = res.search.position_likelihood()

@@ -14,6 +14,7 @@ from .classes import VOID
 from .frames import Pose, wrap_deg
 from .geo import GeoFrame
 from .likelihood import PAPER_TABLE_I, LikelihoodParams
+from .query import to_working_resolution
 from .render import RayCaster
 from .search.candidates import SearchPreset, make_candidates
 from .search.exact import Progress, SearchResult, exact_search
@@ -41,7 +42,13 @@ class LocalizationResult:
     search: SearchResult
     timing_s: dict[str, float] = field(default_factory=dict)
     preset: str = ""
-    working_size_px: tuple[int, int] = (0, 0)
+    query_labels: np.ndarray | None = None  # the query at the working resolution
+    intrinsics: Intrinsics | None = None  # the camera at the working resolution
+    best_labels: np.ndarray | None = None  # the best candidate rendered at the working resolution
+
+    @property
+    def working_size_px(self) -> tuple[int, int]:
+        return (self.intrinsics.width, self.intrinsics.height) if self.intrinsics else (0, 0)
 
     def to_json(self) -> dict:
         lat, lon, h = self.latlon_h if self.latlon_h else (None, None, float(self.position_model_m[2]))
@@ -66,14 +73,6 @@ class LocalizationResult:
             "working_size_px": list(self.working_size_px),
             "timing_s": self.timing_s,
         }
-
-
-def resize_labels_nearest(labels: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Nearest-neighbour resample of a label image by pixel centres (labels stay labels)."""
-    h, w = labels.shape
-    rows = np.minimum(((np.arange(height) + 0.5) * h / height).astype(np.int64), h - 1)
-    cols = np.minimum(((np.arange(width) + 0.5) * w / width).astype(np.int64), w - 1)
-    return labels[rows[:, None], cols[None, :]]
 
 
 def check_prior(prior: Pose, scene: Scene, margin_m: float = 0.0) -> None:
@@ -118,8 +117,7 @@ def localize(
         raise LocalizeError(f"query has labels {bad.tolist()} not in class set {scene.class_set.name!r} (0..{n - 1}, 255 void)")
     check_prior(prior, scene)
     if working_width_px and working_width_px < intrinsics.width:
-        k = intrinsics.scaled(working_width_px / intrinsics.width)
-        q = resize_labels_nearest(query, k.width, k.height)
+        q, k = to_working_resolution(query, intrinsics, working_width_px)
     else:
         k, q = intrinsics, query
     cands = make_candidates(caster, prior, preset)
@@ -149,7 +147,7 @@ def localize(
         scores={"dice": float(s[0]), "jaccard": float(s[1]), "bf": float(s[2]), "likelihood": res.best_likelihood},
         status=status, reason=reason, disagreement=disagreement,
         candidates_evaluated=int(cands.n_candidates), search=res, timing_s=timing,
-        preset=str(preset.name), working_size_px=(k.width, k.height),
+        preset=str(preset.name), query_labels=q, intrinsics=k, best_labels=img,
     )
 
 

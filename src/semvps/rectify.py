@@ -106,18 +106,26 @@ def _warp(src: np.ndarray, k_src: Intrinsics, k_dst: Intrinsics, dst_from_src: n
         raise QueryError(f"interpolation must be 'nearest' or 'linear', got {interpolation!r}")
     if fill is None:
         fill = VOID if img.ndim == 2 else 0
-    rays = k_dst.rays_in_camera() @ dst_from_src  # (H, W, 3): R^T applied to each ray
-    z = rays[..., 2]
-    front = z > 1e-9
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = k_src.fx * rays[..., 0] / z + k_src.cx
-        v = k_src.fy * rays[..., 1] / z + k_src.cy
-    inside = front & (u >= 0) & (u < k_src.width) & (v >= 0) & (v < k_src.height)
+    H, W = k_dst.height, k_dst.width
+    mx = np.empty((H, W), np.float32)
+    my = np.empty((H, W), np.float32)
+    inside = np.empty((H, W), bool)
     far = -10.0 * max(k_src.width, k_src.height)
-    mx = np.where(front & np.isfinite(u), u - 0.5, far).astype(np.float32)
-    my = np.where(front & np.isfinite(v), v - 0.5, far).astype(np.float32)
-    np.clip(mx, far, -far, out=mx)
-    np.clip(my, far, -far, out=my)
+    x = (np.arange(W) + 0.5 - k_dst.cx) / k_dst.fx
+    step = max(1, (1 << 20) // max(W, 1))  # about a million pixels per block
+    for r0 in range(0, H, step):
+        y = (np.arange(r0, min(H, r0 + step)) + 0.5 - k_dst.cy) / k_dst.fy
+        d = np.stack(np.broadcast_arrays(x[None, :], y[:, None], np.ones((1, 1))), axis=-1)
+        rays = d @ dst_from_src  # R^T applied to each (unnormalised) ray
+        z = rays[..., 2]
+        front = z > 1e-9
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = k_src.fx * rays[..., 0] / z + k_src.cx
+            v = k_src.fy * rays[..., 1] / z + k_src.cy
+        rows = slice(r0, r0 + y.size)
+        inside[rows] = front & (u >= 0) & (u < k_src.width) & (v >= 0) & (v < k_src.height)
+        mx[rows] = np.clip(np.where(front & np.isfinite(u), u - 0.5, far), far, -far)
+        my[rows] = np.clip(np.where(front & np.isfinite(v), v - 0.5, far), far, -far)
     # replicate, not the fill, at the border: linear interpolation must not blend the fill into
     # edge pixels (outside pixels are set to the fill below)
     out = cv2.remap(img, mx, my, flags[interpolation], borderMode=cv2.BORDER_REPLICATE)

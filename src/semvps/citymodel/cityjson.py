@@ -225,6 +225,32 @@ class _Reader:
         self.base = path.parent
         self.n_lod_missing = 0
         self.lod_missing_example = ""
+        self.rv: list = []
+        self.ruv: list = []
+        self.rl: list = []
+        self.pn: list = []
+        self.ps: list = []
+        self.pe: list = []
+        self.pm: list = []
+        self.px: list = []
+        self.po: list = []
+        self.pt: list = []
+        self.segs: list[tuple[int, int, int]] = []  # (ring vertices, vertex base, vertices in block) per geometry
+
+    def flush(self) -> None:
+        """Hand the collected polygons to the soup: vertex indices checked against their own
+        block (out of range -> -1, reported by the soup) and offset to global indices."""
+        if not self.pn:
+            return
+        seg = np.array(self.segs, dtype=np.int64).reshape(-1, 3)
+        sid = np.repeat(np.arange(len(seg)), seg[:, 0])
+        a = np.asarray(self.rv, dtype=np.int64)
+        a = np.where((a >= 0) & (a < seg[sid, 2]), a + seg[sid, 1], -1)
+        npoly = len(self.pn)
+        self.soup.add_block(a, np.asarray(self.ruv, dtype=np.int64), self.rl, self.pn, self.po, self.pt, self.ps, self.pe,
+                            self.pm, self.px, np.full(npoly, -1))
+        for lst in (self.rv, self.ruv, self.rl, self.pn, self.ps, self.pe, self.pm, self.px, self.po, self.pt, self.segs):
+            lst.clear()
 
     # -- one geometry ---------------------------------------------------------------
     def geometry(self, g: dict, oid: str, root: int, otype: int, vbase: int, nverts: int, app: _Appearance,
@@ -277,37 +303,63 @@ class _Reader:
                 sem_type_ids.append(soup.semantic_id(str(t)) if isinstance(t, str) else -1)
         uvb = app.uv_base
         nuv = app.n_uv
-        for k, surf in enumerate(surfaces):
-            if not isinstance(surf, list) or not surf:
-                soup.warnings.add("malformed", f"{self.path}: object {oid!r}: surface {k} is not a list of rings; skipped")
-                continue
-            rings = []
-            for r in surf:
-                if not isinstance(r, list) or not all(type(i) is int for i in r):
-                    raise TypeError(f"surface {k}: a ring is not a list of vertex indices")
-                rings.append([i + vbase if 0 <= i < nverts else -1 for i in r] if vbase or nverts >= 0 else r)
-            s_id, ent = -1, -1
-            if sem_vals is not None:
-                sv = sem_vals[k]
-                if isinstance(sv, int) and not isinstance(sv, bool) and 0 <= sv < len(sem_type_ids):
-                    s_id = sem_type_ids[sv]
-                    ent = ent_base.get(sv)
-                    if ent is None:
-                        ent = ent_base[sv] = soup.new_entity()
-            m_id = app.material(mat_ids[k], oid) if mat_ids is not None else -1
-            t_id, uv_rings = -1, None
-            if tex_vals is not None:
-                tv = tex_vals[k]
-                if isinstance(tv, list) and tv and isinstance(tv[0], list) and tv[0] and tv[0][0] is not None:
-                    t_id = app.texture(tv[0][0], oid)
-                    if t_id >= 0 and nuv:
-                        uv_rings = []
-                        for tr in tv:
-                            if not isinstance(tr, list) or not tr or not all(type(i) is int for i in tr[1:]):
-                                uv_rings = None
-                                break
-                            uv_rings.append([uvb + i if 0 <= i < nuv else -2 for i in tr[1:]])
-            soup.add_polygon(rings, root, otype, s_id, m_id, t_id, uv_rings, entity=ent)
+        rv, ruv, rl, pn, ps, pe, pm, px = self.rv, self.ruv, self.rl, self.pn, self.ps, self.pe, self.pm, self.px
+        v0, r0, p0 = len(rv), len(rl), len(pn)
+        try:
+            for k, surf in enumerate(surfaces):
+                if not isinstance(surf, list) or not surf:
+                    soup.warnings.add("malformed", f"{self.path}: object {oid!r}: surface {k} is not a list of rings; skipped")
+                    continue
+                n0 = len(rv)
+                nr = 0
+                for r in surf:
+                    if not isinstance(r, list):
+                        raise TypeError(f"surface {k}: a ring is not a list of vertex indices")
+                    rv.extend(r)
+                    rl.append(len(r))
+                    nr += 1
+                pn.append(nr)
+                s_id, ent = -1, -1
+                if sem_vals is not None:
+                    sv = sem_vals[k]
+                    if isinstance(sv, int) and not isinstance(sv, bool) and 0 <= sv < len(sem_type_ids):
+                        s_id = sem_type_ids[sv]
+                        ent = ent_base.get(sv)
+                        if ent is None:
+                            ent = ent_base[sv] = soup.new_entity()
+                ps.append(s_id)
+                pe.append(ent)
+                pm.append(app.material(mat_ids[k], oid) if mat_ids is not None else -1)
+                t_id = -1
+                uv_ok = False
+                if tex_vals is not None:
+                    tv = tex_vals[k]
+                    if isinstance(tv, list) and tv and isinstance(tv[0], list) and tv[0] and tv[0][0] is not None:
+                        t_id = app.texture(tv[0][0], oid)
+                        if t_id >= 0 and nuv and len(tv) == nr:
+                            m0 = len(ruv)
+                            uv_ok = True
+                            for tr, r in zip(tv, surf):
+                                if not isinstance(tr, list) or len(tr) != len(r) + 1:
+                                    uv_ok = False
+                                    break
+                                ruv.extend([uvb + i if type(i) is int and 0 <= i < nuv else -2 for i in tr[1:]])
+                            if not uv_ok:
+                                del ruv[m0:]
+                if not uv_ok:
+                    ruv += [-1] * (len(rv) - n0)
+                px.append(t_id)
+            if set(map(type, rv[v0:])) - {int}:
+                raise TypeError("a ring holds something other than vertex indices")
+        except BaseException:
+            for lst, n in ((rv, v0), (ruv, v0), (rl, r0), (pn, p0), (ps, p0), (pe, p0), (pm, p0), (px, p0)):
+                del lst[n:]
+            raise
+        n = len(pn) - p0
+        if n:
+            self.po.extend([root] * n)
+            self.pt.extend([otype] * n)
+            self.segs.append((len(rv) - v0, vbase, nverts))
 
     def instance(self, g, oid, root, otype, vbase, nverts, app, templates, vertex_block) -> None:
         soup = self.soup
@@ -384,12 +436,10 @@ class _Reader:
             root = soup.object(rid, str(rtype))
             otype = soup.type_id(otype_name)
             for g in chosen:
-                n_before = soup.n_polygons
                 try:
                     self.geometry(g, oid, root, otype, vbase, nverts, app, templates, verts)
                 except (TypeError, ValueError, KeyError, IndexError, AttributeError) as e:
-                    soup.warnings.add("malformed", f"{where}: object {oid!r}: malformed {g.get('type', '?')} geometry ({e}); "
-                                      f"{soup.n_polygons - n_before} surfaces read before the damage kept, the rest skipped")
+                    soup.warnings.add("malformed", f"{where}: object {oid!r}: malformed {g.get('type', '?')} geometry ({e}); skipped")
 
 
 def _templates(doc, scale, trans, where: str):
@@ -444,6 +494,7 @@ def read(path: Path, rules, lod=None) -> PolygonSoup:
 
 
 def _finish(r: _Reader, where: str) -> None:
+    r.flush()
     if r.n_lod_missing:
         r.soup.warnings.add("lod-missing", f"{where}: {r.n_lod_missing} objects have no LoD {r.lod} (e.g. {r.lod_missing_example!r}); left out", r.n_lod_missing)
 

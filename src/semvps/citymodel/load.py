@@ -289,6 +289,31 @@ class PolygonSoup:
         self._pg.append(names)
         return True
 
+    def add_block(self, rv, ruv, rl, pn, po, pt, ps, pe, pm, px, pg) -> None:
+        """Bulk add polygons given as arrays (global vertex / UV indices flat per ring vertex,
+        ring lengths, rings per polygon, per-polygon attributes). Rings of fewer than 3
+        vertices are dropped; a polygon whose outer ring is one counts as degenerate."""
+        rv, ruv, rl, pn = (np.asarray(x, dtype=np.int64) for x in (rv, ruv, rl, pn))
+        attrs = [np.asarray(x, dtype=np.int64) for x in (po, pt, ps, pe, pm, px, pg)]
+        if not len(pn):
+            return
+        short = rl < 3
+        if short.any():
+            ring_poly = np.repeat(np.arange(len(pn)), pn)
+            first = np.concatenate([[0], np.cumsum(pn)[:-1]])
+            outer_short = short[first]
+            self.degenerate += int(outer_short.sum())
+            drop_ring = short | outer_short[ring_poly]
+            vkeep = np.repeat(~drop_ring, rl)
+            rv, ruv = rv[vkeep], ruv[vkeep]
+            pn = np.bincount(ring_poly[~drop_ring], minlength=len(pn))
+            rl = rl[~drop_ring]
+            keep = pn > 0
+            pn = pn[keep]
+            attrs = [a[keep] for a in attrs]
+        self._flush()
+        self._blocks.append(dict(zip(("rv", "ruv", "rl", "pn", "po", "pt", "ps", "pe", "pm", "px", "pg"), [rv, ruv, rl, pn, *attrs])))
+
     def add_faces(self, vidx: np.ndarray, ring_len: np.ndarray, obj, otype, sem=-1, mat=-1, tex=-1,
                   uvidx: np.ndarray | None = None, names=-1, entity=-1) -> None:
         """Bulk add single-ring polygons: ``vidx`` flat global vertex indices, ``ring_len``
@@ -551,7 +576,7 @@ def triangulate_polygon(rings, tol_m: float = 0.05) -> tuple[np.ndarray, np.ndar
     ring's Newell normal.
     """
     rings = [np.asarray(r, dtype=np.float64).reshape(-1, 3) for r in rings]
-    rings = [r[:-1] if len(r) > 3 and np.allclose(r[0], r[-1]) else r for r in rings]
+    rings = [r[:-1] if len(r) > 3 and np.array_equal(r[0], r[-1]) else r for r in rings]
     rings = [r for i, r in enumerate(rings) if len(r) >= 3 or i == 0]
     P = np.concatenate(rings) if rings else np.zeros((0, 3))
     if not rings or len(rings[0]) < 3:
@@ -746,6 +771,18 @@ class _LabelCache:
         return res
 
 
+def _per_object_warnings(soup: PolygonSoup, objs: np.ndarray, kind: str, what: str, first: int = 5) -> None:
+    if not len(objs):
+        return
+    cnt = Counter(objs.tolist())
+    items = list(cnt.items())
+    for o, c in items[:first]:
+        soup.warnings.add(kind, f"{soup.path}: object {soup.objects[o]!r}: {c} {what}", c)
+    rest = sum(c for _, c in items[first:])
+    if rest:
+        soup.warnings.add(kind, f"{soup.path}: {rest} more {what} in {len(items) - first} more objects", rest)
+
+
 def _build(pk: _Packed, rules, origin: np.ndarray, cache: _LabelCache, report: ModelReport, obj_offset: int) -> dict | None:
     """Triangulate and label one file's polygons: arrays of its part of the Scene."""
     from .labels import RULE_LABEL_TEXTURE, SKIP, Surface
@@ -757,14 +794,9 @@ def _build(pk: _Packed, rules, origin: np.ndarray, cache: _LabelCache, report: M
     tr = _triangulate_packed(P, pk.rl, pk.pn, rules.planarity_tol_m)
     report.degenerate_polygons += int(tr.degenerate.sum())
     report.nonplanar_polygons += int(tr.nonplanar.sum())
-    if tr.degenerate.any():
-        objs = Counter(pk.po[tr.degenerate].tolist())
-        for o, c in list(objs.items())[:5]:
-            soup.warnings.add("degenerate", f"{soup.path}: object {soup.objects[o]!r}: {c} degenerate polygon(s) (zero area or < 3 distinct points); skipped", c)
-    if tr.nonplanar.any():
-        objs = Counter(pk.po[tr.nonplanar].tolist())
-        for o, c in list(objs.items())[:5]:
-            soup.warnings.add("nonplanar", f"{soup.path}: object {soup.objects[o]!r}: {c} non-planar polygon(s) (> {rules.planarity_tol_m} m from their plane); triangulated on their best-fit plane", c)
+    _per_object_warnings(soup, pk.po[tr.degenerate], "degenerate", "degenerate polygon(s) (zero area or < 3 distinct points); skipped")
+    _per_object_warnings(soup, pk.po[tr.nonplanar], "nonplanar",
+                         f"non-planar polygon(s) (> {rules.planarity_tol_m} m from their plane); triangulated on their best-fit plane")
 
     # inferred semantics from the normal for building surfaces without a semantic type
     inferred = np.zeros(pk.n_polygons, np.int64)
@@ -777,8 +809,14 @@ def _build(pk: _Packed, rules, origin: np.ndarray, cache: _LabelCache, report: M
 
     # classify each distinct combination of attributes
     keys = np.stack([pk.pt, pk.ps, pk.pm, pk.px, pk.pg, inferred], axis=1) if pk.n_polygons else np.zeros((0, 6), np.int64)
-    uniq, inv = np.unique(keys, axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
+    dims = tuple(int(x) for x in (keys.max(0) + 2)) if len(keys) else (1,) * 6
+    if len(keys) and math.prod(dims) < 2**62:
+        code = np.ravel_multi_index(tuple((keys + 1).T), dims)
+        ucode, inv = np.unique(code, return_inverse=True)
+        uniq = np.stack(np.unravel_index(ucode, dims), axis=1) - 1
+    else:
+        uniq, inv = np.unique(keys, axis=0, return_inverse=True)
+    inv = np.asarray(inv).reshape(-1)
     ucls = np.empty(len(uniq), np.int64)
     ukey: list[str] = []
     for i, (t, s, m, x, g, inf) in enumerate(uniq.tolist()):

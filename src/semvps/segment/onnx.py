@@ -199,6 +199,7 @@ class OnnxSegmenter:
         self._in = self._pick(ins, self.config.input_name, "input")
         self._out = self._pick(outs, self.config.output_name, "output")
         self._check_input_shape()
+        self._check_output_shape()
         self._lut = self.config.mapping.class_lut(class_set)
 
     def _pick(self, items, wanted, what):
@@ -222,6 +223,18 @@ class OnnxSegmenter:
             if e is not None and isinstance(s, int) and s > 0 and s != e:
                 raise QueryError(f"ONNX model {self.model_path} input {self._in.name!r} has shape {shape} but the config "
                                  f"says {self.config.layout} with input_size {[h, w]} (dimension {i}: {s} != {e})")
+
+    def _check_output_shape(self) -> None:
+        """Refuse at load time a static class count that does not fit the mapping."""
+        shape = list(self._out.shape or [])
+        if self.config.output == "logits" and len(shape) == 4 and isinstance(shape[1], int) and shape[1] > 0:
+            self._class_count_fits(shape[1])
+
+    def _class_count_fits(self, c: int) -> None:
+        n = self.n_classes
+        if c != n:
+            raise QueryError(f"ONNX model {self.model_path} outputs {c} classes but the mapping "
+                             f"{self.config.mapping.name!r} (label set {self.config.mapping.labels.name!r}) has {n}")
 
     @property
     def n_classes(self) -> int:
@@ -252,9 +265,7 @@ class OnnxSegmenter:
             if y.ndim != 4 or y.shape[0] != 1:
                 raise QueryError(f"ONNX model {self.model_path} output {self._out.name!r} has shape {list(y.shape)}; "
                                  "expected logits (1, C, h, w)")
-            if y.shape[1] != n:
-                raise QueryError(f"ONNX model {self.model_path} outputs {y.shape[1]} classes but the mapping "
-                                 f"{self.config.mapping.name!r} (label set {self.config.mapping.labels.name!r}) has {n}")
+            self._class_count_fits(int(y.shape[1]))
             return np.argmax(y[0], axis=0)
         y = np.squeeze(y)
         if y.ndim != 2:
