@@ -43,7 +43,7 @@ def make_cityjson(n: int, path: Path, seed: int = 0) -> dict:
             (x0, y0 + d / 2, h + ridge), (x0 + w, y0 + d / 2, h + ridge),  # 8-9 ridge
         ]
         verts.extend([[round(p[0] * mm), round(p[1] * mm), round(p[2] * mm)] for p in pts])
-        q = lambda *k: [[b + j for j in k]]  # noqa: E731
+        q = lambda *k, b=b: [[b + j for j in k]]  # noqa: E731
         shell = [
             q(0, 3, 2, 1),  # ground (down)
             q(0, 1, 5, 4),  # south wall

@@ -86,3 +86,40 @@ def test_bad_input_is_one_line_exit_2(args, message, tmp_path, query_png):
     assert r.exit_code == 2, r.output
     assert message in r.output, r.output
     assert "Traceback" not in r.output
+
+
+def test_synth_obj_then_localize_from_file(tmp_path):
+    """`semvps synth` writes OBJ+MTL (materials = class names); `localize --model city.obj --crs` finds the pose."""
+    from semvps.citymodel import synthetic
+
+    obj = tmp_path / "city.obj"
+    r = run("synth", "--out", obj, "--scenario", "street", "--seed", "2")
+    assert r.exit_code == 0, r.output
+    r = run("inspect", obj, "--crs", "EPSG:2326", "--json")
+    assert r.exit_code == 0, r.output
+    rep = json.loads(r.output)
+    city = synthetic.make_city("street", 2)
+    assert rep["triangles"] == city.model.n_faces
+    assert 22.2 < rep["centre_wgs84"][0] < 22.4 and 114.0 < rep["centre_wgs84"][1] < 114.3
+    want = city.model.area_per_class_m2()
+    for name in ("stone", "glass", "metal"):
+        assert rep["area_per_class_m2"][name] == pytest.approx(want[name], rel=1e-6)
+    xy = city.sample_street_position(np.random.default_rng(4), margin_m=4.0)
+    e, n = city.model.to_model(np.array([xy[0], xy[1], 0.0]))[:2]
+    q = tmp_path / "q.png"
+    assert run("render", obj, "--crs", "EPSG:2326", "--position", f"{e},{n}", "--yaw-deg", "-100", "--out", q).exit_code == 0
+    out = tmp_path / "r.json"
+    r = run("localize", "--model", obj, "--crs", "EPSG:2326", "--query", q, "--prior-position", f"{e - 1.0},{n}",
+            "--prior-yaw-deg", "-96", "--preset", "tiny", "--json", out)
+    assert r.exit_code == 0, r.output
+    d = json.loads(out.read_text())
+    assert d["pose"]["position_model"][:2] == pytest.approx([e, n], abs=0.01)
+    assert d["pose"]["yaw_deg"] == pytest.approx(-100.0)
+    assert d["pose"]["crs"] == "EPSG:2326"
+
+
+def test_inspect_without_crs_is_a_clear_error(tmp_path):
+    from conftest import shared_path
+
+    r = runner.invoke(app, ["inspect", str(shared_path("data", "citymodels", "rotterdam_subset.city.json"))])
+    assert r.exit_code == 2 and "no CRS" in r.output

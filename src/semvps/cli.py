@@ -74,7 +74,7 @@ def _angle(value: float, name: str, lo: float = -360.0, hi: float = 360.0) -> fl
     return float(value)
 
 
-def load_scene(spec: str, crs: str | None = None, lod: str | None = None):
+def load_scene(spec: str, crs: str | None = None, lod: str | None = None, rules: Path | None = None):
     """A model file/folder, or ``synthetic:PRESET[:SEED][:model|reality]``."""
     from .citymodel.scene import Scene
 
@@ -92,12 +92,13 @@ def load_scene(spec: str, crs: str | None = None, lod: str | None = None):
             raise UserError(f"scene {spec!r}: last part must be 'model' or 'reality'")
         city = synthetic.make_city(preset, seed)
         return getattr(city, which)
-    path = Path(spec)
-    if not path.exists():
-        raise UserError(f"model {spec!r} not found")
+    paths = [Path(p) for p in spec.split(",")]
+    for path in paths:
+        if not path.exists():
+            raise UserError(f"model {str(path)!r} not found")
     from .citymodel.load import load_model
 
-    return load_model(path, crs=crs, lod=lod).scene
+    return load_model(paths if len(paths) > 1 else paths[0], crs=crs, lod=lod, rules=rules).scene
 
 
 def _prior_position(scene, latlon: str | None, position: str | None, names=("--prior-latlon", "--prior-position")):
@@ -174,6 +175,8 @@ def render(
     pano_height_px: int = typer.Option(720, help="panorama height (width = 2x)"),
     ids: bool = typer.Option(False, help="write class ids (8-bit) instead of palette colours"),
     crs: Optional[str] = typer.Option(None, help="CRS of the model where the file has none, e.g. EPSG:2326"),
+    lod: Optional[str] = typer.Option(None, help="LoD to read from CityJSON/CityGML (default: highest)"),
+    rules: Optional[Path] = typer.Option(None, help="material rules TOML (default: the shipped rules)"),
 ):
     """Render a label image (perspective or panorama) of a scene at a pose."""
     from .camera import parse_camera
@@ -184,7 +187,7 @@ def render(
 
     with user_errors():
         yaw, pitch, roll = _angle(yaw_deg, "--yaw-deg"), _angle(pitch_deg, "--pitch-deg", -90, 90), _angle(roll_deg, "--roll-deg")
-        sc = load_scene(scene, crs)
+        sc = load_scene(scene, crs, lod, rules)
         p, has_z = _prior_position(sc, latlon, position, names=("--latlon", "--position"))
         with RayCaster(sc) as rc:
             if not has_z:
@@ -215,6 +218,8 @@ def localize(
     crs: Optional[str] = typer.Option(None, help="CRS where the model file has none, e.g. EPSG:2326"),
     palette: str = typer.Option("auto", help="query palette: auto | ids | materials | cityscapes | ade20k | mapping.toml"),
     unknown: str = typer.Option("error", help="unknown query colours: error | void"),
+    lod: Optional[str] = typer.Option(None, help="LoD to read from CityJSON/CityGML (default: highest)"),
+    rules: Optional[Path] = typer.Option(None, help="material rules TOML (default: the shipped rules)"),
     exif: Optional[Path] = typer.Option(None, help="photo whose EXIF gives the camera (default: the query file's own EXIF)"),
     distortion: Optional[str] = typer.Option(None, help="lens distortion to remove first, e.g. k1=-0.12,k2=0.03"),
 ):
@@ -224,13 +229,14 @@ def localize(
     from .localize import localize as run_localize
     from .render import RayCaster
     from .search.candidates import get_preset
+    from .io import atomic_write_json
     from .query import load_query
     from . import viz
 
     with user_errors():
         yaw, pitch, roll = _angle(prior_yaw_deg, "--prior-yaw-deg"), _angle(prior_pitch_deg, "--prior-pitch-deg", -90, 90), _angle(prior_roll_deg, "--prior-roll-deg")
         pr = get_preset(preset)
-        sc = load_scene(model, crs)
+        sc = load_scene(model, crs, lod, rules)
         q_in = load_query(query, palette=palette, unknown=unknown, camera_spec=camera, exif=exif or True,
                           distortion=distortion, class_set=sc.class_set)
         for w in q_in.warnings:
@@ -248,13 +254,58 @@ def localize(
                 viz.plot_heatmap(plots / "heatmap.png", c.grid_ij, c.spacing_m, res.search.position_likelihood())
                 viz.plot_map(plots / "map.png", sc, prior=prior, estimate=res.pose, radius_m=pr.radius_m,
                              positions_m=c.positions_m, values=res.search.position_likelihood())
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = json_out.with_suffix(json_out.suffix + ".tmp")
-        tmp.write_text(json.dumps(res.to_json(), indent=2))
-        tmp.replace(json_out)
+        atomic_write_json(json_out, res.to_json())
     pose = res.to_json()["pose"]
     out_console.print(f"pose: lat {pose['lat']}, lon {pose['lon']}, h {pose['h']:.2f} m, yaw {pose['yaw_deg']:.1f}°, "
                       f"pitch {pose['pitch_deg']:.1f}°, roll {pose['roll_deg']:.1f}°; status {res.status}; wrote {json_out}")
+
+
+@app.command()
+def inspect(
+    model: str = typer.Argument(..., help="model file(s) (comma-separated) or a folder of tiles"),
+    json_out: bool = typer.Option(False, "--json", help="print the report as JSON"),
+    crs: Optional[str] = typer.Option(None, help="CRS where the file has none (or to override it)"),
+    lod: Optional[str] = typer.Option(None, help="LoD to read (default: highest per object)"),
+    rules: Optional[Path] = typer.Option(None, help="material rules TOML (default: the shipped rules)"),
+):
+    """Report what a city model holds: objects, triangles, CRS, bbox (model CRS and WGS84), area per class, warnings."""
+    from .citymodel.load import load_model
+
+    with user_errors():
+        paths = [Path(p) for p in model.split(",")]
+        for p in paths:
+            if not p.exists():
+                raise UserError(f"model {str(p)!r} not found")
+        rep = load_model(paths if len(paths) > 1 else paths[0], crs=crs, lod=lod, rules=rules).report
+    d = rep.to_dict()
+    if json_out:
+        d.pop("object_ids", None)
+        out_console.print_json(json.dumps(d))
+        return
+    tab = Table(title=f"semvps inspect — {', '.join(d['files'])}", show_header=False)
+    tab.add_column("field", style="bold")
+    tab.add_column("value")
+    bb, ll = d.get("bbox_model"), d.get("bbox_wgs84")
+    rows = [
+        ("formats", ", ".join(d["formats"])), ("objects", f"{d['objects']} {d['object_types']}"),
+        ("surfaces / triangles", f"{d['polygons']} / {d['triangles']}"), ("CRS", f"{d['crs']} (declared: {d['crs_declared']})"),
+        ("bbox model CRS", "" if not bb else f"E {bb[0]:.1f}..{bb[3]:.1f}, N {bb[1]:.1f}..{bb[4]:.1f}, U {bb[2]:.1f}..{bb[5]:.1f}"),
+        ("bbox WGS84", "" if not ll else f"lat {ll[0]:.6f}..{ll[2]:.6f}, lon {ll[1]:.6f}..{ll[3]:.6f}"),
+        ("LoDs", str(d["lods"])), ("area per class (m²)", ", ".join(f"{k} {v:.0f}" for k, v in d["area_per_class_m2"].items() if v)),
+        ("surfaces per rule", str(d["surfaces_per_rule"])), ("unlabelled / skipped", f"{d['unlabelled_surfaces']} / {d['skipped_surfaces']}"),
+        ("label textures / missing", f"{len(d['label_textures'])} / {len(d['missing_textures'])}"),
+        ("degenerate / non-planar / invalid", f"{d['degenerate_polygons']} / {d['nonplanar_polygons']} / {d['invalid_polygons']}"),
+        ("ground added", str(d["ground_added"])), ("warnings", str(d["warning_counts"])),
+    ]
+    for k, v in rows:
+        tab.add_row(k, v)
+    if not out_console.is_terminal:
+        out_console.width = 140
+    out_console.print(tab)
+    for w in d["warnings"][:10]:
+        out_console.print(f"[yellow]warning:[/] {w}", highlight=False)
+    if len(d["warnings"]) > 10:
+        out_console.print(f"... {len(d['warnings']) - 10} more warnings (see --json)")
 
 
 @app.command()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,6 +14,7 @@ from .citymodel import synthetic
 from .classes import VOID
 from .frames import Pose, wrap_deg
 from .geo import GeoFrame
+from .io import atomic_write_json
 from .localize import LocalizationResult, horizontal_error_m, localize, yaw_error_deg
 from .render import RayCaster
 from .search.candidates import SearchPreset, ground_below
@@ -137,9 +137,5 @@ def run_demo(scenario: str = "street", seed: int = 0, out_dir: str | Path = "out
     dr = DemoResult(scenario, seed, case, res, horizontal_error_m(res.pose, case.truth), yaw_error_deg(res.pose, case.truth),
                     horizontal_error_m(case.prior, case.truth), yaw_error_deg(case.prior, case.truth), files)
     if plots:
-        out.mkdir(parents=True, exist_ok=True)
-        tmp = out / "result.json.tmp"
-        tmp.write_text(json.dumps(dr.to_json(), indent=2))
-        tmp.replace(out / "result.json")
-        dr.files["json"] = str(out / "result.json")
+        dr.files["json"] = str(atomic_write_json(out / "result.json", dr.to_json()))
     return dr

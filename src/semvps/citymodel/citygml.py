@@ -142,7 +142,6 @@ def read(path: Path, rules, lod=None) -> PolygonSoup:
     sd: _Surfdata | None = None
     srs = None
     srs_field = ""
-    depth = 0
     stack: list[str] = []
     first = True
     warned_2d = False
@@ -257,7 +256,7 @@ def read(path: Path, rules, lod=None) -> PolygonSoup:
                         except ValueError:
                             a = None
                         if a is None or (ln == "pos" and a.size not in (2, 3)) or (ln != "pos" and a.size % dim):
-                            ring.append(np.full((1, 3), np.nan))
+                            ring.append(np.full((3, 3), np.nan))  # unreadable: reported as bad vertices
                         else:
                             dd = (a.size if ln == "pos" else dim) or 3
                             a = a.reshape(-1, dd)
@@ -407,7 +406,7 @@ def read(path: Path, rules, lod=None) -> PolygonSoup:
     # appearance: one theme
     theme = rules.theme if rules.theme in themes else (themes[0] if themes else "")
     mat_of: dict[str, int] = {}
-    tex_of: dict[str, tuple[int, dict | None]] = {}
+    tex_of: dict[str, tuple[str, dict | None]] = {}
     base = path.parent
     for sdm in surfdata:
         if sdm.theme != theme:
@@ -417,9 +416,8 @@ def read(path: Path, rules, lod=None) -> PolygonSoup:
             for t in sdm.targets:
                 mat_of.setdefault(t, mid)
         elif sdm.image:
-            tid = soup.texture_id(sdm.image, base, "")
             for t in sdm.targets:
-                tex_of.setdefault(t, (tid, sdm.uvs.get(t)))
+                tex_of.setdefault(t, (sdm.image, sdm.uvs.get(t)))
 
     for p in polys:
         k = (p.root, p.part)
@@ -438,7 +436,8 @@ def read(path: Path, rules, lod=None) -> PolygonSoup:
         tid, uv_rings = -1, None
         for g in (p.pid, *p.gids):
             if g and g in tex_of:
-                tid, uvmap = tex_of[g]
+                image, uvmap = tex_of[g]
+                tid = soup.texture_id(image, base, soup.objects[p.root] if p.root >= 0 else "")
                 if uvmap and g == p.pid:
                     uv_rings = []
                     for r, rid in zip(p.rings, p.ring_ids):

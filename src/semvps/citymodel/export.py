@@ -8,25 +8,12 @@ keeps full float64 coordinates (HK1980-size eastings need ~mm precision).
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from ..io import atomic_write_text
 from .scene import Scene
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=path.suffix + ".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def save_obj(scene: Scene, path: str | Path) -> Path:
@@ -50,6 +37,6 @@ def save_obj(scene: Scene, path: str | Path) -> Path:
         r, g, b = (c / 255.0 for c in cs.colors_rgb[i])
         mlines += [f"newmtl {name}", f"Kd {r:.4f} {g:.4f} {b:.4f}", ""]
     mlines += ["newmtl void", "Kd 1 1 1", ""]
-    _atomic_write(mtl, "\n".join(mlines))
-    _atomic_write(path, "\n".join(lines) + "\n")
+    atomic_write_text(mtl, "\n".join(mlines))
+    atomic_write_text(path, "\n".join(lines) + "\n")
     return path

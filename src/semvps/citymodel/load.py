@@ -474,14 +474,12 @@ def _triangulate_packed(P: np.ndarray, rl: np.ndarray, pn: np.ndarray, tol_m: fl
         z = np.zeros(0, bool)
         return _Tris(np.zeros((0, 3), np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), z, z)
     K = len(P)
-    R = len(rl)
     ring_start = np.concatenate([[0], np.cumsum(rl)])
     poly_rstart = np.concatenate([[0], np.cumsum(pn)])
     vstart = ring_start[poly_rstart[:-1]]
     vcount = ring_start[poly_rstart[1:]] - vstart
     outer_len = rl[poly_rstart[:-1]]
     pid = np.repeat(np.arange(npoly), vcount)
-    rid = np.repeat(np.arange(R), rl)
     nxt = np.arange(1, K + 1)
     nxt[ring_start[1:] - 1] = ring_start[:-1]
     Q = P - P[vstart][pid]
@@ -548,9 +546,9 @@ def _triangulate_packed(P: np.ndarray, rl: np.ndarray, pn: np.ndarray, tol_m: fl
             owners.append(np.concatenate(own))
     if tris:
         T = np.concatenate(tris).astype(np.int64)
-        O = np.concatenate(owners).astype(np.int64)
+        own = np.concatenate(owners).astype(np.int64)
     else:
-        T, O = np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
+        T, own = np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
     # orientation along the polygon normal; drop zero-area slivers
     a = xy[T[:, 0]]
     b = xy[T[:, 1]]
@@ -559,13 +557,13 @@ def _triangulate_packed(P: np.ndarray, rl: np.ndarray, pn: np.ndarray, tol_m: fl
     flip = area2 < 0
     T[flip] = T[flip][:, [0, 2, 1]]
     keep = np.abs(area2) > 1e-12
-    T, O = T[keep], O[keep]
+    T, own = T[keep], own[keep]
     # polygons that gave no triangle at all (e.g. all collinear after projection) are degenerate
     has = np.zeros(npoly, bool)
-    has[O] = True
+    has[own] = True
     degenerate |= good & ~has
-    order = np.argsort(O, kind="stable")
-    return _Tris(T[order], O[order], nrm, degenerate, nonplanar)
+    order = np.argsort(own, kind="stable")
+    return _Tris(T[order], own[order], nrm, degenerate, nonplanar)
 
 
 def triangulate_polygon(rings, tol_m: float = 0.05) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -788,7 +786,6 @@ def _build(pk: _Packed, rules, origin: np.ndarray, cache: _LabelCache, report: M
     from .labels import RULE_LABEL_TEXTURE, SKIP, Surface
 
     soup = pk.soup
-    cs = rules.class_set
     vstart, vcount = pk.poly_vstart()
     P = pk.V[pk.rv]
     tr = _triangulate_packed(P, pk.rl, pk.pn, rules.planarity_tol_m)

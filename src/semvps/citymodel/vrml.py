@@ -26,8 +26,8 @@ subset city models use:
 Numeric arrays (``point [...]``, ``coordIndex [...]``) are parsed in one numpy call each,
 so time is linear in the file size. VRML is Y-up: coordinates are turned into the Z-up
 model frame (x, y, z) -> (x, -z, y) unless the rules say ``up_axis_vrml = "z"``.
-Object ids: the top-level nodes (or the children of a single top-level group), named by
-their DEF names. Names used by the rules: texture file name, Material / Appearance DEF
+Object ids: the top-level nodes (a building per file, as Hong Kong's), or the children of
+a single top-level group of groups (a tile of buildings), named by their DEF names. Names used by the rules: texture file name, Material / Appearance DEF
 names, then the DEF names of the Shape, its geometry and the enclosing nodes.
 """
 
@@ -54,6 +54,9 @@ _TOKEN = re.compile(
 _NUMERIC_SLICE = re.compile(r"^[\s,0-9eE.+\-]*$")
 _MAX_DEPTH = 100
 _GROUPS = {"Group", "Transform", "Collision", "Anchor", "Billboard", "StaticGroup"}
+_NON_GEOMETRY = {"WorldInfo", "NavigationInfo", "Viewpoint", "Background", "Fog", "DirectionalLight", "PointLight",
+                 "SpotLight", "Sound", "AudioClip", "TimeSensor", "ProximitySensor", "VisibilitySensor", "TouchSensor",
+                 "Script", "PositionInterpolator", "OrientationInterpolator", "ScalarInterpolator", "ColorInterpolator"}
 
 
 class _Node:
@@ -502,7 +505,7 @@ class _Walker:
         uvidx = None
         tex = -1
         if tex_ref is not None:
-            tex = soup.texture_id(tex_ref, base, soup.objects[obj])
+            tex = soup.texture_id(tex_ref, base, soup.objects[obj] + (f", shape {node.name}" if node.name else ""))
             tc = g.get("texCoord")
             tpts = tc.fields.get("point") if isinstance(tc, _Node) else None
             if isinstance(tpts, np.ndarray) and tpts.size and tpts.size % 2 == 0:
@@ -572,15 +575,18 @@ def read(path: Path, rules, lod=None) -> PolygonSoup:
     M0 = np.eye(4)
     if rules.up_axis.get("vrml", "y") == "y":
         M0[:3, :3] = [[1, 0, 0], [0, 0, -1], [0, 1, 0]]
-    top = [n for n in nodes if isinstance(n, _Node)]
+    top = [n for n in nodes if isinstance(n, _Node) and n.type not in _NON_GEOMETRY]
+    outer: tuple = ()
+    objs = top
     if len(top) == 1 and top[0].type in _GROUPS:
+        # a single group of groups is a tile: its children are the objects (buildings);
+        # a group holding shapes is one object
         g = top[0]
-        M0 = M0 @ transform_matrix(g) if g.type == "Transform" else M0
-        outer = (g.name,) if g.name else ()
-        objs = w_children(g.fields.get("children"))
-    else:
-        outer = ()
-        objs = top
+        kids = w_children(g.fields.get("children"))
+        if len(kids) > 1 and all(k.type in _GROUPS for k in kids):
+            M0 = M0 @ transform_matrix(g) if g.type == "Transform" else M0
+            outer = (g.name,) if g.name else ()
+            objs = kids
     w = _Walker(soup, rules, where)
     for i, n in enumerate(objs):
         oid = n.name or f"{path.stem}#{i}"

@@ -242,8 +242,8 @@ def _render_unit(caster: RayCaster, arrs: dict, spec: _Spec, positions: np.ndarr
         if dep is not None:
             dep[k] = r.range_m.astype(np.float16)
     crcs = {}
-    for key, f in spec.levels:
-        a = labs if f == 1 else L.downsample_labels(labs, f)
+    pyr = L.downsample_pyramid(labs, [f for _, f in spec.levels])
+    for (key, _), a in zip(spec.levels, pyr):
         arrs[key][s:e] = a
         crcs[key] = L.crc32_rows(a)
     if dep is not None:

@@ -39,6 +39,7 @@ completion fields) once the arrays and positions exist, then "complete".
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import time
@@ -122,29 +123,78 @@ def pyramid(pano_res_deg: float, levels_deg) -> list[dict]:
     return out
 
 
+@functools.lru_cache(maxsize=16)
+def _block_ids(h: int, w: int, f: int) -> np.ndarray:
+    """(H*W,) int32 index of the f x f block each pixel of an (H, W) image falls in (raster order of blocks)."""
+    r = (np.arange(h) // f)[:, None] * (w // f)
+    c = (np.arange(w) // f)[None, :]
+    b = (r + c).astype(np.int32).ravel()
+    b.setflags(write=False)
+    return b
+
+
+def _block_counts(lab2d: np.ndarray, f: int, vals: np.ndarray) -> np.ndarray:
+    """(H/f, W/f, K) pixel count of each value of ``vals`` (sorted) in each block."""
+    h, w = lab2d.shape
+    k = len(vals)
+    lut = np.zeros(256, np.int32)
+    lut[vals] = np.arange(k, dtype=np.int32)
+    idx = _block_ids(h, w, f) * np.int32(k) + np.take(lut, lab2d.ravel())
+    return np.bincount(idx, minlength=(h // f) * (w // f) * k).reshape(h // f, w // f, k)
+
+
+def _mode_of_counts(counts: np.ndarray, vals: np.ndarray) -> np.ndarray:
+    """Most frequent value per block; ties to the lowest value; VOID only where nothing else."""
+    has_void = bool(len(vals)) and vals[-1] == VOID
+    if has_void:
+        counts, vals = counts[..., :-1], vals[:-1]
+    if not len(vals):
+        return np.full(counts.shape[:-1], VOID, np.uint8)
+    out = vals[np.argmax(counts, axis=-1)].astype(np.uint8)  # argmax: first of the tied = lowest id
+    if has_void:  # only a block of nothing but void has no vote
+        out[counts.max(axis=-1) == 0] = VOID
+    return out
+
+
+def downsample_pyramid(labels: np.ndarray, factors) -> list[np.ndarray]:
+    """Block mode of (..., H, W) uint8 labels at each factor, every one exact with respect to the
+    full-resolution labels (counts at a factor that divides the next are summed, not re-voted)."""
+    lab = np.asarray(labels, dtype=np.uint8)
+    *lead, h, w = lab.shape
+    fs = [int(f) for f in factors]
+    for f in fs:
+        if f < 1 or h % f or w % f:
+            raise ValueError(f"downsample_labels: factor {f} must divide the image size {w}x{h}")
+    flat = lab.reshape(-1, h, w)
+    outs = [np.empty((len(flat), h // f, w // f), np.uint8) for f in fs]
+    for n in range(len(flat)):
+        top = int(flat[n].max()) if flat[n].size else 0
+        if top < 64:  # class ids 0..top (absent ones only add empty bins)
+            vals = np.arange(top + 1, dtype=np.uint8)
+        else:
+            vals = np.flatnonzero(np.bincount(flat[n].ravel(), minlength=256)).astype(np.uint8)
+        base_f, base = None, None
+        for k, f in enumerate(fs):
+            if f == 1:
+                outs[k][n] = flat[n]
+                continue
+            if base_f is not None and f % base_f == 0:
+                g = f // base_f
+                hb, wb, kk = base.shape
+                cnt = base.reshape(hb // g, g, wb // g, g, kk).sum(axis=(1, 3))
+            else:
+                cnt = _block_counts(flat[n], f, vals)
+            base_f, base = f, cnt
+            outs[k][n] = _mode_of_counts(cnt, vals)
+    return [o.reshape(*lead, h // f, w // f) for o, f in zip(outs, fs)]
+
+
 def downsample_labels(labels: np.ndarray, factor: int) -> np.ndarray:
     """Block mode over ``factor`` x ``factor`` blocks of (..., H, W) uint8 labels (see the module doc).
 
     Ties go to the lowest class id; VOID (255) only where a whole block is void.
     """
-    lab = np.asarray(labels)
-    f = int(factor)
-    if f == 1:
-        return lab.copy()
-    *lead, h, w = lab.shape
-    if f < 1 or h % f or w % f:
-        raise ValueError(f"downsample_labels: factor {f} must divide the image size {w}x{h}")
-    b = lab.reshape(*lead, h // f, f, w // f, f)
-    best = np.full((*lead, h // f, w // f), VOID, dtype=np.uint8)
-    best_n = np.zeros(best.shape, dtype=np.int32)
-    for v in np.unique(lab):
-        if v == VOID:
-            continue
-        n = np.count_nonzero(b == v, axis=(-3, -1)).astype(np.int32)
-        better = n > best_n
-        best[better] = v
-        best_n[better] = n[better]
-    return best
+    return downsample_pyramid(labels, [factor])[0]
 
 
 # -- checksums and hashes ---------------------------------------------------------------------

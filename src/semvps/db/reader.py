@@ -16,6 +16,8 @@ from .layout import DatabaseError
 
 #: Decoded chunks kept in memory by default (bytes).
 DEFAULT_CACHE_BYTES = 64 << 20
+#: Threads reading separate runs of chunks at once.
+READ_THREADS = 4
 #: ``panoramas`` matches a requested position to a stored one within this distance.
 MATCH_TOL_M = 1e-3
 
@@ -37,6 +39,7 @@ class PanoramaDB:
         self._lazy: dict = {}
         self._cache: OrderedDict = OrderedDict()
         self._cache_used = 0
+        self._pool = None
         self.class_set: ClassSet = L.class_set_from_json(meta["class_set"])
         self.crs: str | None = meta.get("crs")
         self.origin_m = np.asarray(meta["origin_m"], dtype=float)
@@ -64,11 +67,23 @@ class PanoramaDB:
             raise DatabaseError(f"panorama DB {p} was never initialised (killed while starting): run the build again")
         return cls(p, meta, cache_bytes)
 
+    def _executor(self):
+        with self._lock:
+            if self._pool is None:
+                from concurrent.futures import ThreadPoolExecutor
+
+                self._pool = ThreadPoolExecutor(max_workers=READ_THREADS, thread_name_prefix="semvps-db-read")
+            return self._pool
+
     def close(self) -> None:
+        """Drop the cache, the open arrays and the read threads (the DB can still be used: they come back lazily)."""
         with self._lock:
             self._cache.clear()
             self._cache_used = 0
             self._arrays.clear()
+            if self._pool is not None:
+                self._pool.shutdown(wait=False)
+                self._pool = None
 
     def __enter__(self) -> "PanoramaDB":
         return self
@@ -204,17 +219,22 @@ class PanoramaDB:
                     blocks[ch] = b
         need = [ch for ch in chunks.tolist() if ch not in blocks]
         if need:
-            rows = np.concatenate([np.arange(ch * c, min(self.n_positions, (ch + 1) * c)) for ch in need])
-            data = np.asarray(a.get_orthogonal_selection((rows,)))
-            off = 0
+            # contiguous runs of chunks: one zarr read each (zarr fetches a run's chunks concurrently);
+            # several runs in a small thread pool (zarr's per-call overhead dominates small reads)
+            cut = np.flatnonzero(np.diff(need) != 1) + 1
+            runs = [r.tolist() for r in np.split(np.asarray(need), cut)]
+
+            def fetch(run):
+                return run, np.asarray(a[run[0] * c:min(self.n_positions, (run[-1] + 1) * c)])
+
+            results = [fetch(runs[0])] if len(runs) == 1 else list(self._executor().map(fetch, runs))
             with self._lock:
-                for ch in need:
-                    n = min(self.n_positions, (ch + 1) * c) - ch * c
-                    blk = data[off:off + n].copy()
-                    blk.setflags(write=False)
-                    off += n
-                    blocks[ch] = blk
-                    self._cache_put((cache_tag, ch), blk)
+                for run, data in results:
+                    for k, ch in enumerate(run):
+                        blk = data[k * c:(k + 1) * c].copy() if len(run) > 1 else data
+                        blk.setflags(write=False)
+                        blocks[ch] = blk
+                        self._cache_put((cache_tag, ch), blk)
         out = np.empty((len(idx),) + tuple(a.shape[1:]), dtype=a.dtype)
         for k, i in enumerate(idx.tolist()):
             out[k] = blocks[i // c][i - (i // c) * c]

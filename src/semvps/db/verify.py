@@ -1,0 +1,260 @@
+"""``db_info`` (what a DB holds) and ``verify_database`` (is it whole and unchanged)."""
+
+from __future__ import annotations
+
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..geo import model_to_lonlat
+from . import layout as L
+from .layout import DatabaseError
+
+_MAX_LISTED = 10
+
+
+@dataclass
+class VerifyReport:
+    path: str
+    ok: bool
+    problems: list = field(default_factory=list)
+    warnings: list = field(default_factory=list)
+    n_positions: int = 0
+    n_units: int = 0
+    n_units_complete: int = 0
+    n_positions_checked: int = 0
+    seconds: float = 0.0
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+def _open_meta(path: Path) -> dict:
+    if not path.exists():
+        raise DatabaseError(f"panorama DB {path} not found")
+    meta = L.read_root_attrs(path)
+    if meta is None:
+        raise DatabaseError(f"{path} is not a semvps panorama DB (no {L.FORMAT} metadata in {path / 'zarr.json'})")
+    return meta
+
+
+def _top_level_bytes(path: Path) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for entry in sorted(os.listdir(path)):
+        p = path / entry
+        if p.is_dir():
+            for sub in sorted(os.listdir(p)) if entry in ("labels", "depth") else [None]:
+                key = f"{entry}/{sub}" if sub else entry
+                q = p / sub if sub else p
+                if q.is_dir():
+                    out[key] = L.dir_bytes(q)
+    return out
+
+
+def db_info(path) -> dict:
+    """What a DB holds: status, counts, levels, grid, CRS, bounds, sizes, provenance."""
+    import zarr
+
+    path = Path(path)
+    meta = _open_meta(path)
+    info = {"path": str(path), "status": meta.get("status"), "build_id": meta.get("build_id"),
+            "created_utc": meta.get("created_utc"), "completed_utc": meta.get("completed_utc"),
+            "semvps_version": meta.get("semvps_version")}
+    if meta.get("status") == L.STATUS_INITIALIZING:
+        info["note"] = "killed while initialising: run the build again"
+        return info
+    from .build import _Spec, incomplete_units
+
+    spec = _Spec.from_meta(meta)
+    try:
+        cs = zarr.open_array(store=str(path), path="checksums", mode="r")
+        left = incomplete_units(cs, spec)
+    except (FileNotFoundError, KeyError):
+        left = np.arange(spec.n_units)
+    n = spec.n_positions
+    pos = np.asarray(zarr.open_array(store=str(path), path="positions_local", mode="r")[:])
+    ll = np.asarray(zarr.open_array(store=str(path), path="positions_latlon", mode="r")[:])
+    nbytes = L.dir_bytes(path)
+    info.update({
+        "n_positions": n, "n_units": spec.n_units, "n_units_complete": spec.n_units - len(left),
+        "chunk_positions": spec.chunk,
+        "class_set": meta["class_set"]["name"], "class_names": meta["class_set"]["names"],
+        "crs": meta.get("crs"), "origin_m": meta.get("origin_m"),
+        "grid": {k: v for k, v in meta["grid"].items()},
+        "panorama": meta["panorama"],
+        "levels": [dict(d, shape=[n, d["height_px"], d["width_px"]]) for d in meta["levels"]],
+        "depth": meta["depth"]["stored"],
+        "bounds_local_m": [pos.min(0).tolist(), pos.max(0).tolist()] if n else None,
+        "bounds_latlon_deg": [np.nanmin(ll[:, :2], 0).tolist(), np.nanmax(ll[:, :2], 0).tolist()] if n and np.isfinite(ll).any() else None,
+        "bytes_on_disk": nbytes, "bytes_per_position": nbytes / max(1, n), "bytes_by_array": _top_level_bytes(path),
+        "scene": meta.get("scene"), "model_files": meta.get("model_files"), "compression": meta.get("compression"),
+    })
+    return info
+
+
+def verify_database(path, model_files=None, *, n_threads: int = 2) -> VerifyReport:
+    """Check a DB: metadata consistent, every chunk present and complete, every checksum
+    recomputed, positions consistent with the grid and CRS, model files unchanged.
+
+    model_files: files to compare with the hashes recorded at build time (matched by file
+    name); default the recorded paths, where they still exist.
+    """
+    import zarr
+
+    t0 = time.perf_counter()
+    path = Path(path)
+    meta = _open_meta(path)
+    rep = VerifyReport(str(path), False)
+    P = rep.problems
+    status = meta.get("status")
+    if status == L.STATUS_INITIALIZING:
+        P.append("the build was killed while initialising: no data; run the build again")
+        rep.seconds = time.perf_counter() - t0
+        return rep
+    if status != L.STATUS_COMPLETE:
+        P.append(f"status is {status!r}, not 'complete': the build has not finished")
+    for k in ("class_set", "grid", "panorama", "levels", "depth", "n_positions", "chunk_positions", "checksums", "scene", "origin_m"):
+        if k not in meta:
+            P.append(f"metadata field {k!r} missing")
+    if P and any(p.startswith("metadata field") for p in P):
+        rep.seconds = time.perf_counter() - t0
+        return rep
+    from .build import _Spec
+
+    spec = _Spec.from_meta(meta)
+    n, c = spec.n_positions, spec.chunk
+    rep.n_positions, rep.n_units = n, spec.n_units
+    try:
+        levels = L.pyramid(meta["panorama"]["res_deg"], [d["res_deg"] for d in meta["levels"][1:]])
+        if [(d["height_px"], d["width_px"], d["factor"]) for d in levels] != [(d["height_px"], d["width_px"], d["factor"]) for d in meta["levels"]]:
+            P.append("metadata: the level table does not follow from pano_res_deg and levels_deg")
+    except DatabaseError as e:
+        P.append(f"metadata: {e}")
+    if list(spec.columns) != [k for k, _ in spec.levels] + (["depth/0"] if spec.depth else []):
+        P.append(f"metadata: checksum columns {list(spec.columns)} do not match the stored arrays")
+
+    # arrays: present, shapes and dtypes
+    arrays = {}
+    expect = {k: ((n, d["height_px"], d["width_px"]), "uint8") for (k, _), d in zip(spec.levels, meta["levels"])}
+    if spec.depth:
+        expect["depth/0"] = ((n, spec.height_px, spec.width_px), "float16")
+    expect.update({"positions_local": ((n, 3), "float64"), "positions_model": ((n, 3), "float64"),
+                   "positions_latlon": ((n, 3), "float64"), "grid_ij": ((n, 2), "int64"),
+                   "checksums": ((n, len(spec.columns)), "int64")})
+    for k, (shape, dt) in expect.items():
+        try:
+            a = zarr.open_array(store=str(path), path=k, mode="r")
+        except (FileNotFoundError, KeyError, ValueError) as e:
+            P.append(f"array {k} missing or unreadable ({type(e).__name__})")
+            continue
+        if tuple(a.shape) != shape or str(a.dtype) != dt:
+            P.append(f"array {k}: shape {tuple(a.shape)} {a.dtype}, expected {shape} {dt}")
+            continue
+        arrays[k] = a
+    if "positions_local" in arrays and "grid_ij" in arrays:
+        pos = np.asarray(arrays["positions_local"][:])
+        gij = np.asarray(arrays["grid_ij"][:])
+        s = float(meta["grid"]["spacing_m"])
+        if not np.allclose(pos[:, :2], gij * s, atol=1e-9, rtol=0):
+            P.append("positions_local (x, y) are not grid_ij * spacing_m")
+        if len(gij) > 1:
+            order = np.lexsort((gij[:, 0], gij[:, 1]))
+            if not np.array_equal(order, np.arange(len(gij))) or (np.diff(gij[:, 1] * (1 << 32) + gij[:, 0]) == 0).any():
+                P.append("grid_ij is not in raster order without repeats")
+        if "positions_model" in arrays:
+            model = np.asarray(arrays["positions_model"][:])
+            if not np.allclose(model, pos + np.asarray(meta["origin_m"]), atol=1e-6, rtol=0):
+                P.append("positions_model is not positions_local + origin_m")
+            if "positions_latlon" in arrays and meta.get("crs") and n:
+                ll = np.asarray(arrays["positions_latlon"][:])
+                lon, lat = model_to_lonlat(model[:, 0], model[:, 1], meta["crs"])
+                if not (np.allclose(ll[:, 0], lat, atol=1e-9, rtol=0) and np.allclose(ll[:, 1], lon, atol=1e-9, rtol=0)):
+                    P.append(f"positions_latlon does not match positions_model in {meta['crs']}")
+
+    # chunks and checksums, unit by unit
+    data_keys = [k for k in spec.columns if k in arrays]
+    if "checksums" in arrays and data_keys and len(data_keys) == len(spec.columns):
+        stored = np.asarray(arrays["checksums"][:])
+        incomplete, missing, bad = [], {}, {}
+
+        def check_unit(u: int):
+            s_, e_ = u * c, min(n, (u + 1) * c)
+            res = []
+            if (stored[s_:e_] == L.CHECKSUM_FILL).any():
+                res.append(("incomplete", None, None))
+            for col, k in enumerate(spec.columns):
+                a = arrays[k]
+                cc = (u,) + (0,) * (a.ndim - 1)
+                f = L.chunk_file(path, k, a, cc)
+                if not f.is_file():
+                    res.append(("missing", k, f"{k} chunk {'/'.join(map(str, cc))} (positions {s_}-{e_ - 1}): file {f.relative_to(path)} missing"))
+                    continue
+                try:
+                    data = np.asarray(a[s_:e_])
+                except Exception as ex:  # corrupt bytes: zstd/blosc decode errors
+                    res.append(("bad", k, f"{k} positions {s_}-{e_ - 1}: chunk unreadable ({type(ex).__name__}: {ex})"))
+                    continue
+                crc = L.crc32_rows(data)
+                want = stored[s_:e_, col]
+                wrong = np.flatnonzero((crc != want) & (want != L.CHECKSUM_FILL))
+                if len(wrong):
+                    res.append(("bad", k, f"{k} position {s_ + int(wrong[0])}: checksum {int(crc[wrong[0]]):08x}, recorded {int(want[wrong[0]]):08x}"))
+            return u, res, e_ - s_
+
+        checked = 0
+        with ThreadPoolExecutor(max_workers=max(1, int(n_threads))) as ex:
+            for u, res, k in ex.map(check_unit, range(spec.n_units)):
+                checked += k
+                for kind, key, msg in res:
+                    if kind == "incomplete":
+                        incomplete.append(u)
+                    elif kind == "missing":
+                        missing.setdefault(key, []).append(msg)
+                    else:
+                        bad.setdefault(key, []).append(msg)
+        rep.n_positions_checked = checked
+        rep.n_units_complete = spec.n_units - len(incomplete)
+        if incomplete:
+            P.append(f"{len(incomplete)} of {spec.n_units} chunks not completed (no checksum recorded), first: {incomplete[:_MAX_LISTED]}")
+        for key, msgs in missing.items():
+            P.append(f"{key}: {len(msgs)} chunk file(s) missing: " + "; ".join(msgs[:_MAX_LISTED]) + (" …" if len(msgs) > _MAX_LISTED else ""))
+        for key, msgs in bad.items():
+            P.append(f"{key}: {len(msgs)} position(s) differ from their checksums: " + "; ".join(msgs[:_MAX_LISTED]) + (" …" if len(msgs) > _MAX_LISTED else ""))
+
+    # model files
+    recorded = meta.get("model_files") or []
+    if model_files is not None:
+        given = L.expand_model_files(model_files)
+        by_name = {m["name"]: m for m in recorded}
+        if not recorded:
+            rep.warnings.append("the DB records no model files: nothing to compare the given files with")
+        for p in given:
+            m = by_name.get(p.name)
+            if m is None:
+                if recorded:
+                    P.append(f"model file {p.name} was not among the files the DB was built from ({', '.join(by_name)})")
+                continue
+            if not p.is_file():
+                P.append(f"model file {p} not found")
+                continue
+            sha = L.sha256_file(p)
+            if sha != m["sha256"]:
+                P.append(f"model file {p} changed since the build: sha256 {sha[:16]}…, recorded {m['sha256'][:16]}…")
+        for name in set(by_name) - {p.name for p in given}:
+            rep.warnings.append(f"model file {name} recorded at build time was not given: not checked")
+    else:
+        for m in recorded:
+            p = Path(m["path"])
+            if not p.is_file():
+                rep.warnings.append(f"model file {m['path']} recorded at build time no longer exists: not checked")
+                continue
+            sha = L.sha256_file(p)
+            if sha != m["sha256"]:
+                P.append(f"model file {p} changed since the build: sha256 {sha[:16]}…, recorded {m['sha256'][:16]}…")
+    rep.ok = not P
+    rep.seconds = time.perf_counter() - t0
+    return rep

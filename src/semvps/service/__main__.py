@@ -1,0 +1,48 @@
+"""``python -m semvps.service --model synthetic:street:2 [--host 127.0.0.1] [--port 8000] ...``
+
+The same options as ``semvps serve``; the API key may come from SEMVPS_API_KEY.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+
+def main(argv=None) -> int:
+    from .engine import DEFAULT_ALLOWED_PRESETS
+
+    ap = argparse.ArgumentParser(prog="python -m semvps.service", description="semvps HTTP localization service")
+    ap.add_argument("--model", help="model file/folder or synthetic:PRESET[:SEED]")
+    ap.add_argument("--db", help="panorama DB (Zarr) built from the model")
+    ap.add_argument("--crs", help="CRS of the model where the file has none")
+    ap.add_argument("--host", default="127.0.0.1")
+    ap.add_argument("--port", type=int, default=8000)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--queue-size", type=int, default=None)
+    ap.add_argument("--timeout-s", type=float, default=60.0)
+    ap.add_argument("--max-body-bytes", type=int, default=10_000_000)
+    ap.add_argument("--segmenter", help="ONNX segmentation model (with its sidecar config)")
+    ap.add_argument("--allow-preset", action="append", default=None, help=f"allowed search presets (default {', '.join(DEFAULT_ALLOWED_PRESETS)})")
+    ap.add_argument("--default-preset", default=None)
+    ap.add_argument("--pano-res-deg", type=float, default=0.25)
+    ap.add_argument("--api-key", default=os.environ.get("SEMVPS_API_KEY"))
+    ap.add_argument("--log-level", default="info")
+    a = ap.parse_args(argv)
+    if a.model is None:
+        ap.error("--model is required (a --db is read beside its model)")
+    from .server import serve
+
+    try:
+        return serve(a.model, host=a.host, port=a.port, api_key=a.api_key, workers=a.workers, queue_size=a.queue_size,
+                     timeout_s=a.timeout_s, max_body_bytes=a.max_body_bytes, crs=a.crs, db=a.db, segmenter=a.segmenter,
+                     allowed_presets=a.allow_preset, default_preset=a.default_preset, pano_res_deg=a.pano_res_deg,
+                     log_level=a.log_level)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

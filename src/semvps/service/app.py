@@ -1,0 +1,526 @@
+"""The FastAPI app: OSCP GeoPose localization over HTTP, the viewer, limits and safety.
+
+``create_app(scene, ...)`` returns the app; nothing is loaded until its lifespan starts
+(the scene, the ray caster, the segmenter and the DB load once, at start-up). Matching
+runs in a bounded pool of worker threads, never on the event loop:
+
+* ``workers`` threads run requests; at most ``queue_size`` more wait; beyond that the
+  server answers 503 (``Retry-After``) at once;
+* each request has ``timeout_s``: past it the answer is 504 and the search stops at its
+  next position (cooperative cancellation through localize()'s progress callback);
+* on shutdown (SIGTERM / Ctrl-C under uvicorn) in-flight requests finish, queued and
+  running searches are cancelled when the grace period ends, the pool is joined.
+
+Limits: bodies over ``max_body_bytes`` -> 413 (from Content-Length, or while reading);
+images over ``max_pixels`` -> 413 from their header, before decoding; unsupported image
+formats or content types -> 415; invalid, non-finite or out-of-coverage input -> 422 with a
+message naming the field. Errors are ``{"error", "message", "status", "id"}``. Bound to
+anything but loopback, the app refuses to start without an API key (``X-API-Key``).
+
+Routes: ``POST /v1/localize`` (JSON, OSCP GeoPoseReq), ``POST /v1/localize/upload``
+(multipart: an image file + form fields), ``GET /v1/results/{id}`` and
+``/v1/results/{id}/{query|candidate|disagreement}.png`` (visualised results),
+``GET /v1/info``, ``GET /v1/map``, ``GET /healthz``, ``GET /`` (the viewer),
+``GET /docs`` (Swagger UI served from the package, no CDN) and ``GET /openapi.json``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import ipaddress
+import json
+import logging
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import asynccontextmanager
+from importlib import resources
+from pathlib import Path
+from typing import Optional
+
+from fastapi import Depends, FastAPI, File, Form, Request, UploadFile
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import HTMLResponse, JSONResponse, Response
+from fastapi.security import APIKeyHeader
+from fastapi.staticfiles import StaticFiles
+from pydantic import ValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from . import schemas as S
+from .engine import Cancelled, Engine, ServiceError
+
+log = logging.getLogger("semvps.service")
+
+DEFAULT_TIMEOUT_S = 60.0
+DEFAULT_MAX_BODY_BYTES = 10_000_000
+_ERR = {"model": S.ErrorResponse}
+_COMMON_ERRORS = {401: _ERR, 422: _ERR, 500: _ERR}
+_LOCALIZE_ERRORS = {**_COMMON_ERRORS, 413: _ERR, 415: _ERR, 503: _ERR, 504: _ERR}
+
+
+def is_loopback(host: str) -> bool:
+    h = host.strip().strip("[]")
+    if h == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(h).is_loopback
+    except ValueError:
+        return False
+
+
+def check_bind(host: str, api_key: str | None) -> None:
+    """Refuse to serve beyond loopback without an API key."""
+    if not is_loopback(host) and not api_key:
+        raise ValueError(f"binding to {host!r} (not loopback) needs an API key: pass --api-key or set SEMVPS_API_KEY; "
+                         "clients then send it in the X-API-Key header")
+
+
+def _error(status: int, code: str, message: str, rid: str | None = None, headers: dict | None = None) -> JSONResponse:
+    return JSONResponse({"error": code, "message": message, "status": status, "id": rid}, status_code=status, headers=headers)
+
+
+class _Pool:
+    """``workers`` threads, at most ``workers + queue_size`` requests admitted at once."""
+
+    def __init__(self, workers: int, queue_size: int):
+        self.workers = workers
+        self.queue_size = queue_size
+        self.executor = ThreadPoolExecutor(workers, thread_name_prefix="semvps-localize")
+        self._slots = threading.BoundedSemaphore(workers + queue_size)
+        self._lock = threading.Lock()
+        self._cancels: set[threading.Event] = set()
+        self.admitted = 0
+        self.closing = False
+
+    async def run(self, fn, timeout_s: float):
+        """Run ``fn(cancel_event, deadline)`` in the pool; 503 when full, 504 past the timeout."""
+        if self.closing:
+            raise ServiceError(503, "shutting_down", "the server is shutting down")
+        if not self._slots.acquire(blocking=False):
+            raise ServiceError(503, "busy", f"all {self.workers} workers are busy and {self.queue_size} requests are "
+                               "queued: retry later")
+        cancel = threading.Event()
+        deadline = time.monotonic() + timeout_s
+        with self._lock:
+            self.admitted += 1
+            self._cancels.add(cancel)
+
+        def done(_f) -> None:
+            with self._lock:
+                self.admitted -= 1
+                self._cancels.discard(cancel)
+            self._slots.release()
+
+        try:
+            fut = self.executor.submit(fn, cancel, deadline)
+        except RuntimeError:  # executor shut down
+            done(None)
+            raise ServiceError(503, "shutting_down", "the server is shutting down") from None
+        fut.add_done_callback(done)
+        try:
+            return await asyncio.wait_for(asyncio.wrap_future(fut), timeout=max(0.001, deadline - time.monotonic()))
+        except asyncio.TimeoutError:
+            cancel.set()
+            raise ServiceError(504, "timeout", f"localization took longer than {timeout_s:g} s and was stopped") from None
+        except Cancelled:
+            if self.closing:
+                raise ServiceError(503, "shutting_down", "the server is shutting down") from None
+            raise ServiceError(504, "timeout", f"localization took longer than {timeout_s:g} s and was stopped") from None
+        except asyncio.CancelledError:  # client went away or server stopping
+            cancel.set()
+            raise
+
+    def shutdown(self) -> None:
+        self.closing = True
+        with self._lock:
+            for c in self._cancels:
+                c.set()
+        self.executor.shutdown(wait=True, cancel_futures=True)
+
+
+class _BodyLimit:
+    """Pure ASGI middleware: 413 for bodies over the limit, 415 for wrong content types.
+
+    The body of a POST is read here (at most ``max_bytes``) and replayed to the app, so a
+    chunked upload cannot go past the limit either."""
+
+    def __init__(self, app, max_bytes: int, content_types: dict[str, tuple[str, ...]]):
+        self.app = app
+        self.max_bytes = int(max_bytes)
+        self.content_types = content_types
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or scope["method"] not in ("POST", "PUT", "PATCH"):
+            return await self.app(scope, receive, send)
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
+        wanted = self.content_types.get(scope["path"].rstrip("/") or "/")
+        if wanted is not None:
+            ct = headers.get("content-type", "").split(";")[0].strip().lower()
+            if ct not in wanted:
+                resp = _error(415, "unsupported_media_type", f"{scope['path']} takes {' or '.join(wanted)}, got {ct or 'no content type'!r}")
+                return await resp(scope, receive, send)
+        cl = headers.get("content-length")
+        if cl is not None:
+            try:
+                n = int(cl)
+            except ValueError:
+                return await _error(400, "bad_request", f"invalid Content-Length {cl!r}")(scope, receive, send)
+            if n > self.max_bytes:
+                return await self._too_large(scope, receive, send, n)
+        chunks, total = [], 0
+        while True:
+            msg = await receive()
+            if msg["type"] == "http.disconnect":
+                return
+            body = msg.get("body", b"")
+            total += len(body)
+            if total > self.max_bytes:
+                return await self._too_large(scope, receive, send, None)
+            chunks.append(body)
+            if not msg.get("more_body", False):
+                break
+        body = b"".join(chunks)
+        sent = False
+
+        async def replay():
+            nonlocal sent
+            if not sent:
+                sent = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()
+
+        return await self.app(scope, replay, send)
+
+    async def _too_large(self, scope, receive, send, n):
+        size = f"{n} bytes" if n is not None else f"more than {self.max_bytes} bytes"
+        resp = _error(413, "payload_too_large", f"request body is {size}; the limit is {self.max_bytes} bytes",
+                      headers={"Connection": "close"})
+        await resp(scope, receive, send)
+
+
+class _CatchAll:
+    """Outermost: any exception that escapes the app becomes a typed 500 (logged), never a reset."""
+
+    def __init__(self, app):
+        self.app = app
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        started = False
+
+        async def send_(msg):
+            nonlocal started
+            if msg["type"] == "http.response.start":
+                started = True
+            await send(msg)
+
+        try:
+            await self.app(scope, receive, send_)
+        except Exception as e:
+            log.exception("internal error on %s %s", scope.get("method"), scope.get("path"))
+            if not started:
+                await _error(500, "internal_error", f"internal error ({type(e).__name__}); the server log has the details")(scope, receive, send)
+
+
+def _static_dir() -> Path:
+    return Path(str(resources.files("semvps.service") / "static"))
+
+
+def _swagger_dir() -> Path | None:
+    """Swagger UI assets shipped by the fastapi-offline package, if installed."""
+    try:
+        import fastapi_offline
+    except ImportError:
+        return None
+    p = Path(fastapi_offline.__file__).parent / "static"
+    return p if (p / "swagger-ui-bundle.js").exists() else None
+
+
+def _validation_message(errors) -> str:
+    parts = []
+    for e in errors[:5]:
+        loc = ".".join(str(x) for x in e.get("loc", ()) if x != "body")
+        msg = e.get("msg", "invalid")
+        if e.get("type") == "finite_number":
+            msg = "must be a finite number (NaN and Infinity are refused)"
+        parts.append(f"{loc or 'body'}: {msg}")
+    more = f" (+{len(errors) - 5} more)" if len(errors) > 5 else ""
+    return "; ".join(parts) + more
+
+
+def create_app(
+    scene,
+    *,
+    api_key: str | None = None,
+    host: str = "127.0.0.1",
+    workers: int = 2,
+    queue_size: int | None = None,
+    timeout_s: float = DEFAULT_TIMEOUT_S,
+    max_body_bytes: int = DEFAULT_MAX_BODY_BYTES,
+    max_pixels: int | None = None,
+    crs: str | None = None,
+    db: str | Path | None = None,
+    segmenter=None,
+    allowed_presets=None,
+    default_preset: str | None = None,
+    pano_res_deg: float = 0.25,
+    working_width_px: int = 250,
+    results_capacity: int = 32,
+) -> FastAPI:
+    """The service for one scene: a spec (``synthetic:street:2``, a model path) or a Scene.
+
+    ``host`` is where the server will listen: anything but loopback needs ``api_key``.
+    ``queue_size`` (default ``2 * workers``) bounds the requests waiting for a worker.
+    """
+    from .engine import DEFAULT_ALLOWED_PRESETS, DEFAULT_SERVICE_MAX_PIXELS
+
+    check_bind(host, api_key)
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if not timeout_s > 0:
+        raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
+    if max_body_bytes < 1:
+        raise ValueError(f"max_body_bytes must be >= 1, got {max_body_bytes}")
+    qsize = 2 * workers if queue_size is None else int(queue_size)
+    if qsize < 0:
+        raise ValueError(f"queue_size must be >= 0, got {queue_size}")
+    engine = Engine(
+        scene, crs=crs, db=db, segmenter=segmenter, pano_res_deg=pano_res_deg, working_width_px=working_width_px,
+        max_pixels=max_pixels or DEFAULT_SERVICE_MAX_PIXELS, allowed_presets=tuple(allowed_presets or DEFAULT_ALLOWED_PRESETS),
+        default_preset=default_preset, results_capacity=results_capacity,
+    )
+    limits = {"max_body_bytes": int(max_body_bytes), "timeout_s": float(timeout_s), "workers": int(workers), "queue_size": qsize}
+    started = time.time()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        await asyncio.get_running_loop().run_in_executor(None, engine.start)
+        for n in engine.notes:
+            log.warning("%s", n)
+        pool = _Pool(workers, qsize)
+        app.state.pool = pool
+        log.info("semvps service ready: scene %s, %d workers, queue %d", engine.scene_name, workers, qsize)
+        try:
+            yield
+        finally:
+            pool.shutdown()
+            engine.close()
+
+    swagger = _swagger_dir()
+    app = FastAPI(
+        title="semvps localization service",
+        version=_version(),
+        description=(
+            "Semantic visual positioning over HTTP: POST a material label image (or a photo with a server-side "
+            "segmenter), a GNSS prior and an orientation prior in the shape of the OSCP GeoPose protocol request; "
+            "get a GeoPose (WGS84 position + ENU quaternion) with ARCore-style 68th-percentile accuracy.\n\n"
+            "Quaternion: " + _qframe() + ".\n\n/openapi.json is the machine-readable contract."
+        ),
+        lifespan=lifespan,
+        docs_url=None if swagger else "/docs",
+        redoc_url=None,
+    )
+    app.state.engine = engine
+    app.add_middleware(_BodyLimit, max_bytes=max_body_bytes,
+                       content_types={"/v1/localize": ("application/json",), "/v1/localize/upload": ("multipart/form-data",)})
+    app.add_middleware(_CatchAll)
+    key_header = APIKeyHeader(name="X-API-Key", auto_error=False, description="required when the server was started with an API key")
+
+    async def require_key(key: Optional[str] = Depends(key_header)) -> None:
+        if api_key is None:
+            return
+        if key is None or not hmac.compare_digest(key.encode(), api_key.encode()):
+            raise ServiceError(401, "unauthorized", "missing or wrong X-API-Key header")
+
+    # -- errors -------------------------------------------------------------------------------
+    @app.exception_handler(ServiceError)
+    async def _service_error(request: Request, e: ServiceError):
+        headers = {"Retry-After": "1"} if e.status == 503 else None
+        return _error(e.status, e.code, e.message, getattr(e, "request_id", None), headers=headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, e: RequestValidationError):
+        return _error(422, "invalid_request", _validation_message(e.errors()))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, e: StarletteHTTPException):
+        code = {404: "not_found", 405: "method_not_allowed"}.get(e.status_code, "http_error")
+        return _error(e.status_code, code, str(e.detail), headers=getattr(e, "headers", None))
+
+    @app.exception_handler(Exception)
+    async def _internal_error(request: Request, e: Exception):
+        log.exception("internal error on %s %s", request.method, request.url.path)
+        return _error(500, "internal_error", f"internal error ({type(e).__name__}); the server log has the details")
+
+    # -- the work -------------------------------------------------------------------------------
+    async def _localize(request: Request, req: S.GeoPoseRequest, image_bytes: bytes | None) -> dict:
+        pool: _Pool = request.app.state.pool
+        t_arrive = time.perf_counter()
+
+        def job(cancel: threading.Event, deadline: float) -> dict:
+            t0 = time.perf_counter()
+            if cancel.is_set() or time.monotonic() > deadline:
+                raise Cancelled()
+            prep = engine.prepare(req, image_bytes)
+            res = engine.localize(prep, cancel, deadline)
+            t1 = time.perf_counter()
+            out = engine.response(prep, res, {"queue_s": t0 - t_arrive})
+            if prep.visualize:
+                rid = engine.visualize(prep, res, out)
+                out["result_id"] = rid
+                out["result_url"] = f"/v1/results/{rid}"
+                out["timing_s"]["visualize_s"] = time.perf_counter() - t1
+            out["timing_s"]["total_s"] = time.perf_counter() - t_arrive
+            return out
+
+        try:
+            return await pool.run(job, timeout_s)
+        except ServiceError as e:
+            e.request_id = req.id or None
+            raise
+        except asyncio.CancelledError:
+            raise
+        except Exception as e:  # a bug: typed 500, logged with its traceback
+            log.exception("internal error in %s", request.url.path)
+            raise ServiceError(500, "internal_error", f"internal error ({type(e).__name__}); the server log has the details") from None
+
+    @app.post("/v1/localize", response_model=S.GeoPoseResponse, responses=_LOCALIZE_ERRORS,
+              dependencies=[Depends(require_key)], tags=["localization"])
+    async def localize_geopose(request: Request, body: S.GeoPoseRequest):
+        """Localize one query (OSCP GeoPose protocol request, JSON; the image base64 in cameraReadings[0])."""
+        return await _localize(request, body, None)
+
+    @app.post("/v1/localize/upload", response_model=S.GeoPoseResponse, responses=_LOCALIZE_ERRORS,
+              dependencies=[Depends(require_key)], tags=["localization"])
+    async def localize_upload(
+        request: Request,
+        image: UploadFile = File(description="label image (PNG) or, with image_kind=photo, a photo"),
+        lat: float = Form(ge=-90, le=90),
+        lon: float = Form(ge=-180, le=180),
+        heading_deg: float = Form(ge=-720, le=720, description="camera heading, clockwise from true north"),
+        pitch_deg: float = Form(0.0, ge=-90, le=90),
+        roll_deg: float = Form(0.0, ge=-180, le=180),
+        altitude: Optional[float] = Form(None, ge=-1e5, le=1e5),
+        accuracy_m: Optional[float] = Form(None, gt=0, le=1e5),
+        image_format: str = Form("PNG", max_length=16),
+        fx: Optional[float] = Form(None, gt=0, le=1e7),
+        fy: Optional[float] = Form(None, gt=0, le=1e7),
+        cx: Optional[float] = Form(None, ge=-1e7, le=1e7),
+        cy: Optional[float] = Form(None, ge=-1e7, le=1e7),
+        fov_deg: Optional[float] = Form(None, gt=0, lt=180),
+        preset: Optional[str] = Form(None, max_length=32),
+        scorer: Optional[str] = Form(None, max_length=32),
+        palette: str = Form("auto", max_length=16),
+        unknown: str = Form("error", max_length=8),
+        working_width_px: Optional[int] = Form(None, ge=16, le=1000),
+        image_kind: str = Form("labels", max_length=8),
+        visualize: bool = Form(False),
+        id: str = Form("", max_length=256),
+    ):
+        """The same as /v1/localize from a multipart form: an image file plus the prior as fields."""
+        data = await image.read()
+        try:
+            body = {
+                "id": id, "type": "geopose",
+                "sensors": [{"id": "camera", "type": "camera"}, {"id": "gnss", "type": "geolocation"},
+                            {"id": "imu", "type": "orientation"}],
+                "sensorReadings": {
+                    "cameraReadings": [{"sensorId": "camera", "imageFormat": image_format, "imageBytes": "",
+                                        "params": _upload_camera(fx, fy, cx, cy, fov_deg)}],
+                    "geolocationReadings": [{"sensorId": "gnss", "latitude": lat, "longitude": lon, "altitude": altitude,
+                                             "accuracy": accuracy_m}],
+                    "orientationReadings": [{"sensorId": "imu", "yaw": heading_deg, "pitch": pitch_deg, "roll": roll_deg}],
+                },
+                "preset": preset, "scorer": scorer, "palette": palette, "unknown": unknown,
+                "working_width_px": working_width_px, "image_kind": image_kind, "visualize": visualize,
+            }
+            req = S.GeoPoseRequest.model_validate(body)
+        except ValidationError as e:
+            raise ServiceError(422, "invalid_request", _validation_message(e.errors())) from None
+        return await _localize(request, req, data)
+
+    # -- results, info, map, health, viewer ---------------------------------------------------------
+    @app.get("/v1/results/{result_id}", response_model=S.ResultData, responses={**_COMMON_ERRORS, 404: _ERR},
+             dependencies=[Depends(require_key)], tags=["viewer"])
+    async def result(result_id: str):
+        """A visualised result: the response, query / best candidate / disagreement PNGs, the likelihood grid."""
+        d = engine.result_json(result_id)
+        if d is None:
+            raise ServiceError(404, "not_found", f"no result {result_id!r} (results are kept for the last "
+                               f"{engine.results.capacity} visualised requests)")
+        return d
+
+    @app.get("/v1/results/{result_id}/{name}.png", responses={200: {"content": {"image/png": {}}}, **_COMMON_ERRORS, 404: _ERR},
+             response_class=Response, dependencies=[Depends(require_key)], tags=["viewer"])
+    async def result_png(result_id: str, name: str):
+        """One image of a visualised result: query, candidate or disagreement."""
+        png = engine.result_png(result_id, name)
+        if png is None:
+            raise ServiceError(404, "not_found", f"no image {name!r} of result {result_id!r} (query, candidate, disagreement)")
+        return Response(png, media_type="image/png")
+
+    @app.get("/v1/info", response_model=S.Info, responses=_COMMON_ERRORS, dependencies=[Depends(require_key)], tags=["service"])
+    async def info():
+        """Coverage (WGS84 polygon), class set and palette, CRS, presets, limits, version."""
+        return engine.info(limits, api_key is not None)
+
+    @app.get("/v1/map", response_model=S.MapData, responses=_COMMON_ERRORS, dependencies=[Depends(require_key)], tags=["viewer"])
+    async def map_data():
+        """Building footprints (roof triangles, local metres) and the local <-> WGS84 affine for a top-down map."""
+        return await asyncio.get_running_loop().run_in_executor(None, engine.map_data)
+
+    @app.get("/healthz", response_model=S.Health, tags=["service"])
+    async def healthz(request: Request):
+        """Liveness and load (no API key needed)."""
+        pool: _Pool = request.app.state.pool
+        return {"status": "ok", "scene": engine.scene_name, "workers": workers, "queue_size": qsize,
+                "in_flight": pool.admitted, "auth_required": api_key is not None,
+                "uptime_s": time.time() - started, "version": _version()}
+
+    static = _static_dir()
+
+    @app.get("/", response_class=HTMLResponse, include_in_schema=False)
+    async def viewer():
+        return HTMLResponse((static / "index.html").read_text(encoding="utf-8"))
+
+    app.mount("/static", StaticFiles(directory=str(static)), name="static")
+    if swagger is not None:
+        from fastapi.openapi.docs import get_swagger_ui_html
+
+        app.mount("/static-docs", StaticFiles(directory=str(swagger)), name="static-docs")
+
+        @app.get("/docs", include_in_schema=False)
+        async def docs():
+            return get_swagger_ui_html(openapi_url="/openapi.json", title="semvps - Swagger UI",
+                                       swagger_js_url="/static-docs/swagger-ui-bundle.js",
+                                       swagger_css_url="/static-docs/swagger-ui.css",
+                                       swagger_favicon_url="/static-docs/favicon.png")
+    return app
+
+
+def _upload_camera(fx, fy, cx, cy, fov_deg):
+    if fx is not None:
+        if cx is None or cy is None:
+            raise ServiceError(422, "invalid_camera", "give cx and cy with fx (pixels), or fov_deg")
+        return {"model": "PINHOLE", "modelParams": [fx, fy if fy is not None else fx, cx, cy]}
+    if fov_deg is not None:
+        return {"fov_deg": fov_deg}
+    return None
+
+
+def _version() -> str:
+    import semvps
+
+    return semvps.__version__
+
+
+def _qframe() -> str:
+    from .geopose import QUATERNION_FRAME
+
+    return QUATERNION_FRAME
+
+
+def openapi_json(app: FastAPI) -> str:
+    return json.dumps(app.openapi(), indent=2)

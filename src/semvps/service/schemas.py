@@ -1,0 +1,324 @@
+"""Request and response models of the HTTP service (pydantic v2).
+
+The request follows the OSCP GeoPose protocol request (``GeoPoseReq``: ``id``,
+``timestamp``, ``type``, ``sensors``, ``sensorReadings`` with ``cameraReadings`` and
+``geolocationReadings``, optional ``priorPoses``); unknown fields are ignored, as an OSCP
+client may send more (``privacy``, ``wifiReadings``, ...). semvps adds:
+
+* ``sensorReadings.orientationReadings``: ``{yaw, pitch, roll}`` of the camera, degrees,
+  yaw = heading of the optical axis clockwise from true north (see :mod:`semvps.frames`
+  for pitch and roll);
+* ``sensorReadings.gravityReadings`` (Android ``TYPE_GRAVITY``, device frame) with
+  ``headingReadings`` (compass heading of the optical axis, true north); the OSCP
+  ``accelerometerReadings`` stand in for gravity when the device is at rest;
+* top-level options ``preset``, ``scorer``, ``palette``, ``unknown``, ``working_width_px``,
+  ``image_kind`` (``labels`` or ``photo`` with a server-side segmenter), ``visualize``.
+
+Every number must be finite (NaN / Infinity are refused with 422).
+"""
+
+from __future__ import annotations
+
+from typing import Literal, Optional
+
+from pydantic import BaseModel, ConfigDict, Field
+
+_NUM = 1e9  # bound for free-form numbers (timestamps aside)
+
+
+class _In(BaseModel):
+    model_config = ConfigDict(extra="ignore", allow_inf_nan=False)
+
+
+class _Out(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=True)
+
+
+# --- request ----------------------------------------------------------------------------
+
+
+class Sensor(_In):
+    id: str = Field(max_length=128)
+    type: str = Field(max_length=64, description="camera | geolocation | orientation | gravity | heading | accelerometer | ...")
+    name: Optional[str] = Field(None, max_length=256)
+    model: Optional[str] = Field(None, max_length=256)
+
+
+class CameraParams(_In):
+    model: Optional[str] = Field(
+        None, max_length=32,
+        description="PINHOLE [fx, fy, cx, cy] | SIMPLE_PINHOLE [f, cx, cy] | SIMPLE_RADIAL [f, cx, cy, k] | "
+                    "RADIAL [f, cx, cy, k1, k2] | OPENCV [fx, fy, cx, cy, k1, k2, p1, p2] | UNKNOWN_CAMERA",
+    )
+    modelParams: Optional[list[float]] = Field(None, max_length=16, description="pixels, for the image size (or `size`)")
+    fov_deg: Optional[float] = Field(None, gt=0, lt=180, description="semvps: diagonal field of view instead of modelParams")
+
+
+class ImageOrientation(_In):
+    mirrored: bool = False
+    rotation: float = Field(0.0, ge=-_NUM, le=_NUM)
+
+
+class CameraReading(_In):
+    timestamp: Optional[float] = None
+    sensorId: Optional[str] = Field(None, max_length=128)
+    sequenceNumber: Optional[int] = None
+    imageFormat: str = Field("PNG", max_length=16, description="PNG (label image), JPG (lossy: a warning), GRAY8 (raw class ids, needs size)")
+    size: Optional[list[int]] = Field(None, min_length=2, max_length=2, description="[width, height]")
+    imageBytes: str = Field(description="base64 image bytes")
+    imageOrientation: Optional[ImageOrientation] = None
+    params: Optional[CameraParams] = None
+
+
+class GeolocationReading(_In):
+    timestamp: Optional[float] = None
+    sensorId: Optional[str] = Field(None, max_length=128)
+    latitude: float = Field(ge=-90, le=90)
+    longitude: float = Field(ge=-180, le=180)
+    altitude: Optional[float] = Field(None, ge=-1e5, le=1e5, description="metres, the model's vertical datum")
+    accuracy: Optional[float] = Field(None, gt=0, le=1e5, description="horizontal accuracy, metres")
+    altitudeAccuracy: Optional[float] = Field(None, ge=0, le=1e5)
+    heading: Optional[float] = Field(None, ge=-720, le=720, description="used as the yaw prior when nothing better is given")
+    speed: Optional[float] = Field(None, ge=-_NUM, le=_NUM)
+
+
+class OrientationReading(_In):
+    timestamp: Optional[float] = None
+    sensorId: Optional[str] = Field(None, max_length=128)
+    yaw: float = Field(ge=-720, le=720, description="heading of the optical axis, degrees clockwise from true north")
+    pitch: float = Field(0.0, ge=-90, le=90, description="elevation of the optical axis, degrees (up positive)")
+    roll: float = Field(0.0, ge=-180, le=180, description="about the optical axis, degrees clockwise as the photographer sees it")
+    yawAccuracy: Optional[float] = Field(None, gt=0, le=180)
+    tiltAccuracy: Optional[float] = Field(None, gt=0, le=180)
+
+
+class Vector3Reading(_In):
+    timestamp: Optional[float] = None
+    sensorId: Optional[str] = Field(None, max_length=128)
+    x: float = Field(ge=-_NUM, le=_NUM)
+    y: float = Field(ge=-_NUM, le=_NUM)
+    z: float = Field(ge=-_NUM, le=_NUM)
+
+
+class HeadingReading(_In):
+    timestamp: Optional[float] = None
+    sensorId: Optional[str] = Field(None, max_length=128)
+    heading: float = Field(ge=-720, le=720, description="compass heading of the optical axis, degrees clockwise from true north")
+    headingAccuracy: Optional[float] = Field(None, gt=0, le=180)
+
+
+class SensorReadings(_In):
+    cameraReadings: list[CameraReading] = Field(default_factory=list, max_length=8)
+    geolocationReadings: list[GeolocationReading] = Field(default_factory=list, max_length=64)
+    orientationReadings: list[OrientationReading] = Field(default_factory=list, max_length=64)
+    gravityReadings: list[Vector3Reading] = Field(default_factory=list, max_length=64)
+    accelerometerReadings: list[Vector3Reading] = Field(default_factory=list, max_length=64)
+    headingReadings: list[HeadingReading] = Field(default_factory=list, max_length=64)
+
+
+class PositionModel(_In):
+    lat: float = Field(ge=-90, le=90)
+    lon: float = Field(ge=-180, le=180)
+    h: float = Field(ge=-1e5, le=1e5)
+
+
+class QuaternionModel(_In):
+    x: float = Field(ge=-2, le=2)
+    y: float = Field(ge=-2, le=2)
+    z: float = Field(ge=-2, le=2)
+    w: float = Field(ge=-2, le=2)
+
+
+class GeoPoseIn(_In):
+    position: PositionModel
+    quaternion: QuaternionModel
+
+
+class PriorPose(_In):
+    geopose: GeoPoseIn
+
+
+class GeoPoseRequest(_In):
+    id: str = Field("", max_length=256)
+    timestamp: Optional[float] = Field(None, description="milliseconds since the Unix epoch")
+    type: Literal["geopose"] = "geopose"
+    sensors: list[Sensor] = Field(default_factory=list, max_length=64)
+    sensorReadings: SensorReadings
+    priorPoses: list[PriorPose] = Field(default_factory=list, max_length=16,
+                                        description="orientation prior (the latest) when no orientation reading is given")
+    # semvps extensions
+    preset: Optional[str] = Field(None, max_length=32, description="search preset; see GET /v1/info for the allowed ones")
+    scorer: Optional[str] = Field(None, max_length=32, pattern=r"^[a-z][a-z0-9_-]*$", description="matcher, passed through (exact | fast)")
+    palette: Literal["auto", "ids", "materials", "cityscapes", "ade20k"] = "auto"
+    unknown: Literal["error", "void"] = "error"
+    working_width_px: Optional[int] = Field(None, ge=16, le=1000)
+    image_kind: Literal["labels", "photo"] = "labels"
+    visualize: bool = Field(False, description="keep images for GET /v1/results/{id} (the viewer)")
+
+
+# --- response ---------------------------------------------------------------------------
+
+
+class Position(_Out):
+    lat: float
+    lon: float
+    h: float
+
+
+class Quaternion(_Out):
+    x: float
+    y: float
+    z: float
+    w: float
+
+
+class GeoPose(_Out):
+    position: Position
+    quaternion: Quaternion
+
+
+class Accuracy(_Out):
+    position: float = Field(description="OSCP: metres (here the 68th-percentile horizontal radius)")
+    orientation: float = Field(description="OSCP: degrees (here the 68th-percentile yaw accuracy)")
+    horizontal_m: float
+    yaw_deg: float
+    confidence: float
+    bounded_by_search: bool
+    method: str
+
+
+class Scores(_Out):
+    dice: float
+    jaccard: float
+    bf: float
+    likelihood: float
+
+
+class PoseDetail(_Out):
+    lat: Optional[float]
+    lon: Optional[float]
+    h: float
+    yaw_deg: float = Field(description="clockwise from grid north (the model CRS)")
+    pitch_deg: float
+    roll_deg: float
+    yaw_true_deg: Optional[float] = Field(description="clockwise from true north")
+    grid_convergence_deg: Optional[float] = Field(description="grid azimuth of true north at the position")
+    position_model: list[float]
+    position_local: list[float]
+    crs: Optional[str]
+    height_datum: str
+    quaternion_frame: str
+    quaternion_opengl: Optional[Quaternion]
+
+
+class Prior(_Out):
+    lat: Optional[float]
+    lon: Optional[float]
+    position_local: list[float]
+    yaw_deg: float
+    pitch_deg: float
+    roll_deg: float
+    source: str
+
+
+class GeoPoseResponse(_Out):
+    id: str
+    timestamp: int = Field(description="milliseconds since the Unix epoch")
+    type: Literal["geopose"] = "geopose"
+    geopose: Optional[GeoPose] = Field(description="null when status is failed or the scene has no CRS")
+    accuracy: Accuracy
+    status: Literal["ok", "low_confidence", "failed"]
+    reason: str
+    scores: Scores
+    disagreement: float
+    candidates_evaluated: int
+    positions_evaluated: int
+    preset: str
+    scorer: str
+    working_size_px: list[int]
+    timing_s: dict[str, float]
+    pose: PoseDetail
+    prior: Prior
+    warnings: list[str]
+    result_id: Optional[str] = None
+    result_url: Optional[str] = None
+
+
+class ErrorResponse(_Out):
+    error: str = Field(description="machine-readable code")
+    message: str
+    status: int
+    id: Optional[str] = None
+
+
+class Health(_Out):
+    status: Literal["ok"]
+    scene: str
+    workers: int
+    queue_size: int
+    in_flight: int
+    auth_required: bool
+    uptime_s: float
+    version: str
+
+
+class ClassInfo(_Out):
+    id: int
+    name: str
+    color: list[int]
+
+
+class PresetInfo(_Out):
+    name: str
+    radius_m: float
+    spacing_m: float
+    yaw_range_deg: float
+    yaw_step_deg: float
+    pitch_range_deg: float
+    roll_range_deg: float
+    altitude: str
+
+
+class Info(_Out):
+    service: str
+    version: str
+    api_version: str
+    scene: dict
+    crs: Optional[str]
+    coverage: Optional[dict] = Field(description="GeoJSON Polygon (WGS84 lon, lat) of the model's extent")
+    coverage_bbox: Optional[list[float]] = Field(description="[min lon, min lat, max lon, max lat]")
+    class_set: str
+    classes: list[ClassInfo]
+    void: int
+    palettes: list[str]
+    presets: list[PresetInfo]
+    default_preset: str
+    scorers: list[str]
+    image_formats: list[str]
+    camera_models: list[str]
+    segmenter: bool
+    limits: dict
+    quaternion_frame: str
+    height_datum: str
+    auth: dict
+
+
+class MapData(_Out):
+    frame: str
+    crs: Optional[str]
+    origin_model: list[float]
+    bounds_local: list[list[float]]
+    triangles: list[list[float]] = Field(description="building roofs seen from above: [x0, y0, x1, y1, x2, y2] local metres")
+    n_triangles: int
+    truncated: bool
+    lonlat_from_local: Optional[list[list[float]]] = Field(description="affine [[a, b, c], [d, e, f]]: lon = a x + b y + c, lat = d x + e y + f")
+    local_from_lonlat: Optional[list[list[float]]]
+    affine_max_error_m: Optional[float]
+
+
+class ResultData(_Out):
+    id: str
+    response: dict
+    images: dict[str, str] = Field(description="data: URIs of query / candidate / disagreement PNGs (working size)")
+    heatmap: dict
+    candidates: dict
