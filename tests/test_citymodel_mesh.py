@@ -83,7 +83,8 @@ def test_obj_material_names_are_classes(tmp_path):
     expect = np.array([STONE, GLASS, METAL, FOLIAGE, STONE])[np.floor(c).astype(int)]  # Facade_Tex -> "facade" rule
     assert np.array_equal(s.face_class[model], expect)
     assert m.report.triangles == 10 and m.report.ground_added
-    assert s.face_class[~model].tolist() == [OTHERS, OTHERS]
+    ground = s.face_class[~model]
+    assert len(ground) >= 2 and (ground == OTHERS).all()  # the added ground (a TIN through the base points)
 
 
 def test_obj_label_texture_twin(tmp_path):

@@ -202,3 +202,39 @@ def test_georesearch_texture_name_rules():
     for tex, cls in expect.items():
         c, key = rules.classify(Surface(texture=tex, semantic="WallSurface"))
         assert names[c] == cls, (tex, key)
+
+
+def test_zurich_panorama_from_a_street_point_is_plausible():
+    """A panorama 12 m from a Zurich building (a sloping site: the added ground follows the
+    buildings' bases): sky above, the building near the horizon, ground below."""
+    from semvps.citymodel.load import load_model
+    from semvps.render import RayCaster
+    from semvps.search.candidates import free_space, ground_below
+
+    from conftest import shared_path
+
+    s = load_model(shared_path("data", "citymodels", "zurich_subset_lod2.city.json")).scene
+    obj = s.face_object
+    o = int(np.bincount(obj[obj >= 0]).argmax())  # the building with most triangles
+    v = s.vertices_m[np.unique(s.faces[obj == o])]
+    c = v.mean(axis=0)
+    half = 0.5 * (v.max(axis=0) - v.min(axis=0))
+    with RayCaster(s) as rc:
+        for d in (np.array([1.0, 0.0]), np.array([-1.0, 0.0]), np.array([0.0, 1.0]), np.array([0.0, -1.0])):
+            xy = c[:2] + d * (np.abs(d) @ half[:2] + 12.0)
+            zg, ok = ground_below(rc, xy[None])
+            p = np.array([xy[0], xy[1], zg[0] + 1.6])
+            if ok[0] and free_space(rc, p[None])[0]:
+                break
+        # the ground under the street is near the building's base, not at the model's lowest point
+        assert abs(zg[0] - v[:, 2].min()) < 5.0
+        pano = rc.panorama(p, 90, 180).labels
+    top, bottom = pano[:30], pano[60:]
+    assert (top == 0).mean() > 0.8  # sky above 30° elevation, mostly
+    assert (bottom == 5).mean() > 0.6  # ground ("others") below -30°
+    assert (pano == 1).mean() > 0.02  # the stone walls of the building are seen
+    # the building sits in the direction it is in
+    az = np.degrees(np.arctan2(*(c[:2] - p[:2])))
+    col = int((az + 180) / 2.0) % 180
+    cols = [(col + k) % 180 for k in range(-3, 4)]
+    assert (pano[40:50][:, cols] == 1).mean() > 0.5

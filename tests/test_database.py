@@ -357,7 +357,11 @@ def test_resume_after_sigkill_matches_uninterrupted(tmp_path, caster):
     r = 3.2
     killed = tmp_path / "killed.zarr"
     script = _KILL_SCRIPT.format(cx=CENTER[0], cy=CENTER[1], r=r, res=RES, levels=LEVELS)
-    proc = subprocess.Popen([sys.executable, "-c", script, str(killed)])
+    import semvps
+
+    src = str(Path(semvps.__file__).resolve().parents[1])  # importable even without an installed package
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in (src, os.environ.get("PYTHONPATH")) if p))
+    proc = subprocess.Popen([sys.executable, "-c", script, str(killed)], env=env)
     try:
         deadline = time.monotonic() + 60
         while _n_files(killed / "checksums" / "c") < 3:
@@ -373,7 +377,8 @@ def test_resume_after_sigkill_matches_uninterrupted(tmp_path, caster):
     info = db_info(killed)
     assert info["status"] == "building" and 3 <= info["n_units_complete"] < info["n_units"]
     v = verify_database(killed)
-    assert not v.ok and any("not completed" in p for p in v.problems) and any("status is 'building'" in p for p in v.problems)
+    assert not v.ok and len(v.problems) == 2, v.problems  # unfinished chunks are not also reported as missing files
+    assert "status is 'building'" in v.problems[0] and "chunks not completed" in v.problems[1]
     with pytest.raises(DatabaseError, match="not complete"):
         PanoramaDB.open(killed)
     rep = build_database(caster, Area.disc(CENTER, r), out=killed, pano_res_deg=RES, levels_deg=LEVELS, depth=True, chunk_positions=2)

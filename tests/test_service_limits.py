@@ -90,7 +90,10 @@ def test_graceful_shutdown_finishes_in_flight_requests():
         r = out["r"]
         assert r.status_code == 200, r.text
         assert r.json()["preset"] == "small"
-        assert proc.wait(30) == 0
+        # uvicorn re-raises the captured SIGTERM once shut down (exit by the signal) or exits 0
+        assert proc.wait(30) in (0, -signal.SIGTERM)
+        log = proc.stdout.read().decode(errors="replace")
+        assert "Traceback" not in log, log
         with pytest.raises(httpx.TransportError):
             httpx.get(url + "/healthz", timeout=2.0)
     finally:

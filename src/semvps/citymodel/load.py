@@ -21,9 +21,9 @@ and y, 0 in z unless the model lies more than 1 km from height 0), so that float
 of the geometry stay exact to well under a millimetre.
 
 **Ground.** A model without any terrain-like object (relief, land use, roads, water) gets
-a ground quad: a horizontal square at the model's lowest vertex, reaching
-``[geometry] ground_margin_m`` (1 km) beyond the model's bounding box, labelled
-``others`` (object id -1). Rays below the horizon must hit something: without it, a
+a ground surface: a TIN through the buildings' base points (so it follows a sloping site),
+reaching ``[geometry] ground_margin_m`` (1 km) beyond the model's bounding box, labelled
+``others`` (object id -1); with fewer than 3 objects, a flat quad at the lowest vertex. Rays below the horizon must hit something: without it, a
 camera between buildings would see "sky" on the street. ``[geometry] add_ground`` in the
 rules ("auto", "always", "never") controls it; the report says when it was added.
 
@@ -904,6 +904,37 @@ def _ground_quad(lo: np.ndarray, hi: np.ndarray, margin: float, origin: np.ndarr
             "cls": np.full(2, cls, np.uint8), "tex": np.full(2, -1, np.int32), "uv": None}
 
 
+def _ground_surface(parts: list[dict], lo: np.ndarray, hi: np.ndarray, margin: float, origin: np.ndarray, cls: int) -> dict:
+    """A terrain guessed from the buildings: a Delaunay TIN through every object's base points
+    (its vertices within 0.3 m of its lowest one), extended ``margin`` beyond the bbox at the
+    nearest base height. On a sloping site (Zurich: 396-621 m) a flat quad at the lowest
+    vertex would put most streets tens of metres above "the ground"; the TIN follows them.
+    Falls back to the flat quad with fewer than 3 objects."""
+    from scipy.spatial import Delaunay, QhullError, cKDTree
+
+    pts = []
+    for p in parts:
+        obj, v, f = p["obj"], p["verts"], p["faces"]
+        for o in np.unique(obj[obj >= 0]):
+            vv = v[np.unique(f[obj == o])]
+            pts.append(vv[vv[:, 2] <= vv[:, 2].min() + 0.3])
+    base = np.unique(np.concatenate(pts), axis=0) if pts else np.zeros((0, 3))
+    if len(pts) < 3 or len(np.unique(base[:, :2], axis=0)) < 3:
+        return _ground_quad(lo, hi, margin, origin, cls)
+    _, first = np.unique(np.round(base[:, :2], 3), axis=0, return_index=True)
+    base = base[first]
+    x0, y0, x1, y1 = lo[0] - margin - origin[0], lo[1] - margin - origin[1], hi[0] + margin - origin[0], hi[1] + margin - origin[1]
+    corners = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+    _, near = cKDTree(base[:, :2]).query(corners)
+    v = np.concatenate([base, np.column_stack([corners, base[near, 2]])])
+    try:
+        tri = Delaunay(v[:, :2]).simplices
+    except QhullError:
+        return _ground_quad(lo, hi, margin, origin, cls)
+    return {"verts": v, "faces": tri.astype(np.int64), "obj": np.full(len(tri), -1, np.int32),
+            "cls": np.full(len(tri), cls, np.uint8), "tex": np.full(len(tri), -1, np.int32), "uv": None}
+
+
 def _assemble(parts: list[dict], origin, crs, rules, textures: list[np.ndarray], name: str) -> Scene:
     off = 0
     faces = []
@@ -1064,7 +1095,7 @@ def load_model(paths, crs: str | None = None, lod=None, rules=None, bbox_m=None)
     if rules.add_ground == "always" or (rules.add_ground == "auto" and not terrain):
         cs = rules.class_set
         gcls = cs.names.index("others") if "others" in cs.names else (rules.default if rules.default >= 0 else 255)
-        parts.append(_ground_quad(mlo, mhi, rules.ground_margin_m, origin, gcls))
+        parts.append(_ground_surface(parts, mlo, mhi, rules.ground_margin_m, origin, gcls))
         scene = _assemble(parts, origin, scene_crs, rules, cache.textures, name)
         report.ground_added = True
     report.missing_textures = sorted({t for pk in packs for t, m in zip(pk.soup.textures, pk.soup.texture_missing) if m})

@@ -181,37 +181,54 @@ def verify_database(path, model_files=None, *, n_threads: int = 2) -> VerifyRepo
         stored = np.asarray(arrays["checksums"][:])
         incomplete, missing, bad = [], {}, {}
 
-        def check_unit(u: int):
-            s_, e_ = u * c, min(n, (u + 1) * c)
+        def check_units(us: range):
+            """Units ``us`` (consecutive): one read per array, unit by unit only where that read fails."""
+            s0, e0 = us[0] * c, min(n, (us[-1] + 1) * c)
             res = []
-            if (stored[s_:e_] == L.CHECKSUM_FILL).any():
-                res.append(("incomplete", None, None))
+            open_units = set()
+            for u in us:
+                if (stored[u * c:min(n, (u + 1) * c)] == L.CHECKSUM_FILL).any():
+                    res.append(("incomplete", None, u))
+                    open_units.add(u)
             for col, k in enumerate(spec.columns):
                 a = arrays[k]
-                cc = (u,) + (0,) * (a.ndim - 1)
-                f = L.chunk_file(path, k, a, cc)
-                if not f.is_file():
-                    res.append(("missing", k, f"{k} chunk {'/'.join(map(str, cc))} (positions {s_}-{e_ - 1}): file {f.relative_to(path)} missing"))
-                    continue
+                for u in us:
+                    cc = (u,) + (0,) * (a.ndim - 1)
+                    f = L.chunk_file(path, k, a, cc)
+                    if u not in open_units and not f.is_file():  # an unfinished unit's files may be missing
+                        res.append(("missing", k, f"{k} chunk {'/'.join(map(str, cc))} (positions {u * c}-{min(n, (u + 1) * c) - 1}): "
+                                                  f"file {f.relative_to(path)} missing"))
                 try:
-                    data = np.asarray(a[s_:e_])
-                except Exception as ex:  # corrupt bytes: zstd/blosc decode errors
-                    res.append(("bad", k, f"{k} positions {s_}-{e_ - 1}: chunk unreadable ({type(ex).__name__}: {ex})"))
-                    continue
-                crc = L.crc32_rows(data)
-                want = stored[s_:e_, col]
-                wrong = np.flatnonzero((crc != want) & (want != L.CHECKSUM_FILL))
-                if len(wrong):
-                    res.append(("bad", k, f"{k} position {s_ + int(wrong[0])}: checksum {int(crc[wrong[0]]):08x}, recorded {int(want[wrong[0]]):08x}"))
-            return u, res, e_ - s_
+                    parts = [(s0, np.asarray(a[s0:e0]))]
+                except Exception:  # a corrupt chunk somewhere in the block: find it
+                    parts = []
+                    for u in us:
+                        s_, e_ = u * c, min(n, (u + 1) * c)
+                        if u in open_units:
+                            continue
+                        try:
+                            parts.append((s_, np.asarray(a[s_:e_])))
+                        except Exception as ex:  # zstd / blosc decode errors
+                            res.append(("bad", k, f"{k} positions {s_}-{e_ - 1}: chunk unreadable ({type(ex).__name__}: {ex})"))
+                for s_, data in parts:
+                    crc = L.crc32_rows(data)
+                    want = stored[s_:s_ + len(data), col]
+                    for w in np.flatnonzero((crc != want) & (want != L.CHECKSUM_FILL)).tolist():
+                        i = s_ + w
+                        u = i // c
+                        f = L.chunk_file(path, k, a, (u,) + (0,) * (a.ndim - 1))
+                        if f.is_file():  # a missing file is reported above
+                            res.append(("bad", k, f"{k} position {i}: checksum {int(crc[w]):08x}, recorded {int(want[w]):08x}"))
+            return res, e0 - s0
 
         checked = 0
+        blocks = [range(u, min(spec.n_units, u + 64)) for u in range(0, spec.n_units, 64)]
         with ThreadPoolExecutor(max_workers=max(1, int(n_threads))) as ex:
-            for u, res, k in ex.map(check_unit, range(spec.n_units)):
+            for res, k in ex.map(check_units, blocks):
                 checked += k
                 for kind, key, msg in res:
                     if kind == "incomplete":
-                        incomplete.append(u)
+                        incomplete.append(msg)
                     elif kind == "missing":
                         missing.setdefault(key, []).append(msg)
                     else:
