@@ -5,7 +5,7 @@ Measures, in one run on the synthetic ``street`` city (seed 0) around a street c
 * raw ray-cast throughput: ``RayCaster.panorama`` of a sample of the DB's positions at
   0.25° (the baseline, measured before and after the build: another process may share
   the CPU, the mean of the two brackets the build);
-* build throughput (positions/s) at 0.25° with levels 1° and 2°, the overhead ratio
+* build throughput (positions/s) at 0.25° with levels 1°, 2° and 4°, the overhead ratio
   raw / build (downsampling, checksums, compression, writes, bookkeeping);
 * bytes per position at 0.25° and 0.5° (labels, all levels, no depth);
 * read throughput (panoramas/s, cold cache) of level 0 and of the 2° level.
@@ -103,7 +103,7 @@ def main() -> None:
         for res in (0.25, 0.5):
             out = work / f"db_{res:g}.zarr"
             shutil.rmtree(out, ignore_errors=True)
-            rep = build_database(caster, area, out=out, pano_res_deg=res, levels_deg=(1.0, 2.0), n_workers=a.workers)
+            rep = build_database(caster, area, out=out, pano_res_deg=res, levels_deg=(1.0, 2.0, 4.0), n_workers=a.workers)
             builds[res] = rep
             print(f"build {res:g}°: {rep.n_positions} positions in {rep.seconds:.1f} s = {rep.positions_per_s:.2f} positions/s, "
                   f"{rep.bytes_per_position / 1e3:.1f} kB/position", flush=True)
@@ -139,8 +139,8 @@ def main() -> None:
             "overhead_ratio_raw_over_build": overhead,
             "overhead_ratio_concurrent_raw_over_build": overhead2,
             "build_positions_per_s_0.5deg": builds[0.5].positions_per_s,
-            "bytes_per_position": {"0.25deg_with_1_2deg_levels": b25.bytes_per_position,
-                                   "0.5deg_with_1_2deg_levels": builds[0.5].bytes_per_position},
+            "bytes_per_position": {"0.25deg_with_1_2_4deg_levels": b25.bytes_per_position,
+                                   "0.5deg_with_1_2_4deg_levels": builds[0.5].bytes_per_position},
             "read_panoramas_per_s_cold": {"random_batches_of_32": {"level0_0.25deg": read0, "level2_2deg": read2},
                                           f"disc_{disc:g}m": {"n": int(len(db.within(CENTER, disc))), "level0_0.25deg": read0d, "level2_2deg": read2d}},
             "paper_case_40m_disc": {

@@ -424,6 +424,11 @@ def test_verify_catches_deleted_chunk_corruption_and_changed_model(tmp_path, cit
     f.write_bytes(bytes(raw))
     v = verify_database(out)
     assert any(p.startswith("labels/0") and "position" in p for p in v.problems), v.problems
+    # a damaged checksum chunk
+    f = out / "checksums" / "c" / "4" / "0"
+    f.write_bytes(b"garbage")
+    v = verify_database(out)
+    assert any("checksums: 1 chunk(s) unreadable" in p for p in v.problems), v.problems
     # a changed model file
     with open(obj, "a") as fh:
         fh.write("# edited\n")
@@ -449,3 +454,23 @@ def test_killed_while_initialising_starts_over(tmp_path, caster):
     rep = build_database(caster, Area.disc(CENTER, 1.0), **kw)
     assert not rep.resumed and rep.n_rendered == ref.n_positions
     assert verify_database(out).ok
+
+
+def test_searches_read_the_db_as_their_panorama_provider(small_db, caster):
+    """exact_search from the DB scores exactly as from ray casting; fast_search runs on the DB's levels."""
+    from semvps.camera import Intrinsics
+    from semvps.search.exact import exact_search
+    from semvps.search.fast import fast_search
+
+    db = PanoramaDB.open(small_db[0])
+    prior = Pose((CENTER[0], CENTER[1], 1.5), 30.0, 0.0, 0.0)
+    preset = SearchPreset("t", radius_m=1.0, spacing_m=1.0, yaw_range_deg=4.0, yaw_step_deg=2.0)
+    cands = candidates_from_db(db, prior, preset)
+    k = Intrinsics.from_fov(90.0, 64, 48)
+    query = caster.perspective(Pose((CENTER[0] + 1.0, CENTER[1], 1.5), 32.0, 0.0, 0.0), k).labels
+    n = db.class_set.n
+    a = exact_search(caster, query, k, cands, n_classes=n, pano_res_deg=RES, panoramas=db)
+    b = exact_search(caster, query, k, cands, n_classes=n, pano_res_deg=RES)
+    assert np.array_equal(a.scores, b.scores)
+    f = fast_search(query, k, cands, db, n_classes=n, pano_res_deg=RES, pitch_deg=0.0, roll_deg=0.0, top_k=4)
+    assert f.best_pose is not None

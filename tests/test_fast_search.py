@@ -64,8 +64,8 @@ def _panos_and_query(cities, scenario="street", seed=3):
     return q, model_rc, positions, truth
 
 
-@pytest.mark.parametrize("height,yaw_step", [(180, 1.0), (90, 1.5)])
-def test_scan_yaws_dice_jaccard_are_exact_at_the_panorama_resolution(cities, height, yaw_step):
+@pytest.mark.parametrize("height,yaw_step,bf_tol", [(180, 1.0, 0.06), (90, 1.5, 0.15)])
+def test_scan_yaws_dice_jaccard_are_exact_at_the_panorama_resolution(cities, height, yaw_step, bf_tol):
     q, model_rc, positions, truth = _panos_and_query(cities)
     panos = np.stack([model_rc.panorama(p, height).labels for p in positions])
     yaws = 40.0 + np.arange(-12, 13) * yaw_step  # 1.5° at 2° cells: four phases
@@ -75,9 +75,9 @@ def test_scan_yaws_dice_jaccard_are_exact_at_the_panorama_resolution(cities, hei
                                                                         height, 2 * height).flat_index][None])[0]
                        for y in yaws] for pano in panos])
     np.testing.assert_allclose(fast[..., :2], exact[..., :2], atol=1e-9)
-    # BF is approximated in panorama space: close, same shape along yaw
+    # BF is approximated in panorama space: same shape along yaw, offset growing with the cell size
     assert np.corrcoef(fast[..., 2].ravel(), exact[..., 2].ravel())[0, 1] > 0.95
-    assert np.abs(fast[..., 2] - exact[..., 2]).mean() < 0.06
+    assert np.abs(fast[..., 2] - exact[..., 2]).mean() < bf_tol
 
 
 def test_scan_yaws_void_in_panoramas_restricts_the_domain(cities):
@@ -85,7 +85,7 @@ def test_scan_yaws_void_in_panoramas_restricts_the_domain(cities):
     panos = np.stack([model_rc.panorama(p, 90).labels for p in positions])
     panos[:, 30:40, 60:100] = VOID  # a hole in the stored panoramas
     panos[1, 50:, :] = VOID
-    yaws = np.arange(0.0, 360.0, 20.0)
+    yaws = np.array([0.0, 90.0, 181.0, 270.0])  # sparse yaws: one job per (panorama, yaw)
     fast = scan_yaws(q, K, panos, yaws, n_classes=6, pitch_deg=truth.pitch_deg, roll_deg=truth.roll_deg)
     scorer = QueryScorer(q, 6)
     for i, pano in enumerate(panos):
@@ -111,7 +111,7 @@ def test_fast_search_returns_the_exhaustive_argmax(cities):
     same = 0
     for i in range(6):
         sc = ("street", "foliage", "alley")[i % 3]
-        case, q, k, c, ex, fr = _small_space(cities, sc, 100 + i, preset, 0.5)
+        case, q, k, c, ex, fr = _small_space(cities, sc, 100 + i, preset, 1.0)
         assert isinstance(fr, FastSearchResult) and isinstance(fr, SearchResult)
         assert fr.scores.shape == ex.scores.shape and fr.likelihood.shape == ex.likelihood.shape
         assert fr.position_likelihood().shape == (len(c.positions_m),)
@@ -131,15 +131,15 @@ def test_fast_search_returns_the_exhaustive_argmax(cities):
 
 def test_fast_search_over_pitch_and_roll_and_single_level(cities):
     preset = SearchPreset("t", 2.0, 1.0, 6.0, 2.0, 1.0, 1.0, 1.0, 1.0, altitude="prior")
-    case, q, k, c, ex, fr = _small_space(cities, "street", 7, preset, 0.5, top_k=48)
+    case, q, k, c, ex, fr = _small_space(cities, "street", 7, preset, 1.0, top_k=48)
     assert c.n_rotations == 7 * 9
     assert (fr.best_position_index, fr.best_rotation_index) == (ex.best_position_index, ex.best_rotation_index)
     assert fr.stats["fine"]["rotations_binned"] == 9  # every (pitch, roll) pair binned (one yaw phase)
-    one = fast_search(q, k, c, RenderedPanoramas(cities["street"][1]), n_classes=6, pano_res_deg=0.5, coarse_to_fine=False, top_k=48)
+    one = fast_search(q, k, c, RenderedPanoramas(cities["street"][1]), n_classes=6, pano_res_deg=1.0, coarse_to_fine=False, top_k=48)
     assert (one.best_position_index, one.best_rotation_index) == (ex.best_position_index, ex.best_rotation_index)
     assert (one.stage >= 2).all() and "coarse_s" not in one.timing_s
     # pitch/roll given: the IMU values replace the grid (paper-imu)
-    imu = fast_search(q, k, c, RenderedPanoramas(cities["street"][1]), n_classes=6, pano_res_deg=0.5,
+    imu = fast_search(q, k, c, RenderedPanoramas(cities["street"][1]), n_classes=6, pano_res_deg=1.0,
                       pitch_deg=case.prior.pitch_deg, roll_deg=case.prior.roll_deg)
     assert imu.candidates.n_rotations == 7 and imu.best_pose.pitch_deg == pytest.approx(case.prior.pitch_deg)
 

@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from test_service_common import FAST, SCENE, LiveServer, city, geopose_request, png_bytes, query_case, shared_server
+from test_service_common import FAST, IN_CI, SCENE, LiveServer, city, geopose_request, png_bytes, query_case, shared_server
 
 
 @pytest.fixture(scope="module")
@@ -170,8 +170,14 @@ def test_healthz_info_map_docs(client):
     assert "/v1/localize" in spec["paths"] and "/v1/localize/upload" in spec["paths"]
     docs = client.get("/docs")
     assert docs.status_code == 200
-    assert "cdn" not in docs.text.lower() and "/static-docs/swagger-ui-bundle.js" in docs.text
-    assert client.get("/static-docs/swagger-ui-bundle.js").status_code == 200
+    try:
+        import fastapi_offline  # noqa: F401  (ships Swagger UI: /docs works without network)
+    except ImportError:
+        if IN_CI:
+            raise
+    else:
+        assert "cdn" not in docs.text.lower() and "/static-docs/swagger-ui-bundle.js" in docs.text
+        assert client.get("/static-docs/swagger-ui-bundle.js").status_code == 200
     page = client.get("/")
     assert page.status_code == 200 and "viewer.js" in page.text
     assert client.get("/static/viewer.js").status_code == 200
@@ -262,9 +268,10 @@ def _mut(fn):
     ("empty image", lambda b: b["sensorReadings"]["cameraReadings"][0].update(imageBytes=""), "empty_image"),
     ("truncated png", lambda b: b["sensorReadings"]["cameraReadings"][0].update(
         imageBytes=base64.b64encode(png_bytes(query_case()[0])[:200]).decode()), "invalid_image"),
-    ("no geolocation", lambda b: b["sensorReadings"].update(geolocationReadings=[]), "missing_prior"),
+    ("no geolocation", lambda b: b["sensorReadings"].update(geolocationReadings=[]), "invalid_request"),
     ("no orientation", lambda b: b["sensorReadings"].update(orientationReadings=[]), "missing_orientation"),
-    ("no camera reading", lambda b: b["sensorReadings"].update(cameraReadings=[]), "camera_readings"),
+    ("no camera reading", lambda b: b["sensorReadings"].update(cameraReadings=[]), "invalid_request"),
+    ("two camera readings", lambda b: b["sensorReadings"].update(cameraReadings=b["sensorReadings"]["cameraReadings"] * 2), "invalid_request"),
     ("preset not allowed", lambda b: b.update(preset="paper-full"), "preset_not_allowed"),
     ("unknown preset", lambda b: b.update(preset="huge"), "preset_not_allowed"),
     ("latitude > 90", lambda b: b["sensorReadings"]["geolocationReadings"][0].update(latitude=91), "invalid_request"),

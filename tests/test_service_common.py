@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import atexit
 import base64
+import importlib
 import io
+import os
 import socket
 import threading
 import time
@@ -14,9 +16,22 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
-fastapi = pytest.importorskip("fastapi", reason="the service needs the [service] extra (fastapi, uvicorn)")
-uvicorn = pytest.importorskip("uvicorn")
-httpx = pytest.importorskip("httpx")
+IN_CI = os.environ.get("CI", "").lower() == "true"
+
+
+def need(module: str, what: str):
+    """Import ``module``; skip the tests without it, except in CI (which installs the extras)."""
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        if IN_CI:
+            raise
+        pytest.skip(f"{module} is not installed ({what})", allow_module_level=True)
+
+
+fastapi = need("fastapi", "pip install -e '.[service]'")
+uvicorn = need("uvicorn", "pip install -e '.[service]'")
+httpx = need("httpx", "pip install -e '.[test]'")
 
 SCENE = "synthetic:street:2"
 #: Settings of the shared server: tiny searches on 1° panoramas keep a request ~0.3 s.
@@ -40,7 +55,13 @@ class LiveServer:
         self.url = f"http://127.0.0.1:{self.port}"
         cfg = uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning", lifespan="on")
         self.server = uvicorn.Server(cfg)
-        self.thread = threading.Thread(target=self.server.run, daemon=True, name=f"uvicorn-{self.port}")
+        self.thread = threading.Thread(target=self._run, daemon=True, name=f"uvicorn-{self.port}")
+
+    def _run(self) -> None:
+        try:
+            self.server.run()
+        except SystemExit:  # uvicorn's answer to a failed start-up; start() reports it
+            pass
 
     def start(self, timeout_s: float = 60.0) -> "LiveServer":
         self.thread.start()

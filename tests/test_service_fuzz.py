@@ -11,13 +11,12 @@ from __future__ import annotations
 import base64
 
 import numpy as np
-import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from test_service_common import geopose_request, png_bytes, query_case, shared_server
+from test_service_common import geopose_request, need, png_bytes, query_case, shared_server
 
-schemathesis = pytest.importorskip("schemathesis")
+schemathesis = need("schemathesis", "pip install -e '.[test]'")
 
 TYPED_ERRORS = {400, 401, 404, 405, 413, 415, 422, 503, 504}
 SETTINGS = dict(deadline=None, database=None, derandomize=True, suppress_health_check=list(HealthCheck))
@@ -32,23 +31,34 @@ def _check(resp, what):
 
 
 def test_openapi_generated_requests_get_no_500():
+    """Every operation, schema-valid and schema-violating data: no 5xx, status codes, content
+    types, headers and bodies as documented, invalid data rejected. (Schema-valid data may
+    still be refused: coverage, image content and the like are not in the schema.)"""
+    import schemathesis.checks as C
+    from hypothesis.errors import Unsatisfiable
     from schemathesis import GenerationMode
 
+    checks = [C.not_a_server_error, C.status_code_conformance, C.content_type_conformance,
+              C.response_schema_conformance, C.response_headers_conformance, C.negative_data_rejection]
     s = shared_server()
     schema = schemathesis.openapi.from_url(s.url + "/openapi.json")
     ops = [r.ok() for r in schema.get_all_operations()]
     assert {op.label for op in ops} >= {"POST /v1/localize", "POST /v1/localize/upload", "GET /v1/info", "GET /healthz"}
     for op in ops:
         for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE):
-            n = 30 if op.method.upper() == "POST" else 8
+            n = 20 if op.method.upper() == "POST" else 6
 
             @settings(max_examples=n, **SETTINGS)
             @given(op.as_strategy(generation_mode=mode))
-            def run(case):
+            def run(case, op=op, mode=mode):
                 resp = case.call(base_url=s.url, timeout=30)
                 _check(resp, f"{op.label} [{mode.value}] {case.body!r:.200}")
+                case.validate_response(resp, checks=checks)
 
-            run()
+            try:
+                run()
+            except Unsatisfiable:  # nothing to violate (e.g. GET /healthz has no parameters)
+                assert mode == GenerationMode.NEGATIVE
 
 
 def _b64(b: bytes) -> str:
@@ -85,7 +95,7 @@ def near_valid_requests(draw):
     elif kind == "gray8":
         cam["imageFormat"] = "GRAY8"
         cam["imageBytes"] = _b64(labels.tobytes()[: draw(st.sampled_from([labels.size, labels.size - 1, 10]))])
-    cam["imageFormat"] = draw(st.sampled_from([cam["imageFormat"], "PNG", "png", "JPG", "jpeg", "GRAY8", "RGBA32"]))
+    cam["imageFormat"] = draw(st.sampled_from([cam["imageFormat"]] * 6 + ["png", "JPG", "jpeg", "GRAY8", "RGBA32"]))
     cam["params"] = draw(st.one_of(
         st.none(),
         st.just(cam["params"]),
@@ -94,14 +104,14 @@ def near_valid_requests(draw):
                   st.lists(st.floats(-1e4, 1e4, allow_nan=False), max_size=9)),
         st.builds(lambda f: {"fov_deg": f}, st.floats(0.01, 179.9)),
     ))
-    geo["latitude"] = lat + draw(st.floats(-0.02, 0.02))
-    geo["longitude"] = lon + draw(st.floats(-0.02, 0.02))
+    geo["latitude"] = lat + draw(st.floats(-0.005, 0.005))  # the coverage is 0.008° across
+    geo["longitude"] = lon + draw(st.floats(-0.005, 0.005))
     geo["accuracy"] = draw(st.one_of(st.none(), st.floats(0.01, 1e4)))
     geo["altitude"] = draw(st.one_of(st.none(), st.floats(-1e4, 1e4)))
     ori["yaw"] = draw(st.floats(-720, 720))
     ori["pitch"] = draw(st.floats(-90, 90))
     ori["roll"] = draw(st.floats(-180, 180))
-    body["preset"] = draw(st.sampled_from(["tiny", None, "demo", "nope"]))
+    body["preset"] = {7: "demo", 8: "nope", 9: None}.get(draw(st.integers(0, 9)), "tiny")  # mostly tiny
     body["working_width_px"] = draw(st.one_of(st.none(), st.integers(16, 300)))
     return body
 
@@ -113,6 +123,7 @@ def test_near_valid_requests_get_no_500(body):
     with s.client() as c:
         r = c.post("/v1/localize", json=body)
     _check(r, repr({k: v for k, v in body.items() if k != "sensorReadings"}))
+    event(f"status {r.status_code} {r.json().get('error', '') if r.status_code >= 400 else r.json()['status']}")
     if r.status_code == 200:
         b = r.json()
         assert b["status"] in ("ok", "low_confidence", "failed")

@@ -72,7 +72,7 @@ def test_graceful_shutdown_finishes_in_flight_requests():
                 return httpx.get(url + "/healthz", timeout=1.0).status_code == 200
             except httpx.TransportError:
                 if proc.poll() is not None:
-                    raise AssertionError(proc.stdout.read().decode(errors="replace"))
+                    raise AssertionError(proc.stdout.read().decode(errors="replace")) from None
                 return False
 
         wait_for(up, timeout_s=60.0, step=0.1)

@@ -15,8 +15,9 @@ from typing import Optional
 import numpy as np
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
+from rich.text import Text
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="semvps: semantic visual positioning against labelled 3D city models.")
 console = Console(stderr=True)
@@ -324,6 +325,163 @@ def synth(
         sc = city.reality if reality else city.model
         save_obj(sc, out)
     out_console.print(f"wrote {out} ({sc.n_faces} triangles, CRS {sc.crs}; load with --crs {sc.crs})")
+
+
+class _RateColumn(ProgressColumn):
+    """positions/s of a task (rich's own speed estimate)."""
+
+    def render(self, task) -> Text:
+        return Text("" if task.speed is None else f"{task.speed:.1f} positions/s", style="cyan")
+
+
+@contextmanager
+def db_progress_bar(label: str):
+    with Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TextColumn("positions"), _RateColumn(),
+                  TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), console=console, transient=False) as prog:
+        task = prog.add_task(label, total=None)
+        state = {"first": None}
+
+        def update(done: int, total: int) -> None:
+            if state["first"] is None:  # a resumed build starts part-way: do not count that as speed
+                state["first"] = done
+                prog.reset(task, total=total, completed=done)
+            else:
+                prog.update(task, completed=done, total=total)
+
+        yield update
+
+
+def _model_files(models: list[str]) -> list[Path]:
+    """The files hashed into the DB: the models named (folders expanded by the DB), an OBJ's .mtl too."""
+    if any(m.startswith("synthetic:") for m in models):
+        return []
+    files = [Path(m) for m in models]
+    files += [f.with_suffix(".mtl") for f in files if f.suffix.lower() == ".obj" and f.with_suffix(".mtl").is_file()]
+    return files
+
+
+@app.command()
+def build(
+    models: list[str] = typer.Argument(..., help="model file(s) or folder, or synthetic:PRESET[:SEED]"),
+    out: Path = typer.Option(..., "--out", help="the DB folder to write (DB.zarr)"),
+    center: Optional[str] = typer.Option(None, help="LAT,LON (WGS84) centre of a disc; with --radius-m"),
+    radius_m: Optional[float] = typer.Option(None, help="radius of the disc around --center (m)"),
+    bbox: Optional[str] = typer.Option(None, help="XMIN,YMIN,XMAX,YMAX in the model CRS (m)"),
+    polygon: Optional[Path] = typer.Option(None, help="GeoJSON file with Polygon/MultiPolygon areas (WGS84 lon/lat)"),
+    spacing_m: float = typer.Option(1.0, help="grid spacing (m); nodes at multiples of it in the local frame"),
+    height_m: float = typer.Option(1.5, help="camera height above the lowest surface below (m)"),
+    pano_res_deg: float = typer.Option(0.25, help="panorama resolution (deg per pixel; 180/res must be whole)"),
+    levels_deg: str = typer.Option("1,2,4", help="coarser levels (deg, comma-separated; '' for none); the fast search uses them"),
+    depth: bool = typer.Option(False, "--depth", help="also store the range (float16, inf = sky)"),
+    scheduler: Optional[str] = typer.Option(None, help="'local' (Dask LocalCluster) or a Dask scheduler address"),
+    workers: int = typer.Option(2, help="threads (or LocalCluster processes)"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="discard an existing DB at --out and start over"),
+    crs: Optional[str] = typer.Option(None, help="CRS of the model where the file has none, e.g. EPSG:2326"),
+    lod: Optional[str] = typer.Option(None, help="LoD to read from CityJSON/CityGML"),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="also write the build report as JSON"),
+):
+    """Build (or resume) a panorama DB: label panoramas of a grid of street positions over an area."""
+    from .database import Area, build_database
+    from .demo import scene_geo
+    from .io import atomic_write_json
+
+    with user_errors():
+        if sum(x is not None for x in (center, bbox, polygon)) != 1:
+            raise UserError("give exactly one area: --center LAT,LON with --radius-m, --bbox XMIN,YMIN,XMAX,YMAX or --polygon FILE.geojson")
+        if (center is None) != (radius_m is None):
+            raise UserError("--center and --radius-m go together")
+        levels = _floats(levels_deg, 1, 16, "--levels-deg") if levels_deg.strip() else []
+        sc = load_scene(",".join(models), crs, lod)
+        if center is not None:
+            lat, lon = _floats(center, 2, 2, "--center")
+            area = Area.disc_latlon(lat, lon, radius_m, scene_geo(sc))
+        elif bbox is not None:
+            area = Area.box_model(*_floats(bbox, 4, 4, "--bbox"), origin_m=sc.origin_m)
+        else:
+            area = Area.from_geojson(polygon, scene_geo(sc))
+        console.print(f"[bold]semvps build[/]: {sc.name} ({sc.n_faces} triangles), {area.describe()}, "
+                      f"{spacing_m:g} m grid, {pano_res_deg:g}° panoramas, levels {levels or 'none'} -> {out}")
+        with db_progress_bar("rendering") as upd:
+            rep = build_database(sc, area, out=out, spacing_m=spacing_m, height_m=height_m, pano_res_deg=pano_res_deg,
+                                 levels_deg=levels, depth=depth, overwrite=overwrite, scheduler=scheduler,
+                                 n_workers=workers, progress=upd, model_files=_model_files(models))
+        if json_out:
+            atomic_write_json(json_out, rep.to_json())
+    for w in rep.warnings:
+        console.print(f"[yellow]warning:[/] {w}")
+    if rep.noop:
+        out_console.print(f"{out}: already complete ({rep.n_positions} positions); nothing to do")
+        return
+    ex = ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in rep.excluded.items() if v)
+    out_console.print(f"wrote {out}: {rep.n_positions} positions of {rep.n_grid_nodes} grid nodes ({ex or 'none excluded'}); "
+                      f"rendered {rep.n_rendered}{f' (resumed, {rep.n_already_done} were done)' if rep.resumed else ''} "
+                      f"in {rep.seconds:.1f} s ({rep.positions_per_s:.1f} positions/s, {rep.scheduler}); "
+                      f"{rep.bytes_on_disk / 1e6:.1f} MB on disk, {rep.bytes_per_position / 1e3:.1f} kB/position")
+
+
+db_app = typer.Typer(no_args_is_help=True, help="Inspect and check panorama DBs.")
+app.add_typer(db_app, name="db")
+
+
+@db_app.command("info")
+def db_info_cmd(
+    db: Path = typer.Argument(..., help="the DB folder (DB.zarr)"),
+    as_json: bool = typer.Option(False, "--json", help="print the full info as JSON"),
+):
+    """What a DB holds: positions, levels, grid, CRS, bounds, size, provenance."""
+    from .database import db_info
+
+    with user_errors():
+        info = db_info(db)
+    if as_json:
+        out_console.print_json(json.dumps(info))
+        return
+    tab = Table(title=f"panorama DB {db}", show_header=False)
+    tab.add_column("field", style="bold")
+    tab.add_column("value")
+    tab.add_row("status", f"{info['status']}" + (f" ({info['n_units_complete']} of {info['n_units']} chunks)" if "n_units" in info else ""))
+    if "n_positions" in info:
+        g = info["grid"]
+        tab.add_row("positions", f"{info['n_positions']} of {g['n_grid_nodes']} grid nodes, {g['spacing_m']:g} m apart, camera {g['height_m']:g} m above ground")
+        tab.add_row("excluded", ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in g["excluded"].items()))
+        tab.add_row("levels", "; ".join(f"{lv['level']}: {lv['res_deg']:g}° {lv['width_px']}x{lv['height_px']}" for lv in info["levels"]))
+        tab.add_row("depth", "yes (float16 m)" if info["depth"] else "no")
+        tab.add_row("classes", f"{info['class_set']}: {', '.join(info['class_names'])}")
+        tab.add_row("CRS / origin", f"{info['crs']} / {info['origin_m']}")
+        if info["bounds_latlon_deg"]:
+            (la0, lo0), (la1, lo1) = info["bounds_latlon_deg"]
+            tab.add_row("WGS84 bounds", f"lat {la0:.6f}..{la1:.6f}, lon {lo0:.6f}..{lo1:.6f}")
+        tab.add_row("size", f"{info['bytes_on_disk'] / 1e6:.1f} MB, {info['bytes_per_position'] / 1e3:.1f} kB/position")
+        tab.add_row("model", f"{info['scene']['name']} ({info['scene']['n_faces']} triangles, sha256 {info['scene']['sha256'][:12]}…)")
+        for m in info["model_files"] or []:
+            tab.add_row("model file", f"{m['path']} (sha256 {m['sha256'][:12]}…)")
+    tab.add_row("created", f"{info.get('created_utc')} by semvps {info.get('semvps_version')}; completed {info.get('completed_utc') or '-'}")
+    out_console.print(tab)
+
+
+@db_app.command("verify")
+def db_verify_cmd(
+    db: Path = typer.Argument(..., help="the DB folder (DB.zarr)"),
+    model: Optional[list[Path]] = typer.Option(None, "--model", help="model file(s) to compare with the recorded hashes (default: the recorded paths)"),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="also write the report as JSON"),
+):
+    """Check a DB: every chunk present, checksums, metadata, model files unchanged. Exit code 1 on problems."""
+    from .database import verify_database
+    from .io import atomic_write_json
+
+    with user_errors():
+        rep = verify_database(db, model_files=model or None)
+        if json_out:
+            atomic_write_json(json_out, rep.to_json())
+    for w in rep.warnings:
+        console.print(f"[yellow]warning:[/] {w}")
+    if rep.ok:
+        out_console.print(f"{db}: OK — {rep.n_positions} positions, {rep.n_units} chunks, every checksum matches ({rep.seconds:.1f} s)")
+        return
+    for p in rep.problems:
+        out_console.print(f"[red]problem:[/] {p}", soft_wrap=True)
+    out_console.print(f"{db}: {len(rep.problems)} problem(s)")
+    raise typer.Exit(1)
 
 
 def main() -> None:  # pragma: no cover

@@ -254,9 +254,25 @@ def _render_unit(caster: RayCaster, arrs: dict, spec: _Spec, positions: np.ndarr
     return n
 
 
+def read_checksums(checksums_array, spec: _Spec) -> tuple[np.ndarray, list[int]]:
+    """The checksum table, and the units whose checksum chunk cannot be read (left at the fill value)."""
+    try:
+        return np.asarray(checksums_array[:]), []
+    except Exception:  # a damaged chunk: read unit by unit
+        cs = np.full((spec.n_positions, len(spec.columns)), L.CHECKSUM_FILL, np.int64)
+        bad = []
+        for u in range(spec.n_units):
+            s, e = u * spec.chunk, min(spec.n_positions, (u + 1) * spec.chunk)
+            try:
+                cs[s:e] = np.asarray(checksums_array[s:e])
+            except Exception:
+                bad.append(u)
+        return cs, bad
+
+
 def incomplete_units(checksums_array, spec: _Spec) -> np.ndarray:
-    """Units whose checksum rows are not all written."""
-    cs = np.asarray(checksums_array[:])
+    """Units whose checksum rows are not all written (an unreadable checksum chunk counts as not written)."""
+    cs, _ = read_checksums(checksums_array, spec)
     done_rows = (cs != L.CHECKSUM_FILL).all(axis=1)
     pad = spec.n_units * spec.chunk - spec.n_positions
     done_rows = np.concatenate([done_rows, np.ones(pad, bool)]).reshape(spec.n_units, spec.chunk)
@@ -461,7 +477,7 @@ def build_database(
     spacing_m: float = 1.0,
     height_m: float = 1.5,
     pano_res_deg: float = 0.25,
-    levels_deg=(1.0, 2.0),
+    levels_deg=(1.0, 2.0, 4.0),
     depth: bool = False,
     overwrite: bool = False,
     scheduler: str | None = None,
@@ -476,6 +492,8 @@ def build_database(
     """Render the label panoramas of every free grid position over ``area`` into a Zarr store at ``out``.
 
     area:       :class:`Area` (local frame), a GeoJSON file/dict (WGS84 polygons) or (K, 2) local vertices.
+    levels_deg: coarser levels, block-mode downsampled from level 0; the default 1°, 2°, 4°
+                are the heights (180, 90, 45 px) that ``fast_search``'s default schedule asks for.
     scheduler:  None: a thread pool of ``n_workers`` here; "local": a Dask LocalCluster of
                 ``n_workers`` single-thread processes; else a Dask scheduler address
                 ("tcp://host:8786"; workers must see ``out`` at the same path).

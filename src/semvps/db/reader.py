@@ -16,8 +16,9 @@ from .layout import DatabaseError
 
 #: Decoded chunks kept in memory by default (bytes).
 DEFAULT_CACHE_BYTES = 64 << 20
-#: Threads reading separate runs of chunks at once.
+#: Threads reading separate runs of chunks at once, and the longest run one read takes.
 READ_THREADS = 4
+RUN_CHUNKS = 8
 #: ``panoramas`` matches a requested position to a stored one within this distance.
 MATCH_TOL_M = 1e-3
 
@@ -222,7 +223,7 @@ class PanoramaDB:
             # contiguous runs of chunks: one zarr read each (zarr fetches a run's chunks concurrently);
             # several runs in a small thread pool (zarr's per-call overhead dominates small reads)
             cut = np.flatnonzero(np.diff(need) != 1) + 1
-            runs = [r.tolist() for r in np.split(np.asarray(need), cut)]
+            runs = [r[k:k + RUN_CHUNKS].tolist() for r in np.split(np.asarray(need), cut) for k in range(0, len(r), RUN_CHUNKS)]
 
             def fetch(run):
                 return run, np.asarray(a[run[0] * c:min(self.n_positions, (run[-1] + 1) * c)])

@@ -178,7 +178,11 @@ def verify_database(path, model_files=None, *, n_threads: int = 2) -> VerifyRepo
     # chunks and checksums, unit by unit
     data_keys = [k for k in spec.columns if k in arrays]
     if "checksums" in arrays and data_keys and len(data_keys) == len(spec.columns):
-        stored = np.asarray(arrays["checksums"][:])
+        from .build import read_checksums
+
+        stored, unreadable = read_checksums(arrays["checksums"], spec)
+        if unreadable:
+            P.append(f"checksums: {len(unreadable)} chunk(s) unreadable (damaged), units {unreadable[:_MAX_LISTED]}")
         incomplete, missing, bad = [], {}, {}
 
         def check_units(us: range):

@@ -126,23 +126,34 @@ class FastSchedule:
     coarse_position_stride: int = 2  # every n-th grid position (in i and j)
     coarse_yaw_step_deg: float = 4.0  # yaw sampling of the coarse level
     coarse_tilt_step_deg: float = 4.0  # pitch/roll sampling of the coarse level (0 = all)
+    coarse_metrics: tuple[str, ...] = ("dice", "jaccard", "bf")  # likelihood terms ranking the coarse level
     n_regions: int = 8  # hypotheses carried from the coarse level to the fine one
     region_radius_steps: int = 2  # Chebyshev radius (grid steps) of a hypothesis' positions
+    nms_radius_steps: int = 1  # hypotheses this close (and within the yaw half-width) to a kept one are dropped
     fine_res_deg: float = 2.0  # panorama cell of the fine level
     fine_yaw_halfwidth_deg: float = 4.0  # yaws within this of a hypothesis are re-scored
     fine_tilt_step_deg: float = 0.0  # pitch/roll sampling of the fine level (0 = all)
+    final_res_deg: float = 1.0  # panorama cell of the last fast level (0: none)
+    final_candidates: int = 32  # best fine candidates re-scored at the last fast level
+    final_yaw_halfwidth_deg: float = 2.0  # yaws within this of such a candidate are re-scored
 
     def __post_init__(self) -> None:
         for k in ("coarse_res_deg", "fine_res_deg"):
             v = getattr(self, k)
             if not (v > 0 and 180.0 / v >= 2):
                 raise ValueError(f"FastSchedule.{k} must be in (0, 90], got {v}")
-        for k in ("coarse_position_stride", "n_regions"):
+        if not (self.final_res_deg == 0 or (self.final_res_deg > 0 and 180.0 / self.final_res_deg >= 2)):
+            raise ValueError(f"FastSchedule.final_res_deg must be 0 or in (0, 90], got {self.final_res_deg}")
+        for k in ("coarse_position_stride", "n_regions", "final_candidates"):
             if int(getattr(self, k)) < 1:
                 raise ValueError(f"FastSchedule.{k} must be >= 1, got {getattr(self, k)}")
-        for k in ("region_radius_steps", "coarse_yaw_step_deg", "coarse_tilt_step_deg", "fine_yaw_halfwidth_deg", "fine_tilt_step_deg"):
+        for k in ("region_radius_steps", "nms_radius_steps", "coarse_yaw_step_deg", "coarse_tilt_step_deg",
+                  "fine_yaw_halfwidth_deg", "fine_tilt_step_deg", "final_yaw_halfwidth_deg"):
             if not getattr(self, k) >= 0:
                 raise ValueError(f"FastSchedule.{k} must be >= 0, got {getattr(self, k)}")
+        bad = [m for m in self.coarse_metrics if m not in ("dice", "jaccard", "bf")]
+        if bad or not self.coarse_metrics:
+            raise ValueError(f"FastSchedule.coarse_metrics must name dice/jaccard/bf, got {self.coarse_metrics}")
 
 
 DEFAULT_SCHEDULE = FastSchedule()
@@ -475,7 +486,7 @@ def _scores_from_counts(inter, nc, nq, ntot, bq, bc, mq, mc) -> np.ndarray:
 class _Bands:
     """Candidate panoramas' label, boundary-bit and dilated-boundary-bit maps on a level's rows."""
 
-    def __init__(self, be: Backend, panos: np.ndarray, level: _Level):
+    def __init__(self, be: Backend, panos: np.ndarray, level: _Level, fractions: np.ndarray | None = None):
         xp = be.xp
         self.be, self.n = be, level.pq.n
         win = level.win
@@ -498,6 +509,7 @@ class _Bands:
         off = r0 - rb0
         self.lab = lab[:, off : off + R]
         self.bnd = bits[:, off : off + R]
+        self.frac = None if fractions is None else be.asarray(np.ascontiguousarray(fractions[:, :, r0 : r0 + R]))
         self.dil = None
         if m > 0:
             dil = xp.zeros((lab.shape[0], R, W), dt)
@@ -524,6 +536,13 @@ class _Bands:
         J = len(pos)
         R = self.lab.shape[1]
         srcs = [self.lab, self.bnd] + ([self.dil if self.dil is not None else self.bnd] if with_dilated else [])
+        if self.frac is not None:
+            fo = xp.empty((self.n, J, R, L), xp.float32)
+            for s in np.unique(start).tolist():
+                sel = np.flatnonzero(start == s)
+                cols = self.be.asarray(np.mod(s + np.arange(L), W))
+                fo[:, self.be.asarray(sel)] = xp.take(self.frac[self.be.asarray(pos[sel])], cols, axis=3).transpose(1, 0, 2, 3)
+            self._frac_w = fo
         outs = [xp.empty((J, R, L), a.dtype) for a in srcs]
         for s in np.unique(start).tolist():
             sel = np.flatnonzero(start == s)
@@ -541,8 +560,10 @@ class _Bands:
         return outs[0], outs[1], outs[2] if with_dilated else None
 
     def onehot(self, lab):
-        """(J, R, L) labels -> (K, J*R*L) float32 one-hot."""
+        """(J, R, L) labels -> (K, J*R*L) float32 one-hot (or the class fractions' windows)."""
         xp = self.be.xp
+        if self.frac is not None:
+            return self._frac_w.reshape(self.n, -1)
         flat = lab.reshape(1, -1)
         bo = xp.empty((self.n, flat.shape[1]), bool)
         xp.equal(flat, self._ks, out=bo)
@@ -787,6 +808,14 @@ def _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg,
         rt = _subset(S_.Rr, step, roll_step)
         return (pt[:, None] * S_.Rr + rt[None, :]).ravel()
 
+    def window_jobs(res_deg, centres, half_deg):
+        """Jobs (position, first column) whose windows cover ±half_deg around each centre (p, yaw index)."""
+        H = max(2, int(round(180.0 / res_deg)))
+        cell = 180.0 / H
+        S = int(math.ceil(2.0 * half_deg / cell - 1e-9)) + 1
+        jobs = np.array([[p, int(np.floor((S_.offsets[m] - half_deg) / cell + 1e-7))] for p, m in centres], np.int64).reshape(-1, 2)
+        return np.unique(jobs, axis=0), S
+
     coarse = None
     if coarse_to_fine:
         t0, f0 = time.perf_counter(), S_.panorama_s
@@ -797,50 +826,59 @@ def _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg,
         lo, S = int(n_c.min()), int(n_c.max() - n_c.min() + 1)
         cp, cr, cs, info = S_.stage(sch.coarse_res_deg, cpos, np.full(len(cpos), lo), S, cyaw, ctp)
         cl = likelihood(cs, params)
+        rank = cl if tuple(sch.coarse_metrics) == ("dice", "jaccard", "bf") else likelihood(cs, params, tuple(sch.coarse_metrics))
         coarse = (cpos, cyaw, ctp, cp, cr, cs, cl)
-        # hypotheses: best over tilts per (position, yaw)
+        # hypotheses: best over tilts per (position, yaw), thinned by non-maximum suppression
         m_of = cr // S_.TP
         key = cp.astype(np.int64) * S_.Y + m_of
-        order = np.argsort(-cl, kind="stable")
+        order = np.argsort(-rank, kind="stable")
         _, first = np.unique(key[order], return_index=True)
         sel = order[first]
-        hyps = _nms(cp[sel], m_of[sel], cl[sel], candidates.grid_ij, S_.offsets, int(sch.n_regions),
-                    int(sch.region_radius_steps), float(sch.fine_yaw_halfwidth_deg))
+        hyps = _nms(cp[sel], m_of[sel], rank[sel], candidates.grid_ij, S_.offsets, int(sch.n_regions),
+                    int(sch.nms_radius_steps), float(sch.fine_yaw_halfwidth_deg))
         timing["coarse_s"] = time.perf_counter() - t0 - (S_.panorama_s - f0)
         stats["coarse"] = {**info, "positions": int(len(cpos)), "yaws": int(len(cyaw)), "tilts": int(len(ctp)),
                            "candidates_scored": int(len(cl)), "regions": [[int(p), int(m)] for p, m in hyps]}
         if progress:
             progress(1, n_stages)
-        # fine jobs: grid positions near each hypothesis, a window of columns around its yaw
+        # fine: every grid position near each hypothesis, a window of yaws around its yaw
         t0, f0 = time.perf_counter(), S_.panorama_s
-        H_f = max(2, int(round(180.0 / fine_res)))
-        cell_f = 180.0 / H_f
-        S = int(math.ceil(2.0 * sch.fine_yaw_halfwidth_deg / cell_f - 1e-9)) + 1
-        jp, jn = [], []
         ij = np.asarray(candidates.grid_ij)
-        for p, m in hyps:
-            near = np.flatnonzero(np.abs(ij - ij[p]).max(axis=1) <= int(sch.region_radius_steps))
-            nlo = int(np.floor((S_.offsets[m] - sch.fine_yaw_halfwidth_deg) / cell_f + 1e-7))
-            jp.append(near)
-            jn.append(np.full(len(near), nlo))
-        jobs = np.unique(np.column_stack([np.concatenate(jp), np.concatenate(jn)]), axis=0)
+        centres = [(int(q_), m) for p, m in hyps
+                   for q_ in np.flatnonzero(np.abs(ij - ij[p]).max(axis=1) <= int(sch.region_radius_steps))]
+        jobs, S = window_jobs(fine_res, centres, float(sch.fine_yaw_halfwidth_deg))
         ftp = tilt_subset(sch.fine_tilt_step_deg)
         fp, fr, fs, info = S_.stage(fine_res, jobs[:, 0], jobs[:, 1], S, all_yaw, ftp)
         timing["fine_s"] = time.perf_counter() - t0 - (S_.panorama_s - f0)
     else:
         t0, f0 = time.perf_counter(), S_.panorama_s
+        ftp = all_tp
         n_f = columns(all_yaw, fine_res)
         lo, S = int(n_f.min()), int(n_f.max() - n_f.min() + 1)
-        fp, fr, fs, info = S_.stage(fine_res, np.arange(P), np.full(P, lo), S, all_yaw, all_tp)
+        fp, fr, fs, info = S_.stage(fine_res, np.arange(P), np.full(P, lo), S, all_yaw, ftp)
         timing["fine_s"] = time.perf_counter() - t0 - (S_.panorama_s - f0)
     fl = likelihood(fs, params)
     stats["fine"] = {**info, "candidates_scored": int(len(np.unique(fp.astype(np.int64) * NR + fr)))}
+    levels = [(fp, fr, fs, fl)]
+    if sch.final_res_deg > 0:
+        # final fast level: the best fine candidates' neighbourhoods in yaw at a finer level
+        t0, f0 = time.perf_counter(), S_.panorama_s
+        best = _top_unique(fp, fr, fl, NR, int(sch.final_candidates))
+        centres = [(int(b // NR), int((b % NR) // S_.TP)) for b in best]
+        jobs, S = window_jobs(sch.final_res_deg, centres, float(sch.final_yaw_halfwidth_deg))
+        gp, gr, gs, info = S_.stage(sch.final_res_deg, jobs[:, 0], jobs[:, 1], S, all_yaw, ftp)
+        gl = likelihood(gs, params)
+        levels.append((gp, gr, gs, gl))
+        stats["final"] = {**info, "candidates_scored": int(len(np.unique(gp.astype(np.int64) * NR + gr)))}
+        timing["final_s"] = time.perf_counter() - t0 - (S_.panorama_s - f0)
+    lp, lr, ls, ll = levels[-1]
+    stats["last_level"] = {"ids": lp.astype(np.int64) * NR + lr, "likelihood": ll}  # what the re-ranking chose from
     if progress:
         progress(n_stages - 1, n_stages)
 
     # exact re-ranking of the top-K fast candidates
     t0, f0 = time.perf_counter(), S_.panorama_s
-    top = _top_unique(fp, fr, fl, NR, int(top_k))
+    top = _top_unique(lp, lr, ll, NR, int(top_k))
     ex_scores, ex_lik = _exact_rerank(S_, top, NR, H_e, W_e, bf_threshold_px, params)
     timing["exact_s"] = time.perf_counter() - t0 - (S_.panorama_s - f0)
     stats["reranked"] = int(len(top))
@@ -876,9 +914,10 @@ def _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg,
         scores[cp, cr] = cs
         lik[cp, cr] = cl
         stage[cp, cr] = 1
-    scores[fp, fr] = fs
-    lik[fp, fr] = fl
-    stage[fp, fr] = 2
+    for lp_, lr_, ls_, ll_ in levels:
+        scores[lp_, lr_] = ls_
+        lik[lp_, lr_] = ll_
+        stage[lp_, lr_] = 2
     tp_, tr_ = top // NR, top % NR
     scores[tp_, tr_] = ex_scores
     lik[tp_, tr_] = ex_lik
@@ -943,8 +982,13 @@ def scan_yaws(
     ref = float(yaws[0])
     n_m, phases, ph_idx = _split_offsets(np.asarray(wrap_deg(yaws - ref), float).reshape(-1), 180.0 / H)
     lo, S = int(n_m.min()), int(n_m.max() - n_m.min() + 1)
-    level = _Level(pq, H, [(ref + float(p), pitch_deg, roll_deg) for p in phases], S, be)
-    bands = _Bands(be, panos, level)
     N = len(panos)
-    sc = level.score(bands, np.arange(N), np.full(N, lo))  # (N, n_phases, S, 3)
-    return sc[:, ph_idx, n_m - lo]
+    if S <= 2 * len(yaws):  # one window of consecutive shifts per panorama
+        level = _Level(pq, H, [(ref + float(p), pitch_deg, roll_deg) for p in phases], S, be)
+        sc = level.score(_Bands(be, panos, level), np.arange(N), np.full(N, lo))  # (N, n_phases, S, 3)
+        return sc[:, ph_idx, n_m - lo]
+    # sparse yaws: one single-shift job per (panorama, yaw)
+    level = _Level(pq, H, [(ref + float(p), pitch_deg, roll_deg) for p in phases], 1, be)
+    Y = len(yaws)
+    sc = level.score(_Bands(be, panos, level), np.repeat(np.arange(N), Y), np.tile(n_m, N))  # (N*Y, n_phases, 1, 3)
+    return sc.reshape(N, Y, -1, 3)[:, np.arange(Y), ph_idx]

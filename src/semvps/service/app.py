@@ -56,7 +56,7 @@ DEFAULT_TIMEOUT_S = 60.0
 DEFAULT_MAX_BODY_BYTES = 10_000_000
 _ERR = {"model": S.ErrorResponse}
 _COMMON_ERRORS = {401: _ERR, 422: _ERR, 500: _ERR}
-_LOCALIZE_ERRORS = {**_COMMON_ERRORS, 413: _ERR, 415: _ERR, 503: _ERR, 504: _ERR}
+_LOCALIZE_ERRORS = {**_COMMON_ERRORS, 400: _ERR, 413: _ERR, 415: _ERR, 503: _ERR, 504: _ERR}
 
 
 def is_loopback(host: str) -> bool:
@@ -276,6 +276,7 @@ def create_app(
     """
     from .engine import DEFAULT_ALLOWED_PRESETS, DEFAULT_SERVICE_MAX_PIXELS
 
+    api_key = api_key or None  # an empty key (e.g. SEMVPS_API_KEY="") is no key
     check_bind(host, api_key)
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
@@ -296,7 +297,11 @@ def create_app(
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        await asyncio.get_running_loop().run_in_executor(None, engine.start)
+        try:
+            await asyncio.get_running_loop().run_in_executor(None, engine.start)
+        except BaseException:
+            engine.close()
+            raise
         for n in engine.notes:
             log.warning("%s", n)
         pool = _Pool(workers, qsize)
@@ -326,13 +331,14 @@ def create_app(
     app.add_middleware(_BodyLimit, max_bytes=max_body_bytes,
                        content_types={"/v1/localize": ("application/json",), "/v1/localize/upload": ("multipart/form-data",)})
     app.add_middleware(_CatchAll)
-    key_header = APIKeyHeader(name="X-API-Key", auto_error=False, description="required when the server was started with an API key")
+    key_header = APIKeyHeader(name="X-API-Key", auto_error=False, description="the API key the server was started with")
 
     async def require_key(key: Optional[str] = Depends(key_header)) -> None:
-        if api_key is None:
-            return
         if key is None or not hmac.compare_digest(key.encode(), api_key.encode()):
             raise ServiceError(401, "unauthorized", "missing or wrong X-API-Key header")
+
+    # the security scheme is part of the contract only when a key is configured
+    auth = [Depends(require_key)] if api_key is not None else []
 
     # -- errors -------------------------------------------------------------------------------
     @app.exception_handler(ServiceError)
@@ -346,7 +352,7 @@ def create_app(
 
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, e: StarletteHTTPException):
-        code = {404: "not_found", 405: "method_not_allowed"}.get(e.status_code, "http_error")
+        code = {400: "bad_request", 404: "not_found", 405: "method_not_allowed"}.get(e.status_code, "http_error")
         return _error(e.status_code, code, str(e.detail), headers=getattr(e, "headers", None))
 
     @app.exception_handler(Exception)
@@ -387,13 +393,13 @@ def create_app(
             raise ServiceError(500, "internal_error", f"internal error ({type(e).__name__}); the server log has the details") from None
 
     @app.post("/v1/localize", response_model=S.GeoPoseResponse, responses=_LOCALIZE_ERRORS,
-              dependencies=[Depends(require_key)], tags=["localization"])
+              dependencies=auth, tags=["localization"])
     async def localize_geopose(request: Request, body: S.GeoPoseRequest):
         """Localize one query (OSCP GeoPose protocol request, JSON; the image base64 in cameraReadings[0])."""
         return await _localize(request, body, None)
 
     @app.post("/v1/localize/upload", response_model=S.GeoPoseResponse, responses=_LOCALIZE_ERRORS,
-              dependencies=[Depends(require_key)], tags=["localization"])
+              dependencies=auth, tags=["localization"])
     async def localize_upload(
         request: Request,
         image: UploadFile = File(description="label image (PNG) or, with image_kind=photo, a photo"),
@@ -443,7 +449,7 @@ def create_app(
 
     # -- results, info, map, health, viewer ---------------------------------------------------------
     @app.get("/v1/results/{result_id}", response_model=S.ResultData, responses={**_COMMON_ERRORS, 404: _ERR},
-             dependencies=[Depends(require_key)], tags=["viewer"])
+             dependencies=auth, tags=["viewer"])
     async def result(result_id: str):
         """A visualised result: the response, query / best candidate / disagreement PNGs, the likelihood grid."""
         d = engine.result_json(result_id)
@@ -453,7 +459,7 @@ def create_app(
         return d
 
     @app.get("/v1/results/{result_id}/{name}.png", responses={200: {"content": {"image/png": {}}}, **_COMMON_ERRORS, 404: _ERR},
-             response_class=Response, dependencies=[Depends(require_key)], tags=["viewer"])
+             response_class=Response, dependencies=auth, tags=["viewer"])
     async def result_png(result_id: str, name: str):
         """One image of a visualised result: query, candidate or disagreement."""
         png = engine.result_png(result_id, name)
@@ -461,12 +467,12 @@ def create_app(
             raise ServiceError(404, "not_found", f"no image {name!r} of result {result_id!r} (query, candidate, disagreement)")
         return Response(png, media_type="image/png")
 
-    @app.get("/v1/info", response_model=S.Info, responses=_COMMON_ERRORS, dependencies=[Depends(require_key)], tags=["service"])
+    @app.get("/v1/info", response_model=S.Info, responses=_COMMON_ERRORS, dependencies=auth, tags=["service"])
     async def info():
         """Coverage (WGS84 polygon), class set and palette, CRS, presets, limits, version."""
         return engine.info(limits, api_key is not None)
 
-    @app.get("/v1/map", response_model=S.MapData, responses=_COMMON_ERRORS, dependencies=[Depends(require_key)], tags=["viewer"])
+    @app.get("/v1/map", response_model=S.MapData, responses=_COMMON_ERRORS, dependencies=auth, tags=["viewer"])
     async def map_data():
         """Building footprints (roof triangles, local metres) and the local <-> WGS84 affine for a top-down map."""
         return await asyncio.get_running_loop().run_in_executor(None, engine.map_data)

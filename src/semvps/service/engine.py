@@ -195,7 +195,7 @@ class Engine:
             from ..database import PanoramaDB
 
             self.db = PanoramaDB.open(self.db_path)
-            self.db.check_scene(self.scene)
+            self.db.check_scene(self.scene, strict=True)  # rendered from this very model
             if not ({"panoramas", "db"} & self._localize_params):
                 self.notes.append("localize() takes no panorama provider in this build: the DB is checked but panoramas are rendered")
         if self.segmenter_spec is not None:
@@ -373,7 +373,7 @@ class Engine:
                 f"lat {b[1]:.6f}..{b[3]:.6f}, lon {b[0]:.6f}..{b[2]:.6f} (GET /v1/info has the coverage polygon)")
 
     def _prior(self, req, preset, warnings: list[str]):
-        """(local position, has height, lat/lon) of the geolocation prior."""
+        """(local position, (lat, lon), the reading) of the geolocation prior; 422 outside the coverage."""
         r = req.sensorReadings
         if not r.geolocationReadings:
             raise _unprocessable("no geolocation prior: give sensorReadings.geolocationReadings[0] with latitude and "
@@ -480,8 +480,6 @@ class Engine:
                     d = BrownConrady.parse(rest if model == "OPENCV" else (rest + [0.0])[:2])
                     dist = None if d.is_zero else d
         except (QueryError, ValueError) as e:
-            if isinstance(e, ServiceError):
-                raise
             raise _unprocessable(f"camera: {e}", "invalid_camera") from None
         fov = k.diagonal_fov_deg
         if not (_FOV_RANGE_DEG[0] <= fov <= _FOV_RANGE_DEG[1]):
@@ -595,7 +593,7 @@ class Engine:
                                distortion=dist, class_set=cs, max_pixels=self.max_pixels)
                 labels, k = q.labels, q.intrinsics
                 warnings.extend(q.warnings)
-        except QueryError as e:
+        except (QueryError, ValueError) as e:
             raise _unprocessable(str(e), "invalid_image") from None
         labels = np.ascontiguousarray(labels, dtype=np.uint8)
         return Prepared(
@@ -623,7 +621,7 @@ class Engine:
         progress(0, 0)
         try:
             return localize(self.caster, prep.labels, prep.intrinsics, prep.prior, prep.preset, **kw)
-        except LocalizeError as e:
+        except (LocalizeError, QueryError) as e:
             raise _unprocessable(str(e), "cannot_localize") from None
 
     def response(self, prep: Prepared, res, timing: dict[str, float]) -> dict:

@@ -108,8 +108,8 @@ class HeadingReading(_In):
 
 
 class SensorReadings(_In):
-    cameraReadings: list[CameraReading] = Field(default_factory=list, max_length=8)
-    geolocationReadings: list[GeolocationReading] = Field(default_factory=list, max_length=64)
+    cameraReadings: list[CameraReading] = Field(min_length=1, max_length=1, description="exactly one (the query)")
+    geolocationReadings: list[GeolocationReading] = Field(min_length=1, max_length=64, description="the position prior (the last is used)")
     orientationReadings: list[OrientationReading] = Field(default_factory=list, max_length=64)
     gravityReadings: list[Vector3Reading] = Field(default_factory=list, max_length=64)
     accelerometerReadings: list[Vector3Reading] = Field(default_factory=list, max_length=64)

@@ -37,5 +37,9 @@ def serve(
     config = uvicorn.Config(app, host=host, port=int(port), log_level=log_level, lifespan="on", access_log=access_log,
                             timeout_graceful_shutdown=int(timeout_s) + 5, limit_concurrency=None)
     server = uvicorn.Server(config)
-    server.run()
+    try:
+        server.run()
+    except SystemExit:  # uvicorn exits this way when the app's start-up (scene load) failed
+        if server.started:
+            raise
     return 0 if server.started else 2

@@ -245,7 +245,7 @@
       state.candidates = res.candidates;
       state.prior = { x: body.prior.position_local[0], y: body.prior.position_local[1], yaw: body.prior.yaw_deg };
       state.estimate = { x: body.pose.position_local[0], y: body.pose.position_local[1], yaw: body.pose.yaw_deg };
-      const z = Math.max(25, 2.2 * res.candidates.radius_m);
+      const z = Math.max(12, 3 * res.candidates.radius_m);
       fitView(state.prior.x - z, state.prior.y - z, state.prior.x + z, state.prior.y + z);
       drawMap();
       showResult(body);

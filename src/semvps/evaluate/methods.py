@@ -1,0 +1,165 @@
+"""The compared methods (paper §4.2) and the search functions that run them.
+
+Methods, all on the same queries and candidate sets:
+
+* ``combined``: the proposed method, eq. 20 (Dice x Jaccard x BF CDFs), argmax (eq. 21).
+* ``dice`` / ``jaccard`` / ``bf``: one metric only.  The fast search ranks every stage
+  (coarse, fine, final and the exact top-K re-ranking) by ``likelihood(scores, params)``
+  and has no ``metrics=`` argument, so a single-metric method runs its *own* search with
+  parameters whose other two Gaussians are saturated (mean -1e6, std 1: their CDF is
+  exactly 1.0 for every score in [0, 1]); the likelihood is then that metric's CDF alone,
+  and its argmax is that metric's argmax.  This is a separate search per metric, not a
+  re-ranking of the combined method's top-K.
+* ``skyline``: the paper's baseline [21], matching on sky / non-sky only: the query is
+  mapped by :func:`semvps.classes.to_skyline`, the candidate panoramas through
+  :class:`SkylinePanoramas`, and scored with 2 classes by the same combined likelihood
+  with Table I's parameters (the ranking of eq. 20 on the 2-class scores).
+* ``gnss``: the GNSS/IMU prior itself (estimate = prior; the paper's NMEA column).
+
+Search functions (:data:`SearchFn`) take ``(query, intrinsics, candidates, panoramas, *,
+n_classes, params, caster)`` and return a :class:`~semvps.search.exact.SearchResult`;
+:func:`resolve_search` picks the fast matcher when it can be imported, else the exact one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Callable, Protocol
+
+import numpy as np
+
+from ..classes import SKY, VOID
+from ..likelihood import PAPER_TABLE_I, Gaussian, LikelihoodParams
+from ..search.exact import SearchResult
+
+__all__ = ["METHODS", "VPS_METHODS", "ALL_METHODS", "Method", "SearchFn", "SkylinePanoramas", "single_metric_params",
+           "fast_available", "resolve_search", "fast_search_fn", "exact_search_fn", "check_methods"]
+
+#: A Gaussian whose CDF is exactly 1.0 for every score in [0, 1] (ndtr(1e6) == 1.0).
+SATURATED = Gaussian(-1.0e6, 1.0)
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str
+    label: str
+    metrics: tuple[str, ...] | None  # None: not a VPS search (the prior)
+    skyline: bool = False
+
+
+METHODS: dict[str, Method] = {m.name: m for m in (
+    Method("combined", "VPS combined (eq. 20)", ("dice", "jaccard", "bf")),
+    Method("dice", "Dice only", ("dice",)),
+    Method("jaccard", "Jaccard only", ("jaccard",)),
+    Method("bf", "BF only", ("bf",)),
+    Method("skyline", "Skyline matching [21]", ("dice", "jaccard", "bf"), skyline=True),
+    Method("gnss", "GNSS/IMU prior (NMEA)", None),
+)}
+ALL_METHODS: tuple[str, ...] = tuple(METHODS)
+VPS_METHODS: tuple[str, ...] = ("combined", "dice", "jaccard", "bf", "skyline")
+
+
+def check_methods(methods) -> tuple[str, ...]:
+    ms = tuple(methods)
+    bad = [m for m in ms if m not in METHODS]
+    if bad or not ms:
+        raise ValueError(f"unknown methods {bad} (choose from {', '.join(METHODS)})")
+    if "combined" not in ms:
+        ms = ("combined", *ms)  # the posterior, status and calibration need it
+    return ms
+
+
+def single_metric_params(params: LikelihoodParams, metric: str) -> LikelihoodParams:
+    """``params`` with every metric but ``metric`` saturated (its CDF = 1): eq. 20 becomes that metric's CDF."""
+    keep = {"dice", "jaccard", "bf"}
+    if metric not in keep:
+        raise ValueError(f"unknown metric {metric!r}")
+    return replace(params, **{m: SATURATED for m in keep - {metric}}, source=f"{params.source} ({metric} only)")
+
+
+def method_params(method: Method, params: LikelihoodParams) -> LikelihoodParams:
+    if method.skyline:
+        return PAPER_TABLE_I
+    if method.metrics is not None and len(method.metrics) == 1:
+        return single_metric_params(params, method.metrics[0])
+    return params
+
+
+class SkylinePanoramas:
+    """A :class:`~semvps.search.panoramas.PanoramaProvider` mapping another provider's
+    MATERIALS panoramas to the 2-class SKYLINE set (sky 0, everything else 1, void kept)."""
+
+    _LUT = np.where(np.arange(256) == SKY, 0, 1).astype(np.uint8)
+
+    def __init__(self, inner):
+        self.inner = inner
+        lut = self._LUT.copy()
+        lut[VOID] = VOID
+        self._lut = lut
+
+    def panoramas(self, positions_m: np.ndarray, height_px: int) -> np.ndarray:
+        return self._lut[self.inner.panoramas(positions_m, height_px)]
+
+
+class SearchFn(Protocol):
+    name: str
+
+    def __call__(self, query: np.ndarray, intrinsics, candidates, panoramas, *, n_classes: int,
+                 params: LikelihoodParams, caster) -> SearchResult: ...
+
+
+def fast_available() -> bool:
+    try:
+        from ..search.fast import fast_search  # noqa: F401
+    except Exception:  # an unfinished module may fail in any way at import
+        return False
+    return True
+
+
+@dataclass
+class _Fn:
+    name: str
+    fn: Callable
+
+    def __call__(self, query, intrinsics, candidates, panoramas, *, n_classes, params, caster):
+        return self.fn(query, intrinsics, candidates, panoramas, n_classes=n_classes, params=params, caster=caster)
+
+
+def fast_search_fn(pano_res_deg: float = 0.25, top_k: int = 32, **kw) -> SearchFn:
+    """The fast matcher (:func:`semvps.search.fast.fast_search`) over the candidate set's own
+    pitch/roll grid (for ``paper-imu`` the IMU's single value)."""
+    from ..search.fast import fast_search
+
+    def run(query, intrinsics, candidates, panoramas, *, n_classes, params, caster):
+        return fast_search(query, intrinsics, candidates, panoramas, n_classes=n_classes, params=params, top_k=top_k,
+                           pano_res_deg=pano_res_deg, caster=caster, **kw)
+
+    return _Fn("fast", run)
+
+
+def exact_search_fn(pano_res_deg: float = 0.25) -> SearchFn:
+    """The exhaustive reference (:func:`semvps.search.exact.exact_search`); hours on paper-imu."""
+    from ..search.exact import exact_search
+
+    def run(query, intrinsics, candidates, panoramas, *, n_classes, params, caster):
+        return exact_search(caster, query, intrinsics, candidates, n_classes=n_classes, params=params,
+                            pano_res_deg=pano_res_deg, panoramas=panoramas)
+
+    return _Fn("exact", run)
+
+
+def resolve_search(search="auto", pano_res_deg: float = 0.25) -> SearchFn:
+    """``"auto"`` (fast if importable, else exact) | ``"fast"`` | ``"exact"`` | a callable."""
+    if callable(search):
+        if not hasattr(search, "name"):
+            return _Fn(getattr(search, "__name__", "custom"), search)
+        return search
+    if search == "auto":
+        search = "fast" if fast_available() else "exact"
+    if search == "fast":
+        if not fast_available():
+            raise ValueError("the fast matcher (semvps.search.fast) cannot be imported; use search='exact' on a small preset")
+        return fast_search_fn(pano_res_deg)
+    if search == "exact":
+        return exact_search_fn(pano_res_deg)
+    raise ValueError(f"search must be 'auto', 'fast', 'exact' or a callable, got {search!r}")

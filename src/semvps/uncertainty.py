@@ -1,0 +1,366 @@
+"""Posterior over candidate poses and ARCore-style accuracies (68 % horizontal radius, yaw accuracy).
+
+The search (:mod:`semvps.search`) gives each candidate pose ``x_j`` the likelihood of
+eq. 20, ``L_j = prob_dice * prob_jaccard * prob_bf`` (a product of Gaussian CDFs).  This
+module turns it into a posterior::
+
+    post_j  ∝  L_j ** beta  *  N(xy_j | xy_prior, sigma_prior² I)
+
+normalised over all candidates, where the Gaussian is the GNSS fix with the standard
+deviation implied by the receiver's stated horizontal accuracy (a 68 % radius, as phones
+and ARCore report it: for a circular Gaussian ``r68 = 1.5096 sigma``), and ``beta`` is a
+*temperature*.
+
+Why a temperature.  ``L`` is not a probability of the observation: it is a product of
+three CDF values in (0, 1), so it changes only by a factor of a few between the best
+candidate and a poor one (``log L`` spans a few units), while the search space holds
+~10⁵ candidates.  Normalising ``L`` itself (beta = 1) therefore spreads the posterior
+over the whole 40 m disc, and the 68 % radius would be ~25 m whatever the match.  The
+scores are computed over ~50 000 strongly correlated pixels; an exponent ``beta`` > 1 is
+the usual way to account for the unknown effective number of independent observations
+(a "tempered" or "power" likelihood).  ``beta`` is fitted by
+:func:`semvps.evaluate.calibrate.calibrate` on evaluation runs so that the 68 % radius
+covers the truth in 68 % of the queries; :data:`DEFAULT_TEMPERATURE` is the value that
+fit gave on the three synthetic scenes (``docs/evaluation.md``).
+
+Accuracies (as ARCore Geospatial reports them):
+
+* ``horizontal_accuracy_m``: the smallest radius around the reported position (the best
+  candidate of eq. 21) that holds 68 % of the posterior mass.  Each candidate's mass is
+  spread uniformly over its grid cell (``spacing x spacing``, sampled 4 x 4), because the
+  truth lies anywhere between grid points; a posterior on a single grid point gives
+  ``~0.47 spacing``, not 0.
+* ``yaw_accuracy_deg``: the circular standard deviation ``sqrt(-2 ln R)`` of the yaw
+  marginal, combined in quadrature with the yaw grid's quantisation ``step / sqrt(12)``.
+
+Status rule (:func:`status_rule`):
+
+* ``failed``: no candidate positions, or no valid (non-void) query pixels;
+* ``low_confidence``: the best candidate disagrees with the query on more than
+  :data:`DISAGREEMENT_THRESHOLD` of the common valid pixels (the paper, §4.4: positioning
+  breaks down beyond 20-25 % segmentation error and the method should then be disabled),
+  or the posterior is multi-modal: a second local maximum of the position marginal more
+  than :data:`MODE_SEPARATION_STEPS` grid steps from the first holds more than
+  :data:`MULTIMODAL_SHARE` of the mass (within one grid step around it);
+* ``ok`` otherwise.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "DEFAULT_TEMPERATURE",
+    "DISAGREEMENT_THRESHOLD",
+    "MODE_SEPARATION_STEPS",
+    "MULTIMODAL_SHARE",
+    "R68_PER_SIGMA",
+    "Posterior",
+    "Uncertainty",
+    "posterior",
+    "posterior_from_search",
+    "radius_containing",
+    "circular_std_deg",
+    "second_mode",
+    "status_rule",
+    "estimate_uncertainty",
+    "failed_uncertainty",
+    "sigma_from_accuracy",
+    "load_temperature",
+]
+
+#: Posterior temperature beta (see the module docs): fitted by ``semvps calibrate`` on the
+#: 3 x 30 query evaluation of docs/evaluation.md (paper-imu, Table I parameters).
+DEFAULT_TEMPERATURE = 30.0
+#: Share of disagreeing pixels above which the best match is not trusted (paper §4.4: 20-25 %).
+DISAGREEMENT_THRESHOLD = 0.25
+#: A second mode counts when it lies more than this many grid steps (Chebyshev) from the first.
+MODE_SEPARATION_STEPS = 3
+#: ... and holds more than this share of the posterior mass (within one grid step of it).
+MULTIMODAL_SHARE = 0.15
+#: 68 % radius of a circular 2-D Gaussian in units of its per-axis sigma: sqrt(-2 ln 0.32).
+R68_PER_SIGMA = math.sqrt(-2.0 * math.log(1.0 - 0.68))
+#: Sub-samples per grid-cell side used to spread a candidate's mass over its cell.
+_CELL_SUBSAMPLES = 4
+
+
+def sigma_from_accuracy(horizontal_accuracy_m: float) -> float:
+    """Per-axis sigma of a circular Gaussian whose 68 % radius is ``horizontal_accuracy_m``."""
+    a = float(horizontal_accuracy_m)
+    if not (math.isfinite(a) and a > 0):
+        raise ValueError(f"horizontal accuracy must be a positive number of metres, got {horizontal_accuracy_m!r}")
+    return a / R68_PER_SIGMA
+
+
+@dataclass
+class Posterior:
+    """Normalised posterior over candidates ``(P, NR)`` and its marginals."""
+
+    weights: np.ndarray  # (P, NR), sums to 1
+    positions_m: np.ndarray  # (P, 3)
+    yaw_deg: np.ndarray  # (NR,) yaw of each rotation index
+    grid_ij: np.ndarray | None  # (P, 2) integer grid indices, or None
+    spacing_m: float
+    yaw_step_deg: float
+    temperature: float
+
+    @property
+    def position_weights(self) -> np.ndarray:
+        return self.weights.sum(axis=1)
+
+    @property
+    def yaw_weights(self) -> tuple[np.ndarray, np.ndarray]:
+        """(distinct yaws, their marginal mass)."""
+        y, inv = np.unique(np.round(self.yaw_deg, 9), return_inverse=True)
+        return y, np.bincount(inv.ravel(), weights=self.weights.sum(axis=0), minlength=len(y))
+
+    def mean_m(self) -> np.ndarray:
+        """(3,) posterior mean position."""
+        return self.position_weights @ self.positions_m
+
+    def covariance_m2(self) -> np.ndarray:
+        """(2, 2) horizontal covariance, including each cell's own spread (spacing² / 12 per axis)."""
+        w = self.position_weights
+        d = self.positions_m[:, :2] - w @ self.positions_m[:, :2]
+        return (d * w[:, None]).T @ d + np.eye(2) * self.spacing_m**2 / 12.0
+
+    def map_index(self) -> tuple[int, int]:
+        flat = int(np.argmax(self.weights))
+        return flat // self.weights.shape[1], flat % self.weights.shape[1]
+
+
+def _log_likelihood(lik: np.ndarray) -> np.ndarray:
+    return np.log(np.clip(np.asarray(lik, dtype=np.float64), 1e-300, None))
+
+
+def posterior(
+    likelihood: np.ndarray,
+    positions_m: np.ndarray,
+    yaw_deg: np.ndarray,
+    *,
+    temperature: float = DEFAULT_TEMPERATURE,
+    prior_xy_m=None,
+    prior_sigma_m: float | None = None,
+    grid_ij: np.ndarray | None = None,
+    spacing_m: float = 1.0,
+    yaw_step_deg: float | None = None,
+    log_likelihood: bool = False,
+) -> Posterior:
+    """``post ∝ likelihood**temperature × N(xy | prior_xy, prior_sigma²)`` over ``(P, NR)`` candidates.
+
+    ``likelihood`` holds eq. 20 values (or their logarithms with ``log_likelihood=True``);
+    ``yaw_deg`` the yaw of each of the NR rotation indices.  Without ``prior_sigma_m`` the
+    position prior is flat.
+    """
+    L = np.asarray(likelihood, dtype=np.float64)
+    pos = np.asarray(positions_m, dtype=np.float64).reshape(-1, np.asarray(positions_m).shape[-1])
+    if pos.shape[1] == 2:
+        pos = np.column_stack([pos, np.zeros(len(pos))])
+    if L.ndim == 1:
+        L = L[:, None]
+    yaw = np.atleast_1d(np.asarray(yaw_deg, dtype=np.float64))
+    if L.ndim != 2 or L.shape[0] != len(pos) or L.shape[1] != len(yaw):
+        raise ValueError(f"likelihood must be (P, NR) = ({len(pos)}, {len(yaw)}), got {L.shape}")
+    if L.size == 0:
+        raise ValueError("no candidates: the posterior is undefined")
+    b = float(temperature)
+    if not (math.isfinite(b) and b > 0):
+        raise ValueError(f"temperature must be > 0, got {temperature!r}")
+    logp = b * (L if log_likelihood else _log_likelihood(L))
+    if prior_sigma_m is not None and prior_xy_m is not None:
+        s = float(prior_sigma_m)
+        if not (math.isfinite(s) and s > 0):
+            raise ValueError(f"prior_sigma_m must be > 0, got {prior_sigma_m!r}")
+        d2 = ((pos[:, :2] - np.asarray(prior_xy_m, dtype=float)[:2]) ** 2).sum(axis=1)
+        logp = logp - 0.5 * d2[:, None] / s**2
+    logp = np.where(np.isfinite(logp), logp, -np.inf)
+    m = logp.max()
+    if not np.isfinite(m):
+        w = np.full(L.shape, 1.0 / L.size)
+    else:
+        w = np.exp(logp - m)
+        w /= w.sum()
+    if yaw_step_deg is None:
+        u = np.unique(np.round(yaw, 9))
+        yaw_step_deg = float(np.min(np.abs(np.diff(u)))) if len(u) > 1 else 0.0
+    return Posterior(w, pos, yaw, None if grid_ij is None else np.asarray(grid_ij), float(spacing_m), float(yaw_step_deg), b)
+
+
+def posterior_from_search(search, *, temperature: float = DEFAULT_TEMPERATURE, prior=None,
+                          prior_accuracy_m: float | None = None) -> Posterior:
+    """Posterior of a :class:`~semvps.search.exact.SearchResult`; ``prior`` a Pose (its xy is the GNSS fix)."""
+    c = search.candidates
+    rots = c.rotations()
+    dy = np.unique(np.round(c.yaw_deg, 9))
+    step = float(np.min(np.abs(np.diff(dy)))) if len(dy) > 1 else 0.0
+    prior_xy = None if prior is None else np.asarray(prior.position_m[:2], dtype=float)
+    sigma = None if (prior is None or prior_accuracy_m is None) else sigma_from_accuracy(prior_accuracy_m)
+    return posterior(search.likelihood, c.positions_m, rots[:, 0], temperature=temperature, prior_xy_m=prior_xy,
+                     prior_sigma_m=sigma, grid_ij=c.grid_ij, spacing_m=c.spacing_m, yaw_step_deg=step)
+
+
+def radius_containing(post: Posterior, center_xy_m, mass: float = 0.68) -> float:
+    """Smallest radius around ``center_xy_m`` holding ``mass`` of the posterior, each candidate's
+    mass spread uniformly over its grid cell (``spacing`` square, 4 x 4 sub-samples)."""
+    if not 0 < mass <= 1:
+        raise ValueError(f"mass must be in (0, 1], got {mass}")
+    n = _CELL_SUBSAMPLES
+    off = ((np.arange(n) + 0.5) / n - 0.5) * post.spacing_m
+    ox, oy = np.meshgrid(off, off, indexing="ij")
+    sub = np.column_stack([ox.ravel(), oy.ravel()])  # (n², 2)
+    w = post.position_weights
+    keep = w > 0
+    pts = post.positions_m[keep, None, :2] + sub[None]  # (P', n², 2)
+    d = np.linalg.norm(pts - np.asarray(center_xy_m, dtype=float)[:2], axis=2).ravel()
+    ww = np.repeat(w[keep] / (n * n), n * n)
+    order = np.argsort(d, kind="stable")
+    cum = np.cumsum(ww[order])
+    k = int(np.searchsorted(cum, mass * cum[-1] - 1e-12))
+    return float(d[order][min(k, len(d) - 1)])
+
+
+def circular_std_deg(angles_deg: np.ndarray, weights: np.ndarray) -> float:
+    """Circular standard deviation ``sqrt(-2 ln R)`` (degrees) of weighted angles."""
+    a = np.deg2rad(np.asarray(angles_deg, dtype=float))
+    w = np.asarray(weights, dtype=float)
+    s = w.sum()
+    if s <= 0:
+        return float("nan")
+    R = abs(np.sum(w * np.exp(1j * a)) / s)
+    return float(np.degrees(math.sqrt(max(0.0, -2.0 * math.log(max(R, 1e-300))))))
+
+
+def _grid(post: Posterior) -> tuple[np.ndarray, np.ndarray]:
+    """Grid indices shifted to start at 0, and the grid's shape."""
+    ij = post.grid_ij
+    if ij is None:
+        ij = np.round((post.positions_m[:, :2] - post.positions_m[0, :2]) / post.spacing_m).astype(int)
+    ij = np.asarray(ij, dtype=int)
+    lo = ij.min(axis=0)
+    return ij - lo, ij.max(axis=0) - lo + 1
+
+
+def second_mode(post: Posterior, separation_steps: int = MODE_SEPARATION_STEPS) -> dict:
+    """The largest local maximum of the position marginal farther than ``separation_steps``
+    (Chebyshev, grid steps) from the global one: its mass within one grid step, and offset."""
+    from scipy.ndimage import maximum_filter, uniform_filter
+
+    w = post.position_weights
+    ij, shape = _grid(post)
+    img = np.zeros(tuple(int(s) for s in shape))
+    img[ij[:, 0], ij[:, 1]] = w
+    local = (img == maximum_filter(img, size=3, mode="constant", cval=0.0)) & (img > 0)
+    nb_mass = uniform_filter(img, size=3, mode="constant", cval=0.0) * 9.0
+    p1 = int(np.argmax(w))
+    first = {"index": p1, "share": float(nb_mass[ij[p1, 0], ij[p1, 1]])}
+    far = np.abs(ij - ij[p1]).max(axis=1) > int(separation_steps)
+    cand = far & local[ij[:, 0], ij[:, 1]]
+    if not cand.any():
+        return {"first": first, "share": 0.0, "index": None, "offset_m": None}
+    p2 = int(np.flatnonzero(cand)[np.argmax(w[cand])])
+    off = post.positions_m[p2, :2] - post.positions_m[p1, :2]
+    return {"first": first, "share": float(nb_mass[ij[p2, 0], ij[p2, 1]]), "index": p2,
+            "offset_m": [float(off[0]), float(off[1])]}
+
+
+def status_rule(*, has_candidates: bool, valid_pixels: int, disagreement: float | None,
+                second_mode_share: float | None, disagreement_threshold: float = DISAGREEMENT_THRESHOLD,
+                multimodal_share: float = MULTIMODAL_SHARE) -> tuple[str, str]:
+    """``(status, reason)``: ``failed`` / ``low_confidence`` / ``ok`` (see the module docs)."""
+    if not has_candidates:
+        return "failed", "no candidate positions (inside buildings or off the model)"
+    if valid_pixels <= 0:
+        return "failed", "query has no labelled pixels"
+    reasons = []
+    if disagreement is not None and disagreement > disagreement_threshold:
+        reasons.append(f"best candidate disagrees with the query on {disagreement:.0%} of pixels (> {disagreement_threshold:.0%})")
+    if second_mode_share is not None and second_mode_share > multimodal_share:
+        reasons.append(f"multi-modal posterior: a second mode holds {second_mode_share:.0%} of the mass (> {multimodal_share:.0%})")
+    if reasons:
+        return "low_confidence", "; ".join(reasons)
+    return "ok", ""
+
+
+@dataclass
+class Uncertainty:
+    """What a client needs to trust (or not) a pose, as ARCore Geospatial reports it."""
+
+    horizontal_accuracy_m: float  # 68 % radius around the reported position
+    yaw_accuracy_deg: float  # circular std of yaw (with grid quantisation)
+    mean_position_m: list[float]  # posterior mean (local frame)
+    covariance_m2: list[list[float]]  # 2x2 horizontal
+    map_share: float  # posterior mass within one grid step of the best position
+    second_mode_share: float
+    second_mode_offset_m: list[float] | None
+    temperature: float
+    status: str
+    reason: str
+    disagreement: float | None = None
+    extras: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {
+            "horizontal_accuracy_m": self.horizontal_accuracy_m,
+            "yaw_accuracy_deg": self.yaw_accuracy_deg,
+            "posterior": {
+                "mean_position_local_m": self.mean_position_m,
+                "covariance_m2": self.covariance_m2,
+                "map_share": self.map_share,
+                "second_mode_share": self.second_mode_share,
+                "second_mode_offset_m": self.second_mode_offset_m,
+                "temperature": self.temperature,
+            },
+            "status": self.status,
+            "reason": self.reason,
+            "disagreement": self.disagreement,
+        }
+
+
+def estimate_uncertainty(post: Posterior, estimate_xy_m, *, disagreement: float | None = None,
+                         valid_pixels: int = 1, mass: float = 0.68,
+                         disagreement_threshold: float = DISAGREEMENT_THRESHOLD,
+                         multimodal_share: float = MULTIMODAL_SHARE) -> Uncertainty:
+    """Accuracies, posterior moments and status of a reported position ``estimate_xy_m``."""
+    r = radius_containing(post, estimate_xy_m, mass)
+    yaws, yw = post.yaw_weights
+    ystd = circular_std_deg(yaws, yw)
+    yacc = float(math.hypot(ystd, post.yaw_step_deg / math.sqrt(12.0)))
+    sm = second_mode(post)
+    status, reason = status_rule(has_candidates=True, valid_pixels=valid_pixels, disagreement=disagreement,
+                                 second_mode_share=sm["share"], disagreement_threshold=disagreement_threshold,
+                                 multimodal_share=multimodal_share)
+    return Uncertainty(
+        horizontal_accuracy_m=r, yaw_accuracy_deg=yacc,
+        mean_position_m=[float(v) for v in post.mean_m()],
+        covariance_m2=[[float(v) for v in row] for row in post.covariance_m2()],
+        map_share=sm["first"]["share"], second_mode_share=sm["share"], second_mode_offset_m=sm["offset_m"],
+        temperature=post.temperature, status=status, reason=reason, disagreement=disagreement,
+    )
+
+
+def failed_uncertainty(reason: str, temperature: float = DEFAULT_TEMPERATURE) -> Uncertainty:
+    """The uncertainty of a localization that produced no pose."""
+    nan = float("nan")
+    return Uncertainty(nan, nan, [nan, nan, nan], [[nan, nan], [nan, nan]], 0.0, 0.0, None, temperature, "failed", reason)
+
+
+def load_temperature(path: str | Path) -> float | None:
+    """``posterior_temperature`` from a params JSON written by ``semvps calibrate`` (None if absent)."""
+    import json
+
+    p = Path(path)
+    try:
+        d = json.loads(p.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"cannot read {p}: {e}") from None
+    t = d.get("posterior_temperature")
+    if t is None:
+        return None
+    t = float(t)
+    if not (math.isfinite(t) and t > 0):
+        raise ValueError(f"{p}: posterior_temperature must be > 0, got {t}")
+    return t
