@@ -44,19 +44,21 @@ def test_openapi_generated_requests_get_no_500():
     schema = schemathesis.openapi.from_url(s.url + "/openapi.json")
     ops = [r.ok() for r in schema.get_all_operations()]
     assert {op.label for op in ops} >= {"POST /v1/localize", "POST /v1/localize/upload", "GET /v1/info", "GET /healthz"}
+
+    def fuzz(op, mode, n):
+        @settings(max_examples=n, **SETTINGS)
+        @given(op.as_strategy(generation_mode=mode))
+        def run(case):
+            resp = case.call(base_url=s.url, timeout=30)
+            _check(resp, f"{op.label} [{mode.value}] {case.body!r:.200}")
+            case.validate_response(resp, checks=checks)
+
+        return run
+
     for op in ops:
         for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE):
-            n = 20 if op.method.upper() == "POST" else 6
-
-            @settings(max_examples=n, **SETTINGS)
-            @given(op.as_strategy(generation_mode=mode))
-            def run(case, op=op, mode=mode):
-                resp = case.call(base_url=s.url, timeout=30)
-                _check(resp, f"{op.label} [{mode.value}] {case.body!r:.200}")
-                case.validate_response(resp, checks=checks)
-
             try:
-                run()
+                fuzz(op, mode, 20 if op.method.upper() == "POST" else 6)()
             except Unsatisfiable:  # nothing to violate (e.g. GET /healthz has no parameters)
                 assert mode == GenerationMode.NEGATIVE
 

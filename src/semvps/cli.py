@@ -327,6 +327,49 @@ def synth(
     out_console.print(f"wrote {out} ({sc.n_faces} triangles, CRS {sc.crs}; load with --crs {sc.crs})")
 
 
+@app.command()
+def serve(
+    model: Optional[str] = typer.Option(None, help="model file/folder or synthetic:PRESET[:SEED] (loaded once, at start-up)"),
+    db: Optional[Path] = typer.Option(None, help="panorama DB (Zarr) built from --model"),
+    host: str = typer.Option("127.0.0.1", help="bind address; anything but loopback needs --api-key"),
+    port: int = typer.Option(8000, help="TCP port"),
+    workers: int = typer.Option(2, help="localization worker threads"),
+    queue_size: Optional[int] = typer.Option(None, help="requests that may wait for a worker before 503 (default 2 x workers)"),
+    timeout_s: float = typer.Option(60.0, help="per-request time limit (504 past it)"),
+    max_body_bytes: int = typer.Option(10_000_000, help="request body limit (413 past it)"),
+    segmenter: Optional[Path] = typer.Option(None, help="ONNX segmentation model (+ sidecar config) for photos (image_kind=photo)"),
+    allow_preset: Optional[list[str]] = typer.Option(None, "--allow-preset", help="search presets clients may ask for (repeat; default: tiny, small)"),
+    default_preset: Optional[str] = typer.Option(None, help="preset when a request names none (default: small if allowed)"),
+    pano_res_deg: float = typer.Option(0.25, help="candidate panorama resolution"),
+    crs: Optional[str] = typer.Option(None, help="CRS where the model file has none, e.g. EPSG:2326"),
+    api_key: Optional[str] = typer.Option(None, envvar="SEMVPS_API_KEY", help="clients must send it as X-API-Key (env SEMVPS_API_KEY)"),
+    log_level: str = typer.Option("info", help="uvicorn log level"),
+):
+    """Serve localization over HTTP (OSCP GeoPose): POST /v1/localize, viewer at /, API docs at /docs."""
+    from .search.candidates import get_preset
+
+    with user_errors():
+        try:
+            from .service.server import serve as run_server
+        except ImportError as e:
+            raise UserError(f"semvps serve needs the service extra: pip install 'semvps[service]' ({e.name} is missing)") from None
+        if model is None:
+            raise UserError("give --model MODEL (a model file/folder or synthetic:PRESET[:SEED]); --db DB reads panoramas built from it")
+        if not model.startswith("synthetic:") and not Path(model).exists():
+            raise UserError(f"model {model!r} not found")
+        for p, what in ((db, "panorama DB"), (segmenter, "segmenter")):
+            if p is not None and not p.exists():
+                raise UserError(f"{what} {p} not found")
+        for name in allow_preset or ():
+            get_preset(name)
+        code = run_server(model, host=host, port=port, api_key=api_key, workers=workers, queue_size=queue_size,
+                          timeout_s=timeout_s, max_body_bytes=max_body_bytes, crs=crs, db=db, segmenter=segmenter,
+                          allowed_presets=allow_preset, default_preset=default_preset, pano_res_deg=pano_res_deg,
+                          log_level=log_level)
+    if code:
+        fail("the service did not start (the log above says why)")
+
+
 class _RateColumn(ProgressColumn):
     """positions/s of a task (rich's own speed estimate)."""
 

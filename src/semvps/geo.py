@@ -73,7 +73,7 @@ class GeoFrame:
         return float(lat), float(lon), float(p[2] + self.origin_m[2])
 
     def grid_convergence_deg(self, p_local_m) -> float:
-        """Angle from grid north to true north at a point (add to a grid yaw to get a true heading)."""
+        """Grid azimuth of true north at a point (degrees): true heading = grid yaw − this; grid yaw = compass heading + this."""
         p = np.asarray(p_local_m, dtype=float)
         lat, lon, _ = self.latlon_from_local(p)
         e2, n2 = lonlat_to_model(lon, lat + 1e-4, self.crs)

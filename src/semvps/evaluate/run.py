@@ -104,8 +104,7 @@ def _config(scenarios, n_queries, seed, noise, preset: SearchPreset, methods, se
 
 
 #: Config keys that change a query's record (a resume must match them).
-_RESUME_KEYS = ("seed", "noise", "preset", "methods", "search", "params", "temperature", "working_width_px", "pano_res_deg",
-                "camera")
+_RESUME_KEYS = ("seed", "noise", "preset", "methods", "search", "params", "working_width_px", "pano_res_deg", "camera")
 
 
 def _check_resume(run_dir: Path, cfg: dict, overwrite: bool) -> None:
@@ -287,7 +286,11 @@ def evaluate(
             for i in range(int(n_queries)):
                 path = run_dir / "records" / f"{record_name(sc, i)}.json"
                 if path.exists() and not overwrite:
-                    records.append(json.loads(path.read_text()))
+                    rec = json.loads(path.read_text())
+                    if rec.get("methods", {}).get("combined", {}).get("uncertainty", {}).get("posterior", {}).get("temperature") != temperature:
+                        rec = recompute_uncertainty(rec, run_dir, temperature)
+                        atomic_write_json(path, rec)
+                    records.append(rec)
                     done += 1
                     if progress:
                         progress(done, total, f"{sc} #{i} (kept)")
@@ -312,6 +315,33 @@ def evaluate(
     result = EvaluationResult(run_dir, cfg, records, {"total_s": time.perf_counter() - t_all})
     atomic_write_json(run_dir / "evaluation.json", result.to_json())
     return result
+
+
+def arrays_path(run_dir: str | Path, scenario: str, index: int) -> Path:
+    return Path(run_dir) / "arrays" / f"{record_name(scenario, index)}.npz"
+
+
+def posterior_from_arrays(arr: dict, temperature: float) -> unc.Posterior:
+    """The combined method's posterior of a stored query (see :func:`_save_arrays`)."""
+    return unc.posterior(arr["log_likelihood"], arr["positions_m"], arr["yaw_deg"], temperature=temperature,
+                         prior_xy_m=arr["prior_xy_m"], prior_sigma_m=float(arr["prior_sigma_m"]), grid_ij=arr["grid_ij"],
+                         spacing_m=float(arr["spacing_m"]), yaw_step_deg=float(arr["yaw_step_deg"]), log_likelihood=True)
+
+
+def recompute_uncertainty(rec: dict, run_dir: str | Path, temperature: float) -> dict:
+    """A record's combined-method uncertainty and status at another temperature (from its arrays)."""
+    c = rec.get("methods", {}).get("combined")
+    p = arrays_path(run_dir, rec["scenario"], rec["index"])
+    if not c or c.get("failed") or not p.exists():
+        return rec
+    with np.load(p) as z:
+        arr = {k: z[k] for k in z.files}
+    post = posterior_from_arrays(arr, temperature)
+    u = unc.estimate_uncertainty(post, arr["estimate_xy_m"], disagreement=c.get("disagreement"))
+    c = dict(c, uncertainty=u.to_json(), status=u.status, reason=u.reason,
+             inside_68=bool(c["horizontal_error_m"] <= u.horizontal_accuracy_m),
+             yaw_inside_accuracy=bool(abs(c["yaw_error_deg"]) <= u.yaw_accuracy_deg))
+    return dict(rec, methods=dict(rec["methods"], combined=c))
 
 
 def load_run(run_dir: str | Path) -> EvaluationResult:

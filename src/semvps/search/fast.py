@@ -872,7 +872,10 @@ def _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg,
         stats["final"] = {**info, "candidates_scored": int(len(np.unique(gp.astype(np.int64) * NR + gr)))}
         timing["final_s"] = time.perf_counter() - t0 - (S_.panorama_s - f0)
     lp, lr, ls, ll = levels[-1]
-    stats["last_level"] = {"ids": lp.astype(np.int64) * NR + lr, "likelihood": ll}  # what the re-ranking chose from
+    # per level: flat candidate ids (position * NR + rotation) and fast likelihoods, for diagnostics
+    stats["level_values"] = {name: (p_.astype(np.int64) * NR + r_, l_) for name, (p_, r_, _, l_) in zip(("fine", "final"), levels)}
+    if coarse is not None:
+        stats["level_values"]["coarse"] = (coarse[3].astype(np.int64) * NR + coarse[4], coarse[6])
     if progress:
         progress(n_stages - 1, n_stages)
 
