@@ -75,7 +75,7 @@ __all__ = [
 
 #: Posterior temperature beta (see the module docs): fitted by ``semvps calibrate`` on the
 #: 3 x 30 query evaluation of docs/evaluation.md (paper-imu, Table I parameters).
-DEFAULT_TEMPERATURE = 30.0
+DEFAULT_TEMPERATURE = 10.0
 #: Share of disagreeing pixels above which the best match is not trusted (paper §4.4: 20-25 %).
 DISAGREEMENT_THRESHOLD = 0.25
 #: A second mode counts when it lies more than this many grid steps (Chebyshev) from the first.
@@ -213,7 +213,7 @@ def radius_containing(post: Posterior, center_xy_m, mass: float = 0.68) -> float
     ox, oy = np.meshgrid(off, off, indexing="ij")
     sub = np.column_stack([ox.ravel(), oy.ravel()])  # (n², 2)
     w = post.position_weights
-    keep = w > 0
+    keep = w > w.max() * 1e-12  # the rest holds < 1e-7 of the mass even over 10^5 positions
     pts = post.positions_m[keep, None, :2] + sub[None]  # (P', n², 2)
     d = np.linalg.norm(pts - np.asarray(center_xy_m, dtype=float)[:2], axis=2).ravel()
     ww = np.repeat(w[keep] / (n * n), n * n)

@@ -100,13 +100,45 @@ def _combined_extras(recs: list[dict]) -> dict:
         "status": {s: int(sum(x == s for x in status)) for s in ("ok", "low_confidence", "failed")},
         "ok": {**_stats(err[ok]), "yaw_mae_deg": float(yerr[ok].mean()) if ok.any() else None},
         "not_ok": {**_stats(err[~ok]), "yaw_mae_deg": float(yerr[~ok].mean()) if (~ok).any() else None},
-        "search_miss": float(np.mean([bool(c.get("search_miss")) for c in cs])),
         "mean_disagreement": float(np.mean([c.get("disagreement", np.nan) for c in cs])),
     }
     # how well the status separates good (<= 5 m) from bad
     good = err <= 5.0
     out["ok_precision_5m"] = float(good[ok].mean()) if ok.any() else None
     out["bad_flagged_5m"] = float((~ok[~good]).mean()) if (~good).any() else None
+    return out
+
+
+def _failure_analysis(recs: list[dict], threshold_m: float = 5.0) -> dict:
+    """Why the combined method's errors above ``threshold_m`` happened.
+
+    * ``outside_search_space``: the truth is outside the disc or the yaw range;
+    * ``metric_prefers_wrong``: the truth is reachable, but the returned pose scores at least
+      as high (eq. 20) as the candidate image at the exact truth: the metric, not the
+      search, picks the wrong place;
+    * ``search_missed``: reachable, and the exact truth scores higher than the returned pose
+      (the matcher did not find a better pose near the truth; partly a grid effect, since the
+      truth is off the 1 m / 1° grid).
+    """
+    out = {"n": len(recs), "errors_above": 0, "outside_search_space": 0, "metric_prefers_wrong": 0, "search_missed": 0}
+    gaps = []
+    for r in recs:
+        c = r["methods"].get("combined")
+        if not c or c.get("failed"):
+            continue
+        if c["horizontal_error_m"] <= 2.0 and "likelihood" in c:
+            gaps.append(r["truth_likelihood"] - c["likelihood"])
+        if c["horizontal_error_m"] <= threshold_m:
+            continue
+        out["errors_above"] += 1
+        if not r.get("truth_in_search_space"):
+            out["outside_search_space"] += 1
+        elif r["truth_likelihood"] > c.get("likelihood", 0.0):
+            out["search_missed"] += 1
+        else:
+            out["metric_prefers_wrong"] += 1
+    out["threshold_m"] = threshold_m
+    out["mean_likelihood_gap_when_right"] = float(np.mean(gaps)) if gaps else None
     return out
 
 
@@ -133,6 +165,7 @@ def summarize(records: list[dict], config: dict | None = None) -> dict:
             "reachable": {"n": len(reach), "methods": {m: _method_summary(reach, m) for m in methods}},
             "combined": _combined_extras(rs),
             "combined_reachable": _combined_extras(reach),
+            "failures": _failure_analysis(rs),
         }
         out["groups"][g] = gs
     if config is not None:
@@ -317,7 +350,8 @@ def _goal_lines(summary: dict, mc: dict | None) -> list[str]:
         else:
             out.append("  - combined is better than every single metric and than skyline matching here.")
     y = g["all"]["methods"]["combined"]["yaw_mae_deg"]
-    out.append(f"- yaw: mean |error| {_f(y, 1)}° over all queries — {'meets' if y is not None and y <= GOALS['yaw_deg'] else '**misses**'} "
+    ym = g["all"]["methods"]["combined"]["yaw_median_deg"]
+    out.append(f"- yaw: mean |error| {_f(y, 1)}° (median {_f(ym, 1)}°) over all queries — {'meets' if y is not None and y <= GOALS['yaw_deg'] else '**misses**'} "
                f"the goal of ≤ {GOALS['yaw_deg']:g}°; {'better' if y is not None and y < 2.3 else '**worse**'} than the paper's 2.3°.")
     if mc:
         lv = mc["regional"].get("level")
@@ -398,9 +432,13 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
         f"alley (Loc. 3-like); {cfg['n_queries']} queries each, one random stream per query.")
     add("- Truth: a continuous position on a street or open lot (≥ 1.5 m from facades, clear of traffic), camera 1.5 m above "
         "the ground, yaw uniform, pitch ~ N(0, 2°), roll ~ N(0, 1°): off the candidate grid in position and yaw.")
-    add("- Query: rendered from the city's **reality** (the model plus trees, pedestrians, vehicles and re-clad facades; "
-        "pedestrians and vehicles void, as an ideal segmentation drops them) by the paper's camera (120° diagonal, 1000x750), "
-        f"matched at {cfg['working_width_px']} px wide against the **model** (reality ≠ model, paper Table IV). Noise: `{cfg['noise']}`.")
+    if str(cfg.get("query_source", "reality")).startswith("reality"):
+        add("- Query: rendered from the city's **reality** (the model plus trees, pedestrians, vehicles and re-clad facades; "
+            "pedestrians and vehicles void, as an ideal segmentation drops them) by the paper's camera (120° diagonal, 1000x750), "
+            f"matched at {cfg['working_width_px']} px wide against the **model** (reality ≠ model, paper Table IV). Noise: `{cfg['noise']}`.")
+    else:
+        add("- Query: rendered from the **model** itself at the truth (no reality/model discrepancy) by the paper's camera "
+            f"(120° diagonal, 1000x750), matched at {cfg['working_width_px']} px wide. Noise: `{cfg['noise']}`.")
     add("- Prior: GNSS horizontal error Rayleigh-distributed with the paper's NMEA mean per scenario (8 m street, 36 m "
         "foliage, 19 m alley), IMU yaw error half-normal with mean |error| 20°, pitch/roll errors ~ N(0, 1°); **not clipped** "
         "to the search space. The altitude is the truth's.")
@@ -442,9 +480,22 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
         add(f"| {s} | {_f(x['gnss_mean_error_m'], 1)} | {_f(x['truth_outside_disc'], pct=True)} | {_f(x['truth_outside_yaw_range'], pct=True)} | "
             f"{_f(x['truth_outside_search_space'], pct=True)} | {_f(x['imu_yaw_mae_deg'], 1)} | {_f(x['truth_disagreement'], pct=True)} |")
     add("")
-    add(f"Search misses (the candidate at the exact truth scores a higher eq. 20 likelihood than the returned pose, i.e. the "
-        f"matcher, not the metric, is at fault; the truth is off the grid, so some of these are grid effects): "
-        f"{_f(c_all.get('search_miss'), pct=True)} of the queries.")
+    add("Why the combined method's errors above 5 m happened (see `report._failure_analysis`): the truth outside the "
+        "search space; the truth reachable but the returned pose scoring at least as high (eq. 20) as the candidate image at "
+        "the exact truth (the metric prefers a wrong place: reality ≠ model, repetitive facades); the truth scoring higher "
+        "but not found (the matcher, or the 1 m / 1° grid, missed it).")
+    add("")
+    add("| scenario | queries | errors > 5 m | truth outside search space | metric prefers a wrong pose | matcher missed a better pose | "
+        "likelihood gap truth − estimate when right (≤ 2 m) |")
+    add("|---|---|---|---|---|---|---|")
+    for s in [*summary["scenarios"], "all"]:
+        fa = g[s]["failures"]
+        add(f"| {s} | {fa['n']} | {fa['errors_above']} | {fa['outside_search_space']} | {fa['metric_prefers_wrong']} | "
+            f"{fa['search_missed']} | {_f(fa['mean_likelihood_gap_when_right'], 3)} |")
+    add("")
+    add("A positive gap when right means the exact truth, off the grid, scores clearly higher than the best grid candidate: "
+        "the 1 m / 1° grid limits the accuracy of correct matches (sub-grid refinement, `semvps.search.refine`, is not part "
+        "of this evaluation).")
     add("")
     add("## Table VI: rotation error (°), mean |error|")
     add("")
@@ -587,8 +638,9 @@ def _caveats(summary: dict, mc: dict | None) -> list[str]:
         if c["mean"] is not None and (c["mean"] > paper or c["mean"] > goal):
             out.append(f"- **{s}**: mean {_f(c['mean'])} m (median {_f(c['median'])} m, p95 {_f(c['p95'])} m) vs the paper's "
                        f"{paper:g} m and the goal {goal:g} m. {_f(g[s]['truth_outside_search_space'], pct=True)} of the truths lie "
-                       f"outside the search space; on the rest the mean is {_f(r['mean'])} m (median {_f(r['median'])} m). "
-                       "The mean is dominated by a few gross failures (see p95 and the CDF).")
+                       f"outside the search space; on the rest the mean is {_f(r['mean'])} m (median {_f(r['median'])} m)."
+                       + (" The mean is dominated by a few gross failures (see p95 and the CDF)."
+                          if c["median"] is not None and c["mean"] > 2 * c["median"] else ""))
     y = g["all"]["methods"]["combined"]
     if y["yaw_mae_deg"] is not None and y["yaw_mae_deg"] > GOALS["yaw_deg"]:
         out.append(f"- **yaw**: mean |error| {_f(y['yaw_mae_deg'], 1)}° (median {_f(y['yaw_median_deg'], 1)}°) vs the goal "
@@ -610,7 +662,7 @@ def _caveats(summary: dict, mc: dict | None) -> list[str]:
 # ----------------------------------------------------------------------------- regenerate
 
 
-def regenerate(*, n_queries: int = 30, n_draws: int = 150, draws_per_location: int = 5, run_dir: str | Path = "out/evaluation",
+def regenerate(*, n_queries: int = 30, n_draws: int = 180, draws_per_location: int = 6, run_dir: str | Path = "out/evaluation",
                montecarlo_dir: str | Path = "out/montecarlo", docs_dir: str | Path = "docs", preset: str = "paper-imu",
                seed: int = 0, temperature: float | None = None, overwrite: bool = False, progress=None) -> Path:
     """Evaluate, calibrate, run the Monte-Carlo study and write ``docs/evaluation.md`` (see the module docs)."""
@@ -660,8 +712,8 @@ def main(argv=None) -> int:
     ap.add_argument("--params", default=None, help="calibration params JSON (default: RUN/params.json)")
     ap.add_argument("--docs", default="docs", help="folder of evaluation.md (images go to DOCS/img)")
     ap.add_argument("--queries", type=int, default=30)
-    ap.add_argument("--draws", type=int, default=150)
-    ap.add_argument("--draws-per-location", type=int, default=5)
+    ap.add_argument("--draws", type=int, default=180)
+    ap.add_argument("--draws-per-location", type=int, default=6)
     ap.add_argument("--preset", default="paper-imu")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--overwrite", action="store_true")

@@ -88,7 +88,7 @@ class EvaluationResult:
 
 
 def _config(scenarios, n_queries, seed, noise, preset: SearchPreset, methods, search_name, params: LikelihoodParams,
-            temperature, working_width_px, pano_res_deg, intrinsics, preset_note) -> dict:
+            temperature, working_width_px, pano_res_deg, intrinsics, preset_note, query_source="reality") -> dict:
     return {
         "scenarios": list(scenarios), "n_queries": int(n_queries), "seed": int(seed), "noise": str(noise),
         "preset": {"name": str(preset.name), "radius_m": preset.radius_m, "spacing_m": preset.spacing_m,
@@ -99,12 +99,14 @@ def _config(scenarios, n_queries, seed, noise, preset: SearchPreset, methods, se
         "methods": list(methods), "search": search_name, "params": params.to_dict(), "temperature": float(temperature),
         "working_width_px": working_width_px, "pano_res_deg": pano_res_deg,
         "camera": {"fov_deg": round(intrinsics.diagonal_fov_deg, 6), "width": intrinsics.width, "height": intrinsics.height},
-        "query_source": "reality (dynamic objects void)", "matched_on": "model",
+        "query_source": "reality (dynamic objects void)" if query_source == "reality" else "model (ideal image)",
+        "matched_on": "model",
     }
 
 
 #: Config keys that change a query's record (a resume must match them).
-_RESUME_KEYS = ("seed", "noise", "preset", "methods", "search", "params", "working_width_px", "pano_res_deg", "camera")
+_RESUME_KEYS = ("seed", "noise", "preset", "methods", "search", "params", "working_width_px", "pano_res_deg", "camera",
+                "query_source")
 
 
 def _check_resume(run_dir: Path, cfg: dict, overwrite: bool) -> None:
@@ -137,7 +139,7 @@ def _save_arrays(path: Path, res, q: EvalQuery, est_xy) -> None:
 
 
 def _run_query(q: EvalQuery, *, model_rc, preset: SearchPreset, methods, search, params: LikelihoodParams,
-               temperature: float, run_dir: Path, plots: bool, city_model) -> dict:
+               temperature: float, run_dir: Path, plots: bool, city_model, n_heatmaps: int = N_HEATMAPS) -> dict:
     from .. import viz
 
     t_start = time.perf_counter()
@@ -165,7 +167,7 @@ def _run_query(q: EvalQuery, *, model_rc, preset: SearchPreset, methods, search,
         rec["nearest_candidate_m"] = None
     cache = RenderedPanoramas(model_rc, cache_size=16384)
     rec["methods"] = {}
-    heat = plots and q.index < N_HEATMAPS
+    heat = plots and q.index < n_heatmaps
     name = record_name(q.scenario, q.index)
     for m_name in methods:
         m = METHODS[m_name]
@@ -200,7 +202,6 @@ def _run_query(q: EvalQuery, *, model_rc, preset: SearchPreset, methods, search,
             mrec["status"] = u.status
             mrec["reason"] = u.reason
             mrec["disagreement"] = dis
-            mrec["search_miss"] = bool(rec["truth_likelihood"] > res.best_likelihood)
             _save_arrays(run_dir / "arrays" / f"{name}.npz", res, q, best.position_m[:2])
             if heat:
                 viz.plot_match(run_dir / "img" / f"match-{name}.png", q.query, img, city_model.class_set,
@@ -231,8 +232,10 @@ def evaluate(
     temperature: float | None = None,
     working_width_px: int = 250,
     pano_res_deg: float = 0.25,
+    query_source: str = "reality",
     overwrite: bool = False,
     plots: bool = True,
+    n_heatmaps: int = N_HEATMAPS,
     progress: EvalProgress | None = None,
 ) -> EvaluationResult:
     """Run every method on ``n_queries`` queries of each scenario; records go to ``out_dir``.
@@ -243,6 +246,9 @@ def evaluate(
     :data:`~.methods.SearchFn`.  ``params``: Table I (default) or a params JSON written by
     :func:`.calibrate.calibrate`.  ``temperature``: the posterior's (default: the params
     file's ``posterior_temperature``, else :data:`semvps.uncertainty.DEFAULT_TEMPERATURE`).
+    ``plots``: Table V heatmaps and match overlays of the first ``n_heatmaps`` queries per
+    scenario go to ``out_dir/img``.  ``query_source``: ``"reality"`` (default: the photo sees the city as it is) or ``"model"``
+    (the ideal case: the query is the model's own rendering at the truth).
     """
     from ..citymodel import synthetic
     from ..demo import dynamic_as_void
@@ -253,6 +259,8 @@ def evaluate(
     bad = [s for s in scenarios if s not in SCENARIOS]
     if bad or not scenarios:
         raise ValueError(f"unknown scenarios {bad} (choose from {', '.join(SCENARIOS)})")
+    if query_source not in ("reality", "model"):
+        raise ValueError(f"query_source must be 'reality' or 'model', got {query_source!r}")
     if int(n_queries) < 1:
         raise ValueError(f"n_queries must be >= 1, got {n_queries}")
     methods = check_methods(methods if methods is not None else METHODS)
@@ -272,7 +280,7 @@ def evaluate(
         preset = get_preset(_EXACT_FALLBACK_PRESET)
     run_dir = Path(out_dir)
     cfg = _config(scenarios, n_queries, seed, nz, preset, methods, fn.name, params, temperature, working_width_px,
-                  pano_res_deg, PAPER_CAMERA, note)
+                  pano_res_deg, PAPER_CAMERA, note, query_source)
     cfg["machine"] = {"python": platform.python_version(), "platform": platform.platform(), "processor": platform.machine()}
     _check_resume(run_dir, cfg, overwrite)
     (run_dir / "records").mkdir(parents=True, exist_ok=True)
@@ -296,14 +304,15 @@ def evaluate(
                         progress(done, total, f"{sc} #{i} (kept)")
                     continue
                 q = draw_query(city, sc, i, seed=int(seed), model_caster=model_rc, reality_caster=real_rc,
-                               working_width_px=working_width_px)
+                               working_width_px=working_width_px, source=query_source)
                 noise_info = {"spec": str(nz)}
                 if nz.kind != "ideal":
                     ideal_q = q.query
                     q.query = nz.apply(ideal_q, query_rng(int(seed), sc, i, stream=1))
                     noise_info.update(segmentation_errors(q.query, ideal_q, city.model.class_set.n))
                 rec = _run_query(q, model_rc=model_rc, preset=preset, methods=methods, search=fn, params=params,
-                                 temperature=temperature, run_dir=run_dir, plots=plots, city_model=city.model)
+                                 temperature=temperature, run_dir=run_dir, plots=plots, city_model=city.model,
+                                 n_heatmaps=n_heatmaps)
                 rec["noise"] = noise_info
                 atomic_write_json(path, rec)
                 records.append(rec)

@@ -113,7 +113,7 @@ def draw_truth(city, model_caster: RayCaster, rng: np.random.Generator) -> Pose:
 
 
 def draw_prior(truth: Pose, scenario: str, rng: np.random.Generator, *, within: SearchPreset | None = None,
-               max_tries: int = 1000) -> tuple[Pose, float, float]:
+               max_tries: int = 100_000) -> tuple[Pose, float, float]:
     """A GNSS/IMU prior around the truth: (prior, horizontal error m, yaw error deg).
 
     ``within`` (the Monte-Carlo study only) redraws until the truth lies inside that

@@ -86,6 +86,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 import time
 from dataclasses import dataclass, field, replace
 
@@ -336,14 +337,15 @@ def _query_maps(pq: _PreparedQuery, rot, win: _Window):
     return Q, Q.sum(axis=0), Bq, lamF, G
 
 
-def _toeplitz(maps: np.ndarray, S: int) -> np.ndarray:
-    """maps (K, X, R, wf) -> (K, R*L, X*S) with [k, (r, i), (x, s)] = maps[k, x, r, i - s], L = wf + S - 1."""
+def _toeplitz(maps: np.ndarray, S: int, step: int = 1) -> np.ndarray:
+    """maps (K, X, R, wf) -> (K, R*L, X*S) with [k, (r, i), (x, s)] = maps[k, x, r, i - s*step],
+    L = wf + (S - 1) * step: the query maps for S column shifts ``step`` apart."""
     K, X, R, wf = maps.shape
-    L = wf + S - 1
+    L = wf + (S - 1) * step
     out = np.zeros((K, R, L, X, S), np.float32)
     m = maps.transpose(0, 2, 3, 1)
     for s in range(S):
-        out[:, :, s : s + wf, :, s] = m
+        out[:, :, s * step : s * step + wf, :, s] = m
     return out.reshape(K, R * L, X * S)
 
 
@@ -351,17 +353,20 @@ class _Level:
     """The query at one panorama level for a list of rotations (tilt pair × yaw phase),
     as Toeplitz stacks for ``S`` consecutive column shifts."""
 
-    def __init__(self, pq: _PreparedQuery, H: int, rotations: list[tuple[float, float, float]], S: int, be: Backend):
-        self.pq, self.H, self.W, self.S, self.be = pq, H, 2 * H, S, be
+    def __init__(self, pq: _PreparedQuery, H: int, rotations: list[tuple[float, float, float]], S: int, be: Backend,
+                 step: int = 1):
+        self.pq, self.H, self.W, self.S, self.be, self.step = pq, H, 2 * H, S, be, int(step)
         rots = [pq.rotation(*r) for r in rotations]
         self.win = win = _choose_window([pq.indices(r, H) for r in rots], H, 2 * H)
-        self.L = win.wf + S - 1
+        self.L = win.wf + (S - 1) * self.step
         n = pq.n
         # dilation radius: the pixel threshold as an angle at the image centre, in cells
         r_cells = pq.threshold_px / pq.f_px * H / math.pi
         self.m_cells = -1 if pq.m_max < 0 or not r_cells > 0 else _max_sq_below(r_cells, 4 * H * H)
         #: m_cells == 0: the dilated boundary is the boundary; its query map joins the boundary stack
         self.merged = self.m_cells == 0
+        #: columns a candidate band needs beyond the windows (boundary neighbour + dilation)
+        self.margin_cols = (math.isqrt(self.m_cells) if self.m_cells > 0 else 0) + 1
         maps = [_query_maps(pq, r, win) for r in rots]
         X = len(maps)
         Q = np.stack([m[0] for m in maps], axis=1)  # (K, X, R, wf)
@@ -384,12 +389,18 @@ class _Level:
             oh = np.stack([Q[:, sl], np.broadcast_to(Wm[None, sl], Q[:, sl].shape)], axis=2)  # (K, x, 2, R, wf)
             bparts = [np.broadcast_to(lamF[None, sl], G[:, sl].shape), G[:, sl]] + ([Bq[:, sl]] if self.merged else [])
             bd = np.stack(bparts, axis=2)
-            t_oh = _toeplitz(oh.reshape(n, x * 2, R_, wf), S)
-            t_bd = _toeplitz(bd.reshape(n, x * nb, R_, wf), S) * scale
-            t_dl = None if self.merged else _toeplitz(Bq[:, sl], S) * scale
+            st = self.step
+            t_oh = _toeplitz(oh.reshape(n, x * 2, R_, wf), S, st)
+            t_bd = _toeplitz(bd.reshape(n, x * nb, R_, wf), S, st)
+            t_bd *= scale
+            t_dl = None
+            if not self.merged:
+                t_dl = _toeplitz(Bq[:, sl], S, st)
+                t_dl *= scale
+            # the validity stack (for panoramas with void) is built on first use
             va = np.concatenate([Q[:, sl].transpose(1, 0, 2, 3), Wm[sl, None]], axis=1)  # (x, K+1, R, wf)
-            t_va = _toeplitz(va.reshape(1, x * (n + 1), R_, wf), S)
-            self.chunks.append((a, b, be.asarray(t_oh), be.asarray(t_bd), None if t_dl is None else be.asarray(t_dl), be.asarray(t_va)))
+            self.chunks.append([a, b, be.asarray(t_oh), be.asarray(t_bd), None if t_dl is None else be.asarray(t_dl), va])
+        self._lock = threading.Lock()
 
     def score(self, bands: "_Bands", pos: np.ndarray, n_lo: np.ndarray, n_threads: int = 1) -> np.ndarray:
         """Jobs (band position ``pos[j]``, first column shift ``n_lo[j]``) -> (J, X, S, 3) scores."""
@@ -429,7 +440,8 @@ class _Level:
         has_void = bool((lab == VOID).any())
         x_va = (lab != VOID).reshape(1, jj, RL).astype(xp.float32) if has_void else None
         nb = 3 if self.merged else 2
-        for a, b, t_oh, t_bd, t_dl, t_va in self.chunks:
+        for chunk in self.chunks:
+            a, b, t_oh, t_bd, t_dl, t_va = chunk
             x = b - a
             oh = be.to_numpy(xp.matmul(x_oh, t_oh)).reshape(n, jj, x, 2, S).astype(np.float64)
             bd = be.to_numpy(xp.matmul(x_bd, t_bd)).reshape(n, jj, x, nb, S).astype(np.float64)
@@ -443,6 +455,10 @@ class _Level:
             mc = np.moveaxis(bd[:, :, :, 1], 0, -1)
             mq = np.moveaxis(dl, 0, -1)
             if x_va is not None:
+                with self._lock:
+                    if isinstance(chunk[5], np.ndarray) and chunk[5].ndim == 4:
+                        chunk[5] = be.asarray(_toeplitz(chunk[5].reshape(1, x * (n + 1), win.R, win.wf), S, self.step))
+                    t_va = chunk[5]
                 va = be.to_numpy(xp.matmul(x_va, t_va)).reshape(jj, x, n + 1, S).astype(np.float64)
                 nq = np.moveaxis(va[:, :, :n], 2, -1)
                 ntot = va[:, :, n]
@@ -486,7 +502,8 @@ def _scores_from_counts(inter, nc, nq, ntot, bq, bc, mq, mc) -> np.ndarray:
 class _Bands:
     """Candidate panoramas' label, boundary-bit and dilated-boundary-bit maps on a level's rows."""
 
-    def __init__(self, be: Backend, panos: np.ndarray, level: _Level, fractions: np.ndarray | None = None):
+    def __init__(self, be: Backend, panos: np.ndarray, level: _Level, fractions: np.ndarray | None = None,
+                 cols: tuple[int, int] | None = None):
         xp = be.xp
         self.be, self.n = be, level.pq.n
         win = level.win
@@ -496,10 +513,22 @@ class _Bands:
         m = level.m_cells
         rd = math.isqrt(m) if m >= 0 else 0
         rb0, rb1 = max(0, r0 - rd - 1), min(H, r0 + R + rd + 1)
-        lab = be.asarray(np.ascontiguousarray(panos[:, rb0:rb1]))
+        #: columns held: all (wrapping) or (first, width) of a circular range
+        self.cols = cols
+        if cols is None:
+            lab = be.asarray(np.ascontiguousarray(panos[:, rb0:rb1]))
+        else:
+            idx = np.mod(cols[0] + np.arange(cols[1]), W)
+            lab = be.asarray(np.ascontiguousarray(panos[:, rb0:rb1][:, :, idx]))
         nv = lab != VOID
-        e = (lab != xp.roll(lab, -1, axis=2)) & nv & xp.roll(nv, -1, axis=2)  # edge j | j+1 (wraps)
-        b = e | xp.roll(e, 1, axis=2)
+        if cols is None:
+            e = (lab != xp.roll(lab, -1, axis=2)) & nv & xp.roll(nv, -1, axis=2)  # edge j | j+1 (wraps)
+            b = e | xp.roll(e, 1, axis=2)
+        else:  # no wrap: the outer columns are margin only
+            e = (lab[:, :, 1:] != lab[:, :, :-1]) & nv[:, :, 1:] & nv[:, :, :-1]
+            b = xp.zeros(lab.shape, bool)
+            b[:, :, 1:] |= e
+            b[:, :, :-1] |= e
         ev = (lab[:, 1:] != lab[:, :-1]) & nv[:, 1:] & nv[:, :-1]
         b[:, 1:] |= ev
         b[:, :-1] |= ev
@@ -512,7 +541,7 @@ class _Bands:
         self.frac = None if fractions is None else be.asarray(np.ascontiguousarray(fractions[:, :, r0 : r0 + R]))
         self.dil = None
         if m > 0:
-            dil = xp.zeros((lab.shape[0], R, W), dt)
+            dil = xp.zeros((lab.shape[0], R, lab.shape[2]), dt)
             half = [math.isqrt(m - dy * dy) for dy in range(rd + 1)]
             cur = bits.copy()
             for hw in range(rd + 1):
@@ -527,6 +556,7 @@ class _Bands:
         elif m < 0:
             self.dil = xp.zeros_like(self.bnd)
         self.W = W
+        self.width = lab.shape[2]
         self._ks = be.asarray(np.arange(self.n, dtype=np.uint8)[:, None])
         self._masks = be.asarray((np.ones(self.n, dt) << np.arange(self.n, dtype=dt)).astype(dt)[:, None])
 
@@ -535,6 +565,11 @@ class _Bands:
         xp, W = self.be.xp, self.W
         J = len(pos)
         R = self.lab.shape[1]
+        if self.cols is not None:  # window starts relative to the held column range
+            start = np.mod(np.asarray(start) - self.cols[0], W)
+            if np.any(start + L > self.width):
+                raise ValueError("internal: a window leaves the candidate band's columns")
+            W = 10**9  # never wrap
         srcs = [self.lab, self.bnd] + ([self.dil if self.dil is not None else self.bnd] if with_dilated else [])
         if self.frac is not None:
             fo = xp.empty((self.n, J, R, L), xp.float32)
@@ -677,21 +712,48 @@ class _Search:
         used = np.unique(ph_idx)
         ph_pos = {int(u): i for i, u in enumerate(used)}
         rotations = [(self.yaw_ref + float(phases[u]), *self.tilt(int(tp))) for tp in tps for u in used]
-        level = _Level(self.pq, H, rotations, S, self.be)
+        # shifts `step` columns apart when the yaws are (e.g. 4-degree yaws on 2-degree cells)
+        step = int(np.gcd.reduce(np.abs(n_m - n_m[0]))) if len(n_m) > 1 else 1
+        if step < 1 or np.any((job_nlo - n_m[0]) % step):
+            step = 1
+        n_out = (S - 1) // step + 1
+        level = _Level(self.pq, H, rotations, n_out, self.be, step)
         upos, inv = np.unique(job_pos, return_inverse=True)
-        bands = _Bands(self.be, self.panoramas(upos, H), level)
-        sc = level.score(bands, inv.ravel(), job_nlo, self.n_threads)  # (J, len(tps) * len(used), S, 3)
-        rel = n_m[None, :] - job_nlo[:, None]  # (J, Ys)
-        jj, mm = np.nonzero((rel >= 0) & (rel < S))
+        W = 2 * H
+        cols = _covering_columns(np.mod(level.win.c0 + job_nlo, W), level.L, W, level.margin_cols)
+        bands = _Bands(self.be, self.panoramas(upos, H), level, cols=cols)
+        sc = level.score(bands, inv.ravel(), job_nlo, self.n_threads)  # (J, len(tps) * len(used), n_out, 3)
+        rel = n_m[None, :] - job_nlo[:, None]  # (J, Ys) columns from each job's first shift
+        ok = (rel >= 0) & (rel < n_out * step) & (rel % step == 0)
+        jj, mm = np.nonzero(ok)
         xs = np.array([ph_pos[int(u)] for u in ph_idx], np.int64)[mm]
         nu = len(used)
         ti = np.arange(len(tps))
-        vals = sc[jj[:, None], ti[None, :] * nu + xs[:, None], rel[jj, mm][:, None]]  # (N, nt, 3)
+        vals = sc[jj[:, None], ti[None, :] * nu + xs[:, None], (rel[jj, mm] // step)[:, None]]  # (N, nt, 3)
         rot = (yaw_idx[mm][:, None] * self.TP + np.asarray(tps)[None, :])  # (N, nt)
         pos = np.broadcast_to(job_pos[jj][:, None], rot.shape)
         return pos.ravel(), rot.ravel(), vals.reshape(-1, 3), {"level_res_deg": cell, "panorama_px": [H, 2 * H],
-                                                             "window_cells": [level.win.R, level.L], "jobs": int(len(job_pos)),
-                                                             "rotations_binned": len(rotations), "dilation_m_cells": level.m_cells}
+                                                             "window_cells": [level.win.R, level.L], "shift_step_cols": step,
+                                                             "jobs": int(len(job_pos)), "rotations_binned": len(rotations),
+                                                             "dilation_m_cells": level.m_cells,
+                                                             "band_cols": int(W if cols is None else cols[1])}
+
+
+def _covering_columns(starts: np.ndarray, L: int, W: int, margin: int) -> tuple[int, int] | None:
+    """The smallest circular column range (first, width) holding every window [start, start + L)
+    plus ``margin`` columns each side; None when that is (nearly) the whole circle."""
+    u = np.unique(np.mod(starts, W))
+    if len(u) == 1:
+        first, span = int(u[0]), 0
+    else:
+        gaps = np.diff(np.r_[u, u[0] + W])
+        i = int(np.argmax(gaps))
+        first = int(u[(i + 1) % len(u)])
+        span = int(W - gaps[i])
+    width = span + L + 2 * margin
+    if width >= W:
+        return None
+    return (first - margin) % W, width
 
 
 def _top_unique(pos: np.ndarray, rot: np.ndarray, lik: np.ndarray, NR: int, k: int) -> np.ndarray:
