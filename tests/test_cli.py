@@ -47,12 +47,14 @@ def test_render_then_localize_roundtrip(tmp_path):
             "--prior-yaw-deg", "44", "--preset", "tiny", "--json", out, "--plots", tmp_path / "plots")
     assert r.exit_code == 0, r.output
     d = json.loads(out.read_text())
-    assert d["pose"]["position_model"][0] == pytest.approx(e, abs=0.01)
-    assert d["pose"]["position_model"][1] == pytest.approx(n, abs=0.01)
-    assert d["pose"]["yaw_deg"] == pytest.approx(40.0)
-    assert d["status"] == "ok" and d["candidates_evaluated"] > 0 and d["timing_s"]["total_s"] > 0
+    # the truth is a grid pose; sub-grid refinement may move it by a few centimetres / tenths of a degree
+    assert d["pose"]["position_model"][0] == pytest.approx(e, abs=0.2)
+    assert d["pose"]["position_model"][1] == pytest.approx(n, abs=0.2)
+    assert d["pose"]["yaw_deg"] == pytest.approx(40.0, abs=0.5)
+    assert d["status"] != "failed" and d["candidates_evaluated"] > 0 and d["timing_s"]["total_s"] > 0
+    assert d["horizontal_accuracy_m"] > 0 and d["yaw_accuracy_deg"] > 0 and d["scorer"] == "fast"
     lat, lon, _ = GeoFrame(city.model.crs, tuple(city.model.origin_m)).latlon_from_local(np.array([xy[0], xy[1], 0.0]))
-    assert d["pose"]["lat"] == pytest.approx(lat, abs=1e-6) and d["pose"]["lon"] == pytest.approx(lon, abs=1e-6)
+    assert d["pose"]["lat"] == pytest.approx(lat, abs=3e-6) and d["pose"]["lon"] == pytest.approx(lon, abs=3e-6)
     assert (tmp_path / "plots" / "heatmap.png").exists()
 
 
@@ -113,8 +115,8 @@ def test_synth_obj_then_localize_from_file(tmp_path):
             "--prior-yaw-deg", "-96", "--preset", "tiny", "--json", out)
     assert r.exit_code == 0, r.output
     d = json.loads(out.read_text())
-    assert d["pose"]["position_model"][:2] == pytest.approx([e, n], abs=0.01)
-    assert d["pose"]["yaw_deg"] == pytest.approx(-100.0)
+    assert d["pose"]["position_model"][:2] == pytest.approx([e, n], abs=0.2)
+    assert d["pose"]["yaw_deg"] == pytest.approx(-100.0, abs=0.5)
     assert d["pose"]["crs"] == "EPSG:2326"
 
 

@@ -16,8 +16,8 @@ def street():
         yield city, rc
 
 
-@pytest.mark.parametrize("render", ["panorama", "direct"])
-def test_query_from_model_at_grid_pose_is_found_exactly(street, render):
+@pytest.mark.parametrize("scorer, render", [("exact", "panorama"), ("exact", "direct"), ("fast", "panorama")])
+def test_query_from_model_at_grid_pose_is_found_exactly(street, scorer, render):
     """A query rendered from the model itself at a candidate pose: the exact search returns that pose."""
     city, rc = street
     rng = np.random.default_rng(5)
@@ -31,11 +31,11 @@ def test_query_from_model_at_grid_pose_is_found_exactly(street, render):
         truth = cands.pose(3, 5)
         work = k.scaled(0.25)
         query = rc.perspective(truth, k).labels
-        res = localize(rc, query, k, prior, preset, render=render)
+        res = localize(rc, query, k, prior, preset, render=render, scorer=scorer, refine=False)
         assert res.pose.position_m == pytest.approx(truth.position_m)
         assert res.pose.yaw_deg == pytest.approx(truth.yaw_deg)
         # the query is rendered at 1000x750 and matched at 250x188 (nearest downsampling), so not exactly 1
-        assert res.scores["dice"] > 0.95 and res.status == "ok"
+        assert res.scores["dice"] > 0.95 and res.status != "failed"
         assert res.candidates_evaluated == cands.n_candidates
         assert work.width == res.working_size_px[0]
 
@@ -51,3 +51,21 @@ def test_localize_rejects_bad_input(street):
         localize(rc, np.full((150, 200), 7, np.uint8), k, prior, preset)
     with pytest.raises(LocalizeError, match="outside the scene"):
         localize(rc, np.zeros((150, 200), np.uint8), k, Pose((1e5, 0.0, 1.5)), preset)
+
+
+def test_refinement_moves_an_off_grid_truth_closer(street):
+    city, rc = street
+    rng = np.random.default_rng(8)
+    k = Intrinsics.from_fov(120, 1000, 750)
+    preset = SearchPreset("t", radius_m=3.0, spacing_m=1.0, yaw_range_deg=6.0, yaw_step_deg=2.0)
+    xy = city.sample_street_position(rng, margin_m=4.0)
+    prior = Pose((float(xy[0]), float(xy[1]), 1.5), 20.0)
+    truth = Pose((float(xy[0]) + 0.45, float(xy[1]) - 0.4, 1.5), 21.0)
+    query = rc.perspective(truth, k).labels
+    grid = localize(rc, query, k, prior, preset, refine=False)
+    fine = localize(rc, query, k, prior, preset, refine=True)
+    from semvps.localize import horizontal_error_m, yaw_error_deg
+
+    assert horizontal_error_m(fine.pose, truth) < horizontal_error_m(grid.pose, truth)
+    assert yaw_error_deg(fine.pose, truth) <= yaw_error_deg(grid.pose, truth) + 1e-9
+    assert fine.scores["likelihood"] >= grid.scores["likelihood"]

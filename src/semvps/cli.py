@@ -126,7 +126,8 @@ def demo(
     scenario: str = typer.Option("street", help="street | foliage | alley"),
     seed: int = typer.Option(0, help="seed of the city and of the query"),
     out: Path = typer.Option(Path("out/demo"), help="output folder for PNGs and result.json"),
-    preset: str = typer.Option("demo", help="search preset"),
+    preset: str = typer.Option("paper-imu", help="search preset (paper-imu: the paper's 40 m / 1 m disc, ±30° / 1° yaw)"),
+    scorer: str = typer.Option("fast", help="fast | exact (exact is the paper's exhaustive scorer: use a small preset)"),
     save_model: Optional[Path] = typer.Option(None, help="also save the generated model as OBJ+MTL (class names as materials)"),
 ):
     """Generate a city, render a phone-like query from its reality, localize it on its model."""
@@ -137,8 +138,8 @@ def demo(
         p = get_preset(preset)
         console.print(f"[bold]semvps demo[/]: scenario [cyan]{scenario}[/], seed {seed}, preset [cyan]{p.name}[/] "
                       f"(radius {p.radius_m} m at {p.spacing_m} m, yaw ±{p.yaw_range_deg}° at {p.yaw_step_deg}°)")
-        with progress_bar("exact search") as upd:
-            r = run_demo(scenario, seed, out, preset=p, save_model=save_model, progress=upd)
+        with progress_bar(f"{scorer} search") as upd:
+            r = run_demo(scenario, seed, out, preset=p, save_model=save_model, progress=upd, scorer=scorer)
     t, pr, est = r.case.truth, r.case.prior, r.result
     if not out_console.is_terminal:
         out_console.width = 120  # logs and pipes: don't squeeze the table to 80 columns
@@ -156,6 +157,8 @@ def demo(
     out_console.print(tab)
     lat, lon, h = est.latlon_h
     out_console.print(f"estimate WGS84: {lat:.7f}, {lon:.7f}, h {h:.2f} m ({est.crs}); status {est.status} {est.reason}")
+    if est.uncertainty is not None:
+        out_console.print(f"accuracy (68 %): horizontal {est.uncertainty.horizontal_accuracy_m:.2f} m, yaw {est.uncertainty.yaw_accuracy_deg:.2f}°")
     out_console.print(f"scores: dice {est.scores['dice']:.3f}  jaccard {est.scores['jaccard']:.3f}  bf {est.scores['bf']:.3f}  "
                       f"likelihood {est.scores['likelihood']:.4f}; {est.candidates_evaluated} candidates in {est.timing_s['total_s']:.1f} s")
     if r.case.clipped:
@@ -215,6 +218,11 @@ def localize(
     camera: Optional[str] = typer.Option(None, help="camera spec (default: 120° diagonal, query's size)"),
     preset: str = typer.Option("demo", help="search preset: " + ", ".join(["paper-full", "paper-imu", "demo", "small", "tiny"])),
     working_width_px: int = typer.Option(250, help="match at this width (0 = full resolution)"),
+    scorer: str = typer.Option("fast", help="fast (FFT panorama scorer + exact re-ranking) | exact (every candidate, the reference)"),
+    refine: bool = typer.Option(True, help="refine position and yaw below the grid by exact rendering"),
+    db: Optional[Path] = typer.Option(None, help="panorama DB (semvps build) of --model: candidates and panoramas are read from it"),
+    params: Optional[Path] = typer.Option(None, help="likelihood params JSON from `semvps calibrate` (default: paper Table I)"),
+    prior_accuracy_m: Optional[float] = typer.Option(None, help="GNSS horizontal accuracy (68 %, m): a Gaussian prior in the posterior"),
     plots: Optional[Path] = typer.Option(None, help="folder for match / heatmap / map PNGs"),
     crs: Optional[str] = typer.Option(None, help="CRS where the model file has none, e.g. EPSG:2326"),
     palette: str = typer.Option("auto", help="query palette: auto | ids | materials | cityscapes | ade20k | mapping.toml"),
@@ -227,6 +235,7 @@ def localize(
     """Localize a segmented photo against a city model."""
     from .demo import scene_geo
     from .frames import Pose
+    from .likelihood import PAPER_TABLE_I, LikelihoodParams
     from .localize import localize as run_localize
     from .render import RayCaster
     from .search.candidates import get_preset
@@ -247,8 +256,22 @@ def localize(
         if pr.altitude == "prior" and not has_z:
             raise UserError(f"preset {pr.name!r} takes the altitude from the prior: give H in --prior-latlon or U in --prior-position")
         prior = Pose(tuple(float(v) for v in p), yaw, pitch, roll)
-        with RayCaster(sc) as rc, progress_bar("exact search") as upd:
-            res = run_localize(rc, labels, k, prior, pr, geo=scene_geo(sc), working_width_px=working_width_px or None, progress=upd)
+        lp, temp = PAPER_TABLE_I, None
+        if params is not None:
+            from .uncertainty import load_temperature
+
+            lp, temp = LikelihoodParams.load(params), load_temperature(params)
+        panos = cands = None
+        if db is not None:
+            from .database import PanoramaDB, candidates_from_db, check_db_matches_scene
+
+            pdb = PanoramaDB.open(db)
+            check_db_matches_scene(pdb, sc)
+            panos, cands = pdb, candidates_from_db(pdb, prior, pr)
+        with RayCaster(sc) as rc, progress_bar(f"{scorer} search") as upd:
+            res = run_localize(rc, labels, k, prior, pr, geo=scene_geo(sc), working_width_px=working_width_px or None, progress=upd,
+                               scorer=scorer, refine=refine, panoramas=panos, candidates=cands, params=lp, temperature=temp,
+                               prior_accuracy_m=prior_accuracy_m)
             if plots:
                 viz.plot_match(plots / "match.png", res.query_labels, res.best_labels, sc.class_set)
                 c = res.search.candidates
@@ -325,6 +348,77 @@ def synth(
         sc = city.reality if reality else city.model
         save_obj(sc, out)
     out_console.print(f"wrote {out} ({sc.n_faces} triangles, CRS {sc.crs}; load with --crs {sc.crs})")
+
+
+@app.command()
+def evaluate(
+    scenario: str = typer.Option("all", help="street | foliage | alley | all, or a comma-separated list"),
+    queries: int = typer.Option(30, help="queries per scenario"),
+    seed: int = typer.Option(0, help="seed of the cities and of the queries"),
+    noise: str = typer.Option("ideal", help="ideal | elastic:ALPHA[:SIGMA] (pixels at the working resolution)"),
+    preset: str = typer.Option("paper-imu", help="search preset"),
+    out: Path = typer.Option(Path("out/evaluation"), help="run folder (resumable: finished queries are kept)"),
+    methods: str = typer.Option("all", help="all | comma-separated combined,dice,jaccard,bf,skyline,gnss"),
+    search: str = typer.Option("auto", help="auto (fast if available) | fast | exact"),
+    params: Optional[Path] = typer.Option(None, help="likelihood params JSON from `semvps calibrate` (default: paper Table I)"),
+    temperature: Optional[float] = typer.Option(None, help="posterior temperature (default: the params file's, else built in)"),
+    query_source: str = typer.Option("reality", help="reality | model (the ideal case)"),
+    overwrite: bool = typer.Option(False, help="redo queries already in the run folder"),
+    report: Optional[Path] = typer.Option(None, help="also write a Markdown report here (plots in its img/ folder)"),
+):
+    """The paper's comparison (Tables III and VI) on the synthetic scenes: every method on the same queries."""
+    from .evaluate import evaluate as run_evaluate
+    from .evaluate.report import table_iii_markdown, table_vi_markdown, write_report, write_tables
+    from .likelihood import PAPER_TABLE_I
+
+    with user_errors():
+        scen = ("street", "foliage", "alley") if scenario == "all" else tuple(s.strip() for s in scenario.split(",") if s.strip())
+        ms = None if methods == "all" else tuple(m.strip() for m in methods.split(",") if m.strip())
+        with progress_bar("evaluate") as upd:
+            r = run_evaluate(scen, queries, seed, noise, preset, out, methods=ms, search=search,
+                             params=params if params is not None else PAPER_TABLE_I, temperature=temperature,
+                             query_source=query_source, overwrite=overwrite, progress=lambda d, t, msg: upd(d, t))
+        s = r.summary()
+        files = write_tables(s, out)
+        if report is not None:
+            files["report"] = str(write_report(out, out_md=report, calibration_path=params))
+    if not out_console.is_terminal:
+        out_console.width = 160
+    out_console.print(table_iii_markdown(s), highlight=False)
+    out_console.print(table_vi_markdown(s), highlight=False)
+    c = s["groups"]["all"]["combined"]
+    out_console.print(f"{len(r.records)} queries; truth inside the 68 % radius: {100 * c['coverage_68']:.0f} %; "
+                      f"status ok/low_confidence/failed: {c['status']['ok']}/{c['status']['low_confidence']}/{c['status']['failed']}")
+    for k, v in files.items():
+        out_console.print(f"wrote {k}: {v}")
+
+
+@app.command()
+def calibrate(
+    runs: list[Path] = typer.Argument(..., help="evaluation run folders (from `semvps evaluate`)"),
+    out: Path = typer.Option(..., "--out", help="params JSON to write (give it to localize/evaluate --params)"),
+    no_temperature: bool = typer.Option(False, help="fit Table I only, not the posterior temperature"),
+    target_coverage: float = typer.Option(0.68, help="coverage the 68 % radius should reach"),
+):
+    """Fit Table I (Gaussian per metric at the ground truth) and the posterior temperature from runs."""
+    from .evaluate.calibrate import calibrate_runs
+    from .likelihood import PAPER_TABLE_I
+
+    with user_errors():
+        cal = calibrate_runs(runs, out, fit_temp=not no_temperature, target_coverage=target_coverage)
+    tab = Table(title=f"Table I from {cal.n_queries} ground truths")
+    for c in ("metric", "mean", "std", "paper mean", "paper std"):
+        tab.add_column(c, justify="right")
+    for m in ("dice", "jaccard", "bf"):
+        g, p = getattr(cal.params, m), getattr(PAPER_TABLE_I, m)
+        tab.add_row(m, f"{g.mean:.4f}", f"{g.std:.4f}", f"{p.mean:.4f}", f"{p.std:.4f}")
+    out_console.print(tab)
+    if cal.temperature_fit:
+        t = cal.temperature_fit
+        held = f"{100 * t['heldout_coverage']:.0f} %" if t.get("heldout_coverage") is not None else "n/a"
+        out_console.print(f"posterior temperature {t['temperature']:g}: truth inside the 68 % radius in {100 * t['coverage']:.0f} % "
+                          f"of {t['n_queries']} queries (held-out {held})")
+    out_console.print(f"wrote {out}")
 
 
 @app.command()

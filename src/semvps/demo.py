@@ -102,12 +102,12 @@ class DemoResult:
 
 def run_demo(scenario: str = "street", seed: int = 0, out_dir: str | Path = "out/demo", preset: SearchPreset | None = None,
              intrinsics: Intrinsics | None = None, working_width_px: int = 250, pano_res_deg: float = 0.25,
-             save_model: str | Path | None = None, progress=None, plots: bool = True) -> DemoResult:
+             save_model: str | Path | None = None, progress=None, plots: bool = True, scorer: str = "fast") -> DemoResult:
     from .search.candidates import get_preset
 
     if scenario not in GNSS_MEAN_ERROR_M:
         raise ValueError(f"unknown scenario {scenario!r} (choose from {', '.join(GNSS_MEAN_ERROR_M)})")
-    preset = preset or get_preset("demo")
+    preset = preset or get_preset("paper-imu")
     intrinsics = intrinsics or Intrinsics.from_fov(120.0, 1000, 750)
     out = Path(out_dir)
     city = synthetic.make_city(scenario, seed)
@@ -119,7 +119,8 @@ def run_demo(scenario: str = "street", seed: int = 0, out_dir: str | Path = "out
     with RayCaster(city.model) as model_caster, RayCaster(dynamic_as_void(city.reality)) as reality_caster:
         case = draw_case(city, reality_caster, model_caster, preset, rng, intrinsics, scenario)
         res = localize(model_caster, case.query_full, intrinsics, case.prior, preset, geo=scene_geo(city.model),
-                       working_width_px=working_width_px, pano_res_deg=pano_res_deg, progress=progress)
+                       working_width_px=working_width_px, pano_res_deg=pano_res_deg, progress=progress,
+                       scorer=scorer, prior_accuracy_m=GNSS_MEAN_ERROR_M[scenario] * 1.08)
         files: dict[str, str] = {}
         if plots:
             err = horizontal_error_m(res.pose, case.truth)

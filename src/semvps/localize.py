@@ -15,9 +15,11 @@ from .frames import Pose, wrap_deg
 from .geo import GeoFrame
 from .likelihood import PAPER_TABLE_I, LikelihoodParams
 from .query import to_working_resolution
+from .uncertainty import DEFAULT_TEMPERATURE, Uncertainty, estimate_uncertainty, posterior_from_search
 from .render import RayCaster
-from .search.candidates import SearchPreset, make_candidates
+from .search.candidates import CandidateSet, SearchPreset, make_candidates
 from .search.exact import Progress, SearchResult, exact_search
+from .search.panoramas import PanoramaProvider, RenderedPanoramas
 
 #: Share of disagreeing pixels between query and best candidate above which the match is
 #: not trusted: the paper finds positioning breaks down at 20-25 % segmentation error (§4.4).
@@ -42,9 +44,12 @@ class LocalizationResult:
     search: SearchResult
     timing_s: dict[str, float] = field(default_factory=dict)
     preset: str = ""
+    scorer: str = "fast"
+    grid_pose: Pose | None = None  # the best grid candidate before sub-grid refinement
     query_labels: np.ndarray | None = None  # the query at the working resolution
     intrinsics: Intrinsics | None = None  # the camera at the working resolution
     best_labels: np.ndarray | None = None  # the best candidate rendered at the working resolution
+    uncertainty: Uncertainty | None = None  # posterior accuracies (semvps.uncertainty)
 
     @property
     def working_size_px(self) -> tuple[int, int]:
@@ -66,10 +71,15 @@ class LocalizationResult:
             "status": self.status,
             "reason": self.reason,
             "scores": self.scores,
+            "horizontal_accuracy_m": self.uncertainty.horizontal_accuracy_m if self.uncertainty else None,
+            "yaw_accuracy_deg": self.uncertainty.yaw_accuracy_deg if self.uncertainty else None,
+            "posterior": self.uncertainty.to_json()["posterior"] if self.uncertainty else None,
             "disagreement": self.disagreement,
             "candidates_evaluated": self.candidates_evaluated,
             "positions_evaluated": int(len(self.search.candidates.positions_m)),
             "preset": self.preset,
+            "scorer": self.scorer,
+            "refined": self.grid_pose is not None and self.grid_pose != self.pose,
             "working_size_px": list(self.working_size_px),
             "timing_s": self.timing_s,
         }
@@ -100,8 +110,24 @@ def localize(
     render: str = "panorama",
     pano_res_deg: float = 0.25,
     progress: Progress | None = None,
+    scorer: str = "fast",
+    refine: bool = True,
+    panoramas: PanoramaProvider | None = None,
+    candidates: CandidateSet | None = None,
+    prior_accuracy_m: float | None = None,
+    temperature: float | None = None,
 ) -> LocalizationResult:
-    """Localize one query label image (uint8 class ids, 255 void) around a prior pose."""
+    """Localize one query label image (uint8 class ids, 255 void) around a prior pose.
+
+    ``scorer="fast"`` (default): the panorama-space FFT scorer, coarse-to-fine, with the
+    top-K re-scored exactly (:mod:`semvps.search.fast`); ``"exact"``: every candidate
+    rendered and scored (the paper's method, the reference). ``refine`` then refines the
+    best pose below the grid spacing and yaw step by exact rendering. ``panoramas`` and
+    ``candidates`` come from a PanoramaDB (``database.candidates_from_db``); by default the
+    candidates are made around the prior and their panoramas ray-cast on demand.
+    """
+    if scorer not in ("fast", "exact"):
+        raise LocalizeError(f"scorer must be 'fast' or 'exact', got {scorer!r}")
     t0 = time.perf_counter()
     scene = caster.scene
     query = np.asarray(query)
@@ -120,34 +146,51 @@ def localize(
         q, k = to_working_resolution(query, intrinsics, working_width_px)
     else:
         k, q = intrinsics, query
-    cands = make_candidates(caster, prior, preset)
+    cands = candidates if candidates is not None else make_candidates(caster, prior, preset)
     if len(cands.positions_m) == 0:
         raise LocalizeError(f"no free candidate positions within {preset.radius_m} m of the prior (inside buildings or off the model)")
     t_cand = time.perf_counter() - t0
-    res = exact_search(
-        caster, q, k, cands, n_classes=n, bf_threshold_px=bf_threshold_px, params=params,
-        render=render, pano_res_deg=pano_res_deg, progress=progress,
-    )
+    provider = panoramas if panoramas is not None else RenderedPanoramas(caster)
+    if scorer == "fast":
+        from .search.fast import fast_search
+
+        res = fast_search(q, k, cands, provider, n_classes=n, bf_threshold_px=bf_threshold_px, params=params,
+                          pano_res_deg=pano_res_deg, caster=caster, progress=progress)
+    else:
+        res = exact_search(
+            caster, q, k, cands, n_classes=n, bf_threshold_px=bf_threshold_px, params=params,
+            render=render, pano_res_deg=pano_res_deg, progress=progress, panoramas=panoramas,
+        )
     best = res.best_pose
+    best_scores, best_lik = res.best_scores, res.best_likelihood
+    grid_pose = best
+    if refine:
+        from .search.refine import refine_search
+
+        t_ref = time.perf_counter()
+        rr = refine_search(caster, q, k, res, n_classes=n, bf_threshold_px=bf_threshold_px, params=params)
+        if rr.likelihood >= best_lik:
+            best, best_scores, best_lik = rr.pose, rr.scores, rr.likelihood
+        res.timing_s["refine_s"] = time.perf_counter() - t_ref
     img = caster.perspective(best, k).labels
     valid = (q != VOID) & (img != VOID)
     disagreement = float((q[valid] != img[valid]).mean()) if valid.any() else 1.0
-    status, reason = "ok", ""
-    if not valid.any():
-        status, reason = "failed", "query has no labelled pixels"
-    elif disagreement > LOW_CONFIDENCE_DISAGREEMENT:
-        status = "low_confidence"
-        reason = f"best candidate disagrees with the query on {disagreement:.0%} of pixels (> {LOW_CONFIDENCE_DISAGREEMENT:.0%})"
+    post = posterior_from_search(res, temperature=temperature or DEFAULT_TEMPERATURE, prior=prior,
+                                 prior_accuracy_m=prior_accuracy_m)
+    unc = estimate_uncertainty(post, best.position_m[:2], disagreement=disagreement, valid_pixels=int(valid.sum()),
+                               disagreement_threshold=LOW_CONFIDENCE_DISAGREEMENT)
+    status, reason = unc.status, unc.reason
     pos_model = scene.to_model(np.asarray(best.position_m))
     latlon = geo.latlon_from_local(best.position_m) if geo is not None else None
-    s = res.best_scores
+    s = best_scores
     timing = {"candidates_s": t_cand, **res.timing_s, "total_s": time.perf_counter() - t0}
     return LocalizationResult(
         pose=best, position_model_m=pos_model, latlon_h=latlon, crs=scene.crs,
-        scores={"dice": float(s[0]), "jaccard": float(s[1]), "bf": float(s[2]), "likelihood": res.best_likelihood},
+        scores={"dice": float(s[0]), "jaccard": float(s[1]), "bf": float(s[2]), "likelihood": float(best_lik)},
         status=status, reason=reason, disagreement=disagreement,
         candidates_evaluated=int(cands.n_candidates), search=res, timing_s=timing,
-        preset=str(preset.name), query_labels=q, intrinsics=k, best_labels=img,
+        preset=str(preset.name), query_labels=q, intrinsics=k, best_labels=img, scorer=scorer, grid_pose=grid_pose,
+        uncertainty=unc,
     )
 
 

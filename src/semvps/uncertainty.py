@@ -73,15 +73,20 @@ __all__ = [
     "load_temperature",
 ]
 
-#: Posterior temperature beta (see the module docs): fitted by ``semvps calibrate`` on the
-#: 3 x 30 query evaluation of docs/evaluation.md (paper-imu, Table I parameters).
-DEFAULT_TEMPERATURE = 10.0
+#: Posterior temperature beta (see the module docs), fitted by ``semvps calibrate`` on the
+#: 3 x 30 query evaluation of docs/evaluation.md (paper-imu, Table I parameters, 1 m / 1° grid):
+#: beta = 4 puts the truth inside the 68 % radius in 70 % of the queries (67 % held out); at
+#: beta = 1 the median 68 % radius is 28 m (coverage 84 %), at beta = 30 it is 0.8 m (36 %).
+#: It depends on the grid, the working resolution and the likelihood parameters: refit with
+#: ``semvps calibrate`` when they change.
+DEFAULT_TEMPERATURE = 4.0
 #: Share of disagreeing pixels above which the best match is not trusted (paper §4.4: 20-25 %).
 DISAGREEMENT_THRESHOLD = 0.25
 #: A second mode counts when it lies more than this many grid steps (Chebyshev) from the first.
 MODE_SEPARATION_STEPS = 3
-#: ... and holds more than this share of the posterior mass (within one grid step of it).
-MULTIMODAL_SHARE = 0.15
+#: ... and holds more than this share of the posterior mass (within one grid step of it; at
+#: beta = 4 a threshold of 0.2 flags about half the errors > 5 m and a third of the good matches).
+MULTIMODAL_SHARE = 0.2
 #: 68 % radius of a circular 2-D Gaussian in units of its per-axis sigma: sqrt(-2 ln 0.32).
 R68_PER_SIGMA = math.sqrt(-2.0 * math.log(1.0 - 0.68))
 #: Sub-samples per grid-cell side used to spread a candidate's mass over its cell.

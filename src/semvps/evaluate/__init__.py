@@ -13,7 +13,6 @@ from .calibrate import Calibration, calibrate, calibrate_runs, fit_table_i, fit_
 from .methods import ALL_METHODS, METHODS, resolve_search
 from .montecarlo import MonteCarloResult, breakdown, montecarlo
 from .noise import elastic_distort, parse_noise, segmentation_errors
-from .report import regenerate, summarize, write_report
 from .run import EvaluationResult, evaluate, load_run
 from .scenarios import SCENARIOS, draw_query
 
@@ -21,3 +20,14 @@ __all__ = ["ALL_METHODS", "METHODS", "SCENARIOS", "Calibration", "EvaluationResu
            "calibrate", "calibrate_runs", "draw_query", "elastic_distort", "evaluate", "fit_table_i", "fit_temperature",
            "load_run", "montecarlo", "parse_noise", "regenerate", "resolve_search", "segmentation_errors", "summarize",
            "write_report"]
+
+_REPORT = ("regenerate", "summarize", "write_report")
+
+
+def __getattr__(name):
+    # the report is imported on first use, so that ``python -m semvps.evaluate.report`` runs it fresh
+    if name in _REPORT:
+        from . import report
+
+        return getattr(report, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -7,7 +7,8 @@ estimate and of the IMU); Table I (calibrated Gaussians beside the paper's); the
 posterior's coverage and the status rule; the Monte-Carlo breakdown (Fig. 6); Table V
 style heatmaps.
 
-Regenerate the committed report (about 25-35 minutes on 2 cores)::
+Regenerate the committed report (about 22 minutes on 2 cores from scratch; a rerun keeps
+finished queries and takes about a minute)::
 
     python -m semvps.evaluate.report --regenerate
 
@@ -110,31 +111,38 @@ def _combined_extras(recs: list[dict]) -> dict:
 
 
 def _failure_analysis(recs: list[dict], threshold_m: float = 5.0) -> dict:
-    """Why the combined method's errors above ``threshold_m`` happened.
+    """Why the combined method's errors above ``threshold_m`` happened, one cause each.
 
     * ``outside_search_space``: the truth is outside the disc or the yaw range;
-    * ``metric_prefers_wrong``: the truth is reachable, but the returned pose scores at least
-      as high (eq. 20) as the candidate image at the exact truth: the metric, not the
-      search, picks the wrong place;
-    * ``search_missed``: reachable, and the exact truth scores higher than the returned pose
-      (the matcher did not find a better pose near the truth; partly a grid effect, since the
-      truth is off the 1 m / 1° grid).
+    * ``matcher_missed``: a grid candidate next to the truth (within one step in position and
+      yaw, exact eq. 20: ``near_truth``) scores higher than the returned pose: the search
+      did not find it;
+    * ``grid_limited``: the candidate image at the exact truth (off the grid, and with the true
+      pitch / roll rather than the IMU's) scores higher than the returned pose, but no grid
+      candidate next to it does: the likelihood peak at the truth is narrower than the grid;
+    * ``metric_prefers_wrong``: the returned pose scores at least as high as the exact truth:
+      the metric itself prefers a wrong place (reality ≠ model, repetitive facades).
     """
-    out = {"n": len(recs), "errors_above": 0, "outside_search_space": 0, "metric_prefers_wrong": 0, "search_missed": 0}
+    out = {"n": len(recs), "errors_above": 0, "outside_search_space": 0, "matcher_missed": 0, "grid_limited": 0,
+           "metric_prefers_wrong": 0}
     gaps = []
     for r in recs:
         c = r["methods"].get("combined")
         if not c or c.get("failed"):
             continue
+        near = (r.get("near_truth") or {}).get("likelihood")
         if c["horizontal_error_m"] <= 2.0 and "likelihood" in c:
             gaps.append(r["truth_likelihood"] - c["likelihood"])
         if c["horizontal_error_m"] <= threshold_m:
             continue
         out["errors_above"] += 1
+        L = c.get("likelihood", 0.0)
         if not r.get("truth_in_search_space"):
             out["outside_search_space"] += 1
-        elif r["truth_likelihood"] > c.get("likelihood", 0.0):
-            out["search_missed"] += 1
+        elif near is not None and near > L:
+            out["matcher_missed"] += 1
+        elif r["truth_likelihood"] > L:
+            out["grid_limited"] += 1
         else:
             out["metric_prefers_wrong"] += 1
     out["threshold_m"] = threshold_m
@@ -480,22 +488,25 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
         add(f"| {s} | {_f(x['gnss_mean_error_m'], 1)} | {_f(x['truth_outside_disc'], pct=True)} | {_f(x['truth_outside_yaw_range'], pct=True)} | "
             f"{_f(x['truth_outside_search_space'], pct=True)} | {_f(x['imu_yaw_mae_deg'], 1)} | {_f(x['truth_disagreement'], pct=True)} |")
     add("")
-    add("Why the combined method's errors above 5 m happened (see `report._failure_analysis`): the truth outside the "
-        "search space; the truth reachable but the returned pose scoring at least as high (eq. 20) as the candidate image at "
-        "the exact truth (the metric prefers a wrong place: reality ≠ model, repetitive facades); the truth scoring higher "
-        "but not found (the matcher, or the 1 m / 1° grid, missed it).")
+    add("Why the combined method's errors above 5 m happened, one cause per query (`report._failure_analysis`): the truth "
+        "outside the search space; the **matcher missed** a grid candidate next to the truth (within 1 step in position and "
+        "yaw, scored exactly) that beats the returned pose; **grid-limited**: only the exact truth (off the 1 m / 1° grid, and "
+        "with the true pitch / roll instead of the IMU's) beats the returned pose, the likelihood peak at the truth being "
+        "narrower than the grid; the **metric prefers a wrong pose** (it scores at least as high as the exact truth: reality ≠ model, repetitive "
+        "facades).")
     add("")
-    add("| scenario | queries | errors > 5 m | truth outside search space | metric prefers a wrong pose | matcher missed a better pose | "
+    add("| scenario | queries | errors > 5 m | truth outside search space | matcher missed | grid-limited | metric prefers a wrong pose | "
         "likelihood gap truth − estimate when right (≤ 2 m) |")
-    add("|---|---|---|---|---|---|---|")
+    add("|---|---|---|---|---|---|---|---|")
     for s in [*summary["scenarios"], "all"]:
         fa = g[s]["failures"]
-        add(f"| {s} | {fa['n']} | {fa['errors_above']} | {fa['outside_search_space']} | {fa['metric_prefers_wrong']} | "
-            f"{fa['search_missed']} | {_f(fa['mean_likelihood_gap_when_right'], 3)} |")
+        add(f"| {s} | {fa['n']} | {fa['errors_above']} | {fa['outside_search_space']} | {fa['matcher_missed']} | "
+            f"{fa['grid_limited']} | {fa['metric_prefers_wrong']} | {_f(fa['mean_likelihood_gap_when_right'], 3)} |")
     add("")
-    add("A positive gap when right means the exact truth, off the grid, scores clearly higher than the best grid candidate: "
-        "the 1 m / 1° grid limits the accuracy of correct matches (sub-grid refinement, `semvps.search.refine`, is not part "
-        "of this evaluation).")
+    add("A positive gap when right means the exact truth scores clearly higher than the best grid candidate: the 1 m / 1° "
+        "grid and the IMU's tilt limit the accuracy of correct matches, and where the peak is narrow (close walls: the "
+        "alley) a repetitive facade elsewhere can outscore every grid candidate near the truth. Sub-grid refinement "
+        "(`semvps.search.refine`) or a finer grid is not part of this evaluation.")
     add("")
     add("## Table VI: rotation error (°), mean |error|")
     add("")
@@ -587,6 +598,13 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
             f"{100 * b['lo']:.0f}-{100 * b['hi']:.0f} %: n={b['n']}, median {b['median_error_m']:.1f} m, {100 * b['success']:.0f} % ≤ 5 m"
             for b in bd["regional"]["bins"]) + ".")
         add("")
+        add("Reading it: the regional error and the plain pixel disagreement reproduce the paper's breakdown (positioning is "
+            "mostly good below ~20-25 % and spreads to 10-30 m beyond). The contour error (1 − BF) saturates much earlier at "
+            "our 250-px working width, where the BF threshold is 2.3 px (0.75 % of the diagonal): a displacement of 2-3 px "
+            "already costs half the boundary score while costing little positioning accuracy, so on this axis the breakdown "
+            "appears only at ~50 %. The draws with no distortion but a large error are alley queries where a repetitive "
+            "facade outscores the grid candidates at the truth (see the failure table above).")
+        add("")
         add("Data: `img/eval-montecarlo.csv` (one row per draw) and `img/eval-montecarlo.json`.")
     else:
         add("(no Monte-Carlo run given)")
@@ -646,6 +664,20 @@ def _caveats(summary: dict, mc: dict | None) -> list[str]:
         out.append(f"- **yaw**: mean |error| {_f(y['yaw_mae_deg'], 1)}° (median {_f(y['yaw_median_deg'], 1)}°) vs the goal "
                    f"{GOALS['yaw_deg']:g}°: queries whose IMU yaw error exceeds the ±30° window cannot be recovered and "
                    "wrong-position matches carry wrong yaws; the median is the typical case.")
+    for s_ in summary["scenarios"]:
+        gm = g[s_]["methods"]
+        better = [METHODS[m].label for m in ("dice", "jaccard", "bf", "skyline")
+                  if m in gm and gm[m]["mean"] is not None and gm[m]["mean"] <= gm["combined"]["mean"]]
+        if better:
+            out.append(f"- **{s_}**: the combined method is not better than {', '.join(better)} on the mean "
+                       f"({_f(gm['combined']['mean'])} m vs {', '.join(_f(gm[m]['mean']) for m in ('dice', 'jaccard', 'bf', 'skyline') if METHODS[m].label in better)} m).")
+    st = g["all"]["combined"]
+    if st.get("ok", {}).get("mean") is not None:
+        out.append(f"- **status**: `ok` results still average {_f(st['ok']['mean'])} m ({_f(st.get('ok_precision_5m'), pct=True)} within 5 m); "
+                   f"the rule flags {_f(st.get('bad_flagged_5m'), pct=True)} of the errors above 5 m. Confidently wrong matches (a compact "
+                   "posterior at a repetitive facade in the alley, or around a wrong place when the truth is outside the disc) "
+                   "pass both tests; in the foliage scene the trees of reality alone make correct matches disagree on 25-35 % "
+                   "of the pixels, so the paper's disagreement threshold flags most of them.")
     cov = g["all"]["combined"].get("coverage_68")
     if cov is not None and not (0.60 <= cov <= 0.76):
         out.append(f"- **68 % radius**: coverage {_f(cov, pct=True)} is outside 60-76 % at this run's temperature.")

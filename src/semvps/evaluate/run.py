@@ -138,6 +138,28 @@ def _save_arrays(path: Path, res, q: EvalQuery, est_xy) -> None:
     atomic_write(path, write)
 
 
+def near_truth(q: EvalQuery, cands, model_rc, params: LikelihoodParams, n_classes: int) -> dict | None:
+    """Exact eq. 20 of the grid candidates next to the truth (within one grid step in position
+    and one yaw step in yaw), rendered directly from the model: the best the grid offers at the
+    truth.  None when no candidate is that close (truth outside the search space)."""
+    if not len(cands.positions_m):
+        return None
+    d = np.hypot(*(cands.positions_m[:, :2] - np.asarray(q.truth.position_m[:2])).T)
+    pi = np.flatnonzero(d <= cands.spacing_m + 1e-9)
+    rots = cands.rotations()
+    uy = np.unique(np.round(cands.yaw_deg, 9))
+    ystep = float(np.min(np.abs(np.diff(uy)))) if len(uy) > 1 else 360.0
+    ri = np.flatnonzero(np.abs(wrap_deg(rots[:, 0] - q.truth.yaw_deg)) <= ystep + 1e-9)
+    if not len(pi) or not len(ri):
+        return None
+    imgs = np.stack([model_rc.perspective(cands.pose(int(p), int(r)), q.intrinsics).labels for p in pi for r in ri])
+    sc = QueryScorer(q.query, n_classes=n_classes).score_many(imgs)
+    lik = likelihood(sc, params)
+    b = int(np.argmax(lik))
+    return {"likelihood": float(lik[b]), "scores": {"dice": float(sc[b, 0]), "jaccard": float(sc[b, 1]), "bf": float(sc[b, 2])},
+            "error_m": float(d[pi[b // len(ri)]]), "n": int(len(imgs))}
+
+
 def _run_query(q: EvalQuery, *, model_rc, preset: SearchPreset, methods, search, params: LikelihoodParams,
                temperature: float, run_dir: Path, plots: bool, city_model, n_heatmaps: int = N_HEATMAPS) -> dict:
     from .. import viz
@@ -165,6 +187,7 @@ def _run_query(q: EvalQuery, *, model_rc, preset: SearchPreset, methods, search,
         rec["nearest_candidate_m"] = float(d.min())
     else:
         rec["nearest_candidate_m"] = None
+    rec["near_truth"] = near_truth(q, cands, model_rc, params, n)
     cache = RenderedPanoramas(model_rc, cache_size=16384)
     rec["methods"] = {}
     heat = plots and q.index < n_heatmaps
@@ -217,6 +240,16 @@ def _run_query(q: EvalQuery, *, model_rc, preset: SearchPreset, methods, search,
         rec["methods"]["combined"].update(status="failed", reason="no candidates or no valid query pixels", inside_68=False)
     rec["timing_s"]["total_s"] = time.perf_counter() - t_start
     return rec
+
+
+def _draw(city, sc, i, seed, model_rc, real_rc, working_width_px, query_source, nz) -> EvalQuery:
+    """Query ``i`` of scenario ``sc`` with the run's noise applied (``q.ideal_query`` keeps the undistorted labels)."""
+    q = draw_query(city, sc, i, seed=int(seed), model_caster=model_rc, reality_caster=real_rc,
+                   working_width_px=working_width_px, source=query_source)
+    q.ideal_query = q.query
+    if nz.kind != "ideal":
+        q.query = nz.apply(q.query, query_rng(int(seed), sc, i, stream=1))
+    return q
 
 
 def evaluate(
@@ -295,6 +328,11 @@ def evaluate(
                 path = run_dir / "records" / f"{record_name(sc, i)}.json"
                 if path.exists() and not overwrite:
                     rec = json.loads(path.read_text())
+                    if "near_truth" not in rec:  # records of an earlier version: add the diagnostic
+                        q = _draw(city, sc, i, seed, model_rc, real_rc, working_width_px, query_source, nz)
+                        rec["near_truth"] = near_truth(q, make_candidates(model_rc, q.prior, preset), model_rc, params,
+                                                       city.model.class_set.n)
+                        atomic_write_json(path, rec)
                     if rec.get("methods", {}).get("combined", {}).get("uncertainty", {}).get("posterior", {}).get("temperature") != temperature:
                         rec = recompute_uncertainty(rec, run_dir, temperature)
                         atomic_write_json(path, rec)
@@ -303,13 +341,10 @@ def evaluate(
                     if progress:
                         progress(done, total, f"{sc} #{i} (kept)")
                     continue
-                q = draw_query(city, sc, i, seed=int(seed), model_caster=model_rc, reality_caster=real_rc,
-                               working_width_px=working_width_px, source=query_source)
+                q = _draw(city, sc, i, seed, model_rc, real_rc, working_width_px, query_source, nz)
                 noise_info = {"spec": str(nz)}
                 if nz.kind != "ideal":
-                    ideal_q = q.query
-                    q.query = nz.apply(ideal_q, query_rng(int(seed), sc, i, stream=1))
-                    noise_info.update(segmentation_errors(q.query, ideal_q, city.model.class_set.n))
+                    noise_info.update(segmentation_errors(q.query, q.ideal_query, city.model.class_set.n))
                 rec = _run_query(q, model_rc=model_rc, preset=preset, methods=methods, search=fn, params=params,
                                  temperature=temperature, run_dir=run_dir, plots=plots, city_model=city.model,
                                  n_heatmaps=n_heatmaps)

@@ -79,6 +79,7 @@ class EvalQuery:
     gnss_sigma_m: float  # per-axis sigma the error was drawn with
     imu_yaw_error_deg: float  # prior yaw - truth yaw (wrapped)
     source: str  # "reality" | "model"
+    ideal_query: np.ndarray | None = None  # the labels before any segmentation noise (set by the evaluation)
 
     @property
     def prior_accuracy_m(self) -> float:

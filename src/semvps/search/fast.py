@@ -103,6 +103,7 @@ from .exact import Progress, SearchResult, pano_shape
 from .panoramas import PanoramaProvider, RenderedPanoramas
 
 __all__ = [
+    "Level",
     "FastSchedule",
     "DEFAULT_SCHEDULE",
     "FastSearchResult",
@@ -120,41 +121,71 @@ _MARGIN = 2
 
 
 @dataclass(frozen=True)
-class FastSchedule:
-    """The coarse-to-fine schedule, in degrees and candidate-grid steps (see the module docs)."""
+class Level:
+    """One fast level of the coarse-to-fine cascade.
 
-    coarse_res_deg: float = 4.0  # panorama cell of the coarse level
-    coarse_position_stride: int = 2  # every n-th grid position (in i and j)
-    coarse_yaw_step_deg: float = 4.0  # yaw sampling of the coarse level
-    coarse_tilt_step_deg: float = 4.0  # pitch/roll sampling of the coarse level (0 = all)
-    coarse_metrics: tuple[str, ...] = ("dice", "jaccard", "bf")  # likelihood terms ranking the coarse level
-    n_regions: int = 8  # hypotheses carried from the coarse level to the fine one
-    region_radius_steps: int = 2  # Chebyshev radius (grid steps) of a hypothesis' positions
-    nms_radius_steps: int = 1  # hypotheses this close (and within the yaw half-width) to a kept one are dropped
-    fine_res_deg: float = 2.0  # panorama cell of the fine level
-    fine_yaw_halfwidth_deg: float = 4.0  # yaws within this of a hypothesis are re-scored
-    fine_tilt_step_deg: float = 0.0  # pitch/roll sampling of the fine level (0 = all)
-    final_res_deg: float = 1.0  # panorama cell of the last fast level (0: none)
-    final_candidates: int = 32  # best fine candidates re-scored at the last fast level
-    final_yaw_halfwidth_deg: float = 2.0  # yaws within this of such a candidate are re-scored
+    The first level scores a sub-grid: every ``position_stride``-th grid position (plus any
+    position that sub-grid leaves uncovered), yaws every ``yaw_step_deg`` (0: every grid
+    yaw) and pitch/roll every ``tilt_step_deg`` (0: all).  A later level takes the ``keep``
+    best (position, yaw) hypotheses of the level before it — after greedy non-maximum
+    suppression within ``nms_radius_steps`` grid steps and ``nms_yaw_deg`` when
+    ``nms_radius_steps >= 0`` — and scores every grid position within ``radius_steps``
+    (Chebyshev) of each and every grid yaw within ``yaw_halfwidth_deg`` of its yaw, at the
+    pitch/roll values selected by ``tilt_step_deg``.  ``bf=False`` skips the boundary maps
+    and ranks by the Dice and Jaccard terms of eq. 20 only.
+    """
+
+    res_deg: float
+    bf: bool = True
+    position_stride: int = 1
+    yaw_step_deg: float = 0.0
+    tilt_step_deg: float = 0.0
+    keep: int = 0
+    nms_radius_steps: int = -1
+    nms_yaw_deg: float = 0.0
+    radius_steps: int = 0
+    yaw_halfwidth_deg: float = 0.0
 
     def __post_init__(self) -> None:
-        for k in ("coarse_res_deg", "fine_res_deg"):
-            v = getattr(self, k)
-            if not (v > 0 and 180.0 / v >= 2):
-                raise ValueError(f"FastSchedule.{k} must be in (0, 90], got {v}")
-        if not (self.final_res_deg == 0 or (self.final_res_deg > 0 and 180.0 / self.final_res_deg >= 2)):
-            raise ValueError(f"FastSchedule.final_res_deg must be 0 or in (0, 90], got {self.final_res_deg}")
-        for k in ("coarse_position_stride", "n_regions", "final_candidates"):
-            if int(getattr(self, k)) < 1:
-                raise ValueError(f"FastSchedule.{k} must be >= 1, got {getattr(self, k)}")
-        for k in ("region_radius_steps", "nms_radius_steps", "coarse_yaw_step_deg", "coarse_tilt_step_deg",
-                  "fine_yaw_halfwidth_deg", "fine_tilt_step_deg", "final_yaw_halfwidth_deg"):
+        if not (self.res_deg > 0 and 180.0 / self.res_deg >= 2):
+            raise ValueError(f"Level.res_deg must be in (0, 90], got {self.res_deg}")
+        if int(self.position_stride) < 1:
+            raise ValueError(f"Level.position_stride must be >= 1, got {self.position_stride}")
+        for k in ("yaw_step_deg", "tilt_step_deg", "keep", "radius_steps", "yaw_halfwidth_deg", "nms_yaw_deg"):
             if not getattr(self, k) >= 0:
-                raise ValueError(f"FastSchedule.{k} must be >= 0, got {getattr(self, k)}")
-        bad = [m for m in self.coarse_metrics if m not in ("dice", "jaccard", "bf")]
-        if bad or not self.coarse_metrics:
-            raise ValueError(f"FastSchedule.coarse_metrics must name dice/jaccard/bf, got {self.coarse_metrics}")
+                raise ValueError(f"Level.{k} must be >= 0, got {getattr(self, k)}")
+
+
+@dataclass(frozen=True)
+class FastSchedule:
+    """The coarse-to-fine cascade (paper §5.2): ``levels[0]`` scores a sub-grid, each later
+    level the neighbourhoods of the previous level's best; ``single_res_deg`` is the one
+    level used when ``fast_search(coarse_to_fine=False)`` scores every candidate.
+
+    Default, measured on the synthetic cities (see bench/fast_equivalence.py and the
+    module docs): 4° cells over every 2nd position and every 4° of yaw; its best 48
+    hypotheses re-scored at 2° at the same positions (±4° of yaw); the best 12 of those
+    (suppressing neighbours within 1 step and 4°) expanded to every position within 1
+    step at 2°; the best 32 of that re-scored at 1° (±2°); then ``top_k`` exactly.
+    """
+
+    levels: tuple[Level, ...] = (
+        Level(4.0, position_stride=2, yaw_step_deg=4.0, tilt_step_deg=4.0),
+        Level(2.0, keep=48, nms_radius_steps=0, nms_yaw_deg=4.0, radius_steps=0, yaw_halfwidth_deg=4.0, tilt_step_deg=4.0),
+        Level(2.0, keep=12, nms_radius_steps=1, nms_yaw_deg=4.0, radius_steps=1, yaw_halfwidth_deg=4.0),
+        Level(1.0, keep=32, radius_steps=0, yaw_halfwidth_deg=2.0),
+    )
+    single_res_deg: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not self.levels:
+            raise ValueError("FastSchedule needs at least one level")
+        if not all(isinstance(lv, Level) for lv in self.levels):
+            raise ValueError("FastSchedule.levels must be Level instances")
+        if any(lv.keep < 1 for lv in self.levels[1:]):
+            raise ValueError("every FastSchedule level after the first needs keep >= 1")
+        if not (self.single_res_deg > 0 and 180.0 / self.single_res_deg >= 2):
+            raise ValueError(f"FastSchedule.single_res_deg must be in (0, 90], got {self.single_res_deg}")
 
 
 DEFAULT_SCHEDULE = FastSchedule()
@@ -354,8 +385,9 @@ class _Level:
     as Toeplitz stacks for ``S`` consecutive column shifts."""
 
     def __init__(self, pq: _PreparedQuery, H: int, rotations: list[tuple[float, float, float]], S: int, be: Backend,
-                 step: int = 1):
+                 step: int = 1, with_bf: bool = True):
         self.pq, self.H, self.W, self.S, self.be, self.step = pq, H, 2 * H, S, be, int(step)
+        self.with_bf = bool(with_bf)
         rots = [pq.rotation(*r) for r in rotations]
         self.win = win = _choose_window([pq.indices(r, H) for r in rots], H, 2 * H)
         self.L = win.wf + (S - 1) * self.step
@@ -378,7 +410,7 @@ class _Level:
         # candidate boundary maps reach the GEMM as bit values 2**k: scale the query side by 2**-k
         scale = (0.5 ** np.arange(n)).astype(np.float32)[:, None, None]
         nb = 3 if self.merged else 2
-        per_rot = n * win.R * self.L * S * 4 * (2 + nb + (0 if self.merged else 1))
+        per_rot = n * win.R * self.L * S * 4 * (2 + (nb + (0 if self.merged else 1) if self.with_bf else 0))
         step = max(1, int(_BATCH_BYTES // max(per_rot, 1)))
         self.chunks = []
         R_, wf = win.R, win.wf
@@ -391,15 +423,17 @@ class _Level:
             bd = np.stack(bparts, axis=2)
             st = self.step
             t_oh = _toeplitz(oh.reshape(n, x * 2, R_, wf), S, st)
-            t_bd = _toeplitz(bd.reshape(n, x * nb, R_, wf), S, st)
-            t_bd *= scale
-            t_dl = None
-            if not self.merged:
+            t_bd = t_dl = None
+            if self.with_bf:
+                t_bd = _toeplitz(bd.reshape(n, x * nb, R_, wf), S, st)
+                t_bd *= scale
+            if self.with_bf and not self.merged:
                 t_dl = _toeplitz(Bq[:, sl], S, st)
                 t_dl *= scale
             # the validity stack (for panoramas with void) is built on first use
             va = np.concatenate([Q[:, sl].transpose(1, 0, 2, 3), Wm[sl, None]], axis=1)  # (x, K+1, R, wf)
-            self.chunks.append([a, b, be.asarray(t_oh), be.asarray(t_bd), None if t_dl is None else be.asarray(t_dl), va])
+            self.chunks.append([a, b, be.asarray(t_oh), None if t_bd is None else be.asarray(t_bd),
+                                None if t_dl is None else be.asarray(t_dl), va])
         self._lock = threading.Lock()
 
     def score(self, bands: "_Bands", pos: np.ndarray, n_lo: np.ndarray, n_threads: int = 1) -> np.ndarray:
@@ -433,10 +467,12 @@ class _Level:
         RL = win.R * self.L
         jj = len(pos)
         out = np.zeros((jj, X, S, 3))
-        lab, bnd, dil = bands.windows(pos, np.mod(win.c0 + n_lo, win.W), self.L, with_dilated=not self.merged)
+        bf = self.with_bf
+        lab, bnd, dil = bands.windows(pos, np.mod(win.c0 + n_lo, win.W), self.L, with_dilated=bf and not self.merged,
+                                      with_boundary=bf)
         x_oh = bands.onehot(lab).reshape(n, jj, RL)
-        x_bd = bands.bits(bnd).reshape(n, jj, RL)
-        x_dl = None if self.merged else bands.bits(dil).reshape(n, jj, RL)
+        x_bd = bands.bits(bnd).reshape(n, jj, RL) if bf else None
+        x_dl = bands.bits(dil).reshape(n, jj, RL) if bf and not self.merged else None
         has_void = bool((lab == VOID).any())
         x_va = (lab != VOID).reshape(1, jj, RL).astype(xp.float32) if has_void else None
         nb = 3 if self.merged else 2
@@ -444,16 +480,18 @@ class _Level:
             a, b, t_oh, t_bd, t_dl, t_va = chunk
             x = b - a
             oh = be.to_numpy(xp.matmul(x_oh, t_oh)).reshape(n, jj, x, 2, S).astype(np.float64)
-            bd = be.to_numpy(xp.matmul(x_bd, t_bd)).reshape(n, jj, x, nb, S).astype(np.float64)
-            if self.merged:
-                dl = bd[:, :, :, 2]
-            else:
-                dl = be.to_numpy(xp.matmul(x_dl, t_dl)).reshape(n, jj, x, S).astype(np.float64)
             inter = np.moveaxis(oh[:, :, :, 0], 0, -1)  # (jj, x, S, K)
             nc = np.moveaxis(oh[:, :, :, 1], 0, -1)
-            bc = np.moveaxis(bd[:, :, :, 0], 0, -1)
-            mc = np.moveaxis(bd[:, :, :, 1], 0, -1)
-            mq = np.moveaxis(dl, 0, -1)
+            bc = mc = mq = None
+            if bf:
+                bd = be.to_numpy(xp.matmul(x_bd, t_bd)).reshape(n, jj, x, nb, S).astype(np.float64)
+                if self.merged:
+                    dl = bd[:, :, :, 2]
+                else:
+                    dl = be.to_numpy(xp.matmul(x_dl, t_dl)).reshape(n, jj, x, S).astype(np.float64)
+                bc = np.moveaxis(bd[:, :, :, 0], 0, -1)
+                mc = np.moveaxis(bd[:, :, :, 1], 0, -1)
+                mq = np.moveaxis(dl, 0, -1)
             if x_va is not None:
                 with self._lock:
                     if isinstance(chunk[5], np.ndarray) and chunk[5].ndim == 4:
@@ -481,6 +519,8 @@ def _scores_from_counts(inter, nc, nq, ntot, bq, bc, mq, mc) -> np.ndarray:
         wgt = np.where(ntot[..., None] > 0, nc / ntot[..., None], 0.0)
         dice = (sim_d * wgt).sum(-1)
         jac = (sim_j * wgt).sum(-1)
+        if bc is None:  # a level without boundary maps: BF not computed
+            return np.stack([dice, jac, np.full(dice.shape, np.nan)], axis=-1)
         qp, cp = nq > 0.5, nc > 0.5
         present = qp | cp
         both = qp & cp
@@ -520,6 +560,19 @@ class _Bands:
         else:
             idx = np.mod(cols[0] + np.arange(cols[1]), W)
             lab = be.asarray(np.ascontiguousarray(panos[:, rb0:rb1][:, :, idx]))
+        off = r0 - rb0
+        self.W = W
+        self.width = lab.shape[2]
+        self._ks = be.asarray(np.arange(self.n, dtype=np.uint8)[:, None])
+        self.frac = None if fractions is None else be.asarray(np.ascontiguousarray(fractions[:, :, r0 : r0 + R]))
+        self.lab = lab[:, off : off + R]
+        self.bnd = self.dil = None
+        if level.with_bf:
+            self._boundaries(lab, level, off, R, rd, rb0, rb1)
+
+    def _boundaries(self, lab, level: _Level, off: int, R: int, rd: int, rb0: int, rb1: int) -> None:
+        """Class-bit boundary maps (and their dilation) of the band."""
+        xp, be, cols, m = self.be.xp, self.be, self.cols, level.m_cells
         nv = lab != VOID
         if cols is None:
             e = (lab != xp.roll(lab, -1, axis=2)) & nv & xp.roll(nv, -1, axis=2)  # edge j | j+1 (wraps)
@@ -535,11 +588,7 @@ class _Bands:
         dt = _bit_dtype(self.n)
         # class bits 1 << label where the cell is a boundary (labels there are < n <= 64)
         bits = xp.left_shift(xp.ones((), dt), xp.where(b, lab, 0).astype(dt)) * b.astype(dt)
-        off = r0 - rb0
-        self.lab = lab[:, off : off + R]
         self.bnd = bits[:, off : off + R]
-        self.frac = None if fractions is None else be.asarray(np.ascontiguousarray(fractions[:, :, r0 : r0 + R]))
-        self.dil = None
         if m > 0:
             dil = xp.zeros((lab.shape[0], R, lab.shape[2]), dt)
             half = [math.isqrt(m - dy * dy) for dy in range(rd + 1)]
@@ -555,12 +604,9 @@ class _Bands:
             self.dil = dil
         elif m < 0:
             self.dil = xp.zeros_like(self.bnd)
-        self.W = W
-        self.width = lab.shape[2]
-        self._ks = be.asarray(np.arange(self.n, dtype=np.uint8)[:, None])
         self._masks = be.asarray((np.ones(self.n, dt) << np.arange(self.n, dtype=dt)).astype(dt)[:, None])
 
-    def windows(self, pos: np.ndarray, start: np.ndarray, L: int, with_dilated: bool = True):
+    def windows(self, pos: np.ndarray, start: np.ndarray, L: int, with_dilated: bool = True, with_boundary: bool = True):
         """(J, R, L) windows of the maps: band position ``pos[j]``, columns ``start[j]`` + 0..L-1 (mod W)."""
         xp, W = self.be.xp, self.W
         J = len(pos)
@@ -570,7 +616,7 @@ class _Bands:
             if np.any(start + L > self.width):
                 raise ValueError("internal: a window leaves the candidate band's columns")
             W = 10**9  # never wrap
-        srcs = [self.lab, self.bnd] + ([self.dil if self.dil is not None else self.bnd] if with_dilated else [])
+        srcs = [self.lab] + ([self.bnd] if with_boundary else []) + ([self.dil if self.dil is not None else self.bnd] if with_dilated else [])
         if self.frac is not None:
             fo = xp.empty((self.n, J, R, L), xp.float32)
             for s in np.unique(start).tolist():
@@ -592,26 +638,31 @@ class _Bands:
                 else:
                     cols = self.be.asarray(np.mod(s + np.arange(L), W))
                     o[sel_x] = xp.take(a[p], cols, axis=2)
-        return outs[0], outs[1], outs[2] if with_dilated else None
+        outs = outs + [None] * (3 - len(outs))
+        if not with_boundary:
+            outs = [outs[0], None, None]
+        return outs[0], outs[1], outs[2]
 
     def onehot(self, lab):
         """(J, R, L) labels -> (K, J*R*L) float32 one-hot (or the class fractions' windows)."""
         xp = self.be.xp
         if self.frac is not None:
             return self._frac_w.reshape(self.n, -1)
-        flat = lab.reshape(1, -1)
-        bo = xp.empty((self.n, flat.shape[1]), bool)
-        xp.equal(flat, self._ks, out=bo)
-        return bo.astype(xp.float32)
+        flat = lab.reshape(-1)
+        out = xp.empty((self.n, flat.shape[0]), xp.float32)
+        for k in range(self.n):  # compare and cast in one pass per class
+            xp.equal(flat, k, out=out[k], casting="unsafe")
+        return out
 
     def bits(self, bits):
         """(J, R, L) class bits -> (K, J*R*L) float32 holding 2**k where bit k is set."""
         xp = self.be.xp
-        flat = bits.reshape(1, -1)
-        u = xp.empty((self.n, flat.shape[1]), bits.dtype)
-        xp.bitwise_and(flat, self._masks, out=u)
-        return u.astype(xp.float32)
-
+        flat = bits.reshape(-1)
+        out = xp.empty((self.n, flat.shape[0]), xp.float32)
+        dt = bits.dtype.type
+        for k in range(self.n):
+            xp.bitwise_and(flat, dt(1) << dt(k), out=out[k], casting="unsafe")
+        return out
 
 
 # ----------------------------------------------------------------------------- search
@@ -693,6 +744,7 @@ class _Search:
         self.yaw_ref = float(self.yaws[self.Y // 2])
         self.offsets = np.asarray(wrap_deg(self.yaws - self.yaw_ref), float).reshape(-1)
         self.panorama_s = 0.0
+        self._levels: dict[tuple, _Level] = {}
 
     def panoramas(self, pos_idx: np.ndarray, H: int) -> np.ndarray:
         t = time.perf_counter()
@@ -703,7 +755,8 @@ class _Search:
     def tilt(self, tp: int) -> tuple[float, float]:
         return float(self.pitches[tp // self.Rr]), float(self.rolls[tp % self.Rr])
 
-    def stage(self, res_deg: float, job_pos: np.ndarray, job_nlo: np.ndarray, S: int, yaw_idx: np.ndarray, tps: np.ndarray):
+    def stage(self, res_deg: float, job_pos: np.ndarray, job_nlo: np.ndarray, S: int, yaw_idx: np.ndarray, tps: np.ndarray,
+              with_bf: bool = True):
         """Score jobs at one level. Returns (position index, rotation index, scores (N, 3)) of
         every grid candidate (yaw in ``yaw_idx``, tilt pair in ``tps``) inside a job's window."""
         H = max(2, int(round(180.0 / res_deg)))
@@ -717,7 +770,10 @@ class _Search:
         if step < 1 or np.any((job_nlo - n_m[0]) % step):
             step = 1
         n_out = (S - 1) // step + 1
-        level = _Level(self.pq, H, rotations, n_out, self.be, step)
+        key = (H, tuple(rotations), n_out, step, bool(with_bf))
+        level = self._levels.get(key)
+        if level is None:
+            level = self._levels[key] = _Level(self.pq, H, rotations, n_out, self.be, step, with_bf)
         upos, inv = np.unique(job_pos, return_inverse=True)
         W = 2 * H
         cols = _covering_columns(np.mod(level.win.c0 + job_nlo, W), level.L, W, level.margin_cols)
@@ -756,6 +812,19 @@ def _covering_columns(starts: np.ndarray, L: int, W: int, margin: int) -> tuple[
     return (first - margin) % W, width
 
 
+def _nearest_on_grid(grid_ij: np.ndarray, subset: np.ndarray) -> np.ndarray:
+    """For every grid position, the index into ``subset`` of its nearest subset position."""
+    from scipy.ndimage import distance_transform_edt
+
+    lo = grid_ij.min(axis=0)
+    shape = tuple(grid_ij.max(axis=0) - lo + 1)
+    where = -np.ones(shape, np.int64)
+    where[tuple((grid_ij[subset] - lo).T)] = np.arange(len(subset))
+    _, (ii, jj) = distance_transform_edt(where < 0, return_indices=True)
+    g = grid_ij - lo
+    return where[ii[g[:, 0], g[:, 1]], jj[g[:, 0], g[:, 1]]]
+
+
 def _top_unique(pos: np.ndarray, rot: np.ndarray, lik: np.ndarray, NR: int, k: int) -> np.ndarray:
     """Flat candidate ids (pos * NR + rot) of the k best distinct candidates."""
     flat = pos.astype(np.int64) * NR + rot
@@ -767,20 +836,22 @@ def _top_unique(pos: np.ndarray, rot: np.ndarray, lik: np.ndarray, NR: int, k: i
 
 def _nms(pos: np.ndarray, yaw_idx: np.ndarray, lik: np.ndarray, grid_ij: np.ndarray, offsets: np.ndarray,
          n: int, radius: int, yaw_half: float) -> list[tuple[int, int]]:
-    """Greedy non-maximum suppression of (position, yaw) hypotheses."""
+    """Greedy non-maximum suppression of (position, yaw) hypotheses: repeatedly keep the best
+    remaining one and drop those within ``radius`` grid steps (Chebyshev) and ``yaw_half`` deg."""
     order = np.argsort(-lik, kind="stable")
+    p_ij = np.asarray(grid_ij)[pos[order]]
+    p_off = np.asarray(offsets)[yaw_idx[order]]
+    alive = np.ones(len(order), bool)
     picked: list[tuple[int, int]] = []
-    for i in order.tolist():
-        p, m = int(pos[i]), int(yaw_idx[i])
-        ok = True
-        for pp, mp in picked:
-            if np.abs(grid_ij[p] - grid_ij[pp]).max() <= radius and abs(float(wrap_deg(offsets[m] - offsets[mp]))) <= yaw_half:
-                ok = False
-                break
-        if ok:
-            picked.append((p, m))
-            if len(picked) >= n:
-                break
+    i = 0
+    while len(picked) < n:
+        rest = np.flatnonzero(alive[i:])
+        if not len(rest):
+            break
+        i += int(rest[0])
+        picked.append((int(pos[order[i]]), int(yaw_idx[order[i]])))
+        near = (np.abs(p_ij - p_ij[i]).max(axis=1) <= radius) & (np.abs(wrap_deg(p_off - p_off[i])) <= yaw_half + 1e-9)
+        alive &= ~near
     return picked
 
 
@@ -858,8 +929,8 @@ def _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg,
     sch = schedule
     all_yaw = np.arange(S_.Y)
     all_tp = np.arange(S_.TP)
-    fine_res = sch.fine_res_deg
-    n_stages = 3 if coarse_to_fine else 2
+    levels = list(sch.levels) if coarse_to_fine else [Level(sch.single_res_deg)]
+    n_stages = len(levels) + 1
 
     def columns(yaw_idx, res):
         H = max(2, int(round(180.0 / res)))
@@ -870,76 +941,56 @@ def _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg,
         rt = _subset(S_.Rr, step, roll_step)
         return (pt[:, None] * S_.Rr + rt[None, :]).ravel()
 
-    def window_jobs(res_deg, centres, half_deg):
-        """Jobs (position, first column) whose windows cover ±half_deg around each centre (p, yaw index)."""
-        H = max(2, int(round(180.0 / res_deg)))
-        cell = 180.0 / H
-        S = int(math.ceil(2.0 * half_deg / cell - 1e-9)) + 1
-        jobs = np.array([[p, int(np.floor((S_.offsets[m] - half_deg) / cell + 1e-7))] for p, m in centres], np.int64).reshape(-1, 2)
-        return np.unique(jobs, axis=0), S
+    def level_likelihood(sc, with_bf):
+        """eq. 20 for a level; without BF, the product of the Dice and Jaccard CDFs."""
+        return likelihood(sc, params) if with_bf else likelihood(sc, params, ("dice", "jaccard"))
 
-    coarse = None
-    if coarse_to_fine:
+    ij = np.asarray(candidates.grid_ij)
+    results = []  # per level: (pos, rot, scores, likelihood)
+    first = None  # the first level's sub-grid, for filling never-scored candidates
+    for li, lv in enumerate(levels):
         t0, f0 = time.perf_counter(), S_.panorama_s
-        cpos = _coarse_positions(candidates.grid_ij, int(sch.coarse_position_stride))
-        cyaw = _subset(S_.Y, sch.coarse_yaw_step_deg, yaw_step)
-        ctp = tilt_subset(sch.coarse_tilt_step_deg)
-        n_c = columns(cyaw, sch.coarse_res_deg)
-        lo, S = int(n_c.min()), int(n_c.max() - n_c.min() + 1)
-        cp, cr, cs, info = S_.stage(sch.coarse_res_deg, cpos, np.full(len(cpos), lo), S, cyaw, ctp)
-        cl = likelihood(cs, params)
-        rank = cl if tuple(sch.coarse_metrics) == ("dice", "jaccard", "bf") else likelihood(cs, params, tuple(sch.coarse_metrics))
-        coarse = (cpos, cyaw, ctp, cp, cr, cs, cl)
-        # hypotheses: best over tilts per (position, yaw), thinned by non-maximum suppression
-        m_of = cr // S_.TP
-        key = cp.astype(np.int64) * S_.Y + m_of
-        order = np.argsort(-rank, kind="stable")
-        _, first = np.unique(key[order], return_index=True)
-        sel = order[first]
-        hyps = _nms(cp[sel], m_of[sel], rank[sel], candidates.grid_ij, S_.offsets, int(sch.n_regions),
-                    int(sch.nms_radius_steps), float(sch.fine_yaw_halfwidth_deg))
-        timing["coarse_s"] = time.perf_counter() - t0 - (S_.panorama_s - f0)
-        stats["coarse"] = {**info, "positions": int(len(cpos)), "yaws": int(len(cyaw)), "tilts": int(len(ctp)),
-                           "candidates_scored": int(len(cl)), "regions": [[int(p), int(m)] for p, m in hyps]}
+        tps = tilt_subset(lv.tilt_step_deg)
+        if li == 0:
+            pos0 = _coarse_positions(ij, int(lv.position_stride)) if lv.position_stride > 1 else np.arange(P)
+            yaw0 = _subset(S_.Y, lv.yaw_step_deg, yaw_step) if lv.yaw_step_deg > 0 else all_yaw
+            n_c = columns(yaw0, lv.res_deg)
+            lo, S = int(n_c.min()), int(n_c.max() - n_c.min() + 1)
+            lp, lr, ls, info = S_.stage(lv.res_deg, pos0, np.full(len(pos0), lo), S, yaw0, tps, lv.bf)
+            first = (pos0, yaw0, tps)
+            info = {**info, "positions": int(len(pos0)), "yaws": int(len(yaw0))}
+        else:
+            pp, pr, _, pl = results[-1]
+            m_of = pr // S_.TP
+            key = pp.astype(np.int64) * S_.Y + m_of
+            order = np.argsort(-pl, kind="stable")
+            _, firsts = np.unique(key[order], return_index=True)
+            sel = order[firsts]  # best tilt of each distinct (position, yaw)
+            if lv.nms_radius_steps >= 0:
+                hyps = _nms(pp[sel], m_of[sel], pl[sel], ij, S_.offsets, int(lv.keep), int(lv.nms_radius_steps), float(lv.nms_yaw_deg))
+            else:
+                best = sel[np.argsort(-pl[sel], kind="stable")[: int(lv.keep)]]
+                hyps = [(int(p_), int(m_)) for p_, m_ in zip(pp[best], m_of[best])]
+            centres = [(int(q_), m) for p, m in hyps
+                       for q_ in (np.flatnonzero(np.abs(ij - ij[p]).max(axis=1) <= int(lv.radius_steps)) if lv.radius_steps else [p])]
+            H = max(2, int(round(180.0 / lv.res_deg)))
+            cell = 180.0 / H
+            S = int(math.ceil(2.0 * lv.yaw_halfwidth_deg / cell - 1e-9)) + 1
+            jobs = np.unique(np.array([[p, int(np.floor((S_.offsets[m] - lv.yaw_halfwidth_deg) / cell + 1e-7))]
+                                       for p, m in centres], np.int64).reshape(-1, 2), axis=0)
+            lp, lr, ls, info = S_.stage(lv.res_deg, jobs[:, 0], jobs[:, 1], S, all_yaw, tps, lv.bf)
+            info = {**info, "hypotheses": [[int(p), int(m)] for p, m in hyps]}
+        ll = level_likelihood(ls, lv.bf)
+        results.append((lp, lr, ls, ll))
+        name = f"level{li}_s"
+        timing[name] = time.perf_counter() - t0 - (S_.panorama_s - f0)
+        stats.setdefault("levels", []).append({**info, "bf": lv.bf, "tilts": int(len(tps)),
+                                               "candidates_scored": int(len(np.unique(lp.astype(np.int64) * NR + lr)))})
         if progress:
-            progress(1, n_stages)
-        # fine: every grid position near each hypothesis, a window of yaws around its yaw
-        t0, f0 = time.perf_counter(), S_.panorama_s
-        ij = np.asarray(candidates.grid_ij)
-        centres = [(int(q_), m) for p, m in hyps
-                   for q_ in np.flatnonzero(np.abs(ij - ij[p]).max(axis=1) <= int(sch.region_radius_steps))]
-        jobs, S = window_jobs(fine_res, centres, float(sch.fine_yaw_halfwidth_deg))
-        ftp = tilt_subset(sch.fine_tilt_step_deg)
-        fp, fr, fs, info = S_.stage(fine_res, jobs[:, 0], jobs[:, 1], S, all_yaw, ftp)
-        timing["fine_s"] = time.perf_counter() - t0 - (S_.panorama_s - f0)
-    else:
-        t0, f0 = time.perf_counter(), S_.panorama_s
-        ftp = all_tp
-        n_f = columns(all_yaw, fine_res)
-        lo, S = int(n_f.min()), int(n_f.max() - n_f.min() + 1)
-        fp, fr, fs, info = S_.stage(fine_res, np.arange(P), np.full(P, lo), S, all_yaw, ftp)
-        timing["fine_s"] = time.perf_counter() - t0 - (S_.panorama_s - f0)
-    fl = likelihood(fs, params)
-    stats["fine"] = {**info, "candidates_scored": int(len(np.unique(fp.astype(np.int64) * NR + fr)))}
-    levels = [(fp, fr, fs, fl)]
-    if sch.final_res_deg > 0:
-        # final fast level: the best fine candidates' neighbourhoods in yaw at a finer level
-        t0, f0 = time.perf_counter(), S_.panorama_s
-        best = _top_unique(fp, fr, fl, NR, int(sch.final_candidates))
-        centres = [(int(b // NR), int((b % NR) // S_.TP)) for b in best]
-        jobs, S = window_jobs(sch.final_res_deg, centres, float(sch.final_yaw_halfwidth_deg))
-        gp, gr, gs, info = S_.stage(sch.final_res_deg, jobs[:, 0], jobs[:, 1], S, all_yaw, ftp)
-        gl = likelihood(gs, params)
-        levels.append((gp, gr, gs, gl))
-        stats["final"] = {**info, "candidates_scored": int(len(np.unique(gp.astype(np.int64) * NR + gr)))}
-        timing["final_s"] = time.perf_counter() - t0 - (S_.panorama_s - f0)
-    lp, lr, ls, ll = levels[-1]
+            progress(li + 1, n_stages)
+    lp, lr, ls, ll = results[-1]
     # per level: flat candidate ids (position * NR + rotation) and fast likelihoods, for diagnostics
-    stats["level_values"] = {name: (p_.astype(np.int64) * NR + r_, l_) for name, (p_, r_, _, l_) in zip(("fine", "final"), levels)}
-    if coarse is not None:
-        stats["level_values"]["coarse"] = (coarse[3].astype(np.int64) * NR + coarse[4], coarse[6])
-    if progress:
-        progress(n_stages - 1, n_stages)
+    stats["level_values"] = [(p_.astype(np.int64) * NR + r_, l_) for p_, r_, _, l_ in results]
 
     # exact re-ranking of the top-K fast candidates
     t0, f0 = time.perf_counter(), S_.panorama_s
@@ -950,51 +1001,47 @@ def _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg,
     if progress:
         progress(n_stages, n_stages)
 
-    # every candidate's value: exact > fine > coarse > nearest coarse
+    # every candidate's value: exact > later levels > first level > nearest first-level value
     t0 = time.perf_counter()
     scores = np.zeros((P, NR, 3))
     lik = np.zeros((P, NR))
     stage = np.zeros((P, NR), np.int8)
-    if coarse is not None:
-        from scipy.spatial import cKDTree
-
-        cpos, cyaw, ctp, cp, cr, cs, cl = coarse
+    if coarse_to_fine and first is not None and len(results) > 0:
+        cpos, cyaw, ctp = first
+        cp, cr, cs, cl = results[0]
         nct = len(ctp)
         grid = np.zeros((len(cpos), len(cyaw) * nct, 4))
         pi = np.searchsorted(cpos, cp)
         ri = np.searchsorted(cyaw, cr // S_.TP) * nct + np.searchsorted(ctp, cr % S_.TP)
         grid[pi, ri, :3] = cs
         grid[pi, ri, 3] = cl
-        ij = np.asarray(candidates.grid_ij, float)
-        near_p = cKDTree(ij[cpos]).query(ij)[1]
+        near_p = _nearest_on_grid(ij, cpos)
         near_m = np.argmin(np.abs(wrap_deg(S_.offsets[:, None] - S_.offsets[cyaw][None, :])), axis=1)  # (Y,)
         tp_all = np.arange(S_.TP)
         dt = (S_.pitches[tp_all // S_.Rr][:, None] - S_.pitches[ctp // S_.Rr][None, :]) ** 2 + (
             S_.rolls[tp_all % S_.Rr][:, None] - S_.rolls[ctp % S_.Rr][None, :]) ** 2
         near_t = np.argmin(dt, axis=1)  # (TP,)
         near_r = (near_m[:, None] * nct + near_t[None, :]).ravel()  # rotation r = m * TP + tp
-        g = grid[near_p][:, near_r]
-        scores[:] = g[..., :3]
-        lik[:] = g[..., 3]
-        scores[cp, cr] = cs
-        lik[cp, cr] = cl
-        stage[cp, cr] = 1
-    for lp_, lr_, ls_, ll_ in levels:
+        for a0 in range(0, P, 256):  # in slices: paper-full has ~9 M candidates
+            g = grid[near_p[a0 : a0 + 256]][:, near_r]
+            scores[a0 : a0 + 256] = g[..., :3]
+            lik[a0 : a0 + 256] = g[..., 3]
+    for li_, (lp_, lr_, ls_, ll_) in enumerate(results):
         scores[lp_, lr_] = ls_
         lik[lp_, lr_] = ll_
-        stage[lp_, lr_] = 2
+        stage[lp_, lr_] = 1 if li_ == 0 and coarse_to_fine else 2
     tp_, tr_ = top // NR, top % NR
     scores[tp_, tr_] = ex_scores
     lik[tp_, tr_] = ex_lik
     stage[tp_, tr_] = 3
-    b = int(np.argmax(ex_lik))
+    b_ = int(np.argmax(ex_lik))
     timing["fill_s"] = time.perf_counter() - t0
     timing["panoramas_s"] = S_.panorama_s
     timing["total_s"] = time.perf_counter() - t_start
     timing["search_s"] = timing["total_s"] - S_.panorama_s
     stats["scored_fast"] = int((stage >= 1).sum())
     stats["reranked_ids"] = top.tolist()
-    return FastSearchResult(candidates, scores, lik, int(tp_[b]), int(tr_[b]), timing, stage=stage, stats=stats)
+    return FastSearchResult(candidates, scores, lik, int(tp_[b_]), int(tr_[b_]), timing, stage=stage, stats=stats)
 
 
 def _exact_rerank(S_: _Search, top: np.ndarray, NR: int, H: int, W: int, bf_threshold_px, params):
@@ -1006,14 +1053,13 @@ def _exact_rerank(S_: _Search, top: np.ndarray, NR: int, H: int, W: int, bf_thre
     panos = S_.panoramas(upos, H).reshape(len(upos), -1)
     m, tp = rot // S_.TP, rot % S_.TP
     n_m, phases, ph_idx = _split_offsets(S_.offsets[m], 180.0 / H)
-    base: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
-    imgs = np.empty((len(top), *pq.shape), np.uint8)
-    for i in range(len(top)):
-        key = (int(tp[i]), int(ph_idx[i]))
-        if key not in base:
-            base[key] = pq.indices(pq.rotation(S_.yaw_ref + float(phases[ph_idx[i]]), *S_.tilt(int(tp[i]))), H)
-        ri, ci = base[key]
-        imgs[i] = panos[inv[i]][ri * W + np.mod(ci + n_m[i], W)].reshape(pq.shape)
+    imgs = np.empty((len(top), pq.shape[0] * pq.shape[1]), np.uint8)
+    for key in {(int(a), int(b)) for a, b in zip(tp, ph_idx)}:  # one base lookup per (tilt, yaw phase)
+        sel = np.flatnonzero((tp == key[0]) & (ph_idx == key[1]))
+        ri, ci = pq.indices(pq.rotation(S_.yaw_ref + float(phases[key[1]]), *S_.tilt(key[0])), H)
+        flat = ri[None, :] * W + np.mod(ci[None, :] + n_m[sel, None], W)  # the lookup shifted by whole columns
+        imgs[sel] = np.take_along_axis(panos[inv[sel]], flat, axis=1)
+    imgs = imgs.reshape(len(top), *pq.shape)
     sc = scorer.score_many(imgs)
     return sc, likelihood(sc, params)
 
