@@ -125,3 +125,30 @@ def test_inspect_without_crs_is_a_clear_error(tmp_path):
 
     r = runner.invoke(app, ["inspect", str(shared_path("data", "citymodels", "rotterdam_subset.city.json"))])
     assert r.exit_code == 2 and "no CRS" in r.output
+
+
+def test_build_db_then_localize_with_db(tmp_path):
+    """`semvps build` a small DB, then `localize --db` reads candidates and panoramas from it
+    and returns the pose that rendering on demand returns."""
+    from semvps.citymodel import synthetic
+
+    city = synthetic.make_city("street", 2)
+    xy = city.sample_street_position(np.random.default_rng(1), margin_m=4.0)
+    e, n = (round(float(v)) for v in city.model.to_model(np.array([xy[0], xy[1], 0.0]))[:2])
+    db = tmp_path / "db.zarr"
+    r = run("build", "synthetic:street:2", "--bbox", f"{e - 3},{n - 3},{e + 3},{n + 3}", "--spacing-m", "1", "--out", db)
+    assert r.exit_code == 0, r.output
+    assert run("db", "verify", db).exit_code == 0
+    q = tmp_path / "q.png"
+    assert run("render", "synthetic:street:2", "--position", f"{e},{n}", "--yaw-deg", "75", "--out", q).exit_code == 0
+    outs = []
+    for extra in (["--db", db], []):
+        o = tmp_path / f"r{len(outs)}.json"
+        r = run("localize", "--model", "synthetic:street:2", "--query", q, "--prior-position", f"{e + 1},{n}",
+                "--prior-yaw-deg", "71", "--preset", "tiny", "--json", o, *extra)
+        assert r.exit_code == 0, r.output
+        outs.append(json.loads(o.read_text()))
+    a, b = outs
+    assert a["pose"]["position_model"][:2] == pytest.approx([e, n], abs=0.2)
+    assert a["pose"]["position_model"] == pytest.approx(b["pose"]["position_model"], abs=1e-6)
+    assert a["pose"]["yaw_deg"] == pytest.approx(b["pose"]["yaw_deg"], abs=1e-6)

@@ -19,7 +19,7 @@ from .uncertainty import DEFAULT_TEMPERATURE, Uncertainty, estimate_uncertainty,
 from .render import RayCaster
 from .search.candidates import CandidateSet, SearchPreset, make_candidates
 from .search.exact import Progress, SearchResult, exact_search
-from .search.panoramas import PanoramaProvider, RenderedPanoramas
+from .search.panoramas import FallbackPanoramas, PanoramaProvider, RenderedPanoramas
 
 #: Share of disagreeing pixels between query and best candidate above which the match is
 #: not trusted: the paper finds positioning breaks down at 20-25 % segmentation error (§4.4).
@@ -150,7 +150,7 @@ def localize(
     if len(cands.positions_m) == 0:
         raise LocalizeError(f"no free candidate positions within {preset.radius_m} m of the prior (inside buildings or off the model)")
     t_cand = time.perf_counter() - t0
-    provider = panoramas if panoramas is not None else RenderedPanoramas(caster)
+    provider = RenderedPanoramas(caster) if panoramas is None else FallbackPanoramas(panoramas, RenderedPanoramas(caster))
     if scorer == "fast":
         from .search.fast import fast_search
 
@@ -159,7 +159,7 @@ def localize(
     else:
         res = exact_search(
             caster, q, k, cands, n_classes=n, bf_threshold_px=bf_threshold_px, params=params,
-            render=render, pano_res_deg=pano_res_deg, progress=progress, panoramas=panoramas,
+            render=render, pano_res_deg=pano_res_deg, progress=progress, panoramas=provider,
         )
     best = res.best_pose
     best_scores, best_lik = res.best_scores, res.best_likelihood

@@ -47,25 +47,30 @@ module returns the same answer much faster, in three stages:
      boundary to the common valid domain; here ``bq_k`` and the boundary maps ignore that.
 
    Every term is linear in the candidate maps, so a level evaluates, for a batch of
-   positions and a window of consecutive column shifts, ``(jobs × rows·cols) @
-   (rows·cols × maps·shifts)`` matrix products per class against Toeplitz stacks of the
-   query maps (built once per query and level): all shifts at once, batched over
-   positions, query side precomputed.  (For the ±30° windows used here this measured
-   faster on 2 cores than FFTs along azimuth: the candidate side's transforms dominate
-   and are not shared, whereas the GEMM form reuses the query side across positions.)
+   positions and a window of column shifts, ``(jobs × rows·cols) @ (rows·cols ×
+   maps·shifts)`` matrix products per class against Toeplitz stacks of the query maps
+   (built once per query and level): all shifts at once, batched over positions, the query
+   side precomputed.  An FFT along azimuth was not used: at the measured pocketfft
+   throughput here (1-2 M rows of 96-192 samples per second on 2 cores) the candidate
+   side's transforms (per position, class, map and row; they are not shared) alone would
+   take longer than the whole matrix-product path for ±30° windows.
 
    Yaws are arbitrary: each yaw offset from the reference yaw (the middle of the grid) is
    ``n`` whole columns plus a phase ``φ`` in ``[0, cell)``; the query is binned once per
    phase at the reference yaw ``+ φ``, so every yaw is an integer shift of one binning
-   (no interpolation).
+   (no interpolation).  Each (pitch, roll) pair is its own binning.
 
-2. **Coarse-to-fine** (paper §5.2), :class:`FastSchedule`: a coarse level (4° cells) scores
-   every ``coarse_position_stride``-th grid position (plus any position the sub-grid does
-   not cover, e.g. next to buildings) at every 4° of yaw and the central pitch/roll; the best
-   ``n_regions`` hypotheses (greedy non-maximum suppression over ±``region_radius_steps``
-   positions and ±``mid_yaw_halfwidth_deg``) are re-scored at a finer level (2° cells) at
-   *every* grid position within ``region_radius_steps`` (Chebyshev) and every grid yaw and
-   pitch/roll within ``mid_yaw_halfwidth_deg`` of the hypothesis.
+2. **Coarse-to-fine** (paper §5.2), :class:`FastSchedule` / :class:`Level`: a cascade of
+   levels.  By default: 4° cells over every 2nd grid position (plus positions that sub-grid
+   leaves uncovered) and every 4° of yaw; its best 96 hypotheses re-scored at 2° on the same
+   positions; the best 16 of those expanded to their 3x3 grid neighbourhoods at 2°; the best
+   48 of that re-scored at 1°.  Measured (bench/fast_equivalence.py, 54 queries, small
+   space with exhaustive exact reference): the exhaustive argmax reached the re-ranked set
+   in every query.  Ranking at each level uses eq. 20 with that level's approximate scores;
+   the coarse levels keep BF because on the paper's 40 m space Dice and Jaccard alone rank
+   distant look-alike places (repetitive alleys) too high.  A likelihood peak narrower than
+   the coarse grid (one position whose neighbours one step away score far lower) can be
+   missed: that is the price of not scoring every position.
 
 3. **Exact re-ranking**: the ``top_k`` best candidates of the last fast level are scored by
    :class:`semvps.metrics.QueryScorer` on perspective images gathered from the panoramas
@@ -75,11 +80,16 @@ module returns the same answer much faster, in three stages:
    borders, tested).  The result is the exact scorer's argmax among them.
 
 The returned :class:`FastSearchResult` is a :class:`~semvps.search.exact.SearchResult`:
-``scores``/``likelihood`` cover every candidate so heatmaps work, holding the exact values
-where re-ranked, else the finest fast approximation computed for that candidate, else the
-coarse value of the nearest coarse position/yaw/tilt (``stage`` says which: 0 filled from
-a coarse neighbour, 1 coarse, 2 fine, 3 exact).  The best pose is the exact argmax among the
-re-ranked candidates, *not* the argmax of the array (approximations may exceed it).
+``scores``/``likelihood`` cover every candidate so heatmaps work.  They hold the exact
+values where re-ranked (``stage`` 3), else the finest fast level's approximation that scored
+the candidate (2: a later level, 1: the first level), else the first level's value at the
+nearest first-level position, yaw and pitch/roll (0: never scored itself).  Levels scored
+without BF (``Level(bf=False)``) leave BF as NaN and store the Dice x Jaccard likelihood.
+The best pose is the exact argmax among the re-ranked candidates, *not* the argmax of the
+arrays (approximations may exceed it).
+
+Threads: the numpy backend scores batches of positions in ``n_threads`` threads and keeps
+the BLAS at one thread meanwhile (:func:`semvps.search.backends.limit_blas_threads`).
 """
 
 from __future__ import annotations
@@ -162,18 +172,20 @@ class FastSchedule:
     level the neighbourhoods of the previous level's best; ``single_res_deg`` is the one
     level used when ``fast_search(coarse_to_fine=False)`` scores every candidate.
 
-    Default, measured on the synthetic cities (see bench/fast_equivalence.py and the
-    module docs): 4° cells over every 2nd position and every 4° of yaw; its best 48
-    hypotheses re-scored at 2° at the same positions (±4° of yaw); the best 12 of those
+    Default, chosen by measurement on the synthetic cities (bench/fast_equivalence.py and
+    the module docs): 4° cells over every 2nd position and every 4° of yaw (central
+    pitch/roll); its best 96 (position, yaw) hypotheses (one per position within 4°)
+    re-scored at 2° at the same positions for every yaw within ±4°; the best 16 of those
     (suppressing neighbours within 1 step and 4°) expanded to every position within 1
-    step at 2°; the best 32 of that re-scored at 1° (±2°); then ``top_k`` exactly.
+    step at 2°, pitch/roll every 2°; the best 48 of that re-scored at 1° (±2° of yaw, every
+    pitch/roll); then ``top_k`` exactly.
     """
 
     levels: tuple[Level, ...] = (
         Level(4.0, position_stride=2, yaw_step_deg=4.0, tilt_step_deg=4.0),
-        Level(2.0, keep=48, nms_radius_steps=0, nms_yaw_deg=4.0, radius_steps=0, yaw_halfwidth_deg=4.0, tilt_step_deg=4.0),
-        Level(2.0, keep=12, nms_radius_steps=1, nms_yaw_deg=4.0, radius_steps=1, yaw_halfwidth_deg=4.0),
-        Level(1.0, keep=32, radius_steps=0, yaw_halfwidth_deg=2.0),
+        Level(2.0, keep=96, nms_radius_steps=0, nms_yaw_deg=4.0, yaw_halfwidth_deg=4.0, tilt_step_deg=4.0),
+        Level(2.0, keep=16, nms_radius_steps=1, nms_yaw_deg=4.0, radius_steps=1, yaw_halfwidth_deg=4.0, tilt_step_deg=2.0),
+        Level(1.0, keep=48, yaw_halfwidth_deg=2.0),
     )
     single_res_deg: float = 2.0
 
@@ -193,10 +205,13 @@ DEFAULT_SCHEDULE = FastSchedule()
 
 @dataclass
 class FastSearchResult(SearchResult):
-    """:class:`SearchResult` plus where each value came from and per-stage statistics.
+    """:class:`SearchResult` plus where each value came from and per-level statistics.
 
-    ``stage`` (P, NR) int8: 3 exact (re-ranked), 2 fine fast level, 1 coarse fast level,
-    0 copied from the nearest coarse position/rotation (never scored itself).
+    ``stage`` (P, NR) int8: 3 exact (re-ranked), 2 a later fast level, 1 the first fast
+    level, 0 copied from the nearest first-level position/rotation (never scored itself).
+    ``stats``: counts per level (jobs, cells, candidates scored, hypotheses), the re-ranked
+    candidate ids (``position * NR + rotation``) and, per level, the ids and fast
+    likelihoods it produced (``level_values``, for recall diagnostics).
     """
 
     stage: np.ndarray | None = None
@@ -542,8 +557,7 @@ def _scores_from_counts(inter, nc, nq, ntot, bq, bc, mq, mc) -> np.ndarray:
 class _Bands:
     """Candidate panoramas' label, boundary-bit and dilated-boundary-bit maps on a level's rows."""
 
-    def __init__(self, be: Backend, panos: np.ndarray, level: _Level, fractions: np.ndarray | None = None,
-                 cols: tuple[int, int] | None = None):
+    def __init__(self, be: Backend, panos: np.ndarray, level: _Level, cols: tuple[int, int] | None = None):
         xp = be.xp
         self.be, self.n = be, level.pq.n
         win = level.win
@@ -564,7 +578,6 @@ class _Bands:
         self.W = W
         self.width = lab.shape[2]
         self._ks = be.asarray(np.arange(self.n, dtype=np.uint8)[:, None])
-        self.frac = None if fractions is None else be.asarray(np.ascontiguousarray(fractions[:, :, r0 : r0 + R]))
         self.lab = lab[:, off : off + R]
         self.bnd = self.dil = None
         if level.with_bf:
@@ -617,13 +630,6 @@ class _Bands:
                 raise ValueError("internal: a window leaves the candidate band's columns")
             W = 10**9  # never wrap
         srcs = [self.lab] + ([self.bnd] if with_boundary else []) + ([self.dil if self.dil is not None else self.bnd] if with_dilated else [])
-        if self.frac is not None:
-            fo = xp.empty((self.n, J, R, L), xp.float32)
-            for s in np.unique(start).tolist():
-                sel = np.flatnonzero(start == s)
-                cols = self.be.asarray(np.mod(s + np.arange(L), W))
-                fo[:, self.be.asarray(sel)] = xp.take(self.frac[self.be.asarray(pos[sel])], cols, axis=3).transpose(1, 0, 2, 3)
-            self._frac_w = fo
         outs = [xp.empty((J, R, L), a.dtype) for a in srcs]
         for s in np.unique(start).tolist():
             sel = np.flatnonzero(start == s)
@@ -644,10 +650,8 @@ class _Bands:
         return outs[0], outs[1], outs[2]
 
     def onehot(self, lab):
-        """(J, R, L) labels -> (K, J*R*L) float32 one-hot (or the class fractions' windows)."""
+        """(J, R, L) labels -> (K, J*R*L) float32 one-hot."""
         xp = self.be.xp
-        if self.frac is not None:
-            return self._frac_w.reshape(self.n, -1)
         flat = lab.reshape(-1)
         out = xp.empty((self.n, flat.shape[0]), xp.float32)
         for k in range(self.n):  # compare and cast in one pass per class
@@ -837,22 +841,31 @@ def _top_unique(pos: np.ndarray, rot: np.ndarray, lik: np.ndarray, NR: int, k: i
 def _nms(pos: np.ndarray, yaw_idx: np.ndarray, lik: np.ndarray, grid_ij: np.ndarray, offsets: np.ndarray,
          n: int, radius: int, yaw_half: float) -> list[tuple[int, int]]:
     """Greedy non-maximum suppression of (position, yaw) hypotheses: repeatedly keep the best
-    remaining one and drop those within ``radius`` grid steps (Chebyshev) and ``yaw_half`` deg."""
+    remaining one and drop those within ``radius`` grid steps (Chebyshev) and ``yaw_half`` deg.
+
+    Works on the best ``m`` hypotheses with a pairwise suppression matrix, doubling ``m``
+    until ``n`` are kept or all are used (suppression only ever removes worse ones).
+    """
     order = np.argsort(-lik, kind="stable")
-    p_ij = np.asarray(grid_ij)[pos[order]]
-    p_off = np.asarray(offsets)[yaw_idx[order]]
-    alive = np.ones(len(order), bool)
-    picked: list[tuple[int, int]] = []
-    i = 0
-    while len(picked) < n:
-        rest = np.flatnonzero(alive[i:])
-        if not len(rest):
-            break
-        i += int(rest[0])
-        picked.append((int(pos[order[i]]), int(yaw_idx[order[i]])))
-        near = (np.abs(p_ij - p_ij[i]).max(axis=1) <= radius) & (np.abs(wrap_deg(p_off - p_off[i])) <= yaw_half + 1e-9)
-        alive &= ~near
-    return picked
+    ij = np.asarray(grid_ij)[pos[order]].astype(np.int32)
+    off = np.asarray(offsets)[yaw_idx[order]].astype(np.float32)
+    m = min(len(order), max(64, 4 * n))
+    while True:
+        di = np.abs(ij[:m, None, 0] - ij[None, :m, 0])
+        dj = np.abs(ij[:m, None, 1] - ij[None, :m, 1])
+        dy = np.abs(np.mod(off[:m, None] - off[None, :m] + 180.0, 360.0) - 180.0)
+        sup = (np.maximum(di, dj) <= radius) & (dy <= yaw_half + 1e-4)
+        alive = np.ones(m, bool)
+        picked = []
+        for i in range(m):
+            if alive[i]:
+                picked.append(i)
+                if len(picked) >= n:
+                    break
+                alive &= ~sup[i]
+        if len(picked) >= n or m == len(order):
+            return [(int(pos[order[i]]), int(yaw_idx[order[i]])) for i in picked]
+        m = min(len(order), 2 * m)
 
 
 def fast_search(
@@ -866,7 +879,7 @@ def fast_search(
     roll_deg: float | None = None,
     bf_threshold_px: float | None = None,
     params: LikelihoodParams = PAPER_TABLE_I,
-    top_k: int = 32,
+    top_k: int = 16,
     coarse_to_fine: bool = True,
     pano_res_deg: float = 0.25,
     schedule: FastSchedule = DEFAULT_SCHEDULE,

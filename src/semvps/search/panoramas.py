@@ -47,3 +47,21 @@ class RenderedPanoramas:
     def panoramas(self, positions_m: np.ndarray, height_px: int) -> np.ndarray:
         pos = np.asarray(positions_m, dtype=float).reshape(-1, 3)
         return np.stack([self.panorama(p, height_px) for p in pos]) if len(pos) else np.zeros((0, height_px, 2 * height_px), np.uint8)
+
+
+class FallbackPanoramas:
+    """Read from ``primary`` (a PanoramaDB) where it holds the asked-for height, else ``fallback``.
+
+    A DB built without some pyramid level (``--levels-deg ''``) still serves a search that asks
+    for it: the missing level is ray-cast on demand instead of failing the request.
+    """
+
+    def __init__(self, primary: PanoramaProvider, fallback: PanoramaProvider):
+        self.primary, self.fallback = primary, fallback
+        levels = getattr(primary, "levels", None)  # PanoramaDB.levels: [{"height_px": ..., ...}, ...]
+        self._heights = {int(lv["height_px"]) for lv in levels} if levels else None
+
+    def panoramas(self, positions_m: np.ndarray, height_px: int) -> np.ndarray:
+        if self._heights is not None and int(height_px) not in self._heights:
+            return self.fallback.panoramas(positions_m, height_px)
+        return self.primary.panoramas(positions_m, height_px)

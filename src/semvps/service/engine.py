@@ -614,10 +614,10 @@ class Engine:
         if prep.scorer is not None and "scorer" in self._localize_params:
             kw["scorer"] = prep.scorer
         if self.db is not None:
-            if "panoramas" in self._localize_params:
-                kw["panoramas"] = self.db
-            elif "db" in self._localize_params:
-                kw["db"] = self.db
+            from ..database import candidates_from_db
+
+            kw["panoramas"] = self.db
+            kw["candidates"] = candidates_from_db(self.db, prep.prior, prep.preset)
         progress(0, 0)
         try:
             return localize(self.caster, prep.labels, prep.intrinsics, prep.prior, prep.preset, **kw)
@@ -631,6 +631,9 @@ class Engine:
         q, q_gl = gp.geopose_quaternions(pose.world_from_camera, conv or 0.0)
         lat, lon, h = res.latlon_h if res.latlon_h else (None, None, float(res.position_model_m[2]))
         acc = gp.likelihood_spread(res.search)
+        if getattr(res, "uncertainty", None) is not None:  # the posterior's (semvps.uncertainty), calibrated
+            acc.update(horizontal_m=res.uncertainty.horizontal_accuracy_m, yaw_deg=res.uncertainty.yaw_accuracy_deg,
+                       method="posterior (likelihood^beta x GNSS prior), semvps.uncertainty")
         geopose = None
         if lat is not None and res.status != "failed":
             geopose = {"position": {"lat": lat, "lon": lon, "h": h},
