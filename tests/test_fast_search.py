@@ -124,7 +124,7 @@ def test_fast_search_returns_the_exhaustive_argmax(cities):
         rots = c.rotations()
         assert np.abs(c.grid_ij[b_ex[0]] - c.grid_ij[b_fa[0]]).max() <= 1
         assert abs(wrap_deg(rots[b_ex[1], 0] - rots[b_fa[1], 0])) <= preset.yaw_step_deg + 1e-9
-        for key in ("query_s", "coarse_s", "fine_s", "exact_s", "panoramas_s", "search_s", "total_s"):
+        for key in ("query_s", "level0_s", "level3_s", "exact_s", "panoramas_s", "search_s", "total_s"):
             assert key in fr.timing_s
     assert same >= 5
 
@@ -134,10 +134,11 @@ def test_fast_search_over_pitch_and_roll_and_single_level(cities):
     case, q, k, c, ex, fr = _small_space(cities, "street", 7, preset, 1.0, top_k=48)
     assert c.n_rotations == 7 * 9
     assert (fr.best_position_index, fr.best_rotation_index) == (ex.best_position_index, ex.best_rotation_index)
-    assert fr.stats["fine"]["rotations_binned"] == 9  # every (pitch, roll) pair binned (one yaw phase)
+    assert fr.stats["levels"][0]["tilts"] == 1  # the coarse level: central pitch/roll only
+    assert fr.stats["levels"][-1]["rotations_binned"] == 9  # every (pitch, roll) pair binned (one yaw phase)
     one = fast_search(q, k, c, RenderedPanoramas(cities["street"][1]), n_classes=6, pano_res_deg=1.0, coarse_to_fine=False, top_k=48)
     assert (one.best_position_index, one.best_rotation_index) == (ex.best_position_index, ex.best_rotation_index)
-    assert (one.stage >= 2).all() and "coarse_s" not in one.timing_s
+    assert (one.stage >= 2).all() and "level1_s" not in one.timing_s
     # pitch/roll given: the IMU values replace the grid (paper-imu)
     imu = fast_search(q, k, c, RenderedPanoramas(cities["street"][1]), n_classes=6, pano_res_deg=1.0,
                       pitch_deg=case.prior.pitch_deg, roll_deg=case.prior.roll_deg)

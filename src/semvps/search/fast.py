@@ -890,15 +890,22 @@ def fast_search(
 ) -> FastSearchResult:
     """The search of :func:`~semvps.search.exact.exact_search`, fast (see the module docs).
 
-    ``panoramas`` supplies label panoramas at any height it is asked for (the fast levels ask
-    for 45 and 90 rows by default, the exact re-ranking for ``pano_res_deg``); ``None``
-    renders them from ``caster``.  ``pitch_deg``/``roll_deg``, when given, replace the
-    candidate set's pitch and roll grids by that single IMU value (the paper-imu search);
-    otherwise every (pitch, roll) of the set is searched, each with its own query binning.
-    ``top_k`` candidates are re-scored exactly; ``coarse_to_fine=False`` scores every
-    candidate at the fine level instead of running the coarse level first.  ``n_threads``
+    ``query``: (H, W) uint8 class ids (255 void) at ``intrinsics``' size (the working
+    resolution).  ``panoramas`` supplies label panoramas at any height it is asked for (the
+    default levels ask for 45, 90 and 180 rows, the exact re-ranking for ``pano_res_deg``);
+    ``None`` renders them from ``caster`` (a :class:`~semvps.render.RayCaster`).
+    ``pitch_deg``/``roll_deg``, when given, replace the candidate set's pitch and roll
+    grids by that single IMU value (the paper-imu search); otherwise every (pitch, roll) of
+    the set is searched, each with its own query binning.  The ``top_k`` best candidates of
+    the last fast level are re-scored exactly; ``coarse_to_fine=False`` scores every
+    candidate at ``schedule.single_res_deg`` instead of running the cascade.
+    ``backend``: ``"numpy"`` or ``"cupy"`` (:mod:`semvps.search.backends`).  ``n_threads``
     (default: the CPU count, at most 8) batches of positions are scored in parallel, each
-    with single-threaded BLAS.
+    with single-threaded BLAS.  ``progress(done, total)`` is called after each level.
+
+    ``timing_s``: ``query_s``, ``level<i>_s``, ``exact_s``, ``fill_s`` (excluding the time
+    spent in the panorama provider), ``panoramas_s`` (in the provider: rendering or reading),
+    ``search_s`` (= ``total_s`` - ``panoramas_s``) and ``total_s`` (wall).
     """
     be = get_backend(backend)
     if n_threads is None:
