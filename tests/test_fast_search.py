@@ -17,7 +17,7 @@ from semvps.render import RayCaster
 from semvps.search.backends import BackendUnavailable, get_backend, limit_blas_threads
 from semvps.search.candidates import SearchPreset, make_candidates
 from semvps.search.exact import SearchResult, exact_search
-from semvps.search.fast import FastSchedule, FastSearchResult, _PreparedQuery, fast_search, scan_yaws, shifted_flat_index
+from semvps.search.fast import FastSchedule, FastSearchResult, Level, _PreparedQuery, fast_search, scan_yaws, shifted_flat_index
 from semvps.search.panoramas import RenderedPanoramas
 from semvps.search.refine import refine_pose, refine_search
 
@@ -160,8 +160,12 @@ def test_fast_search_checks_its_inputs(cities):
         fast_search(q, K, c, prov, n_classes=65)
     with pytest.raises(ValueError, match="panoramas"):
         fast_search(q, K, c, None, n_classes=6)
-    with pytest.raises(ValueError, match="fine_res_deg"):
-        FastSchedule(fine_res_deg=0)
+    with pytest.raises(ValueError, match="at least one level"):
+        FastSchedule(levels=())
+    with pytest.raises(ValueError, match="res_deg"):
+        Level(0.0)
+    with pytest.raises(ValueError, match="keep >= 1"):
+        FastSchedule(levels=(Level(4.0), Level(2.0)))
 
 
 def test_backends():
