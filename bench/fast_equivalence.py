@@ -24,6 +24,7 @@ import argparse
 import os
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # see semvps.search.backends.limit_blas_threads
@@ -32,7 +33,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write_json  # noqa: E402
-from search import StoredPanoramas  # noqa: E402
+from search import PyramidPanoramas, StoredPanoramas  # noqa: E402
 
 from semvps import demo  # noqa: E402
 from semvps.camera import Intrinsics  # noqa: E402
@@ -104,13 +105,16 @@ def exhaustive_case(i: int, cities: dict, preset: SearchPreset, pano_res_deg: fl
     return out
 
 
-def compare(case: dict, schedule: FastSchedule, top_k: int, pano_res_deg: float, refine: bool) -> dict:
+def compare(case: dict, schedule: FastSchedule, top_k: int | None, pano_res_deg: float, refine: bool, db_style: bool = False) -> dict:
     c, q, k = case["c"], case["q"], case["k"]
     prov = StoredPanoramas(c.positions_m, case["panos"], fallback=RenderedPanoramas(case["model_rc"], cache_size=1 << 20))
+    if db_style:  # coarse levels block-mode downsampled from the stored panoramas, as the PanoramaDB does
+        prov = PyramidPanoramas(prov, pano_shape(pano_res_deg)[0])
     n = case["model_rc"].scene.class_set.n
-    fast_search(q, k, c, prov, n_classes=n, schedule=schedule, top_k=top_k, pano_res_deg=pano_res_deg)  # renders the fast levels once
+    kw = dict(n_classes=n, schedule=schedule, pano_res_deg=pano_res_deg, **({"top_k": top_k} if top_k else {}))
+    fast_search(q, k, c, prov, **kw)  # renders the fast levels once
     t = time.perf_counter()
-    fr = fast_search(q, k, c, prov, n_classes=n, schedule=schedule, top_k=top_k, pano_res_deg=pano_res_deg)
+    fr = fast_search(q, k, c, prov, **kw)
     wall = time.perf_counter() - t
     ep, er = case["ex_best"]
     fp, frr = fr.best_position_index, fr.best_rotation_index
@@ -141,6 +145,11 @@ def compare(case: dict, schedule: FastSchedule, top_k: int, pano_res_deg: float,
         row["refined_error_m"], row["refined_error_yaw_deg"] = _errors(rr.pose, truth)
         row["refine_s"], row["refine_evals"] = rr.time_s, rr.n_evaluations
         row["refine_lik_gain"] = rr.likelihood - rr.start_likelihood
+        rt = refine_search(case["model_rc"], q, k, fr, n_classes=n, tilt=True)
+        row["refined_tilt_error_m"], row["refined_tilt_error_yaw_deg"] = _errors(rt.pose, truth)
+        row["refined_tilt_error_pitch_deg"] = abs(rt.pose.pitch_deg - truth.pitch_deg)
+        row["grid_error_pitch_deg"] = abs(fr.best_pose.pitch_deg - truth.pitch_deg)
+        row["refine_tilt_s"] = rt.time_s
     return row
 
 
@@ -165,9 +174,13 @@ def summarize(rows: list[dict]) -> dict:
         if v:
             s[f"median_fine_corr_{name}"] = float(np.median(v))
     if rows and "refined_error_m" in rows[0]:
-        s["mean_refined_error_m"] = float(np.mean([r["refined_error_m"] for r in rows]))
-        s["mean_refined_error_yaw_deg"] = float(np.mean([r["refined_error_yaw_deg"] for r in rows]))
+        for key in ("refined_error_m", "refined_error_yaw_deg", "refined_tilt_error_m", "refined_tilt_error_yaw_deg",
+                    "grid_error_pitch_deg", "refined_tilt_error_pitch_deg"):
+            s[f"mean_{key}"] = float(np.mean([r[key] for r in rows]))
+        for key in ("grid_error_m", "refined_error_m", "refined_tilt_error_m"):
+            s[f"median_{key}"] = float(np.median([r[key] for r in rows]))
         s["median_refine_s"] = float(np.median([r["refine_s"] for r in rows]))
+        s["median_refine_tilt_s"] = float(np.median([r["refine_tilt_s"] for r in rows]))
     by = {}
     for sc in SCENARIOS:
         rs = [r for r in rows if r["scenario"] == sc]
@@ -185,9 +198,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--yaw-range-deg", type=float, default=20.0)
     ap.add_argument("--yaw-step-deg", type=float, default=2.0)
     ap.add_argument("--pano-res-deg", type=float, default=0.25)
-    ap.add_argument("--top-k", type=int, default=32)
+    ap.add_argument("--top-k", type=int, default=None, help="default: fast_search's")
     ap.add_argument("--cache", type=Path, default=None)
     ap.add_argument("--no-refine", action="store_true")
+    ap.add_argument("--db-style", action="store_true",
+                    help="fast levels block-mode downsampled from the 0.25° panoramas (as semvps.database stores them) "
+                         "instead of rendered at their own resolution")
     ap.add_argument("--name", default="fast_equivalence")
     a = ap.parse_args(argv)
     preset = SearchPreset("equivalence", a.radius_m, 1.0, a.yaw_range_deg, a.yaw_step_deg, altitude="prior")
@@ -195,15 +211,16 @@ def main(argv=None) -> dict:
     rows = []
     for i in range(a.n_queries):
         case = exhaustive_case(i, cities, preset, a.pano_res_deg, a.cache, a.n_cities)
-        row = compare(case, DEFAULT_SCHEDULE, a.top_k, a.pano_res_deg, not a.no_refine)
+        row = compare(case, DEFAULT_SCHEDULE, a.top_k, a.pano_res_deg, not a.no_refine, a.db_style)
         rows.append(row)
         print(f"q{i:02d} {row['scenario']:7s} same={row['same']!s:5} off={row['grid_steps_off']} steps/{row['yaw_off_deg']:.0f}° "
               f"fine={row['argmax_reached_fine']!s:5} reranked={row['argmax_reranked']!s:5} fast={row['fast_wall_s'] * 1e3:.0f} ms "
               f"exact={row['exhaustive_exact_s']:.1f} s err {row['grid_error_m']:.2f} m/{row['grid_error_yaw_deg']:.2f}°"
-              + (f" -> {row['refined_error_m']:.2f} m/{row['refined_error_yaw_deg']:.2f}°" if "refined_error_m" in row else ""), flush=True)
+              + (f" -> {row['refined_error_m']:.2f} m/{row['refined_error_yaw_deg']:.2f}° (with tilt {row['refined_tilt_error_m']:.2f} m/"
+                 f"{row['refined_tilt_error_yaw_deg']:.2f}°)" if "refined_error_m" in row else ""), flush=True)
     s = summarize(rows)
     print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in s.items()})
-    p = write_json(a.name, {"config": {**vars(a), "cache": str(a.cache), "preset": preset.__dict__, "schedule": DEFAULT_SCHEDULE.__dict__},
+    p = write_json(a.name, {"config": {**vars(a), "cache": str(a.cache), "preset": preset.__dict__, "schedule": asdict(DEFAULT_SCHEDULE)},
                             "summary": s, "queries": rows})
     print(f"wrote {p}")
     for _, rc, rr in cities.values():

@@ -30,7 +30,7 @@ import statistics
 import sys
 import time
 import tracemalloc
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +67,31 @@ class StoredPanoramas:
         return self.fallback.panoramas(pos, height_px)
 
 
+class PyramidPanoramas:
+    """Coarse heights block-mode downsampled from ``base_height`` panoramas of ``base`` (a
+    PanoramaProvider), as the PanoramaDB builds its pyramid (``semvps.db.layout.downsample_labels``);
+    other heights pass through.  Results are cached per position and height."""
+
+    def __init__(self, base, base_height: int):
+        from semvps.db.layout import downsample_labels
+
+        self.base, self.base_height, self._down = base, int(base_height), downsample_labels
+        self._cache: dict[tuple, np.ndarray] = {}
+
+    def panoramas(self, positions_m: np.ndarray, height_px: int) -> np.ndarray:
+        h = int(height_px)
+        pos = np.asarray(positions_m, float).reshape(-1, 3)
+        if h >= self.base_height or self.base_height % h:
+            return self.base.panoramas(pos, h)
+        keys = [StoredPanoramas._key(p) + (h,) for p in pos]
+        miss = [i for i, k in enumerate(keys) if k not in self._cache]
+        if miss:
+            down = self._down(self.base.panoramas(pos[miss], self.base_height), self.base_height // h)
+            for i, d in zip(miss, down):
+                self._cache[keys[i]] = d
+        return np.stack([self._cache[k] for k in keys])
+
+
 def _timed_fast(fast_search, args, kw, repeat: int):
     ts, res = [], None
     for _ in range(repeat):
@@ -84,6 +109,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--sample-positions", type=int, default=12, help="positions (x all rotations) timed exactly")
     ap.add_argument("--top-k", type=int, default=None)
     ap.add_argument("--no-full", action="store_true", help="skip paper-full")
+    ap.add_argument("--provider", choices=("rendered", "db-style"), default="rendered",
+                    help="rendered: every level ray-cast at its own resolution (RenderedPanoramas); db-style: the fast "
+                         "levels block-mode downsampled from 0.25° panoramas as semvps.database stores them")
     a = ap.parse_args(argv)
 
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -112,7 +140,8 @@ def main(argv=None) -> dict:
         n = city.model.class_set.n
         P, NR = len(cands.positions_m), cands.n_rotations
         print(f"paper-imu: {P} positions x {NR} rotations = {cands.n_candidates} candidates, query {k.width}x{k.height}")
-        prov = RenderedPanoramas(model_rc, cache_size=1 << 20)
+        rendered = RenderedPanoramas(model_rc, cache_size=1 << 20)
+        prov = rendered if a.provider == "rendered" else PyramidPanoramas(rendered, pano_shape(0.25)[0])
         kw = dict(n_classes=n, pano_res_deg=0.25)
         if a.top_k:
             kw["top_k"] = a.top_k
@@ -121,7 +150,7 @@ def main(argv=None) -> dict:
         first = fast_search(q, k, cands, prov, **kw)
         t_first = time.perf_counter() - t
         render_s = first.timing_s["panoramas_s"]
-        print(f"first call {t_first:.2f} s, of which rendering {render_s:.2f} s ({prov.rendered} panoramas)")
+        print(f"first call {t_first:.2f} s, of which rendering {render_s:.2f} s ({rendered.rendered} panoramas, provider {a.provider})")
         med, ts, res = _timed_fast(fast_search, (q, k, cands, prov), kw, a.repeat)
         tracemalloc.start()
         fast_search(q, k, cands, prov, **kw)
@@ -139,10 +168,10 @@ def main(argv=None) -> dict:
         out["paper_imu"] = {
             "positions": P, "rotations": NR, "candidates": int(cands.n_candidates),
             "fast_wall_s_median": med, "fast_wall_s_runs": ts, "fast_stage_s": stages,
-            "rendering_s": render_s, "panoramas_rendered": int(prov.rendered),
+            "provider": a.provider, "rendering_s": render_s, "panoramas_rendered": int(rendered.rendered),
             "peak_traced_mib": peak / 2**20, "process_max_rss_mib": rss_mb,
             "stats": {kk: v for kk, v in res.stats.items() if kk not in ("level_values", "reranked_ids")},
-            "error_m": err_m, "error_yaw_deg": err_yaw, "schedule": DEFAULT_SCHEDULE.__dict__,
+            "error_m": err_m, "error_yaw_deg": err_yaw, "schedule": asdict(DEFAULT_SCHEDULE),
         }
 
         # exhaustive exact on a random sample of positions, extrapolated

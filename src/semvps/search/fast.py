@@ -302,9 +302,11 @@ class _PreparedQuery:
 def _level_indices(az: np.ndarray, el: np.ndarray, H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
     """Nearest panorama cell of each ray: PerspectiveLUT's row_index / col_index."""
     rows = (90.0 - el) * H / 180.0 - 0.5
-    cols = np.mod((az + 180.0) * W / 360.0, W) - 0.5
+    x = (az + 180.0) * W / 360.0  # in [0, W] for az in [-180, 180]: np.mod(x, W) only maps W to 0
+    cols = np.where(x >= W, x - W, x) - 0.5
     ri = np.clip(np.floor(rows + 0.5), 0, H - 1).astype(np.int64)
-    ci = np.mod(np.floor(cols + 0.5), W).astype(np.int64)
+    ci = np.floor(cols + 0.5).astype(np.int64)
+    ci[ci >= W] -= W
     return ri, ci
 
 
