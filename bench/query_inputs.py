@@ -98,20 +98,20 @@ def summarize(errs: list[tuple[float, float]]) -> dict:
     return {"n": len(e), "mean_m": float(e[:, 0].mean()), "median_m": float(np.median(e[:, 0])), "mean_yaw_deg": float(e[:, 1].mean())}
 
 
-def run(n_queries: int = 10, seed: int = 0, preset_name: str = "small") -> dict:
+def run(n_queries: int = 10, seed: int = 0, preset_name: str = "paper-imu", prior_error_m: float = 8.0) -> dict:
     preset = get_preset(preset_name)
     city = synthetic.make_city("street", seed)
     rng = np.random.default_rng(seed)
     phone = Intrinsics.from_fov(120, 1000, 750)
     narrow = Intrinsics(2380.0, 2380.0, 1232.0, 1028.0, 2464, 2056)
-    out: dict = {"scene": "street", "seed": seed, "preset": preset_name}
+    out: dict = {"scene": "street", "seed": seed, "preset": preset_name, "prior_error_max_m": prior_error_m, "scorer": "fast + refine"}
     void_e, others_e, dyn_share = [], [], []
     phone_e, narrow_e = [], []
     with tempfile.TemporaryDirectory() as td, RayCaster(city.model) as model_rc, RayCaster(with_void(city.reality, {d.object_id for d in city.dynamic_objects})) as real_rc:
         mapping = Path(td) / "dyn_others.toml"
         mapping.write_text(DYNAMIC_AS_OTHERS_TOML)
         for i, truth in enumerate(draw_poses(city, rng, n_queries)):
-            prior = perturb(rng, truth)
+            prior = perturb(rng, truth, err_m=prior_error_m, yaw_err_deg=20.0)
             png = Path(td) / f"q{i}.png"
             rgb = cityscapes_query(city, truth, phone)
             Image.fromarray(rgb).save(png)
@@ -138,9 +138,10 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--queries", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--preset", default="small")
+    ap.add_argument("--preset", default="paper-imu")
+    ap.add_argument("--prior-error-m", type=float, default=8.0, help="prior position error drawn uniformly in a disc of this radius")
     a = ap.parse_args()
-    out = run(a.queries, a.seed, a.preset)
+    out = run(a.queries, a.seed, a.preset, a.prior_error_m)
     v, o = out["cityscapes_dynamic_as_void"], out["cityscapes_dynamic_as_others"]
     print(f"Cityscapes queries ({v['n']}, {out['dynamic_pixel_share_mean']:.1%} of pixels people/cars): dynamic as void "
           f"mean {v['mean_m']:.2f} m (median {v['median_m']:.2f}), as others mean {o['mean_m']:.2f} m (median {o['median_m']:.2f}); "
