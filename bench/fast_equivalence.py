@@ -16,6 +16,13 @@ and the pose error against the truth of the grid pose and of the refined pose
 Run: ``.venv/bin/python bench/fast_equivalence.py [--n-queries 54] [--cache DIR]``
 (writes bench/results/fast_equivalence.json).  ``--cache`` keeps each query's exhaustive
 result and panoramas so the fast side can be re-run cheaply (e.g. with another schedule).
+
+``--paper-imu N`` instead measures the coarse-to-fine recall on the paper's own space
+(40 m / 1 m, ±30° / 1°, up to ~4800 positions), where exhaustive exact scoring is not
+affordable (~100 s of scoring and ~15 min of 0.25° rendering per query).  Its reference is
+a PROXY: every candidate scored by the 1° fast level (``coarse_to_fine=False``; in the
+small study that level ranked the exhaustive argmax within its top 6 every time) and its
+best 64 re-scored exactly.  Writes bench/results/fast_recall_paper_imu.json.
 """
 
 from __future__ import annotations
@@ -190,6 +197,77 @@ def summarize(rows: list[dict]) -> dict:
     return s
 
 
+def paper_imu_recall(n: int, cache: Path | None, db_style: bool) -> dict:
+    """Fast search vs the proxy reference on the paper-imu space (see the module docs)."""
+    from semvps.search.candidates import PRESETS
+
+    pr = PRESETS["paper-imu"]
+    k_full = Intrinsics.from_fov(120.0, 1000, 750)
+    cities: dict = {}
+    rows = []
+    for i in range(n):
+        sc, seed = SCENARIOS[i % 3], i // 3
+        if (sc, seed) not in cities:
+            city = synthetic.make_city(sc, seed)
+            cities[(sc, seed)] = (city, RayCaster(city.model), RayCaster(demo.dynamic_as_void(city.reality)))
+        city, mrc, rrc = cities[(sc, seed)]
+        case = demo.draw_case(city, rrc, mrc, pr, np.random.default_rng(500 + i), k_full, sc)
+        q, k = to_working_resolution(case.query_full, k_full, 250)
+        c = make_candidates(mrc, case.prior, pr)
+        f = cache / f"r{i:02d}.npz" if cache else None
+        t_render = 0.0
+        if f is not None and f.exists():
+            z = np.load(f)
+            store, ref = {int(h): z[f"h{h}"] for h in (45, 90, 180)}, tuple(int(v) for v in z["ref"])
+        else:
+            t = time.perf_counter()
+            store = {h: np.stack([mrc.panorama(p, h).labels for p in c.positions_m]) for h in (45, 90, 180)}
+            t_render = time.perf_counter() - t
+            ref = None
+        prov = StoredPanoramas(c.positions_m, store, fallback=RenderedPanoramas(mrc, cache_size=1 << 20))
+        if ref is None:
+            r = fast_search(q, k, c, prov, n_classes=6, coarse_to_fine=False, schedule=FastSchedule(single_res_deg=1.0), top_k=64)
+            ref = (r.best_position_index, r.best_rotation_index)
+            if f is not None:
+                f.parent.mkdir(parents=True, exist_ok=True)
+                np.savez_compressed(f, ref=np.array(ref), **{f"h{h}": v for h, v in store.items()})
+        if db_style:
+            prov = PyramidPanoramas(prov, 180)  # 4° and 2° block-mode downsampled from the 1° renders
+        fast_search(q, k, c, prov, n_classes=6)
+        t = time.perf_counter()
+        fr = fast_search(q, k, c, prov, n_classes=6)
+        wall = time.perf_counter() - t
+        NR = c.n_rotations
+        # the reference's exact likelihood, for the loss (re-score it exactly)
+        from semvps.search.fast import _exact_rerank, _PreparedQuery, _Search, get_backend  # noqa: PLC0415
+        from semvps.likelihood import PAPER_TABLE_I  # noqa: PLC0415
+
+        S_ = _Search(_PreparedQuery(q, k, 6, None), c, prov, get_backend(), 1)
+        ref_lik = float(_exact_rerank(S_, np.array([ref[0] * NR + ref[1]]), NR, 720, 1440, None, PAPER_TABLE_I)[1][0])
+        rots = c.rotations()
+        row = {"scenario": sc, "city_seed": seed, "positions": int(len(c.positions_m)), "candidates": int(c.n_candidates),
+               "same": bool((fr.best_position_index, fr.best_rotation_index) == ref),
+               "grid_steps_off": int(np.abs(c.grid_ij[fr.best_position_index] - c.grid_ij[ref[0]]).max()),
+               "yaw_off_deg": abs(float(wrap_deg(rots[fr.best_rotation_index, 0] - rots[ref[1], 0]))),
+               "reference_exact_lik": ref_lik, "fast_exact_lik": fr.best_likelihood,
+               "reference_reranked": bool(fr.stage[ref] == 3), "fast_wall_s": wall, "render_s": t_render}
+        row["grid_error_m"], row["grid_error_yaw_deg"] = _errors(fr.best_pose, case.truth)
+        rows.append(row)
+        print(f"paper-imu q{i:02d} {sc:7s} {row['positions']} positions: same={row['same']!s:5} off={row['grid_steps_off']} steps/"
+              f"{row['yaw_off_deg']:.0f}° exact lik fast {row['fast_exact_lik']:.4f} vs reference {ref_lik:.4f}; "
+              f"fast {wall * 1e3:.0f} ms", flush=True)
+    for _, a_, b_ in cities.values():
+        a_.close()
+        b_.close()
+    s = {"n_queries": len(rows), "same_as_reference_pct": 100.0 * sum(r["same"] for r in rows) / len(rows),
+         "reference_reranked_pct": 100.0 * sum(r["reference_reranked"] for r in rows) / len(rows),
+         "max_exact_likelihood_loss": max(r["reference_exact_lik"] - r["fast_exact_lik"] for r in rows),
+         "fast_better_than_reference": sum(r["fast_exact_lik"] > r["reference_exact_lik"] + 1e-12 for r in rows),
+         "median_fast_wall_s": float(np.median([r["fast_wall_s"] for r in rows])),
+         "reference": "PROXY: all candidates at the 1-degree fast level, its best 64 re-scored exactly"}
+    return {"summary": s, "queries": rows}
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--n-queries", type=int, default=54)
@@ -205,7 +283,15 @@ def main(argv=None) -> dict:
                     help="fast levels block-mode downsampled from the 0.25° panoramas (as semvps.database stores them) "
                          "instead of rendered at their own resolution")
     ap.add_argument("--name", default="fast_equivalence")
+    ap.add_argument("--paper-imu", type=int, default=0, metavar="N",
+                    help="instead: recall on N queries of the paper-imu space against a proxy reference (see the docs)")
     a = ap.parse_args(argv)
+    if a.paper_imu:
+        res = paper_imu_recall(a.paper_imu, a.cache, a.db_style)
+        print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in res["summary"].items()})
+        name = "fast_recall_paper_imu" + ("_db_style" if a.db_style else "")
+        print(f"wrote {write_json(name, {'config': {**vars(a), 'cache': str(a.cache), 'schedule': asdict(DEFAULT_SCHEDULE)}, **res})}")
+        return res["summary"]
     preset = SearchPreset("equivalence", a.radius_m, 1.0, a.yaw_range_deg, a.yaw_step_deg, altitude="prior")
     cities: dict = {}
     rows = []

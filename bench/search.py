@@ -214,7 +214,7 @@ def main(argv=None) -> dict:
                                  "fast_wall_s_runs": tsf, "fast_stage_s": rf.timing_s,
                                  "exhaustive_extrapolated_s": per_cand * fc.n_candidates,
                                  "ratio_exhaustive_over_fast": per_cand * fc.n_candidates / medf}
-    p = write_json("search", out)
+    p = write_json("search" if a.provider == "rendered" else "search_db_style", out)
     print(f"wrote {p}")
     return out
 

@@ -124,7 +124,7 @@ def test_fast_search_returns_the_exhaustive_argmax(cities):
         rots = c.rotations()
         assert np.abs(c.grid_ij[b_ex[0]] - c.grid_ij[b_fa[0]]).max() <= 1
         assert abs(wrap_deg(rots[b_ex[1], 0] - rots[b_fa[1], 0])) <= preset.yaw_step_deg + 1e-9
-        for key in ("query_s", "level0_s", "level3_s", "exact_s", "panoramas_s", "search_s", "total_s"):
+        for key in ("query_s", "level0_s", f"level{len(fr.stats['levels']) - 1}_s", "exact_s", "panoramas_s", "search_s", "total_s"):
             assert key in fr.timing_s
     assert same >= 5
 
@@ -199,3 +199,25 @@ def test_refinement_moves_towards_an_off_grid_truth(cities):
     fr = fast_search(q, k, c, RenderedPanoramas(model_rc), n_classes=6, pano_res_deg=0.5)
     rs = refine_search(model_rc, q, k, fr, n_classes=6, max_evaluations=40)
     assert rs.likelihood >= fr.best_likelihood - 1e-12
+
+
+def test_cascade_helpers():
+    from semvps.search.fast import _coarse_positions, _covering_columns, _merge_windows, _nms
+
+    rng = np.random.default_rng(0)
+    i, j = np.meshgrid(np.arange(-6, 7), np.arange(-6, 7), indexing="ij")
+    ij = np.column_stack([i.ravel(), j.ravel()])
+    ij = ij[rng.random(len(ij)) > 0.3]  # holes, as buildings leave
+    sub = _coarse_positions(ij, 2)
+    d = np.abs(ij[:, None, :] - ij[None, sub, :]).max(axis=2).min(axis=1)
+    assert d.max() <= 1  # every position within one step of the sub-grid
+    jobs = np.array([[3, 10], [3, 12], [3, 20], [5, 0]])
+    merged, S = _merge_windows(jobs, 5)
+    assert merged.tolist() == [[3, 10], [3, 20], [5, 0]] and S == 7
+    for p, a in jobs:  # every original window inside a merged one
+        assert any(mp == p and ma <= a and a + 5 <= ma + S for mp, ma in merged)
+    assert _covering_columns(np.array([350, 5]), 10, 360, 1) == (349, 27)
+    assert _covering_columns(np.arange(0, 360, 30), 40, 360, 1) is None
+    picked = _nms(np.array([0, 1, 2]), np.array([0, 0, 0]), np.array([0.9, 0.8, 0.7]),
+                  np.array([[0, 0], [1, 0], [5, 5]]), np.zeros(1), 3, 1, 4.0)
+    assert picked == [(0, 0), (2, 0)]  # position 1 is within a step of position 0

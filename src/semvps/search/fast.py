@@ -62,15 +62,19 @@ module returns the same answer much faster, in three stages:
 
 2. **Coarse-to-fine** (paper §5.2), :class:`FastSchedule` / :class:`Level`: a cascade of
    levels.  By default: 4° cells over every 2nd grid position (plus positions that sub-grid
-   leaves uncovered) and every 4° of yaw; its best 96 hypotheses re-scored at 2° on the same
-   positions; the best 16 of those expanded to their 3x3 grid neighbourhoods at 2°; the best
-   48 of that re-scored at 1°.  Measured (bench/fast_equivalence.py, 54 queries, small
-   space with exhaustive exact reference): the exhaustive argmax reached the re-ranked set
-   in every query.  Ranking at each level uses eq. 20 with that level's approximate scores;
-   the coarse levels keep BF because on the paper's 40 m space Dice and Jaccard alone rank
-   distant look-alike places (repetitive alleys) too high.  A likelihood peak narrower than
-   the coarse grid (one position whose neighbours one step away score far lower) can be
-   missed: that is the price of not scoring every position.
+   leaves uncovered) and every 4° of yaw; its best 32 (position, yaw) hypotheses (after
+   non-maximum suppression within one grid step and 4°) expanded to their 3x3 grid
+   neighbourhoods at 2° (yaws within ±4°, every 2°); the best 48 candidates of that
+   re-scored at 1° (every yaw within ±2°); the best ``top_k`` = 16 re-scored exactly (the
+   reference's rank at the 1° level was at most 6 in all 66 measured queries).  Each level ranks by eq. 20 on its
+   approximate scores; the coarse levels keep BF because on the paper's 40 m space Dice and
+   Jaccard alone rank distant look-alike places (repetitive alleys) too high.  Measured
+   (bench/fast_equivalence.py): on 54 queries of a small space with the exhaustive exact
+   search as reference, the exhaustive argmax was re-ranked, and returned, every time; on
+   12 paper-imu queries (up to 4770 positions) against a proxy reference, 11 of 12 (the
+   miss: an ambiguous query, best exact likelihood 0.23, the fast pick 0.21).  A peak
+   narrower than the coarse grid (one position whose neighbours one step away all score
+   far lower) can be missed: the price of not scoring every position.
 
 3. **Exact re-ranking**: the ``top_k`` best candidates of the last fast level are scored by
    :class:`semvps.metrics.QueryScorer` on perspective images gathered from the panoramas
@@ -126,6 +130,9 @@ __all__ = [
 MAX_CLASSES = 64
 #: Budget for one batch of expanded candidate maps / one Toeplitz stack (bytes).
 _BATCH_BYTES = 48 << 20
+#: A level's jobs x window cells below which it runs in one thread (measured on the
+#: project's 2-vCPU machine: splitting smaller levels costs more than it gains).
+_PARALLEL_CELLS = 400_000
 #: Extra panorama cells kept around the query's footprint.
 _MARGIN = 2
 
@@ -135,8 +142,9 @@ class Level:
     """One fast level of the coarse-to-fine cascade.
 
     The first level scores a sub-grid: every ``position_stride``-th grid position (plus any
-    position that sub-grid leaves uncovered), yaws every ``yaw_step_deg`` (0: every grid
-    yaw) and pitch/roll every ``tilt_step_deg`` (0: all).  A later level takes the ``keep``
+    position that sub-grid leaves uncovered).  Every level scores the grid's yaws every
+    ``yaw_step_deg`` (0: every grid yaw, counted from the middle one) and pitch/roll every
+    ``tilt_step_deg`` (0: all).  A later level takes the ``keep``
     best (position, yaw) hypotheses of the level before it — after greedy non-maximum
     suppression within ``nms_radius_steps`` grid steps and ``nms_yaw_deg`` when
     ``nms_radius_steps >= 0`` — and scores every grid position within ``radius_steps``
@@ -174,17 +182,16 @@ class FastSchedule:
 
     Default, chosen by measurement on the synthetic cities (bench/fast_equivalence.py and
     the module docs): 4° cells over every 2nd position and every 4° of yaw (central
-    pitch/roll); its best 96 (position, yaw) hypotheses (one per position within 4°)
-    re-scored at 2° at the same positions for every yaw within ±4°; the best 16 of those
-    (suppressing neighbours within 1 step and 4°) expanded to every position within 1
-    step at 2°, pitch/roll every 2°; the best 48 of that re-scored at 1° (±2° of yaw, every
-    pitch/roll); then ``top_k`` exactly.
+    pitch/roll); its best 32 (position, yaw) hypotheses, suppressing neighbours within one
+    grid step and 4°, expanded to their 3x3 grid neighbourhoods at 2° for the yaws within
+    ±4° every 2° (pitch/roll every 2°); the best 48 candidates of that re-scored at 1° for
+    every yaw within ±2° and every pitch/roll; then ``top_k`` exactly.
     """
 
     levels: tuple[Level, ...] = (
         Level(4.0, position_stride=2, yaw_step_deg=4.0, tilt_step_deg=4.0),
-        Level(2.0, keep=96, nms_radius_steps=0, nms_yaw_deg=4.0, yaw_halfwidth_deg=4.0, tilt_step_deg=4.0),
-        Level(2.0, keep=16, nms_radius_steps=1, nms_yaw_deg=4.0, radius_steps=1, yaw_halfwidth_deg=4.0, tilt_step_deg=2.0),
+        Level(2.0, keep=32, nms_radius_steps=1, nms_yaw_deg=4.0, radius_steps=1, yaw_halfwidth_deg=4.0, yaw_step_deg=2.0,
+              tilt_step_deg=2.0),
         Level(1.0, keep=48, yaw_halfwidth_deg=2.0),
     )
     single_res_deg: float = 2.0
@@ -274,6 +281,7 @@ class _PreparedQuery:
         self.within = _within_bits(q, n, self.m_max)
         self.f_px = 0.5 * (intrinsics.fx + intrinsics.fy)
         self._rays = None
+        self._rays32 = None
         self._rot: dict[tuple, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         self._idx: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
 
@@ -285,17 +293,30 @@ class _PreparedQuery:
             hit = self._idx[key] = _level_indices(rot[1], rot[2], H, 2 * H)
         return hit
 
-    def rotation(self, yaw_deg: float, pitch_deg: float, roll_deg: float):
-        """(R, az, el) of every pixel ray for a camera rotation, as the exact lookup computes them."""
-        key = (round(float(yaw_deg), 9), round(float(pitch_deg), 9), round(float(roll_deg), 9))
+    def rotation(self, yaw_deg: float, pitch_deg: float, roll_deg: float, precise: bool = True):
+        """(R, az, el) of every pixel ray for a camera rotation.
+
+        ``precise``: float64, the same expressions as the exact lookup (PerspectiveLUT), for
+        the exact re-ranking and :func:`scan_yaws`; otherwise float32 (the fast levels: an
+        angle off by ~1e-5° moves a ray to the neighbouring cell only at a cell border).
+        """
+        key = (round(float(yaw_deg), 9), round(float(pitch_deg), 9), round(float(roll_deg), 9), bool(precise))
         hit = self._rot.get(key)
         if hit is None:
-            if self._rays is None:
-                self._rays = self.intrinsics.rays_in_camera()
-            R = _rounded_rotation(*key)
-            # same expressions as PerspectiveLUT / equirect_coords_from_dirs
-            az, el = azimuth_elevation_from_dirs(self._rays @ R.T)
-            hit = self._rot[key] = (R, az.ravel(), el.ravel())
+            R = _rounded_rotation(*key[:3])
+            if precise:
+                if self._rays is None:
+                    self._rays = self.intrinsics.rays_in_camera()
+                az, el = azimuth_elevation_from_dirs(self._rays @ R.T)  # as equirect_coords_from_dirs
+                hit = (R, az.ravel(), el.ravel())
+            else:
+                if self._rays32 is None:
+                    self._rays32 = self.intrinsics.rays_in_camera().reshape(-1, 3).astype(np.float32)
+                d = self._rays32 @ R.T.astype(np.float32)
+                az = np.degrees(np.arctan2(d[:, 0], d[:, 1]))
+                el = np.degrees(np.arcsin(np.clip(d[:, 2], -1.0, 1.0)))
+                hit = (R, az, el)
+            self._rot[key] = hit
         return hit
 
 
@@ -328,15 +349,15 @@ class _Window:
     wf: int
 
 
-def _choose_window(indices: list[tuple[np.ndarray, np.ndarray]], H: int, W: int) -> _Window:
+def _choose_window(indices: list[tuple[np.ndarray, np.ndarray]], H: int, W: int, margin: int = _MARGIN) -> _Window:
     rmin = min(int(r.min()) for r, _ in indices)
     rmax = max(int(r.max()) for r, _ in indices)
-    r0, r1 = max(0, rmin - _MARGIN), min(H, rmax + _MARGIN + 1)
+    r0, r1 = max(0, rmin - margin), min(H, rmax + margin + 1)
     occ = np.zeros(W, bool)
     for _, c in indices:
         occ[c] = True
     grown = occ.copy()
-    for d in range(1, _MARGIN + 1):
+    for d in range(1, margin + 1):
         grown |= np.roll(occ, d) | np.roll(occ, -d)
     if grown.all():
         return _Window(H, W, r0, r1 - r0, 0, W)
@@ -388,13 +409,17 @@ def _query_maps(pq: _PreparedQuery, rot, win: _Window):
 def _toeplitz(maps: np.ndarray, S: int, step: int = 1) -> np.ndarray:
     """maps (K, X, R, wf) -> (K, R*L, X*S) with [k, (r, i), (x, s)] = maps[k, x, r, i - s*step],
     L = wf + (S - 1) * step: the query maps for S column shifts ``step`` apart."""
+    from numpy.lib.stride_tricks import as_strided
+
     K, X, R, wf = maps.shape
-    L = wf + (S - 1) * step
-    out = np.zeros((K, R, L, X, S), np.float32)
-    m = maps.transpose(0, 2, 3, 1)
-    for s in range(S):
-        out[:, :, s * step : s * step + wf, :, s] = m
-    return out.reshape(K, R * L, X * S)
+    pad = (S - 1) * step
+    L = wf + pad
+    z = np.zeros((K, X, R, wf + 2 * pad), np.float32)
+    z[..., pad : pad + wf] = maps
+    st = z.strides
+    # view[k, x, r, i, s] = z[k, x, r, pad + i - s*step] (zero outside the map)
+    v = as_strided(z[..., pad:], shape=(K, X, R, L, S), strides=(st[0], st[1], st[2], st[3], -step * st[3]), writeable=False)
+    return np.ascontiguousarray(v.transpose(0, 2, 3, 1, 4)).reshape(K, R * L, X * S)
 
 
 class _Level:
@@ -402,11 +427,14 @@ class _Level:
     as Toeplitz stacks for ``S`` consecutive column shifts."""
 
     def __init__(self, pq: _PreparedQuery, H: int, rotations: list[tuple[float, float, float]], S: int, be: Backend,
-                 step: int = 1, with_bf: bool = True):
+                 step: int = 1, with_bf: bool = True, precise: bool = False):
         self.pq, self.H, self.W, self.S, self.be, self.step = pq, H, 2 * H, S, be, int(step)
         self.with_bf = bool(with_bf)
-        rots = [pq.rotation(*r) for r in rotations]
-        self.win = win = _choose_window([pq.indices(r, H) for r in rots], H, 2 * H)
+        rots = [pq.rotation(*r, precise=precise) for r in rotations]
+        # cells at least a pixel wide hold a pixel centre wherever their centre is in the image:
+        # one cell of margin around the binned footprint is enough there
+        px_deg = math.degrees(1.0 / max(pq.intrinsics.fx, pq.intrinsics.fy))
+        self.win = win = _choose_window([pq.indices(r, H) for r in rots], H, 2 * H, 1 if 180.0 / H >= px_deg else _MARGIN)
         self.L = win.wf + (S - 1) * self.step
         n = pq.n
         # dilation radius: the pixel threshold as an angle at the image centre, in cells
@@ -428,11 +456,11 @@ class _Level:
         scale = (0.5 ** np.arange(n)).astype(np.float32)[:, None, None]
         nb = 3 if self.merged else 2
         per_rot = n * win.R * self.L * S * 4 * (2 + (nb + (0 if self.merged else 1) if self.with_bf else 0))
-        step = max(1, int(_BATCH_BYTES // max(per_rot, 1)))
+        rots_per_chunk = max(1, int(_BATCH_BYTES // max(per_rot, 1)))
         self.chunks = []
         R_, wf = win.R, win.wf
-        for a in range(0, X, step):
-            b = min(X, a + step)
+        for a in range(0, X, rots_per_chunk):
+            b = min(X, a + rots_per_chunk)
             x = b - a
             sl = slice(a, b)
             oh = np.stack([Q[:, sl], np.broadcast_to(Wm[None, sl], Q[:, sl].shape)], axis=2)  # (K, x, 2, R, wf)
@@ -460,6 +488,8 @@ class _Level:
         J = len(pos)
         out = np.zeros((J, X, S, 3))
         jstep = max(1, int(_BATCH_BYTES // (n * RL * 4 * 2)))
+        if J * RL < _PARALLEL_CELLS:  # too little work to gain from threads
+            n_threads = 1
         n_chunks = max(int(n_threads), -(-J // jstep))
         bounds = np.linspace(0, J, n_chunks + 1).round().astype(int)
         work = [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
@@ -579,7 +609,6 @@ class _Bands:
         off = r0 - rb0
         self.W = W
         self.width = lab.shape[2]
-        self._ks = be.asarray(np.arange(self.n, dtype=np.uint8)[:, None])
         self.lab = lab[:, off : off + R]
         self.bnd = self.dil = None
         if level.with_bf:
@@ -588,16 +617,22 @@ class _Bands:
     def _boundaries(self, lab, level: _Level, off: int, R: int, rd: int, rb0: int, rb1: int) -> None:
         """Class-bit boundary maps (and their dilation) of the band."""
         xp, be, cols, m = self.be.xp, self.be, self.cols, level.m_cells
-        nv = lab != VOID
+        nv = (lab != VOID) if bool((lab == VOID).any()) else None  # rendered panoramas have no void
         if cols is None:
-            e = (lab != xp.roll(lab, -1, axis=2)) & nv & xp.roll(nv, -1, axis=2)  # edge j | j+1 (wraps)
+            e = lab != xp.roll(lab, -1, axis=2)  # edge j | j+1 (wraps)
+            if nv is not None:
+                e &= nv & xp.roll(nv, -1, axis=2)
             b = e | xp.roll(e, 1, axis=2)
         else:  # no wrap: the outer columns are margin only
-            e = (lab[:, :, 1:] != lab[:, :, :-1]) & nv[:, :, 1:] & nv[:, :, :-1]
+            e = lab[:, :, 1:] != lab[:, :, :-1]
+            if nv is not None:
+                e &= nv[:, :, 1:] & nv[:, :, :-1]
             b = xp.zeros(lab.shape, bool)
             b[:, :, 1:] |= e
             b[:, :, :-1] |= e
-        ev = (lab[:, 1:] != lab[:, :-1]) & nv[:, 1:] & nv[:, :-1]
+        ev = lab[:, 1:] != lab[:, :-1]
+        if nv is not None:
+            ev &= nv[:, 1:] & nv[:, :-1]
         b[:, 1:] |= ev
         b[:, :-1] |= ev
         dt = _bit_dtype(self.n)
@@ -619,7 +654,6 @@ class _Bands:
             self.dil = dil
         elif m < 0:
             self.dil = xp.zeros_like(self.bnd)
-        self._masks = be.asarray((np.ones(self.n, dt) << np.arange(self.n, dtype=dt)).astype(dt)[:, None])
 
     def windows(self, pos: np.ndarray, start: np.ndarray, L: int, with_dilated: bool = True, with_boundary: bool = True):
         """(J, R, L) windows of the maps: band position ``pos[j]``, columns ``start[j]`` + 0..L-1 (mod W)."""
@@ -630,7 +664,7 @@ class _Bands:
             start = np.mod(np.asarray(start) - self.cols[0], W)
             if np.any(start + L > self.width):
                 raise ValueError("internal: a window leaves the candidate band's columns")
-            W = 10**9  # never wrap
+            W = 10**9  # the held range never wraps: take plain slices
         srcs = [self.lab] + ([self.bnd] if with_boundary else []) + ([self.dil if self.dil is not None else self.bnd] if with_dilated else [])
         outs = [xp.empty((J, R, L), a.dtype) for a in srcs]
         for s in np.unique(start).tolist():
@@ -818,6 +852,25 @@ def _covering_columns(starts: np.ndarray, L: int, W: int, margin: int) -> tuple[
     return (first - margin) % W, width
 
 
+def _merge_windows(jobs: np.ndarray, S: int) -> tuple[np.ndarray, int]:
+    """Jobs (position, first column) of S-column windows -> fewer jobs with one common, longer
+    window: per position, windows starting within S - 1 columns of a group's first are merged
+    (a window of up to 2S - 1 columns), which reads each position's maps once instead of
+    once per overlapping window."""
+    jobs = np.unique(jobs, axis=0)  # sorted by position, then first column
+    out, extra = [], 0
+    i = 0
+    while i < len(jobs):
+        p, a = jobs[i]
+        j = i
+        while j + 1 < len(jobs) and jobs[j + 1, 0] == p and jobs[j + 1, 1] - a <= S - 1:
+            j += 1
+        extra = max(extra, int(jobs[j, 1] - a))
+        out.append((p, a))
+        i = j + 1
+    return np.array(out, np.int64).reshape(-1, 2), S + extra
+
+
 def _nearest_on_grid(grid_ij: np.ndarray, subset: np.ndarray) -> np.ndarray:
     """For every grid position, the index into ``subset`` of its nearest subset position."""
     from scipy.ndimage import distance_transform_edt
@@ -998,9 +1051,11 @@ def _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg,
             H = max(2, int(round(180.0 / lv.res_deg)))
             cell = 180.0 / H
             S = int(math.ceil(2.0 * lv.yaw_halfwidth_deg / cell - 1e-9)) + 1
-            jobs = np.unique(np.array([[p, int(np.floor((S_.offsets[m] - lv.yaw_halfwidth_deg) / cell + 1e-7))]
-                                       for p, m in centres], np.int64).reshape(-1, 2), axis=0)
-            lp, lr, ls, info = S_.stage(lv.res_deg, jobs[:, 0], jobs[:, 1], S, all_yaw, tps, lv.bf)
+            jobs = np.array([[p, int(np.floor((S_.offsets[m] - lv.yaw_halfwidth_deg) / cell + 1e-7))]
+                             for p, m in centres], np.int64).reshape(-1, 2)
+            jobs, S = _merge_windows(jobs, S)
+            yaws = _subset(S_.Y, lv.yaw_step_deg, yaw_step) if lv.yaw_step_deg > 0 else all_yaw
+            lp, lr, ls, info = S_.stage(lv.res_deg, jobs[:, 0], jobs[:, 1], S, yaws, tps, lv.bf)
             info = {**info, "hypotheses": [[int(p), int(m)] for p, m in hyps]}
         ll = level_likelihood(ls, lv.bf)
         results.append((lp, lr, ls, ll))
@@ -1072,7 +1127,7 @@ def _exact_rerank(S_: _Search, top: np.ndarray, NR: int, H: int, W: int, bf_thre
     scorer = QueryScorer(pq.q, n_classes=pq.n, threshold_px=bf_threshold_px)
     pos, rot = top // NR, top % NR
     upos, inv = np.unique(pos, return_inverse=True)
-    panos = S_.panoramas(upos, H).reshape(len(upos), -1)
+    panos = np.ascontiguousarray(S_.panoramas(upos, H)).reshape(-1)
     m, tp = rot // S_.TP, rot % S_.TP
     n_m, phases, ph_idx = _split_offsets(S_.offsets[m], 180.0 / H)
     imgs = np.empty((len(top), pq.shape[0] * pq.shape[1]), np.uint8)
@@ -1080,7 +1135,7 @@ def _exact_rerank(S_: _Search, top: np.ndarray, NR: int, H: int, W: int, bf_thre
         sel = np.flatnonzero((tp == key[0]) & (ph_idx == key[1]))
         ri, ci = pq.indices(pq.rotation(S_.yaw_ref + float(phases[key[1]]), *S_.tilt(key[0])), H)
         flat = ri[None, :] * W + np.mod(ci[None, :] + n_m[sel, None], W)  # the lookup shifted by whole columns
-        imgs[sel] = np.take_along_axis(panos[inv[sel]], flat, axis=1)
+        imgs[sel] = np.take(panos, flat + (inv[sel] * (H * W))[:, None])
     imgs = imgs.reshape(len(top), *pq.shape)
     sc = scorer.score_many(imgs)
     return sc, likelihood(sc, params)
@@ -1117,11 +1172,11 @@ def scan_yaws(
     lo, S = int(n_m.min()), int(n_m.max() - n_m.min() + 1)
     N = len(panos)
     if S <= 2 * len(yaws):  # one window of consecutive shifts per panorama
-        level = _Level(pq, H, [(ref + float(p), pitch_deg, roll_deg) for p in phases], S, be)
+        level = _Level(pq, H, [(ref + float(p), pitch_deg, roll_deg) for p in phases], S, be, precise=True)
         sc = level.score(_Bands(be, panos, level), np.arange(N), np.full(N, lo))  # (N, n_phases, S, 3)
         return sc[:, ph_idx, n_m - lo]
     # sparse yaws: one single-shift job per (panorama, yaw)
-    level = _Level(pq, H, [(ref + float(p), pitch_deg, roll_deg) for p in phases], 1, be)
+    level = _Level(pq, H, [(ref + float(p), pitch_deg, roll_deg) for p in phases], 1, be, precise=True)
     Y = len(yaws)
     sc = level.score(_Bands(be, panos, level), np.repeat(np.arange(N), Y), np.tile(n_m, N))  # (N*Y, n_phases, 1, 3)
     return sc.reshape(N, Y, -1, 3)[:, np.arange(Y), ph_idx]

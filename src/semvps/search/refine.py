@@ -144,12 +144,17 @@ def refine_search(
     """
     c = result.candidates
     lik = np.asarray(result.likelihood)
+    flat = lik.ravel()
     stage = getattr(result, "stage", None)
-    cand = lik.copy()
-    if stage is not None:
-        cand = np.where(stage == 3, cand, -np.inf)
-    order = np.argsort(-cand, axis=None, kind="stable")[: max(1, int(n_starts))]
-    order = [o for o in order if np.isfinite(cand.flat[o])] or [result.best_position_index * lik.shape[1] + result.best_rotation_index]
+    n = max(1, int(n_starts))
+    if stage is not None:  # a fast search: only the exactly re-ranked values are exact
+        ids = np.flatnonzero(np.asarray(stage).ravel() == 3)
+    else:
+        ids = np.argpartition(-flat, min(n, flat.size) - 1)[:n] if flat.size > n else np.arange(flat.size)
+    order = ids[np.argsort(-flat[ids], kind="stable")][:n].tolist()
+    best_id = result.best_position_index * lik.shape[1] + result.best_rotation_index
+    if best_id not in order:  # the search's own answer always starts a refinement
+        order = [best_id] + order[: n - 1]
     yaw_step = float(np.median(np.abs(np.diff(c.yaw_deg)))) if len(c.yaw_deg) > 1 else 1.0
     scorer = QueryScorer(np.asarray(query), n_classes=n_classes, threshold_px=bf_threshold_px)
     best: RefineResult | None = None
