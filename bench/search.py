@@ -16,9 +16,12 @@ paper-imu space (40 m disc at 1 m, ±30° yaw at 1°, pitch/roll from the IMU pr
 * the ratio of the two, and the same fast search over paper-full (±3° pitch and roll at 1°:
   49 query binnings at the fine levels).
 
-Run: ``.venv/bin/python bench/search.py [--repeat 5] [--sample-positions 12]``
-(writes bench/results/search.json).  OpenBLAS is limited to one thread per batch (see
-:func:`semvps.search.backends.limit_blas_threads`); the fast search uses its own threads.
+Run: ``.venv/bin/python bench/search.py [--repeat 5] [--sample-positions 12]
+[--provider rendered|db-style]`` (writes bench/results/search.json, or search_db_style.json:
+the fast levels block-mode downsampled from 0.25° panoramas as semvps.database stores
+them).  OpenBLAS is limited to one thread per batch (see
+:func:`semvps.search.backends.limit_blas_threads`); the fast search uses its own threads
+for the big first level only (on this project's 2-vCPU machine they gain little).
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-# (StoredPanoramas below is also imported by bench/fast_equivalence.py)
+# (StoredPanoramas and PyramidPanoramas below are also imported by bench/fast_equivalence.py)
 
 
 class StoredPanoramas:
