@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .load import ModelError, PolygonSoup
+from .load import ModelError, PolygonSoup, read_model_bytes
 
 _SURFACE_DEPTH = {"MultiSurface": 1, "CompositeSurface": 1, "Solid": 2, "MultiSolid": 3, "CompositeSolid": 3}
 
@@ -58,17 +58,7 @@ def _load_json(path: Path, text: str, where: str):
 
 
 def _read_text(path: Path) -> str:
-    try:
-        raw = path.read_bytes()
-    except OSError as e:
-        raise ModelError(f"{path}: cannot be read: {e}") from None
-    if raw[:2] == b"\x1f\x8b":
-        import gzip
-
-        try:
-            raw = gzip.decompress(raw)
-        except (OSError, EOFError) as e:
-            raise ModelError(f"{path}: broken gzip data: {e}") from None
+    raw = read_model_bytes(path)
     try:
         return raw.decode("utf-8-sig")
     except UnicodeDecodeError as e:

@@ -58,6 +58,22 @@ class ModelError(ValueError):
 _MAX_WARNINGS_PER_KIND = 20
 
 
+def read_model_bytes(path: Path) -> bytes:
+    """A model file's bytes, gunzipped when gzip-compressed; ModelError naming the file otherwise."""
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as e:
+        raise ModelError(f"{path}: cannot be read: {e}") from None
+    if raw[:2] == b"\x1f\x8b":
+        import gzip
+
+        try:
+            raw = gzip.decompress(raw)
+        except (OSError, EOFError) as e:
+            raise ModelError(f"{path}: broken gzip data: {e}") from None
+    return raw
+
+
 class Warnings:
     """Warnings by kind: every one counted, the first few of each kind kept as text."""
 

@@ -33,14 +33,13 @@ names, then the DEF names of the Shape, its geometry and the enclosing nodes.
 
 from __future__ import annotations
 
-import gzip
 import math
 import re
 from pathlib import Path
 
 import numpy as np
 
-from .load import ModelError, PolygonSoup
+from .load import ModelError, PolygonSoup, read_model_bytes
 
 _TOKEN = re.compile(
     r"""(?P<ws>[\s,]+)
@@ -352,16 +351,7 @@ def transform_matrix(node: _Node) -> np.ndarray:
 
 
 def _read_text(path: Path) -> str:
-    try:
-        raw = path.read_bytes()
-    except OSError as e:
-        raise ModelError(f"{path}: cannot be read: {e}") from None
-    if raw[:2] == b"\x1f\x8b":
-        try:
-            raw = gzip.decompress(raw)
-        except (OSError, EOFError) as e:
-            raise ModelError(f"{path}: broken gzip data: {e}") from None
-    return raw.decode("utf-8", errors="replace")
+    return read_model_bytes(path).decode("utf-8", errors="replace")
 
 
 def parse(text: str, where: str = "<vrml>") -> tuple[list[_Node], list[str]]:
