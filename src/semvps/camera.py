@@ -88,19 +88,25 @@ class Intrinsics:
         return u, v, z > 0
 
 
-def parse_camera(spec: str | None) -> Intrinsics:
-    """Parse ``fov_deg=120,width=1000,height=750`` or ``fx=..,fy=..,cx=..,cy=..,width=..,height=..``."""
-    if not spec:
-        return Intrinsics.from_fov()
+def parse_key_values(spec: str, what: str, error: type[ValueError] = ValueError, expected: str = "") -> dict[str, float]:
+    """``"a=1,b=2.5"`` -> ``{"a": 1.0, "b": 2.5}``; ``error`` naming ``what`` for a bad pair or number."""
     kv: dict[str, float] = {}
     for part in spec.split(","):
         if "=" not in part:
-            raise ValueError(f"camera spec {spec!r}: expected key=value pairs, got {part!r}")
+            raise error(f"{what} {spec!r}: expected key=value pairs{expected}, got {part!r}")
         k, v = part.split("=", 1)
         try:
             kv[k.strip()] = float(v)
         except ValueError:
-            raise ValueError(f"camera spec {spec!r}: {k.strip()}={v!r} is not a number") from None
+            raise error(f"{what} {spec!r}: {k.strip()}={v!r} is not a number") from None
+    return kv
+
+
+def parse_camera(spec: str | None) -> Intrinsics:
+    """Parse ``fov_deg=120,width=1000,height=750`` or ``fx=..,fy=..,cx=..,cy=..,width=..,height=..``."""
+    if not spec:
+        return Intrinsics.from_fov()
+    kv = parse_key_values(spec, "camera spec")
     allowed = {"fov_deg", "width", "height", "fx", "fy", "cx", "cy"}
     bad = set(kv) - allowed
     if bad:

@@ -26,7 +26,7 @@ from typing import BinaryIO
 
 import numpy as np
 
-from .camera import Intrinsics, parse_camera
+from .camera import Intrinsics, parse_camera, parse_key_values
 from .classes import MATERIALS, VOID, ClassSet
 
 
@@ -531,16 +531,7 @@ class BrownConrady:
                 raise QueryError(f"distortion: unknown keys {bad} (allowed: k1, k2, p1, p2, k3)")
             return cls(**{k: float(v) for k, v in spec.items()})
         if isinstance(spec, str):
-            kv = {}
-            for part in spec.split(","):
-                if "=" not in part:
-                    raise QueryError(f"distortion {spec!r}: expected key=value pairs (k1, k2, p1, p2, k3), got {part!r}")
-                k, v = part.split("=", 1)
-                try:
-                    kv[k.strip()] = float(v)
-                except ValueError:
-                    raise QueryError(f"distortion {spec!r}: {k.strip()}={v!r} is not a number") from None
-            return cls.parse(kv)
+            return cls.parse(parse_key_values(spec, "distortion", QueryError, " (k1, k2, p1, p2, k3)"))
         vals = list(spec)
         if not 1 <= len(vals) <= 5:
             raise QueryError(f"distortion: expected 1..5 coefficients (k1, k2, p1, p2, k3), got {len(vals)}")
