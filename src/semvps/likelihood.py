@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -78,3 +78,15 @@ def likelihood(scores: np.ndarray, params: LikelihoodParams = PAPER_TABLE_I, met
         raise ValueError(f"unknown metrics {bad} (choose from dice, jaccard, bf)")
     p = metric_probabilities(scores, params)
     return np.prod(p[:, [idx[m] for m in metrics]], axis=1)
+
+
+#: A CDF that is 1 for every score in [0, 1]: multiplying by it leaves eq. 20 unchanged.
+SATURATED = Gaussian(-1.0e6, 1.0)
+
+
+def single_metric_params(params: LikelihoodParams, metric: str) -> LikelihoodParams:
+    """``params`` with every metric but ``metric`` saturated (its CDF = 1): eq. 20 becomes that metric's CDF."""
+    keep = {"dice", "jaccard", "bf"}
+    if metric not in keep:
+        raise ValueError(f"unknown metric {metric!r} (one of dice, jaccard, bf)")
+    return replace(params, **{m: SATURATED for m in keep - {metric}}, source=f"{params.source} ({metric} only)")

@@ -10,20 +10,22 @@ import numpy as np
 
 from .camera import Intrinsics
 from .citymodel.scene import Scene
-from .classes import VOID
+from .classes import VOID, to_skyline
 from .frames import Pose, wrap_deg
 from .geo import GeoFrame
-from .likelihood import PAPER_TABLE_I, LikelihoodParams
+from .likelihood import PAPER_TABLE_I, LikelihoodParams, single_metric_params
 from .query import to_working_resolution
 from .uncertainty import DEFAULT_TEMPERATURE, Uncertainty, estimate_uncertainty, posterior_from_search
 from .render import RayCaster
 from .search.candidates import CandidateSet, SearchPreset, make_candidates
 from .search.exact import Progress, SearchResult, exact_search
-from .search.panoramas import FallbackPanoramas, PanoramaProvider, RenderedPanoramas
+from .search.panoramas import FallbackPanoramas, PanoramaProvider, RenderedPanoramas, SkylinePanoramas
 
 #: Share of disagreeing pixels between query and best candidate above which the match is
 #: not trusted: the paper finds positioning breaks down at 20-25 % segmentation error (§4.4).
 LOW_CONFIDENCE_DISAGREEMENT = 0.25
+#: What a search ranks by: eq. 20 (combined), one metric's CDF, or sky/non-sky (skyline [21]).
+METHOD_NAMES = ("combined", "dice", "jaccard", "bf", "skyline")
 
 
 class LocalizeError(ValueError):
@@ -50,6 +52,11 @@ class LocalizationResult:
     intrinsics: Intrinsics | None = None  # the camera at the working resolution
     best_labels: np.ndarray | None = None  # the best candidate rendered at the working resolution
     uncertainty: Uncertainty | None = None  # posterior accuracies (semvps.uncertainty)
+    search_report: object | None = None  # semvps.api.SearchReport: region, escalations, per-level counts
+    region_radius_m: float | None = None
+    depth_m: np.ndarray | None = None  # the model's range image at the answer (query camera), when asked
+    classes_used: list[str] | None = None  # the class set actually matched (after model/query compatibility)
+    method: str = "combined"
 
     @property
     def working_size_px(self) -> tuple[int, int]:
@@ -81,8 +88,19 @@ class LocalizationResult:
             "scorer": self.scorer,
             "refined": self.grid_pose is not None and self.grid_pose != self.pose,
             "working_size_px": list(self.working_size_px),
+            "search": self.search_report.to_json() if self.search_report is not None else None,
+            "classes_used": self.classes_used,
+            "method": self.method,
+            "depth": None if self.depth_m is None else {
+                "shape": list(self.depth_m.shape), "min_m": _finite_stat(self.depth_m, np.min),
+                "median_m": _finite_stat(self.depth_m, np.median), "sky_share": float(np.isinf(self.depth_m).mean())},
             "timing_s": self.timing_s,
         }
+
+
+def _finite_stat(a: np.ndarray, fn) -> float | None:
+    f = a[np.isfinite(a)]
+    return float(fn(f)) if f.size else None
 
 
 def check_prior(prior: Pose, scene: Scene, margin_m: float = 0.0) -> None:
@@ -116,6 +134,10 @@ def localize(
     candidates: CandidateSet | None = None,
     prior_accuracy_m: float | None = None,
     temperature: float | None = None,
+    top_k: int = 16,
+    schedule=None,
+    backend: str = "numpy",
+    method: str = "combined",
 ) -> LocalizationResult:
     """Localize one query label image (uint8 class ids, 255 void) around a prior pose.
 
@@ -128,6 +150,8 @@ def localize(
     """
     if scorer not in ("fast", "exact"):
         raise LocalizeError(f"scorer must be 'fast' or 'exact', got {scorer!r}")
+    if method not in METHOD_NAMES:
+        raise LocalizeError(f"method must be one of {', '.join(METHOD_NAMES)}, got {method!r}")
     t0 = time.perf_counter()
     scene = caster.scene
     query = np.asarray(query)
@@ -151,11 +175,17 @@ def localize(
         raise LocalizeError(f"no free candidate positions within {preset.radius_m} m of the prior (inside buildings or off the model)")
     t_cand = time.perf_counter() - t0
     provider = RenderedPanoramas(caster) if panoramas is None else FallbackPanoramas(panoramas, RenderedPanoramas(caster))
+    q_full = q
+    if method == "skyline":  # the paper's baseline [21]: sky / non-sky, Table I's parameters
+        q, provider, n, params, refine = to_skyline(q), SkylinePanoramas(provider), 2, PAPER_TABLE_I, False
+    elif method != "combined":  # one metric's CDF alone (the paper's Table VI columns)
+        params = single_metric_params(params, method)
     if scorer == "fast":
-        from .search.fast import fast_search
+        from .search.fast import DEFAULT_SCHEDULE, fast_search
 
         res = fast_search(q, k, cands, provider, n_classes=n, bf_threshold_px=bf_threshold_px, params=params,
-                          pano_res_deg=pano_res_deg, caster=caster, progress=progress)
+                          pano_res_deg=pano_res_deg, caster=caster, progress=progress, top_k=top_k,
+                          schedule=schedule or DEFAULT_SCHEDULE, backend=backend)
     else:
         res = exact_search(
             caster, q, k, cands, n_classes=n, bf_threshold_px=bf_threshold_px, params=params,
@@ -173,6 +203,8 @@ def localize(
             best, best_scores, best_lik = rr.pose, rr.scores, rr.likelihood
         res.timing_s["refine_s"] = time.perf_counter() - t_ref
     img = caster.perspective(best, k).labels
+    if method == "skyline":
+        img = to_skyline(img)
     valid = (q != VOID) & (img != VOID)
     disagreement = float((q[valid] != img[valid]).mean()) if valid.any() else 1.0
     post = posterior_from_search(res, temperature=temperature or DEFAULT_TEMPERATURE, prior=prior,
@@ -189,8 +221,8 @@ def localize(
         scores={"dice": float(s[0]), "jaccard": float(s[1]), "bf": float(s[2]), "likelihood": float(best_lik)},
         status=status, reason=reason, disagreement=disagreement,
         candidates_evaluated=int(cands.n_candidates), search=res, timing_s=timing,
-        preset=str(preset.name), query_labels=q, intrinsics=k, best_labels=img, scorer=scorer, grid_pose=grid_pose,
-        uncertainty=unc,
+        preset=str(preset.name), query_labels=q_full if method != "skyline" else q, intrinsics=k, best_labels=img, scorer=scorer, grid_pose=grid_pose,
+        uncertainty=unc, method=method,
     )
 
 

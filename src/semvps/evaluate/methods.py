@@ -29,15 +29,12 @@ from typing import Callable, Protocol
 import numpy as np
 
 from ..classes import SKY, VOID
-from ..likelihood import PAPER_TABLE_I, Gaussian, LikelihoodParams
+from ..likelihood import PAPER_TABLE_I, SATURATED, LikelihoodParams, single_metric_params  # noqa: F401 (re-exported)
+from ..search.panoramas import SkylinePanoramas  # noqa: F401 (re-exported)
 from ..search.exact import SearchResult
 
 __all__ = ["METHODS", "VPS_METHODS", "ALL_METHODS", "Method", "SearchFn", "SkylinePanoramas", "single_metric_params",
            "fast_available", "resolve_search", "fast_search_fn", "exact_search_fn", "check_methods"]
-
-#: A Gaussian whose CDF is exactly 1.0 for every score in [0, 1] (ndtr(1e6) == 1.0).
-SATURATED = Gaussian(-1.0e6, 1.0)
-
 
 @dataclass(frozen=True)
 class Method:
@@ -69,36 +66,12 @@ def check_methods(methods) -> tuple[str, ...]:
     return ms
 
 
-def single_metric_params(params: LikelihoodParams, metric: str) -> LikelihoodParams:
-    """``params`` with every metric but ``metric`` saturated (its CDF = 1): eq. 20 becomes that metric's CDF."""
-    keep = {"dice", "jaccard", "bf"}
-    if metric not in keep:
-        raise ValueError(f"unknown metric {metric!r}")
-    return replace(params, **{m: SATURATED for m in keep - {metric}}, source=f"{params.source} ({metric} only)")
-
-
 def method_params(method: Method, params: LikelihoodParams) -> LikelihoodParams:
     if method.skyline:
         return PAPER_TABLE_I
     if method.metrics is not None and len(method.metrics) == 1:
         return single_metric_params(params, method.metrics[0])
     return params
-
-
-class SkylinePanoramas:
-    """A :class:`~semvps.search.panoramas.PanoramaProvider` mapping another provider's
-    MATERIALS panoramas to the 2-class SKYLINE set (sky 0, everything else 1, void kept)."""
-
-    _LUT = np.where(np.arange(256) == SKY, 0, 1).astype(np.uint8)
-
-    def __init__(self, inner):
-        self.inner = inner
-        lut = self._LUT.copy()
-        lut[VOID] = VOID
-        self._lut = lut
-
-    def panoramas(self, positions_m: np.ndarray, height_px: int) -> np.ndarray:
-        return self._lut[self.inner.panoramas(positions_m, height_px)]
 
 
 class SearchFn(Protocol):

@@ -10,6 +10,7 @@ from typing import Protocol
 
 import numpy as np
 
+from ..classes import SKY, VOID
 from ..render import RayCaster
 
 
@@ -65,3 +66,17 @@ class FallbackPanoramas:
         if self._heights is not None and int(height_px) not in self._heights:
             return self.fallback.panoramas(positions_m, height_px)
         return self.primary.panoramas(positions_m, height_px)
+
+
+class SkylinePanoramas:
+    """A :class:`PanoramaProvider` mapping another provider's MATERIALS panoramas to the
+    2-class SKYLINE set (sky 0, everything else 1, void kept): the skyline baseline [21]."""
+
+    def __init__(self, inner: PanoramaProvider):
+        self.inner = inner
+        lut = np.where(np.arange(256) == SKY, 0, 1).astype(np.uint8)
+        lut[VOID] = VOID
+        self._lut = lut
+
+    def panoramas(self, positions_m: np.ndarray, height_px: int) -> np.ndarray:
+        return self._lut[self.inner.panoramas(positions_m, height_px)]
