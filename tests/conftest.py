@@ -6,14 +6,16 @@ import pytest
 from semvps.citymodel.scene import Scene
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"
+#: The real data the tests read (city models, reference fixtures), committed with the tests;
+#: sources and licences in tests/data/SOURCES.md.
+DATA_DIR = Path(__file__).resolve().parent / "data"
 
 
-def shared_path(*parts: str) -> Path:
-    """A file under ../shared; fails (not skips) naming the path when it is missing."""
-    p = SHARED.joinpath(*parts)
+def data_path(*parts: str) -> Path:
+    """A file under tests/data; fails (not skips) naming the path when it is missing."""
+    p = DATA_DIR.joinpath(*parts)
     if not p.exists():
-        pytest.fail(f"shared test data missing: {p} (CI and developers have ../shared beside the checkout)")
+        pytest.fail(f"test data missing: {p} (tests/data is part of the repository; see tests/data/SOURCES.md)")
     return p
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import copy
 import json
 import random
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,9 +13,8 @@ from hypothesis import strategies as st
 
 from semvps.citymodel.load import ModelError, load_model
 
+from conftest import data_path
 from test_citymodel_vrml import WRL
-
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "citymodels"
 
 
 def _doc():
@@ -117,9 +115,7 @@ def test_missing_texture_counted(tmp_path):
 
 def test_malformed_xml(tmp_path):
     p = tmp_path / "m.gml"
-    src = (DATA / "sig3d_building_lod2.gml")
-    if not src.exists():
-        pytest.fail(f"shared test data missing: {src}")
+    src = data_path("citymodels", "sig3d_building_lod2.gml")
     text = src.read_text()
     p.write_text(text[: len(text) // 2])
     with pytest.raises(ModelError, match="m.gml.*not well-formed XML"):
@@ -136,9 +132,7 @@ def test_malformed_xml(tmp_path):
 
 
 def test_citygml_damage_inside_is_counted(tmp_path):
-    src = DATA / "sig3d_building_lod2.gml"
-    if not src.exists():
-        pytest.fail(f"shared test data missing: {src}")
+    src = data_path("citymodels", "sig3d_building_lod2.gml")
     text = src.read_text()
     bad = text.replace("458875.0 5438355.0 112.0 458885.0 5438355.0 112.0", "458875.0 5438355.0 112.0 458885.0 NaN 112.0", 1)
     bad = bad.replace("458885.0 5438350.0 115.0 458875.0", "458885.0 5438350.0 11x5.0 458875.0", 1)
@@ -152,9 +146,7 @@ def test_citygml_damage_inside_is_counted(tmp_path):
 
 
 def test_no_crs_in_gml(tmp_path):
-    src = DATA / "sig3d_building_lod2.gml"
-    if not src.exists():
-        pytest.fail(f"shared test data missing: {src}")
+    src = data_path("citymodels", "sig3d_building_lod2.gml")
     p = tmp_path / "m.gml"
     p.write_text(src.read_text().replace('srsName="urn:ogc:def:crs,crs:EPSG::25832,crs:EPSG::5783"', ""))
     with pytest.raises(ModelError, match="m.gml.*no CRS"):

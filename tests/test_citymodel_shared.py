@@ -1,4 +1,4 @@
-"""The real city models in shared/data/citymodels (see shared/data/SOURCES.md) load, land in
+"""The real city models in tests/data/citymodels (see tests/data/SOURCES.md) load, land in
 their real cities and give the counts SOURCES.md states."""
 
 from __future__ import annotations
@@ -12,14 +12,13 @@ import pytest
 from semvps.classes import GLASS, METAL, STONE, FOLIAGE
 from semvps.citymodel.load import ModelError, load_model
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "citymodels"
+from conftest import DATA_DIR, data_path
+
+DATA = DATA_DIR / "citymodels"
 
 
 def data(name: str) -> Path:
-    p = DATA / name
-    if not p.exists():
-        pytest.fail(f"shared test data missing: {p} (shared/ must lie beside the checkout)")
-    return p
+    return data_path("citymodels", name)
 
 
 # file, crs to pass (None: the file has one), (lat, lon) of its city, tolerance in degrees
@@ -211,9 +210,7 @@ def test_zurich_panorama_from_a_street_point_is_plausible():
     from semvps.render import RayCaster
     from semvps.search.candidates import free_space, ground_below
 
-    from conftest import shared_path
-
-    s = load_model(shared_path("data", "citymodels", "zurich_subset_lod2.city.json")).scene
+    s = load_model(data("zurich_subset_lod2.city.json")).scene
     obj = s.face_object
     o = int(np.bincount(obj[obj >= 0]).argmax())  # the building with most triangles
     v = s.vertices_m[np.unique(s.faces[obj == o])]

@@ -121,9 +121,9 @@ def test_synth_obj_then_localize_from_file(tmp_path):
 
 
 def test_inspect_without_crs_is_a_clear_error(tmp_path):
-    from conftest import shared_path
+    from conftest import data_path
 
-    r = runner.invoke(app, ["inspect", str(shared_path("data", "citymodels", "rotterdam_subset.city.json"))])
+    r = runner.invoke(app, ["inspect", str(data_path("citymodels", "rotterdam_subset.city.json"))])
     assert r.exit_code == 2 and "no CRS" in r.output
 
 

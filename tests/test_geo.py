@@ -5,11 +5,11 @@ import pytest
 
 from semvps.geo import GeoError, GeoFrame, lonlat_to_model, model_to_lonlat
 
-from conftest import shared_path
+from conftest import data_path
 
 
 def _rows():
-    with open(shared_path("data", "reference", "hk80", "hk80_test_points.csv")) as f:
+    with open(data_path("reference", "hk80", "hk80_test_points.csv")) as f:
         lines = [l for l in f if not l.startswith("#")]
     cols = ["source", "input_crs", "a", "b", "output_crs", "oa", "ob", "provenance"]
     return [dict(zip(cols, r)) for r in csv.reader(lines)]

@@ -24,21 +24,22 @@ from semvps.metrics import (
     jaccard,
 )
 
-REPO = Path(__file__).resolve().parents[1]
+from conftest import DATA_DIR
+
 REFERENCE_ENV = "SEMVPS_REFERENCE_DIR"
 
 
 def reference_path(*parts: str) -> Path:
-    """``<repo>/../shared/data/reference/<parts>`` (or under ``$SEMVPS_REFERENCE_DIR``).
+    """``tests/data/reference/<parts>`` (or under ``$SEMVPS_REFERENCE_DIR``).
 
     Raises FileNotFoundError naming the path when it is missing, so a test that needs the
-    shared reference data fails (never skips) with a message saying where it looked.
+    reference data fails (never skips) with a message saying where it looked.
     """
-    base = Path(os.environ.get(REFERENCE_ENV) or REPO.parent / "shared" / "data" / "reference")
+    base = Path(os.environ.get(REFERENCE_ENV) or DATA_DIR / "reference")
     path = base.joinpath(*parts)
     if not path.exists():
         raise FileNotFoundError(
-            f"reference data not found: {path} (put shared/ beside the checkout or set {REFERENCE_ENV})"
+            f"reference data not found: {path} (tests/data is part of the repository; or set {REFERENCE_ENV})"
         )
     return path
 

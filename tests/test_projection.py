@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 from PIL import Image
@@ -27,18 +25,13 @@ from semvps.projection import (
     perspective_lut,
 )
 
-_ROOT = Path(__file__).resolve().parents[1]
-_FIXTURE_CANDIDATES = [
-    _ROOT / "shared" / "data" / "reference" / "projection",
-    _ROOT.parent / "shared" / "data" / "reference" / "projection",
-]
+from conftest import data_path
 
 
 def _fixture(name: str) -> np.ndarray:
-    for d in _FIXTURE_CANDIDATES:
-        if (d / name).is_file():
-            return np.asarray(Image.open(d / name))
-    pytest.fail(f"projection fixture {name} not found in {[str(d) for d in _FIXTURE_CANDIDATES]}")
+    """A py360convert fixture from tests/data/reference/projection (fails when missing)."""
+    with Image.open(data_path("reference", "projection", name)) as im:
+        return np.asarray(im)
 
 
 def dice_to_faces(dice: np.ndarray) -> np.ndarray:
