@@ -68,7 +68,11 @@ def query_png(tmp_path):
 @pytest.mark.parametrize(
     "args, message",
     [
-        (["demo", "--preset", "nope"], "unknown search preset 'nope'"),
+        (["demo", "--preset", "nope"], "--preset nope: unknown"),
+        (["localize", "--model", "synthetic:street:0", "--query", "{q}", "--prior-position", "836000,818500", "--prior-accuracy-m", "0", "--json", "{t}/o.json"], "--prior-accuracy-m must be a finite number > 0 m"),
+        (["localize", "--model", "synthetic:street:0", "--query", "{q}", "--prior-position", "836000,818500", "--prior-accuracy-m", "nan", "--json", "{t}/o.json"], "--prior-accuracy-m"),
+        (["localize", "--model", "synthetic:street:0", "--query", "{q}", "--prior-position", "836000,818500", "--prior-accuracy-m", "20000", "--json", "{t}/o.json"], "--prior-accuracy-m = 20000 m is absurd"),
+        (["localize", "--model", "synthetic:street:0", "--query", "{q}", "--prior-position", "836000,818500", "--prior-yaw-accuracy-deg", "-3", "--json", "{t}/o.json"], "--prior-yaw-accuracy-deg"),
         (["demo", "--scenario", "desert"], "desert"),
         (["localize", "--model", "synthetic:street:0", "--query", "{q}", "--prior-position", "1e7,1e7", "--prior-yaw-deg", "0", "--json", "{t}/o.json"], "outside the scene"),
         (["localize", "--model", "synthetic:street:0", "--query", "{q}", "--prior-position", "836000,818500", "--prior-yaw-deg", "nan", "--json", "{t}/o.json"], "--prior-yaw-deg"),

@@ -95,9 +95,10 @@ def test_gnss_prior_validation():
 
 def test_default_search_radius():
     assert default_search_radius_m(None) == 40.0
-    assert default_search_radius_m(16.0) == pytest.approx(40.0)  # the paper's radius
+    # 99 % radius of a circular Gaussian whose 68 % radius is the accuracy: sqrt(ln 0.01 / ln 0.32)
+    assert default_search_radius_m(20.0) == pytest.approx(20.0 * math.sqrt(math.log(0.01) / math.log(0.32)))
     assert default_search_radius_m(1.0) == 10.0
-    assert default_search_radius_m(1000.0) == 100.0
+    assert default_search_radius_m(1000.0) == 150.0
     with pytest.raises(QueryError):
         default_search_radius_m(-1)
 

@@ -27,7 +27,7 @@ from .citymodel.scene import Scene
 from .frames import Pose, wrap_deg
 from .geo import GeoFrame
 from .likelihood import PAPER_TABLE_I, LikelihoodParams
-from .localize import METHOD_NAMES, LocalizationResult, LocalizeError, localize as search_and_score
+from .localize import METHOD_NAMES, LocalizationResult, LocalizeError, check_prior, localize as search_and_score
 from .query import Query
 from .render import RayCaster
 from .search import region as rg
@@ -319,6 +319,7 @@ class Localizer:
         return prior if isinstance(prior, Pose) else prior.pose(self.scene, self.geo)
 
     def candidates(self, prior_pose: Pose, preset: SearchPreset) -> CandidateSet:
+        check_prior(prior_pose, self.scene, margin_m=preset.radius_m)
         if self.db is not None:
             from .db import candidates_from_db
 

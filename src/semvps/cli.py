@@ -76,35 +76,15 @@ def _angle(value: float, name: str, lo: float = -360.0, hi: float = 360.0) -> fl
 
 
 def load_scene(spec: str, crs: str | None = None, lod: str | None = None, rules: Path | None = None):
-    """A model file/folder, or ``synthetic:PRESET[:SEED][:model|reality]``."""
-    from .citymodel.scene import Scene
+    """A model file/folder, or ``synthetic:PRESET[:SEED][:model|reality]`` (the engine's :func:`semvps.load_scene`)."""
+    from .api import load_scene as _load
 
-    if spec.startswith("synthetic:"):
-        from .citymodel import synthetic
-
-        parts = spec.split(":")
-        preset = parts[1] if len(parts) > 1 else "street"
-        try:
-            seed = int(parts[2]) if len(parts) > 2 else 0
-        except ValueError:
-            raise UserError(f"scene {spec!r}: seed must be an integer") from None
-        which = parts[3] if len(parts) > 3 else "model"
-        if which not in ("model", "reality"):
-            raise UserError(f"scene {spec!r}: last part must be 'model' or 'reality'")
-        city = synthetic.make_city(preset, seed)
-        return getattr(city, which)
-    paths = [Path(p) for p in spec.split(",")]
-    for path in paths:
-        if not path.exists():
-            raise UserError(f"model {str(path)!r} not found")
-    from .citymodel.load import load_model
-
-    return load_model(paths if len(paths) > 1 else paths[0], crs=crs, lod=lod, rules=rules).scene
+    return _load(spec, crs, lod=lod, rules=rules)
 
 
 def _prior_position(scene, latlon: str | None, position: str | None, names=("--prior-latlon", "--prior-position")):
     """Local-frame position from LAT,LON[,H] or E,N[,U] (model CRS), and whether a height was given."""
-    from .demo import scene_geo
+    from .api import scene_geo
 
     n_ll, n_pos = names
     if (latlon is None) == (position is None):
@@ -126,20 +106,18 @@ def demo(
     scenario: str = typer.Option("street", help="street | foliage | alley"),
     seed: int = typer.Option(0, help="seed of the city and of the query"),
     out: Path = typer.Option(Path("out/demo"), help="output folder for PNGs and result.json"),
-    preset: str = typer.Option("paper-imu", help="search preset (paper-imu: the paper's 40 m / 1 m disc, ±30° / 1° yaw)"),
+    preset: str = typer.Option("auto", help="configuration (auto: the region from the prior's stated accuracy; paper-imu: the paper's 40 m / ±30°)"),
     scorer: str = typer.Option("fast", help="fast | exact (exact is the paper's exhaustive scorer: use a small preset)"),
     save_model: Optional[Path] = typer.Option(None, help="also save the generated model as OBJ+MTL (class names as materials)"),
 ):
     """Generate a city, render a phone-like query from its reality, localize it on its model."""
     from .demo import run_demo
-    from .search.candidates import get_preset
 
     with user_errors():
-        p = get_preset(preset)
-        console.print(f"[bold]semvps demo[/]: scenario [cyan]{scenario}[/], seed {seed}, preset [cyan]{p.name}[/] "
-                      f"(radius {p.radius_m} m at {p.spacing_m} m, yaw ±{p.yaw_range_deg}° at {p.yaw_step_deg}°)")
+        cfg = _config(preset)
+        console.print(f"[bold]semvps demo[/]: scenario [cyan]{scenario}[/], seed {seed}, configuration [cyan]{cfg.name}[/]")
         with progress_bar(f"{scorer} search") as upd:
-            r = run_demo(scenario, seed, out, preset=p, save_model=save_model, progress=upd, scorer=scorer)
+            r = run_demo(scenario, seed, out, config=cfg, save_model=save_model, progress=upd, scorer=scorer)
     t, pr, est = r.case.truth, r.case.prior, r.result
     if not out_console.is_terminal:
         out_console.width = 120  # logs and pipes: don't squeeze the table to 80 columns
@@ -161,8 +139,13 @@ def demo(
         out_console.print(f"accuracy (68 %): horizontal {est.uncertainty.horizontal_accuracy_m:.2f} m, yaw {est.uncertainty.yaw_accuracy_deg:.2f}°")
     out_console.print(f"scores: dice {est.scores['dice']:.3f}  jaccard {est.scores['jaccard']:.3f}  bf {est.scores['bf']:.3f}  "
                       f"likelihood {est.scores['likelihood']:.4f}; {est.candidates_evaluated} candidates in {est.timing_s['total_s']:.1f} s")
+    rep = est.search_report.to_json() if est.search_report else None
+    if rep:
+        reg = rep["region"]
+        out_console.print(f"search region: {reg['radius_m']:.1f} m, yaw ±{reg['yaw_range_deg']:.0f}° ({reg['source']}); "
+                          f"escalations: {len(rep['escalations'])}")
     if r.case.clipped:
-        out_console.print("note: the drawn GNSS error was clipped to fit inside the search radius")
+        out_console.print("note: the drawn GNSS error was clipped to fit inside the fixed search space")
     for k, v in r.files.items():
         out_console.print(f"wrote {k}: {v}")
 
@@ -206,6 +189,43 @@ def render(
     out_console.print(f"wrote {out} ({labels.shape[1]}x{labels.shape[0]})")
 
 
+def _accuracy(value: float | None, flag: str, unit: str, max_value: float) -> float | None:
+    from .search.region import RegionError, check_accuracy
+
+    try:
+        return check_accuracy(value, flag, max_value=max_value, unit=unit)
+    except RegionError as e:
+        raise UserError(str(e)) from None
+
+
+def _config(name: str, flag: str = "--preset"):
+    from .api import CONFIGS
+
+    if name not in CONFIGS:
+        raise UserError(f"{flag} {name}: unknown (choose from {', '.join(CONFIGS)})")
+    return CONFIGS[name]
+
+
+def save_depth(path: Path, depth_m: np.ndarray) -> list[Path]:
+    """``path`` (.npy, float32 metres, inf = sky) and a 16-bit PNG beside it in millimetres (0 = sky or > 65.5 m)."""
+    from PIL import Image
+
+    from .io import atomic_write
+
+    path = Path(path)
+
+    def write_npy(tmp: str) -> None:
+        with open(tmp, "wb") as f:
+            np.save(f, np.asarray(depth_m, dtype=np.float32))
+
+    atomic_write(path, write_npy)
+    d = np.asarray(depth_m, dtype=np.float64)
+    mm = np.where(np.isfinite(d) & (d * 1000.0 < 65535.5), np.round(d * 1000.0), 0).astype(np.uint16)
+    png = path.with_suffix(".png")
+    atomic_write(png, lambda tmp: Image.fromarray(mm).save(tmp, format="PNG"))
+    return [path, png]
+
+
 @app.command()
 def localize(
     model: str = typer.Option(..., help="model file/folder or synthetic:PRESET[:SEED]"),
@@ -213,17 +233,21 @@ def localize(
     json_out: Path = typer.Option(..., "--json", help="output JSON"),
     prior_latlon: Optional[str] = typer.Option(None, help="LAT,LON[,H] WGS84"),
     prior_position: Optional[str] = typer.Option(None, help="E,N[,U] in the model CRS"),
-    prior_yaw_deg: float = typer.Option(..., help="IMU yaw, clockwise from grid north"),
+    prior_nmea: Optional[str] = typer.Option(None, help="NMEA GGA/RMC (+ GST) sentences, ';'-separated or a file: position and stated accuracy"),
+    prior_yaw_deg: Optional[float] = typer.Option(None, help="IMU yaw, clockwise from grid north (omit: no compass, the full circle is searched)"),
     prior_pitch_deg: float = typer.Option(0.0), prior_roll_deg: float = typer.Option(0.0),
-    camera: Optional[str] = typer.Option(None, help="camera spec (default: 120° diagonal, query's size)"),
-    preset: str = typer.Option("demo", help="search preset: " + ", ".join(["paper-full", "paper-imu", "demo", "small", "tiny"])),
+    prior_accuracy_m: Optional[float] = typer.Option(None, help="stated GNSS horizontal accuracy (68 % radius, m): the search disc is 2.01x it, in [10, 150] m"),
+    prior_yaw_accuracy_deg: Optional[float] = typer.Option(None, help="stated compass accuracy (68 %, deg): the yaw range is ±min(180, 3x it)"),
+    camera: Optional[str] = typer.Option(None, help="camera spec (default: the query's EXIF, else 120° diagonal)"),
+    preset: str = typer.Option("auto", help="configuration: auto (region from the prior's accuracy) | paper-imu | paper-full | demo | small | tiny | dice | jaccard | bf | skyline"),
     working_width_px: int = typer.Option(250, help="match at this width (0 = full resolution)"),
     scorer: str = typer.Option("fast", help="fast (FFT panorama scorer + exact re-ranking) | exact (every candidate, the reference)"),
     refine: bool = typer.Option(True, help="refine position and yaw below the grid by exact rendering"),
+    escalate: bool = typer.Option(True, help="search the next ring and the full yaw circle when the answer is on the rim or not trusted"),
     db: Optional[Path] = typer.Option(None, help="panorama DB (semvps build) of --model: candidates and panoramas are read from it"),
     params: Optional[Path] = typer.Option(None, help="likelihood params JSON from `semvps calibrate` (default: paper Table I)"),
-    prior_accuracy_m: Optional[float] = typer.Option(None, help="GNSS horizontal accuracy (68 %, m): a Gaussian prior in the posterior"),
     plots: Optional[Path] = typer.Option(None, help="folder for match / heatmap / map PNGs"),
+    depth: Optional[Path] = typer.Option(None, help="write the model's depth at the answer: OUT.npy (m) and OUT.png (16-bit mm)"),
     crs: Optional[str] = typer.Option(None, help="CRS where the model file has none, e.g. EPSG:2326"),
     palette: str = typer.Option("auto", help="query palette: auto | ids | materials | cityscapes | ade20k | mapping.toml"),
     unknown: str = typer.Option("error", help="unknown query colours: error | void"),
@@ -233,53 +257,63 @@ def localize(
     distortion: Optional[str] = typer.Option(None, help="lens distortion to remove first, e.g. k1=-0.12,k2=0.03"),
 ):
     """Localize a segmented photo against a city model."""
-    from .demo import scene_geo
-    from .frames import Pose
-    from .likelihood import PAPER_TABLE_I, LikelihoodParams
-    from .localize import localize as run_localize
-    from .render import RayCaster
-    from .search.candidates import get_preset
-    from .io import atomic_write_json
-    from .query import load_query
     from . import viz
+    from .api import Localizer, Prior, load_query as api_load_query
+    from .io import atomic_write_json
+    from .likelihood import LikelihoodParams
+    from .search.region import MAX_ACCURACY_M
 
     with user_errors():
-        yaw, pitch, roll = _angle(prior_yaw_deg, "--prior-yaw-deg"), _angle(prior_pitch_deg, "--prior-pitch-deg", -90, 90), _angle(prior_roll_deg, "--prior-roll-deg")
-        pr = get_preset(preset)
-        sc = load_scene(model, crs, lod, rules)
-        q_in = load_query(query, palette=palette, unknown=unknown, camera_spec=camera, exif=exif or True,
-                          distortion=distortion, class_set=sc.class_set)
-        for w in q_in.warnings:
-            console.print(f"[yellow]warning:[/] {w}", highlight=False)
-        labels, k = q_in.labels, q_in.intrinsics
-        p, has_z = _prior_position(sc, prior_latlon, prior_position)
-        if pr.altitude == "prior" and not has_z:
-            raise UserError(f"preset {pr.name!r} takes the altitude from the prior: give H in --prior-latlon or U in --prior-position")
-        prior = Pose(tuple(float(v) for v in p), yaw, pitch, roll)
-        lp, temp = PAPER_TABLE_I, None
+        yaw = None if prior_yaw_deg is None else _angle(prior_yaw_deg, "--prior-yaw-deg")
+        pitch, roll = _angle(prior_pitch_deg, "--prior-pitch-deg", -90, 90), _angle(prior_roll_deg, "--prior-roll-deg")
+        acc = _accuracy(prior_accuracy_m, "--prior-accuracy-m", "m", MAX_ACCURACY_M)
+        yacc = _accuracy(prior_yaw_accuracy_deg, "--prior-yaw-accuracy-deg", "deg", 1e6)
+        if working_width_px < 0 or 0 < working_width_px < 16:
+            raise UserError(f"--working-width-px {working_width_px}: must be 0 (full resolution) or >= 16")
+        if scorer not in ("fast", "exact"):
+            raise UserError(f"--scorer {scorer}: choose fast or exact")
+        cfg = _config(preset).with_(scorer=scorer, refine=refine and _config(preset).refine, working_width_px=working_width_px or None,
+                                    escalate=escalate and _config(preset).escalate, depth=depth is not None)
         if params is not None:
             from .uncertainty import load_temperature
 
-            lp, temp = LikelihoodParams.load(params), load_temperature(params)
-        panos = cands = None
-        if db is not None:
-            from .database import PanoramaDB, candidates_from_db, check_db_matches_scene
+            cfg = cfg.with_(params=LikelihoodParams.load(params), temperature=load_temperature(params))
+        sc = load_scene(model, crs, lod, rules)
+        q_in = api_load_query(query, palette=palette, camera=camera, unknown=unknown, exif=exif or True,
+                              distortion=distortion, class_set=sc.class_set)
+        for w in q_in.warnings:
+            console.print(f"[yellow]warning:[/] {w}", highlight=False)
+        if prior_nmea is not None:
+            if prior_latlon is not None or prior_position is not None:
+                raise UserError("give one of --prior-nmea, --prior-latlon or --prior-position")
+            from .priors import gnss_from_nmea
 
-            pdb = PanoramaDB.open(db)
-            check_db_matches_scene(pdb, sc)
-            panos, cands = pdb, candidates_from_db(pdb, prior, pr)
-        with RayCaster(sc) as rc, progress_bar(f"{scorer} search") as upd:
-            res = run_localize(rc, labels, k, prior, pr, geo=scene_geo(sc), working_width_px=working_width_px or None, progress=upd,
-                               scorer=scorer, refine=refine, panoramas=panos, candidates=cands, params=lp, temperature=temp,
-                               prior_accuracy_m=prior_accuracy_m)
+            text = Path(prior_nmea).read_text() if Path(prior_nmea).is_file() else prior_nmea.replace(";", "\n")
+            g = gnss_from_nmea(text)
+            ll = (g.lat_deg, g.lon_deg) if g.h_m is None else (g.lat_deg, g.lon_deg, g.h_m)
+            prior = Prior(latlon=ll, yaw_deg=yaw, pitch_deg=pitch, roll_deg=roll,
+                          accuracy_m=acc if acc is not None else g.horizontal_accuracy_m, yaw_accuracy_deg=yacc)
+        else:
+            p, has_z = _prior_position(sc, prior_latlon, prior_position)
+            pm = sc.to_model(np.asarray(p))
+            prior = Prior(position_model=tuple(float(v) for v in (pm if has_z else pm[:2])), yaw_deg=yaw, pitch_deg=pitch,
+                          roll_deg=roll, accuracy_m=acc, yaw_accuracy_deg=yacc)
+        with Localizer(sc, db=db, strict_db=False) as loc, progress_bar(f"{scorer} search") as upd:
+            res = loc.localize(q_in, prior, cfg, progress=upd)
             if plots:
                 viz.plot_match(plots / "match.png", res.query_labels, res.best_labels, sc.class_set)
                 c = res.search.candidates
                 viz.plot_heatmap(plots / "heatmap.png", c.grid_ij, c.spacing_m, res.search.position_likelihood())
-                viz.plot_map(plots / "map.png", sc, prior=prior, estimate=res.pose, radius_m=pr.radius_m,
+                viz.plot_map(plots / "map.png", sc, prior=loc.prior_pose(prior), estimate=res.pose, radius_m=res.region_radius_m,
                              positions_m=c.positions_m, values=res.search.position_likelihood())
+        if depth is not None:
+            for f in save_depth(depth, res.depth_m):
+                console.print(f"wrote {f}")
         atomic_write_json(json_out, res.to_json())
     pose = res.to_json()["pose"]
+    for e in (res.search_report.escalations if res.search_report else []):
+        console.print(f"[yellow]escalated[/] to {e['radius_m']:.0f} m, ±{e['yaw_range_deg']:.0f}° ({e['reason']}); "
+                      f"{'taken' if e['taken'] else 'kept the first answer'}", highlight=False)
     out_console.print(f"pose: lat {pose['lat']}, lon {pose['lon']}, h {pose['h']:.2f} m, yaw {pose['yaw_deg']:.1f}°, "
                       f"pitch {pose['pitch_deg']:.1f}°, roll {pose['roll_deg']:.1f}°; status {res.status}; wrote {json_out}")
 
@@ -519,7 +553,7 @@ def build(
 ):
     """Build (or resume) a panorama DB: label panoramas of a grid of street positions over an area."""
     from .database import Area, build_database
-    from .demo import scene_geo
+    from .api import scene_geo
     from .io import atomic_write_json
 
     with user_errors():

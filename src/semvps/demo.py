@@ -13,9 +13,10 @@ from .citymodel.scene import Scene
 from .citymodel import synthetic
 from .classes import VOID
 from .frames import Pose, wrap_deg
-from .geo import GeoFrame
 from .io import atomic_write_json
-from .localize import LocalizationResult, horizontal_error_m, localize, yaw_error_deg
+from .api import Config, Localizer, Prior, get_config, scene_geo  # noqa: F401 (scene_geo: re-exported)
+from .localize import LocalizationResult, horizontal_error_m, yaw_error_deg
+from .search.candidates import get_preset
 from .render import RayCaster
 from .search.candidates import SearchPreset, ground_below
 from . import viz
@@ -24,6 +25,20 @@ from . import viz
 GNSS_MEAN_ERROR_M = {"street": 8.0, "foliage": 36.0, "alley": 19.0}
 #: IMU errors, paper Table VI: mean |yaw error| ~20°, pitch/roll ~1°.
 IMU_YAW_MEAN_ABS_ERROR_DEG = 20.0
+#: 68 % radius per mean of a Rayleigh (circular 2-D Gaussian) error: sqrt(-2 ln 0.32) / sqrt(pi / 2).
+RADIUS_68_PER_MEAN = math.sqrt(-2 * math.log(0.32)) / math.sqrt(math.pi / 2)
+#: 68 % half-width per mean |error| of a zero-mean Gaussian: 0.994 / sqrt(2 / pi).
+HALFWIDTH_68_PER_MEAN_ABS = 0.9945 / math.sqrt(2 / math.pi)
+
+
+def stated_accuracy_m(scenario: str) -> float:
+    """The honest 68 % horizontal accuracy a phone would state in ``scenario`` (Table III's NMEA error)."""
+    return GNSS_MEAN_ERROR_M[scenario] * RADIUS_68_PER_MEAN
+
+
+def stated_yaw_accuracy_deg() -> float:
+    """The honest 68 % compass accuracy of the drawn IMU yaw error (Table VI's ~20° mean)."""
+    return IMU_YAW_MEAN_ABS_ERROR_DEG * HALFWIDTH_68_PER_MEAN_ABS
 IMU_TILT_STD_DEG = 1.0
 CAMERA_HEIGHT_M = 1.5
 
@@ -36,8 +51,6 @@ def dynamic_as_void(reality: Scene) -> Scene:
                  reality.face_object, reality.face_uv, reality.face_texture, reality.label_textures, reality.name + "-dynvoid")
 
 
-def scene_geo(scene: Scene) -> GeoFrame | None:
-    return GeoFrame(scene.crs, tuple(float(v) for v in scene.origin_m)) if scene.crs else None
 
 
 @dataclass
@@ -50,9 +63,12 @@ class DemoCase:
     clipped: bool  # prior error clipped to fit the search radius
 
 
-def draw_case(city, reality_caster: RayCaster, model_caster: RayCaster, preset: SearchPreset, rng: np.random.Generator,
+def draw_case(city, reality_caster: RayCaster, model_caster: RayCaster, preset: SearchPreset | None, rng: np.random.Generator,
               intrinsics: Intrinsics, scenario: str) -> DemoCase:
-    """A ground truth off the grid, the query rendered from reality, and a phone-like prior."""
+    """A ground truth off the grid, the query rendered from reality, and a phone-like prior.
+
+    With a fixed ``preset`` the errors are clipped to fit its space (the old demo); with
+    None (the ``auto`` region) they are not: the search must follow the stated accuracy."""
     xy = np.asarray(city.sample_street_position(rng, margin_m=1.5), dtype=float)
     zg, _ = ground_below(model_caster, xy[None])
     truth = Pose((float(xy[0]), float(xy[1]), float(zg[0]) + CAMERA_HEIGHT_M),
@@ -61,13 +77,14 @@ def draw_case(city, reality_caster: RayCaster, model_caster: RayCaster, preset: 
     # GNSS: Rayleigh-distributed horizontal error whose mean is the paper's NMEA figure.
     sigma = GNSS_MEAN_ERROR_M[scenario] / math.sqrt(math.pi / 2)
     err = rng.normal(0, sigma, 2)
-    limit = preset.radius_m - preset.spacing_m
+    limit = np.inf if preset is None else preset.radius_m - preset.spacing_m
     clipped = bool(np.hypot(*err) > limit)
     if clipped:
         err *= limit / np.hypot(*err)
     # IMU: |yaw error| with the paper's mean (half-normal), tilt ~1°; clipped to the yaw range.
     yaw_sigma = IMU_YAW_MEAN_ABS_ERROR_DEG / math.sqrt(2 / math.pi)
-    yaw_err = float(np.clip(rng.normal(0, yaw_sigma), -(preset.yaw_range_deg - preset.yaw_step_deg), preset.yaw_range_deg - preset.yaw_step_deg))
+    yaw_lim = np.inf if preset is None else preset.yaw_range_deg - preset.yaw_step_deg
+    yaw_err = float(np.clip(rng.normal(0, yaw_sigma), -yaw_lim, yaw_lim))
     prior = Pose((truth.position_m[0] + err[0], truth.position_m[1] + err[1], truth.position_m[2]),
                  float(wrap_deg(truth.yaw_deg + yaw_err)),
                  truth.pitch_deg + float(rng.normal(0, IMU_TILT_STD_DEG)), truth.roll_deg + float(rng.normal(0, IMU_TILT_STD_DEG)))
@@ -100,14 +117,16 @@ class DemoResult:
         }
 
 
-def run_demo(scenario: str = "street", seed: int = 0, out_dir: str | Path = "out/demo", preset: SearchPreset | None = None,
-             intrinsics: Intrinsics | None = None, working_width_px: int = 250, pano_res_deg: float = 0.25,
-             save_model: str | Path | None = None, progress=None, plots: bool = True, scorer: str = "fast") -> DemoResult:
-    from .search.candidates import get_preset
-
+def run_demo(scenario: str = "street", seed: int = 0, out_dir: str | Path = "out/demo", config: str | Config = "auto",
+             intrinsics: Intrinsics | None = None, save_model: str | Path | None = None, progress=None, plots: bool = True,
+             scorer: str | None = None) -> DemoResult:
+    """The demo job, localized by :meth:`semvps.Localizer.localize` with ``config`` (default ``auto``:
+    the region from the honest stated accuracy of the scenario's GNSS and compass)."""
     if scenario not in GNSS_MEAN_ERROR_M:
         raise ValueError(f"unknown scenario {scenario!r} (choose from {', '.join(GNSS_MEAN_ERROR_M)})")
-    preset = preset or get_preset("paper-imu")
+    cfg = get_config(config)
+    if scorer is not None:
+        cfg = cfg.with_(scorer=scorer)
     intrinsics = intrinsics or Intrinsics.from_fov(120.0, 1000, 750)
     out = Path(out_dir)
     city = synthetic.make_city(scenario, seed)
@@ -116,11 +135,14 @@ def run_demo(scenario: str = "street", seed: int = 0, out_dir: str | Path = "out
 
         save_obj(city.model, save_model)
     rng = np.random.default_rng(seed)
-    with RayCaster(city.model) as model_caster, RayCaster(dynamic_as_void(city.reality)) as reality_caster:
-        case = draw_case(city, reality_caster, model_caster, preset, rng, intrinsics, scenario)
-        res = localize(model_caster, case.query_full, intrinsics, case.prior, preset, geo=scene_geo(city.model),
-                       working_width_px=working_width_px, pano_res_deg=pano_res_deg, progress=progress,
-                       scorer=scorer, prior_accuracy_m=GNSS_MEAN_ERROR_M[scenario] * 1.08)
+    fixed = None if cfg.region == "auto" else get_preset(cfg.region)
+    with Localizer(city.model) as loc, RayCaster(dynamic_as_void(city.reality)) as reality_caster:
+        case = draw_case(city, reality_caster, loc.caster, fixed, rng, intrinsics, scenario)
+        pr = case.prior
+        prior = Prior(position_model=tuple(float(v) for v in city.model.to_model(np.asarray(pr.position_m))), yaw_deg=pr.yaw_deg,
+                      pitch_deg=pr.pitch_deg, roll_deg=pr.roll_deg, accuracy_m=stated_accuracy_m(scenario),
+                      yaw_accuracy_deg=stated_yaw_accuracy_deg())
+        res = loc.localize((case.query_full, intrinsics), prior, cfg, progress=progress)
         files: dict[str, str] = {}
         if plots:
             err = horizontal_error_m(res.pose, case.truth)
@@ -132,7 +154,7 @@ def run_demo(scenario: str = "street", seed: int = 0, out_dir: str | Path = "out
             files["heatmap"] = str(viz.plot_heatmap(out / "heatmap.png", c.grid_ij, c.spacing_m, vals, truth_offset_m=off,
                                                     title=f"{scenario}: likelihood over positions (Table V style)"))
             files["map"] = str(viz.plot_map(out / "map.png", city.model, truth=case.truth, prior=case.prior, estimate=res.pose,
-                                            radius_m=preset.radius_m, positions_m=c.positions_m, values=vals,
+                                            radius_m=res.region_radius_m, positions_m=c.positions_m, values=vals,
                                             title=f"{scenario} seed {seed}: truth, prior and estimate"))
             files["query"] = str(viz.save_png_atomic(out / "query.png", city.model.class_set.colorize(case.query_full)))
     dr = DemoResult(scenario, seed, case, res, horizontal_error_m(res.pose, case.truth), yaw_error_deg(res.pose, case.truth),

@@ -165,7 +165,7 @@ def localize(
     bad = np.setdiff1d(np.unique(query), np.r_[np.arange(n), VOID])
     if bad.size:
         raise LocalizeError(f"query has labels {bad.tolist()} not in class set {scene.class_set.name!r} (0..{n - 1}, 255 void)")
-    check_prior(prior, scene)
+    check_prior(prior, scene, margin_m=preset.radius_m)
     if working_width_px and working_width_px < intrinsics.width:
         q, k = to_working_resolution(query, intrinsics, working_width_px)
     else:

@@ -63,26 +63,19 @@ class GnssPrior:
         return default_search_radius_m(self.horizontal_accuracy_m)
 
 
-def default_search_radius_m(accuracy_m: float | None, k: float = 2.5, min_m: float = 10.0, max_m: float = 100.0) -> float:
-    """Search radius for a horizontal accuracy: ``clamp(k * accuracy, min_m, max_m)``.
+def default_search_radius_m(accuracy_m: float | None) -> float:
+    """The ``auto`` search radius for a stated 68 % horizontal accuracy (one rule for every
+    front end, :func:`semvps.search.region.radius_from_accuracy_m`): the 99 % radius of an
+    honest circular Gaussian, 2.01 x accuracy, clamped to [10 m, 150 m].  An unknown
+    accuracy (None, e.g. an RMC sentence) gives the paper's 40 m."""
+    from .search.region import radius_from_accuracy_m
 
-    With ``accuracy`` a per-axis 1-sigma (the HDOP x UERE convention) a radius of 2.5 sigma
-    holds 1 - exp(-2.5²/2) = 95.6 % of a circular 2-D Gaussian; with Android's 68 %-radius
-    convention it is more conservative still. Urban-canyon GNSS errors are heavy-tailed
-    (multipath, NLOS) and phones under-report them, so no tighter. The floor (10 m) keeps
-    room for model-vs-reality offsets when the receiver claims metre accuracy; the ceiling
-    (100 m) bounds the cost (candidates grow with r²: ~31 000 positions at 1 m spacing).
-    An unknown accuracy (None, e.g. an RMC sentence) gives the paper's 40 m. A 16 m
-    accuracy gives the paper's 40 m too.
-    """
     if accuracy_m is None:
         return PAPER_SEARCH_RADIUS_M
     a = _finite(accuracy_m, "accuracy")
     if a <= 0:
         raise QueryError(f"accuracy must be > 0 m, got {a}")
-    if not (0 < min_m <= max_m) or k <= 0:
-        raise QueryError(f"need k > 0 and 0 < min_m <= max_m, got k={k}, min_m={min_m}, max_m={max_m}")
-    return float(min(max(k * a, min_m), max_m))
+    return radius_from_accuracy_m(a)[0]
 
 
 # --- NMEA --------------------------------------------------------------------------------
@@ -202,7 +195,52 @@ def parse_nmea(sentence: str) -> GnssPrior:
         lat = _coord(f, 3, "RMC", True)
         lon = _coord(f, 5, "RMC", False)
         return GnssPrior(lat, lon, None, None, source=f"NMEA {f[0]}")
-    raise QueryError(f"NMEA sentence type {f[0]!r} is not supported (GGA or RMC)")
+    raise QueryError(f"NMEA sentence type {f[0]!r} is not supported (GGA or RMC; GST with gnss_from_nmea)")
+
+
+#: 68 % radius of a circular 2-D Gaussian per sigma: sqrt(-2 ln 0.32).
+RADIUS_68_PER_SIGMA = math.sqrt(-2.0 * math.log(0.32))
+
+
+def gst_accuracy_m(sentence: str) -> float:
+    """The 68 % horizontal radius from an NMEA GST sentence (fields 6 and 7: 1-sigma latitude
+    and longitude errors in metres): ``1.51 * sqrt((s_lat² + s_lon²) / 2)``."""
+    kind, f = _split_nmea(sentence)
+    if kind != "GST":
+        raise QueryError(f"expected an NMEA GST sentence, got {f[0]!r}")
+    vals = []
+    for i, what in ((6, "latitude error sigma"), (7, "longitude error sigma")):
+        t = _field(f, i, what, "GST")
+        try:
+            v = float(t)
+        except ValueError:
+            raise QueryError(f"NMEA GST field {i} ({what}) {t!r} is not a number") from None
+        if not (math.isfinite(v) and v > 0):
+            raise QueryError(f"NMEA GST field {i} ({what}) {t!r} must be > 0 m")
+        vals.append(v)
+    return RADIUS_68_PER_SIGMA * math.sqrt((vals[0] ** 2 + vals[1] ** 2) / 2.0)
+
+
+def gnss_from_nmea(sentences) -> GnssPrior:
+    """A GNSS prior from NMEA sentences (a string with one per line, or a list): the position
+    from the last GGA (else RMC); the accuracy from a GST when present (its stated error),
+    else the GGA's HDOP x 5 m."""
+    lines = [ln.strip() for ln in (sentences.splitlines() if isinstance(sentences, str) else sentences) if ln and ln.strip()]
+    if not lines:
+        raise QueryError("no NMEA sentence given")
+    fix: GnssPrior | None = None
+    gst: float | None = None
+    for ln in lines:
+        kind, _ = _split_nmea(ln)
+        if kind == "GST":
+            gst = gst_accuracy_m(ln)
+        elif kind in ("GGA", "RMC") and (fix is None or kind == "GGA" or fix.source.endswith("RMC")):
+            fix = parse_nmea(ln)
+    if fix is None:
+        raise QueryError("the NMEA sentences hold no GGA or RMC fix")
+    if gst is not None:
+        fix = GnssPrior(fix.lat_deg, fix.lon_deg, fix.h_m, gst, source=fix.source + " + GST")
+    return fix
 
 
 # --- orientation -------------------------------------------------------------------------

@@ -85,8 +85,8 @@ def region_from_accuracy(accuracy_m: float | None, yaw_accuracy_deg: float | Non
     else:
         radius, capped, raw = radius_from_accuracy_m(a)
     yaw = 180.0 if compass_free else (PAPER_YAW_RANGE_DEG if y is None else yaw_range_from_accuracy_deg(y))
-    parts = ["horizontal: " + ("paper default 40 m" if a is None else f"2.01 x stated {a:g} m"),
-             "yaw: " + ("no compass" if compass_free else "paper default ±30°" if y is None else f"3 x stated {y:g}°")]
+    parts = ["horizontal: " + ("paper default 40 m" if a is None else f"2.01 x stated {a:.1f} m"),
+             "yaw: " + ("no compass" if compass_free else "paper default ±30°" if y is None else f"3 x stated {y:.1f}°")]
     return Region(radius, yaw, "; ".join(parts), capped, raw)
 
 
