@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import median_time, write_json  # noqa: E402
 
 from semvps.citymodel.synthetic import make_city  # noqa: E402
-from semvps.database import Area, PanoramaDB, build_database, plan_grid  # noqa: E402
+from semvps.db import Area, PanoramaDB, build_database, plan_grid  # noqa: E402
 from semvps.render import RayCaster  # noqa: E402
 
 CENTER = (-40.0, -50.0)  # crossing of two ~25-29 m wide streets in make_city("street", 0)

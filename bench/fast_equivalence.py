@@ -280,7 +280,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--cache", type=Path, default=None)
     ap.add_argument("--no-refine", action="store_true")
     ap.add_argument("--db-style", action="store_true",
-                    help="fast levels block-mode downsampled from the 0.25° panoramas (as semvps.database stores them) "
+                    help="fast levels block-mode downsampled from the 0.25° panoramas (as semvps.db stores them) "
                          "instead of rendered at their own resolution")
     ap.add_argument("--name", default="fast_equivalence")
     ap.add_argument("--paper-imu", type=int, default=0, metavar="N",

@@ -18,7 +18,7 @@ paper-imu space (40 m disc at 1 m, ±30° yaw at 1°, pitch/roll from the IMU pr
 
 Run: ``.venv/bin/python bench/search.py [--repeat 5] [--sample-positions 12]
 [--provider rendered|db-style]`` (writes bench/results/search.json, or search_db_style.json:
-the fast levels block-mode downsampled from 0.25° panoramas as semvps.database stores
+the fast levels block-mode downsampled from 0.25° panoramas as semvps.db stores
 them).  OpenBLAS is limited to one thread per batch (see
 :func:`semvps.search.backends.limit_blas_threads`); the fast search uses its own threads
 for the big first level only (on this project's 2-vCPU machine they gain little).
@@ -114,7 +114,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--no-full", action="store_true", help="skip paper-full")
     ap.add_argument("--provider", choices=("rendered", "db-style"), default="rendered",
                     help="rendered: every level ray-cast at its own resolution (RenderedPanoramas); db-style: the fast "
-                         "levels block-mode downsampled from 0.25° panoramas as semvps.database stores them")
+                         "levels block-mode downsampled from 0.25° panoramas as semvps.db stores them")
     a = ap.parse_args(argv)
 
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")

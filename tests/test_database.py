@@ -17,7 +17,7 @@ from semvps.citymodel.export import save_obj
 from semvps.citymodel.scene import Scene
 from semvps.citymodel.synthetic import make_city
 from semvps.classes import SKYLINE, VOID
-from semvps.database import (
+from semvps.db import (
     Area,
     DatabaseError,
     PanoramaDB,
@@ -342,7 +342,7 @@ def test_geojson_polygon_area(tmp_path, city, caster):
 _KILL_SCRIPT = """
 import sys, time
 from semvps.citymodel.synthetic import make_city
-from semvps.database import Area, build_database
+from semvps.db import Area, build_database
 c = make_city("street", 0)
 build_database(c.model, Area.disc(({cx}, {cy}), {r}), out=sys.argv[1], pano_res_deg={res}, levels_deg={levels},
                depth=True, chunk_positions=2, progress=lambda d, t: time.sleep(0.15))

@@ -41,7 +41,7 @@ def test_photo_is_segmented_then_localized(tmp_path):
 
 def test_panorama_db_is_opened_and_checked_against_the_scene(tmp_path):
     zarr = pytest.importorskip("zarr")  # noqa: F841
-    from semvps.database import Area, build_database
+    from semvps.db import Area, build_database
 
     from test_service_common import city
 

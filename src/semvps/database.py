@@ -1,34 +1,26 @@
-"""Panorama database: the offline stage at city scale (paper §3.1-3.4, eq. 8's database X).
-
-Label panoramas of a grid of street-level positions, rendered from a labelled city model
-and stored in a chunked, compressed Zarr v3 store that many processes write in parallel
-and a service reads (see :mod:`semvps.db.layout` for the store layout, the metadata, the
-checksums and the downsampling rule of the coarse levels).
-
-Build (resumable, parallel on both cores or on a Dask cluster)::
-
-    from semvps.database import Area, build_database
-    rep = build_database(scene, Area.disc((0, 0), 40), out="city.zarr", spacing_m=1.0,
-                         pano_res_deg=0.25, levels_deg=(1.0, 2.0), progress=cb)
-
-Read::
-
-    db = PanoramaDB.open("city.zarr")          # metadata only
-    idx = db.within((x, y), 10.0)              # KD-tree on the grid
-    panos = db.read(idx, level=1)              # (n, 180, 360) uint8 at 1°
-    panos = db.panoramas(positions, 720)       # PanoramaProvider protocol
-    cands = candidates_from_db(db, prior, preset)
-
-Check: ``db_info(path)``, ``verify_database(path, model_files)``.
-"""
+"""A second name for :mod:`semvps.db` (the panorama database), kept until its last importers
+import ``semvps.db``; new code imports :mod:`semvps.db`."""
 
 from __future__ import annotations
 
-from .db.area import Area
-from .db.build import DBBuildReport, GridPlan, build_database, enclosed_by_backfaces, plan_grid
-from .db.layout import DatabaseError, downsample_labels, pano_shape, pyramid
-from .db.reader import PanoramaDB, candidates_from_db, check_db_matches_scene
-from .db.verify import VerifyReport, db_info, verify_database
+from .db import (
+    Area,
+    DBBuildReport,
+    DatabaseError,
+    GridPlan,
+    PanoramaDB,
+    VerifyReport,
+    build_database,
+    candidates_from_db,
+    check_db_matches_scene,
+    db_info,
+    downsample_labels,
+    enclosed_by_backfaces,
+    pano_shape,
+    plan_grid,
+    pyramid,
+    verify_database,
+)
 
 __all__ = [
     "Area",

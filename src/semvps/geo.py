@@ -14,11 +14,9 @@ import numpy as np
 from pyproj import CRS, Transformer
 from pyproj.exceptions import CRSError
 
+from .errors import GeoError  # defined there, re-exported here
+
 WGS84 = "EPSG:4326"
-
-
-class GeoError(ValueError):
-    """A CRS or coordinate that cannot be used (names the value)."""
 
 
 def parse_crs(crs: str) -> CRS:

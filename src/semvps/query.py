@@ -28,10 +28,7 @@ import numpy as np
 
 from .camera import Intrinsics, parse_camera, parse_key_values
 from .classes import MATERIALS, VOID, ClassSet
-
-
-class QueryError(ValueError):
-    """A query input that cannot be used; the message names the input and the problem."""
+from .errors import QueryError  # defined there, re-exported here
 
 
 #: Largest label image / photo accepted, in pixels (checked from the header, before decoding).

@@ -49,6 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from ..classes import VOID, ClassSet
+from ..errors import DatabaseError  # defined there, re-exported here
 
 FORMAT = "semvps.panorama-db"
 FORMAT_VERSION = 1
@@ -66,10 +67,6 @@ CHECKSUM_FILL = -1
 LABELS_ZSTD_LEVEL = 9
 #: Blosc-zstd with byte shuffle for float16 depth (~20 % smaller than plain zstd).
 DEPTH_BLOSC = {"cname": "zstd", "clevel": 5, "shuffle": "shuffle"}
-
-
-class DatabaseError(ValueError):
-    """A panorama DB (or an argument to build or open one) that cannot be used; the message says why."""
 
 
 def labels_codecs(level: int = LABELS_ZSTD_LEVEL):

@@ -27,14 +27,12 @@ from types import ModuleType
 
 import numpy as np
 
+from ..errors import BackendUnavailable  # defined there, re-exported here
+
 __all__ = ["Backend", "BackendUnavailable", "BACKENDS", "get_backend", "limit_blas_threads"]
 
 #: Names accepted by :func:`get_backend`.
 BACKENDS: tuple[str, ...] = ("numpy", "cupy")
-
-
-class BackendUnavailable(RuntimeError):
-    """The requested array backend cannot be used here (package or device missing)."""
 
 
 @dataclass(frozen=True)

@@ -36,12 +36,9 @@ import numpy as np
 
 from ..camera import Intrinsics
 from ..classes import MATERIALS, VOID, ClassSet
+from ..errors import SegmenterUnavailable  # defined there, re-exported here
 from ..query import DEFAULT_MAX_PIXELS, QueryError, fit_intrinsics, open_image, resample_labels_nearest, decode_image
 from .mappings import PRESETS, Mapping, mapping_from_dict, resolve_mapping
-
-
-class SegmenterUnavailable(ImportError, ValueError):
-    """onnxruntime is not installed (the ``[onnx]`` extra)."""
 
 
 def _import_onnxruntime():
