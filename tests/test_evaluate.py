@@ -118,7 +118,7 @@ def test_tiny_run_records(tiny_run):
     d, r = tiny_run
     assert len(r.records) == 2
     rec = r.records[0]
-    assert set(rec["methods"]) == {"combined", "dice", "jaccard", "bf", "skyline", "gnss"}
+    assert set(rec["methods"]) == {"combined", "paper-imu", "optimistic", "dice", "jaccard", "bf", "skyline", "gnss"}
     for m in rec["methods"].values():
         assert {"horizontal_error_m", "yaw_error_deg", "pitch_error_deg", "roll_error_deg"} <= set(m)
     assert rec["methods"]["gnss"]["horizontal_error_m"] == pytest.approx(rec["gnss_error_m"])
@@ -144,7 +144,8 @@ def test_report_has_table_iii_and_vi_layout(tiny_run, tmp_path):
     d, r = tiny_run
     s = summarize(r.records, r.config)
     t3 = table_iii_markdown(s).splitlines()
-    assert t3[0].startswith("| scenario | VPS combined (eq. 20) | Dice only | Jaccard only | BF only | Skyline matching [21] | GNSS/IMU prior")
+    assert t3[0].startswith("| scenario | VPS combined (eq. 20) | combined, paper's fixed space (40 m, ±30°) | "
+                            "combined, stated accuracy 2x too optimistic | Dice only | Jaccard only | BF only | Skyline matching [21] | GNSS/IMU prior")
     assert "paper: combined" in t3[0]
     assert t3[2].startswith("| street (Loc. 2) (n=2) |") and "| 1.97 |" in t3[2]
     assert t3[3].startswith("| all (n=2) |")
@@ -168,3 +169,26 @@ def test_report_has_table_iii_and_vi_layout(tiny_run, tmp_path):
     for f in ("eval-error-cdf.png", "eval-fig6.png", "eval-tables.csv", "eval-summary.json", "eval-table-iii.md", "eval-coverage.png"):
         assert (img / f).exists(), f
     json.loads((img / "eval-summary.json").read_text())
+
+
+def test_evaluation_combined_is_the_cli_localize(tiny_run, street):
+    """The evaluation's combined method is Localizer.localize: the same query and prior give the same pose."""
+    import semvps
+    from semvps.evaluate.run import eval_prior, method_config
+    from semvps.evaluate.methods import METHODS
+
+    d, r = tiny_run
+    city, rc = street
+    rec = r.records[0]
+    q = S.draw_query(city, "street", rec["index"], seed=0, model_caster=rc, reality_caster=None, source="model")
+    # the run's query came from reality: redraw it exactly as the run did
+    from semvps.demo import dynamic_as_void
+    from semvps.render import RayCaster
+
+    with RayCaster(dynamic_as_void(city.reality)) as real_rc, semvps.Localizer(city.model) as loc:
+        q = S.draw_query(city, "street", rec["index"], seed=0, model_caster=loc.caster, reality_caster=real_rc)
+        cfg = method_config(METHODS["combined"], semvps.api.get_config(TINY).with_(pano_res_deg=0.5))
+        res = loc.localize((q.query, q.intrinsics), eval_prior(loc, q), cfg)
+    got = rec["methods"]["combined"]["pose"]
+    assert np.allclose(res.pose.position_m, got["position_local_m"], atol=1e-9)
+    assert res.pose.yaw_deg == pytest.approx(got["yaw_deg"], abs=1e-9)

@@ -31,7 +31,7 @@ PACKAGE = "semvps"
 
 LAYERS: dict[str, set[str]] = {
     "core": {"classes", "frames", "camera", "geo", "errors", "io", "metrics", "likelihood", "projection"},
-    "L1": {"citymodel", "render", "search", "db", "database", "query", "priors", "rectify", "segment", "uncertainty", "viz"},
+    "L1": {"citymodel", "classcompat", "render", "search", "db", "database", "query", "priors", "rectify", "segment", "uncertainty", "viz"},
     "L2": {"api", "localize", "track", "update"},
     "L3": {"cli", "service", "evaluate", "demo", "__main__"},
 }
@@ -42,14 +42,6 @@ DISPATCHERS = {"cli", "__main__"}
 #: Second names of modules, kept for old importers: import the module they name.
 ALIASES = {"semvps.database": "semvps.db"}
 
-#: Violations that exist today, (importer, imported) module names: to be removed by issue 11.
-KNOWN_VIOLATIONS: set[tuple[str, str]] = {
-    ("semvps.cli", "semvps.database"),  # 4 imports: PanoramaDB, candidates_from_db, ..., verify_database
-    ("semvps.evaluate.run", "semvps.demo"),  # dynamic_as_void
-    ("semvps.evaluate.scenarios", "semvps.demo"),  # CAMERA_HEIGHT_M, GNSS_MEAN_ERROR_M, IMU_* noise figures
-    ("semvps.service.engine", "semvps.cli"),  # load_scene
-    ("semvps.service.engine", "semvps.demo"),  # scene_geo
-}
 
 
 # ----------------------------------------------------------------------------- the import graph
@@ -250,15 +242,9 @@ def test_every_module_has_a_layer():
 
 def test_no_upward_imports():
     found = violations(EVERY)
-    new = sorted(set(found) - KNOWN_VIOLATIONS)
+    new = sorted(found)
     lines = [f"  {a} -> {b}   ({found[a, b]})" for a, b in new]
     assert not new, "imports against the layers (a module may import its own layer or a lower one):\n" + "\n".join(lines)
-
-
-def test_known_violations_still_exist():
-    """An entry of KNOWN_VIOLATIONS that is fixed leaves the list."""
-    gone = KNOWN_VIOLATIONS - set(violations(EVERY))
-    assert not gone, "fixed, remove from KNOWN_VIOLATIONS:\n" + "\n".join(f"  {a} -> {b}" for a, b in sorted(gone))
 
 
 def test_errors_is_a_leaf_of_value_errors():

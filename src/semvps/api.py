@@ -168,7 +168,7 @@ class Config:
     """
 
     name: str = "auto"
-    region: str = "auto"
+    region: str | SearchPreset = "auto"  # "auto", a preset name, or a SearchPreset of one's own
     spacing_m: float = 1.0  # grid spacing of the auto region (the paper's)
     yaw_step_deg: float = 1.0
     scorer: str = "fast"
@@ -186,7 +186,7 @@ class Config:
     depth: bool = False  # also render the model's range image at the answer (result.depth_m)
 
     def __post_init__(self) -> None:
-        if self.region != "auto" and self.region not in PRESETS:
+        if not isinstance(self.region, SearchPreset) and self.region != "auto" and self.region not in PRESETS:
             raise LocalizeError(f"config {self.name!r}: region {self.region!r} is not 'auto' nor a preset ({', '.join(PRESETS)})")
         if self.scorer not in ("fast", "exact"):
             raise LocalizeError(f"config {self.name!r}: scorer must be 'fast' or 'exact', got {self.scorer!r}")
@@ -206,6 +206,8 @@ class Config:
         d = asdict(self)
         d["params"] = self.params.source if hasattr(self.params, "source") else str(self.params)
         d["schedule"] = None if self.schedule is None else repr(self.schedule)
+        if isinstance(self.region, SearchPreset):
+            d["region"] = asdict(self.region) | {"name": str(self.region.name)}
         return d
 
 
@@ -234,6 +236,8 @@ def get_config(name: str | Config | None) -> Config:
         return DEFAULT_CONFIG
     if isinstance(name, Config):
         return name
+    if isinstance(name, SearchPreset):  # a search space of one's own, searched as given
+        return Config(name=str(name.name), region=name, escalate=False)
     try:
         return CONFIGS[str(name)]
     except KeyError:
@@ -251,7 +255,7 @@ def region_and_preset(prior: Prior, config: Config) -> tuple[rg.Region, SearchPr
         region = rg.region_from_accuracy(prior.accuracy_m, prior.yaw_accuracy_deg, compass_free=prior.yaw_deg is None,
                                          names=("Prior.accuracy_m", "Prior.yaw_accuracy_deg"))
         return region, auto_preset(region, config)
-    p = get_preset(config.region)
+    p = config.region if isinstance(config.region, SearchPreset) else get_preset(config.region)
     if prior.yaw_deg is None:  # no compass: a fixed preset still searches the full circle
         p = p.with_(yaw_range_deg=180.0)
     return rg.Region(p.radius_m, p.yaw_range_deg, f"preset {p.name}"), p
@@ -385,11 +389,16 @@ class Localizer:
 
     def _search(self, labels, k, pose: Pose, preset: SearchPreset, cfg: Config, prior: Prior, progress) -> LocalizationResult:
         cands = self.candidates(pose, preset)
+        schedule = cfg.schedule
+        if schedule is None and cfg.scorer == "fast":
+            from .search.fast import schedule_for_region
+
+            schedule = schedule_for_region(preset.radius_m, preset.spacing_m, preset.yaw_range_deg, preset.yaw_step_deg)
         return search_and_score(
             self.caster, labels, k, pose, preset, geo=self.geo, working_width_px=cfg.working_width_px,
             bf_threshold_px=cfg.bf_threshold_px, params=cfg.params, pano_res_deg=cfg.pano_res_deg, progress=progress,
             scorer=cfg.scorer, refine=cfg.refine, panoramas=self.db, candidates=cands, prior_accuracy_m=prior.accuracy_m,
-            temperature=cfg.temperature, top_k=cfg.top_k, schedule=cfg.schedule, backend=cfg.backend, method=cfg.method)
+            temperature=cfg.temperature, top_k=cfg.top_k, schedule=schedule, backend=cfg.backend, method=cfg.method)
 
     @staticmethod
     def _escalation_reason(res: LocalizationResult, prior_pose: Pose, preset: SearchPreset) -> str:

@@ -390,7 +390,7 @@ def evaluate(
     queries: int = typer.Option(30, help="queries per scenario"),
     seed: int = typer.Option(0, help="seed of the cities and of the queries"),
     noise: str = typer.Option("ideal", help="ideal | elastic:ALPHA[:SIGMA] (pixels at the working resolution)"),
-    preset: str = typer.Option("paper-imu", help="search preset"),
+    preset: str = typer.Option("auto", help="configuration of the combined method (auto: region from the stated accuracy; paper-imu: the paper's fixed space)"),
     out: Path = typer.Option(Path("out/evaluation"), help="run folder (resumable: finished queries are kept)"),
     methods: str = typer.Option("all", help="all | comma-separated combined,dice,jaccard,bf,skyline,gnss"),
     search: str = typer.Option("auto", help="auto (fast if available) | fast | exact"),
@@ -552,7 +552,7 @@ def build(
     json_out: Optional[Path] = typer.Option(None, "--json", help="also write the build report as JSON"),
 ):
     """Build (or resume) a panorama DB: label panoramas of a grid of street positions over an area."""
-    from .database import Area, build_database
+    from .db import Area, build_database
     from .api import scene_geo
     from .io import atomic_write_json
 
@@ -600,7 +600,7 @@ def db_info_cmd(
     as_json: bool = typer.Option(False, "--json", help="print the full info as JSON"),
 ):
     """What a DB holds: positions, levels, grid, CRS, bounds, size, provenance."""
-    from .database import db_info
+    from .db import db_info
 
     with user_errors():
         info = db_info(db)
@@ -637,7 +637,7 @@ def db_verify_cmd(
     json_out: Optional[Path] = typer.Option(None, "--json", help="also write the report as JSON"),
 ):
     """Check a DB: every chunk present, checksums, metadata, model files unchanged. Exit code 1 on problems."""
-    from .database import verify_database
+    from .db import verify_database
     from .io import atomic_write_json
 
     with user_errors():

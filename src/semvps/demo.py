@@ -21,36 +21,9 @@ from .render import RayCaster
 from .search.candidates import SearchPreset, ground_below
 from . import viz
 
-#: Mean horizontal error of the phone's GNSS (NMEA) per scenario, paper Table III.
-GNSS_MEAN_ERROR_M = {"street": 8.0, "foliage": 36.0, "alley": 19.0}
-#: IMU errors, paper Table VI: mean |yaw error| ~20°, pitch/roll ~1°.
-IMU_YAW_MEAN_ABS_ERROR_DEG = 20.0
-#: 68 % radius per mean of a Rayleigh (circular 2-D Gaussian) error: sqrt(-2 ln 0.32) / sqrt(pi / 2).
-RADIUS_68_PER_MEAN = math.sqrt(-2 * math.log(0.32)) / math.sqrt(math.pi / 2)
-#: 68 % half-width per mean |error| of a zero-mean Gaussian: 0.994 / sqrt(2 / pi).
-HALFWIDTH_68_PER_MEAN_ABS = 0.9945 / math.sqrt(2 / math.pi)
-
-
-def stated_accuracy_m(scenario: str) -> float:
-    """The honest 68 % horizontal accuracy a phone would state in ``scenario`` (Table III's NMEA error)."""
-    return GNSS_MEAN_ERROR_M[scenario] * RADIUS_68_PER_MEAN
-
-
-def stated_yaw_accuracy_deg() -> float:
-    """The honest 68 % compass accuracy of the drawn IMU yaw error (Table VI's ~20° mean)."""
-    return IMU_YAW_MEAN_ABS_ERROR_DEG * HALFWIDTH_68_PER_MEAN_ABS
-IMU_TILT_STD_DEG = 1.0
-CAMERA_HEIGHT_M = 1.5
-
-
-def dynamic_as_void(reality: Scene) -> Scene:
-    """Copy of a reality scene whose pedestrians/vehicles render as VOID (ideal segmentation drops them)."""
-    cls = reality.face_class.copy()
-    cls[reality.face_object >= synthetic.DYNAMIC_ID_MIN] = VOID
-    return Scene(reality.vertices_m, reality.faces, cls, reality.origin_m, reality.crs, reality.class_set,
-                 reality.face_object, reality.face_uv, reality.face_texture, reality.label_textures, reality.name + "-dynvoid")
-
-
+from .citymodel.phone import (  # noqa: F401 (re-exported for the demo's users)
+    CAMERA_HEIGHT_M, GNSS_MEAN_ERROR_M, IMU_TILT_STD_DEG, IMU_YAW_MEAN_ABS_ERROR_DEG, dynamic_as_void, stated_accuracy_m,
+    stated_yaw_accuracy_deg)
 
 
 @dataclass
@@ -135,7 +108,7 @@ def run_demo(scenario: str = "street", seed: int = 0, out_dir: str | Path = "out
 
         save_obj(city.model, save_model)
     rng = np.random.default_rng(seed)
-    fixed = None if cfg.region == "auto" else get_preset(cfg.region)
+    fixed = None if cfg.region == "auto" else cfg.region if isinstance(cfg.region, SearchPreset) else get_preset(cfg.region)
     with Localizer(city.model) as loc, RayCaster(dynamic_as_void(city.reality)) as reality_caster:
         case = draw_case(city, reality_caster, loc.caster, fixed, rng, intrinsics, scenario)
         pr = case.prior

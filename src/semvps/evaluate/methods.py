@@ -42,18 +42,24 @@ class Method:
     label: str
     metrics: tuple[str, ...] | None  # None: not a VPS search (the prior)
     skyline: bool = False
+    #: the configuration of :data:`semvps.CONFIGS` it runs (None: the evaluation's own, ``auto`` by default)
+    config: str | None = None
+    #: the stated accuracies the prior carries, as a share of the honest ones (0.5: 2x too optimistic)
+    accuracy_scale: float = 1.0
 
 
 METHODS: dict[str, Method] = {m.name: m for m in (
     Method("combined", "VPS combined (eq. 20)", ("dice", "jaccard", "bf")),
-    Method("dice", "Dice only", ("dice",)),
-    Method("jaccard", "Jaccard only", ("jaccard",)),
-    Method("bf", "BF only", ("bf",)),
-    Method("skyline", "Skyline matching [21]", ("dice", "jaccard", "bf"), skyline=True),
+    Method("paper-imu", "combined, paper's fixed space (40 m, ±30°)", ("dice", "jaccard", "bf"), config="paper-imu"),
+    Method("optimistic", "combined, stated accuracy 2x too optimistic", ("dice", "jaccard", "bf"), accuracy_scale=0.5),
+    Method("dice", "Dice only", ("dice",), config="dice"),
+    Method("jaccard", "Jaccard only", ("jaccard",), config="jaccard"),
+    Method("bf", "BF only", ("bf",), config="bf"),
+    Method("skyline", "Skyline matching [21]", ("dice", "jaccard", "bf"), skyline=True, config="skyline"),
     Method("gnss", "GNSS/IMU prior (NMEA)", None),
 )}
 ALL_METHODS: tuple[str, ...] = tuple(METHODS)
-VPS_METHODS: tuple[str, ...] = ("combined", "dice", "jaccard", "bf", "skyline")
+VPS_METHODS: tuple[str, ...] = ("combined", "paper-imu", "optimistic", "dice", "jaccard", "bf", "skyline")
 
 
 def check_methods(methods) -> tuple[str, ...]:

@@ -34,6 +34,7 @@ import numpy as np
 
 from ..io import atomic_write, atomic_write_json, atomic_write_text
 from .methods import METHODS, VPS_METHODS
+from .summary import summarize  # noqa: F401 (re-exported: the report's tables are built from it)
 
 __all__ = ["PAPER_TABLE_III", "PAPER_TABLE_VI", "GOALS", "summarize", "table_iii_markdown", "table_stats_markdown",
            "table_vi_markdown", "table_rows_csv", "write_tables", "plot_error_cdf", "write_report", "regenerate", "main"]
@@ -55,133 +56,10 @@ PAPER_TABLE_VI = {
 #: The project's goals (mean horizontal error in m per scenario; mean |yaw| error in deg).
 GOALS = {"street": 1.0, "foliage": 2.8, "alley": 8.0, "yaw_deg": 1.2}
 _LOC = {"foliage": "Loc. 1", "street": "Loc. 2", "alley": "Loc. 3"}
-_ORDER = ("foliage", "street", "alley")  # the paper's table order
+from .summary import _ORDER  # noqa: E402  the paper's table order
 
 
 # ----------------------------------------------------------------------------- summary
-
-
-def _stats(e: np.ndarray) -> dict:
-    e = np.asarray(e, float)
-    if not len(e):
-        return {"n": 0, "mean": None, "median": None, "p95": None, "within_2m": None, "within_5m": None, "within_10m": None}
-    return {"n": int(len(e)), "mean": float(e.mean()), "median": float(np.median(e)), "p95": float(np.percentile(e, 95)),
-            "within_2m": float((e <= 2).mean()), "within_5m": float((e <= 5).mean()), "within_10m": float((e <= 10).mean())}
-
-
-def _method_summary(recs: list[dict], m: str) -> dict:
-    rs = [r["methods"][m] for r in recs if m in r["methods"]]
-    out = _stats(np.array([x["horizontal_error_m"] for x in rs]))
-    for k in ("yaw", "pitch", "roll"):
-        v = np.array([abs(x[f"{k}_error_deg"]) for x in rs], float)
-        out[f"{k}_mae_deg"] = float(v.mean()) if len(v) else None
-        out[f"{k}_median_deg"] = float(np.median(v)) if len(v) else None
-    t = np.array([x.get("time_s", 0.0) for x in rs], float)
-    out["mean_time_s"] = float(t.mean()) if len(t) else None
-    out["failed"] = int(sum(bool(x.get("failed")) for x in rs))
-    return out
-
-
-def _combined_extras(recs: list[dict]) -> dict:
-    cs = [r["methods"]["combined"] for r in recs if "combined" in r["methods"]]
-    if not cs:
-        return {}
-    r68 = np.array([c.get("uncertainty", {}).get("horizontal_accuracy_m", np.nan) for c in cs], float)
-    yacc = np.array([c.get("uncertainty", {}).get("yaw_accuracy_deg", np.nan) for c in cs], float)
-    status = [c.get("status", "failed") for c in cs]
-    err = np.array([c["horizontal_error_m"] for c in cs], float)
-    yerr = np.array([abs(c["yaw_error_deg"]) for c in cs], float)
-    ok = np.array([s == "ok" for s in status])
-    out = {
-        "coverage_68": float(np.mean([bool(c.get("inside_68")) for c in cs])),
-        "yaw_coverage": float(np.mean([bool(c.get("yaw_inside_accuracy")) for c in cs])),
-        "median_radius_68_m": float(np.nanmedian(r68)) if np.isfinite(r68).any() else None,
-        "mean_radius_68_m": float(np.nanmean(r68)) if np.isfinite(r68).any() else None,
-        "median_yaw_accuracy_deg": float(np.nanmedian(yacc)) if np.isfinite(yacc).any() else None,
-        "status": {s: int(sum(x == s for x in status)) for s in ("ok", "low_confidence", "failed")},
-        "ok": {**_stats(err[ok]), "yaw_mae_deg": float(yerr[ok].mean()) if ok.any() else None},
-        "not_ok": {**_stats(err[~ok]), "yaw_mae_deg": float(yerr[~ok].mean()) if (~ok).any() else None},
-        "mean_disagreement": float(np.mean([c.get("disagreement", np.nan) for c in cs])),
-    }
-    # how well the status separates good (<= 5 m) from bad
-    good = err <= 5.0
-    out["ok_precision_5m"] = float(good[ok].mean()) if ok.any() else None
-    out["bad_flagged_5m"] = float((~ok[~good]).mean()) if (~good).any() else None
-    return out
-
-
-def _failure_analysis(recs: list[dict], threshold_m: float = 5.0) -> dict:
-    """Why the combined method's errors above ``threshold_m`` happened, one cause each.
-
-    * ``outside_search_space``: the truth is outside the disc or the yaw range;
-    * ``matcher_missed``: a grid candidate next to the truth (within one step in position and
-      yaw, exact eq. 20: ``near_truth``) scores higher than the returned pose: the search
-      did not find it;
-    * ``grid_limited``: the candidate image at the exact truth (off the grid, and with the true
-      pitch / roll rather than the IMU's) scores higher than the returned pose, but no grid
-      candidate next to it does: the likelihood peak at the truth is narrower than the grid;
-    * ``metric_prefers_wrong``: the returned pose scores at least as high as the exact truth:
-      the metric itself prefers a wrong place (reality ≠ model, repetitive facades).
-    """
-    out = {"n": len(recs), "errors_above": 0, "outside_search_space": 0, "matcher_missed": 0, "grid_limited": 0,
-           "metric_prefers_wrong": 0}
-    gaps = []
-    for r in recs:
-        c = r["methods"].get("combined")
-        if not c or c.get("failed"):
-            continue
-        near = (r.get("near_truth") or {}).get("likelihood")
-        if c["horizontal_error_m"] <= 2.0 and "likelihood" in c:
-            gaps.append(r["truth_likelihood"] - c["likelihood"])
-        if c["horizontal_error_m"] <= threshold_m:
-            continue
-        out["errors_above"] += 1
-        L = c.get("likelihood", 0.0)
-        if not r.get("truth_in_search_space"):
-            out["outside_search_space"] += 1
-        elif near is not None and near > L:
-            out["matcher_missed"] += 1
-        elif r["truth_likelihood"] > L:
-            out["grid_limited"] += 1
-        else:
-            out["metric_prefers_wrong"] += 1
-    out["threshold_m"] = threshold_m
-    out["mean_likelihood_gap_when_right"] = float(np.mean(gaps)) if gaps else None
-    return out
-
-
-def summarize(records: list[dict], config: dict | None = None) -> dict:
-    """Per scenario (and ``all``), per method: error statistics; reachability; the combined method's posterior/status."""
-    order = [s for s in _ORDER if any(r["scenario"] == s for r in records)]
-    groups = {s: [r for r in records if r["scenario"] == s] for s in order}
-    groups["all"] = list(records)
-    methods = [m for m in METHODS if any(m in r["methods"] for r in records)]
-    out: dict = {"scenarios": order, "methods": methods, "groups": {}}
-    for g, rs in groups.items():
-        reach = [r for r in rs if r.get("truth_in_search_space")]
-        gs = {
-            "n": len(rs),
-            "truth_outside_disc": float(np.mean([not r["truth_in_disc"] for r in rs])) if rs else None,
-            "truth_outside_yaw_range": float(np.mean([not r["truth_in_yaw_range"] for r in rs])) if rs else None,
-            "truth_outside_search_space": float(np.mean([not r["truth_in_search_space"] for r in rs])) if rs else None,
-            "gnss_mean_error_m": float(np.mean([r["gnss_error_m"] for r in rs])) if rs else None,
-            "imu_yaw_mae_deg": float(np.mean([abs(r["imu_yaw_error_deg"]) for r in rs])) if rs else None,
-            "truth_disagreement": float(np.mean([r["truth_disagreement"] for r in rs])) if rs else None,
-            "truth_scores": {k: float(np.mean([r["truth_scores"][k] for r in rs])) for k in ("dice", "jaccard", "bf")} if rs else {},
-            "mean_query_time_s": float(np.mean([r["timing_s"]["total_s"] for r in rs])) if rs else None,
-            "methods": {m: _method_summary(rs, m) for m in methods},
-            "reachable": {"n": len(reach), "methods": {m: _method_summary(reach, m) for m in methods}},
-            "combined": _combined_extras(rs),
-            "combined_reachable": _combined_extras(reach),
-            "failures": _failure_analysis(rs),
-        }
-        out["groups"][g] = gs
-    if config is not None:
-        out["config"] = {k: config.get(k) for k in ("preset", "noise", "search", "temperature", "n_queries", "seed", "preset_note")}
-    return out
-
-
-# ----------------------------------------------------------------------------- tables
 
 
 def _f(v, nd=2, pct=False) -> str:
@@ -431,8 +309,8 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
     add(f"- Posterior: the 68 % radius holds the truth in {_f(c_all.get('coverage_68'), pct=True)} of all queries at the "
         f"temperature β = {cfg.get('temperature'):g} used in this run (well calibrated: 60-76 %).")
     add(f"- Truth outside the search space (a failure no matcher can avoid): {_f(g['all']['truth_outside_search_space'], pct=True)} "
-        f"of the queries ({_f(g['all']['truth_outside_disc'], pct=True)} outside the {pr['radius_m']:g} m disc, "
-        f"{_f(g['all']['truth_outside_yaw_range'], pct=True)} outside the ±{pr['yaw_range_deg']:g}° yaw range).")
+        f"of the queries ({_f(g['all']['truth_outside_disc'], pct=True)} outside the combined method's final search disc, "
+        f"{_f(g['all']['truth_outside_yaw_range'], pct=True)} outside its yaw range; {_region_words(pr)}).")
     add("")
     add("## Set-up")
     add("")
@@ -450,10 +328,13 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
     add("- Prior: GNSS horizontal error Rayleigh-distributed with the paper's NMEA mean per scenario (8 m street, 36 m "
         "foliage, 19 m alley), IMU yaw error half-normal with mean |error| 20°, pitch/roll errors ~ N(0, 1°); **not clipped** "
         "to the search space. The altitude is the truth's.")
-    add(f"- Search: preset `{pr['name']}` (radius {pr['radius_m']:g} m at {pr['spacing_m']:g} m, yaw ±{pr['yaw_range_deg']:g}° at "
-        f"{pr['yaw_step_deg']:g}°, pitch/roll from the IMU, altitude {pr['altitude']}), `{cfg['search']}` matcher "
-        f"(`semvps.search.fast.fast_search`: coarse-to-fine panorama-space scoring, exact re-ranking of the top 32 on "
-        f"{cfg['pano_res_deg']:g}° panoramas), likelihood parameters: {cfg['params'].get('source')}.")
+    add(f"- Search: every method is `semvps.Localizer.localize` (the path `semvps localize` runs) with configuration "
+        f"`{pr['name']}`: {_region_words(pr)}; `{cfg['search']}` matcher (`semvps.search.fast.fast_search`: coarse-to-fine "
+        f"panorama-space scoring, exact re-ranking of the top {pr.get('top_k', 16)} on {cfg['pano_res_deg']:g}° panoramas), "
+        f"sub-grid refinement {'on' if pr.get('refine', True) else 'off'}, escalation {'on' if pr.get('escalate') else 'off'}; "
+        f"pitch/roll from the IMU; likelihood parameters: {cfg['params'].get('source')}. The prior states honest 68 % "
+        "accuracies (the scenario's GNSS error scale; the compass's ~25°), except in the *2x too optimistic* column, whose "
+        "prior states half of them.")
     if cfg.get("preset_note"):
         add(f"- **Note:** {cfg['preset_note']}.")
     add("- Methods, all on the same queries and candidate sets: combined (eq. 20); Dice, Jaccard, BF only (each its own "
@@ -512,7 +393,7 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
     add("")
     add(table_vi_markdown(summary))
     add("")
-    add(f"With `{pr['name']}` the pitch and roll of every candidate are the IMU's (paper §4.3 / §4.5 recommend it), so the VPS "
+    add("The pitch and roll of every candidate are the IMU's (paper §4.3 / §4.5 recommend it), so the VPS "
         "θ / φ columns equal the IMU's by construction; ψ is the estimated yaw (1° grid) against the continuous truth.")
     add("")
     add("## Table I: calibration of the Gaussians (eq. 19)")
@@ -694,8 +575,20 @@ def _caveats(summary: dict, mc: dict | None) -> list[str]:
 # ----------------------------------------------------------------------------- regenerate
 
 
+def _region_words(pr: dict) -> str:
+    reg = pr.get("region")
+    if reg == "auto":
+        return ("the `auto` region: a disc of 2.01x the stated 68 % accuracy (the 99 % radius of an honest Gaussian) in "
+                "[10, 150] m at 1 m, yaw ±3x the stated compass accuracy at 1°, escalated once to the next ring and the full "
+                "yaw circle when the answer is on the rim or not trusted")
+    if isinstance(reg, dict):
+        return (f"preset `{reg.get('name')}` (radius {reg.get('radius_m'):g} m at {reg.get('spacing_m'):g} m, yaw "
+                f"±{reg.get('yaw_range_deg'):g}° at {reg.get('yaw_step_deg'):g}°)")
+    return f"preset `{reg}`"
+
+
 def regenerate(*, n_queries: int = 30, n_draws: int = 180, draws_per_location: int = 6, run_dir: str | Path = "out/evaluation",
-               montecarlo_dir: str | Path = "out/montecarlo", docs_dir: str | Path = "docs", preset: str = "paper-imu",
+               montecarlo_dir: str | Path = "out/montecarlo", docs_dir: str | Path = "docs", preset: str = "auto",
                seed: int = 0, temperature: float | None = None, overwrite: bool = False, progress=None) -> Path:
     """Evaluate, calibrate, run the Monte-Carlo study and write ``docs/evaluation.md`` (see the module docs)."""
     import datetime
@@ -714,7 +607,7 @@ def regenerate(*, n_queries: int = 30, n_draws: int = 180, draws_per_location: i
     calibrate_runs([run_dir], cal_path)
     t2 = time.perf_counter()
     if n_draws > 0:
-        montecarlo(n_draws, draws_per_location=draws_per_location, seed=seed, preset=preset, out_dir=montecarlo_dir,
+        montecarlo(n_draws, draws_per_location=draws_per_location, seed=seed, preset="paper-imu", out_dir=montecarlo_dir,
                    overwrite=overwrite, progress=progress)
     t3 = time.perf_counter()
     timing = {"date": datetime.date.today().isoformat(), "total_min": (t3 - t0) / 60, "evaluate_min": (t1 - t0) / 60,
@@ -746,7 +639,7 @@ def main(argv=None) -> int:
     ap.add_argument("--queries", type=int, default=30)
     ap.add_argument("--draws", type=int, default=180)
     ap.add_argument("--draws-per-location", type=int, default=6)
-    ap.add_argument("--preset", default="paper-imu")
+    ap.add_argument("--preset", default="auto")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--overwrite", action="store_true")
     a = ap.parse_args(argv)

@@ -36,10 +36,8 @@ from ..frames import Pose, wrap_deg
 from ..io import atomic_write, atomic_write_json
 from ..likelihood import PAPER_TABLE_I, LikelihoodParams, likelihood
 from ..metrics import QueryScorer
-from ..search.candidates import SearchPreset, get_preset, make_candidates
-from ..search.panoramas import RenderedPanoramas
 from .. import uncertainty as unc
-from .methods import METHODS, SkylinePanoramas, check_methods, method_params, resolve_search
+from .methods import METHODS, check_methods
 from .noise import parse_noise, segmentation_errors
 from .scenarios import PAPER_CAMERA, SCENARIOS, EvalQuery, draw_query, query_rng
 
@@ -79,7 +77,7 @@ class EvaluationResult:
     timing_s: dict = field(default_factory=dict)
 
     def summary(self) -> dict:
-        from .report import summarize
+        from .summary import summarize
 
         return summarize(self.records, self.config)
 
@@ -87,14 +85,12 @@ class EvaluationResult:
         return {"config": self.config, "timing_s": self.timing_s, "summary": self.summary()}
 
 
-def _config(scenarios, n_queries, seed, noise, preset: SearchPreset, methods, search_name, params: LikelihoodParams,
+def _config(scenarios, n_queries, seed, noise, base, methods, search_name, params: LikelihoodParams,
             temperature, working_width_px, pano_res_deg, intrinsics, preset_note, query_source="reality") -> dict:
     return {
         "scenarios": list(scenarios), "n_queries": int(n_queries), "seed": int(seed), "noise": str(noise),
-        "preset": {"name": str(preset.name), "radius_m": preset.radius_m, "spacing_m": preset.spacing_m,
-                   "yaw_range_deg": preset.yaw_range_deg, "yaw_step_deg": preset.yaw_step_deg,
-                   "pitch_range_deg": preset.pitch_range_deg, "roll_range_deg": preset.roll_range_deg,
-                   "altitude": preset.altitude},
+        "preset": {"name": base.name, "region": base.to_json()["region"], "spacing_m": base.spacing_m, "yaw_step_deg": base.yaw_step_deg,
+                   "escalate": base.escalate, "refine": base.refine, "top_k": base.top_k},
         "preset_note": preset_note,
         "methods": list(methods), "search": search_name, "params": params.to_dict(), "temperature": float(temperature),
         "working_width_px": working_width_px, "pano_res_deg": pano_res_deg,
@@ -160,14 +156,42 @@ def near_truth(q: EvalQuery, cands, model_rc, params: LikelihoodParams, n_classe
             "error_m": float(d[pi[b // len(ri)]]), "n": int(len(imgs))}
 
 
-def _run_query(q: EvalQuery, *, model_rc, preset: SearchPreset, methods, search, params: LikelihoodParams,
-               temperature: float, run_dir: Path, plots: bool, city_model, n_heatmaps: int = N_HEATMAPS) -> dict:
+def method_config(m, base):
+    """The configuration method ``m`` runs: the evaluation's own (``base``) ranked by its metric,
+    or a named one (``paper-imu``) with ``base``'s likelihood and resolution settings."""
+    from ..api import CONFIGS
+
+    if m.config == "paper-imu":
+        return CONFIGS["paper-imu"].with_(params=base.params, temperature=base.temperature, scorer=base.scorer,
+                                          working_width_px=base.working_width_px, pano_res_deg=base.pano_res_deg)
+    if m.skyline:
+        return base.with_(name=f"{base.name}+skyline", method="skyline", refine=False)
+    if m.metrics is not None and len(m.metrics) == 1:
+        return base.with_(name=f"{base.name}+{m.metrics[0]}", method=m.metrics[0])
+    return base
+
+
+def eval_prior(loc, q: EvalQuery, accuracy_scale: float = 1.0):
+    """The query's prior as a phone states it: position, IMU angles and honest 68 % accuracies
+    (times ``accuracy_scale``; 0.5 = twice too optimistic)."""
+    from ..api import Prior
+
+    pm = loc.scene.to_model(np.asarray(q.prior.position_m, dtype=float))
+    return Prior(position_model=tuple(float(v) for v in pm), yaw_deg=q.prior.yaw_deg, pitch_deg=q.prior.pitch_deg,
+                 roll_deg=q.prior.roll_deg, accuracy_m=q.prior_accuracy_m * accuracy_scale,
+                 yaw_accuracy_deg=q.prior_yaw_accuracy_deg * accuracy_scale)
+
+
+def _run_query(q: EvalQuery, *, loc, base, methods, params: LikelihoodParams, run_dir: Path, plots: bool, city_model,
+               n_heatmaps: int = N_HEATMAPS) -> dict:
+    """Every method on one query, each through :meth:`semvps.Localizer.localize` (the CLI's path)."""
     from .. import viz
+    from ..localize import LocalizeError
 
     t_start = time.perf_counter()
+    model_rc = loc.caster
     n = city_model.class_set.n
-    rec: dict = {**q.to_json(), "truth_in_disc": q.truth_in_disc(preset), "truth_in_yaw_range": q.truth_in_yaw_range(preset)}
-    rec["truth_in_search_space"] = bool(rec["truth_in_disc"] and rec["truth_in_yaw_range"])
+    rec: dict = {**q.to_json()}
     valid = q.query != VOID
     rec["query_valid_share"] = float(valid.mean())
     # the candidate image at the exact ground truth: Table I's data
@@ -177,18 +201,7 @@ def _run_query(q: EvalQuery, *, model_rc, preset: SearchPreset, methods, search,
     rec["truth_scores"] = {"dice": float(s_truth[0]), "jaccard": float(s_truth[1]), "bf": float(s_truth[2])}
     rec["truth_likelihood"] = float(likelihood(s_truth[None], params)[0])
     rec["truth_disagreement"] = float((q.query[both] != ideal[both]).mean()) if both.any() else 1.0
-    t0 = time.perf_counter()
-    cands = make_candidates(model_rc, q.prior, preset)
-    rec["timing_s"] = {"candidates_s": time.perf_counter() - t0}
-    rec["n_positions"] = int(len(cands.positions_m))
-    rec["n_candidates"] = int(cands.n_candidates)
-    if len(cands.positions_m):
-        d = np.hypot(*(cands.positions_m[:, :2] - np.asarray(q.truth.position_m[:2])).T)
-        rec["nearest_candidate_m"] = float(d.min())
-    else:
-        rec["nearest_candidate_m"] = None
-    rec["near_truth"] = near_truth(q, cands, model_rc, params, n)
-    cache = RenderedPanoramas(model_rc, cache_size=16384)
+    rec["timing_s"] = {}
     rec["methods"] = {}
     heat = plots and q.index < n_heatmaps
     name = record_name(q.scenario, q.index)
@@ -197,47 +210,51 @@ def _run_query(q: EvalQuery, *, model_rc, preset: SearchPreset, methods, search,
         if m.metrics is None:  # the prior itself
             rec["methods"][m_name] = {"pose": _pose_json(q.prior), **_errors(q.prior, q.truth), "time_s": 0.0, "failed": False}
             continue
-        if not len(cands.positions_m) or not valid.any():
-            rec["methods"][m_name] = {"pose": _pose_json(q.prior), **_errors(q.prior, q.truth), "time_s": 0.0, "failed": True}
-            continue
-        qq, provider, nc = (q.query, cache, n)
-        if m.skyline:
-            from ..classes import to_skyline
-
-            qq, provider, nc = to_skyline(q.query), SkylinePanoramas(cache), 2
+        cfg = method_config(m, base)
         t0 = time.perf_counter()
-        res = search(qq, q.intrinsics, cands, provider, n_classes=nc, params=method_params(m, params), caster=model_rc)
+        try:
+            res = loc.localize((q.query, q.intrinsics), eval_prior(loc, q, m.accuracy_scale), cfg)
+        except LocalizeError as e:
+            rec["methods"][m_name] = {"pose": _pose_json(q.prior), **_errors(q.prior, q.truth), "time_s": 0.0, "failed": True,
+                                      "status": "failed", "reason": str(e), "inside_68": False}
+            continue
         dt = time.perf_counter() - t0
-        best = res.best_pose
-        s = res.best_scores
+        best = res.pose
+        rep = res.search_report.to_json()
+        reg = rep["region"]
         mrec = {"pose": _pose_json(best), **_errors(best, q.truth), "time_s": dt, "failed": False,
-                "scores": {"dice": float(s[0]), "jaccard": float(s[1]), "bf": float(s[2])},
-                "likelihood": float(res.best_likelihood)}
+                "scores": {k: float(res.scores[k]) for k in ("dice", "jaccard", "bf")},
+                "likelihood": float(res.scores["likelihood"]), "config": cfg.name,
+                "region": reg, "escalations": rep["escalations"],
+                "truth_in_search_space": bool(q.gnss_error_m <= reg["radius_m"] and abs(q.imu_yaw_error_deg) <= reg["yaw_range_deg"]),
+                "candidates_evaluated": int(res.candidates_evaluated)}
+        if res.uncertainty is not None:
+            u = res.uncertainty
+            mrec.update(uncertainty=u.to_json(), status=res.status, reason=res.reason, disagreement=float(res.disagreement),
+                        inside_68=bool(mrec["horizontal_error_m"] <= u.horizontal_accuracy_m),
+                        yaw_inside_accuracy=bool(abs(mrec["yaw_error_deg"]) <= u.yaw_accuracy_deg))
         if m_name == "combined":
-            img = model_rc.perspective(best, q.intrinsics).labels
-            vv = valid & (img != VOID)
-            dis = float((q.query[vv] != img[vv]).mean()) if vv.any() else 1.0
-            post = unc.posterior_from_search(res, temperature=temperature, prior=q.prior, prior_accuracy_m=q.prior_accuracy_m)
-            u = unc.estimate_uncertainty(post, best.position_m[:2], disagreement=dis, valid_pixels=int(vv.sum()))
-            mrec["uncertainty"] = u.to_json()
-            mrec["inside_68"] = bool(mrec["horizontal_error_m"] <= u.horizontal_accuracy_m)
-            mrec["yaw_inside_accuracy"] = bool(abs(mrec["yaw_error_deg"]) <= u.yaw_accuracy_deg)
-            mrec["status"] = u.status
-            mrec["reason"] = u.reason
-            mrec["disagreement"] = dis
-            _save_arrays(run_dir / "arrays" / f"{name}.npz", res, q, best.position_m[:2])
+            rec["truth_in_disc"] = bool(q.gnss_error_m <= reg["radius_m"])
+            rec["truth_in_yaw_range"] = bool(abs(q.imu_yaw_error_deg) <= reg["yaw_range_deg"])
+            rec["truth_in_search_space"] = bool(rec["truth_in_disc"] and rec["truth_in_yaw_range"])
+            cands = res.search.candidates
+            rec["n_positions"] = int(len(cands.positions_m))
+            rec["n_candidates"] = int(cands.n_candidates)
+            d = np.hypot(*(cands.positions_m[:, :2] - np.asarray(q.truth.position_m[:2])).T)
+            rec["nearest_candidate_m"] = float(d.min()) if len(d) else None
+            rec["near_truth"] = near_truth(q, cands, model_rc, params, n)
+            _save_arrays(run_dir / "arrays" / f"{name}.npz", res.search, q, best.position_m[:2])
             if heat:
-                viz.plot_match(run_dir / "img" / f"match-{name}.png", q.query, img, city_model.class_set,
+                viz.plot_match(run_dir / "img" / f"match-{name}.png", q.query, res.best_labels, city_model.class_set,
                                title=f"{q.scenario} #{q.index}: query (reality) vs best candidate (model), "
                                      f"error {mrec['horizontal_error_m']:.1f} m, {abs(mrec['yaw_error_deg']):.1f}°")
-        if heat and not m.skyline:
+        if heat and not m.skyline and m_name in ("combined", "paper-imu"):
+            c = res.search.candidates
             off = np.asarray(q.truth.position_m[:2]) - np.asarray(q.prior.position_m[:2])
-            viz.plot_heatmap(run_dir / "img" / f"heatmap-{name}-{m_name}.png", cands.grid_ij, cands.spacing_m,
-                             res.position_likelihood(), truth_offset_m=off,
+            viz.plot_heatmap(run_dir / "img" / f"heatmap-{name}-{m_name}.png", c.grid_ij, c.spacing_m,
+                             res.search.position_likelihood(), truth_offset_m=off,
                              title=f"{q.scenario} #{q.index}, {m.label}: error {mrec['horizontal_error_m']:.1f} m")
         rec["methods"][m_name] = mrec
-    if "combined" in rec["methods"] and rec["methods"]["combined"].get("failed"):
-        rec["methods"]["combined"].update(status="failed", reason="no candidates or no valid query pixels", inside_68=False)
     rec["timing_s"]["total_s"] = time.perf_counter() - t_start
     return rec
 
@@ -257,7 +274,7 @@ def evaluate(
     n_queries: int = 30,
     seed: int = 0,
     noise: str = "ideal",
-    preset: str | SearchPreset = "paper-imu",
+    preset: str = "auto",
     out_dir: str | Path = "out/evaluation",
     methods=None,
     search="auto",
@@ -283,8 +300,9 @@ def evaluate(
     scenario go to ``out_dir/img``.  ``query_source``: ``"reality"`` (default: the photo sees the city as it is) or ``"model"``
     (the ideal case: the query is the model's own rendering at the truth).
     """
+    from ..api import Localizer
     from ..citymodel import synthetic
-    from ..demo import dynamic_as_void
+    from ..citymodel.phone import dynamic_as_void
     from ..render import RayCaster
 
     t_all = time.perf_counter()
@@ -304,15 +322,15 @@ def evaluate(
         if temperature is None:
             temperature = unc.load_temperature(path)
     temperature = float(temperature if temperature is not None else unc.DEFAULT_TEMPERATURE)
-    preset = get_preset(preset) if isinstance(preset, str) else preset
-    fn = resolve_search(search, pano_res_deg)
+    from ..api import get_config
+
+    if search not in ("auto", "fast", "exact"):
+        raise ValueError(f"search must be 'auto', 'fast' or 'exact', got {search!r}")
+    base = get_config(preset).with_(params=params, temperature=temperature, working_width_px=working_width_px,
+                                    pano_res_deg=pano_res_deg, scorer="exact" if search == "exact" else "fast")
     note = ""
-    if search == "auto" and fn.name == "exact" and preset.name in ("paper-full", "paper-imu", "demo"):
-        note = (f"the fast matcher could not be imported: exact search on preset {_EXACT_FALLBACK_PRESET!r} "
-                f"instead of {preset.name!r}")
-        preset = get_preset(_EXACT_FALLBACK_PRESET)
     run_dir = Path(out_dir)
-    cfg = _config(scenarios, n_queries, seed, nz, preset, methods, fn.name, params, temperature, working_width_px,
+    cfg = _config(scenarios, n_queries, seed, nz, base, methods, base.scorer, params, temperature, working_width_px,
                   pano_res_deg, PAPER_CAMERA, note, query_source)
     cfg["machine"] = {"python": platform.python_version(), "platform": platform.platform(), "processor": platform.machine()}
     _check_resume(run_dir, cfg, overwrite)
@@ -323,16 +341,12 @@ def evaluate(
     records: list[dict] = []
     for sc in scenarios:
         city = synthetic.make_city(sc, int(seed))
-        with RayCaster(city.model) as model_rc, RayCaster(dynamic_as_void(city.reality)) as real_rc:
+        with Localizer(city.model) as loc, RayCaster(dynamic_as_void(city.reality)) as real_rc:
+            model_rc = loc.caster
             for i in range(int(n_queries)):
                 path = run_dir / "records" / f"{record_name(sc, i)}.json"
                 if path.exists() and not overwrite:
                     rec = json.loads(path.read_text())
-                    if "near_truth" not in rec:  # records of an earlier version: add the diagnostic
-                        q = _draw(city, sc, i, seed, model_rc, real_rc, working_width_px, query_source, nz)
-                        rec["near_truth"] = near_truth(q, make_candidates(model_rc, q.prior, preset), model_rc, params,
-                                                       city.model.class_set.n)
-                        atomic_write_json(path, rec)
                     if rec.get("methods", {}).get("combined", {}).get("uncertainty", {}).get("posterior", {}).get("temperature") != temperature:
                         rec = recompute_uncertainty(rec, run_dir, temperature)
                         atomic_write_json(path, rec)
@@ -345,9 +359,8 @@ def evaluate(
                 noise_info = {"spec": str(nz)}
                 if nz.kind != "ideal":
                     noise_info.update(segmentation_errors(q.query, q.ideal_query, city.model.class_set.n))
-                rec = _run_query(q, model_rc=model_rc, preset=preset, methods=methods, search=fn, params=params,
-                                 temperature=temperature, run_dir=run_dir, plots=plots, city_model=city.model,
-                                 n_heatmaps=n_heatmaps)
+                rec = _run_query(q, loc=loc, base=base, methods=methods, params=params, run_dir=run_dir, plots=plots,
+                                 city_model=city.model, n_heatmaps=n_heatmaps)
                 rec["noise"] = noise_info
                 atomic_write_json(path, rec)
                 records.append(rec)

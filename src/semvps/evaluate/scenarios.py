@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera import Intrinsics
-from ..demo import CAMERA_HEIGHT_M, GNSS_MEAN_ERROR_M, IMU_TILT_STD_DEG, IMU_YAW_MEAN_ABS_ERROR_DEG
+from ..citymodel.phone import CAMERA_HEIGHT_M, GNSS_MEAN_ERROR_M, IMU_TILT_STD_DEG, IMU_YAW_MEAN_ABS_ERROR_DEG
 from ..frames import Pose, wrap_deg
 from ..query import to_working_resolution
 from ..render import RayCaster
@@ -86,6 +86,11 @@ class EvalQuery:
         """The receiver's stated horizontal accuracy (68 % radius) for this error distribution."""
         return self.gnss_sigma_m * R68_PER_SIGMA
 
+    @property
+    def prior_yaw_accuracy_deg(self) -> float:
+        """The compass's stated accuracy (68 % half-width) of the drawn IMU yaw error: ~1 sigma."""
+        return imu_yaw_sigma_deg() * 0.9945
+
     def truth_in_disc(self, preset: SearchPreset) -> bool:
         return self.gnss_error_m <= preset.radius_m
 
@@ -99,7 +104,8 @@ class EvalQuery:
 
         return {"scenario": self.scenario, "index": self.index, "truth": pose(self.truth), "prior": pose(self.prior),
                 "gnss_error_m": self.gnss_error_m, "gnss_sigma_m": self.gnss_sigma_m,
-                "prior_accuracy_m": self.prior_accuracy_m, "imu_yaw_error_deg": self.imu_yaw_error_deg,
+                "prior_accuracy_m": self.prior_accuracy_m, "prior_yaw_accuracy_deg": self.prior_yaw_accuracy_deg,
+                "imu_yaw_error_deg": self.imu_yaw_error_deg,
                 "imu_pitch_error_deg": float(wrap_deg(self.prior.pitch_deg - self.truth.pitch_deg)),
                 "imu_roll_error_deg": float(wrap_deg(self.prior.roll_deg - self.truth.roll_deg)),
                 "source": self.source}

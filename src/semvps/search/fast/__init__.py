@@ -100,7 +100,7 @@ from __future__ import annotations
 
 from .cascade import fast_search, scan_yaws
 from .query_prep import MAX_CLASSES, shifted_flat_index  # noqa: F401  (MAX_CLASSES: not in __all__)
-from .schedule import DEFAULT_SCHEDULE, FastSchedule, FastSearchResult, Level
+from .schedule import DEFAULT_SCHEDULE, FastSchedule, FastSearchResult, Level, schedule_for_region
 
 # internals that tests/test_fast_search.py and bench/fast_equivalence.py reach through this package
 from ..backends import get_backend  # noqa: F401
@@ -112,6 +112,7 @@ __all__ = [
     "Level",
     "FastSchedule",
     "DEFAULT_SCHEDULE",
+    "schedule_for_region",
     "FastSearchResult",
     "fast_search",
     "scan_yaws",

@@ -98,3 +98,11 @@ class FastSearchResult(SearchResult):
 
     stage: np.ndarray | None = None
     stats: dict = field(default_factory=dict)
+
+
+def schedule_for_region(radius_m: float, spacing_m: float, yaw_range_deg: float, yaw_step_deg: float) -> FastSchedule:
+    """The cascade for a search region (``Config.schedule=None`` uses this).
+
+    Today: the default cascade for every region (to be tuned for large discs and the full
+    circle of yaw: coarser position grids at the coarse levels)."""
+    return DEFAULT_SCHEDULE
