@@ -116,10 +116,19 @@ def test_gltf_node_names_and_y_up(tmp_path):
     assert np.ptp(z) == pytest.approx(4.0)  # glTF y (4 m) became model z
 
 
-def test_ply_default_class(tmp_path):
+def test_ply_untyped_box_is_typed_from_normals(tmp_path):
+    """A mesh without materials or semantics: its 12 triangles are walls (8), roof (2) and ground (2) by their normals."""
     p = tmp_path / "part.ply"
     trimesh.creation.box().export(p)
     m = load_model(p, crs="EPSG:2326")
+    assert m.report.unlabelled_surfaces == 0
+    assert m.report.surfaces_per_rule == {"inferred:WallSurface": 8, "inferred:RoofSurface": 2, "inferred:GroundSurface": 2}
+
+
+def test_ply_box_without_normal_typing_is_default(tmp_path):
+    p = tmp_path / "part.ply"
+    trimesh.creation.box().export(p)
+    m = load_model(p, crs="EPSG:2326", rules={"geometry": {"mesh_surfaces_from_normal": False}})
     assert m.report.unlabelled_surfaces == 12 and m.report.surfaces_per_rule == {"default": 12}
 
 

@@ -15,6 +15,7 @@ others give for the same inputs.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -23,6 +24,7 @@ from typing import Callable
 import numpy as np
 
 from .camera import Intrinsics
+from .classes import VOID
 from .citymodel.scene import Scene
 from .frames import Pose, wrap_deg
 from .geo import GeoFrame
@@ -32,6 +34,7 @@ from .query import Query
 from .render import RayCaster
 from .search import region as rg
 from .search.candidates import PRESETS, CandidateSet, SearchPreset, get_preset, make_candidates
+from .search.panoramas import MappedPanoramas
 
 __all__ = ["load_scene", "load_query", "Prior", "Config", "CONFIGS", "DEFAULT_CONFIG", "Localizer", "scene_geo"]
 
@@ -184,6 +187,9 @@ class Config:
     bf_threshold_px: float | None = None
     pano_res_deg: float = 0.25
     depth: bool = False  # also render the model's range image at the answer (result.depth_m)
+    #: match only on classes both the model and the query can produce (semvps.classcompat):
+    #: a facade material the model lacks merges into its facade class, foliage it lacks is void
+    class_compat: bool = True
 
     def __post_init__(self) -> None:
         if not isinstance(self.region, SearchPreset) and self.region != "auto" and self.region not in PRESETS:
@@ -299,6 +305,8 @@ class Localizer:
         self.caster = caster or RayCaster(self.scene)
         self.caster.cast(np.zeros((1, 3)), np.array([[0.0, 0.0, -1.0]]))  # build the BVH before threads share it
         self.geo = scene_geo(self.scene)
+        self._lock = threading.Lock()
+        self._mapped_casters: dict[bytes, RayCaster] = {}
         self.db = None
         if db is not None:
             from .db import PanoramaDB
@@ -309,6 +317,8 @@ class Localizer:
 
     def close(self) -> None:
         self.caster.close()
+        for c in self._mapped_casters.values():
+            c.close()
         if self.db is not None and hasattr(self.db, "close"):
             self.db.close()
 
@@ -355,7 +365,8 @@ class Localizer:
             raise LocalizeError(f"configuration {cfg.name!r} (preset {preset.name}) takes the camera height from the "
                                 "prior: give its height (U or h)")
         report = SearchReport(region.to_json())
-        res = self._search(labels, k, pose, preset, cfg, prior, progress)
+        labels, caster, panoramas, resolution = self._resolve_classes(np.asarray(labels), cfg)
+        res = self._search(labels, k, pose, preset, cfg, prior, progress, caster, panoramas)
         report.levels = _level_stats(res.search)
         if cfg.escalate:
             why = self._escalation_reason(res, pose, preset)
@@ -363,7 +374,7 @@ class Localizer:
                 bigger = rg.escalated(region)
                 p2 = auto_preset(bigger, cfg) if cfg.region == "auto" else preset.with_(radius_m=bigger.radius_m, yaw_range_deg=180.0)
                 try:
-                    res2 = self._search(labels, k, pose, p2, cfg, prior, progress)
+                    res2 = self._search(labels, k, pose, p2, cfg, prior, progress, caster, panoramas)
                 except LocalizeError:
                     res2 = None
                 taken = res2 is not None and res2.scores["likelihood"] > res.scores["likelihood"]
@@ -376,6 +387,9 @@ class Localizer:
                     report.region = bigger.to_json()
                     report.levels = _level_stats(res.search)
         res.search_report = report
+        if resolution is not None:
+            res.classes_used = list(resolution.classes_used)
+            res.warnings = list(resolution.warnings)
         res.preset = cfg.name if cfg.region == "auto" else str(preset.name)
         res.region_radius_m = float(region.radius_m)
         if cfg.depth:
@@ -387,7 +401,36 @@ class Localizer:
         """The model's range image (m along each pixel's ray, inf = sky) at a pose and camera."""
         return self.caster.perspective(pose, intrinsics, with_range=True).range_m
 
-    def _search(self, labels, k, pose: Pose, preset: SearchPreset, cfg: Config, prior: Prior, progress) -> LocalizationResult:
+    def _resolve_classes(self, labels: np.ndarray, cfg: Config):
+        """(query labels, caster, panoramas, resolution) after model/query class compatibility."""
+        from .classcompat import ClassCompatibilityError, resolve_for_scene
+
+        if not cfg.class_compat or labels.dtype != np.uint8 or labels.ndim != 2:
+            return labels, self.caster, self.db, None
+        try:
+            r = resolve_for_scene(self.scene, labels)
+        except ClassCompatibilityError as e:
+            raise LocalizeError(str(e)) from None
+        if r.identity:
+            return labels, self.caster, self.db, r
+        ident = np.where(np.arange(256) < self.scene.class_set.n, np.arange(256), VOID).astype(np.uint8)
+        if np.array_equal(r.model_mapping, ident):
+            return r.apply(labels), self.caster, self.db, r
+        # the model renders classes the query can never show: render a remapped copy (cached per mapping)
+        key = r.model_mapping.tobytes()
+        with self._lock:
+            caster = self._mapped_casters.get(key)
+            if caster is None:
+                from .classcompat import remap_scene
+
+                caster = RayCaster(remap_scene(self.scene, r.model_mapping))
+                caster.cast(np.zeros((1, 3)), np.array([[0.0, 0.0, -1.0]]))
+                self._mapped_casters[key] = caster
+        panoramas = None if self.db is None else MappedPanoramas(self.db, r.model_mapping)
+        return r.apply(labels), caster, panoramas, r
+
+    def _search(self, labels, k, pose: Pose, preset: SearchPreset, cfg: Config, prior: Prior, progress,
+                caster: RayCaster, panoramas) -> LocalizationResult:
         cands = self.candidates(pose, preset)
         schedule = cfg.schedule
         if schedule is None and cfg.scorer == "fast":
@@ -395,9 +438,9 @@ class Localizer:
 
             schedule = schedule_for_region(preset.radius_m, preset.spacing_m, preset.yaw_range_deg, preset.yaw_step_deg)
         return search_and_score(
-            self.caster, labels, k, pose, preset, geo=self.geo, working_width_px=cfg.working_width_px,
+            caster, labels, k, pose, preset, geo=self.geo, working_width_px=cfg.working_width_px,
             bf_threshold_px=cfg.bf_threshold_px, params=cfg.params, pano_res_deg=cfg.pano_res_deg, progress=progress,
-            scorer=cfg.scorer, refine=cfg.refine, panoramas=self.db, candidates=cands, prior_accuracy_m=prior.accuracy_m,
+            scorer=cfg.scorer, refine=cfg.refine, panoramas=panoramas, candidates=cands, prior_accuracy_m=prior.accuracy_m,
             temperature=cfg.temperature, top_k=cfg.top_k, schedule=schedule, backend=cfg.backend, method=cfg.method)
 
     @staticmethod

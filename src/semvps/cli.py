@@ -324,7 +324,8 @@ def inspect(
     json_out: bool = typer.Option(False, "--json", help="print the report as JSON"),
     crs: Optional[str] = typer.Option(None, help="CRS where the file has none (or to override it)"),
     lod: Optional[str] = typer.Option(None, help="LoD to read (default: highest per object)"),
-    rules: Optional[Path] = typer.Option(None, help="material rules TOML (default: the shipped rules)"),
+    rules: Optional[Path] = typer.Option(None, help="material rules TOML (default: the shipped rules of the class set)"),
+    class_set: str = typer.Option("materials", help="class set to label with: materials (the paper's six) | coarse | fine"),
 ):
     """Report what a city model holds: objects, triangles, CRS, bbox (model CRS and WGS84), area per class, warnings."""
     from .citymodel.load import load_model
@@ -334,7 +335,9 @@ def inspect(
         for p in paths:
             if not p.exists():
                 raise UserError(f"model {str(p)!r} not found")
-        rep = load_model(paths if len(paths) > 1 else paths[0], crs=crs, lod=lod, rules=rules).report
+        from .classes import get_class_set
+
+        rep = load_model(paths if len(paths) > 1 else paths[0], crs=crs, lod=lod, rules=rules, class_set=get_class_set(class_set)).report
     d = rep.to_dict()
     if json_out:
         d.pop("object_ids", None)
@@ -353,7 +356,8 @@ def inspect(
         ("surfaces per rule", str(d["surfaces_per_rule"])), ("unlabelled / skipped", f"{d['unlabelled_surfaces']} / {d['skipped_surfaces']}"),
         ("label textures / missing", f"{len(d['label_textures'])} / {len(d['missing_textures'])}"),
         ("degenerate / non-planar / invalid", f"{d['degenerate_polygons']} / {d['nonplanar_polygons']} / {d['invalid_polygons']}"),
-        ("ground added", str(d["ground_added"])), ("warnings", str(d["warning_counts"])),
+        ("ground added", str(d["ground_added"])), ("surface types", rep.surface_types_line()),
+        ("warnings", str(d["warning_counts"])),
     ]
     for k, v in rows:
         tab.add_row(k, v)

@@ -57,6 +57,7 @@ class LocalizationResult:
     depth_m: np.ndarray | None = None  # the model's range image at the answer (query camera), when asked
     classes_used: list[str] | None = None  # the class set actually matched (after model/query compatibility)
     method: str = "combined"
+    warnings: list[str] = field(default_factory=list)  # what the engine changed about the inputs (class merges)
 
     @property
     def working_size_px(self) -> tuple[int, int]:
@@ -90,6 +91,7 @@ class LocalizationResult:
             "working_size_px": list(self.working_size_px),
             "search": self.search_report.to_json() if self.search_report is not None else None,
             "classes_used": self.classes_used,
+            "warnings": list(self.warnings),
             "method": self.method,
             "depth": None if self.depth_m is None else {
                 "shape": list(self.depth_m.shape), "min_m": _finite_stat(self.depth_m, np.min),

@@ -32,7 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .load import ModelError, PolygonSoup
+from ..errors import ModelError
+from .soup import PolygonSoup
 
 _THEMATIC = {
     "WallSurface", "RoofSurface", "GroundSurface", "ClosureSurface", "OuterCeilingSurface", "OuterFloorSurface",

@@ -20,7 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .load import ModelError, PolygonSoup, read_model_bytes
+from ..errors import ModelError
+from .soup import PolygonSoup, read_model_bytes
 
 _SURFACE_DEPTH = {"MultiSurface": 1, "CompositeSurface": 1, "Solid": 2, "MultiSolid": 3, "CompositeSolid": 3}
 

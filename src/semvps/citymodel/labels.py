@@ -9,13 +9,15 @@ Precedence (first that applies wins), as in ``semvps/data/material_rules.toml``:
     texture with the face UVs (the paper's manually labelled "segmented vector maps", §3.1);
 (b) **names** -- regular expressions on the texture file name, the material name and the
     group / node / DEF names (``[[names]]``, in order);
-(c) **semantics** -- the semantic surface type (``[semantics]``: Window -> glass, ...) or,
-    for a surface without one, its city object's type (``[objects]``);
+(c) **semantics** -- the semantic surface type (``[semantics]``: Window -> glass, ...); for
+    a surface without one, the type inferred from its normal (untyped building and mesh
+    surfaces, :mod:`.surfaces`), else its city object's type (``[objects]``);
 (d) the **default** class.
 
 Rules are TOML, parsed with :mod:`tomllib`. A user's file has the shipped file's layout;
-sections it leaves out come from the shipped file. Bad rules raise :class:`RulesError`
-naming the file and the key.
+sections it leaves out come from the shipped file of its class set
+(``material_rules.toml`` for the paper's ``materials``, ``material_rules_<set>.toml`` for
+``coarse`` and ``fine``). Bad rules raise :class:`RulesError` naming the file and the key.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from ..classes import CLASS_SETS, VOID, ClassSet
-from .load import ModelError
+from ..errors import ModelError, RulesError  # RulesError defined there, re-exported here
 
 #: A rule value that drops the surface (virtual surfaces: ClosureSurface, ...).
 SKIP = -1
@@ -46,6 +48,7 @@ _TOP_KEYS = {"class_set", "default", "label_textures", "appearance", "geometry",
 _GEOMETRY_KEYS = {
     "planarity_tol_m": float,
     "infer_semantics_from_normal": bool,
+    "mesh_surfaces_from_normal": bool,
     "roof_min_cos": float,
     "add_ground": str,
     "ground_margin_m": float,
@@ -54,10 +57,6 @@ _GEOMETRY_KEYS = {
     "up_axis_obj": str,
     "up_axis_ply": str,
 }
-
-
-class RulesError(ModelError):
-    """A rules file that cannot be used (names the file and the key)."""
 
 
 _CAMEL = re.compile(r"(?<=[a-z])(?=[A-Z])|(?<=[A-Z])(?=[A-Z][a-z])|(?<=[A-Za-z])(?=[0-9])|(?<=[0-9])(?=[A-Za-z])")
@@ -105,6 +104,7 @@ class MaterialRules:
     theme: str = ""
     planarity_tol_m: float = 0.05
     infer_semantics_from_normal: bool = True
+    mesh_surfaces_from_normal: bool = True
     roof_min_cos: float = 0.5
     add_ground: str = "auto"
     ground_margin_m: float = 1000.0
@@ -131,8 +131,11 @@ class MaterialRules:
                         return self.class_set.names.index(word), rule.key
         if s.semantic and s.semantic in self.semantics:
             return self.semantics[s.semantic], f"semantic:{s.semantic}"
-        if s.inferred and s.inferred in self.semantics:
-            return self.semantics[s.inferred], f"inferred:{s.inferred}"
+        if s.inferred:
+            # a surface type (RoofSurface, ...) or, for a mesh's own terrain, an object type (TINRelief)
+            table = self.semantics if s.inferred in self.semantics else self.objects
+            if s.inferred in table:
+                return table[s.inferred], f"inferred:{s.inferred}"
         if s.object_type:
             ot = s.object_type.lstrip("+")
             if ot in self.objects:
@@ -161,9 +164,16 @@ class MaterialRules:
         return None
 
 
-def default_rules_path() -> Path:
-    """The shipped ``semvps/data/material_rules.toml``."""
-    return Path(str(resources.files("semvps").joinpath("data/material_rules.toml")))
+#: Class sets with shipped rules -> their file under ``semvps/data``.
+RULES_FILES = {"materials": "material_rules.toml", "coarse": "material_rules_coarse.toml", "fine": "material_rules_fine.toml"}
+
+
+def default_rules_path(class_set: str = "materials") -> Path:
+    """The shipped rules of a class set (``semvps/data/material_rules.toml`` for the paper's)."""
+    name = getattr(class_set, "name", class_set)
+    if name not in RULES_FILES:
+        raise RulesError(f"no shipped rules for class set {name!r} (shipped: {', '.join(RULES_FILES)})")
+    return Path(str(resources.files("semvps").joinpath("data/" + RULES_FILES[name])))
 
 
 def _read_toml(path: Path) -> dict:
@@ -178,27 +188,42 @@ def _read_toml(path: Path) -> dict:
         raise RulesError(f"rules file {path}: cannot be read: {e}") from None
 
 
-@lru_cache(maxsize=1)
-def _default_doc() -> dict:
-    return _read_toml(default_rules_path())
+@lru_cache(maxsize=len(RULES_FILES))
+def _default_doc(class_set: str = "materials") -> dict:
+    return _read_toml(default_rules_path(class_set))
 
 
-def load_rules(rules: str | Path | MaterialRules | dict | None = None) -> MaterialRules:
+def load_rules(rules: str | Path | MaterialRules | dict | None = None, class_set: str | None = None) -> MaterialRules:
     """Rules from a TOML file (or a dict of the same layout), the shipped ones for None.
 
-    Sections missing from a user's rules are taken from the shipped file.
+    ``class_set`` (a name or ClassSet): for None rules, which shipped rules; for a user's
+    rules without a ``class_set`` key, the class set they label with. Sections missing
+    from a user's rules are taken from the shipped rules of their class set. A class set
+    that contradicts the rules' own raises RulesError.
     """
+    want = getattr(class_set, "name", class_set)
     if isinstance(rules, MaterialRules):
+        if want is not None and rules.class_set.name != want:
+            raise RulesError(f"rules {rules.source}: label with class set {rules.class_set.name!r}, not {want!r}")
         return rules
-    base = _default_doc()
     if rules is None:
-        return _parse(base, str(default_rules_path()))
+        name = want or "materials"
+        return _parse(_default_doc(name), str(default_rules_path(name)))
     if isinstance(rules, dict):
         doc, src = rules, "<rules dict>"
     else:
         doc, src = _read_toml(Path(rules)), str(rules)
-    merged = dict(base)
+    own = doc.get("class_set")
+    if own is not None and (not isinstance(own, str) or own not in CLASS_SETS):
+        raise RulesError(f"rules file {src}: class_set: unknown class set {own!r} (known: {', '.join(CLASS_SETS)})")
+    if want is not None and own is not None and own != want:
+        raise RulesError(f"rules file {src}: class_set is {own!r}, not the requested {want!r}")
+    name = own or want or "materials"
+    if name not in CLASS_SETS:
+        raise RulesError(f"rules file {src}: class_set: unknown class set {name!r} (known: {', '.join(CLASS_SETS)})")
+    merged = dict(_default_doc(name)) if name in RULES_FILES else {}
     merged.update(doc)
+    merged["class_set"] = name
     return _parse(merged, src)
 
 

@@ -2,7 +2,9 @@
 
 Each mesh of the file's scene graph (placed by its node transform) is one object, named
 by its node. Classes come from the rules' names (b): the material name, the geometry and
-node names; then the default (meshes carry no semantics). Textures: OBJ ``map_Kd`` of the
+node names (not the file name trimesh gives an unnamed mesh); then, as meshes carry no
+semantics, the surface type inferred from each polygon's normal (:mod:`.surfaces`: walls,
+roofs, undersides, the mesh's own terrain), then the default. Textures: OBJ ``map_Kd`` of the
 MTL files the OBJ names and glTF ``baseColorTexture`` image URIs are looked up for labelled
 twins (a); trimesh's UVs are v-up (it flips glTF's).
 
@@ -20,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .load import ModelError, PolygonSoup
+from ..errors import ModelError
+from .soup import PolygonSoup
 
 _YUP = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
 
@@ -120,6 +123,7 @@ def read(path: Path, rules, lod=None) -> PolygonSoup:
         nodes = list(scene.graph.nodes_geometry)
     except Exception as e:
         raise ModelError(f"{where}: broken scene graph ({type(e).__name__}: {e})") from None
+    file_names = {path.name, path.stem}
     for node in nodes:
         T, gname = scene.graph[node]
         geom = scene.geometry.get(gname)
@@ -142,7 +146,10 @@ def read(path: Path, rules, lod=None) -> PolygonSoup:
             if uv is not None and len(uv) == len(V):
                 ub = soup.add_uvs(np.asarray(uv, dtype=np.float64)[:, :2])
                 uvidx = (F + ub).reshape(-1)
-        names = tuple(dict.fromkeys(n for n in (str(gname), str(node)) if n and not re.fullmatch(r"geometry_\d+", n)))
+        # trimesh names an unnamed mesh after the file ("roof_export.obj"): that names the
+        # file, not the surface, and is no name for the rules
+        names = tuple(dict.fromkeys(n for n in (str(gname), str(node))
+                                    if n and not re.fullmatch(r"geometry_\d+", n) and n not in file_names))
         soup.add_faces((F + vb).reshape(-1), np.full(len(F), 3), obj, soup.type_id("Mesh"), -1,
                        soup.material_id(mname) if mname else -1, tex, uvidx, soup.names_id(names))
     return soup

@@ -39,7 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .load import ModelError, PolygonSoup, read_model_bytes
+from ..errors import ModelError
+from .soup import PolygonSoup, read_model_bytes
 
 _TOKEN = re.compile(
     r"""(?P<ws>[\s,]+)

@@ -80,3 +80,15 @@ class SkylinePanoramas:
 
     def panoramas(self, positions_m: np.ndarray, height_px: int) -> np.ndarray:
         return self._lut[self.inner.panoramas(positions_m, height_px)]
+
+
+class MappedPanoramas:
+    """Another provider's panoramas through a 256-entry class LUT (model/query class compatibility)."""
+
+    def __init__(self, inner: PanoramaProvider, lut: np.ndarray):
+        self.inner = inner
+        self._lut = np.asarray(lut, dtype=np.uint8).reshape(256)
+        self.levels = getattr(inner, "levels", None)
+
+    def panoramas(self, positions_m: np.ndarray, height_px: int) -> np.ndarray:
+        return self._lut[self.inner.panoramas(positions_m, height_px)]

@@ -32,6 +32,17 @@ others; void takes no part in any score):
   the model has no such material; *others* is its catch-all class.
 * Everything else (indoor objects, signs on shops, awnings, ...) -> others.
 
+**Other class sets** (:mod:`semvps.classes`): every preset takes the target class set.
+For ``fine`` (a superset of the paper's names) the presets are the paper-set presets (a
+generic segmenter has no concrete, wood or brick). For ``coarse`` (sky / building /
+vegetation / ground) they have their own tables: buildings, walls, windows, doors, bridges
+-> building; vegetation -> vegetation; road, sidewalk, terrain, ground, fences, water ->
+ground; poles, traffic lights and signs, guard rails, street lights -> **void** (an LoD2
+model has no street furniture, and "building" pixels in the sky would be mismatches);
+ADE20K classes not listed (indoor objects, shop signs, distant mountains) -> void. Any
+other set with a mapping from the paper's (``skyline``) gets the paper-set presets
+translated through it.
+
 Colours that two source classes share with *different* materials (ADE20K's palette gives
 road and skyscraper the same grey (140, 140, 140)) cannot be told apart in a colour image;
 they are read as void and reported (single-channel id PNGs have no such ambiguity).
@@ -47,7 +58,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..classes import MATERIALS, VOID, ClassSet
+from ..classes import MATERIALS, VOID, ClassSet, from_materials_names
 from ..query import QueryError
 
 RGB = tuple[int, int, int]
@@ -200,6 +211,43 @@ _ADE_MATERIALS: dict[str, str] = {
 }  # fmt: skip
 
 
+# --- coarse class set (sky / building / vegetation / ground) ---------------------------
+_CITYSCAPES_COARSE: dict[str, str] = {
+    "road": "ground", "sidewalk": "ground", "building": "building", "wall": "building", "fence": "ground",
+    "pole": "void", "traffic light": "void", "traffic sign": "void", "vegetation": "vegetation", "terrain": "ground",
+    "sky": "sky", "person": "void", "rider": "void", "car": "void", "truck": "void", "bus": "void", "train": "void",
+    "motorcycle": "void", "bicycle": "void",
+}  # fmt: skip
+_CITYSCAPES_EXTRA_COLORS_COARSE: dict[RGB, str] = {
+    (111, 74, 0): "void", (81, 0, 81): "ground", (250, 170, 160): "ground", (230, 150, 140): "ground",
+    (180, 165, 180): "void", (150, 100, 100): "building", (150, 120, 90): "building", (0, 0, 90): "void", (0, 0, 110): "void",
+}  # fmt: skip
+# ADE20K -> coarse; classes not listed are void (indoor objects, shop signs, mountains ...).
+_ADE_COARSE: dict[str, str] = {
+    "sky": "sky",
+    "wall": "building", "building": "building", "house": "building", "skyscraper": "building", "tower": "building",
+    "hovel": "building", "column": "building", "bridge": "building", "windowpane": "building", "door": "building",
+    "screen door": "building", "awning": "building", "canopy": "building", "booth": "building",
+    "tree": "vegetation", "grass": "vegetation", "plant": "vegetation", "palm": "vegetation", "flower": "vegetation",
+    "road": "ground", "sidewalk": "ground", "floor": "ground", "earth": "ground", "field": "ground", "path": "ground",
+    "land": "ground", "dirt track": "ground", "runway": "ground", "fence": "ground", "sand": "ground", "rock": "ground",
+    "water": "ground", "sea": "ground", "river": "ground", "lake": "ground", "stairs": "ground", "stairway": "ground",
+    "step": "ground",
+}  # fmt: skip
+
+
+def _translate(table: dict, class_set: ClassSet) -> dict:
+    """A paper-set preset table (values: material names or "void") for another class set,
+    through that set's mapping from the paper's; unchanged for sets without one."""
+    if class_set.name == MATERIALS.name:
+        return dict(table)
+    try:
+        fm = from_materials_names(class_set)
+    except KeyError:
+        return dict(table)
+    return {k: (v if v == "void" else fm.get(v, v)) for k, v in table.items()}
+
+
 def cityscapes_labels() -> SourceLabels:
     """Cityscapes' 19 train classes; single-channel PNGs hold train ids (255 = ignore)."""
     return SourceLabels("cityscapes", tuple(n for n, _, _ in _CITYSCAPES), tuple(c for _, c, _ in _CITYSCAPES),
@@ -237,6 +285,17 @@ class Mapping:
     @property
     def n_classes(self) -> int | None:
         return None if self.labels is None else self.labels.n
+
+    def output_classes(self, class_set: ClassSet = MATERIALS) -> frozenset[int]:
+        """The class ids of ``class_set`` this mapping can produce (void excluded): what a
+        segmenter or labeller speaking it can ever output (for :mod:`semvps.classcompat`)."""
+        out: set[int] = set()
+        if self.labels is not None:
+            out.update(int(v) for v in self.class_lut(class_set))
+        out.update(self.id_table(class_set).values())
+        out.update(self.color_table(class_set)[0].values())
+        out.discard(VOID)
+        return frozenset(out)
 
     def material_of_class(self, index: int) -> str:
         if self.labels is None:
@@ -317,14 +376,22 @@ def _target_id(material: str, class_set: ClassSet, where: str) -> int:
                      f"({', '.join(class_set.names)}) nor 'void'")
 
 
-def cityscapes_mapping() -> Mapping:
-    """Cityscapes train classes (+ the gtFine colours of the non-train classes) -> materials."""
-    return Mapping("cityscapes", cityscapes_labels(), {n: m for n, _, m in _CITYSCAPES}, dict(_CITYSCAPES_EXTRA_COLORS))
+def cityscapes_mapping(class_set: ClassSet = MATERIALS) -> Mapping:
+    """Cityscapes train classes (+ the gtFine colours of the non-train classes) -> classes of
+    ``class_set`` (the paper's materials by default; see the module docstring)."""
+    if class_set.name == "coarse":
+        return Mapping("cityscapes", cityscapes_labels(), dict(_CITYSCAPES_COARSE), dict(_CITYSCAPES_EXTRA_COLORS_COARSE))
+    return Mapping("cityscapes", cityscapes_labels(), _translate({n: m for n, _, m in _CITYSCAPES}, class_set),
+                   _translate(_CITYSCAPES_EXTRA_COLORS, class_set))
 
 
-def ade20k_mapping() -> Mapping:
-    """ADE20K's 150 classes -> materials (unlisted classes -> others)."""
-    return Mapping("ade20k", ade20k_labels(), dict(_ADE_MATERIALS), default="others")
+def ade20k_mapping(class_set: ClassSet = MATERIALS) -> Mapping:
+    """ADE20K's 150 classes -> classes of ``class_set`` (materials: unlisted classes -> others;
+    coarse: unlisted classes -> void)."""
+    if class_set.name == "coarse":
+        return Mapping("ade20k", ade20k_labels(), dict(_ADE_COARSE), default="void")
+    return Mapping("ade20k", ade20k_labels(), _translate(_ADE_MATERIALS, class_set),
+                   default=_translate({"_": "others"}, class_set)["_"])
 
 
 def materials_mapping(class_set: ClassSet = MATERIALS) -> Mapping:
@@ -340,9 +407,9 @@ def preset(name: str, class_set: ClassSet = MATERIALS) -> Mapping:
     if key in ("materials", _norm_name(class_set.name)):
         return materials_mapping(class_set)
     if key == "cityscapes":
-        return cityscapes_mapping()
+        return cityscapes_mapping(class_set)
     if key in ("ade20k", "ade"):
-        return ade20k_mapping()
+        return ade20k_mapping(class_set)
     raise QueryError(f"unknown label set / mapping {name!r} (presets: {', '.join(PRESETS)}, or a .toml mapping file)")
 
 
