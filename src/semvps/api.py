@@ -365,7 +365,8 @@ class Localizer:
             raise LocalizeError(f"configuration {cfg.name!r} (preset {preset.name}) takes the camera height from the "
                                 "prior: give its height (U or h)")
         report = SearchReport(region.to_json())
-        labels, caster, panoramas, resolution = self._resolve_classes(np.asarray(labels), cfg)
+        labels, caster, panoramas, resolution = self._resolve_classes(np.asarray(labels), cfg,
+                                                                      getattr(query, "producible_classes", None))
         res = self._search(labels, k, pose, preset, cfg, prior, progress, caster, panoramas)
         report.levels = _level_stats(res.search)
         if cfg.escalate:
@@ -401,14 +402,14 @@ class Localizer:
         """The model's range image (m along each pixel's ray, inf = sky) at a pose and camera."""
         return self.caster.perspective(pose, intrinsics, with_range=True).range_m
 
-    def _resolve_classes(self, labels: np.ndarray, cfg: Config):
+    def _resolve_classes(self, labels: np.ndarray, cfg: Config, query_classes=None):
         """(query labels, caster, panoramas, resolution) after model/query class compatibility."""
         from .classcompat import ClassCompatibilityError, resolve_for_scene
 
         if not cfg.class_compat or labels.dtype != np.uint8 or labels.ndim != 2:
             return labels, self.caster, self.db, None
         try:
-            r = resolve_for_scene(self.scene, labels)
+            r = resolve_for_scene(self.scene, labels, query_classes=query_classes)
         except ClassCompatibilityError as e:
             raise LocalizeError(str(e)) from None
         if r.identity:

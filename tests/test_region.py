@@ -1,0 +1,127 @@
+"""The search region from the prior's stated accuracy (issue: search where the phone can be)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import semvps
+from semvps.camera import Intrinsics
+from semvps.frames import Pose
+from semvps.search import region as rg
+from semvps.search.candidates import SearchPreset, free_space, ground_below
+
+
+def test_radius_holds_99_percent_of_an_honest_gaussian():
+    # A is the 68 % radius of a circular 2-D Gaussian: A = sigma * sqrt(-2 ln 0.32)
+    for a in (6.0, 12.0, 30.0):
+        r, capped, raw = rg.radius_from_accuracy_m(a)
+        sigma = a / math.sqrt(-2 * math.log(0.32))
+        assert 1 - math.exp(-(r**2) / (2 * sigma**2)) == pytest.approx(0.99, abs=1e-9)
+        assert r == pytest.approx(2.0104 * a, rel=1e-4) and not capped and raw == r
+    assert rg.radius_from_accuracy_m(2.0)[0] == 10.0  # floor
+    r, capped, raw = rg.radius_from_accuracy_m(100.0)
+    assert r == 150.0 and capped and raw == pytest.approx(201.04, abs=0.01)
+
+
+def test_monte_carlo_coverage_of_the_region():
+    rng = np.random.default_rng(0)
+    a = 20.0
+    sigma = a / math.sqrt(-2 * math.log(0.32))
+    err = np.hypot(*rng.normal(0, sigma, (2, 200_000)))
+    assert np.mean(err <= a) == pytest.approx(0.68, abs=0.005)
+    assert np.mean(err <= rg.radius_from_accuracy_m(a)[0]) == pytest.approx(0.99, abs=0.002)
+
+
+def test_yaw_range_and_defaults():
+    assert rg.region_from_accuracy(None, None).radius_m == 40.0
+    assert rg.region_from_accuracy(None, None).yaw_range_deg == 30.0
+    assert rg.region_from_accuracy(None, 20.0).yaw_range_deg == 60.0
+    assert rg.region_from_accuracy(None, 90.0).yaw_range_deg == 180.0
+    assert rg.region_from_accuracy(10.0, 5.0, compass_free=True).compass_free
+
+
+@pytest.mark.parametrize("bad", [0.0, -3.0, float("nan"), float("inf"), 20_000.0])
+def test_absurd_accuracy_is_an_error_naming_the_parameter(bad):
+    with pytest.raises(ValueError, match="accuracy_m"):
+        semvps.Prior(position_model=(0.0, 0.0), yaw_deg=0.0, accuracy_m=bad)
+
+
+@pytest.fixture(scope="module")
+def street():
+    from semvps.citymodel import synthetic
+
+    city = synthetic.make_city("street", 0)
+    loc = semvps.Localizer(city.model)
+    yield city, loc
+    loc.close()
+
+
+K = Intrinsics.from_fov(120.0, 320, 240)
+
+
+def _truth(city, loc, seed: int) -> Pose:
+    rng = np.random.default_rng(seed)
+    xy = np.asarray(city.sample_street_position(rng, margin_m=2.0), float)
+    zg, _ = ground_below(loc.caster, xy[None])
+    return Pose((float(xy[0]), float(xy[1]), float(zg[0]) + 1.5), float(rng.uniform(-180, 180)), 0.0, 0.0)
+
+
+def _prior(loc, xy, yaw, **kw):
+    pm = loc.scene.to_model(np.array([xy[0], xy[1], 0.0]))
+    return semvps.Prior(position_model=(float(pm[0]), float(pm[1])), yaw_deg=yaw, **kw)
+
+
+def _free_offset(loc, truth, dist_m):
+    """A prior position ``dist_m`` from the truth (any direction with a free street point)."""
+    for a in np.linspace(0, 2 * np.pi, 72, endpoint=False):
+        xy = np.array(truth.position_m[:2]) + dist_m * np.array([np.sin(a), np.cos(a)])
+        zg, ok = ground_below(loc.caster, xy[None])
+        if ok[0] and free_space(loc.caster, np.array([[xy[0], xy[1], zg[0] + 1.5]]))[0]:
+            return xy
+    raise AssertionError("no free prior position")
+
+
+def test_compass_free_finds_a_query_whose_yaw_is_unknown(street):
+    city, loc = street
+    truth = _truth(city, loc, 3)
+    q = loc.caster.perspective(truth, K).labels
+    res = loc.localize((q, K), _prior(loc, truth.position_m[:2], None, accuracy_m=3.0),
+                       semvps.CONFIGS["auto"].with_(escalate=False, working_width_px=None))
+    rep = res.search_report.to_json()
+    assert rep["region"]["yaw_range_deg"] == 180.0
+    assert math.hypot(*(np.array(res.pose.position_m[:2]) - truth.position_m[:2])) < 1.0
+    assert abs((res.pose.yaw_deg - truth.yaw_deg + 180) % 360 - 180) < 2.0
+
+
+def test_escalation_finds_a_truth_beyond_the_first_radius(street):
+    city, loc = street
+    truth = _truth(city, loc, 5)
+    q = loc.caster.perspective(truth, K).labels
+    xy = _free_offset(loc, truth, 14.0)  # stated 5 m: the first disc is 10.05 m, the truth 14 m away
+    res = loc.localize((q, K), _prior(loc, xy, truth.yaw_deg + 5.0, accuracy_m=5.0, yaw_accuracy_deg=5.0),
+                       semvps.CONFIGS["auto"].with_(working_width_px=None))
+    rep = res.search_report.to_json()
+    assert rep["escalations"], rep
+    assert rep["escalations"][0]["taken"] and rep["final_radius_m"] > 14.0 and rep["final_yaw_range_deg"] == 180.0
+    assert math.hypot(*(np.array(res.pose.position_m[:2]) - truth.position_m[:2])) < 1.5
+
+
+def test_prior_inside_a_building_is_searched_around(street):
+    """A prior inside a building is normal in a canyon; only a region with no free position is an error."""
+    city, loc = street
+    lo, hi = loc.scene.bounds_m()
+    g = np.stack(np.meshgrid(np.linspace(lo[0] + 30, hi[0] - 30, 40), np.linspace(lo[1] + 30, hi[1] - 30, 40)), -1).reshape(-1, 2)
+    zg, ok = ground_below(loc.caster, g)
+    inside = ~free_space(loc.caster, np.column_stack([g, zg + 1.5]))
+    xy = g[np.flatnonzero(inside & ok)[0]]
+    q = np.zeros((K.height, K.width), np.uint8)
+    q[K.height // 2:] = 1
+    tiny = SearchPreset("one-node", 0.5, 1.0, 0.0, 1.0)
+    with pytest.raises(semvps.LocalizeError, match=r"no free camera position within 0.5 m of the prior \(1 grid nodes at 1 m"):
+        loc.localize((q, K), _prior(loc, xy, 0.0), semvps.Config(name="x", region=tiny, escalate=False))
+    res = loc.localize((q, K), _prior(loc, xy, 0.0, accuracy_m=8.0, yaw_accuracy_deg=5.0),
+                       semvps.CONFIGS["auto"].with_(escalate=False, refine=False))
+    assert res.candidates_evaluated > 0
