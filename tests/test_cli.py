@@ -156,3 +156,14 @@ def test_build_db_then_localize_with_db(tmp_path):
     assert a["pose"]["position_model"][:2] == pytest.approx([e, n], abs=0.2)
     assert a["pose"]["position_model"] == pytest.approx(b["pose"]["position_model"], abs=1e-6)
     assert a["pose"]["yaw_deg"] == pytest.approx(b["pose"]["yaw_deg"], abs=1e-6)
+
+
+def test_errors_name_flags_as_typed(tmp_path):
+    """The library names its parameters (crs=...); the CLI says which flag to pass."""
+    r = runner.invoke(app, ["synth", "--out", str(tmp_path / "c.obj")])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["inspect", str(tmp_path / "c.obj")])
+    assert r.exit_code == 2 and "pass --crs EPSG:N" in r.output and "crs='" not in r.output, r.output
+    from semvps.search.candidates import get_preset
+
+    assert f"{get_preset('demo').name!r}" == "'demo'"  # never "<PresetName.DEMO: 'demo'>"

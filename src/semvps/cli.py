@@ -28,8 +28,22 @@ class UserError(Exception):
     pass
 
 
+#: The library names its parameters; the CLI names its flags (as typed).
+_FLAG_WORDS = (
+    ("pass crs='EPSG:...'", "pass --crs EPSG:N"), ("crs='local'", "--crs local"), ("(pass crs= to override)", "(pass --crs to override)"),
+    ("Prior.accuracy_m", "--prior-accuracy-m"), ("Prior.yaw_accuracy_deg", "--prior-yaw-accuracy-deg"),
+    ("Prior.yaw_deg", "--prior-yaw-deg"), ("Prior.pitch_deg", "--prior-pitch-deg"), ("Prior.roll_deg", "--prior-roll-deg"),
+)
+
+
+def cli_words(msg: str) -> str:
+    for lib, flag in _FLAG_WORDS:
+        msg = msg.replace(lib, flag)
+    return msg
+
+
 def fail(msg: str) -> None:
-    console.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True)
+    console.print(f"[bold red]error:[/] {cli_words(msg)}", highlight=False, soft_wrap=True)
     raise typer.Exit(2)
 
 

@@ -44,6 +44,7 @@ class SearchPreset:
     height_above_ground_m: float = 1.5
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "name", str(self.name))  # a plain string, never an enum repr in messages
         for k in ("radius_m", "spacing_m", "yaw_step_deg", "pitch_step_deg", "roll_step_deg"):
             if not getattr(self, k) > 0:
                 raise ValueError(f"search preset {self.name!r}: {k} must be > 0, got {getattr(self, k)}")
