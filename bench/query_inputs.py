@@ -30,10 +30,9 @@ from semvps.citymodel import synthetic  # noqa: E402
 from semvps.citymodel.scene import Scene  # noqa: E402
 from semvps.classes import VOID  # noqa: E402
 from semvps.frames import Pose  # noqa: E402
-from semvps.localize import horizontal_error_m, localize, yaw_error_deg  # noqa: E402
-from semvps.query import load_query  # noqa: E402
+import semvps  # noqa: E402
+from semvps.localize import horizontal_error_m, yaw_error_deg  # noqa: E402
 from semvps.render import RayCaster  # noqa: E402
-from semvps.search.candidates import get_preset  # noqa: E402
 
 #: materials -> the Cityscapes class a Cityscapes-trained segmenter would output
 CITYSCAPES_RGB = {0: (70, 130, 180), 1: (70, 70, 70), 2: (70, 70, 70), 3: (153, 153, 153), 4: (107, 142, 35), 5: (128, 64, 128)}
@@ -98,8 +97,8 @@ def summarize(errs: list[tuple[float, float]]) -> dict:
     return {"n": len(e), "mean_m": float(e[:, 0].mean()), "median_m": float(np.median(e[:, 0])), "mean_yaw_deg": float(e[:, 1].mean())}
 
 
-def run(n_queries: int = 10, seed: int = 0, preset_name: str = "paper-imu", prior_error_m: float = 8.0) -> dict:
-    preset = get_preset(preset_name)
+def run(n_queries: int = 10, seed: int = 0, preset_name: str = "auto", prior_error_m: float = 8.0) -> dict:
+    cfg = semvps.CONFIGS[preset_name]
     city = synthetic.make_city("street", seed)
     rng = np.random.default_rng(seed)
     phone = Intrinsics.from_fov(120, 1000, 750)
@@ -107,22 +106,26 @@ def run(n_queries: int = 10, seed: int = 0, preset_name: str = "paper-imu", prio
     out: dict = {"scene": "street", "seed": seed, "preset": preset_name, "prior_error_max_m": prior_error_m, "scorer": "fast + refine"}
     void_e, others_e, dyn_share = [], [], []
     phone_e, narrow_e = [], []
-    with tempfile.TemporaryDirectory() as td, RayCaster(city.model) as model_rc, RayCaster(with_void(city.reality, {d.object_id for d in city.dynamic_objects})) as real_rc:
+    with tempfile.TemporaryDirectory() as td, semvps.Localizer(city.model) as loc, \
+            RayCaster(with_void(city.reality, {d.object_id for d in city.dynamic_objects})) as real_rc:
         mapping = Path(td) / "dyn_others.toml"
         mapping.write_text(DYNAMIC_AS_OTHERS_TOML)
         for i, truth in enumerate(draw_poses(city, rng, n_queries)):
-            prior = perturb(rng, truth, err_m=prior_error_m, yaw_err_deg=20.0)
+            p = perturb(rng, truth, err_m=prior_error_m, yaw_err_deg=20.0)
+            # the prior a phone states: uniform in a disc of prior_error_m holds 68 % within 0.82 of it; yaw uniform ±20°
+            prior = semvps.Prior(position_model=tuple(city.model.to_model(np.asarray(p.position_m))), yaw_deg=p.yaw_deg,
+                                 pitch_deg=p.pitch_deg, roll_deg=p.roll_deg, accuracy_m=0.82 * prior_error_m, yaw_accuracy_deg=13.6)
             png = Path(td) / f"q{i}.png"
             rgb = cityscapes_query(city, truth, phone)
             Image.fromarray(rgb).save(png)
             dyn_share.append(float((np.all(rgb == PERSON_RGB, -1) | np.all(rgb == CAR_RGB, -1)).mean()))
             for palette, errs in (("cityscapes", void_e), (str(mapping), others_e)):
-                q = load_query(png, palette=palette, camera_spec=phone)
-                r = localize(model_rc, q.labels, q.intrinsics, prior, preset)
+                q = semvps.load_query(png, palette=palette, camera=phone)
+                r = loc.localize(q, prior, cfg)
                 errs.append((horizontal_error_m(r.pose, truth), yaw_error_deg(r.pose, truth)))
             for k, errs in ((phone, phone_e), (narrow, narrow_e)):
                 lab = real_rc.perspective(truth, k).labels
-                r = localize(model_rc, lab, k, prior, preset)
+                r = loc.localize((lab, k), prior, cfg)
                 errs.append((horizontal_error_m(r.pose, truth), yaw_error_deg(r.pose, truth)))
             print(f"query {i}: dynamic share {dyn_share[-1]:.1%}; void {void_e[-1][0]:.2f} m / others {others_e[-1][0]:.2f} m; "
                   f"phone {phone_e[-1][0]:.2f} m / narrow {narrow_e[-1][0]:.2f} m")
@@ -138,7 +141,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--queries", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--preset", default="paper-imu")
+    ap.add_argument("--preset", default="auto", help="a configuration of semvps.CONFIGS")
     ap.add_argument("--prior-error-m", type=float, default=8.0, help="prior position error drawn uniformly in a disc of this radius")
     a = ap.parse_args()
     out = run(a.queries, a.seed, a.preset, a.prior_error_m)

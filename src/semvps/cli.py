@@ -673,6 +673,21 @@ def db_verify_cmd(
     raise typer.Exit(1)
 
 
+def _register_engine_commands() -> None:
+    """Commands whose typer wrappers live beside their engine packages (thin, like the rest)."""
+    from .track.cli import track_command
+
+    app.command("track")(track_command)
+    try:
+        from .update.cli import update_model_command
+    except ImportError:  # pragma: no cover - the update package is optional while it is being written
+        return
+    app.command("update-model")(update_model_command)
+
+
+_register_engine_commands()
+
+
 def main() -> None:  # pragma: no cover
     app()
 

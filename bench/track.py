@@ -1,0 +1,74 @@
+"""Sequences benchmark (issue 14): single-frame vs online vs smoothed on synthetic walks.
+
+    .venv/bin/python bench/track.py --cases street,alley,burst --frames 15 --json out/bench_track.json
+
+Rules: fixed seeds; per-frame cost is the median over the sequence, single-frame and
+sequence measured in the same run on the same machine; versions and machine in the JSON.
+No panorama DB (panoramas ray-cast on demand), so the cost is dominated by rendering.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+import semvps
+from semvps.citymodel import synthetic
+from semvps.demo import dynamic_as_void
+from semvps.render import RayCaster
+from semvps.track.sequences import NARROW_CAMERA, SequenceSpec, evaluate_sequence, make_sequence
+
+CASES = {
+    # a narrow forward camera in a straight street, frames ~5 m apart (the issue's along-track goal)
+    "street": ("street", SequenceSpec(scenario="street", n_frames=15, spacing_m=5.0, dt_s=3.0)),
+    "alley": ("alley", SequenceSpec(scenario="alley", n_frames=15, spacing_m=3.0, dt_s=2.0, street_index=8,
+                                    lateral_offset_m=0.0, start_m=-40.0, gnss_bias_sigma_m=15.0)),
+    # a burst at one spot: the user turns around, 30° per photo
+    "burst": ("street", SequenceSpec(scenario="street", n_frames=12, burst=True, dt_s=1.0, burst_yaw_step_deg=30.0)),
+}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--cases", default="street,alley,burst")
+    ap.add_argument("--frames", type=int, default=0, help="override the number of frames (0: the case's)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", default="out/bench_track.json")
+    a = ap.parse_args()
+    results = {"python": sys.version.split()[0], "numpy": np.__version__, "machine": platform.machine(),
+               "cpus": os.cpu_count(), "camera": vars(NARROW_CAMERA) if hasattr(NARROW_CAMERA, "__dict__") else str(NARROW_CAMERA),
+               "config": "auto", "cases": {}}
+    for name in a.cases.split(","):
+        scen, spec = CASES[name]
+        if a.frames:
+            spec = spec.__class__(**{**{k: getattr(spec, k) for k in spec.__dataclass_fields__}, "n_frames": a.frames})
+        city = synthetic.make_city(scen, a.seed)
+        t0 = time.perf_counter()
+        with semvps.Localizer(city.model) as loc, RayCaster(dynamic_as_void(city.reality)) as rc:
+            seq = make_sequence(city, loc.caster, rc, spec, seed=a.seed)
+            r = evaluate_sequence(loc, seq, semvps.CONFIGS["auto"])
+        r["wall_s"] = time.perf_counter() - t0
+        results["cases"][name] = r
+        print(f"== {name} ({spec.n_frames} frames, {r['wall_s']:.0f} s)")
+        for m, v in r["methods"].items():
+            cov = "" if v["coverage68"] is None else f" cov68 {v['coverage68']:.2f}"
+            print(f"  {m:9s} mean {v['mean_m']:6.2f} median {v['median_m']:6.2f} along-med {v['along_median_m']:5.2f} "
+                  f"cross-med {v['cross_median_m']:5.2f} yaw-mean {v['yaw_mean_deg']:5.2f}{cov}")
+        c = r["cost_s"]
+        print(f"  cost/frame: single {c['single_median']:.2f} s, sequence {c['sequence_median']:.2f} s (x{c['ratio']:.2f}); "
+              f"odometry fit {r['filter']['odometry']} (true yaw offset {r['vio_yaw_offset_true_deg']:.1f})")
+        sys.stdout.flush()
+    os.makedirs(os.path.dirname(a.json) or ".", exist_ok=True)
+    with open(a.json, "w") as f:
+        json.dump(results, f, indent=1, default=str)
+    print("wrote", a.json)
+
+
+if __name__ == "__main__":
+    main()

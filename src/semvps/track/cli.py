@@ -1,0 +1,58 @@
+"""``semvps track``: the typer command, registered by the integrator with
+``app.command("track")(track_command)``.  It does not import :mod:`semvps.cli` (track is
+the engine layer); its error handling mirrors ``cli.user_errors``: one line ``error: ...``
+on stderr and exit code 2."""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+__all__ = ["track_command"]
+
+
+@contextmanager
+def _user_errors():
+    try:
+        yield
+    except typer.Exit:
+        raise
+    except (ValueError, FileNotFoundError, KeyError, OSError) as e:
+        msg = str(e) if not isinstance(e, KeyError) else str(e.args[0])
+        typer.echo(f"error: {msg.splitlines()[0] if msg else type(e).__name__}", err=True)
+        raise typer.Exit(2)
+
+
+def track_command(
+    model: str = typer.Option(..., help="model file/folder or synthetic:PRESET[:SEED]"),
+    frames: Path = typer.Option(..., help="FRAMES.csv: image,t_s,E,N[,U] or lat,lon[,h], IMU and odometry columns"),
+    camera: str = typer.Option(..., help="camera spec, e.g. fx=2380,fy=2380,width=2464,height=2056 or fov_deg=60,width=..,height=.."),
+    json_out: Path = typer.Option(..., "--json", help="output JSON (one row per frame, input order)"),
+    crs: Optional[str] = typer.Option(None, help="CRS where the model file has none, e.g. EPSG:2326"),
+    db: Optional[Path] = typer.Option(None, help="panorama DB (semvps build) of --model"),
+    palette: str = typer.Option("auto", help="label palette: auto | ids | materials | cityscapes | ade20k | mapping.toml"),
+    online: bool = typer.Option(False, "--online", help="filtered poses (each frame from the frames up to it); default: smoothed"),
+    plots: Optional[Path] = typer.Option(None, help="folder for the track map PNG"),
+):
+    """Localize a sequence of frames (a walk, a drive, a photo burst) with a filter and a smoother."""
+    with _user_errors():
+        from ..api import Localizer, load_scene
+        from ..io import atomic_write_json
+        from .frames import read_frames
+        from .run import track
+
+        rows = read_frames(frames)
+        scene = load_scene(model, crs)
+        with Localizer(scene, db) as loc:
+            res = track(loc, rows, camera, palette=palette, online=online)
+        out = res.to_json()
+        atomic_write_json(json_out, out)
+        if plots is not None:
+            from .plots import plot_track
+
+            plot_track(Path(plots) / "track.png", res)
+    n_ok = sum(1 for r in out["frames"] if r["status"] != "failed")
+    typer.echo(f"{n_ok}/{len(out['frames'])} frames localized ({out['mode']}); wrote {json_out}")

@@ -1,0 +1,289 @@
+"""``track``: localize a sequence of frames (a walk, a drive, a photo burst) with one Localizer.
+
+Per frame: the first ``n_init`` frames (and any frame whose prediction is too vague) are
+searched in the ``auto`` region of their GNSS/IMU prior; later frames only in the
+*predicted* region (a disc of 2.5 sigma of the predicted covariance, a yaw range of 3 sigma
+of the predicted yaw, clamped), so a sequence costs less per frame than single photos.
+The forward filter runs as frames arrive (``online``); the smoother then re-fits the
+odometry's yaw offset and scale by the evidence and gives every frame the whole sequence.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from ..api import Config, Localizer, Prior, get_config
+from ..camera import Intrinsics
+from ..frames import Pose, wrap_deg
+from ..localize import LocalizeError, localize as search_and_score
+from ..search.candidates import SearchPreset
+from ..uncertainty import DEFAULT_TEMPERATURE, sigma_from_accuracy
+from .filter import FrameObservation, estimate_from, forward_backward, forward_step, predict_moments
+from .frames import Frame, FramesError, read_frames
+from .motion import MotionParams, Step, step_between, yaw_offset_from_pairs
+
+__all__ = ["TrackOptions", "FrameOutput", "TrackResult", "track"]
+
+#: Positions whose best observation log-weight is more than this below the frame's best are
+#: dropped from the filter's state (e^-30: no motion model brings them back), at most
+#: PRUNE_MAX_POSITIONS kept: the smoother's cost is ~P_s x P_t per step.
+PRUNE_LOG = 30.0
+PRUNE_MAX_POSITIONS = 500
+#: The reported position/yaw is the frame's sub-grid refined pose when it lies this close to
+#: the filter's estimate (the filter picks the mode, refinement its sub-grid optimum).
+SNAP_M = 1.5
+SNAP_DEG = 4.0
+
+
+@dataclass(frozen=True)
+class TrackOptions:
+    n_init: int = 2  # frames searched in their full GNSS region before the prediction takes over
+    predicted_region: bool = True
+    min_radius_m: float = 3.0
+    max_radius_m: float = 25.0  # a vaguer prediction: search the GNSS region instead
+    region_sigmas: float = 2.5
+    min_yaw_range_deg: float = 6.0
+    yaw_sigmas: float = 3.0
+    temperature: float = DEFAULT_TEMPERATURE  # per-frame likelihood tempering (uncertainty.py)
+    gnss_correlation_s: float = 30.0  # GNSS variance inflated by frames per this time
+    motion: MotionParams = MotionParams()
+    refine_predicted: bool = True  # sub-grid refinement in predicted-region frames (see SNAP_M)
+    snap_refined: bool = True
+    fit_odometry: bool = True
+    theta_grid_deg: tuple[float, ...] = tuple(np.arange(-6.0, 6.01, 1.5))
+    scale_grid: tuple[float, ...] = (0.96, 0.98, 1.0, 1.02, 1.04)
+
+
+@dataclass
+class FrameOutput:
+    frame: Frame
+    status: str  # ok | low_confidence | failed
+    reason: str
+    online: dict | None = None  # {"position_local_m", "yaw_deg", "horizontal_accuracy_m", "yaw_accuracy_deg", "status", "reason"}
+    smoothed: dict | None = None
+    search: dict = field(default_factory=dict)
+    single: object | None = None  # the LocalizationResult of this frame's search
+
+
+@dataclass
+class TrackResult:
+    frames: list[FrameOutput]
+    mode: str  # smoothed | online
+    filter: dict
+    timing_s: dict
+    scene: object
+    geo: object
+
+    def estimate(self, i: int, which: str | None = None) -> dict | None:
+        f = self.frames[i]
+        return getattr(f, which or self.mode)
+
+    def to_json(self) -> dict:
+        rows = []
+        for f in self.frames:
+            est = getattr(f, self.mode) if f.status != "failed" else None
+            row = {"image": f.frame.image_text or str(f.frame.image), "t_s": f.frame.t_s, "status": f.status, "reason": f.reason}
+            if est is None:
+                row.update(pose=None, horizontal_accuracy_m=None, yaw_accuracy_deg=None)
+            else:
+                p = np.asarray(est["position_local_m"], float)
+                pm = self.scene.to_model(p)
+                lat = lon = None
+                h = float(pm[2])
+                if self.geo is not None:
+                    lat, lon, h = self.geo.latlon_from_local(p)
+                row["pose"] = {"lat": lat, "lon": lon, "h": h, "yaw_deg": est["yaw_deg"], "pitch_deg": f.frame.pitch_deg,
+                               "roll_deg": f.frame.roll_deg, "position_model": [float(v) for v in pm], "crs": self.scene.crs}
+                row["horizontal_accuracy_m"] = est["horizontal_accuracy_m"]
+                row["yaw_accuracy_deg"] = est["yaw_accuracy_deg"]
+                row["status"], row["reason"] = est["status"], est["reason"]
+            row["search"] = f.search
+            rows.append(row)
+        return {"mode": self.mode, "frames": rows, "filter": self.filter, "timing_s": self.timing_s}
+
+
+def _prior(f: Frame) -> Prior:
+    return Prior(position_model=f.position_model, latlon=f.latlon, yaw_deg=f.yaw_deg, pitch_deg=f.pitch_deg,
+                 roll_deg=f.roll_deg, accuracy_m=f.accuracy_m, yaw_accuracy_deg=f.yaw_accuracy_deg)
+
+
+def _observation(f: Frame, res, gnss_xy, gnss_sigma_m: float | None, temperature: float) -> FrameObservation:
+    c = res.search.candidates
+    rots = c.rotations()
+    lik = np.asarray(res.search.likelihood, dtype=np.float64)
+    ll = temperature * np.log(np.clip(lik, 1e-300, None))
+    ll = np.where(np.isfinite(ll), ll, -700.0)
+    if gnss_sigma_m is not None:
+        d2 = ((c.positions_m[:, :2] - gnss_xy) ** 2).sum(axis=1)
+        ll = ll - 0.5 * d2[:, None] / gnss_sigma_m**2
+    u = np.unique(np.round(rots[:, 0], 9))
+    step = float(np.min(np.diff(u))) if len(u) > 1 else 1.0
+    pos, gij = np.asarray(c.positions_m, float), c.grid_ij
+    best = ll.max(axis=1)
+    keep = best >= best.max() - PRUNE_LOG
+    if keep.sum() > PRUNE_MAX_POSITIONS:
+        keep = best >= np.sort(best)[-PRUNE_MAX_POSITIONS]
+    return FrameObservation(f.index, pos[keep], rots[:, 0].astype(float), ll[keep], float(c.spacing_m), step,
+                            None if gij is None else np.asarray(gij)[keep])
+
+
+def _est_dict(w, o: FrameObservation, temperature: float, refined=None) -> dict:
+    xyz, yaw, unc = estimate_from(w, o, temperature=temperature)
+    snapped = False
+    if refined is not None and refined.grid_pose is not None and refined.grid_pose != refined.pose:
+        rp = np.asarray(refined.pose.position_m, float)
+        if np.hypot(*(rp[:2] - xyz[:2])) <= SNAP_M and abs(float(wrap_deg(refined.pose.yaw_deg - yaw))) <= SNAP_DEG:
+            xyz, yaw, snapped = rp, float(refined.pose.yaw_deg), True
+    return {"position_local_m": [float(v) for v in xyz], "yaw_deg": float(yaw), "refined": snapped,
+            "horizontal_accuracy_m": float(unc.horizontal_accuracy_m), "yaw_accuracy_deg": float(unc.yaw_accuracy_deg),
+            "status": unc.status, "reason": unc.reason}
+
+
+def track(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: str | Intrinsics | None = None, *,
+          palette: str = "auto", online: bool = False, config: Config | str | None = None,
+          options: TrackOptions = TrackOptions(), queries: Sequence | None = None,
+          progress: Callable[[int, int], None] | None = None) -> TrackResult:
+    """Localize a sequence.  ``frames``: rows of :func:`~semvps.track.frames.read_frames` (or
+    the CSV's path); ``queries`` (optional, tests/evaluation): per frame a ``(labels,
+    intrinsics)`` pair, a Query, or None (= unreadable) instead of reading ``image``."""
+    t_all = time.perf_counter()
+    if not isinstance(frames, (list, tuple)):
+        frames = read_frames(frames)
+    frames = list(frames)
+    if queries is not None and len(queries) != len(frames):
+        raise FramesError(f"queries: need one per frame ({len(frames)}), got {len(queries)}")
+    cfg = get_config(config)
+    opt = options
+    mp = opt.motion
+    scene = localizer.scene
+    outs = [FrameOutput(f, "failed", "") for f in frames]
+    obs: list[FrameObservation] = []
+    obs_frames: list[Frame] = []
+    steps: list[Step | None] = []
+    pairs_world, pairs_odom = [], []
+    alpha = None
+    theta = None
+    dts = np.diff([f.t_s for f in frames])
+    dt_med = float(np.median(dts[dts > 0])) if np.any(dts > 0) else 1.0
+    inflation = max(1.0, opt.gnss_correlation_s / max(dt_med, 1e-3))
+    inflation = min(inflation, float(len(frames)))
+    per_frame_s = []
+    for fi, f in enumerate(frames):
+        t0 = time.perf_counter()
+        out = outs[fi]
+        # -- the query -----------------------------------------------------------------------
+        try:
+            if queries is not None:
+                q = queries[fi]
+                if q is None:
+                    raise FramesError(f"image {f.image_text or f.image}: not available")
+            else:
+                if not f.image.is_file():
+                    raise FramesError(f"image {str(f.image)!r} not found")
+                from ..api import load_query
+
+                q = load_query(f.image, palette=palette, camera=camera, class_set=scene.class_set)
+            labels, k = (q.labels, q.intrinsics) if hasattr(q, "labels") else q
+            prior = _prior(f)
+            prior_pose = localizer.prior_pose(prior)
+        except (ValueError, OSError) as e:
+            out.status, out.reason = "failed", str(e).splitlines()[0] if str(e) else type(e).__name__
+            continue
+        # -- the motion from the previous observed frame ----------------------------------
+        step = None
+        if obs:
+            theta = yaw_offset_from_pairs(pairs_world, pairs_odom) if pairs_odom else None
+            step = step_between(obs_frames[-1], f, mp, theta)
+        # -- search: the predicted region, else the prior's own ------------------------------
+        res, where = None, "prior"
+        if step is not None and opt.predicted_region and len(obs) >= opt.n_init:
+            mxy, cov, myaw, ystd = predict_moments(alpha, obs[-1], step)
+            sd = math.sqrt(max(np.linalg.eigvalsh(cov).max(), 0.0))
+            radius = max(opt.min_radius_m, opt.region_sigmas * sd + cfg.spacing_m)
+            yr = min(180.0, max(opt.min_yaw_range_deg, opt.yaw_sigmas * ystd + cfg.yaw_step_deg))
+            if radius <= opt.max_radius_m:
+                pp = Pose((float(mxy[0]), float(mxy[1]), float(prior_pose.position_m[2])), float(myaw),
+                          prior_pose.pitch_deg, prior_pose.roll_deg)
+                preset = SearchPreset("track", float(radius), cfg.spacing_m, float(yr), cfg.yaw_step_deg)
+                try:
+                    cands = localizer.candidates(pp, preset)
+                    res = search_and_score(
+                        localizer.caster, labels, k, pp, preset, geo=localizer.geo, working_width_px=cfg.working_width_px,
+                        bf_threshold_px=cfg.bf_threshold_px, params=cfg.params, pano_res_deg=cfg.pano_res_deg,
+                        scorer=cfg.scorer, refine=opt.refine_predicted, panoramas=localizer.db, candidates=cands,
+                        temperature=cfg.temperature, top_k=cfg.top_k, schedule=cfg.schedule, backend=cfg.backend,
+                        method=cfg.method)
+                    where = "predicted"
+                    out.search = {"region": "predicted", "radius_m": float(radius), "yaw_range_deg": float(yr)}
+                except LocalizeError:
+                    res = None
+        if res is None:
+            try:
+                res = localizer.localize((labels, k), prior, cfg)
+            except (ValueError, OSError) as e:
+                out.status, out.reason = "failed", str(e).splitlines()[0]
+                continue
+            out.search = {"region": "prior", "radius_m": res.region_radius_m}
+        out.single = res
+        out.search.update(candidates=int(res.candidates_evaluated), search_s=float(res.timing_s.get("total_s", 0.0)),
+                          timing_s={k_: round(float(v), 4) for k_, v in res.timing_s.items()})
+        # -- the observation and the filter update --------------------------------------------
+        gxy = np.asarray(prior_pose.position_m[:2], float)
+        gs = None if f.accuracy_m is None else sigma_from_accuracy(f.accuracy_m) * math.sqrt(inflation)
+        o = _observation(f, res, gxy, gs, opt.temperature)
+        o.extras["where"] = where
+        if step is None and obs:
+            step = step_between(obs_frames[-1], f, mp, None)
+        alpha, _, _ = forward_step(alpha, obs[-1] if obs else None, o, step, mp.kidnap)
+        obs.append(o)
+        obs_frames.append(f)
+        steps.append(step)
+        out.online = _est_dict(alpha, o, opt.temperature, res if opt.snap_refined else None)
+        out.status, out.reason = out.online["status"], out.online["reason"]
+        if f.odom is not None:
+            pairs_world.append(out.online["yaw_deg"])
+            pairs_odom.append(f.odom[3])
+        per_frame_s.append(time.perf_counter() - t0)
+        if progress:
+            progress(fi + 1, len(frames))
+    t_filter = time.perf_counter()
+    fit = {"used": bool(pairs_odom), "yaw_offset_deg": None, "scale": None}
+    if pairs_odom:
+        theta0 = yaw_offset_from_pairs(pairs_world, pairs_odom)
+        fit["yaw_offset_deg_online"] = theta
+        fit["yaw_offset_deg"], fit["scale"] = theta0, 1.0
+    if obs and not online:
+        best_theta, best_scale = fit["yaw_offset_deg"], 1.0
+        if pairs_odom and opt.fit_odometry and len(obs) > 1:
+            best = -np.inf
+            for dth in opt.theta_grid_deg:
+                for sc in opt.scale_grid:
+                    st = [None] + [step_between(obs_frames[i - 1], obs_frames[i], mp, theta0 + dth, sc)
+                                   for i in range(1, len(obs))]
+                    ev = forward_backward(obs, st, kidnap=mp.kidnap, smooth=False).log_evidence
+                    if ev > best:
+                        best, best_theta, best_scale = ev, float(wrap_deg(theta0 + dth)), sc
+            fit["yaw_offset_deg"], fit["scale"], fit["log_evidence"] = best_theta, best_scale, float(best)
+        st = [None] + [step_between(obs_frames[i - 1], obs_frames[i], mp, best_theta, best_scale) for i in range(1, len(obs))]
+        fb = forward_backward(obs, st, kidnap=mp.kidnap, smooth=True)
+        for o, g in zip(obs, fb.smoothed):
+            fo = outs[o.frame_index]
+            fo.smoothed = _est_dict(g, o, opt.temperature, fo.single if opt.snap_refined else None)
+            fo.status, fo.reason = fo.smoothed["status"], fo.smoothed["reason"]
+    filt = {"representation": "HMM over each frame's candidate grid (positions x yaws), separable Gaussian motion",
+            "smoother": None if online else "forward-backward", "odometry": fit,
+            "motion_model": "odometry" if pairs_odom else mp.mode,
+            "gnss": {"model": "inflated variance", "correlation_s": opt.gnss_correlation_s, "variance_inflation": inflation},
+            "temperature": opt.temperature, "kidnap": mp.kidnap,
+            "frames_predicted_region": int(sum(1 for o in obs if o.extras.get("where") == "predicted")),
+            "frames_failed": int(sum(1 for fo in outs if fo.online is None))}
+    pf = np.asarray(per_frame_s) if per_frame_s else np.zeros(1)
+    timing = {"total_s": time.perf_counter() - t_all, "per_frame_median_s": float(np.median(pf)),
+              "per_frame_max_s": float(pf.max()), "smoother_s": time.perf_counter() - t_filter}
+    return TrackResult(outs, "online" if online else "smoothed", filt, timing, scene, localizer.geo)
