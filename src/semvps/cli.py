@@ -417,6 +417,7 @@ def evaluate(
     query_source: str = typer.Option("reality", help="reality | model (the ideal case)"),
     overwrite: bool = typer.Option(False, help="redo queries already in the run folder"),
     report: Optional[Path] = typer.Option(None, help="also write a Markdown report here (plots in its img/ folder)"),
+    sequences: bool = typer.Option(False, "--sequences", help="also run the sequence study (walks, a burst): single vs online vs smoothed"),
 ):
     """The paper's comparison (Tables III and VI) on the synthetic scenes: every method on the same queries."""
     from .evaluate import evaluate as run_evaluate
@@ -432,6 +433,12 @@ def evaluate(
                              query_source=query_source, overwrite=overwrite, progress=lambda d, t, msg: upd(d, t))
         s = r.summary()
         files = write_tables(s, out)
+        if sequences:
+            from .evaluate.sequences import sequence_study, sequences_markdown
+
+            with progress_bar("sequences") as upd:
+                seq = sequence_study(seed=seed, out_dir=out, overwrite=overwrite, progress=lambda d, t, msg: upd(d, t))
+            out_console.print(sequences_markdown(seq), highlight=False)
         if report is not None:
             files["report"] = str(write_report(out, out_md=report, calibration_path=params))
     if not out_console.is_terminal:

@@ -389,6 +389,21 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
         "alley) a repetitive facade elsewhere can outscore every grid candidate near the truth. Sub-grid refinement "
         "(`semvps.search.refine`) or a finer grid is not part of this evaluation.")
     add("")
+    from .sequences import load_sequences, sequences_markdown
+
+    seqs = load_sequences(run_dir)
+    if seqs:
+        add("## Sequences: single frames vs online filter vs smoother (`semvps evaluate --sequences`)")
+        add("")
+        add("Synthetic walks and a photo burst (`semvps.evaluate.sequences`, reality ≠ model): VIO with an unknown yaw offset, "
+            "~3 % scale error and heading drift; GNSS with a slowly varying canyon bias (Gauss-Markov, 30 s); IMU yaw bias. "
+            "Every frame is localized by `Localizer.localize` (`auto`); the sequence by `semvps.track.track` (an HMM over "
+            "each frame's candidate grid, forward filter = `--online`, forward-backward smoother = default). Same frames in "
+            "every row; the narrow camera is the issue's (fx = fy ≈ 2380 px at 2464x2056) at a quarter of the size, same "
+            "field of view.")
+        add("")
+        add(sequences_markdown(seqs))
+        add("")
     add("## Table VI: rotation error (°), mean |error|")
     add("")
     add(table_vi_markdown(summary))
@@ -589,7 +604,8 @@ def _region_words(pr: dict) -> str:
 
 def regenerate(*, n_queries: int = 30, n_draws: int = 180, draws_per_location: int = 6, run_dir: str | Path = "out/evaluation",
                montecarlo_dir: str | Path = "out/montecarlo", docs_dir: str | Path = "docs", preset: str = "auto",
-               seed: int = 0, temperature: float | None = None, overwrite: bool = False, progress=None) -> Path:
+               seed: int = 0, temperature: float | None = None, overwrite: bool = False, progress=None,
+               sequences: bool = True) -> Path:
     """Evaluate, calibrate, run the Monte-Carlo study and write ``docs/evaluation.md`` (see the module docs)."""
     import datetime
     import os
@@ -609,6 +625,10 @@ def regenerate(*, n_queries: int = 30, n_draws: int = 180, draws_per_location: i
     if n_draws > 0:
         montecarlo(n_draws, draws_per_location=draws_per_location, seed=seed, preset="paper-imu", out_dir=montecarlo_dir,
                    overwrite=overwrite, progress=progress)
+    if sequences:
+        from .sequences import sequence_study
+
+        sequence_study(seed=seed, out_dir=run_dir, overwrite=overwrite, progress=progress)
     t3 = time.perf_counter()
     timing = {"date": datetime.date.today().isoformat(), "total_min": (t3 - t0) / 60, "evaluate_min": (t1 - t0) / 60,
               "calibrate_min": (t2 - t1) / 60, "montecarlo_min": (t3 - t2) / 60,
