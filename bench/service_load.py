@@ -1,14 +1,22 @@
 """Load test of the HTTP service on loopback: N client threads for T seconds (or until
-``--max-requests``), requests/s, latency percentiles, errors, and the server's RSS before
-and after. Baseline in the same run: ``semvps.localize.localize`` called directly on the
-same query (median of 5), so the HTTP + queueing overhead shows as a ratio.
+``--max-requests``), requests/s, latency percentiles (p50/p95/p99), errors, and the server's
+RSS before and after. Baseline in the same run: :meth:`semvps.Localizer.localize` called
+directly on the same query and configuration (median of 5 for latency; ``workers`` threads
+for throughput), so the HTTP + queueing overhead shows as ratios.
 
-The server is a separate process (``python -m semvps.service``) bound to 127.0.0.1 on a
-free port; traffic never leaves loopback; the run is bounded in count and time and stops
-the server at the end.
+* ``--preset auto`` (the default) with ``--accuracy-m`` (10: the issue's goal) searches the
+  region the prior's stated accuracy gives; ``--preset tiny`` / ``small`` fixed presets.
+* ``--db DB`` serves panoramas from a DB built from the model (``--make-db DB`` first builds
+  one around the query covering the region: slow, once).
+* ``--sessions N``: N clients, each a tracking session walking a street of the synthetic
+  city (``POST /v1/sessions``, then a frame a second of walk time), instead of single requests.
 
-Run: ``.venv/bin/python bench/service_load.py [--clients 4] [--duration-s 120] [--max-requests 1000]``
-(writes bench/results/service_load.json).
+The server is a separate process (``python -m semvps.service``) bound to 127.0.0.1 on a free
+port; traffic never leaves loopback; the run is bounded in count and time and stops the
+server at the end.
+
+Run: ``.venv/bin/python bench/service_load.py [--clients 2] [--duration-s 60] [--preset auto]
+[--db DB] [--sessions N]`` (writes bench/results/service_load.json).
 """
 
 from __future__ import annotations
@@ -49,34 +57,51 @@ def percentile(xs: list[float], q: float) -> float:
     return s[i]
 
 
-def make_query(seed: int = 1):
-    """The service tests' query: rendered from the model at a street point, a 200x150 camera."""
+def _render(city, rc, geo, xy, yaw_grid, k, offset=(0.6, -0.7)):
     import numpy as np
 
-    from semvps.camera import Intrinsics
-    from semvps.citymodel import synthetic
-    from semvps.demo import scene_geo
     from semvps.frames import Pose
-    from semvps.render import RayCaster
     from semvps.search.candidates import ground_below
 
+    zg, _ = ground_below(rc, np.asarray(xy, float)[None])
+    conv = geo.grid_convergence_deg(np.array([xy[0], xy[1], 0.0]))
+    truth = Pose((float(xy[0]), float(xy[1]), float(zg[0]) + 1.5), float(yaw_grid), 0.0, 0.0)
+    labels = rc.perspective(truth, k).labels
+    lat, lon, _ = geo.latlon_from_local(np.array([xy[0] + offset[0], xy[1] + offset[1], 0.0]))
+    return labels, (lat, lon), float(yaw_grid - conv), truth
+
+
+def make_queries(n_walk: int = 0, seed: int = 1):
+    """The service tests' query (a street point of the model, 200x150 camera) and, for
+    sessions, ``n_walk`` frames along the first street (1.5 m apart)."""
+    import numpy as np
+
+    from semvps.api import scene_geo
+    from semvps.camera import Intrinsics
+    from semvps.citymodel import synthetic
+    from semvps.render import RayCaster
+
     city = synthetic.make_city("street", 2)
+    geo = scene_geo(city.model)
+    k = Intrinsics.from_fov(120.0, 200, 150)
     rng = np.random.default_rng(seed)
+    walk = []
     with RayCaster(city.model) as rc:
         xy = np.asarray(city.sample_street_position(rng, margin_m=3.0), dtype=float)
-        zg, _ = ground_below(rc, xy[None])
-        geo = scene_geo(city.model)
-        conv = geo.grid_convergence_deg(np.array([xy[0], xy[1], 0.0]))
         yaw_true = float(rng.uniform(-180, 180))
-        truth = Pose((float(xy[0]), float(xy[1]), float(zg[0]) + 1.5), yaw_true + conv, 0.0, 0.0)
-        k = Intrinsics.from_fov(120.0, 200, 150)
-        labels = rc.perspective(truth, k).labels
-    p = np.array([xy[0] + 0.6, xy[1] - 0.7, 0.0])
-    lat, lon, _ = geo.latlon_from_local(p)
-    return city, labels, k, (lat, lon), yaw_true + 2.0, p
+        conv = geo.grid_convergence_deg(np.array([xy[0], xy[1], 0.0]))
+        labels, latlon, heading, truth = _render(city, rc, geo, xy, yaw_true + conv, k)
+        heading = yaw_true + 2.0
+        st = city.street_axes[0]
+        d = np.asarray(st.direction, float)
+        for i in range(n_walk):
+            p = np.asarray(st.start_xy, float) + (12.0 + 1.5 * i) * d
+            lw, llw, hw, tw = _render(city, rc, geo, p, float(np.degrees(np.arctan2(d[0], d[1]))) + 20.0, k, (0.7, -0.5))
+            walk.append((lw, llw, hw, tw))
+    return city, labels, k, latlon, heading, truth, walk
 
 
-def request_body(labels, k, latlon, heading, preset):
+def request_body(labels, k, latlon, heading, preset, accuracy_m):
     import base64
     import io
 
@@ -90,7 +115,7 @@ def request_body(labels, k, latlon, heading, preset):
         "sensorReadings": {
             "cameraReadings": [{"sensorId": "cam", "imageFormat": "PNG", "imageBytes": base64.b64encode(buf.getvalue()).decode(),
                                 "params": {"model": "PINHOLE", "modelParams": [k.fx, k.fy, k.cx, k.cy]}}],
-            "geolocationReadings": [{"sensorId": "gnss", "latitude": latlon[0], "longitude": latlon[1], "accuracy": 1.5}],
+            "geolocationReadings": [{"sensorId": "gnss", "latitude": latlon[0], "longitude": latlon[1], "accuracy": accuracy_m}],
             "orientationReadings": [{"yaw": heading}],
         },
         "preset": preset,
@@ -99,46 +124,79 @@ def request_body(labels, k, latlon, heading, preset):
 
 def main() -> None:
     import httpx
+    import numpy as np
+
+    import semvps
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--clients", type=int, default=4)
-    ap.add_argument("--duration-s", type=float, default=150.0)
+    ap.add_argument("--clients", type=int, default=2)
+    ap.add_argument("--duration-s", type=float, default=60.0)
     ap.add_argument("--max-requests", type=int, default=1000)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--queue-size", type=int, default=None, help="default: clients (no 503 in a closed loop)")
-    ap.add_argument("--preset", default="tiny")
+    ap.add_argument("--preset", default="auto")
+    ap.add_argument("--accuracy-m", type=float, default=10.0, help="the prior's stated accuracy (auto: the region)")
     ap.add_argument("--pano-res-deg", type=float, default=1.0)
+    ap.add_argument("--db", type=Path, default=None, help="panorama DB built from the model")
+    ap.add_argument("--make-db", type=Path, default=None, help="build a DB around the query first (then serve it)")
+    ap.add_argument("--sessions", type=int, default=0, help="N session clients walking a street (replaces --clients)")
     a = ap.parse_args()
-    if not (1 <= a.clients <= 64 and 0 < a.duration_s <= 1800 and 1 <= a.max_requests <= 100_000):
-        ap.error("clients 1..64, duration 0..1800 s, max-requests 1..100000")
+    if not (1 <= a.clients <= 64 and 0 < a.duration_s <= 1800 and 1 <= a.max_requests <= 100_000 and 0 <= a.sessions <= 64):
+        ap.error("clients 1..64, sessions 0..64, duration 0..1800 s, max-requests 1..100000")
+    n_clients = a.sessions or a.clients
 
-    city, labels, k, latlon, heading, p_local = make_query()
-    body = request_body(labels, k, latlon, heading, a.preset)
+    city, labels, k, latlon, heading, truth, walk = make_queries(20 if a.sessions else 0)
+    acc = a.accuracy_m if a.accuracy_m > 0 else None
+    body = request_body(labels, k, latlon, heading, a.preset, a.accuracy_m)
+    db = a.db
+    build_s = None
+    if a.make_db is not None:
+        from semvps.db.area import Area
+        from semvps.db.build import build_database
+        from semvps.search.region import radius_from_accuracy_m
 
-    # baseline: localize() in this process on the same input
-    from semvps.demo import scene_geo
-    from semvps.frames import Pose
-    from semvps.localize import localize
-    from semvps.render import RayCaster
-    from semvps.search.candidates import get_preset
+        r = (radius_from_accuracy_m(acc)[0] if acc else 40.0) * 1.6 + 3.0  # the region and its escalation ring
+        pts = [truth.position_m[:2]] + [w[3].position_m[:2] for w in walk]
+        c = np.mean(pts, axis=0)
+        r += float(max(np.hypot(*(np.asarray(p) - c)) for p in pts))
+        t0 = time.perf_counter()
+        build_database(city.model, Area.disc(c, r), out=a.make_db, spacing_m=1.0, pano_res_deg=a.pano_res_deg,
+                       levels_deg=(2.0, 4.0), n_workers=2)
+        build_s = time.perf_counter() - t0
+        db = a.make_db
+        print(f"built {db} (disc {r:.0f} m) in {build_s:.0f} s")
 
-    geo = scene_geo(city.model)
-    prior = Pose(tuple(float(v) for v in geo.local_from_latlon(latlon[0], latlon[1], None)),
-                 float((heading + geo.grid_convergence_deg(p_local) + 180) % 360 - 180))
-    with RayCaster(city.model) as rc:
-        t_direct, _ = median_time(lambda: localize(rc, labels, k, prior, get_preset(a.preset), geo=geo,
-                                                   pano_res_deg=a.pano_res_deg), repeat=5)
-    print(f"baseline: localize() direct {t_direct * 1e3:.0f} ms (median of 5)")
+    # baseline: the public engine in this process on the same input and configuration
+    cfg = semvps.CONFIGS[a.preset].with_(pano_res_deg=a.pano_res_deg, working_width_px=250)
+    geo = semvps.api.scene_geo(city.model)
+    p_local = geo.local_from_latlon(latlon[0], latlon[1], None)
+    prior = semvps.Prior(latlon=latlon, yaw_deg=float((heading + geo.grid_convergence_deg(p_local) + 180) % 360 - 180),
+                         accuracy_m=acc)
+    with semvps.Localizer(city.model, db=db) as loc:
+        t_direct, _ = median_time(lambda: loc.localize((labels, k), prior, cfg), repeat=5)
+        n_tp = 3 * a.workers
+        t0 = time.perf_counter()
+        ths = [threading.Thread(target=lambda: [loc.localize((labels, k), prior, cfg) for _ in range(3)]) for _ in range(a.workers)]
+        for th in ths:
+            th.start()
+        for th in ths:
+            th.join()
+        direct_rps = n_tp / (time.perf_counter() - t0)
+    print(f"baseline: Localizer.localize direct {t_direct * 1e3:.0f} ms (median of 5), {direct_rps:.2f} req/s "
+          f"with {a.workers} threads")
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    qsize = a.clients if a.queue_size is None else a.queue_size
+    qsize = n_clients if a.queue_size is None else a.queue_size
     cmd = [sys.executable, "-m", "semvps.service", "--model", SCENE, "--host", "127.0.0.1", "--port", str(port),
            "--workers", str(a.workers), "--queue-size", str(qsize), "--allow-preset", a.preset, "--default-preset", a.preset,
-           "--pano-res-deg", str(a.pano_res_deg), "--log-level", "warning"]
+           "--pano-res-deg", str(a.pano_res_deg), "--log-level", "warning", "--max-sessions", str(max(64, n_clients))]
+    if db is not None:
+        cmd += ["--db", str(db)]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     url = f"http://127.0.0.1:{port}"
+    errors_seen: list[str] = []
     try:
         t0 = time.monotonic()
         while True:
@@ -147,11 +205,11 @@ def main() -> None:
                     break
             except httpx.TransportError:
                 pass
-            if proc.poll() is not None or time.monotonic() - t0 > 120:
+            if proc.poll() is not None or time.monotonic() - t0 > 180:
                 raise SystemExit(f"server did not start: {proc.stderr.read().decode(errors='replace')[-2000:]}")
             time.sleep(0.1)
         startup_s = time.monotonic() - t0
-        with httpx.Client(base_url=url, timeout=60) as c:
+        with httpx.Client(base_url=url, timeout=120) as c:
             for _ in range(3):  # warm-up
                 r = c.post("/v1/localize", json=body)
                 r.raise_for_status()
@@ -161,33 +219,69 @@ def main() -> None:
         lat: list[float] = []
         codes: dict[int, int] = {}
         transport_errors = [0]
+        pos_err: list[float] = []
         lock = threading.Lock()
         issued = [0]
         stop_at = time.monotonic() + a.duration_s
+        walk_bodies = [request_body(w[0], k, w[1], w[2], a.preset, a.accuracy_m) for w in walk]
+
+        def take() -> bool:
+            with lock:
+                if issued[0] >= a.max_requests or time.monotonic() >= stop_at:
+                    return False
+                issued[0] += 1
+                return True
+
+        def record(code, dt, err=None, text=""):
+            with lock:
+                codes[code] = codes.get(code, 0) + 1
+                if code == 200:
+                    lat.append(dt)
+                    if err is not None:
+                        pos_err.append(err)
+                elif len(errors_seen) < 5:
+                    errors_seen.append(f"{code}: {text[:200]}")
 
         def client() -> None:
-            with httpx.Client(base_url=url, timeout=60) as c:
-                while time.monotonic() < stop_at:
-                    with lock:
-                        if issued[0] >= a.max_requests:
-                            return
-                        issued[0] += 1
+            with httpx.Client(base_url=url, timeout=120) as c:
+                while take():
                     t = time.perf_counter()
                     try:
                         r = c.post("/v1/localize", json=body)
-                        code = r.status_code
                     except httpx.TransportError:
                         with lock:
                             transport_errors[0] += 1
                         continue
-                    dt = time.perf_counter() - t
-                    with lock:
-                        codes[code] = codes.get(code, 0) + 1
-                        if code == 200:
-                            lat.append(dt)
+                    record(r.status_code, time.perf_counter() - t, text=r.text)
+
+        def session_client(ci: int) -> None:
+            with httpx.Client(base_url=url, timeout=120) as c:
+                sid = c.post("/v1/sessions", json={"preset": a.preset}).json()["id"]
+                i, step, t_s = ci % len(walk), 1, 0.0
+                while take():
+                    b = dict(walk_bodies[i], t_s=t_s)
+                    t = time.perf_counter()
+                    try:
+                        r = c.post(f"/v1/sessions/{sid}/frames", json=b)
+                    except httpx.TransportError:
+                        with lock:
+                            transport_errors[0] += 1
+                        continue
+                    err = None
+                    if r.status_code == 200 and r.json().get("filtered"):
+                        f = np.asarray(r.json()["filtered"]["position_local"][:2])
+                        err = float(np.hypot(*(f - np.asarray(walk[i][3].position_m[:2]))))
+                    record(r.status_code, time.perf_counter() - t, err, r.text)
+                    if not 0 <= i + step < len(walk):
+                        step = -step
+                    i += step
+                    t_s += 1.0
+                c.get(f"/v1/sessions/{sid}")
+                c.delete(f"/v1/sessions/{sid}")
 
         t_start = time.perf_counter()
-        threads = [threading.Thread(target=client, name=f"client-{i}") for i in range(a.clients)]
+        target = session_client if a.sessions else (lambda i: client())
+        threads = [threading.Thread(target=target, args=(i,), name=f"client-{i}") for i in range(n_clients)]
         for th in threads:
             th.start()
         for th in threads:
@@ -207,19 +301,25 @@ def main() -> None:
     n = sum(codes.values())
     ok = codes.get(200, 0)
     res = {
-        "config": {"scene": SCENE, "clients": a.clients, "workers": a.workers, "queue_size": qsize, "preset": a.preset,
-                   "pano_res_deg": a.pano_res_deg, "query_px": [int(labels.shape[1]), int(labels.shape[0])],
-                   "duration_limit_s": a.duration_s, "max_requests": a.max_requests, "cpu_count": os.cpu_count()},
+        "config": {"scene": SCENE, "clients": a.clients, "sessions": a.sessions, "workers": a.workers, "queue_size": qsize,
+                   "preset": a.preset, "accuracy_m": a.accuracy_m, "pano_res_deg": a.pano_res_deg,
+                   "db": None if db is None else str(db), "db_build_s": build_s,
+                   "query_px": [int(labels.shape[1]), int(labels.shape[0])], "duration_limit_s": a.duration_s,
+                   "max_requests": a.max_requests, "cpu_count": os.cpu_count()},
         "baseline_localize_direct_s": t_direct,
+        "baseline_direct_requests_per_s": direct_rps,
         "startup_s": startup_s,
         "requests": n, "ok": ok, "wall_s": wall,
         "requests_per_s": n / wall if wall > 0 else 0.0,
         "ok_per_s": ok / wall if wall > 0 else 0.0,
+        "throughput_ratio_direct_over_service": direct_rps / (ok / wall) if ok else float("nan"),
         "latency_s": {"p50": percentile(lat, 50), "p95": percentile(lat, 95), "p99": percentile(lat, 99),
                       "mean": statistics.fmean(lat) if lat else float("nan"), "max": max(lat) if lat else float("nan")},
         "ratio_p50_over_direct": percentile(lat, 50) / t_direct if lat else float("nan"),
-        "status_codes": {str(k): v for k, v in sorted(codes.items())},
+        "session_filtered_error_m": {"p50": percentile(pos_err, 50), "p95": percentile(pos_err, 95)} if pos_err else None,
+        "status_codes": {str(k_): v for k_, v in sorted(codes.items())},
         "errors": n - ok + transport_errors[0],
+        "error_samples": errors_seen,
         "transport_errors": transport_errors[0],
         "server_rss_before_mb": before["rss_mb"], "server_rss_after_mb": after["rss_mb"],
         "server_rss_growth_mb": after["rss_mb"] - before["rss_mb"], "server_peak_rss_mb": after["peak_rss_mb"],
@@ -227,10 +327,18 @@ def main() -> None:
     }
     path = write_json("service_load", res)
     L = res["latency_s"]
-    print(f"{n} requests in {wall:.1f} s with {a.clients} clients / {a.workers} workers: {res['requests_per_s']:.2f} req/s; "
-          f"latency p50 {L['p50'] * 1e3:.0f} ms, p95 {L['p95'] * 1e3:.0f} ms, p99 {L['p99'] * 1e3:.0f} ms "
-          f"(p50 / direct localize() = {res['ratio_p50_over_direct']:.2f}); errors {res['errors']} {res['status_codes']}")
+    what = f"{a.sessions} sessions" if a.sessions else f"{a.clients} clients"
+    print(f"{n} requests in {wall:.1f} s with {what} / {a.workers} workers, preset {a.preset}"
+          f"{' + DB' if db else ''}: {res['requests_per_s']:.2f} req/s (direct {direct_rps:.2f}, ratio "
+          f"{res['throughput_ratio_direct_over_service']:.2f}); latency p50 {L['p50'] * 1e3:.0f} ms, p95 {L['p95'] * 1e3:.0f} ms, "
+          f"p99 {L['p99'] * 1e3:.0f} ms (p50 / direct = {res['ratio_p50_over_direct']:.2f}); errors {res['errors']} "
+          f"{res['status_codes']}")
+    if res["session_filtered_error_m"]:
+        print(f"filtered position error p50 {res['session_filtered_error_m']['p50']:.2f} m, "
+              f"p95 {res['session_filtered_error_m']['p95']:.2f} m")
     print(f"server RSS {before['rss_mb']:.0f} -> {after['rss_mb']:.0f} MB ({res['server_rss_growth_mb']:+.1f} MB), peak {after['peak_rss_mb']:.0f} MB")
+    for e in errors_seen:
+        print("  error:", e)
     print(f"wrote {path}")
 
 

@@ -25,22 +25,19 @@ def client(server):
         yield c
 
 
-def direct_localize(labels, k, latlon, heading, preset="tiny"):
-    """What semvps.localize.localize gives for the same input, prior built independently."""
-    from semvps.demo import scene_geo
-    from semvps.frames import Pose
-    from semvps.localize import localize
-    from semvps.render import RayCaster
-    from semvps.search.candidates import get_preset
+def direct_localize(labels, k, latlon, heading, preset="tiny", accuracy_m=1.5):
+    """What the public engine (semvps.Localizer) gives for the same input, prior built independently."""
+    import semvps
+    from semvps.api import scene_geo
 
     sc = city().model
     geo = scene_geo(sc)
     p = geo.local_from_latlon(latlon[0], latlon[1], None)
     yaw_grid = heading + geo.grid_convergence_deg(p)
-    prior = Pose(tuple(float(v) for v in p), float((yaw_grid + 180) % 360 - 180), 0.0, 0.0)
-    with RayCaster(sc) as rc:
-        return localize(rc, labels, k, prior, get_preset(preset), geo=geo, working_width_px=250,
-                        pano_res_deg=FAST["pano_res_deg"])
+    prior = semvps.Prior(latlon=tuple(latlon), yaw_deg=float((yaw_grid + 180) % 360 - 180), accuracy_m=accuracy_m)
+    cfg = semvps.CONFIGS[preset].with_(working_width_px=250, pano_res_deg=FAST["pano_res_deg"])
+    with semvps.Localizer(sc) as loc:
+        return loc.localize((labels, k), prior, cfg)
 
 
 def test_localize_roundtrip_matches_localize(client):
@@ -61,6 +58,11 @@ def test_localize_roundtrip_matches_localize(client):
     for m in ("dice", "jaccard", "bf", "likelihood"):
         assert body["scores"][m] == pytest.approx(ref.scores[m], abs=1e-12)
     assert body["candidates_evaluated"] == ref.candidates_evaluated
+    # what ran, from the result itself
+    assert body["scorer"] == ref.scorer == "fast" and body["preset"] == "tiny" and body["method"] == "combined"
+    assert body["search"]["region"]["radius_m"] == 2.0 and body["search"]["escalations"] == []
+    assert body["classes_used"] == ref.classes_used
+    assert body["prior"]["accuracy_m"] == 1.5
     # and the estimate is where the query was rendered (model-rendered query, tiny search)
     assert math.hypot(*(np.array(body["pose"]["position_local"][:2]) - truth.position_m[:2])) < 1.0
     acc = body["accuracy"]
@@ -238,10 +240,9 @@ def test_nan_and_infinity_are_422(client):
 
 
 def test_unsupported_images_are_415(client):
-    err(client.post("/v1/localize", json=geopose_request(fmt="BMP")), 415, "unsupported_image")
+    err(client.post("/v1/localize", json=geopose_request(image=b"GIF89a" + b"\0" * 100, fmt="BMP")), 415, "unsupported_image")
     err(client.post("/v1/localize", json=geopose_request(image=b"GIF89a" + b"\0" * 100)), 415, "unsupported_image")
-    labels, *_ = query_case()
-    err(client.post("/v1/localize", json=geopose_request(image=png_bytes(labels), fmt="JPG")), 415, "unsupported_image")
+    err(client.post("/v1/localize", json=geopose_request(image=b"GIF89a" + b"\0" * 100, fmt="RGBA32")), 422, "size_mismatch")
     err(client.post("/v1/localize", content=b"hello", headers={"content-type": "text/plain"}), 415, "unsupported_media_type")
     err(client.post("/v1/localize/upload", json={"a": 1}), 415, "unsupported_media_type")
     files = {"image": ("q.gif", b"GIF89a" + b"\0" * 100, "image/gif")}
@@ -269,7 +270,6 @@ def _mut(fn):
     ("truncated png", lambda b: b["sensorReadings"]["cameraReadings"][0].update(
         imageBytes=base64.b64encode(png_bytes(query_case()[0])[:200]).decode()), "invalid_image"),
     ("no geolocation", lambda b: b["sensorReadings"].update(geolocationReadings=[]), "invalid_request"),
-    ("no orientation", lambda b: b["sensorReadings"].update(orientationReadings=[]), "missing_orientation"),
     ("no camera reading", lambda b: b["sensorReadings"].update(cameraReadings=[]), "invalid_request"),
     ("two camera readings", lambda b: b["sensorReadings"].update(cameraReadings=b["sensorReadings"]["cameraReadings"] * 2), "invalid_request"),
     ("preset not allowed", lambda b: b.update(preset="paper-full"), "preset_not_allowed"),
@@ -311,24 +311,21 @@ def test_unknown_colours_and_labels_are_422(client):
     assert r.status_code == 200 and r.json()["warnings"]
 
 
-def test_all_void_query_fails_softly(client):
+def test_all_void_query_is_refused_with_the_reason(client):
+    """Nothing to match (the engine's class-compatibility rule): a 422 that says so, no pose."""
     labels, *_ = query_case()
     r = client.post("/v1/localize", json=geopose_request(image=png_bytes(np.full_like(labels, 255))))
-    assert r.status_code == 200, r.text
-    assert r.json()["status"] == "failed" and r.json()["geopose"] is None
+    b = err(r, 422, "cannot_localize")
+    assert "nothing to match" in b["message"]
 
 
-def test_scorer_is_passed_through(client):
-    import inspect
-
-    from semvps.localize import localize
-
-    assert client.post("/v1/localize", json=geopose_request(scorer="exact")).status_code == 200
-    r = client.post("/v1/localize", json=geopose_request(scorer="fast"))
-    if "scorer" in inspect.signature(localize).parameters:
-        assert r.status_code in (200, 422), r.text
-    else:
-        err(r, 422, "scorer_unavailable")
+def test_scorer_is_what_ran(client):
+    for scorer in ("exact", "fast"):
+        r = client.post("/v1/localize", json=geopose_request(scorer=scorer))
+        assert r.status_code == 200, r.text
+        assert r.json()["scorer"] == scorer
+    assert client.post("/v1/localize", json=geopose_request()).json()["scorer"] == "fast"  # the default
+    err(client.post("/v1/localize", json=geopose_request(scorer="magic")), 422, "scorer_unavailable")
 
 
 def test_404_405_are_typed(client):

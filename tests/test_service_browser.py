@@ -84,6 +84,10 @@ def test_viewer_submits_a_query_and_shows_the_result(browser_page, tmp_path):
     page.wait_for_function("document.body.dataset.state === 'ready'", timeout=20_000)
     assert "synthetic-street-2-model" in page.inner_text("#scene-info")
     assert page.locator("#preset option").count() == 2
+    # nothing broken before the first query: the image slots and legends are hidden, not empty <img>s
+    for img in ("img-query", "img-candidate", "img-disagreement"):
+        assert page.evaluate(f"document.getElementById('{img}').hidden") is True
+    assert page.evaluate("document.getElementById('heat-legend').hidden") is True
     page.set_input_files("#image", str(qfile))
     page.fill("#lat", f"{lat:.8f}")
     page.fill("#lon", f"{lon:.8f}")
@@ -109,6 +113,21 @@ def test_viewer_submits_a_query_and_shows_the_result(browser_page, tmp_path):
     shot = ARTIFACTS / "viewer.png"
     page.screenshot(path=str(shot), full_page=True)
     assert shot.stat().st_size > 20_000
+    # one colour map with a legend on both views
+    assert page.evaluate("document.getElementById('map-legend').hidden") is False
+    assert page.evaluate("getComputedStyle(document.getElementById('map-legend')).backgroundImage") == \
+        page.evaluate("getComputedStyle(document.getElementById('heat-legend')).backgroundImage")
+    # an error replaces the result: no stale table, images or estimate beside the red message
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"GIF89a" + b"\0" * 64)
+    page.set_input_files("#image", str(bad))
+    page.click("#submit")
+    page.wait_for_function("document.body.dataset.state === 'error'", timeout=30_000)
+    assert "415" in page.inner_text("#status")
+    assert page.inner_text("#result").strip() == ""
+    assert page.get_attribute("#result", "data-status") is None
+    for img in ("img-query", "img-candidate", "img-disagreement"):
+        assert page.evaluate(f"document.getElementById('{img}').hidden") is True
     # clicking the map sets the prior
     before = page.input_value("#lat")
     box = page.locator("#map").bounding_box()
@@ -121,4 +140,5 @@ def test_viewer_submits_a_query_and_shows_the_result(browser_page, tmp_path):
         assert "semvps" in page.inner_text(".swagger-ui .info .title")
         page.screenshot(path=str(ARTIFACTS / "docs.png"))
     assert not foreign, f"the pages asked for non-loopback resources: {foreign}"
-    assert not errors, errors
+    # the one console error allowed is the browser's note on the deliberate 415 above
+    assert [e for e in errors if "status of 415" not in e] == [], errors

@@ -47,13 +47,15 @@ def free_port() -> int:
 class LiveServer:
     """uvicorn serving ``create_app(scene, **kw)`` in a thread on 127.0.0.1:<free port>."""
 
-    def __init__(self, scene=SCENE, **kw):
+    def __init__(self, scene=SCENE, server: dict | None = None, **kw):
         from semvps.service.app import create_app
+        from semvps.service.server import uvicorn_config
 
         self.app = create_app(scene, **kw)
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        cfg = uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning", lifespan="on")
+        # the server's own configuration (header / keep-alive timeouts, h11 limits), as `semvps serve` runs it
+        cfg = uvicorn_config(self.app, host="127.0.0.1", port=self.port, log_level="warning", **(server or {}))
         self.server = uvicorn.Server(cfg)
         self.thread = threading.Thread(target=self._run, daemon=True, name=f"uvicorn-{self.port}")
 
@@ -112,7 +114,7 @@ def city():
 def query_case(seed: int = 1, width: int = 200, height: int = 150):
     """(labels, intrinsics, truth, prior lat/lon, prior heading) for a street point of the model."""
     from semvps.camera import Intrinsics
-    from semvps.demo import scene_geo
+    from semvps.api import scene_geo
     from semvps.frames import Pose
     from semvps.render import RayCaster
     from semvps.search.candidates import ground_below
@@ -167,3 +169,32 @@ def geopose_request(labels=None, k=None, latlon=None, heading=None, *, image: by
     }
     body.update(extra)
     return body
+
+
+@lru_cache(maxsize=2)
+def walk_case(n: int = 4, step_m: float = 1.5, width: int = 200, height: int = 150):
+    """A walk along the first street of the model: per frame (labels, intrinsics, truth, GNSS
+    lat/lon 1 m off, true heading), 1 s apart."""
+    from semvps.api import scene_geo
+    from semvps.camera import Intrinsics
+    from semvps.frames import Pose
+    from semvps.render import RayCaster
+    from semvps.search.candidates import ground_below
+
+    c = city()
+    st = c.street_axes[0]
+    d = np.asarray(st.direction, float)
+    geo = scene_geo(c.model)
+    k = Intrinsics.from_fov(120.0, width, height)
+    out = []
+    with RayCaster(c.model) as rc:
+        for i in range(n):
+            xy = np.asarray(st.start_xy, float) + (12.0 + step_m * i) * d
+            zg, _ = ground_below(rc, xy[None])
+            conv = geo.grid_convergence_deg(np.array([xy[0], xy[1], 0.0]))
+            yaw_grid = float(np.degrees(np.arctan2(d[0], d[1]))) + 20.0
+            truth = Pose((float(xy[0]), float(xy[1]), float(zg[0]) + 1.5), yaw_grid, 0.0, 0.0)
+            labels = rc.perspective(truth, k).labels
+            lat, lon, _ = geo.latlon_from_local(np.array([xy[0] + 0.7, xy[1] - 0.5, 0.0]))
+            out.append((labels, k, truth, (lat, lon), yaw_grid - conv))
+    return out

@@ -483,7 +483,7 @@ def calibrate(
 @app.command()
 def serve(
     model: Optional[str] = typer.Option(None, help="model file/folder or synthetic:PRESET[:SEED] (loaded once, at start-up)"),
-    db: Optional[Path] = typer.Option(None, help="panorama DB (Zarr) built from --model"),
+    db: Optional[Path] = typer.Option(None, help="panorama DB (Zarr) built from --model: candidates and panoramas from it"),
     host: str = typer.Option("127.0.0.1", help="bind address; anything but loopback needs --api-key"),
     port: int = typer.Option(8000, help="TCP port"),
     workers: int = typer.Option(2, help="localization worker threads"),
@@ -491,16 +491,23 @@ def serve(
     timeout_s: float = typer.Option(60.0, help="per-request time limit (504 past it)"),
     max_body_bytes: int = typer.Option(10_000_000, help="request body limit (413 past it)"),
     segmenter: Optional[Path] = typer.Option(None, help="ONNX segmentation model (+ sidecar config) for photos (image_kind=photo)"),
-    allow_preset: Optional[list[str]] = typer.Option(None, "--allow-preset", help="search presets clients may ask for (repeat; default: tiny, small)"),
-    default_preset: Optional[str] = typer.Option(None, help="preset when a request names none (default: small if allowed)"),
+    allow_preset: Optional[list[str]] = typer.Option(None, "--allow-preset", help="configurations clients may ask for (repeat; default: auto, tiny, small)"),
+    default_preset: Optional[str] = typer.Option(None, help="configuration when a request names none (default: auto)"),
     pano_res_deg: float = typer.Option(0.25, help="candidate panorama resolution"),
+    working_width_px: int = typer.Option(250, help="match at this width"),
+    header_timeout_s: float = typer.Option(10.0, help="a request head must arrive within this (idle connections too)"),
+    body_timeout_s: float = typer.Option(20.0, help="a request body must arrive within this (408)"),
+    keep_alive_s: float = typer.Option(5.0, help="idle keep-alive connections close after this"),
+    limit_concurrency: Optional[int] = typer.Option(None, help="connections beyond this get 503 (default 8 x (workers + queue) + 16)"),
+    request_memory_mb: Optional[float] = typer.Option(None, help="per-request memory budget (default: from the working size)"),
+    server_memory_mb: Optional[float] = typer.Option(None, help="server-wide memory budget (default 768)"),
+    max_sessions: int = typer.Option(64, help="tracking sessions open at once"),
+    session_ttl_s: float = typer.Option(300.0, help="a session expires this long after its last frame"),
     crs: Optional[str] = typer.Option(None, help="CRS where the model file has none, e.g. EPSG:2326"),
-    api_key: Optional[str] = typer.Option(None, envvar="SEMVPS_API_KEY", help="clients must send it as X-API-Key (env SEMVPS_API_KEY)"),
+    api_key: Optional[str] = typer.Option(None, envvar="SEMVPS_API_KEY", help="clients must send it as X-API-Key (env SEMVPS_API_KEY; comma-separated: one per client)"),
     log_level: str = typer.Option("info", help="uvicorn log level"),
 ):
-    """Serve localization over HTTP (OSCP GeoPose): POST /v1/localize, viewer at /, API docs at /docs."""
-    from .search.candidates import get_preset
-
+    """Serve localization over HTTP (OSCP GeoPose): POST /v1/localize and /geopose, sessions, viewer at /, API docs at /docs."""
     with user_errors():
         try:
             from .service.server import serve as run_server
@@ -514,11 +521,18 @@ def serve(
             if p is not None and not p.exists():
                 raise UserError(f"{what} {p} not found")
         for name in allow_preset or ():
-            get_preset(name)
+            _config(name, "--allow-preset")
+        if default_preset is not None:
+            _config(default_preset, "--default-preset")
+        mb = 2**20
         code = run_server(model, host=host, port=port, api_key=api_key, workers=workers, queue_size=queue_size,
                           timeout_s=timeout_s, max_body_bytes=max_body_bytes, crs=crs, db=db, segmenter=segmenter,
                           allowed_presets=allow_preset, default_preset=default_preset, pano_res_deg=pano_res_deg,
-                          log_level=log_level)
+                          log_level=log_level, header_timeout_s=header_timeout_s, body_timeout_s=body_timeout_s,
+                          keep_alive_s=keep_alive_s, limit_concurrency=limit_concurrency,
+                          request_memory_bytes=None if request_memory_mb is None else int(request_memory_mb * mb),
+                          server_memory_bytes=None if server_memory_mb is None else int(server_memory_mb * mb),
+                          working_width_px=working_width_px, max_sessions=max_sessions, session_ttl_s=session_ttl_s)
     if code:
         fail("the service did not start (the log above says why)")
 

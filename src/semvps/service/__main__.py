@@ -27,6 +27,15 @@ def main(argv=None) -> int:
     ap.add_argument("--allow-preset", action="append", default=None, help=f"allowed search presets (default {', '.join(DEFAULT_ALLOWED_PRESETS)})")
     ap.add_argument("--default-preset", default=None)
     ap.add_argument("--pano-res-deg", type=float, default=0.25)
+    ap.add_argument("--header-timeout-s", type=float, default=10.0, help="a request head must arrive within this")
+    ap.add_argument("--body-timeout-s", type=float, default=20.0, help="a request body must arrive within this (408)")
+    ap.add_argument("--keep-alive-s", type=float, default=5.0, help="idle keep-alive connections close after this")
+    ap.add_argument("--limit-concurrency", type=int, default=None, help="connections beyond this get 503 (default 8 x (workers + queue) + 16)")
+    ap.add_argument("--request-memory-mb", type=float, default=None, help="per-request memory budget (default: from the working size)")
+    ap.add_argument("--server-memory-mb", type=float, default=None, help="server-wide memory budget (default 768)")
+    ap.add_argument("--working-width-px", type=int, default=250)
+    ap.add_argument("--max-sessions", type=int, default=64)
+    ap.add_argument("--session-ttl-s", type=float, default=300.0)
     ap.add_argument("--api-key", default=os.environ.get("SEMVPS_API_KEY"))
     ap.add_argument("--log-level", default="info")
     a = ap.parse_args(argv)
@@ -38,7 +47,11 @@ def main(argv=None) -> int:
         return serve(a.model, host=a.host, port=a.port, api_key=a.api_key, workers=a.workers, queue_size=a.queue_size,
                      timeout_s=a.timeout_s, max_body_bytes=a.max_body_bytes, crs=a.crs, db=a.db, segmenter=a.segmenter,
                      allowed_presets=a.allow_preset, default_preset=a.default_preset, pano_res_deg=a.pano_res_deg,
-                     log_level=a.log_level)
+                     log_level=a.log_level, header_timeout_s=a.header_timeout_s, body_timeout_s=a.body_timeout_s,
+                     keep_alive_s=a.keep_alive_s, limit_concurrency=a.limit_concurrency,
+                     request_memory_bytes=None if a.request_memory_mb is None else int(a.request_memory_mb * 2**20),
+                     server_memory_bytes=None if a.server_memory_mb is None else int(a.server_memory_mb * 2**20),
+                     working_width_px=a.working_width_px, max_sessions=a.max_sessions, session_ttl_s=a.session_ttl_s)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

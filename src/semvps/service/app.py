@@ -11,23 +11,34 @@ runs in a bounded pool of worker threads, never on the event loop:
 * on shutdown (SIGTERM / Ctrl-C under uvicorn) in-flight requests finish, queued and
   running searches are cancelled when the grace period ends, the pool is joined.
 
-Limits: bodies over ``max_body_bytes`` -> 413 (from Content-Length, or while reading);
-images over ``max_pixels`` -> 413 from their header, before decoding; unsupported image
-formats or content types -> 415; invalid, non-finite or out-of-coverage input -> 422 with a
-message naming the field. Errors are ``{"error", "message", "status", "id"}``. Bound to
-anything but loopback, the app refuses to start without an API key (``X-API-Key``).
+Limits: the API key is checked from the headers, before any body byte is read (401);
+bodies over ``max_body_bytes`` -> 413 (from Content-Length, or while reading); a body not
+complete within ``body_timeout_s`` -> 408 and the connection closed; images over
+``max_pixels`` -> 413 from their header, and images whose decoding would exceed the
+per-request memory budget -> 413, both before decoding; requests in the workers share a
+server-wide memory budget (503 ``memory_busy``); unsupported image formats or content types
+-> 415; invalid, non-finite, physically impossible (lens, camera) or out-of-coverage input
+-> 422 with a message naming the field. Errors are ``{"error", "message", "status", "id"}``.
+Bound to anything but loopback, the app refuses to start without an API key
+(``X-API-Key``). Header, keep-alive and connection limits are the server's
+(:mod:`semvps.service.server`).
 
-Routes: ``POST /v1/localize`` (JSON, OSCP GeoPoseReq), ``POST /v1/localize/upload``
-(multipart: an image file + form fields), ``GET /v1/results/{id}`` and
+Routes: ``POST /v1/localize`` (JSON, OSCP GeoPoseReq) and its alias ``POST /geopose`` (the
+OSCP path), ``POST /v1/localize/upload`` (multipart: an image file + form fields);
+``POST /v1/sessions``, ``POST /v1/sessions/{id}/frames``, ``GET`` / ``DELETE
+/v1/sessions/{id}`` (tracking a moving phone); ``GET /v1/results/{id}`` and
 ``/v1/results/{id}/{query|candidate|disagreement}.png`` (visualised results),
 ``GET /v1/info``, ``GET /v1/map``, ``GET /healthz``, ``GET /`` (the viewer),
 ``GET /docs`` (Swagger UI served from the package, no CDN) and ``GET /openapi.json``.
+A request whose ``Accept`` names ``application/vnd.oscp+json`` (the OSCP GeoPose
+protocol's media type, ``version=2.0``) is answered with that content type.
 """
 
 from __future__ import annotations
 
 import asyncio
 import hmac
+import math
 import ipaddress
 import json
 import logging
@@ -39,6 +50,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
 from fastapi import Depends, FastAPI, File, Form, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse, Response
@@ -49,14 +61,23 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from . import schemas as S
 from .engine import Cancelled, Engine, ServiceError
+from .sessions import PREDICTION_MAX_ACCURACY_M, SessionError, SessionStore, key_id
 
 log = logging.getLogger("semvps.service")
 
 DEFAULT_TIMEOUT_S = 60.0
 DEFAULT_MAX_BODY_BYTES = 10_000_000
+#: A request body must arrive completely within this (408 and the connection closed past it).
+DEFAULT_BODY_TIMEOUT_S = 20.0
+OSCP_MEDIA_TYPE = "application/vnd.oscp+json; version=2.0"
 _ERR = {"model": S.ErrorResponse}
 _COMMON_ERRORS = {401: _ERR, 422: _ERR, 500: _ERR}
-_LOCALIZE_ERRORS = {**_COMMON_ERRORS, 400: _ERR, 413: _ERR, 415: _ERR, 503: _ERR, 504: _ERR}
+_LOCALIZE_ERRORS = {**_COMMON_ERRORS, 400: _ERR, 408: _ERR, 413: _ERR, 415: _ERR, 503: _ERR, 504: _ERR}
+_SESSION_ERRORS = {**_LOCALIZE_ERRORS, 404: _ERR, 409: _ERR, 429: _ERR}
+#: Paths open without an API key (the viewer page and its assets, health, the API docs).
+PUBLIC_PATHS = ("/", "/healthz", "/docs", "/openapi.json", "/favicon.ico")
+PUBLIC_PREFIXES = ("/static/", "/static-docs/")
+_JSON = ("application/json", "application/vnd.oscp+json")
 
 
 def is_loopback(host: str) -> bool:
@@ -69,9 +90,25 @@ def is_loopback(host: str) -> bool:
         return False
 
 
-def check_bind(host: str, api_key: str | None) -> None:
+def api_keys(api_key) -> tuple[str, ...]:
+    """The accepted keys: one key, a comma-separated list ("k1,k2": one per client, and each
+    client's sessions are its own) or a sequence; empty entries dropped."""
+    if api_key is None:
+        return ()
+    parts = api_key.split(",") if isinstance(api_key, str) else list(api_key)
+    return tuple(p.strip() for p in parts if p and p.strip())
+
+
+def key_matches(got: bytes | None, keys: tuple[bytes, ...]) -> bool:
+    ok = False
+    for k in keys:  # compare with every key (constant time per key, no early exit)
+        ok |= got is not None and hmac.compare_digest(got, k)
+    return ok
+
+
+def check_bind(host: str, api_key) -> None:
     """Refuse to serve beyond loopback without an API key."""
-    if not is_loopback(host) and not api_key:
+    if not is_loopback(host) and not api_keys(api_key):
         raise ValueError(f"binding to {host!r} (not loopback) needs an API key: pass --api-key or set SEMVPS_API_KEY; "
                          "clients then send it in the X-API-Key header")
 
@@ -139,26 +176,41 @@ class _Pool:
         self.executor.shutdown(wait=True, cancel_futures=True)
 
 
+def _wanted_types(path: str) -> tuple[str, ...] | None:
+    """The content types a POST path takes (None: any)."""
+    p = path.rstrip("/") or "/"
+    if p == "/v1/localize/upload":
+        return ("multipart/form-data",)
+    if p in ("/v1/localize", "/geopose") or (p.startswith("/v1/sessions/") and p.endswith("/frames")):
+        return _JSON
+    if p == "/v1/sessions":
+        return _JSON + ("",)  # the body is optional
+    return None
+
+
 class _BodyLimit:
-    """Pure ASGI middleware: 413 for bodies over the limit, 415 for wrong content types.
+    """Pure ASGI middleware: 413 for bodies over the limit, 415 for wrong content types, 408
+    for a body that does not arrive within ``timeout_s``.
 
-    The body of a POST is read here (at most ``max_bytes``) and replayed to the app, so a
-    chunked upload cannot go past the limit either."""
+    The body of a POST is read here (at most ``max_bytes``, within ``timeout_s`` in all) and
+    replayed to the app, so a chunked upload cannot go past the limit either, and a client
+    that stops sending half-way does not hold a connection."""
 
-    def __init__(self, app, max_bytes: int, content_types: dict[str, tuple[str, ...]]):
+    def __init__(self, app, max_bytes: int, timeout_s: float = DEFAULT_BODY_TIMEOUT_S):
         self.app = app
         self.max_bytes = int(max_bytes)
-        self.content_types = content_types
+        self.timeout_s = float(timeout_s)
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http" or scope["method"] not in ("POST", "PUT", "PATCH"):
             return await self.app(scope, receive, send)
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
-        wanted = self.content_types.get(scope["path"].rstrip("/") or "/")
+        wanted = _wanted_types(scope["path"])
         if wanted is not None:
             ct = headers.get("content-type", "").split(";")[0].strip().lower()
             if ct not in wanted:
-                resp = _error(415, "unsupported_media_type", f"{scope['path']} takes {' or '.join(wanted)}, got {ct or 'no content type'!r}")
+                shown = " or ".join(w for w in wanted if w)
+                resp = _error(415, "unsupported_media_type", f"{scope['path']} takes {shown}, got {ct or 'no content type'!r}")
                 return await resp(scope, receive, send)
         cl = headers.get("content-length")
         if cl is not None:
@@ -169,8 +221,15 @@ class _BodyLimit:
             if n > self.max_bytes:
                 return await self._too_large(scope, receive, send, n)
         chunks, total = [], 0
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.timeout_s
         while True:
-            msg = await receive()
+            try:
+                msg = await asyncio.wait_for(receive(), timeout=max(0.001, deadline - loop.time()))
+            except asyncio.TimeoutError:
+                resp = _error(408, "request_timeout", f"the request body did not arrive within {self.timeout_s:g} s",
+                              headers={"Connection": "close"})
+                return await resp(scope, receive, send)
             if msg["type"] == "http.disconnect":
                 return
             body = msg.get("body", b"")
@@ -197,6 +256,33 @@ class _BodyLimit:
         resp = _error(413, "payload_too_large", f"request body is {size}; the limit is {self.max_bytes} bytes",
                       headers={"Connection": "close"})
         await resp(scope, receive, send)
+
+
+class _ApiKeyGate:
+    """Pure ASGI middleware, outside the body reader: a protected path without the right
+    ``X-API-Key`` header is answered 401 from its headers alone (no body byte is read; the
+    connection is closed)."""
+
+    def __init__(self, app, api_key=None):
+        self.app = app
+        self.keys = tuple(k.encode() for k in api_keys(api_key))
+        self.key = self.keys or None
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or self.key is None:
+            return await self.app(scope, receive, send)
+        path = scope["path"]
+        if path in PUBLIC_PATHS or path.startswith(PUBLIC_PREFIXES):
+            return await self.app(scope, receive, send)
+        got = None
+        for k, v in scope.get("headers", []):
+            if k.lower() == b"x-api-key":
+                got = v
+                break
+        if not key_matches(got, self.keys):
+            resp = _error(401, "unauthorized", "missing or wrong X-API-Key header", headers={"Connection": "close"})
+            return await resp(scope, receive, send)
+        return await self.app(scope, receive, send)
 
 
 class _CatchAll:
@@ -268,15 +354,26 @@ def create_app(
     pano_res_deg: float = 0.25,
     working_width_px: int = 250,
     results_capacity: int = 32,
+    body_timeout_s: float = DEFAULT_BODY_TIMEOUT_S,
+    request_memory_bytes: int | None = None,
+    server_memory_bytes: int | None = None,
+    max_sessions: int = 64,
+    max_sessions_per_key: int = 16,
+    session_ttl_s: float = 300.0,
+    server_limits: dict | None = None,
 ) -> FastAPI:
     """The service for one scene: a spec (``synthetic:street:2``, a model path) or a Scene.
 
     ``host`` is where the server will listen: anything but loopback needs ``api_key``.
     ``queue_size`` (default ``2 * workers``) bounds the requests waiting for a worker.
+    ``request_memory_bytes`` / ``server_memory_bytes``: the memory budgets (default: derived
+    from the working size, :func:`semvps.service.engine.request_budget_bytes`; 768 MiB).
+    ``server_limits``: the HTTP server's own timeouts and limits, for ``/v1/info``.
     """
     from .engine import DEFAULT_ALLOWED_PRESETS, DEFAULT_SERVICE_MAX_PIXELS
 
-    api_key = api_key or None  # an empty key (e.g. SEMVPS_API_KEY="") is no key
+    keys = api_keys(api_key)
+    api_key = ",".join(keys) or None  # an empty key (e.g. SEMVPS_API_KEY="") is no key
     check_bind(host, api_key)
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
@@ -290,9 +387,14 @@ def create_app(
     engine = Engine(
         scene, crs=crs, db=db, segmenter=segmenter, pano_res_deg=pano_res_deg, working_width_px=working_width_px,
         max_pixels=max_pixels or DEFAULT_SERVICE_MAX_PIXELS, allowed_presets=tuple(allowed_presets or DEFAULT_ALLOWED_PRESETS),
-        default_preset=default_preset, results_capacity=results_capacity,
+        default_preset=default_preset, results_capacity=results_capacity, request_budget=request_memory_bytes,
+        server_budget=server_memory_bytes,
     )
-    limits = {"max_body_bytes": int(max_body_bytes), "timeout_s": float(timeout_s), "workers": int(workers), "queue_size": qsize}
+    sessions = SessionStore(max_sessions=max_sessions, max_per_key=max_sessions_per_key, ttl_s=session_ttl_s)
+    limits = {"max_body_bytes": int(max_body_bytes), "timeout_s": float(timeout_s), "workers": int(workers), "queue_size": qsize,
+              "body_timeout_s": float(body_timeout_s), "server": dict(server_limits or {}),
+              "sessions": {"max_sessions": sessions.max_sessions, "max_per_key": sessions.max_per_key,
+                           "ttl_s": sessions.ttl_s, "window_frames": sessions.window, "max_frames": sessions.max_frames}}
     started = time.time()
 
     @asynccontextmanager
@@ -328,13 +430,14 @@ def create_app(
         redoc_url=None,
     )
     app.state.engine = engine
-    app.add_middleware(_BodyLimit, max_bytes=max_body_bytes,
-                       content_types={"/v1/localize": ("application/json",), "/v1/localize/upload": ("multipart/form-data",)})
+    app.state.sessions = sessions
+    app.add_middleware(_BodyLimit, max_bytes=max_body_bytes, timeout_s=body_timeout_s)
+    app.add_middleware(_ApiKeyGate, api_key=api_key)  # outside the body reader: 401 before any body byte
     app.add_middleware(_CatchAll)
     key_header = APIKeyHeader(name="X-API-Key", auto_error=False, description="the API key the server was started with")
 
     async def require_key(key: Optional[str] = Depends(key_header)) -> None:
-        if key is None or not hmac.compare_digest(key.encode(), api_key.encode()):
+        if not key_matches(None if key is None else key.encode(), tuple(k.encode() for k in keys)):
             raise ServiceError(401, "unauthorized", "missing or wrong X-API-Key header")
 
     # the security scheme is part of the contract only when a key is configured
@@ -345,6 +448,11 @@ def create_app(
     async def _service_error(request: Request, e: ServiceError):
         headers = {"Retry-After": "1"} if e.status == 503 else None
         return _error(e.status, e.code, e.message, getattr(e, "request_id", None), headers=headers)
+
+    @app.exception_handler(SessionError)
+    async def _session_error(request: Request, e: SessionError):
+        headers = {"Retry-After": "5"} if e.status in (429, 503) else None
+        return _error(e.status, e.code, e.message, headers=headers)
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, e: RequestValidationError):
@@ -361,8 +469,7 @@ def create_app(
         return _error(500, "internal_error", f"internal error ({type(e).__name__}); the server log has the details")
 
     # -- the work -------------------------------------------------------------------------------
-    async def _localize(request: Request, req: S.GeoPoseRequest, image_bytes: bytes | None) -> dict:
-        pool: _Pool = request.app.state.pool
+    async def _localize(request: Request, req: S.GeoPoseRequest, image_bytes: bytes | None):
         t_arrive = time.perf_counter()
 
         def job(cancel: threading.Event, deadline: float) -> dict:
@@ -370,17 +477,24 @@ def create_app(
             if cancel.is_set() or time.monotonic() > deadline:
                 raise Cancelled()
             prep = engine.prepare(req, image_bytes)
-            res = engine.localize(prep, cancel, deadline)
-            t1 = time.perf_counter()
-            out = engine.response(prep, res, {"queue_s": t0 - t_arrive})
-            if prep.visualize:
-                rid = engine.visualize(prep, res, out)
-                out["result_id"] = rid
-                out["result_url"] = f"/v1/results/{rid}"
-                out["timing_s"]["visualize_s"] = time.perf_counter() - t1
+            try:
+                res = engine.localize(prep, cancel, deadline)
+                t1 = time.perf_counter()
+                out = engine.response(prep, res, {"queue_s": t0 - t_arrive})
+                if prep.visualize:
+                    rid = engine.visualize(prep, res, out)
+                    out["result_id"] = rid
+                    out["result_url"] = f"/v1/results/{rid}"
+                    out["timing_s"]["visualize_s"] = time.perf_counter() - t1
+            finally:
+                engine.release(prep)
             out["timing_s"]["total_s"] = time.perf_counter() - t_arrive
             return out
 
+        return _negotiate(request, await _run(request, job, req))
+
+    async def _run(request: Request, job, req) -> dict:
+        pool: _Pool = request.app.state.pool
         try:
             return await pool.run(job, timeout_s)
         except ServiceError as e:
@@ -392,10 +506,18 @@ def create_app(
             log.exception("internal error in %s", request.url.path)
             raise ServiceError(500, "internal_error", f"internal error ({type(e).__name__}); the server log has the details") from None
 
-    @app.post("/v1/localize", response_model=S.GeoPoseResponse, responses=_LOCALIZE_ERRORS,
+    _ok = {200: {"content": {"application/json": {}, OSCP_MEDIA_TYPE: {}}}}
+
+    @app.post("/v1/localize", response_model=S.GeoPoseResponse, responses={**_ok, **_LOCALIZE_ERRORS},
               dependencies=auth, tags=["localization"])
     async def localize_geopose(request: Request, body: S.GeoPoseRequest):
         """Localize one query (OSCP GeoPose protocol request, JSON; the image base64 in cameraReadings[0])."""
+        return await _localize(request, body, None)
+
+    @app.post("/geopose", response_model=S.GeoPoseResponse, responses={**_ok, **_LOCALIZE_ERRORS},
+              dependencies=auth, tags=["localization"])
+    async def localize_oscp(request: Request, body: S.GeoPoseRequest):
+        """The OSCP GeoPose protocol's own path: the same as POST /v1/localize."""
         return await _localize(request, body, None)
 
     @app.post("/v1/localize/upload", response_model=S.GeoPoseResponse, responses=_LOCALIZE_ERRORS,
@@ -405,11 +527,12 @@ def create_app(
         image: UploadFile = File(description="label image (PNG) or, with image_kind=photo, a photo"),
         lat: float = Form(ge=-90, le=90),
         lon: float = Form(ge=-180, le=180),
-        heading_deg: float = Form(ge=-720, le=720, description="camera heading, clockwise from true north"),
+        heading_deg: Optional[float] = Form(None, ge=-720, le=720,
+                                            description="camera heading, clockwise from true north (absent: compass-free)"),
         pitch_deg: float = Form(0.0, ge=-90, le=90),
         roll_deg: float = Form(0.0, ge=-180, le=180),
         altitude: Optional[float] = Form(None, ge=-1e5, le=1e5),
-        accuracy_m: Optional[float] = Form(None, gt=0, le=1e5),
+        accuracy_m: Optional[float] = Form(None, ge=0, le=10_000, description="68 % horizontal accuracy; 0 or absent = unknown"),
         image_format: str = Form("PNG", max_length=16),
         fx: Optional[float] = Form(None, gt=0, le=1e7),
         fy: Optional[float] = Form(None, gt=0, le=1e7),
@@ -437,7 +560,8 @@ def create_app(
                                         "params": _upload_camera(fx, fy, cx, cy, fov_deg)}],
                     "geolocationReadings": [{"sensorId": "gnss", "latitude": lat, "longitude": lon, "altitude": altitude,
                                              "accuracy": accuracy_m}],
-                    "orientationReadings": [{"sensorId": "imu", "yaw": heading_deg, "pitch": pitch_deg, "roll": roll_deg}],
+                    "orientationReadings": [] if heading_deg is None else
+                    [{"sensorId": "imu", "yaw": heading_deg, "pitch": pitch_deg, "roll": roll_deg}],
                 },
                 "preset": preset, "scorer": scorer, "palette": palette, "unknown": unknown,
                 "working_width_px": working_width_px, "image_kind": image_kind, "visualize": visualize,
@@ -446,6 +570,105 @@ def create_app(
         except ValidationError as e:
             raise ServiceError(422, "invalid_request", _validation_message(e.errors())) from None
         return await _localize(request, req, data)
+
+    # -- sessions ----------------------------------------------------------------------------------
+    def _owner(request: Request) -> str:
+        return key_id(request.headers.get("x-api-key"))
+
+    def _track_pose(est: dict | None) -> dict | None:
+        if not est or est.get("position_local_m") is None:
+            return None
+        p = np.asarray(est["position_local_m"], float)
+        lat = lon = None
+        if engine.geo is not None:
+            lat, lon, _ = engine.geo.latlon_from_local(p)
+        return {"lat": lat, "lon": lon, "position_local": [float(v) for v in p], "yaw_deg": float(est["yaw_deg"]),
+                "horizontal_accuracy_m": est.get("horizontal_accuracy_m"), "yaw_accuracy_deg": est.get("yaw_accuracy_deg"),
+                "status": str(est.get("status", "ok")), "source": str(est.get("from", "measurement"))}
+
+    @app.post("/v1/sessions", response_model=S.SessionInfo, status_code=201, responses=_SESSION_ERRORS,
+              dependencies=auth, tags=["sessions"])
+    async def session_create(request: Request, body: Optional[S.SessionCreate] = None):
+        """Start a tracking session (an id and its expiry); frames then go to /v1/sessions/{id}/frames."""
+        b = body or S.SessionCreate()
+        if b.preset is not None:
+            engine.config_for(b.preset)
+        s = sessions.create(_owner(request), ttl_s=b.ttl_s, preset=b.preset, motion=b.motion)
+        return s.info()
+
+    @app.post("/v1/sessions/{session_id}/frames", response_model=S.SessionFrameResponse, responses=_SESSION_ERRORS,
+              dependencies=auth, tags=["sessions"])
+    async def session_frame(request: Request, session_id: str, body: S.SessionFrameRequest):
+        """One frame of a session: the /v1/localize body plus ``t_s`` (and optional ``odometry``);
+        the answer is that frame's search result and the filtered pose."""
+        s = sessions.get(session_id, _owner(request))
+        if body.preset is None and s.preset is not None:
+            body = body.model_copy(update={"preset": s.preset})
+        t_arrive = time.perf_counter()
+        odom = None if body.odometry is None else (body.odometry.x, body.odometry.y, body.odometry.z, body.odometry.yaw_deg)
+
+        def job(cancel: threading.Event, deadline: float) -> dict:
+            from ..api import Prior
+
+            t0 = time.perf_counter()
+            if not s.lock.acquire(timeout=max(0.0, deadline - time.monotonic())):
+                raise ServiceError(504, "timeout", "the session's previous frame is still running")
+            try:
+                prep = engine.prepare(body, None)
+                try:
+                    gnss_xy = np.asarray(prep.prior_pose.position_m[:2], float)
+                    gnss_acc = prep.prior.accuracy_m
+                    pred = s.tracker.prediction(body.t_s, odom, prep.prior.yaw_deg)
+                    prior_from = "gnss"
+                    if pred is not None:
+                        xy, acc68, yaw, ystd = pred
+                        if acc68 <= min(PREDICTION_MAX_ACCURACY_M, gnss_acc or math.inf):
+                            pl = np.array([xy[0], xy[1], prep.prior_pose.position_m[2]])
+                            prep.prior = Prior(position_model=tuple(float(v) for v in engine.scene.to_model(pl)),
+                                               yaw_deg=float(yaw), pitch_deg=prep.prior.pitch_deg, roll_deg=prep.prior.roll_deg,
+                                               accuracy_m=max(acc68, 1.0), yaw_accuracy_deg=max(ystd, 2.0))
+                            prior_from = "prediction"
+                    res = engine.localize(prep, cancel, deadline)
+                    try:
+                        est = s.tracker.update(res, body.t_s, odometry=odom, yaw_deg=prep.prior.yaw_deg, gnss_xy=gnss_xy,
+                                               gnss_accuracy_m=gnss_acc)
+                    except ValueError as e:
+                        raise ServiceError(422, "invalid_t_s", str(e)) from None
+                    except OverflowError as e:
+                        raise ServiceError(409, "session_full", str(e)) from None
+                    out = engine.response(prep, res, {"queue_s": t0 - t_arrive})
+                finally:
+                    engine.release(prep)
+            finally:
+                s.lock.release()
+            sessions.touch(s)
+            out.update(session=s.info(), t_s=float(body.t_s), filtered=_track_pose(est), prior_from=prior_from)
+            out["timing_s"]["total_s"] = time.perf_counter() - t_arrive
+            return out
+
+        return _negotiate(request, await _run(request, job, body))
+
+    @app.get("/v1/sessions/{session_id}", response_model=S.SessionTrack, responses={**_COMMON_ERRORS, 404: _ERR},
+             dependencies=auth, tags=["sessions"])
+    async def session_track(request: Request, session_id: str):
+        """The session's track so far: each frame's measurement, filtered and smoothed pose."""
+        s = sessions.get(session_id, _owner(request))
+
+        def work():
+            with s.lock:
+                rows = s.tracker.track()
+            return [{"t_s": r["t_s"], "measured": _track_pose({**r["measured"], "from": "measurement"}),
+                     "filtered": _track_pose(r["filtered"]), "smoothed": _track_pose(r["smoothed"])} for r in rows]
+
+        frames = await asyncio.get_running_loop().run_in_executor(None, work)
+        return {"session": s.info(), "frames": frames}
+
+    @app.delete("/v1/sessions/{session_id}", status_code=204, response_class=Response,
+                responses={**_COMMON_ERRORS, 404: _ERR}, dependencies=auth, tags=["sessions"])
+    async def session_delete(request: Request, session_id: str):
+        """End a session (its track is dropped)."""
+        sessions.delete(session_id, _owner(request))
+        return Response(status_code=204)
 
     # -- results, info, map, health, viewer ---------------------------------------------------------
     @app.get("/v1/results/{result_id}", response_model=S.ResultData, responses={**_COMMON_ERRORS, 404: _ERR},
@@ -482,7 +705,8 @@ def create_app(
         """Liveness and load (no API key needed)."""
         pool: _Pool = request.app.state.pool
         return {"status": "ok", "scene": engine.scene_name, "workers": workers, "queue_size": qsize,
-                "in_flight": pool.admitted, "auth_required": api_key is not None,
+                "in_flight": pool.admitted, "auth_required": api_key is not None, "sessions": len(sessions),
+                "memory_used_bytes": engine.budget.used, "memory_budget_bytes": engine.budget.total,
                 "uptime_s": time.time() - started, "version": _version()}
 
     static = _static_dir()
@@ -504,6 +728,15 @@ def create_app(
                                        swagger_css_url="/static-docs/swagger-ui.css",
                                        swagger_favicon_url="/static-docs/favicon.png")
     return app
+
+
+def _negotiate(request: Request, out: dict):
+    """The answer in the media type the client's Accept asks for: the OSCP GeoPose protocol's
+    (``application/vnd.oscp+json; version=2.0``) or plain JSON."""
+    accept = request.headers.get("accept", "").lower()
+    if "application/vnd.oscp+json" in accept:
+        return JSONResponse(out, media_type=OSCP_MEDIA_TYPE)
+    return out
 
 
 def _upload_camera(fx, fy, cx, cy, fov_deg):

@@ -1,16 +1,21 @@
-"""The service's work, free of the web framework: a loaded scene, request -> query + prior,
-:func:`semvps.localize.localize`, and the GeoPose response.
+"""The service's work, free of the web framework: one :class:`semvps.api.Localizer` (scene,
+ray caster, geo frame, optional panorama DB, loaded once), request -> query + :class:`Prior`,
+:meth:`Localizer.localize`, and the GeoPose response.
 
 Everything here is synchronous and runs in the service's worker threads. Input problems
-raise :class:`ServiceError` with the HTTP status they deserve (413 / 415 / 422); anything
-else escaping from here is a bug (the app turns it into a typed 500 and logs it).
+raise :class:`ServiceError` with the HTTP status they deserve (413 / 415 / 422 / 503);
+anything else escaping from here is a bug (the app turns it into a typed 500 and logs it).
+
+Presets are :data:`semvps.api.CONFIGS` names: ``auto`` (the default: the search region from
+the prior's stated accuracy, :mod:`semvps.search.region`), ``tiny`` and ``small`` are
+allowed unless the operator allows others. Accuracy 0 or absent means "not stated"; no
+orientation at all means a compass-free search over the full circle.
 """
 
 from __future__ import annotations
 
 import base64
 import binascii
-import inspect
 import io
 import math
 import threading
@@ -22,25 +27,37 @@ from pathlib import Path
 
 import numpy as np
 
+from ..api import CONFIGS, Config, Localizer, Prior, get_config, load_scene
 from ..camera import Intrinsics
 from ..classes import VOID
 from ..frames import Pose, wrap_deg
 from ..geo import GeoError
+from ..localize import LocalizeError
 from ..query import QueryError
+from ..search.region import MAX_ACCURACY_M, RegionError
 from . import geopose as gp
+from . import imaging as im
+from .sensors import MAGNETOMETER_YAW_ACCURACY_DEG, SensorError, tilt_compensated_heading_deg
 
-#: Presets a client may ask for unless the operator allows more (latency: paper-full is minutes).
-DEFAULT_ALLOWED_PRESETS = ("tiny", "small")
-DEFAULT_PRESET = "small"
+#: Configurations a client may ask for unless the operator allows more (paper-full is minutes).
+DEFAULT_ALLOWED_PRESETS = ("auto", "tiny", "small")
+DEFAULT_PRESET = "auto"
 #: Pixel limit of an uploaded image (checked from its header, before decoding).
 DEFAULT_SERVICE_MAX_PIXELS = 16_000_000
-IMAGE_FORMATS = ("PNG", "JPG", "GRAY8")
+#: The largest image worth decoding is this many times the working width on its long side:
+#: the per-request memory budget is what such an image costs (see :func:`request_budget_bytes`).
+MAX_DOWNSCALE = 16
+#: Server-wide memory budget for decoding and matching (all requests in the workers together).
+DEFAULT_SERVER_BUDGET_BYTES = 768 << 20
+IMAGE_FORMATS = ("PNG", "JPG", "GRAY8", "RGBA32")
 CAMERA_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "UNKNOWN_CAMERA")
 HEIGHT_DATUM = "the model's vertical datum (heights pass through unchanged; usually orthometric, not the WGS84 ellipsoid)"
-_PNG_SIG = b"\x89PNG\r\n\x1a\n"
 _MIN_SIDE_PX = 8
 _MAX_ASPECT = 5.0
 _FOV_RANGE_DEG = (1.0, 175.0)
+#: Physical ranges of lens parameters (OpenCV / COLMAP order); beyond them no phone lens lies.
+DISTORTION_RANGES = {"k1": 2.0, "k2": 5.0, "p1": 0.1, "p2": 0.1}
+_PIXEL_ASPECT = (1 / 3, 3.0)
 
 
 class ServiceError(Exception):
@@ -61,22 +78,52 @@ def _unprocessable(msg: str, code: str = "invalid_input") -> ServiceError:
     return ServiceError(422, code, msg)
 
 
+def request_budget_bytes(working_width_px: int | None) -> int:
+    """Per-request memory budget derived from the working size: what decoding an RGBA image
+    ``MAX_DOWNSCALE`` times the working width on both sides costs, plus its search at the
+    working size (250 px -> 4000 x 4000 x 4 B + ... ~ 64 MB). Never below 32 MB."""
+    ww = int(working_width_px or 1000)
+    side = MAX_DOWNSCALE * ww
+    return max(32 << 20, int(side * side * 4 + ww * ww * im.WORKING_BYTES_PER_PX))
+
+
+class MemoryBudget:
+    """A server-wide byte budget: requests reserve their estimate before decoding and give it
+    back when done; a reservation that does not fit is refused (503), never queued."""
+
+    def __init__(self, total_bytes: int):
+        self.total = int(total_bytes)
+        self.used = 0
+        self._lock = threading.Lock()
+
+    def reserve(self, n: int) -> bool:
+        with self._lock:
+            if self.used + n > self.total:
+                return False
+            self.used += n
+            return True
+
+    def release(self, n: int) -> None:
+        with self._lock:
+            self.used = max(0, self.used - n)
+
+
 @dataclass
 class Prepared:
-    """A request turned into localize()'s inputs."""
+    """A request turned into Localizer.localize()'s inputs."""
 
     request_id: str
     labels: np.ndarray
     intrinsics: Intrinsics
-    prior: Pose
+    prior: Prior
+    prior_pose: Pose  # the prior in the local frame (yaw 0 when compass-free)
     prior_latlon: tuple[float, float] | None
     prior_source: str
-    preset: object
-    scorer: str | None
-    working_width_px: int | None
+    config: Config
     visualize: bool
     warnings: list[str] = field(default_factory=list)
     decode_s: float = 0.0
+    mem_bytes: int = 0
 
 
 class ResultStore:
@@ -109,22 +156,13 @@ def _png_bytes(rgb: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def _png_size(data: bytes) -> tuple[int, int] | None:
-    if len(data) < 33 or data[:8] != _PNG_SIG or data[12:16] != b"IHDR":
-        return None
-    return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
-
-
-def _sniff(data: bytes) -> str | None:
-    if data[:8] == _PNG_SIG:
-        return "PNG"
-    if data[:3] == b"\xff\xd8\xff":
-        return "JPG"
-    return None
+def _accuracy(v: float | None) -> float | None:
+    """A stated accuracy: 0 or absent (None) = not stated (OSCP clients send 0.0 for "unknown")."""
+    return None if v is None or v == 0 else float(v)
 
 
 class Engine:
-    """One scene (and its ray caster, optional segmenter and panorama DB), loaded once."""
+    """One scene (its Localizer, optional segmenter and panorama DB), loaded once."""
 
     def __init__(
         self,
@@ -139,9 +177,9 @@ class Engine:
         allowed_presets=DEFAULT_ALLOWED_PRESETS,
         default_preset: str | None = None,
         results_capacity: int = 32,
+        request_budget: int | None = None,
+        server_budget: int | None = None,
     ):
-        from ..search.candidates import get_preset
-
         if not pano_res_deg > 0:
             raise ValueError(f"pano_res_deg must be > 0, got {pano_res_deg}")
         if max_pixels < 1:
@@ -153,14 +191,26 @@ class Engine:
         self.pano_res_deg = float(pano_res_deg)
         self.working_width_px = int(working_width_px) if working_width_px else None
         self.max_pixels = int(max_pixels)
-        self.presets = {name: get_preset(name) for name in allowed_presets}
-        if not self.presets:
-            raise ValueError("allowed_presets must name at least one search preset")
-        dp = default_preset or (DEFAULT_PRESET if DEFAULT_PRESET in self.presets else next(iter(self.presets)))
-        if dp not in self.presets:
-            raise ValueError(f"default preset {dp!r} is not among the allowed presets {sorted(self.presets)}")
+        self.configs: dict[str, Config] = {}
+        for name in allowed_presets:
+            try:
+                base = get_config(name)
+            except LocalizeError as e:
+                raise ValueError(str(e)) from None
+            self.configs[name] = base.with_(pano_res_deg=self.pano_res_deg, working_width_px=self.working_width_px)
+        if not self.configs:
+            raise ValueError("allowed_presets must name at least one configuration")
+        dp = default_preset or (DEFAULT_PRESET if DEFAULT_PRESET in self.configs else next(iter(self.configs)))
+        if dp not in self.configs:
+            raise ValueError(f"default preset {dp!r} is not among the allowed presets {sorted(self.configs)}")
         self.default_preset = dp
+        self.request_budget = int(request_budget or request_budget_bytes(self.working_width_px))
+        self.budget = MemoryBudget(int(server_budget or max(DEFAULT_SERVER_BUDGET_BYTES, self.request_budget)))
+        if self.request_budget > self.budget.total:
+            raise ValueError(f"the per-request memory budget ({self.request_budget} B) exceeds the server-wide one "
+                             f"({self.budget.total} B)")
         self.results = ResultStore(results_capacity)
+        self.localizer: Localizer | None = None
         self.scene = None
         self.caster = None
         self.geo = None
@@ -168,36 +218,19 @@ class Engine:
         self.segmenter = None
         self.notes: list[str] = []
         self._map_cache: dict | None = None
-        self._localize_params: set[str] = set()
 
     # -- life cycle ---------------------------------------------------------------------------
     def start(self) -> None:
-        """Load the scene, build the BVH, open the DB / segmenter (once, at start-up)."""
-        from ..demo import scene_geo
-        from ..localize import localize
-        from ..render import RayCaster
-
+        """Load the scene, build the BVH, open and check the DB, load the segmenter (once, at start-up)."""
         spec = self.scene_spec
         if isinstance(spec, (str, Path)):
-            from ..cli import load_scene
-
-            self.scene = load_scene(str(spec), self.crs)
+            scene = load_scene(str(spec), self.crs)
         elif spec is None:
             raise ValueError("the service needs a scene: a model file/folder or synthetic:PRESET[:SEED] (with --db too)")
         else:
-            self.scene = spec
-        self.caster = RayCaster(self.scene)
-        # commit the BVH before worker threads share it
-        self.caster.cast(np.zeros((1, 3)), np.array([[0.0, 0.0, -1.0]]))
-        self.geo = scene_geo(self.scene)
-        self._localize_params = set(inspect.signature(localize).parameters)
-        if self.db_path is not None:
-            from ..database import PanoramaDB
-
-            self.db = PanoramaDB.open(self.db_path)
-            self.db.check_scene(self.scene, strict=True)  # rendered from this very model
-            if not ({"panoramas", "db"} & self._localize_params):
-                self.notes.append("localize() takes no panorama provider in this build: the DB is checked but panoramas are rendered")
+            scene = spec
+        self.localizer = Localizer(scene, db=self.db_path, strict_db=True)
+        self.scene, self.caster, self.geo, self.db = scene, self.localizer.caster, self.localizer.geo, self.localizer.db
         if self.segmenter_spec is not None:
             if isinstance(self.segmenter_spec, (str, Path)):
                 from ..segment.onnx import OnnxSegmenter
@@ -208,12 +241,17 @@ class Engine:
         lo, hi = self.scene.bounds_m()
         self.bounds_xy = (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
         self.coverage, self.coverage_bbox = self._coverage()
+        self._warm()
+
+    def _warm(self) -> None:
+        """Load what the first request would otherwise wait for: the DB's positions and KD-tree."""
+        if self.db is not None:
+            c = 0.5 * (np.array(self.bounds_xy[:2]) + np.array(self.bounds_xy[2:]))
+            self.db.within(c, 1.0)
 
     def close(self) -> None:
-        if self.caster is not None:
-            self.caster.close()
-        if self.db is not None:
-            self.db.close()
+        if self.localizer is not None:
+            self.localizer.close()
 
     @property
     def scene_name(self) -> str:
@@ -221,7 +259,7 @@ class Engine:
 
     @property
     def scorers(self) -> list[str]:
-        return ["exact", "fast"] if "scorer" in self._localize_params else ["exact"]
+        return ["fast", "exact"]
 
     # -- coverage / info / map -------------------------------------------------------------------
     def _coverage(self):
@@ -242,6 +280,30 @@ class Engine:
         lons = [c[0] for c in coords]
         lats = [c[1] for c in coords]
         return {"type": "Polygon", "coordinates": [coords]}, [min(lons), min(lats), max(lons), max(lats)]
+
+    def preset_info(self) -> list[dict]:
+        from ..search import region as rg
+        from ..search.candidates import get_preset
+
+        out = []
+        for name, cfg in self.configs.items():
+            if cfg.region == "auto":
+                out.append({"name": name, "region": "auto", "radius_m": None, "spacing_m": cfg.spacing_m,
+                            "yaw_range_deg": None, "yaw_step_deg": cfg.yaw_step_deg, "pitch_range_deg": 0.0,
+                            "roll_range_deg": 0.0, "altitude": "ground", "escalate": cfg.escalate,
+                            "description": f"disc of 2.01 x the stated 68 % accuracy, clamped to [{rg.MIN_RADIUS_M:g}, "
+                                           f"{rg.MAX_RADIUS_M:g}] m ({rg.PAPER_RADIUS_M:g} m when not stated); yaw ±3 x the "
+                                           f"stated yaw accuracy (±{rg.PAPER_YAW_RANGE_DEG:g}° when not stated, ±180° without "
+                                           "orientation)"})
+            else:
+                p = get_preset(cfg.region)
+                out.append({"name": name, "region": str(p.name), "radius_m": p.radius_m, "spacing_m": p.spacing_m,
+                            "yaw_range_deg": p.yaw_range_deg, "yaw_step_deg": p.yaw_step_deg,
+                            "pitch_range_deg": p.pitch_range_deg, "roll_range_deg": p.roll_range_deg,
+                            "altitude": p.altitude, "escalate": cfg.escalate,
+                            "description": f"fixed: {p.radius_m:g} m disc at {p.spacing_m:g} m, ±{p.yaw_range_deg:g}° "
+                                           f"at {p.yaw_step_deg:g}° (±180° without orientation)"})
+        return out
 
     def info(self, limits: dict, auth_required: bool) -> dict:
         import semvps
@@ -267,19 +329,21 @@ class Engine:
             "classes": [{"id": i, "name": n, "color": list(c)} for i, (n, c) in enumerate(zip(cs.names, cs.colors_rgb))],
             "void": VOID,
             "palettes": ["auto", "ids", "materials", "cityscapes", "ade20k"],
-            "presets": [
-                {"name": str(p.name), "radius_m": p.radius_m, "spacing_m": p.spacing_m, "yaw_range_deg": p.yaw_range_deg,
-                 "yaw_step_deg": p.yaw_step_deg, "pitch_range_deg": p.pitch_range_deg, "roll_range_deg": p.roll_range_deg,
-                 "altitude": p.altitude}
-                for p in self.presets.values()
-            ],
+            "presets": self.preset_info(),
             "default_preset": str(self.default_preset),
             "scorers": self.scorers,
             "image_formats": list(IMAGE_FORMATS),
             "camera_models": list(CAMERA_MODELS),
             "segmenter": self.segmenter is not None,
             "limits": {**limits, "max_pixels": self.max_pixels, "pano_res_deg": self.pano_res_deg,
-                       "working_width_px": self.working_width_px},
+                       "working_width_px": self.working_width_px,
+                       "request_memory_budget_bytes": self.request_budget,
+                       "server_memory_budget_bytes": self.budget.total,
+                       "memory_budget_rule": (f"per request: decoding an RGBA image {MAX_DOWNSCALE} x the working width "
+                                              "square plus its search at the working size; an image whose estimate "
+                                              "(body, decoded pixels, working-size search) exceeds it is refused with "
+                                              "413 before decoding; requests in the workers share the server-wide "
+                                              "budget (503 memory_busy when it is spent)")},
             "quaternion_frame": gp.QUATERNION_FRAME,
             "height_datum": HEIGHT_DATUM,
             "auth": {"header": "X-API-Key", "required": bool(auth_required)},
@@ -335,12 +399,13 @@ class Engine:
                   ("geolocationReadings", r.geolocationReadings, {"geolocation", "gps", "gnss"}),
                   ("orientationReadings", r.orientationReadings, {"orientation", "rotation", "imu"}),
                   ("gravityReadings", r.gravityReadings, {"gravity", "accelerometer", "imu"}),
-                  ("accelerometerReadings", r.accelerometerReadings, {"accelerometer", "imu"}),
+                  ("accelerometerReadings", r.accelerometerReadings, {"accelerometer", "gravity", "imu"}),
+                  ("magnetometerReadings", r.magnetometerReadings, {"magnetometer", "compass", "imu"}),
                   ("headingReadings", r.headingReadings, {"heading", "magnetometer", "compass", "orientation", "imu"}))
         for name, readings, ok in groups:
             for i, rd in enumerate(readings):
                 sid = rd.sensorId
-                if sid is None:
+                if sid is None or sid == "":
                     continue
                 if sid not in kinds:
                     raise _unprocessable(f"sensorReadings.{name}[{i}].sensorId {sid!r} is not among sensors "
@@ -349,31 +414,28 @@ class Engine:
                     raise _unprocessable(f"sensorReadings.{name}[{i}].sensorId {sid!r} is a {kinds[sid]!r} sensor, "
                                          f"expected one of {sorted(ok)}", "sensor_type_mismatch")
 
-    def _preset(self, name: str | None):
+    def config_for(self, name: str | None, scorer: str | None = None, working_width_px: int | None = None) -> Config:
         name = name or self.default_preset
-        p = self.presets.get(name)
-        if p is None:
-            from ..search.candidates import PRESETS
-
-            why = "is not allowed on this server" if name in PRESETS else "is unknown"
-            raise _unprocessable(f"preset {name!r} {why} (allowed: {', '.join(self.presets)})", "preset_not_allowed")
-        return p
-
-    def _scorer(self, name: str | None) -> str | None:
-        if name is None:
-            return None
-        if "scorer" not in self._localize_params and name != "exact":
-            raise _unprocessable(f"scorer {name!r} is not available in this build (available: {', '.join(self.scorers)})",
-                                 "scorer_unavailable")
-        return name
+        cfg = self.configs.get(name)
+        if cfg is None:
+            why = "is not allowed on this server" if name in CONFIGS else "is unknown"
+            raise _unprocessable(f"preset {name!r} {why} (allowed: {', '.join(self.configs)})", "preset_not_allowed")
+        if scorer is not None:
+            if scorer not in self.scorers:
+                raise _unprocessable(f"scorer {scorer!r} is not available (available: {', '.join(self.scorers)})",
+                                     "scorer_unavailable")
+            cfg = cfg.with_(scorer=scorer)
+        if working_width_px:
+            cfg = cfg.with_(working_width_px=int(working_width_px))
+        return cfg
 
     def outside_message(self, lat: float, lon: float) -> str:
         b = self.coverage_bbox
         return (f"prior {lat:.6f}, {lon:.6f} is outside the coverage of scene {self.scene.name!r}: "
                 f"lat {b[1]:.6f}..{b[3]:.6f}, lon {b[0]:.6f}..{b[2]:.6f} (GET /v1/info has the coverage polygon)")
 
-    def _prior(self, req, preset, warnings: list[str]):
-        """(local position, (lat, lon), the reading) of the geolocation prior; 422 outside the coverage."""
+    def _prior_position(self, req, cfg: Config, warnings: list[str]):
+        """(local position, the reading, accuracy_m) of the geolocation prior; 422 outside the coverage."""
         r = req.sensorReadings
         if not r.geolocationReadings:
             raise _unprocessable("no geolocation prior: give sensorReadings.geolocationReadings[0] with latitude and "
@@ -391,59 +453,89 @@ class Engine:
         x0, y0, x1, y1 = self.bounds_xy
         if not (x0 <= p[0] <= x1 and y0 <= p[1] <= y1):
             raise _unprocessable(self.outside_message(g.latitude, g.longitude), "outside_coverage")
-        if g.altitude is None and preset.altitude == "prior":
-            raise _unprocessable(f"preset {str(preset.name)!r} takes the camera height from the prior: give "
-                                 "geolocationReadings[].altitude", "missing_altitude")
-        if g.accuracy is not None and g.accuracy > preset.radius_m:
-            warnings.append(f"the GNSS accuracy ({g.accuracy:g} m) exceeds the search radius of preset {str(preset.name)!r} "
-                            f"({preset.radius_m:g} m): the true position may lie outside the search")
-        return p, (g.latitude, g.longitude), g
+        acc = _accuracy(g.accuracy)
+        if cfg.region != "auto":
+            from ..search.candidates import get_preset
 
-    def _orientation(self, req, p_local, g) -> tuple[float, float, float, str]:
-        """Grid yaw, pitch, roll (deg) of the orientation prior and where it came from."""
+            preset = get_preset(cfg.region)
+            if g.altitude is None and preset.altitude == "prior":
+                raise _unprocessable(f"preset {cfg.name!r} takes the camera height from the prior: give "
+                                     "geolocationReadings[].altitude", "missing_altitude")
+            if acc is not None and acc > preset.radius_m:
+                warnings.append(f"the GNSS accuracy ({acc:g} m) exceeds the search radius of preset {cfg.name!r} "
+                                f"({preset.radius_m:g} m): the true position may lie outside the search")
+        return p, g, acc
+
+    def _orientation(self, req, p_local, g, warnings: list[str]):
+        """(grid yaw or None, pitch, roll, yaw accuracy or None, source) of the orientation prior.
+
+        First that applies: ``orientationReadings``; gravity (``gravityReadings`` or
+        ``accelerometerReadings``) + ``headingReadings``; accelerometer + ``magnetometerReadings``
+        (tilt-compensated heading, :mod:`semvps.service.sensors`); ``priorPoses``' quaternion;
+        a heading alone (``headingReadings``, or ``geolocationReadings[].heading`` while moving,
+        ``speed`` > 0); gravity alone (pitch and roll, compass-free); nothing (level camera,
+        compass-free: the full circle is searched).
+        """
         from ..priors import orientation_from_gravity_heading
 
         r = req.sensorReadings
         conv = self.geo.grid_convergence_deg(p_local)
-        heading = None
+        heading = hacc = None
         if r.headingReadings:
-            heading, hsrc = r.headingReadings[-1].heading, "headingReadings"
-        elif g.heading is not None:
-            heading, hsrc = g.heading, "geolocationReadings.heading"
+            hr = r.headingReadings[-1]
+            heading, hacc, hsrc = hr.heading, _accuracy(hr.headingAccuracy), "headingReadings"
+        elif g.heading is not None and g.speed is not None and g.speed > 0:  # W3C: heading is meaningless at rest
+            heading, hacc, hsrc = g.heading, 45.0, "geolocationReadings.heading (direction of travel)"
+            warnings.append("the yaw prior is the direction of travel (geolocationReadings.heading), searched ±135°")
         gravity = r.gravityReadings[-1] if r.gravityReadings else (r.accelerometerReadings[-1] if r.accelerometerReadings else None)
-        if r.orientationReadings:
-            o = r.orientationReadings[-1]
-            yaw_true, pitch, roll, src = o.yaw, o.pitch, o.roll, "orientationReadings"
-        elif gravity is not None and heading is not None:
-            try:
+        gsrc = "gravityReadings" if r.gravityReadings else "accelerometerReadings"
+        yaw_acc = None
+        try:
+            if r.orientationReadings:
+                o = r.orientationReadings[-1]
+                yaw_true, pitch, roll, src = o.yaw, o.pitch, o.roll, "orientationReadings"
+                yaw_acc = _accuracy(o.yawAccuracy)
+            elif gravity is not None and heading is not None:
                 o = orientation_from_gravity_heading((gravity.x, gravity.y, gravity.z), heading)
-            except QueryError as e:
-                raise _unprocessable(f"gravity + heading prior: {e}") from None
-            yaw_true, pitch, roll = o.yaw_deg, o.pitch_deg, o.roll_deg
-            src = ("gravityReadings" if r.gravityReadings else "accelerometerReadings") + " + " + hsrc
-        elif req.priorPoses:
-            q = req.priorPoses[-1].geopose.quaternion
-            try:
-                yaw, pitch, roll = gp.grid_angles_from_quaternion((q.x, q.y, q.z, q.w), conv)
-            except ValueError as e:
-                raise _unprocessable(f"priorPoses[-1].geopose.quaternion: {e}") from None
-            return float(wrap_deg(yaw)), pitch, roll, "priorPoses"
-        elif heading is not None:
-            yaw_true, pitch, roll, src = heading, 0.0, 0.0, hsrc
-        else:
-            raise _unprocessable("no orientation prior: give sensorReadings.orientationReadings[0] {yaw, pitch, roll}, "
-                                 "gravityReadings + headingReadings, geolocationReadings[].heading or priorPoses",
-                                 "missing_orientation")
+                yaw_true, pitch, roll, yaw_acc = o.yaw_deg, o.pitch_deg, o.roll_deg, hacc
+                src = gsrc + " + " + hsrc
+            elif gravity is not None and r.magnetometerReadings:
+                m = r.magnetometerReadings[-1]
+                h = tilt_compensated_heading_deg((gravity.x, gravity.y, gravity.z), (m.x, m.y, m.z))
+                o = orientation_from_gravity_heading((gravity.x, gravity.y, gravity.z), h)
+                yaw_true, pitch, roll, yaw_acc = o.yaw_deg, o.pitch_deg, o.roll_deg, MAGNETOMETER_YAW_ACCURACY_DEG
+                src = gsrc + " + magnetometerReadings (tilt-compensated magnetic heading)"
+            elif req.priorPoses:
+                pp = req.priorPoses[-1]
+                q = pp.geopose.quaternion
+                try:
+                    yaw, pitch, roll = gp.grid_angles_from_quaternion((q.x, q.y, q.z, q.w), conv)
+                except ValueError as e:
+                    raise _unprocessable(f"priorPoses[-1].geopose.quaternion: {e}") from None
+                acc = _accuracy(pp.accuracy.orientation) if pp.accuracy is not None else None
+                return float(wrap_deg(yaw)), float(pitch), float(roll), acc, "priorPoses"
+            elif heading is not None:
+                yaw_true, pitch, roll, yaw_acc, src = heading, 0.0, 0.0, hacc, hsrc
+            elif gravity is not None:
+                o = orientation_from_gravity_heading((gravity.x, gravity.y, gravity.z), 0.0)
+                warnings.append(f"no heading: pitch and roll from {gsrc}, the yaw is searched over the full circle")
+                return None, float(o.pitch_deg), float(o.roll_deg), None, gsrc + " (compass-free)"
+            else:
+                warnings.append("no orientation given: a level camera is assumed and the yaw is searched over the "
+                                "full circle (compass-free)")
+                return None, 0.0, 0.0, None, "none (compass-free)"
+        except (SensorError, QueryError) as e:
+            raise _unprocessable(f"orientation from sensor readings: {e}", "invalid_sensor") from None
         if not -90 <= pitch <= 90:
             raise _unprocessable(f"pitch prior {pitch} is outside [-90, 90]")
-        return float(wrap_deg(yaw_true + conv)), float(pitch), float(roll), src
+        return float(wrap_deg(yaw_true + conv)), float(pitch), float(roll), yaw_acc, src
 
     def _camera(self, cam, w: int, h: int, warnings: list[str]):
         """Intrinsics at the image size and lens distortion (or None) from the OSCP params."""
         from ..query import BrownConrady, camera_from_spec
 
         size = cam.size
-        if size is not None:
+        if size is not None and not (size[0] == 0 and size[1] == 0):
             sw, sh = int(size[0]), int(size[1])
             if (sw, sh) != (w, h):
                 raise _unprocessable(f"cameraReadings[0].size says {sw}x{sh} but the image is {w}x{h}", "size_mismatch")
@@ -451,10 +543,11 @@ class Engine:
         dist = None
         model = (pr.model or "").upper() if pr is not None else ""
         vals = list(pr.modelParams or []) if pr is not None else []
+        field_ = "cameraReadings[0].params.modelParams"
         try:
             if pr is not None and pr.fov_deg is not None and not vals:
                 k = Intrinsics.from_fov(pr.fov_deg, w, h)
-            elif not vals or model in ("", "UNKNOWN_CAMERA"):
+            elif not vals or model in ("", "UNKNOWN_CAMERA", "UNKNOWN"):
                 if vals:
                     raise _unprocessable("cameraReadings[0].params.modelParams given without a camera model "
                                          f"({', '.join(CAMERA_MODELS)})", "unsupported_camera")
@@ -471,15 +564,33 @@ class Engine:
                 if model in ("PINHOLE", "OPENCV"):
                     fx, fy, cx, cy = vals[:4]
                     rest = vals[4:]
+                    names = ["k1", "k2", "p1", "p2"]
                 else:
                     fx = fy = vals[0]
                     cx, cy = vals[1:3]
                     rest = vals[3:]
+                    names = ["k1", "k2"]
+                for i, f in ((0, fx), (1, fy)):
+                    if not f > 0:
+                        raise _unprocessable(f"{field_}[{i}] (focal length) = {f:g} px must be > 0", "invalid_camera")
+                if not _PIXEL_ASPECT[0] <= fy / fx <= _PIXEL_ASPECT[1]:
+                    raise _unprocessable(f"{field_}[1] (fy) = {fy:g} px against fx = {fx:g} px: a pixel aspect of "
+                                         f"{fy / fx:.3g} is outside the physical {_PIXEL_ASPECT[0]:.2f}..{_PIXEL_ASPECT[1]:g}",
+                                         "invalid_camera")
+                for j, (nm, v) in enumerate(zip(names, rest)):
+                    lim = DISTORTION_RANGES[nm]
+                    if not -lim <= v <= lim:
+                        raise _unprocessable(f"{field_}[{len(vals) - len(rest) + j}] ({nm}) = {v:g} is outside the "
+                                             f"physical range [-{lim:g}, {lim:g}] of a phone lens", "invalid_camera")
                 k = camera_from_spec(Intrinsics(fx, fy, cx, cy, w, h), w, h)
                 if rest:
                     d = BrownConrady.parse(rest if model == "OPENCV" else (rest + [0.0])[:2])
                     dist = None if d.is_zero else d
+                    if dist is not None:
+                        _check_monotonic(dist, k, field_)
         except (QueryError, ValueError) as e:
+            if isinstance(e, ServiceError):
+                raise
             raise _unprocessable(f"camera: {e}", "invalid_camera") from None
         fov = k.diagonal_fov_deg
         if not (_FOV_RANGE_DEG[0] <= fov <= _FOV_RANGE_DEG[1]):
@@ -489,45 +600,52 @@ class Engine:
             raise _unprocessable(f"camera: principal point ({k.cx:g}, {k.cy:g}) is far outside the {w}x{h} image", "invalid_camera")
         return k, dist
 
-    def _decode_image(self, cam, data: bytes):
-        """Check format and size before decoding: 415 / 413; returns (format, width, height)."""
-        fmt = cam.imageFormat.strip().upper()
-        fmt = {"JPEG": "JPG"}.get(fmt, fmt)
-        if fmt not in IMAGE_FORMATS:
-            raise ServiceError(415, "unsupported_image", f"imageFormat {cam.imageFormat!r} is not supported ({', '.join(IMAGE_FORMATS)})")
+    def _image_header(self, cam, data: bytes, warnings: list[str]):
+        """Check format and size before decoding: 415 / 413; returns (format, width, height, bytes a pixel).
+
+        The bytes decide: a PNG or JPEG is read as what it is whatever ``imageFormat`` says
+        (with a warning when they disagree); GRAY8 (class ids) and RGBA32 (colours) are raw
+        pixels of ``size``."""
+        declared = cam.imageFormat.strip().upper()
+        declared = {"JPEG": "JPG"}.get(declared, declared)
         o = cam.imageOrientation
         if o is not None and (o.mirrored or float(o.rotation) % 360 != 0):
             raise _unprocessable("imageOrientation: send the image upright (rotation 0, not mirrored)", "unsupported_orientation")
         if not data:
             raise _unprocessable("cameraReadings[0].imageBytes is empty", "empty_image")
-        if fmt == "GRAY8":
+        sniffed = im.sniff(data)
+        if sniffed is None:
+            if declared not in ("GRAY8", "RGBA32"):
+                what = f"a {declared} image" if declared in IMAGE_FORMATS else f"in a supported format ({', '.join(IMAGE_FORMATS)})"
+                raise ServiceError(415, "unsupported_image", f"imageBytes are not {what}: neither PNG nor JPEG "
+                                   f"(imageFormat {cam.imageFormat!r}; raw pixels need GRAY8 or RGBA32 with size)")
+            bpp = 1 if declared == "GRAY8" else 4
             if cam.size is None:
-                raise _unprocessable("imageFormat GRAY8 (raw class ids) needs cameraReadings[0].size [width, height]", "missing_size")
+                raise _unprocessable(f"imageFormat {declared} (raw pixels) needs cameraReadings[0].size [width, height]", "missing_size")
             w, h = int(cam.size[0]), int(cam.size[1])
             if w < 1 or h < 1:
                 raise _unprocessable(f"size {w}x{h} must be at least 1x1", "invalid_size")
             if w * h > self.max_pixels:
                 raise ServiceError(413, "image_too_large", f"image is {w}x{h} = {w * h / 1e6:.1f} MP, over the limit of "
                                    f"{self.max_pixels / 1e6:.1f} MP")
-            if len(data) != w * h:
-                raise _unprocessable(f"GRAY8 image of {w}x{h} needs {w * h} bytes, got {len(data)}", "size_mismatch")
-            return fmt, w, h
-        sniffed = _sniff(data)
-        if sniffed is None:
-            raise ServiceError(415, "unsupported_image", f"imageBytes are not a {fmt} image (nor PNG or JPEG)")
-        if sniffed != fmt:
-            raise ServiceError(415, "unsupported_image", f"imageFormat says {fmt} but imageBytes hold a {sniffed} image")
+            if len(data) != w * h * bpp:
+                raise _unprocessable(f"{declared} image of {w}x{h} needs {w * h * bpp} bytes, got {len(data)}", "size_mismatch")
+            return declared, w, h, float(bpp)
+        if declared != sniffed:
+            warnings.append(f"imageFormat says {cam.imageFormat!r} but imageBytes hold a {sniffed} image: read as {sniffed}")
+        bands = None
         if sniffed == "PNG":
-            size = _png_size(data)
-            if size is None:
+            hdr = im.png_header(data)
+            if hdr is None:
                 raise _unprocessable("imageBytes: PNG without a valid IHDR header (truncated or corrupt)", "corrupt_image")
-            w, h = size
+            w, h = hdr[:2]
         else:
             from PIL import Image, UnidentifiedImageError
 
             try:
-                with Image.open(io.BytesIO(data)) as im:
-                    w, h = im.size
+                with Image.open(io.BytesIO(data)) as pim:
+                    w, h = pim.size
+                    bands = len(pim.getbands())
             except Image.DecompressionBombError:
                 raise ServiceError(413, "image_too_large", f"image is over the limit of {self.max_pixels / 1e6:.1f} MP") from None
             except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
@@ -537,26 +655,31 @@ class Engine:
                                f"{self.max_pixels / 1e6:.1f} MP (refused before decoding)")
         if w < 1 or h < 1:
             raise _unprocessable(f"image is {w}x{h}", "corrupt_image")
-        return fmt, w, h
+        return sniffed, w, h, im.decoded_bytes_per_px(data, sniffed, bands)
 
     def prepare(self, req, image_bytes: bytes | None = None) -> Prepared:
-        """Validate a GeoPoseRequest and decode its image: localize()'s inputs, or ServiceError."""
-        from ..query import labels_from_array, load_query, undistort_labels
-
+        """Validate a GeoPoseRequest and decode its image: Localizer.localize()'s inputs, or
+        ServiceError. Reserves its memory estimate from the server budget (give it back with
+        :meth:`release`)."""
         t0 = time.perf_counter()
         rid = req.id or uuid.uuid4().hex
         warnings: list[str] = []
         self._check_sensor_ids(req)
-        preset = self._preset(req.preset)
-        scorer = self._scorer(req.scorer)
+        cfg = self.config_for(req.preset, req.scorer, req.working_width_px)
         cams = req.sensorReadings.cameraReadings
         if len(cams) != 1:
             raise _unprocessable(f"give exactly one camera reading (sensorReadings.cameraReadings), got {len(cams)}",
                                  "camera_readings")
         cam = cams[0]
-        p_local, latlon, g = self._prior(req, preset, warnings)
-        yaw, pitch, roll, osrc = self._orientation(req, p_local, g)
-        prior = Pose((float(p_local[0]), float(p_local[1]), float(p_local[2])), yaw, pitch, roll)
+        p_local, g, acc = self._prior_position(req, cfg, warnings)
+        yaw, pitch, roll, yaw_acc, osrc = self._orientation(req, p_local, g, warnings)
+        latlon = (g.latitude, g.longitude) + ((g.altitude,) if g.altitude is not None else ())
+        try:
+            prior = Prior(latlon=latlon, yaw_deg=yaw, pitch_deg=pitch, roll_deg=float(wrap_deg(roll)), accuracy_m=acc,
+                          yaw_accuracy_deg=yaw_acc)
+        except (LocalizeError, RegionError) as e:
+            raise _unprocessable(f"prior: {e}", "invalid_prior") from None
+        prior_pose = Pose((float(p_local[0]), float(p_local[1]), float(p_local[2])), float(yaw or 0.0), pitch, float(wrap_deg(roll)))
         if image_bytes is None:
             try:
                 data = base64.b64decode(cam.imageBytes, validate=True)
@@ -564,64 +687,115 @@ class Engine:
                 raise _unprocessable("cameraReadings[0].imageBytes is not valid base64", "invalid_base64") from None
         else:
             data = image_bytes
-        fmt, w, h = self._decode_image(cam, data)
+        fmt, w, h, bpp = self._image_header(cam, data, warnings)
         if min(w, h) < _MIN_SIDE_PX or max(w / h, h / w) > _MAX_ASPECT:
             raise _unprocessable(f"image is {w}x{h}: needs at least {_MIN_SIDE_PX} px a side and an aspect ratio within 1:{_MAX_ASPECT:g}",
                                  "unsupported_size")
         k, dist = self._camera(cam, w, h, warnings)
+        photo = req.image_kind == "photo"
+        if photo and self.segmenter is None:
+            raise _unprocessable("image_kind 'photo' needs a server started with --segmenter MODEL.onnx", "no_segmenter")
+        working = im.working_size(w, h, cfg.working_width_px)
+        need = im.estimate_request_bytes(w, h, bpp, working, full_path=dist is not None or photo, body_bytes=len(data))
+        if need > self.request_budget:
+            raise ServiceError(413, "over_memory_budget",
+                               f"decoding this {w}x{h} image ({bpp:g} B/px{', undistorted at full size' if dist is not None else ''}) "
+                               f"would need ~{need / 2**20:.0f} MiB, over the per-request budget of "
+                               f"{self.request_budget / 2**20:.0f} MiB (GET /v1/info); send it at most "
+                               f"{MAX_DOWNSCALE} x the working width ({cfg.working_width_px} px) wide (refused before decoding)")
+        if not self.budget.reserve(need):
+            raise ServiceError(503, "memory_busy", f"the server's memory budget ({self.budget.total / 2**20:.0f} MiB) is "
+                               "taken by requests in progress: retry later")
+        try:
+            labels, k = self._decode(req, fmt, data, w, h, k, dist, cfg, warnings, (pitch, float(wrap_deg(roll))))
+        except BaseException:
+            self.budget.release(need)
+            raise
+        return Prepared(
+            request_id=rid, labels=np.ascontiguousarray(labels, dtype=np.uint8), intrinsics=k, prior=prior,
+            prior_pose=prior_pose, prior_latlon=(g.latitude, g.longitude), prior_source=osrc, config=cfg,
+            visualize=bool(req.visualize), warnings=warnings, decode_s=time.perf_counter() - t0, mem_bytes=need,
+        )
+
+    def release(self, prep: Prepared | None) -> None:
+        if prep is not None and prep.mem_bytes:
+            self.budget.release(prep.mem_bytes)
+            prep.mem_bytes = 0
+
+    def _decode(self, req, fmt, data, w, h, k, dist, cfg, warnings, tilt=(0.0, 0.0)):
+        from ..query import labels_from_array, load_query, to_working_resolution, undistort_labels
+
         cs = self.scene.class_set
         try:
             if req.image_kind == "photo":
-                if self.segmenter is None:
-                    raise _unprocessable("image_kind 'photo' needs a server started with --segmenter MODEL.onnx", "no_segmenter")
                 from ..segment.onnx import read_photo
 
                 bio = io.BytesIO(data)
                 bio.name = "cameraReadings[0].imageBytes"
                 rgb = read_photo(bio, self.max_pixels)
-                labels = self.segmenter.segment(rgb, rectify_with=(k, pitch, roll))
+                labels = self.segmenter.segment(rgb, rectify_with=(k, tilt[0], tilt[1]))
                 if dist is not None:
                     labels = undistort_labels(labels, k, dist)
-            elif fmt == "GRAY8":
+                return labels, k
+            if fmt == "GRAY8":
                 labels = labels_from_array(np.frombuffer(data, np.uint8).reshape(h, w), cs).astype(np.uint8)
                 if dist is not None:
                     labels = undistort_labels(labels, k, dist)
-            else:
-                bio = io.BytesIO(data)
-                bio.name = "cameraReadings[0].imageBytes"
-                q = load_query(bio, palette=req.palette, unknown=req.unknown, camera_spec=k, exif=False,
-                               distortion=dist, class_set=cs, max_pixels=self.max_pixels)
-                labels, k = q.labels, q.intrinsics
-                warnings.extend(q.warnings)
+                return labels, k
+            if fmt == "RGBA32":  # raw RGBA pixels in the palette: re-wrapped as a PNG for the palette reader
+                from PIL import Image
+
+                buf = io.BytesIO()
+                Image.frombytes("RGBA", (w, h), data).save(buf, format="PNG")
+                data = buf.getvalue()
+            if dist is None and cfg.working_width_px and cfg.working_width_px < w:
+                from PIL import Image
+
+                try:
+                    red = im.reduce_to_working_png(data, cfg.working_width_px)
+                except Image.DecompressionBombError:
+                    raise ServiceError(413, "image_too_large", f"image is over the limit of {self.max_pixels / 1e6:.1f} MP") from None
+                except (OSError, SyntaxError, ValueError, EOFError) as e:
+                    raise _unprocessable(f"label image cameraReadings[0].imageBytes is truncated or corrupt: {e}",
+                                         "invalid_image") from None
+                if red is not None:
+                    small, _, _ = red
+                    kw = k.scaled(cfg.working_width_px / w)
+                    bio = io.BytesIO(small)
+                    bio.name = "cameraReadings[0].imageBytes"
+                    q = load_query(bio, palette=req.palette, unknown=req.unknown, camera_spec=kw, exif=False,
+                                   class_set=cs, max_pixels=self.max_pixels)
+                    warnings.extend(q.warnings)
+                    if fmt == "JPG":
+                        warnings.append("cameraReadings[0].imageBytes is JPEG: lossy compression changes label colours; "
+                                        "send label images as PNG")
+                    return q.labels, q.intrinsics
+            bio = io.BytesIO(data)
+            bio.name = "cameraReadings[0].imageBytes"
+            q = load_query(bio, palette=req.palette, unknown=req.unknown, camera_spec=k, exif=False,
+                           distortion=dist, class_set=cs, max_pixels=self.max_pixels)
+            warnings.extend(q.warnings)
+            labels, k = q.labels, q.intrinsics
+            if cfg.working_width_px and cfg.working_width_px < k.width:
+                labels, k = to_working_resolution(labels, k, cfg.working_width_px)
+            return labels, k
         except (QueryError, ValueError) as e:
+            if isinstance(e, ServiceError):
+                raise
             raise _unprocessable(str(e), "invalid_image") from None
-        labels = np.ascontiguousarray(labels, dtype=np.uint8)
-        return Prepared(
-            request_id=rid, labels=labels, intrinsics=k, prior=prior, prior_latlon=latlon, prior_source=osrc,
-            preset=preset, scorer=scorer, working_width_px=req.working_width_px or self.working_width_px,
-            visualize=bool(req.visualize), warnings=warnings, decode_s=time.perf_counter() - t0,
-        )
 
     # -- localize -------------------------------------------------------------------------------
     def localize(self, prep: Prepared, cancel: threading.Event | None = None, deadline: float | None = None):
-        from ..localize import LocalizeError, localize
+        """:meth:`semvps.api.Localizer.localize` on the prepared inputs (the one engine)."""
 
         def progress(done: int, total: int) -> None:
             if (cancel is not None and cancel.is_set()) or (deadline is not None and time.monotonic() > deadline):
                 raise Cancelled()
 
-        kw = dict(geo=self.geo, working_width_px=prep.working_width_px, pano_res_deg=self.pano_res_deg, progress=progress)
-        if prep.scorer is not None and "scorer" in self._localize_params:
-            kw["scorer"] = prep.scorer
-        if self.db is not None:
-            from ..database import candidates_from_db
-
-            kw["panoramas"] = self.db
-            kw["candidates"] = candidates_from_db(self.db, prep.prior, prep.preset)
         progress(0, 0)
         try:
-            return localize(self.caster, prep.labels, prep.intrinsics, prep.prior, prep.preset, **kw)
-        except (LocalizeError, QueryError) as e:
+            return self.localizer.localize((prep.labels, prep.intrinsics), prep.prior, prep.config, progress=progress)
+        except (LocalizeError, QueryError, RegionError) as e:
             raise _unprocessable(str(e), "cannot_localize") from None
 
     def response(self, prep: Prepared, res, timing: dict[str, float]) -> dict:
@@ -643,7 +817,9 @@ class Engine:
         t.update(timing)
         t["decode_s"] = prep.decode_s
         s = res.scores
-        pr = prep.prior
+        pr = prep.prior_pose
+        rep = res.search_report.to_json() if getattr(res, "search_report", None) is not None else None
+        search = None if rep is None else {"region": rep["region"], "escalations": rep["escalations"], "levels": rep["levels"]}
         return {
             "id": prep.request_id,
             "timestamp": int(time.time() * 1000),
@@ -656,8 +832,11 @@ class Engine:
             "disagreement": float(res.disagreement),
             "candidates_evaluated": int(res.candidates_evaluated),
             "positions_evaluated": int(len(res.search.candidates.positions_m)),
-            "preset": str(prep.preset.name),
-            "scorer": prep.scorer or "exact",
+            "preset": str(res.preset or prep.config.name),
+            "scorer": str(res.scorer),
+            "method": str(getattr(res, "method", prep.config.method)),
+            "search": search,
+            "classes_used": None if res.classes_used is None else [str(c) for c in res.classes_used],
             "working_size_px": [int(v) for v in res.working_size_px],
             "timing_s": t,
             "pose": {
@@ -676,7 +855,9 @@ class Engine:
                 "lat": prep.prior_latlon[0] if prep.prior_latlon else None,
                 "lon": prep.prior_latlon[1] if prep.prior_latlon else None,
                 "position_local": [float(v) for v in pr.position_m],
-                "yaw_deg": float(pr.yaw_deg), "pitch_deg": float(pr.pitch_deg), "roll_deg": float(pr.roll_deg),
+                "yaw_deg": None if prep.prior.yaw_deg is None else float(pr.yaw_deg),
+                "pitch_deg": float(pr.pitch_deg), "roll_deg": float(pr.roll_deg),
+                "accuracy_m": prep.prior.accuracy_m, "yaw_accuracy_deg": prep.prior.yaw_accuracy_deg,
                 "source": prep.prior_source,
             },
             "warnings": list(prep.warnings),
@@ -704,6 +885,8 @@ class Engine:
         rid = uuid.uuid4().hex
         pngs = {"query": _png_bytes(cs.colorize(q)), "candidate": _png_bytes(cs.colorize(cand)),
                 "disagreement": _png_bytes(disagreement_rgb(q, cand))}
+        radius = res.region_radius_m if getattr(res, "region_radius_m", None) else float(np.max(np.hypot(
+            *(np.asarray(c.positions_m)[:, :2] - np.asarray(prep.prior_pose.position_m[:2])).T)) if len(c.positions_m) else 0.0)
         data = {
             "id": rid,
             "response": response,
@@ -712,7 +895,7 @@ class Engine:
                         "values": [float(v) for v in vals], "best_index": int(res.search.best_position_index),
                         "label": "likelihood (eq. 20), best over rotations"},
             "candidates": {"positions_local": np.round(np.asarray(c.positions_m)[:, :2], 3).tolist(),
-                           "values": [float(v) for v in vals], "radius_m": float(prep.preset.radius_m)},
+                           "values": [float(v) for v in vals], "radius_m": float(radius)},
         }
         self.results.put(rid, data)
         return rid
@@ -729,3 +912,19 @@ class Engine:
         if d is None:
             return None
         return d["png"].get(name)
+
+
+def _check_monotonic(dist, k: Intrinsics, field_: str) -> None:
+    """Radial distortion must map the image's radius one-to-one (d r_d / d r > 0 out to the corners)."""
+    x = max(k.cx, k.width - k.cx) / k.fx
+    y = max(k.cy, k.height - k.cy) / k.fy
+    r = np.linspace(0.0, math.hypot(x, y), 256)
+    r2 = r * r
+    d = 1 + 3 * dist.k1 * r2 + 5 * dist.k2 * r2 * r2 + 7 * dist.k3 * r2 * r2 * r2
+    if np.any(d <= 0):
+        rr = float(r[np.argmax(d <= 0)])
+        raise _unprocessable(f"{field_} (k1 = {dist.k1:g}, k2 = {dist.k2:g}): the radial distortion folds back at "
+                             f"{rr:.2f} focal lengths from the centre, inside the image: no physical lens", "invalid_camera")
+
+
+__all__ = ["Engine", "ServiceError", "Cancelled", "Prepared", "MemoryBudget", "request_budget_bytes", "MAX_ACCURACY_M"]

@@ -10,20 +10,26 @@ client may send more (``privacy``, ``wifiReadings``, ...). semvps adds:
   for pitch and roll);
 * ``sensorReadings.gravityReadings`` (Android ``TYPE_GRAVITY``, device frame) with
   ``headingReadings`` (compass heading of the optical axis, true north); the OSCP
-  ``accelerometerReadings`` stand in for gravity when the device is at rest;
+  ``accelerometerReadings`` stand in for gravity when the device is at rest, and with the
+  OSCP ``magnetometerReadings`` give a tilt-compensated heading (:mod:`.sensors`);
 * top-level options ``preset``, ``scorer``, ``palette``, ``unknown``, ``working_width_px``,
   ``image_kind`` (``labels`` or ``photo`` with a server-side segmenter), ``visualize``.
 
-Every number must be finite (NaN / Infinity are refused with 422).
+Accuracies of 0 (what OSCP clients send for "unknown") or absent mean "not stated". No
+orientation reading at all means a compass-free search (the full circle of yaw). Every
+number must be finite (NaN / Infinity are refused with 422).
 """
 
 from __future__ import annotations
 
-from typing import Literal, Optional
+from typing import Literal, Optional, Union
 
 from pydantic import BaseModel, ConfigDict, Field
 
 _NUM = 1e9  # bound for free-form numbers (timestamps aside)
+_MAX_ACCURACY_M = 10_000.0  # semvps.search.region.MAX_ACCURACY_M
+#: OSCP timestamps: milliseconds since the Unix epoch (some clients send an ISO string)
+Timestamp = Optional[Union[float, str]]
 
 
 class _In(BaseModel):
@@ -60,10 +66,13 @@ class ImageOrientation(_In):
 
 
 class CameraReading(_In):
-    timestamp: Optional[float] = None
+    timestamp: Timestamp = Field(None, description="ms since the Unix epoch")
     sensorId: Optional[str] = Field(None, max_length=128)
     sequenceNumber: Optional[int] = None
-    imageFormat: str = Field("PNG", max_length=16, description="PNG (label image), JPG (lossy: a warning), GRAY8 (raw class ids, needs size)")
+    imageFormat: str = Field("PNG", max_length=16,
+                             description="PNG (label image), JPG (lossy: a warning), GRAY8 (raw class ids, needs size), "
+                                         "RGBA32 (raw palette colours, needs size). PNG/JPEG bytes are read as what they "
+                                         "are whatever this says (a warning when it disagrees)")
     size: Optional[list[int]] = Field(None, min_length=2, max_length=2, description="[width, height]")
     imageBytes: str = Field(description="base64 image bytes")
     imageOrientation: Optional[ImageOrientation] = None
@@ -71,29 +80,32 @@ class CameraReading(_In):
 
 
 class GeolocationReading(_In):
-    timestamp: Optional[float] = None
+    timestamp: Timestamp = None
     sensorId: Optional[str] = Field(None, max_length=128)
     latitude: float = Field(ge=-90, le=90)
     longitude: float = Field(ge=-180, le=180)
     altitude: Optional[float] = Field(None, ge=-1e5, le=1e5, description="metres, the model's vertical datum")
-    accuracy: Optional[float] = Field(None, gt=0, le=1e5, description="horizontal accuracy, metres")
+    accuracy: Optional[float] = Field(None, ge=0, le=_MAX_ACCURACY_M,
+                                      description="68 % horizontal radius, metres (Location.getAccuracy()); 0 or absent = unknown")
     altitudeAccuracy: Optional[float] = Field(None, ge=0, le=1e5)
-    heading: Optional[float] = Field(None, ge=-720, le=720, description="used as the yaw prior when nothing better is given")
+    heading: Optional[float] = Field(None, ge=-720, le=720,
+                                     description="direction of travel (W3C): the yaw prior only while moving (speed > 0) and "
+                                                 "when nothing better is given")
     speed: Optional[float] = Field(None, ge=-_NUM, le=_NUM)
 
 
 class OrientationReading(_In):
-    timestamp: Optional[float] = None
+    timestamp: Timestamp = None
     sensorId: Optional[str] = Field(None, max_length=128)
     yaw: float = Field(ge=-720, le=720, description="heading of the optical axis, degrees clockwise from true north")
     pitch: float = Field(0.0, ge=-90, le=90, description="elevation of the optical axis, degrees (up positive)")
     roll: float = Field(0.0, ge=-180, le=180, description="about the optical axis, degrees clockwise as the photographer sees it")
-    yawAccuracy: Optional[float] = Field(None, gt=0, le=180)
-    tiltAccuracy: Optional[float] = Field(None, gt=0, le=180)
+    yawAccuracy: Optional[float] = Field(None, ge=0, le=180, description="68 % yaw accuracy, degrees; 0 or absent = unknown")
+    tiltAccuracy: Optional[float] = Field(None, ge=0, le=180)
 
 
 class Vector3Reading(_In):
-    timestamp: Optional[float] = None
+    timestamp: Timestamp = None
     sensorId: Optional[str] = Field(None, max_length=128)
     x: float = Field(ge=-_NUM, le=_NUM)
     y: float = Field(ge=-_NUM, le=_NUM)
@@ -101,10 +113,10 @@ class Vector3Reading(_In):
 
 
 class HeadingReading(_In):
-    timestamp: Optional[float] = None
+    timestamp: Timestamp = None
     sensorId: Optional[str] = Field(None, max_length=128)
     heading: float = Field(ge=-720, le=720, description="compass heading of the optical axis, degrees clockwise from true north")
-    headingAccuracy: Optional[float] = Field(None, gt=0, le=180)
+    headingAccuracy: Optional[float] = Field(None, ge=0, le=180, description="68 %, degrees; 0 or absent = unknown")
 
 
 class SensorReadings(_In):
@@ -112,7 +124,11 @@ class SensorReadings(_In):
     geolocationReadings: list[GeolocationReading] = Field(min_length=1, max_length=64, description="the position prior (the last is used)")
     orientationReadings: list[OrientationReading] = Field(default_factory=list, max_length=64)
     gravityReadings: list[Vector3Reading] = Field(default_factory=list, max_length=64)
-    accelerometerReadings: list[Vector3Reading] = Field(default_factory=list, max_length=64)
+    accelerometerReadings: list[Vector3Reading] = Field(default_factory=list, max_length=64,
+                                                        description="device frame, m/s² (+9.81 along the axis pointing up at rest)")
+    magnetometerReadings: list[Vector3Reading] = Field(default_factory=list, max_length=64,
+                                                       description="device frame, µT: with the accelerometer, a tilt-compensated "
+                                                                   "(magnetic) heading")
     headingReadings: list[HeadingReading] = Field(default_factory=list, max_length=64)
 
 
@@ -134,20 +150,27 @@ class GeoPoseIn(_In):
     quaternion: QuaternionModel
 
 
+class PriorAccuracy(_In):
+    position: Optional[float] = Field(None, ge=0, le=1e7)
+    orientation: Optional[float] = Field(None, ge=0, le=1e7)
+
+
 class PriorPose(_In):
     geopose: GeoPoseIn
+    accuracy: Optional[PriorAccuracy] = None
 
 
 class GeoPoseRequest(_In):
     id: str = Field("", max_length=256)
-    timestamp: Optional[float] = Field(None, description="milliseconds since the Unix epoch")
+    timestamp: Timestamp = Field(None, description="milliseconds since the Unix epoch")
     type: Literal["geopose"] = "geopose"
     sensors: list[Sensor] = Field(default_factory=list, max_length=64)
     sensorReadings: SensorReadings
     priorPoses: list[PriorPose] = Field(default_factory=list, max_length=16,
                                         description="orientation prior (the latest) when no orientation reading is given")
     # semvps extensions
-    preset: Optional[str] = Field(None, max_length=32, description="search preset; see GET /v1/info for the allowed ones")
+    preset: Optional[str] = Field(None, max_length=32, description="configuration (auto, tiny, small, ...); see GET /v1/info "
+                                                                    "for the allowed ones and the default (auto)")
     scorer: Optional[str] = Field(None, max_length=32, pattern=r"^[a-z][a-z0-9_-]*$", description="matcher, passed through (exact | fast)")
     palette: Literal["auto", "ids", "materials", "cityscapes", "ade20k"] = "auto"
     unknown: Literal["error", "void"] = "error"
@@ -215,9 +238,11 @@ class Prior(_Out):
     lat: Optional[float]
     lon: Optional[float]
     position_local: list[float]
-    yaw_deg: float
+    yaw_deg: Optional[float] = Field(description="grid yaw of the prior; null = compass-free (full circle searched)")
     pitch_deg: float
     roll_deg: float
+    accuracy_m: Optional[float] = Field(None, description="the stated 68 % horizontal accuracy (null = not stated)")
+    yaw_accuracy_deg: Optional[float] = None
     source: str
 
 
@@ -233,8 +258,11 @@ class GeoPoseResponse(_Out):
     disagreement: float
     candidates_evaluated: int
     positions_evaluated: int
-    preset: str
-    scorer: str
+    preset: str = Field(description="the configuration that ran (auto, tiny, ...)")
+    scorer: str = Field(description="the scorer that actually ran (fast | exact)")
+    method: str = "combined"
+    search: Optional[dict] = Field(None, description="region {radius_m, yaw_range_deg, source, ...}, escalations, per-level counts")
+    classes_used: Optional[list[str]] = None
     working_size_px: list[int]
     timing_s: dict[str, float]
     pose: PoseDetail
@@ -258,6 +286,9 @@ class Health(_Out):
     queue_size: int
     in_flight: int
     auth_required: bool
+    sessions: int = 0
+    memory_used_bytes: int = 0
+    memory_budget_bytes: int = 0
     uptime_s: float
     version: str
 
@@ -270,13 +301,16 @@ class ClassInfo(_Out):
 
 class PresetInfo(_Out):
     name: str
-    radius_m: float
+    region: str = Field(description="auto (from the prior's stated accuracy) or the fixed preset's name")
+    radius_m: Optional[float] = Field(description="null for auto")
     spacing_m: float
-    yaw_range_deg: float
+    yaw_range_deg: Optional[float] = Field(description="null for auto")
     yaw_step_deg: float
     pitch_range_deg: float
     roll_range_deg: float
     altitude: str
+    escalate: bool
+    description: str
 
 
 class Info(_Out):
@@ -322,3 +356,64 @@ class ResultData(_Out):
     images: dict[str, str] = Field(description="data: URIs of query / candidate / disagreement PNGs (working size)")
     heatmap: dict
     candidates: dict
+
+
+# --- sessions -------------------------------------------------------------------------------
+
+
+class SessionCreate(_In):
+    ttl_s: Optional[float] = Field(None, gt=0, le=86_400, description="expiry after the last frame (capped by the server)")
+    preset: Optional[str] = Field(None, max_length=32, description="default configuration of the session's frames")
+    motion: Literal["pedestrian", "vehicle"] = "pedestrian"
+
+
+class Odometry(_In):
+    x: float = Field(ge=-1e7, le=1e7, description="metres, the odometry's own gravity-aligned frame (ARCore/ARKit world)")
+    y: float = Field(ge=-1e7, le=1e7)
+    z: float = Field(0.0, ge=-1e7, le=1e7)
+    yaw_deg: float = Field(ge=-720, le=720, description="camera heading in the odometry frame, clockwise from its +y axis")
+
+
+class SessionFrameRequest(GeoPoseRequest):
+    t_s: float = Field(ge=0, le=1e12, description="seconds (any origin, increasing within the session)")
+    odometry: Optional[Odometry] = None
+
+
+class SessionInfo(_Out):
+    id: str
+    created: int = Field(description="ms since the Unix epoch")
+    expires: int = Field(description="ms since the Unix epoch; every frame moves it ttl_s ahead")
+    ttl_s: float
+    frames: int
+    preset: Optional[str]
+    memory_bytes: int
+
+
+class TrackPose(_Out):
+    lat: Optional[float]
+    lon: Optional[float]
+    position_local: list[float]
+    yaw_deg: float
+    horizontal_accuracy_m: Optional[float] = None
+    yaw_accuracy_deg: Optional[float] = None
+    status: str
+    source: str
+
+
+class SessionFrameResponse(GeoPoseResponse):
+    session: SessionInfo
+    t_s: float
+    filtered: Optional[TrackPose] = Field(description="the filtered pose at this frame (null when no frame matched yet)")
+    prior_from: str = Field(description="gnss | prediction: where this frame's search was centred")
+
+
+class TrackFrame(_Out):
+    t_s: float
+    measured: Optional[TrackPose]
+    filtered: Optional[TrackPose]
+    smoothed: Optional[TrackPose]
+
+
+class SessionTrack(_Out):
+    session: SessionInfo
+    frames: list[TrackFrame]

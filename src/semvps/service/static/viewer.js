@@ -5,9 +5,15 @@
   const $ = (id) => document.getElementById(id);
   const state = { info: null, map: null, result: null, view: null, prior: null, estimate: null, candidates: null };
 
-  // --- colour maps (control points, linearly interpolated) -------------------------------
+  // --- the one colour map of likelihood (viridis control points, linearly interpolated) ------
+  // The map's squares, the heatmap and both legends use it, scaled to the same [lo, hi].
   const VIRIDIS = [[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]];
-  const MAGMA = [[0, 0, 4], [81, 18, 124], [183, 55, 121], [252, 137, 97], [252, 253, 191]];
+  const LIKELIHOOD = VIRIDIS;
+  function legend(el, lo, hi, note) {
+    el.style.backgroundImage = gradientCss(LIKELIHOOD);
+    el.innerHTML = `<span>${lo.toFixed(3)}</span><span>${note}</span><span>${hi.toFixed(3)}</span>`;
+    el.hidden = false;
+  }
   function cmap(stops, t) {
     if (!Number.isFinite(t)) return "rgb(255,255,255)";
     t = Math.min(1, Math.max(0, t));
@@ -101,7 +107,7 @@
       const half = Math.max(2, (state.result ? state.result.heatmap.spacing_m : 1) * state.view.s * 0.45);
       c.positions_local.forEach((p, i) => {
         const [px, py] = toPx(p[0], p[1]);
-        ctx.fillStyle = cmap(VIRIDIS, hi > lo ? (vals[i] - lo) / (hi - lo) : 1);
+        ctx.fillStyle = cmap(LIKELIHOOD, hi > lo ? (vals[i] - lo) / (hi - lo) : 1);
         ctx.fillRect(px - half, py - half, 2 * half, 2 * half);
       });
       if (state.prior && c.radius_m) {
@@ -111,7 +117,10 @@
       }
     }
     const L = 34;
-    if (state.prior) { arrow(state.prior.x, state.prior.y, state.prior.yaw, L, "#d7191c"); marker(state.prior.x, state.prior.y, "#d7191c", "o"); }
+    if (state.prior) {
+      if (Number.isFinite(state.prior.yaw)) arrow(state.prior.x, state.prior.y, state.prior.yaw, L, "#d7191c");
+      marker(state.prior.x, state.prior.y, "#d7191c", "o");
+    }
     if (state.estimate) { arrow(state.estimate.x, state.estimate.y, state.estimate.yaw, L, "#2b83ba"); marker(state.estimate.x, state.estimate.y, "#2b83ba", "x"); }
     scaleBar();
   }
@@ -156,7 +165,7 @@
   }, { passive: false });
 
   function updatePriorFromForm() {
-    const lat = parseFloat($("lat").value), lon = parseFloat($("lon").value), yaw = parseFloat($("heading").value) || 0;
+    const lat = parseFloat($("lat").value), lon = parseFloat($("lon").value), yaw = parseFloat($("heading").value);
     if (state.map && state.map.local_from_lonlat && Number.isFinite(lat) && Number.isFinite(lon)) {
       const p = localFromLonlat(lon, lat);
       state.prior = { x: p.x, y: p.y, yaw };
@@ -177,7 +186,7 @@
     g.fillStyle = "#fff"; g.fillRect(0, 0, cv.width, cv.height);
     g.strokeStyle = "#e3e6ec"; g.strokeRect(off, off, cs * cells, cs * cells);
     ij.forEach((p, k) => {
-      g.fillStyle = cmap(MAGMA, hi > lo ? (vals[k] - lo) / (hi - lo) : 1);
+      g.fillStyle = cmap(LIKELIHOOD, hi > lo ? (vals[k] - lo) / (hi - lo) : 1);
       g.fillRect(off + (p[0] + n) * cs, off + (n - p[1]) * cs, cs, cs);
     });
     const center = (i, j) => [off + (i + n + 0.5) * cs, off + (n - j + 0.5) * cs];
@@ -187,9 +196,7 @@
     const [qx, qy] = center(0, 0);
     g.fillStyle = "#d7191c"; g.strokeStyle = "#000"; g.lineWidth = 1;
     g.beginPath(); g.arc(qx, qy, 4, 0, 2 * Math.PI); g.fill(); g.stroke();
-    const leg = $("heat-legend");
-    leg.style.backgroundImage = gradientCss(MAGMA);
-    leg.innerHTML = `<span>${lo.toFixed(3)}</span><span>cell ${hm.spacing_m} m · red: prior · cyan: best</span><span>${hi.toFixed(3)}</span>`;
+    legend($("heat-legend"), lo, hi, `likelihood · cell ${hm.spacing_m} m · red: prior · cyan: best`);
   }
 
   // --- result table ----------------------------------------------------------------------------
@@ -213,6 +220,17 @@
     $("result").dataset.status = r.status;
   }
 
+  // an error replaces the previous result: no stale images, heatmap, estimate or table
+  function clearResult() {
+    state.result = null; state.candidates = null; state.estimate = null;
+    $("result").tBodies[0].innerHTML = ""; delete $("result").dataset.status;
+    for (const id of ["img-query", "img-candidate", "img-disagreement"]) { const im = $(id); im.hidden = true; im.removeAttribute("src"); }
+    const cv = $("heatmap"); cv.getContext("2d").clearRect(0, 0, cv.width, cv.height);
+    $("heat-legend").hidden = true; $("map-legend").hidden = true;
+    drawMap();
+  }
+  function showImage(id, src) { const im = $(id); im.src = src; im.hidden = false; }
+
   function setStatus(text, cls) {
     const s = $("status");
     s.textContent = text; s.className = cls || "";
@@ -226,7 +244,7 @@
     const fd = new FormData();
     fd.append("image", file, file.name);
     const add = (name, id) => { const v = $(id).value.trim(); if (v !== "") fd.append(name, v); };
-    add("lat", "lat"); add("lon", "lon"); add("heading_deg", "heading"); add("pitch_deg", "pitch"); add("roll_deg", "roll");
+    add("lat", "lat"); add("lon", "lon"); add("heading_deg", "heading");  // empty heading: compass-free add("pitch_deg", "pitch"); add("roll_deg", "roll");
     add("accuracy_m", "accuracy"); add("fov_deg", "fov"); add("preset", "preset"); add("palette", "palette");
     fd.append("visualize", "true");
     if (/\.jpe?g$/i.test(file.name)) fd.append("image_format", "JPG");
@@ -238,11 +256,13 @@
       if (!r.ok) throw new Error(`${r.status} ${body.error || ""}: ${body.message || ""}`);
       const res = await getJSON(body.result_url);
       state.result = res;
-      $("img-query").src = res.images.query;
-      $("img-candidate").src = res.images.candidate;
-      $("img-disagreement").src = res.images.disagreement;
+      showImage("img-query", res.images.query);
+      showImage("img-candidate", res.images.candidate);
+      showImage("img-disagreement", res.images.disagreement);
       drawHeatmap(res.heatmap);
       state.candidates = res.candidates;
+      const v = res.candidates.values;
+      if (v.length) legend($("map-legend"), Math.min(...v), Math.max(...v), "likelihood of each searched position");
       state.prior = { x: body.prior.position_local[0], y: body.prior.position_local[1], yaw: body.prior.yaw_deg };
       state.estimate = { x: body.pose.position_local[0], y: body.pose.position_local[1], yaw: body.pose.yaw_deg };
       const z = Math.max(12, 3 * res.candidates.radius_m);
@@ -252,6 +272,7 @@
       setStatus(`${body.status}: ${fmt(body.pose.lat, 6)}, ${fmt(body.pose.lon, 6)}, yaw ${fmt(body.pose.yaw_true_deg ?? body.pose.yaw_deg, 1)}° in ${fmt(body.timing_s.total_s, 2)} s`, body.status);
       document.body.dataset.state = "done";
     } catch (err) {
+      clearResult();
       setStatus(String(err.message || err), "error");
       document.body.dataset.state = "error";
     } finally {
@@ -274,7 +295,8 @@
       const [info, map] = await Promise.all([getJSON("/v1/info"), getJSON("/v1/map")]);
       state.info = info; state.map = map;
       $("scene-info").textContent = `scene ${info.scene.name} · ${info.crs || "no CRS"} · ${info.class_set} classes · v${info.version}`;
-      $("preset").innerHTML = info.presets.map((p) => `<option value="${p.name}"${p.name === info.default_preset ? " selected" : ""}>${p.name} (±${p.radius_m} m, ±${p.yaw_range_deg}°)</option>`).join("");
+      const label = (p) => p.radius_m === null ? `${p.name} (from the GNSS accuracy)` : `${p.name} (${p.radius_m} m, ±${p.yaw_range_deg}°)`;
+      $("preset").innerHTML = info.presets.map((p) => `<option value="${p.name}"${p.name === info.default_preset ? " selected" : ""}>${label(p)}</option>`).join("");
       $("classes").innerHTML = info.classes.map((c) => `<span><i style="background:rgb(${c.color})"></i>${c.name}</span>`).join("") + `<span><i style="background:#fff"></i>void</span>`;
       const [[x0, y0], [x1, y1]] = map.bounds_local;
       fitView(x0, y0, x1, y1);

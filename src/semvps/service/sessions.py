@@ -1,0 +1,322 @@
+"""Tracking sessions of the HTTP service: a phone that moves sends frames, each answered with
+the filtered pose; the smoothed track so far on request.
+
+The interface is one small object per session (:class:`OnlineTrack`): ``update(result, t_s,
+odometry, ...)`` takes a frame's :class:`~semvps.localize.LocalizationResult` and returns the
+filtered pose; ``prediction(t_s)`` is the motion prior for the next frame's search;
+``track()`` the smoothed poses so far. It is built from :mod:`semvps.track`'s pieces (the
+same observation, motion model and forward step as ``semvps track --online``: an HMM over
+each frame's scored candidate grid, Gaussian motion from odometry or a pedestrian random
+walk, GNSS as an inflated-variance term), run one frame at a time. Memory is bounded: only
+the last ``window`` frames keep their (pruned, float32) likelihood grids for the smoother;
+older frames keep their estimate only.
+
+:class:`SessionStore` holds the sessions: bounded in number (per server and per API key),
+each expiring ``ttl_s`` after its last frame, owned by the API key that made it (another
+key sees 404, as for an unknown id).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import secrets
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..frames import wrap_deg
+
+#: Frames whose likelihood grids a session keeps for the smoother (older: estimates only).
+DEFAULT_WINDOW = 20
+#: Positions of a frame's grid a session keeps (the best by observation weight).
+SESSION_MAX_POSITIONS = 200
+DEFAULT_MAX_SESSIONS = 64
+DEFAULT_MAX_SESSIONS_PER_KEY = 16
+DEFAULT_TTL_S = 300.0
+DEFAULT_MAX_FRAMES = 10_000
+#: The motion prior replaces the GNSS prior once the prediction's 68 % radius is below this.
+PREDICTION_MAX_ACCURACY_M = 12.0
+
+
+def _track_pieces():
+    """semvps.track's filter pieces (the sequence filter of ``semvps track``)."""
+    from ..track.filter import FrameObservation, estimate_from, forward_backward, forward_step, predict_moments
+    from ..track.frames import Frame
+    from ..track.motion import MotionParams, step_between, yaw_offset_from_pairs
+
+    return FrameObservation, estimate_from, forward_backward, forward_step, predict_moments, Frame, MotionParams, \
+        step_between, yaw_offset_from_pairs
+
+
+@dataclass
+class _Kept:
+    t_s: float
+    measured: dict
+    filtered: dict | None
+    smoothed: dict | None = None
+    obs: object | None = None  # FrameObservation while inside the window
+    frame: object | None = None  # the track.frames.Frame of the motion model
+    step: object | None = None
+
+
+class OnlineTrack:
+    """The per-session filter (see the module docstring). Not thread-safe: the store locks it."""
+
+    def __init__(self, *, window: int = DEFAULT_WINDOW, temperature: float | None = None, motion: str = "pedestrian",
+                 gnss_correlation_s: float = 30.0, max_frames: int = DEFAULT_MAX_FRAMES):
+        from ..uncertainty import DEFAULT_TEMPERATURE
+
+        pieces = _track_pieces()
+        self._FO, self._estimate, self._fb, self._forward, self._predict, self._Frame, MP, self._step, self._theta = pieces
+        self.params = MP(mode=motion)
+        self.window = max(2, int(window))
+        self.temperature = float(temperature or DEFAULT_TEMPERATURE)
+        self.gnss_correlation_s = float(gnss_correlation_s)
+        self.max_frames = int(max_frames)
+        self.frames: list[_Kept] = []
+        self._alpha = None
+        self._pairs: list[tuple[float, float]] = []
+        self.n_frames = 0
+
+    # -- the interface ---------------------------------------------------------------------------
+    def prediction(self, t_s: float, odometry=None, yaw_deg: float | None = None):
+        """(xy, 68 % radius m, yaw, yaw std deg) predicted for a frame at ``t_s``, or None."""
+        last = self._last_obs()
+        if last is None or self._alpha is None or len(self.frames) < 2:
+            return None
+        f = self._frame(t_s, odometry, yaw_deg, len(self.frames))
+        step = self._step(last.frame, f, self.params, self._theta_now())
+        xy, cov, yaw, ystd = self._predict(self._alpha, last.obs, step)
+        sd = math.sqrt(max(float(np.linalg.eigvalsh(cov).max()), 0.0))
+        return np.asarray(xy, float), 1.51 * sd, float(yaw), float(ystd)
+
+    def update(self, result, t_s: float, *, odometry=None, yaw_deg: float | None = None,
+               gnss_xy=None, gnss_accuracy_m: float | None = None) -> dict:
+        """Add one frame's search result; returns its filtered estimate (local frame)."""
+        from ..uncertainty import sigma_from_accuracy
+
+        if self.frames and t_s < self.frames[-1].t_s:
+            raise ValueError(f"t_s {t_s:g} goes back in time (the last frame was at {self.frames[-1].t_s:g} s)")
+        if self.n_frames >= self.max_frames:
+            raise OverflowError(f"the session holds its maximum of {self.max_frames} frames: start a new one")
+        measured = {"position_local_m": [float(v) for v in result.pose.position_m], "yaw_deg": float(result.pose.yaw_deg),
+                    "status": result.status}
+        f = self._frame(t_s, odometry, yaw_deg, len(self.frames))
+        last = self._last_obs()
+        step = None if last is None else self._step(last.frame, f, self.params, self._theta_now())
+        dts = [k.t_s for k in self.frames[-10:]] + [t_s]
+        dt = float(np.median(np.diff(dts))) if len(dts) > 1 else 1.0
+        infl = min(max(1.0, self.gnss_correlation_s / max(dt, 1e-3)), float(len(self.frames) + 1))
+        gs = None if gnss_accuracy_m is None else sigma_from_accuracy(gnss_accuracy_m) * math.sqrt(infl)
+        obs = self._observation(len(self.frames), result, gnss_xy, gs)
+        kept = _Kept(t_s, measured, None, obs=obs, frame=f, step=step)
+        if result.status == "failed" or obs is None:
+            kept.obs = None
+            self.frames.append(kept)
+            self.n_frames += 1
+            self._trim()
+            return {"status": "failed", "reason": result.reason or "the frame did not match", "from": "none"}
+        self._alpha, _, _ = self._forward(self._alpha, last.obs if last is not None else None, obs, step, self.params.kidnap)
+        xyz, yaw, unc = self._estimate(self._alpha, obs, temperature=self.temperature)
+        est = {"position_local_m": [float(v) for v in xyz], "yaw_deg": float(yaw),
+               "horizontal_accuracy_m": float(unc.horizontal_accuracy_m), "yaw_accuracy_deg": float(unc.yaw_accuracy_deg),
+               "status": unc.status, "reason": unc.reason, "from": "filter"}
+        kept.filtered = est
+        if odometry is not None:
+            self._pairs.append((est["yaw_deg"], float(odometry[3])))
+        self.frames.append(kept)
+        self.n_frames += 1
+        self._trim()
+        return est
+
+    def track(self) -> list[dict]:
+        """Every frame so far: its measurement, its filtered and its smoothed estimate (the
+        smoother runs over the frames still in the window; older ones keep their last)."""
+        idx = [i for i, k in enumerate(self.frames) if k.obs is not None]
+        if len(idx) >= 2:
+            obs = [self.frames[i].obs for i in idx]
+            steps = [None]
+            theta = self._theta_now()
+            for a, b in zip(idx, idx[1:]):
+                steps.append(self._step(self.frames[a].frame, self.frames[b].frame, self.params, theta))
+            fb = self._fb(obs, steps, kidnap=self.params.kidnap, smooth=True)
+            for i, g in zip(idx, fb.smoothed):
+                xyz, yaw, unc = self._estimate(g, self.frames[i].obs, temperature=self.temperature)
+                self.frames[i].smoothed = {"position_local_m": [float(v) for v in xyz], "yaw_deg": float(yaw),
+                                           "horizontal_accuracy_m": float(unc.horizontal_accuracy_m),
+                                           "yaw_accuracy_deg": float(unc.yaw_accuracy_deg), "status": unc.status,
+                                           "reason": unc.reason, "from": "smoother"}
+        elif len(idx) == 1:
+            self.frames[idx[0]].smoothed = self.frames[idx[0]].filtered
+        return [{"t_s": k.t_s, "measured": k.measured, "filtered": k.filtered,
+                 "smoothed": k.smoothed if k.smoothed is not None else k.filtered} for k in self.frames]
+
+    # -- internals -------------------------------------------------------------------------------
+    def _theta_now(self):
+        if not self._pairs:
+            return None
+        w, o = zip(*self._pairs[-50:])
+        return self._theta(list(w), list(o))
+
+    def _last_obs(self) -> _Kept | None:
+        for k in reversed(self.frames):
+            if k.obs is not None:
+                return k
+        return None
+
+    def _frame(self, t_s, odometry, yaw_deg, index):
+        odom = None if odometry is None else tuple(float(v) for v in odometry)
+        return self._Frame(index, None, float(t_s), (0.0, 0.0), None, None, yaw_deg, 0.0, 0.0, None, odom)
+
+    def _observation(self, index: int, res, gnss_xy, gnss_sigma_m):
+        """The frame's tempered log-likelihood grid + GNSS term (as :mod:`semvps.track.run`), pruned."""
+        c = res.search.candidates
+        lik = np.asarray(res.search.likelihood, dtype=np.float64)
+        if lik.size == 0:
+            return None
+        rots = c.rotations()
+        ll = self.temperature * np.log(np.clip(lik, 1e-300, None))
+        ll = np.where(np.isfinite(ll), ll, -700.0)
+        pos = np.asarray(c.positions_m, float)
+        if gnss_sigma_m is not None and gnss_xy is not None:
+            d2 = ((pos[:, :2] - np.asarray(gnss_xy, float)) ** 2).sum(axis=1)
+            ll = ll - 0.5 * d2[:, None] / gnss_sigma_m**2
+        best = ll.max(axis=1)
+        keep = best >= best.max() - 30.0
+        if keep.sum() > SESSION_MAX_POSITIONS:
+            keep = best >= np.sort(best)[-SESSION_MAX_POSITIONS]
+        u = np.unique(np.round(rots[:, 0], 9))
+        ystep = float(np.min(np.diff(u))) if len(u) > 1 else 1.0
+        gij = None if c.grid_ij is None else np.asarray(c.grid_ij)[keep]
+        return self._FO(index, pos[keep], rots[:, 0].astype(float), ll[keep].astype(np.float32),
+                        float(c.spacing_m), ystep, gij)
+
+    def _trim(self) -> None:
+        """Keep likelihood grids for the last ``window`` observed frames only (bounded memory)."""
+        seen = 0
+        for k in reversed(self.frames):
+            if k.obs is None:
+                continue
+            seen += 1
+            if seen > self.window:
+                if k.smoothed is None:
+                    k.smoothed = k.filtered
+                k.obs = None
+        # the motion model needs the frame of the last observation only: drop older Frame objects' odometry refs
+        while len(self.frames) > self.max_frames:
+            self.frames.pop(0)
+
+    def nbytes(self) -> int:
+        n = 0
+        for k in self.frames:
+            n += 400
+            if k.obs is not None:
+                n += k.obs.loglik.nbytes + k.obs.positions_m.nbytes + k.obs.yaw_deg.nbytes
+        return n
+
+
+def key_id(api_key: str | None) -> str:
+    """A session owner's id: a hash of the API key (the key itself is never stored)."""
+    return hashlib.sha256((api_key or "").encode()).hexdigest()[:16]
+
+
+@dataclass
+class Session:
+    id: str
+    owner: str
+    created: float
+    expires: float
+    ttl_s: float
+    tracker: OnlineTrack
+    preset: str | None = None
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def info(self) -> dict:
+        return {"id": self.id, "created": int(self.created * 1000), "expires": int(self.expires * 1000),
+                "ttl_s": self.ttl_s, "frames": self.tracker.n_frames, "preset": self.preset,
+                "memory_bytes": self.tracker.nbytes()}
+
+
+class SessionError(Exception):
+    def __init__(self, status: int, code: str, message: str):
+        super().__init__(message)
+        self.status, self.code, self.message = status, code, message
+
+
+class SessionStore:
+    """Sessions by id: bounded in number (server-wide and per key), expiring after ``ttl_s``
+    without a frame, each owned by one API key. Thread-safe."""
+
+    def __init__(self, *, max_sessions: int = DEFAULT_MAX_SESSIONS, max_per_key: int = DEFAULT_MAX_SESSIONS_PER_KEY,
+                 ttl_s: float = DEFAULT_TTL_S, window: int = DEFAULT_WINDOW, max_frames: int = DEFAULT_MAX_FRAMES,
+                 clock=time.time):
+        if max_sessions < 1 or max_per_key < 1 or not ttl_s > 0:
+            raise ValueError("max_sessions and max_per_key must be >= 1 and ttl_s > 0")
+        self.max_sessions, self.max_per_key, self.ttl_s = int(max_sessions), int(max_per_key), float(ttl_s)
+        self.window, self.max_frames = int(window), int(max_frames)
+        self.clock = clock
+        self._d: OrderedDict[str, Session] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def _expire(self) -> None:
+        now = self.clock()
+        for sid in [s.id for s in self._d.values() if s.expires <= now]:
+            del self._d[sid]
+
+    def create(self, owner: str, *, ttl_s: float | None = None, preset: str | None = None,
+               motion: str = "pedestrian") -> Session:
+        ttl = min(float(ttl_s or self.ttl_s), self.ttl_s)
+        with self._lock:
+            self._expire()
+            mine = sum(1 for s in self._d.values() if s.owner == owner)
+            if mine >= self.max_per_key:
+                raise SessionError(429, "too_many_sessions", f"this API key holds {mine} sessions, the most allowed "
+                                   f"({self.max_per_key}): DELETE one or let it expire ({self.ttl_s:g} s without frames)")
+            if len(self._d) >= self.max_sessions:
+                raise SessionError(503, "sessions_full", f"the server holds its maximum of {self.max_sessions} sessions: "
+                                   "retry later")
+            now = self.clock()
+            s = Session(secrets.token_urlsafe(12), owner, now, now + ttl, ttl,
+                        OnlineTrack(window=self.window, motion=motion, max_frames=self.max_frames), preset)
+            self._d[s.id] = s
+            return s
+
+    def get(self, sid: str, owner: str) -> Session:
+        with self._lock:
+            self._expire()
+            s = self._d.get(sid)
+            if s is None or s.owner != owner:  # another key's session is as unknown as a missing one
+                raise SessionError(404, "not_found", f"no session {sid!r} (sessions expire {self.ttl_s:g} s after their "
+                                   "last frame)")
+            return s
+
+    def touch(self, s: Session) -> None:
+        with self._lock:
+            s.expires = self.clock() + s.ttl_s
+
+    def delete(self, sid: str, owner: str) -> None:
+        with self._lock:
+            s = self._d.get(sid)
+            if s is None or s.owner != owner:
+                raise SessionError(404, "not_found", f"no session {sid!r}")
+            del self._d[sid]
+
+    def __len__(self) -> int:
+        with self._lock:
+            self._expire()
+            return len(self._d)
+
+    def stats(self) -> dict:
+        with self._lock:
+            self._expire()
+            return {"sessions": len(self._d), "max_sessions": self.max_sessions, "max_per_key": self.max_per_key,
+                    "ttl_s": self.ttl_s, "window_frames": self.window, "max_frames": self.max_frames,
+                    "memory_bytes": int(sum(s.tracker.nbytes() for s in self._d.values()))}
+
+
+def wrap(yaw: float) -> float:
+    return float(wrap_deg(yaw))
