@@ -283,13 +283,23 @@ class SearchReport:
                 "final_yaw_range_deg": self.region["yaw_range_deg"], "levels": self.levels}
 
 
+def _plain(v):
+    """A JSON-ready scalar (numpy ints and floats as Python's)."""
+    if isinstance(v, (bool, np.bool_)):
+        return bool(v)
+    if isinstance(v, (int, np.integer)):
+        return int(v)
+    if isinstance(v, (float, np.floating)):
+        return float(v)
+    return v
+
+
 def _level_stats(res) -> list[dict]:
     st = getattr(res, "stats", None) or {}
     out = []
     for i, lv in enumerate(st.get("levels", []) or []):
         if isinstance(lv, dict):
-            out.append({"level": i, **{k: (int(v) if isinstance(v, (int, np.integer)) else float(v) if isinstance(v, (float, np.floating)) else v)
-                                       for k, v in lv.items() if isinstance(v, (int, float, str, np.integer, np.floating))}})
+            out.append({"level": i, **{k: _plain(v) for k, v in lv.items() if isinstance(v, (int, float, str, np.integer, np.floating))}})
     if "exact" in st and isinstance(st["exact"], (int, np.integer)):
         out.append({"level": "exact", "candidates": int(st["exact"])})
     return out

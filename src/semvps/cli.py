@@ -120,7 +120,9 @@ def demo(
     scenario: str = typer.Option("street", help="street | foliage | alley"),
     seed: int = typer.Option(0, help="seed of the city and of the query"),
     out: Path = typer.Option(Path("out/demo"), help="output folder for PNGs and result.json"),
-    preset: str = typer.Option("auto", help="configuration (auto: the region from the prior's stated accuracy; paper-imu: the paper's 40 m / ±30°)"),
+    preset: str = typer.Option(
+        "auto", help="configuration (auto: the region from the prior's stated accuracy; paper-imu: the paper's 40 m / ±30°)",
+    ),
     scorer: str = typer.Option("fast", help="fast | exact (exact is the paper's exhaustive scorer: use a small preset)"),
     save_model: Optional[Path] = typer.Option(None, help="also save the generated model as OBJ+MTL (class names as materials)"),
 ):
@@ -150,9 +152,11 @@ def demo(
     lat, lon, h = est.latlon_h
     out_console.print(f"estimate WGS84: {lat:.7f}, {lon:.7f}, h {h:.2f} m ({est.crs}); status {est.status} {est.reason}")
     if est.uncertainty is not None:
-        out_console.print(f"accuracy (68 %): horizontal {est.uncertainty.horizontal_accuracy_m:.2f} m, yaw {est.uncertainty.yaw_accuracy_deg:.2f}°")
+        u = est.uncertainty
+        out_console.print(f"accuracy (68 %): horizontal {u.horizontal_accuracy_m:.2f} m, yaw {u.yaw_accuracy_deg:.2f}°")
     out_console.print(f"scores: dice {est.scores['dice']:.3f}  jaccard {est.scores['jaccard']:.3f}  bf {est.scores['bf']:.3f}  "
-                      f"likelihood {est.scores['likelihood']:.4f}; {est.candidates_evaluated} candidates in {est.timing_s['total_s']:.1f} s")
+                      f"likelihood {est.scores['likelihood']:.4f}; {est.candidates_evaluated} candidates in "
+                      f"{est.timing_s['total_s']:.1f} s")
     rep = est.search_report.to_json() if est.search_report else None
     if rep:
         reg = rep["region"]
@@ -247,13 +251,24 @@ def localize(
     json_out: Path = typer.Option(..., "--json", help="output JSON"),
     prior_latlon: Optional[str] = typer.Option(None, help="LAT,LON[,H] WGS84"),
     prior_position: Optional[str] = typer.Option(None, help="E,N[,U] in the model CRS"),
-    prior_nmea: Optional[str] = typer.Option(None, help="NMEA GGA/RMC (+ GST) sentences, ';'-separated or a file: position and stated accuracy"),
-    prior_yaw_deg: Optional[float] = typer.Option(None, help="IMU yaw, clockwise from grid north (omit: no compass, the full circle is searched)"),
+    prior_nmea: Optional[str] = typer.Option(
+        None, help="NMEA GGA/RMC (+ GST) sentences, ';'-separated or a file: position and stated accuracy",
+    ),
+    prior_yaw_deg: Optional[float] = typer.Option(
+        None, help="IMU yaw, clockwise from grid north (omit: no compass, the full circle is searched)",
+    ),
     prior_pitch_deg: float = typer.Option(0.0), prior_roll_deg: float = typer.Option(0.0),
-    prior_accuracy_m: Optional[float] = typer.Option(None, help="stated GNSS horizontal accuracy (68 % radius, m): the search disc is 2.01x it, in [10, 150] m"),
-    prior_yaw_accuracy_deg: Optional[float] = typer.Option(None, help="stated compass accuracy (68 %, deg): the yaw range is ±min(180, 3x it)"),
+    prior_accuracy_m: Optional[float] = typer.Option(
+        None, help="stated GNSS horizontal accuracy (68 % radius, m): the search disc is 2.01x it, in [10, 150] m",
+    ),
+    prior_yaw_accuracy_deg: Optional[float] = typer.Option(
+        None, help="stated compass accuracy (68 %, deg): the yaw range is ±min(180, 3x it)",
+    ),
     camera: Optional[str] = typer.Option(None, help="camera spec (default: the query's EXIF, else 120° diagonal)"),
-    preset: str = typer.Option("auto", help="configuration: auto (region from the prior's accuracy) | paper-imu | paper-full | demo | small | tiny | dice | jaccard | bf | skyline"),
+    preset: str = typer.Option(
+        "auto", help="configuration: auto (region from the prior's accuracy) | paper-imu | paper-full | demo | "
+        "small | tiny | dice | jaccard | bf | skyline",
+    ),
     working_width_px: int = typer.Option(250, help="match at this width (0 = full resolution)"),
     scorer: str = typer.Option("fast", help="fast (FFT panorama scorer + exact re-ranking) | exact (every candidate, the reference)"),
     refine: bool = typer.Option(True, help="refine position and yaw below the grid by exact rendering"),
@@ -367,7 +382,8 @@ def inspect(
         ("bbox model CRS", "" if not bb else f"E {bb[0]:.1f}..{bb[3]:.1f}, N {bb[1]:.1f}..{bb[4]:.1f}, U {bb[2]:.1f}..{bb[5]:.1f}"),
         ("bbox WGS84", "" if not ll else f"lat {ll[0]:.6f}..{ll[2]:.6f}, lon {ll[1]:.6f}..{ll[3]:.6f}"),
         ("LoDs", str(d["lods"])), ("area per class (m²)", ", ".join(f"{k} {v:.0f}" for k, v in d["area_per_class_m2"].items() if v)),
-        ("surfaces per rule", str(d["surfaces_per_rule"])), ("unlabelled / skipped", f"{d['unlabelled_surfaces']} / {d['skipped_surfaces']}"),
+        ("surfaces per rule", str(d["surfaces_per_rule"])),
+        ("unlabelled / skipped", f"{d['unlabelled_surfaces']} / {d['skipped_surfaces']}"),
         ("label textures / missing", f"{len(d['label_textures'])} / {len(d['missing_textures'])}"),
         ("degenerate / non-planar / invalid", f"{d['degenerate_polygons']} / {d['nonplanar_polygons']} / {d['invalid_polygons']}"),
         ("ground added", str(d["ground_added"])), ("surface types", rep.surface_types_line()),
@@ -408,7 +424,9 @@ def evaluate(
     queries: int = typer.Option(30, help="queries per scenario"),
     seed: int = typer.Option(0, help="seed of the cities and of the queries"),
     noise: str = typer.Option("ideal", help="ideal | elastic:ALPHA[:SIGMA] (pixels at the working resolution)"),
-    preset: str = typer.Option("auto", help="configuration of the combined method (auto: region from the stated accuracy; paper-imu: the paper's fixed space)"),
+    preset: str = typer.Option(
+        "auto", help="configuration of the combined method (auto: region from the stated accuracy; paper-imu: the paper's fixed space)",
+    ),
     out: Path = typer.Option(Path("out/evaluation"), help="run folder (resumable: finished queries are kept)"),
     methods: str = typer.Option("all", help="all | comma-separated combined,dice,jaccard,bf,skyline,gnss"),
     search: str = typer.Option("auto", help="auto (fast if available) | fast | exact"),
@@ -491,7 +509,9 @@ def serve(
     timeout_s: float = typer.Option(60.0, help="per-request time limit (504 past it)"),
     max_body_bytes: int = typer.Option(10_000_000, help="request body limit (413 past it)"),
     segmenter: Optional[Path] = typer.Option(None, help="ONNX segmentation model (+ sidecar config) for photos (image_kind=photo)"),
-    allow_preset: Optional[list[str]] = typer.Option(None, "--allow-preset", help="configurations clients may ask for (repeat; default: auto, tiny, small)"),
+    allow_preset: Optional[list[str]] = typer.Option(
+        None, "--allow-preset", help="configurations clients may ask for (repeat; default: auto, tiny, small)",
+    ),
     default_preset: Optional[str] = typer.Option(None, help="configuration when a request names none (default: auto)"),
     pano_res_deg: float = typer.Option(0.25, help="candidate panorama resolution"),
     working_width_px: int = typer.Option(250, help="match at this width"),
@@ -504,7 +524,9 @@ def serve(
     max_sessions: int = typer.Option(64, help="tracking sessions open at once"),
     session_ttl_s: float = typer.Option(300.0, help="a session expires this long after its last frame"),
     crs: Optional[str] = typer.Option(None, help="CRS where the model file has none, e.g. EPSG:2326"),
-    api_key: Optional[str] = typer.Option(None, envvar="SEMVPS_API_KEY", help="clients must send it as X-API-Key (env SEMVPS_API_KEY; comma-separated: one per client)"),
+    api_key: Optional[str] = typer.Option(
+        None, envvar="SEMVPS_API_KEY", help="clients must send it as X-API-Key (env SEMVPS_API_KEY; comma-separated: one per client)",
+    ),
     log_level: str = typer.Option("info", help="uvicorn log level"),
 ):
     """Serve localization over HTTP (OSCP GeoPose): POST /v1/localize and /geopose, sessions, viewer at /, API docs at /docs."""
@@ -652,7 +674,8 @@ def db_info_cmd(
     tab.add_row("status", f"{info['status']}" + (f" ({info['n_units_complete']} of {info['n_units']} chunks)" if "n_units" in info else ""))
     if "n_positions" in info:
         g = info["grid"]
-        tab.add_row("positions", f"{info['n_positions']} of {g['n_grid_nodes']} grid nodes, {g['spacing_m']:g} m apart, camera {g['height_m']:g} m above ground")
+        tab.add_row("positions", f"{info['n_positions']} of {g['n_grid_nodes']} grid nodes, {g['spacing_m']:g} m apart, "
+                                 f"camera {g['height_m']:g} m above ground")
         tab.add_row("excluded", ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in g["excluded"].items()))
         tab.add_row("levels", "; ".join(f"{lv['level']}: {lv['res_deg']:g}° {lv['width_px']}x{lv['height_px']}" for lv in info["levels"]))
         tab.add_row("depth", "yes (float16 m)" if info["depth"] else "no")
@@ -665,14 +688,17 @@ def db_info_cmd(
         tab.add_row("model", f"{info['scene']['name']} ({info['scene']['n_faces']} triangles, sha256 {info['scene']['sha256'][:12]}…)")
         for m in info["model_files"] or []:
             tab.add_row("model file", f"{m['path']} (sha256 {m['sha256'][:12]}…)")
-    tab.add_row("created", f"{info.get('created_utc')} by semvps {info.get('semvps_version')}; completed {info.get('completed_utc') or '-'}")
+    tab.add_row("created", f"{info.get('created_utc')} by semvps {info.get('semvps_version')}; "
+                           f"completed {info.get('completed_utc') or '-'}")
     out_console.print(tab)
 
 
 @db_app.command("verify")
 def db_verify_cmd(
     db: Path = typer.Argument(..., help="the DB folder (DB.zarr)"),
-    model: Optional[list[Path]] = typer.Option(None, "--model", help="model file(s) to compare with the recorded hashes (default: the recorded paths)"),
+    model: Optional[list[Path]] = typer.Option(
+        None, "--model", help="model file(s) to compare with the recorded hashes (default: the recorded paths)",
+    ),
     json_out: Optional[Path] = typer.Option(None, "--json", help="also write the report as JSON"),
 ):
     """Check a DB: every chunk present, checksums, metadata, model files unchanged. Exit code 1 on problems."""

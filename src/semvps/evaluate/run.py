@@ -347,7 +347,8 @@ def evaluate(
                 path = run_dir / "records" / f"{record_name(sc, i)}.json"
                 if path.exists() and not overwrite:
                     rec = json.loads(path.read_text())
-                    if rec.get("methods", {}).get("combined", {}).get("uncertainty", {}).get("posterior", {}).get("temperature") != temperature:
+                    stored_t = rec.get("methods", {}).get("combined", {}).get("uncertainty", {}).get("posterior", {}).get("temperature")
+                    if stored_t != temperature:
                         rec = recompute_uncertainty(rec, run_dir, temperature)
                         atomic_write_json(path, rec)
                     records.append(rec)

@@ -86,9 +86,11 @@ def sequences_markdown(res: dict) -> str:
     L.append("")
     for name, r in res.items():
         o = r["filter"].get("odometry", {})
+        th = o.get("yaw_offset_deg")
+        sc = o.get("scale")
         L.append(f"- **{name}** ({r['what']}): smoothed / single-frame mean error = "
                  f"{r['methods']['smoothed']['mean_m'] / max(r['methods']['single']['mean_m'], 1e-9):.2f}; cost per frame in the "
                  f"sequence / single-frame = {r['cost_s']['ratio']:.2f}; odometry yaw offset estimated "
-                 f"{o.get('yaw_offset_deg') if o.get('yaw_offset_deg') is not None else float('nan'):.1f}° (true {r['vio_yaw_offset_true_deg']:.1f}°), scale "
-                 f"{o.get('scale') if o.get('scale') is not None else float('nan'):.3f}.")
+                 f"{float('nan') if th is None else th:.1f}° (true {r['vio_yaw_offset_true_deg']:.1f}°), scale "
+                 f"{float('nan') if sc is None else sc:.3f}.")
     return "\n".join(L)
