@@ -1,0 +1,92 @@
+"""``semvps update-model``: the typer command, registered by the CLI module as
+
+    app.command("update-model")(update_model_command)
+
+It imports nothing above the engine (no semvps.cli / service / evaluate / demo).  Every
+input error is one line ``error: ...`` on stderr and exit code 2; outputs are written
+atomically, the model only when at least one frame was used.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from ..errors import SemvpsError
+
+__all__ = ["update_model_command"]
+
+
+def _fail(msg: str) -> None:
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(2)
+
+
+def _is_cityjson(path: Path) -> bool:
+    if path.suffix.lower() not in (".json", ".cityjson"):
+        return False
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4096).decode("utf-8", "ignore")
+    except OSError:
+        return False
+    return '"CityJSON"' in head
+
+
+def update_model_command(
+    model: str = typer.Option(..., "--model", help="city model file/folder (CityJSON, CityGML, OBJ, ...) or synthetic:PRESET[:SEED]"),
+    crs: Optional[str] = typer.Option(None, "--crs", help="CRS where the model file has none, e.g. EPSG:2326"),
+    frames: Path = typer.Option(..., "--frames", help="FRAMES.csv (the semvps track frame table)"),
+    camera: str = typer.Option(..., "--camera", help="camera spec of the frames, e.g. fov_deg=70 or fx=..,fy=..,cx=..,cy=.."),
+    palette: str = typer.Option("auto", "--palette", help="label images: auto | ids | materials | cityscapes | ade20k | mapping.toml"),
+    out: Path = typer.Option(..., "--out", help="updated model: .obj (+ .mtl) for any input, .json (CityJSON) for a CityJSON input"),
+    report: Optional[Path] = typer.Option(None, "--report", help="CHANGES.json: changes with evidence, frames used/skipped"),
+    plots: Optional[Path] = typer.Option(None, "--plots", help="folder for the facades-by-change plan view"),
+) -> None:
+    """Update a city model's surface labels from localized, segmented photos (issue 15)."""
+    from ..api import Localizer, load_scene
+    from ..io import atomic_write_json
+    from .frames import read_frames
+    from .run import update_model
+    from .write import write_cityjson, write_obj
+
+    try:
+        kind = out.suffix.lower()
+        if kind not in (".obj", ".json"):
+            raise SemvpsError(f"--out {str(out)!r}: write .obj (OBJ + MTL) or .json (CityJSON), got {out.suffix or 'no suffix'!r}")
+        src = Path(model) if not model.startswith("synthetic:") else None
+        if kind == ".json" and (src is None or not _is_cityjson(src)):
+            raise SemvpsError(f"--out {str(out)!r}: CityJSON output needs a CityJSON --model; write .obj instead")
+        table = read_frames(frames)
+        scene = load_scene(model, crs)
+        with Localizer(scene) as loc:
+            res = update_model(loc, table, camera, palette=palette,
+                               progress=lambda i, n: typer.echo(f"frame {i}/{n}", err=True) if i < n else None)
+        outputs = {}
+        if res.n_used:
+            if kind == ".obj":
+                outputs["model"] = str(write_obj(res.scene, out))
+                outputs["mtl"] = str(out.with_suffix(".mtl"))
+            else:
+                info = write_cityjson(src, scene, res.changes, out)
+                outputs["model"] = str(out)
+                outputs["cityjson"] = info
+        if plots is not None:
+            from .plots import plot_changes
+
+            outputs["plot"] = str(plot_changes(plots / "changes_plan.png", res))
+        res.outputs = outputs
+        if report is not None:
+            atomic_write_json(report, res.to_json())
+    except typer.Exit:
+        raise
+    except (SemvpsError, ValueError, OSError, KeyError) as e:
+        _fail(str(e.args[0]) if isinstance(e, KeyError) else str(e))
+    s = res.to_json()["summary"]
+    if not res.n_used:
+        _fail(f"no frame could be used ({s['frames_skipped']} skipped" + (f"; reasons in {report}" if report else "") +
+              "): the model was not written")
+    typer.echo(f"{s['frames_used']}/{s['frames']} frames used; {s['faces_changed']} faces relabelled "
+               f"({s['objects_changed']} objects) of {s['faces_seen']} seen; wrote {out}" + (f" and {report}" if report else ""))

@@ -1,0 +1,160 @@
+"""``update_model``: localize every frame, cast its labels onto the model, decide the changes.
+
+    from semvps.update import update_model, read_frames
+    loc = semvps.Localizer(semvps.load_scene("model.json"))
+    res = update_model(loc, read_frames("FRAMES.csv"), camera="fov_deg=70")
+    res.scene            # the updated Scene (same faces, new labels)
+    res.to_json()        # the CHANGES.json content
+
+A frame that cannot be read, whose prior is unusable, that fails to localize or that is
+localized with low confidence is recorded with the reason and the rest runs; the result is
+the same for the same inputs (no randomness).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Iterable
+
+import numpy as np
+
+from ..camera import Intrinsics
+from ..citymodel.scene import Scene
+from ..errors import SemvpsError
+from .decide import Change, DecisionRule, decide
+from .evidence import Evidence, EvidenceParams, ViewEvidence, view_evidence, view_weight
+from .frames import Frame
+from .write import updated_scene
+
+__all__ = ["UpdateResult", "update_model"]
+
+
+@dataclass
+class UpdateResult:
+    scene: Scene  # the updated scene
+    original: Scene
+    changes: list[Change]
+    frames: list[dict]  # one record per frame: used / skipped and why
+    evidence: Evidence
+    rule: DecisionRule
+    params: EvidenceParams
+    config: str
+    timing_s: dict = field(default_factory=dict)
+    outputs: dict = field(default_factory=dict)
+
+    @property
+    def n_used(self) -> int:
+        return sum(1 for f in self.frames if f["used"])
+
+    def to_json(self) -> dict:
+        names = self.original.class_set.names
+        seen = self.evidence.seen_faces()
+        by_pair = {}
+        for c in self.changes:
+            k = f"{c.old_class}->{c.new_class}"
+            by_pair[k] = by_pair.get(k, 0) + 1
+        return {
+            "model": self.original.name,
+            "crs": self.original.crs,
+            "classes": list(names),
+            "decision_rule": self.rule.to_json(),
+            "evidence_params": self.params.to_json(),
+            "localization_config": self.config,
+            "summary": {"frames": len(self.frames), "frames_used": self.n_used, "frames_skipped": len(self.frames) - self.n_used,
+                        "faces": self.original.n_faces, "faces_seen": int(len(seen)), "faces_changed": len(self.changes),
+                        "objects_changed": len({c.object for c in self.changes}), "changes_by_class": by_pair},
+            "changes": [c.to_json() for c in self.changes],
+            "frames": self.frames,
+            "outputs": self.outputs,
+            "timing_s": self.timing_s,
+        }
+
+
+def _prior(frame: Frame):
+    from ..api import Prior
+
+    return Prior(position_model=frame.position_model, latlon=frame.latlon, yaw_deg=frame.yaw_deg, pitch_deg=frame.pitch_deg,
+                 roll_deg=frame.roll_deg, accuracy_m=frame.accuracy_m, yaw_accuracy_deg=frame.yaw_accuracy_deg)
+
+
+def _query(frame: Frame, camera, palette: str, class_set):
+    from ..api import load_query
+    from ..query import camera_from_spec
+
+    if frame.labels is not None:
+        lab = np.asarray(frame.labels)
+        if lab.ndim != 2 or lab.dtype != np.uint8:
+            raise SemvpsError(f"{frame.name}: labels must be (H, W) uint8, got {lab.dtype} {lab.shape}")
+        h, w = lab.shape
+        return lab, camera_from_spec(camera, w, h)
+    q = load_query(frame.image, palette=palette, camera=camera, class_set=class_set)
+    return q.labels, q.intrinsics
+
+
+def update_model(localizer, frames: Iterable[Frame], camera: str | Intrinsics | None = None, *, palette: str = "auto",
+                 config=None, params: EvidenceParams = EvidenceParams(), rule: DecisionRule = DecisionRule(),
+                 progress: Callable[[int, int], None] | None = None) -> UpdateResult:
+    """Localize each frame on ``localizer``'s scene, accumulate its evidence, decide the changes.
+
+    ``config``: the localization configuration (a :class:`semvps.api.Config` or its name;
+    None = the default ``auto``).  Raises :class:`SemvpsError` for an empty frame list.
+    """
+    from ..api import get_config
+
+    frames = list(frames)
+    if not frames:
+        raise SemvpsError("no frames to update the model from (the frame table is empty)")
+    cfg = get_config(config)
+    scene = localizer.scene
+    ev = Evidence(localizer.caster, params)
+    records: list[dict] = []
+    t0 = time.perf_counter()
+    t_loc = t_ev = 0.0
+    for i, fr in enumerate(frames):
+        rec = {"index": fr.index, "image": fr.name, "used": False, "reason": ""}
+        records.append(rec)
+        if progress:
+            progress(i, len(frames))
+        if fr.error:
+            rec["reason"] = f"unreadable row: {fr.error}"
+            continue
+        try:
+            labels, k = _query(fr, camera, palette, scene.class_set)
+        except (SemvpsError, ValueError, OSError) as e:
+            rec["reason"] = f"unreadable image: {e}"
+            continue
+        try:
+            prior = _prior(fr)
+            ta = time.perf_counter()
+            res = localizer.localize((labels, k), prior, cfg)
+            t_loc += time.perf_counter() - ta
+        except (SemvpsError, ValueError) as e:
+            rec["reason"] = f"failed to localize: {e}"
+            continue
+        acc = res.uncertainty.horizontal_accuracy_m if res.uncertainty is not None else None
+        rec["localization"] = {"status": res.status, "reason": res.reason, "horizontal_accuracy_m": acc,
+                               "position_local_m": [float(v) for v in res.pose.position_m], "yaw_deg": res.pose.yaw_deg,
+                               "pitch_deg": res.pose.pitch_deg, "roll_deg": res.pose.roll_deg}
+        w = view_weight(res.status, acc, params)
+        if w <= 0:
+            rec["reason"] = f"localization {res.status}" + (f" ({res.reason})" if res.reason else "") + ": contributes nothing"
+            continue
+        tb = time.perf_counter()
+        v: ViewEvidence = view_evidence(ev, labels, k, res.pose, w, index=fr.index, name=fr.name)
+        t_ev += time.perf_counter() - tb
+        rec["evidence"] = v.to_json()
+        if v.weight <= 0:
+            rec["reason"] = v.reason
+            continue
+        ev.add(v)
+        rec["used"] = True
+        rec["weight"] = v.weight
+    if progress:
+        progress(len(frames), len(frames))
+    tc = time.perf_counter()
+    changes = decide(ev, rule)
+    t_dec = time.perf_counter() - tc
+    return UpdateResult(updated_scene(scene, changes), scene, changes, records, ev, rule, params, cfg.name,
+                        {"localize_s": round(t_loc, 3), "evidence_s": round(t_ev, 3), "decide_s": round(t_dec, 3),
+                         "total_s": round(time.perf_counter() - t0, 3)})

@@ -1,0 +1,212 @@
+"""Writing the updated model: OBJ + MTL (any input) and CityJSON (when the input is CityJSON).
+
+OBJ + MTL: :func:`semvps.citymodel.export.save_obj` (material names = class names, model-CRS
+coordinates, each file written atomically), so ``semvps`` reads the classes back from
+``usemtl`` (an OBJ has no CRS: pass it when reading).
+
+CityJSON: the input document with its geometry, vertices, transform and object ids
+untouched.  Each scene face is matched back to the CityJSON surface it was triangulated
+from (its three corners are vertices of that surface); a surface changes when at least
+half of its matched triangles changed, to their majority class.  A changed surface gets
+
+* an appearance material named by its class (``"glass"``, ...; appended to
+  ``appearance.materials`` when absent) in a theme ``semvps-labels`` that is put first in
+  the geometry's ``material`` object, so that semvps' reader (which takes the first theme)
+  labels it; the other surfaces of that geometry keep the material value they had in the
+  previously first theme;
+* when the geometry has semantics, a copy of its semantic surface object with the
+  attributes ``semvps_class`` and ``semvps_previous_class`` (the type is kept).
+
+Faces that match no surface (the ground semvps adds to models without terrain) are
+reported as not written.  CityJSON Lines input is not rewritten (OBJ only).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from collections import Counter, defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from ..citymodel.export import save_obj
+from ..citymodel.scene import Scene
+from ..errors import ModelError
+from ..io import atomic_write_text
+from .decide import Change
+
+__all__ = ["updated_scene", "write_obj", "write_cityjson", "THEME"]
+
+THEME = "semvps-labels"
+_DEPTH = {"MultiSurface": 1, "CompositeSurface": 1, "Solid": 2, "MultiSolid": 3, "CompositeSolid": 3}
+_KEY_M = 1e-3  # vertices are matched on a millimetre grid
+
+
+def updated_scene(scene: Scene, changes: list[Change]) -> Scene:
+    """A copy of ``scene`` with the changed faces relabelled (a changed face drops its label texture)."""
+    cls = scene.face_class.copy()
+    tex = None if scene.face_texture is None else scene.face_texture.copy()
+    for c in changes:
+        cls[c.face] = scene.class_set.id(c.new_class)
+        if tex is not None:
+            tex[c.face] = -1
+    return Scene(scene.vertices_m, scene.faces, cls, scene.origin_m, scene.crs, scene.class_set, scene.face_object,
+                 scene.face_uv, tex, scene.label_textures, scene.name + "-updated")
+
+
+def write_obj(scene: Scene, path: str | Path) -> Path:
+    """``path`` (.obj) + sibling .mtl, class names as materials."""
+    return save_obj(scene, path)
+
+
+def _flatten(b, depth: int) -> list:
+    if depth == 1:
+        return list(b) if isinstance(b, list) else []
+    out = []
+    for x in b if isinstance(b, list) else []:
+        out.extend(_flatten(x, depth - 1))
+    return out
+
+
+def _reshape(flat: list, like, depth: int):
+    """``flat`` (one value per surface) in the nesting of boundaries ``like``."""
+    it = iter(flat)
+
+    def rec(b, d):
+        if d == 1:
+            return [next(it) for _ in b]
+        return [rec(x, d - 1) for x in b]
+
+    return rec(like, depth)
+
+
+def _lod_num(g) -> float:
+    try:
+        return float(g.get("lod"))
+    except (TypeError, ValueError):
+        return -1.0
+
+
+def _surface_index(doc: dict, scale: np.ndarray, trans: np.ndarray) -> tuple[dict, list]:
+    """vertex key -> surface numbers, and the surfaces as (object id, geometry index, surface index)."""
+    verts = np.asarray(doc.get("vertices") or [], dtype=np.float64).reshape(-1, 3) * scale + trans
+    keys = np.round(verts / _KEY_M).astype(np.int64)
+    by_vertex: dict[tuple, list[int]] = defaultdict(list)
+    surfaces: list[tuple[str, int, int]] = []
+    for oid, o in (doc.get("CityObjects") or {}).items():
+        geoms = o.get("geometry") if isinstance(o, dict) else None
+        if not isinstance(geoms, list) or not geoms:
+            continue
+        best = max(_lod_num(g) for g in geoms if isinstance(g, dict))
+        for gi, g in enumerate(geoms):
+            if not isinstance(g, dict) or g.get("type") not in _DEPTH or _lod_num(g) != best:
+                continue
+            for si, surf in enumerate(_flatten(g.get("boundaries"), _DEPTH[g["type"]])):
+                sid = len(surfaces)
+                surfaces.append((oid, gi, si))
+                idx = {int(i) for ring in surf if isinstance(ring, list) for i in ring if isinstance(i, int) and 0 <= i < len(keys)}
+                for i in idx:
+                    by_vertex[tuple(keys[i])].append(sid)
+    return by_vertex, surfaces
+
+
+def match_faces(doc: dict, scene: Scene) -> tuple[np.ndarray, list]:
+    """(F,) surface number per scene face (-1: none) and the surface list (see :func:`_surface_index`)."""
+    tf = doc.get("transform") or {}
+    scale = np.asarray(tf.get("scale", [1, 1, 1]), dtype=np.float64)
+    trans = np.asarray(tf.get("translate", [0, 0, 0]), dtype=np.float64)
+    by_vertex, surfaces = _surface_index(doc, scale, trans)
+    corners = np.round(scene.to_model(scene.vertices_m[scene.faces]) / _KEY_M).astype(np.int64)
+    out = np.full(scene.n_faces, -1, np.int64)
+    for f in range(scene.n_faces):
+        s = None
+        for c in corners[f]:
+            ids = by_vertex.get(tuple(c))
+            if not ids:
+                s = None
+                break
+            s = set(ids) if s is None else s & set(ids)
+            if not s:
+                break
+        if s:
+            out[f] = min(s)
+    return out, surfaces
+
+
+def write_cityjson(source: str | Path, scene: Scene, changes: list[Change], path: str | Path) -> dict:
+    """Write ``source`` (CityJSON) with the changed surfaces relabelled to ``path`` (atomically).
+
+    ``scene`` is the scene loaded from ``source`` (before the update; its faces are matched to
+    the file's surfaces).  Returns ``{"surfaces_changed": n, "faces_not_written": [...]}`` and
+    fills each change's ``surface`` with ``{"object": id, "geometry": i, "surface": j}``.
+    """
+    source = Path(source)
+    try:
+        doc = json.loads(source.read_text(encoding="utf-8-sig"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ModelError(f"{source}: cannot re-read the CityJSON input to write the update ({e})") from None
+    if not isinstance(doc, dict) or doc.get("type") != "CityJSON" or not isinstance(doc.get("CityObjects"), dict):
+        raise ModelError(f"{source}: not a CityJSON document (CityJSON Lines are written as OBJ only)")
+    face_surf, surfaces = match_faces(doc, scene)
+    n_tri = Counter(face_surf[face_surf >= 0].tolist())
+    per_surface: dict[int, list[Change]] = defaultdict(list)
+    not_written = []
+    for c in changes:
+        s = int(face_surf[c.face])
+        if s < 0:
+            not_written.append(c.face)
+            continue
+        oid, gi, si = surfaces[s]
+        c.surface = {"object": oid, "geometry": gi, "surface": si}
+        per_surface[s].append(c)
+    app = doc.setdefault("appearance", {})
+    mats = app.setdefault("materials", [])
+    mat_index = {m.get("name"): i for i, m in enumerate(mats) if isinstance(m, dict)}
+    cs = scene.class_set
+
+    def material_for(name: str) -> int:
+        if name not in mat_index:
+            r, g, b = (v / 255.0 for v in cs.colors_rgb[cs.id(name)])
+            mats.append({"name": name, "diffuseColor": [round(r, 4), round(g, 4), round(b, 4)]})
+            mat_index[name] = len(mats) - 1
+        return mat_index[name]
+
+    by_geom: dict[tuple[str, int], dict[int, tuple[str, str]]] = defaultdict(dict)
+    for s, cl in per_surface.items():
+        if 2 * len(cl) < n_tri[s]:
+            continue
+        new = Counter(c.new_class for c in cl).most_common(1)[0][0]
+        oid, gi, si = surfaces[s]
+        by_geom[(oid, gi)][si] = (new, cl[0].old_class)
+    for (oid, gi), surf_new in by_geom.items():
+        g = doc["CityObjects"][oid]["geometry"][gi]
+        depth = _DEPTH[g["type"]]
+        n_s = len(_flatten(g["boundaries"], depth))
+        old = g.get("material") if isinstance(g.get("material"), dict) else {}
+        base = [None] * n_s
+        if old:
+            first = old[next(iter(old))]
+            if isinstance(first, dict) and "value" in first:
+                base = [first["value"]] * n_s
+            elif isinstance(first, dict) and "values" in first:
+                fl = _flatten(first["values"], depth)
+                if len(fl) == n_s:
+                    base = fl
+        vals = list(base)
+        for si, (new, _) in surf_new.items():
+            vals[si] = material_for(new)
+        g["material"] = {THEME: {"values": _reshape(vals, g["boundaries"], depth)},
+                         **{k: v for k, v in old.items() if k != THEME}}
+        sem = g.get("semantics")
+        if isinstance(sem, dict) and isinstance(sem.get("surfaces"), list) and sem.get("values") is not None:
+            sv = _flatten(sem["values"], depth)
+            if len(sv) == n_s:
+                for si, (new, prev) in surf_new.items():
+                    so = copy.deepcopy(sem["surfaces"][sv[si]]) if isinstance(sv[si], int) else {"type": "WallSurface"}
+                    so["semvps_class"], so["semvps_previous_class"] = new, prev
+                    sem["surfaces"].append(so)
+                    sv[si] = len(sem["surfaces"]) - 1
+                sem["values"] = _reshape(sv, g["boundaries"], depth)
+    atomic_write_text(path, json.dumps(doc, separators=(",", ":")))
+    return {"surfaces_changed": sum(len(v) for v in by_geom.values()), "faces_not_written": sorted(not_written)}
