@@ -142,7 +142,8 @@ def main() -> None:
             "bytes_per_position": {"0.25deg_with_1_2_4deg_levels": b25.bytes_per_position,
                                    "0.5deg_with_1_2_4deg_levels": builds[0.5].bytes_per_position},
             "read_panoramas_per_s_cold": {"random_batches_of_32": {"level0_0.25deg": read0, "level2_2deg": read2},
-                                          f"disc_{disc:g}m": {"n": int(len(db.within(CENTER, disc))), "level0_0.25deg": read0d, "level2_2deg": read2d}},
+                                          f"disc_{disc:g}m": {"n": int(len(db.within(CENTER, disc))),
+                                                              "level0_0.25deg": read0d, "level2_2deg": read2d}},
             "paper_case_40m_disc": {
                 "n_grid_nodes": int(len(plan40.nodes_ij)), "n_positions": n40, "extrapolated": extrap,
                 "build_seconds_0.25deg": t40,

@@ -43,8 +43,10 @@ def main() -> None:
             t_fast, _ = median_time(lambda: s.score_many(cands), repeat=5)
             t_ref, _ = median_time(lambda: [(dice(q, c, 6), jaccard(q, c, 6), boundary_f1(q, c, 6)) for c in cands[:4]], repeat=3)
             fast_ms, ref_ms = 1e3 * t_fast / len(cands), 1e3 * t_ref / 4
-            scorer_rows[f"{w}x{h}"] = {"query_scorer_ms_per_candidate": fast_ms, "functions_ms_per_candidate": ref_ms, "ratio_functions_over_scorer": ref_ms / fast_ms}
-            print(f"exact scorer {w}x{h}: QueryScorer {fast_ms:.2f} ms/candidate, dice+jaccard+bf functions {ref_ms:.2f} ms -> {ref_ms / fast_ms:.1f}x")
+            scorer_rows[f"{w}x{h}"] = {"query_scorer_ms_per_candidate": fast_ms, "functions_ms_per_candidate": ref_ms,
+                                       "ratio_functions_over_scorer": ref_ms / fast_ms}
+            print(f"exact scorer {w}x{h}: QueryScorer {fast_ms:.2f} ms/candidate, "
+                  f"dice+jaccard+bf functions {ref_ms:.2f} ms -> {ref_ms / fast_ms:.1f}x")
         out["exact_scorer"] = scorer_rows
         render_rows = {}
         for w, h in ((720, 360), (1440, 720)):
@@ -58,8 +60,10 @@ def main() -> None:
         lut = perspective_lut(k, Pose(pos, 33.0).world_from_camera, 720, 1440)
         t_gather, _ = median_time(lambda: lut.sample(pano), repeat=20)
         t_direct, _ = median_time(lambda: rc.perspective(Pose(pos, 33.0), k), repeat=10)
-        out["candidate_image_250x188"] = {"lut_gather_ms": 1e3 * t_gather, "direct_raycast_ms": 1e3 * t_direct, "ratio_direct_over_gather": t_direct / t_gather}
-        print(f"candidate image 250x188: LUT gather {1e3 * t_gather:.2f} ms, direct ray cast {1e3 * t_direct:.2f} ms -> {t_direct / t_gather:.1f}x")
+        out["candidate_image_250x188"] = {"lut_gather_ms": 1e3 * t_gather, "direct_raycast_ms": 1e3 * t_direct,
+                                          "ratio_direct_over_gather": t_direct / t_gather}
+        print(f"candidate image 250x188: LUT gather {1e3 * t_gather:.2f} ms, "
+              f"direct ray cast {1e3 * t_direct:.2f} ms -> {t_direct / t_gather:.1f}x")
     p = write_json("exact_scorer", out)
     print(f"wrote {p}")
 

@@ -66,7 +66,8 @@ def _arr_pose(a) -> Pose:
 
 
 def _errors(p: Pose, truth: Pose) -> tuple[float, float]:
-    return float(np.hypot(p.position_m[0] - truth.position_m[0], p.position_m[1] - truth.position_m[1])), abs(float(wrap_deg(p.yaw_deg - truth.yaw_deg)))
+    return (float(np.hypot(p.position_m[0] - truth.position_m[0], p.position_m[1] - truth.position_m[1])),
+            abs(float(wrap_deg(p.yaw_deg - truth.yaw_deg))))
 
 
 def exhaustive_case(i: int, cities: dict, preset: SearchPreset, pano_res_deg: float, cache: Path | None, n_cities: int):
@@ -100,7 +101,8 @@ def exhaustive_case(i: int, cities: dict, preset: SearchPreset, pano_res_deg: fl
     exact_s = time.perf_counter() - t
     panos = {H: prov.panoramas(c.positions_m, H)}
     out = dict(scenario=scenario, city_seed=city_seed, q=q, k=k, c=c, truth=case.truth, prior=case.prior, ex_scores=ex.scores,
-               ex_lik=ex.likelihood, ex_best=(ex.best_position_index, ex.best_rotation_index), exact_s=exact_s, model_rc=model_rc, panos=panos)
+               ex_lik=ex.likelihood, ex_best=(ex.best_position_index, ex.best_rotation_index), exact_s=exact_s, model_rc=model_rc,
+               panos=panos)
     if f is not None:
         f.parent.mkdir(parents=True, exist_ok=True)
         tmp = f.with_suffix(".tmp.npz")
@@ -133,7 +135,8 @@ def compare(case: dict, schedule: FastSchedule, top_k: int | None, pano_res_deg:
     st = fr.stage
     agree = float(np.abs(fr.scores[st == 3] - case["ex_scores"][st == 3]).max())
     row = {
-        "scenario": case["scenario"], "city_seed": case["city_seed"], "positions": int(len(c.positions_m)), "candidates": int(c.n_candidates),
+        "scenario": case["scenario"], "city_seed": case["city_seed"],
+        "positions": int(len(c.positions_m)), "candidates": int(c.n_candidates),
         "same": bool((fp, frr) == (ep, er)), "grid_steps_off": dpos, "yaw_off_deg": dyaw,
         "exact_lik_best": float(ex_lik[ep, er]), "exact_lik_of_fast_pick": float(ex_lik[fp, frr]),
         "argmax_reached_fine": bool(st[ep, er] >= 2), "argmax_reranked": bool(st[ep, er] == 3),

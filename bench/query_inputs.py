@@ -150,7 +150,8 @@ def main() -> None:
           f"mean {v['mean_m']:.2f} m (median {v['median_m']:.2f}), as others mean {o['mean_m']:.2f} m (median {o['median_m']:.2f}); "
           f"ratio others/void {o['mean_m'] / max(v['mean_m'], 1e-9):.2f}")
     p, n = out["camera_phone_1000x750_120deg"], out["camera_narrow_2464x2056_f2380"]
-    print(f"cameras: phone 1000x750/120° mean {p['mean_m']:.2f} m, {p['mean_yaw_deg']:.2f}°; narrow 2464x2056 f=2380 mean {n['mean_m']:.2f} m, {n['mean_yaw_deg']:.2f}°")
+    print(f"cameras: phone 1000x750/120° mean {p['mean_m']:.2f} m, {p['mean_yaw_deg']:.2f}°; "
+          f"narrow 2464x2056 f=2380 mean {n['mean_m']:.2f} m, {n['mean_yaw_deg']:.2f}°")
     print(f"wrote {write_json('query_inputs', out)}")
 
 

@@ -336,7 +336,8 @@ def main() -> None:
     if res["session_filtered_error_m"]:
         print(f"filtered position error p50 {res['session_filtered_error_m']['p50']:.2f} m, "
               f"p95 {res['session_filtered_error_m']['p95']:.2f} m")
-    print(f"server RSS {before['rss_mb']:.0f} -> {after['rss_mb']:.0f} MB ({res['server_rss_growth_mb']:+.1f} MB), peak {after['peak_rss_mb']:.0f} MB")
+    print(f"server RSS {before['rss_mb']:.0f} -> {after['rss_mb']:.0f} MB ({res['server_rss_growth_mb']:+.1f} MB), "
+          f"peak {after['peak_rss_mb']:.0f} MB")
     for e in errors_seen:
         print("  error:", e)
     print(f"wrote {path}")

@@ -53,10 +53,15 @@ def wall_with_window():
 def model(version="2.0", appearance="", extra_members="", srs_on_envelope=True):
     o, h, win = wall_with_window()
     env = ('<gml:boundedBy><gml:Envelope srsName="urn:ogc:def:crs,crs:EPSG::31467,crs:EPSG::5783" srsDimension="3">'
-           f'<gml:lowerCorner>{X} {Y} 0</gml:lowerCorner><gml:upperCorner>{X + 10} {Y + 10} 8</gml:upperCorner></gml:Envelope></gml:boundedBy>'
+           f'<gml:lowerCorner>{X} {Y} 0</gml:lowerCorner><gml:upperCorner>{X + 10} {Y + 10} 8</gml:upperCorner>'
+           '</gml:Envelope></gml:boundedBy>'
            if srs_on_envelope else "")
     roof = [(X, Y, 6), (X + 10, Y, 6), (X + 10, Y + 10, 6), (X, Y + 10, 6)]
     srs = '' if srs_on_envelope else ' srsName="EPSG:31467"'
+    wall_ms = (f'<bldg:lod2MultiSurface><gml:MultiSurface gml:id="wallms"{srs}><gml:surfaceMember>{poly("wall", o, [h])}'
+               '</gml:surfaceMember></gml:MultiSurface></bldg:lod2MultiSurface>')
+    closure = ms(2, poly("closure", [(X, Y + 10, 0), (X + 10, Y + 10, 0), (X + 10, Y + 10, 6), (X, Y + 10, 6)]))
+    room = ms(4, poly("room", [(X + 1, Y + 1, 1), (X + 2, Y + 1, 1), (X + 2, Y + 2, 1)]))
     building = f"""
   <core:cityObjectMember>
     <bldg:Building gml:id="B1">
@@ -64,12 +69,12 @@ def model(version="2.0", appearance="", extra_members="", srs_on_envelope=True):
         <gml:surfaceMember xlink:href="#wall"/><gml:surfaceMember xlink:href="#roof"/>
       </gml:CompositeSurface></gml:exterior></gml:Solid></bldg:lod2Solid>
       <bldg:boundedBy><bldg:WallSurface gml:id="W1">
-        <bldg:lod2MultiSurface><gml:MultiSurface gml:id="wallms"{srs}><gml:surfaceMember>{poly("wall", o, [h])}</gml:surfaceMember></gml:MultiSurface></bldg:lod2MultiSurface>
+        {wall_ms}
         <bldg:opening><bldg:Window gml:id="Win1">{ms(2, poly("win", win, use_pos=True))}</bldg:Window></bldg:opening>
       </bldg:WallSurface></bldg:boundedBy>
       <bldg:boundedBy><bldg:RoofSurface gml:id="R1">{ms(2, poly("roof", roof))}</bldg:RoofSurface></bldg:boundedBy>
-      <bldg:boundedBy><bldg:ClosureSurface gml:id="C1">{ms(2, poly("closure", [(X, Y + 10, 0), (X + 10, Y + 10, 0), (X + 10, Y + 10, 6), (X, Y + 10, 6)]))}</bldg:ClosureSurface></bldg:boundedBy>
-      <bldg:interiorRoom><bldg:Room>{ms(4, poly("room", [(X + 1, Y + 1, 1), (X + 2, Y + 1, 1), (X + 2, Y + 2, 1)]))}</bldg:Room></bldg:interiorRoom>
+      <bldg:boundedBy><bldg:ClosureSurface gml:id="C1">{closure}</bldg:ClosureSurface></bldg:boundedBy>
+      <bldg:interiorRoom><bldg:Room>{room}</bldg:Room></bldg:interiorRoom>
     </bldg:Building>
   </core:cityObjectMember>"""
     return f"""<?xml version="1.0" encoding="UTF-8"?>
@@ -176,10 +181,12 @@ def test_implicit_vegetation_forward_template(tmp_path):
 
 def test_lod_selection_citygml(tmp_path):
     o, h, win = wall_with_window()
+    w1 = ms(1, poly("w1", [(X, Y + 50, 0), (X + 5, Y + 50, 0), (X + 5, Y + 50, 5)]))
+    w3 = ms(3, poly("w3", [(X, Y + 50, 0), (X + 5, Y + 50, 0), (X + 5, Y + 50, 9)]))
     extra = f"""
   <core:cityObjectMember><bldg:Building gml:id="B2">
-    <bldg:boundedBy><bldg:WallSurface>{ms(1, poly("w1", [(X, Y + 50, 0), (X + 5, Y + 50, 0), (X + 5, Y + 50, 5)]))}</bldg:WallSurface></bldg:boundedBy>
-    <bldg:boundedBy><bldg:WallSurface>{ms(3, poly("w3", [(X, Y + 50, 0), (X + 5, Y + 50, 0), (X + 5, Y + 50, 9)]))}</bldg:WallSurface></bldg:boundedBy>
+    <bldg:boundedBy><bldg:WallSurface>{w1}</bldg:WallSurface></bldg:boundedBy>
+    <bldg:boundedBy><bldg:WallSurface>{w3}</bldg:WallSurface></bldg:boundedBy>
   </bldg:Building></core:cityObjectMember>"""
     p = tmp_path / "b.gml"
     p.write_text(model(extra_members=extra))

@@ -98,11 +98,14 @@ def test_multisolid_compositesurface_and_hole(tmp_path):
          "metadata": {"referenceSystem": "EPSG:7415"},
          "CityObjects": {
              "ms": {"type": "Building", "geometry": [{"type": "MultiSolid", "lod": "2", "boundaries": [[s1], [s2]],
-                                                      "semantics": {"surfaces": [{"type": "WallSurface"}], "values": [[[0] * 6], [[0] * 6]]}}]},
+                                                      "semantics": {"surfaces": [{"type": "WallSurface"}],
+                                                                    "values": [[[0] * 6], [[0] * 6]]}}]},
              "w": {"type": "Building", "geometry": [{"type": "CompositeSurface", "lod": "3",
-                                                     "boundaries": [[[base + 0, base + 1, base + 2, base + 3], [base + 4, base + 5, base + 6, base + 7]],
+                                                     "boundaries": [[[base + 0, base + 1, base + 2, base + 3],
+                                                                     [base + 4, base + 5, base + 6, base + 7]],
                                                                     [[base + 7, base + 6, base + 5, base + 4]]],
-                                                     "semantics": {"surfaces": [{"type": "WallSurface"}, {"type": "Window"}], "values": [0, 1]}}]}},
+                                                     "semantics": {"surfaces": [{"type": "WallSurface"}, {"type": "Window"}],
+                                                                   "values": [0, 1]}}]}},
          "vertices": v1 + v2 + wall}
     m = load_model(_save(tmp_path, d))
     r = m.report
@@ -130,7 +133,8 @@ def test_material_theme_and_names(tmp_path):
     s = m.scene
     b = s.face_object == m.report.object_ids.index("b1")
     c = s.triangles_m()[b].mean(axis=1)
-    vertical = np.abs(np.cross(s.triangles_m()[b][:, 1] - s.triangles_m()[b][:, 0], s.triangles_m()[b][:, 2] - s.triangles_m()[b][:, 0])[:, 2]) < 1e-9
+    vertical = np.abs(np.cross(s.triangles_m()[b][:, 1] - s.triangles_m()[b][:, 0],
+                               s.triangles_m()[b][:, 2] - s.triangles_m()[b][:, 0])[:, 2]) < 1e-9
     assert set(s.face_class[b][vertical].tolist()) == {METAL}
     assert set(s.face_class[b][~vertical].tolist()) == {STONE}
     # a second theme chosen through the rules

@@ -34,7 +34,8 @@ def _doc():
                 "texture": {"visual": {"values": [[[[None]], [[0, 0, 1, 2, 3]], [[None]], [[None]], [[None]], [[None]]]]}},
             }]},
             "tree": {"type": "SolitaryVegetationObject", "geometry": [
-                {"type": "GeometryInstance", "template": 0, "boundaries": [8], "transformationMatrix": [2, 0, 0, 0, 0, 2, 0, 0, 0, 0, 2, 0, 0, 0, 0, 1]}]},
+                {"type": "GeometryInstance", "template": 0, "boundaries": [8],
+                 "transformationMatrix": [2, 0, 0, 0, 0, 2, 0, 0, 0, 0, 2, 0, 0, 0, 0, 1]}]},
         },
         "vertices": [[0, 0, 0], [1000, 0, 0], [1000, 1000, 0], [0, 1000, 0], [0, 0, 800], [1000, 0, 800], [1000, 1000, 800],
                      [0, 1000, 800], [3000, 3000, 0]],

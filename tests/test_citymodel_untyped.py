@@ -150,7 +150,7 @@ def test_synthetic_city_obj_without_mtl(tmp_path):
     bare = tmp_path / "street_bare.obj"
     bare.write_text("\n".join(lines) + "\n")
     m = load_model(bare, crs="local")
-    s, r = m.scene, m.report
+    r = m.report
     assert not r.ground_added
     assert r.area_per_class_m2["glass"] == 0 and r.area_per_class_m2["metal"] == 0
     # the original model's vertical faces (walls, whatever their material) are the stone area

@@ -82,7 +82,9 @@ def test_query_source_without_foliage_renders_model_foliage_void():
 
 
 def test_no_class_in_common_but_sky_is_an_error_naming_both_class_sets():
-    with pytest.raises(ClassCompatibilityError, match=r"model \(class set 'materials'.*others.*query \(class set 'materials'.*foliage.*no class in common except sky"):
+    with pytest.raises(ClassCompatibilityError,
+                       match=r"model \(class set 'materials'.*others.*query \(class set 'materials'.*foliage"
+                             r".*no class in common except sky"):
         resolve_classes({"others": 100.0}, _query([SKY, FOLIAGE]), MATERIALS)
     with pytest.raises(ValueError):  # a ValueError subclass
         resolve_classes({"foliage": 100.0}, _query([SKY, OTHERS]), MATERIALS, query_classes=["sky", "others"])

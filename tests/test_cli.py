@@ -38,7 +38,8 @@ def test_render_then_localize_roundtrip(tmp_path):
     xy = city.sample_street_position(np.random.default_rng(1), margin_m=4.0)
     e, n = city.model.to_model(np.array([xy[0], xy[1], 0.0]))[:2]
     q = tmp_path / "q.png"
-    r = run("render", "synthetic:street:2", "--position", f"{e},{n}", "--yaw-deg", "40", "--camera", "fov_deg=120,width=400,height=300", "--out", q)
+    r = run("render", "synthetic:street:2", "--position", f"{e},{n}", "--yaw-deg", "40",
+            "--camera", "fov_deg=120,width=400,height=300", "--out", q)
     assert r.exit_code == 0, r.output
     rgb = np.asarray(Image.open(q))
     assert rgb.shape == (300, 400, 3)
@@ -69,16 +70,25 @@ def query_png(tmp_path):
     "args, message",
     [
         (["demo", "--preset", "nope"], "--preset nope: unknown"),
-        (["localize", "--model", "synthetic:street:0", "--query", "{q}", "--prior-position", "836000,818500", "--prior-accuracy-m", "0", "--json", "{t}/o.json"], "--prior-accuracy-m must be a finite number > 0 m"),
-        (["localize", "--model", "synthetic:street:0", "--query", "{q}", "--prior-position", "836000,818500", "--prior-accuracy-m", "nan", "--json", "{t}/o.json"], "--prior-accuracy-m"),
-        (["localize", "--model", "synthetic:street:0", "--query", "{q}", "--prior-position", "836000,818500", "--prior-accuracy-m", "20000", "--json", "{t}/o.json"], "--prior-accuracy-m = 20000 m is absurd"),
-        (["localize", "--model", "synthetic:street:0", "--query", "{q}", "--prior-position", "836000,818500", "--prior-yaw-accuracy-deg", "-3", "--json", "{t}/o.json"], "--prior-yaw-accuracy-deg"),
+        (["localize", "--model", "synthetic:street:0", "--query", "{q}", "--prior-position", "836000,818500",
+          "--prior-accuracy-m", "0", "--json", "{t}/o.json"], "--prior-accuracy-m must be a finite number > 0 m"),
+        (["localize", "--model", "synthetic:street:0", "--query", "{q}", "--prior-position", "836000,818500",
+          "--prior-accuracy-m", "nan", "--json", "{t}/o.json"], "--prior-accuracy-m"),
+        (["localize", "--model", "synthetic:street:0", "--query", "{q}", "--prior-position", "836000,818500",
+          "--prior-accuracy-m", "20000", "--json", "{t}/o.json"], "--prior-accuracy-m = 20000 m is absurd"),
+        (["localize", "--model", "synthetic:street:0", "--query", "{q}", "--prior-position", "836000,818500",
+          "--prior-yaw-accuracy-deg", "-3", "--json", "{t}/o.json"], "--prior-yaw-accuracy-deg"),
         (["demo", "--scenario", "desert"], "desert"),
-        (["localize", "--model", "synthetic:street:0", "--query", "{q}", "--prior-position", "1e7,1e7", "--prior-yaw-deg", "0", "--json", "{t}/o.json"], "outside the scene"),
-        (["localize", "--model", "synthetic:street:0", "--query", "{q}", "--prior-position", "836000,818500", "--prior-yaw-deg", "nan", "--json", "{t}/o.json"], "--prior-yaw-deg"),
-        (["localize", "--model", "synthetic:street:0", "--query", "{q}", "--prior-position", "836000,818500", "--prior-yaw-deg", "0", "--camera", "fov_deg=120,width=100,height=100", "--json", "{t}/o.json"], "100x100"),
-        (["localize", "--model", "synthetic:street:0", "--query", "{bad}", "--prior-position", "836000,818500", "--prior-yaw-deg", "0", "--json", "{t}/o.json"], "(7, 7, 7)"),
-        (["localize", "--model", "missing.obj", "--query", "{q}", "--prior-position", "1,2", "--prior-yaw-deg", "0", "--json", "{t}/o.json"], "missing.obj"),
+        (["localize", "--model", "synthetic:street:0", "--query", "{q}", "--prior-position", "1e7,1e7",
+          "--prior-yaw-deg", "0", "--json", "{t}/o.json"], "outside the scene"),
+        (["localize", "--model", "synthetic:street:0", "--query", "{q}", "--prior-position", "836000,818500",
+          "--prior-yaw-deg", "nan", "--json", "{t}/o.json"], "--prior-yaw-deg"),
+        (["localize", "--model", "synthetic:street:0", "--query", "{q}", "--prior-position", "836000,818500",
+          "--prior-yaw-deg", "0", "--camera", "fov_deg=120,width=100,height=100", "--json", "{t}/o.json"], "100x100"),
+        (["localize", "--model", "synthetic:street:0", "--query", "{bad}", "--prior-position", "836000,818500",
+          "--prior-yaw-deg", "0", "--json", "{t}/o.json"], "(7, 7, 7)"),
+        (["localize", "--model", "missing.obj", "--query", "{q}", "--prior-position", "1,2",
+          "--prior-yaw-deg", "0", "--json", "{t}/o.json"], "missing.obj"),
         (["render", "synthetic:street:0", "--position", "a,b", "--out", "{t}/x.png"], "--position"),
     ],
 )

@@ -220,7 +220,10 @@ def test_candidates_from_db_match_make_candidates(small_db, caster):
     preset = SearchPreset("t", radius_m=1.5, spacing_m=1.0, yaw_range_deg=4.0, yaw_step_deg=2.0)
     c = candidates_from_db(db, prior, preset)
     ref = make_candidates(caster, prior, preset)
-    key = lambda ij, p: sorted(zip(map(tuple, ij.tolist()), map(tuple, np.round(p, 6).tolist())))
+
+    def key(ij, p):
+        return sorted(zip(map(tuple, ij.tolist()), map(tuple, np.round(p, 6).tolist())))
+
     assert key(c.grid_ij, c.positions_m) == key(ref.grid_ij, ref.positions_m)
     assert np.array_equal(c.yaw_deg, ref.yaw_deg) and c.n_dropped == ref.n_dropped
     with pytest.raises(DatabaseError, match="not a whole multiple"):

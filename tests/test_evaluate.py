@@ -145,7 +145,8 @@ def test_report_has_table_iii_and_vi_layout(tiny_run, tmp_path):
     s = summarize(r.records, r.config)
     t3 = table_iii_markdown(s).splitlines()
     assert t3[0].startswith("| scenario | VPS combined (eq. 20) | combined, paper's fixed space (40 m, ±30°) | "
-                            "combined, stated accuracy 2x too optimistic | Dice only | Jaccard only | BF only | Skyline matching [21] | GNSS/IMU prior")
+                            "combined, stated accuracy 2x too optimistic | Dice only | Jaccard only | BF only | "
+                            "Skyline matching [21] | GNSS/IMU prior")
     assert "paper: combined" in t3[0]
     assert t3[2].startswith("| street (Loc. 2) (n=2) |") and "| 1.97 |" in t3[2]
     assert t3[3].startswith("| all (n=2) |")

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from semvps.camera import Intrinsics, parse_camera
-from semvps.frames import Pose, azimuth_elevation_from_dirs, dirs_from_azimuth_elevation, world_from_camera_rotation, yaw_pitch_roll_from_rotation
+from semvps.frames import (Pose, azimuth_elevation_from_dirs, dirs_from_azimuth_elevation, world_from_camera_rotation,
+                           yaw_pitch_roll_from_rotation)
 
 rng = np.random.default_rng(0)
 

@@ -1,4 +1,3 @@
-import math
 
 import numpy as np
 import pytest
@@ -9,7 +8,6 @@ from semvps.citymodel.scene import Scene
 from semvps.frames import Pose, dirs_from_azimuth_elevation
 from semvps.render import RayCaster
 
-from conftest import box_scene
 
 
 def test_camera_in_a_box_sees_known_labels_and_ranges(box):

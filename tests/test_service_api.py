@@ -271,7 +271,8 @@ def _mut(fn):
         imageBytes=base64.b64encode(png_bytes(query_case()[0])[:200]).decode()), "invalid_image"),
     ("no geolocation", lambda b: b["sensorReadings"].update(geolocationReadings=[]), "invalid_request"),
     ("no camera reading", lambda b: b["sensorReadings"].update(cameraReadings=[]), "invalid_request"),
-    ("two camera readings", lambda b: b["sensorReadings"].update(cameraReadings=b["sensorReadings"]["cameraReadings"] * 2), "invalid_request"),
+    ("two camera readings", lambda b: b["sensorReadings"].update(
+        cameraReadings=b["sensorReadings"]["cameraReadings"] * 2), "invalid_request"),
     ("preset not allowed", lambda b: b.update(preset="paper-full"), "preset_not_allowed"),
     ("unknown preset", lambda b: b.update(preset="huge"), "preset_not_allowed"),
     ("latitude > 90", lambda b: b["sensorReadings"]["geolocationReadings"][0].update(latitude=91), "invalid_request"),
@@ -281,10 +282,13 @@ def _mut(fn):
     ("sensor type mismatch", lambda b: b["sensorReadings"]["cameraReadings"][0].update(sensorId="gnss"), "sensor_type_mismatch"),
     ("size mismatch", lambda b: b["sensorReadings"]["cameraReadings"][0].update(size=[10, 10]), "size_mismatch"),
     ("wrong param count", lambda b: b["sensorReadings"]["cameraReadings"][0]["params"].update(modelParams=[1, 2]), "invalid_camera"),
-    ("negative focal", lambda b: b["sensorReadings"]["cameraReadings"][0]["params"].update(modelParams=[-100, 100, 100, 75]), "invalid_camera"),
-    ("tiny focal", lambda b: b["sensorReadings"]["cameraReadings"][0]["params"].update(modelParams=[1e-6, 1e-6, 100, 75]), "invalid_camera"),
+    ("negative focal", lambda b: b["sensorReadings"]["cameraReadings"][0]["params"].update(
+        modelParams=[-100, 100, 100, 75]), "invalid_camera"),
+    ("tiny focal", lambda b: b["sensorReadings"]["cameraReadings"][0]["params"].update(
+        modelParams=[1e-6, 1e-6, 100, 75]), "invalid_camera"),
     ("unknown camera model", lambda b: b["sensorReadings"]["cameraReadings"][0]["params"].update(model="FISHEYE"), "unsupported_camera"),
-    ("rotated image", lambda b: b["sensorReadings"]["cameraReadings"][0].update(imageOrientation={"rotation": 90}), "unsupported_orientation"),
+    ("rotated image", lambda b: b["sensorReadings"]["cameraReadings"][0].update(
+        imageOrientation={"rotation": 90}), "unsupported_orientation"),
     ("photo without segmenter", lambda b: b.update(image_kind="photo"), "no_segmenter"),
     ("mapping-file palette", lambda b: b.update(palette="/etc/passwd"), "invalid_request"),
     ("invalid json", None, "invalid_request"),

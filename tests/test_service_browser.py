@@ -30,7 +30,8 @@ def _has(module: str) -> bool:
 
 def _chromium() -> str:
     in_ci = os.environ.get("CI", "").lower() == "true"
-    exe = os.environ.get("SEMVPS_CHROMIUM") or shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None)
+    exe = (os.environ.get("SEMVPS_CHROMIUM") or shutil.which("chromium")
+           or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None))
     try:
         import playwright.sync_api  # noqa: F401
     except ImportError:

@@ -4,7 +4,6 @@ to the working size."""
 
 from __future__ import annotations
 
-import io
 import socket
 import struct
 import time

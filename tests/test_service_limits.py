@@ -34,7 +34,8 @@ def test_queue_full_is_503_and_slow_search_is_504():
         def slow():
             with s.client() as c2:
                 t0 = time.monotonic()
-                out["r"] = c2.post("/v1/localize", json=geopose_request(preset="small", scorer="exact"))  # the exhaustive scorer: slow on purpose
+                # the exhaustive scorer: slow on purpose
+                out["r"] = c2.post("/v1/localize", json=geopose_request(preset="small", scorer="exact"))
                 out["t"] = time.monotonic() - t0
 
         th = threading.Thread(target=slow)

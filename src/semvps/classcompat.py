@@ -128,7 +128,8 @@ def _area_vector(model_class_area_m2, class_set: ClassSet) -> np.ndarray:
                 if k == "void":
                     continue
                 if k not in class_set.names:
-                    raise ValueError(f"model_class_area_m2: class {k!r} is not in class set {class_set.name!r} ({', '.join(class_set.names)})")
+                    raise ValueError(f"model_class_area_m2: class {k!r} is not in class set {class_set.name!r} "
+                                     f"({', '.join(class_set.names)})")
                 i = class_set.names.index(k)
             else:
                 i = int(k)

@@ -9,9 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from .camera import Intrinsics
-from .citymodel.scene import Scene
 from .citymodel import synthetic
-from .classes import VOID
 from .frames import Pose, wrap_deg
 from .io import atomic_write_json
 from .api import Config, Localizer, Prior, get_config, scene_geo  # noqa: F401 (scene_geo: re-exported)
@@ -120,7 +118,8 @@ def run_demo(scenario: str = "street", seed: int = 0, out_dir: str | Path = "out
         if plots:
             err = horizontal_error_m(res.pose, case.truth)
             files["match"] = str(viz.plot_match(out / "match.png", res.query_labels, res.best_labels, city.model.class_set,
-                                                title=f"{scenario}: query from reality vs best candidate from the model (error {err:.1f} m, {yaw_error_deg(res.pose, case.truth):.1f}°)"))
+                                                title=f"{scenario}: query from reality vs best candidate from the model "
+                                                      f"(error {err:.1f} m, {yaw_error_deg(res.pose, case.truth):.1f}°)"))
             c = res.search.candidates
             vals = res.search.position_likelihood()
             off = np.asarray(case.truth.position_m[:2]) - np.asarray(case.prior.position_m[:2])

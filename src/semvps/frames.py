@@ -59,7 +59,7 @@ def world_from_camera_rotation(yaw_deg: float, pitch_deg: float, roll_deg: float
 def yaw_pitch_roll_from_rotation(world_from_camera: np.ndarray) -> tuple[float, float, float]:
     """Inverse of :func:`world_from_camera_rotation` (degrees; yaw in [-180, 180))."""
     R = np.asarray(world_from_camera, dtype=float)
-    right, down, forward = R[:, 0], R[:, 1], R[:, 2]
+    right, forward = R[:, 0], R[:, 2]
     pitch = math.degrees(math.asin(max(-1.0, min(1.0, forward[2]))))
     yaw = math.degrees(math.atan2(forward[0], forward[1]))
     yr = math.radians(yaw)

@@ -70,7 +70,8 @@ def metric_probabilities(scores: np.ndarray, params: LikelihoodParams = PAPER_TA
     return ndtr((s - mu) / sd)
 
 
-def likelihood(scores: np.ndarray, params: LikelihoodParams = PAPER_TABLE_I, metrics: tuple[str, ...] = ("dice", "jaccard", "bf")) -> np.ndarray:
+def likelihood(scores: np.ndarray, params: LikelihoodParams = PAPER_TABLE_I,
+               metrics: tuple[str, ...] = ("dice", "jaccard", "bf")) -> np.ndarray:
     """(N, 3) scores -> (N,) likelihood = product of the chosen metrics' CDFs (eq. 20)."""
     idx = {"dice": 0, "jaccard": 1, "bf": 2}
     bad = [m for m in metrics if m not in idx]

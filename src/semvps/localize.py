@@ -223,7 +223,8 @@ def localize(
         scores={"dice": float(s[0]), "jaccard": float(s[1]), "bf": float(s[2]), "likelihood": float(best_lik)},
         status=status, reason=reason, disagreement=disagreement,
         candidates_evaluated=int(cands.n_candidates), search=res, timing_s=timing,
-        preset=str(preset.name), query_labels=q_full if method != "skyline" else q, intrinsics=k, best_labels=img, scorer=scorer, grid_pose=grid_pose,
+        preset=str(preset.name), query_labels=q_full if method != "skyline" else q, intrinsics=k, best_labels=img, scorer=scorer,
+        grid_pose=grid_pose,
         uncertainty=unc, method=method,
     )
 

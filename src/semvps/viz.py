@@ -99,11 +99,13 @@ def plot_map(
         fig.colorbar(sc, ax=ax, fraction=0.046, pad=0.04, label=value_label)
     center = prior or truth or estimate
     L = 6.0
-    for pose, color, label, marker in ((truth, "#1a9641", "truth", "*"), (prior, "#d7191c", "prior (GNSS/IMU)", "o"), (estimate, "#2b83ba", "estimate", "X")):
+    for pose, color, label, marker in ((truth, "#1a9641", "truth", "*"), (prior, "#d7191c", "prior (GNSS/IMU)", "o"),
+                                       (estimate, "#2b83ba", "estimate", "X")):
         if pose is None:
             continue
         x, y = pose.position_m[0], pose.position_m[1]
-        ax.plot(x, y, marker=marker, color=color, markersize=13 if marker == "*" else 10, markeredgecolor="k", linestyle="none", label=label)
+        ax.plot(x, y, marker=marker, color=color, markersize=13 if marker == "*" else 10, markeredgecolor="k", linestyle="none",
+                label=label)
         yr = np.deg2rad(pose.yaw_deg)
         ax.annotate("", xy=(x + L * np.sin(yr), y + L * np.cos(yr)), xytext=(x, y), arrowprops=dict(arrowstyle="->", color=color, lw=2))
     if radius_m and center is not None:

@@ -58,7 +58,8 @@ class LabelCache:
             else:
                 if unknown:
                     n = sum(unknown.values())
-                    warnings.add("label-texture-colours", f"{where}: label texture {p}: {n} pixels of {len(unknown)} colours not in the palette (read as void)")
+                    warnings.add("label-texture-colours",
+                                 f"{where}: label texture {p}: {n} pixels of {len(unknown)} colours not in the palette (read as void)")
                 res = (len(self.textures), lab)
                 self.textures.append(lab)
                 self.paths.append(str(p))

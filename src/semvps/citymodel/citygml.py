@@ -229,7 +229,8 @@ def read(path: Path, rules, lod=None) -> PolygonSoup:
                 elif ln == "referencePoint":
                     in_refpoint += 1
                 elif ln == "libraryObject":
-                    soup.warnings.add("unsupported", f"{where}: object {root_name!r}: implicit geometry from a library object (external file) is not read")
+                    soup.warnings.add("unsupported",
+                                      f"{where}: object {root_name!r}: implicit geometry from a library object (external file) is not read")
                 elif ln == "Appearance":
                     appearance_theme.append("")
                 elif ln in ("X3DMaterial", "ParameterizedTexture", "GeoreferencedTexture"):
@@ -371,7 +372,8 @@ def read(path: Path, rules, lod=None) -> PolygonSoup:
     for mtx, ref, tid, (root, part, otype, lv, sem, ent) in instances:
         tpl = templates.get(tid) if tid else None
         if not tpl:
-            soup.warnings.add("missing-template", f"{where}: object {soup.objects[root] if root >= 0 else '?'!r}: implicit geometry template {tid!r} not found; skipped")
+            soup.warnings.add("missing-template", f"{where}: object {soup.objects[root] if root >= 0 else '?'!r}: "
+                                                  f"implicit geometry template {tid!r} not found; skipped")
             continue
         M = np.eye(4)
         if mtx is not None:
@@ -396,7 +398,8 @@ def read(path: Path, rules, lod=None) -> PolygonSoup:
         missing = {(p.root, p.part) for p in polys} - set(best)
         if missing:
             ex = soup.objects[next(iter(missing))[0]]
-            soup.warnings.add("lod-missing", f"{where}: {len(missing)} parts have no LoD {want_lod} (e.g. in {ex!r}); left out", len(missing))
+            soup.warnings.add("lod-missing", f"{where}: {len(missing)} parts have no LoD {want_lod} (e.g. in {ex!r}); left out",
+                              len(missing))
     sem_parts = {(p.root, p.part, p.lod) for p in polys if p.sem >= 0}
     lod_count: dict[int, set] = defaultdict(set)
     for (root, part), lv in best.items():

@@ -275,7 +275,8 @@ class _Reader:
                 else:
                     mat_ids = _nested(m.get("values"), depth)
                     if mat_ids is not None and len(mat_ids) != len(surfaces):
-                        soup.warnings.add("bad-material", f"{self.path}: object {oid!r}: material values do not match the surfaces; ignored")
+                        soup.warnings.add("bad-material",
+                                          f"{self.path}: object {oid!r}: material values do not match the surfaces; ignored")
                         mat_ids = None
         tex_vals = None
         tex = g.get("texture")
@@ -487,7 +488,9 @@ def read(path: Path, rules, lod=None) -> PolygonSoup:
 def _finish(r: _Reader, where: str) -> None:
     r.flush()
     if r.n_lod_missing:
-        r.soup.warnings.add("lod-missing", f"{where}: {r.n_lod_missing} objects have no LoD {r.lod} (e.g. {r.lod_missing_example!r}); left out", r.n_lod_missing)
+        r.soup.warnings.add("lod-missing",
+                            f"{where}: {r.n_lod_missing} objects have no LoD {r.lod} (e.g. {r.lod_missing_example!r}); left out",
+                            r.n_lod_missing)
 
 
 def _is_jsonl(text: str) -> bool:
@@ -507,7 +510,8 @@ def _read_jsonl(path: Path, text: str, rules, lod) -> PolygonSoup:
         raise ModelError(f"{where}: empty file")
     header = _load_json(path, lines[0], f"{where}: line 1")
     if not isinstance(header, dict) or header.get("type") != "CityJSON":
-        raise ModelError(f"{where}: line 1: type: expected a 'CityJSON' header, got {header.get('type') if isinstance(header, dict) else header!r:.50}")
+        raise ModelError(f"{where}: line 1: type: expected a 'CityJSON' header, "
+                         f"got {header.get('type') if isinstance(header, dict) else header!r:.50}")
     r = _Reader(path, rules, lod)
     soup = r.soup
     soup.version = str(header.get("version", ""))

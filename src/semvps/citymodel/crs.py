@@ -10,7 +10,8 @@ __all__ = ["resolve_crs"]
 
 _EPSG_RX = re.compile(r"EPSG[:/]+(?:[\d.]+[:/]+)?(\d+)", re.IGNORECASE)
 # German AdV CRS names (urn:adv:crs:ETRS89_UTM32*DE_DHHN2016_NH, ...), common in CityGML
-_ADV = {"ETRS89_UTM32": 25832, "ETRS89_UTM33": 25833, "DE_DHDN_3GK2": 31466, "DE_DHDN_3GK3": 31467, "DE_DHDN_3GK4": 31468, "DE_DHDN_3GK5": 31469}
+_ADV = {"ETRS89_UTM32": 25832, "ETRS89_UTM33": 25833,
+        "DE_DHDN_3GK2": 31466, "DE_DHDN_3GK3": 31467, "DE_DHDN_3GK4": 31468, "DE_DHDN_3GK5": 31469}
 
 
 def resolve_crs(value: str, where: str) -> str:

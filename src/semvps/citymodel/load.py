@@ -241,7 +241,9 @@ def load_model(paths, crs: str | None = None, lod=None, rules=None, bbox_m=None,
             hi = np.maximum(hi, P.max(0))
     if not np.all(np.isfinite(lo)):
         detail = "; ".join(packs[0].soup.warnings.lines()[:3]) if packs else ""
-        raise ModelError(f"{', '.join(map(str, files))}: no usable surfaces" + (" inside bbox_m" if box is not None else "") + (f" ({detail})" if detail else ""))
+        raise ModelError(f"{', '.join(map(str, files))}: no usable surfaces"
+                         + (" inside bbox_m" if box is not None else "")
+                         + (f" ({detail})" if detail else ""))
     origin = choose_origin(lo, hi)
     cache = LabelCache(rules)
     parts = []

@@ -33,7 +33,8 @@ def _obj_textures(path: Path) -> dict[str, str]:
     out: dict[str, str] = {}
     try:
         with open(path, "rb") as f:
-            libs = [ln.split(None, 1)[1].strip() for ln in (x.decode("utf-8", "replace") for x in f) if ln.startswith("mtllib") and len(ln.split(None, 1)) == 2]
+            libs = [ln.split(None, 1)[1].strip() for ln in (x.decode("utf-8", "replace") for x in f)
+                    if ln.startswith("mtllib") and len(ln.split(None, 1)) == 2]
     except OSError:
         return out
     for lib in libs:

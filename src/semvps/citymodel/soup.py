@@ -160,7 +160,8 @@ class PolygonSoup:
             missing = not p.is_file()
             self.texture_missing.append(missing)
             if missing:
-                self.warnings.add("missing-texture", f"{self.path}: " + (f"object {obj!r}: " if obj else "") + f"texture {ref!r} not found ({p})")
+                self.warnings.add("missing-texture",
+                                  f"{self.path}: " + (f"object {obj!r}: " if obj else "") + f"texture {ref!r} not found ({p})")
         return i
 
     def new_entity(self) -> int:
@@ -271,7 +272,8 @@ class PolygonSoup:
     def _flush(self) -> None:
         if not self._pn:
             return
-        self._blocks.append({k: np.asarray(getattr(self, "_" + k), dtype=np.int64) for k in ("rv", "ruv", "rl", "pn", "po", "pt", "ps", "pe", "pm", "px", "pg")})
+        self._blocks.append({k: np.asarray(getattr(self, "_" + k), dtype=np.int64)
+                             for k in ("rv", "ruv", "rl", "pn", "po", "pt", "ps", "pe", "pm", "px", "pg")})
         self._reset_lists()
 
     @property

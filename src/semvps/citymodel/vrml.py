@@ -27,8 +27,9 @@ Numeric arrays (``point [...]``, ``coordIndex [...]``) are parsed in one numpy c
 so time is linear in the file size. VRML is Y-up: coordinates are turned into the Z-up
 model frame (x, y, z) -> (x, -z, y) unless the rules say ``up_axis_vrml = "z"``.
 Object ids: the top-level nodes (a building per file, as Hong Kong's), or the children of
-a single top-level group of groups (a tile of buildings), named by their DEF names. Names used by the rules: texture file name, Material / Appearance DEF
-names, then the DEF names of the Shape, its geometry and the enclosing nodes.
+a single top-level group of groups (a tile of buildings), named by their DEF names.
+Names used by the rules: texture file name, Material / Appearance DEF names, then the
+DEF names of the Shape, its geometry and the enclosing nodes.
 """
 
 from __future__ import annotations
@@ -180,7 +181,8 @@ class _Parser:
                 raise self.error(f"USE: expected a name, got {name!r}", p2)
             node = self.defs.get(name)
             if node is None:
-                self.warnings.append(f"{self.where}: line {self.text.count(chr(10), 0, p2) + 1}: USE {name!r} of an undefined name; ignored")
+                self.warnings.append(f"{self.where}: line {self.text.count(chr(10), 0, p2) + 1}: "
+                                     f"USE {name!r} of an undefined name; ignored")
             return node
         name = None
         if v == "DEF":
@@ -452,7 +454,8 @@ class _Walker:
             return
         if geo.type != "IndexedFaceSet":
             if geo.type not in ("IndexedLineSet", "PointSet", "Text"):
-                soup.warnings.add("vrml-geometry", f"{self.where}: object {soup.objects[obj]!r}: {geo.type} geometry is not read (only IndexedFaceSet)")
+                soup.warnings.add("vrml-geometry",
+                                  f"{self.where}: object {soup.objects[obj]!r}: {geo.type} geometry is not read (only IndexedFaceSet)")
             return
         app = f.get("appearance")
         mat_name = tex_ref = None
@@ -483,7 +486,8 @@ class _Walker:
         if not isinstance(pts, np.ndarray) or not isinstance(ci, np.ndarray) or not ci.size:
             return
         if pts.size % 3:
-            soup.warnings.add("malformed", f"{self.where}: object {soup.objects[obj]!r}: Coordinate point has {pts.size} numbers (not a multiple of 3); shape skipped")
+            soup.warnings.add("malformed", f"{self.where}: object {soup.objects[obj]!r}: "
+                                           f"Coordinate point has {pts.size} numbers (not a multiple of 3); shape skipped")
             return
         P = pts.reshape(-1, 3)
         P = P @ M[:3, :3].T + M[:3, 3]
@@ -505,7 +509,8 @@ class _Walker:
                 if isinstance(tci, np.ndarray) and tci.size:
                     tf = _split_faces(tci, len(T))
                     if tf is None or len(tf[1]) != len(lens) or not np.array_equal(tf[1], lens):
-                        soup.warnings.add("bad-uv", f"{self.where}: object {soup.objects[obj]!r}: texCoordIndex does not match coordIndex; UVs ignored")
+                        soup.warnings.add("bad-uv", f"{self.where}: object {soup.objects[obj]!r}: "
+                                                    "texCoordIndex does not match coordIndex; UVs ignored")
                         tuv = None
                     else:
                         tuv = tf[0]

@@ -102,7 +102,8 @@ def _check_spacing_height(spacing_m, height_m, wall_clearance_m) -> tuple[float,
     try:
         s, h, c = float(spacing_m), float(height_m), float(wall_clearance_m)
     except (TypeError, ValueError):
-        raise DatabaseError(f"spacing_m, height_m and wall_clearance_m must be numbers, got {spacing_m!r}, {height_m!r}, {wall_clearance_m!r}") from None
+        raise DatabaseError(f"spacing_m, height_m and wall_clearance_m must be numbers, "
+                            f"got {spacing_m!r}, {height_m!r}, {wall_clearance_m!r}") from None
     if not (np.isfinite(s) and s > 0):
         raise DatabaseError(f"spacing_m must be > 0, got {spacing_m}")
     if not np.isfinite(h):
@@ -399,7 +400,8 @@ def _prepare_out(out: Path, overwrite: bool) -> dict | None:
     if out.is_dir():
         meta = L.read_root_attrs(out)
         if meta is None and any(out.iterdir()):
-            raise DatabaseError(f"{out} exists and is not a semvps panorama DB: refusing to write into it (even with overwrite); choose another --out")
+            raise DatabaseError(f"{out} exists and is not a semvps panorama DB: "
+                                "refusing to write into it (even with overwrite); choose another --out")
         if meta is not None and overwrite:
             _discard(out)
             meta = None
@@ -626,7 +628,8 @@ def build_database(
         t_render = time.perf_counter() - t_render
         left = incomplete_units(arrs["checksums"], spec)
         if len(left):
-            raise DatabaseError(f"the build of {out} ended with {len(left)} of {spec.n_units} chunks unfinished (first: {left[:5].tolist()}); run it again to resume")
+            raise DatabaseError(f"the build of {out} ended with {len(left)} of {spec.n_units} chunks unfinished "
+                                f"(first: {left[:5].tolist()}); run it again to resume")
         nbytes = L.dir_bytes(out)
         meta = dict(meta, status=L.STATUS_COMPLETE, completed_utc=L.utc_now(), bytes_on_disk=nbytes,
                     bytes_per_position=nbytes / max(1, n_total))

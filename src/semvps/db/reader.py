@@ -190,7 +190,8 @@ class PanoramaDB:
             b = bad[0]
             near = self.positions_local[idx[b]] if np.isfinite(d[b]) else None
             raise DatabaseError(f"position ({p[b, 0]:.3f}, {p[b, 1]:.3f}, {p[b, 2]:.3f}) (local m) is not in the DB {self.path}"
-                                + (f"; the nearest stored position is ({near[0]:.3f}, {near[1]:.3f}, {near[2]:.3f}), {d[b]:.3f} m away" if near is not None else "")
+                                + (f"; the nearest stored position is ({near[0]:.3f}, {near[1]:.3f}, {near[2]:.3f}), {d[b]:.3f} m away"
+                                   if near is not None else "")
                                 + (f" ({len(bad)} of {len(p)} requested positions are missing)" if len(bad) > 1 else ""))
         return idx.astype(np.int64)
 
@@ -208,7 +209,8 @@ class PanoramaDB:
         idx = np.asarray(indices, dtype=np.int64).reshape(-1)
         a = self.array(key)
         if len(idx) and (idx.min() < 0 or idx.max() >= self.n_positions):
-            raise DatabaseError(f"position index out of range 0..{self.n_positions - 1}: {idx[(idx < 0) | (idx >= self.n_positions)][:5].tolist()}")
+            raise DatabaseError(f"position index out of range 0..{self.n_positions - 1}: "
+                                f"{idx[(idx < 0) | (idx >= self.n_positions)][:5].tolist()}")
         c = self.chunk_positions
         chunks = np.unique(idx // c)
         blocks: dict[int, np.ndarray] = {}
@@ -267,7 +269,8 @@ class PanoramaDB:
         (and, with ``strict``, the very content the DB was rendered from)."""
         problems = []
         if scene.class_set.name != self.class_set.name or tuple(scene.class_set.names) != tuple(self.class_set.names):
-            problems.append(f"class set: DB {self.class_set.name!r} {list(self.class_set.names)}, scene {scene.class_set.name!r} {list(scene.class_set.names)}")
+            problems.append(f"class set: DB {self.class_set.name!r} {list(self.class_set.names)}, "
+                            f"scene {scene.class_set.name!r} {list(scene.class_set.names)}")
         if (scene.crs or None) != (self.crs or None):
             problems.append(f"CRS: DB {self.crs!r}, scene {scene.crs!r}")
         if not np.allclose(np.asarray(scene.origin_m, float), self.origin_m, atol=1e-6, rtol=0):
@@ -275,7 +278,8 @@ class PanoramaDB:
         if strict and not problems:
             sha = L.scene_sha256(scene)
             if sha != self.meta["scene"]["sha256"]:
-                problems.append(f"model content: DB rendered from sha256 {self.meta['scene']['sha256'][:12]}…, scene is {sha[:12]}… (the model changed)")
+                problems.append(f"model content: DB rendered from sha256 {self.meta['scene']['sha256'][:12]}…, "
+                                f"scene is {sha[:12]}… (the model changed)")
         if problems:
             raise DatabaseError(f"panorama DB {self.path} does not match scene {scene.name!r}: " + "; ".join(problems))
 
@@ -300,7 +304,8 @@ def candidates_from_db(db: PanoramaDB, prior_pose: Pose, preset):
     ratio = float(preset.spacing_m) / db.spacing_m
     k = int(round(ratio))
     if k < 1 or abs(ratio - k) > 1e-6:
-        raise DatabaseError(f"preset {preset.name!r}: spacing {preset.spacing_m} m is not a whole multiple of the DB's grid spacing {db.spacing_m} m")
+        raise DatabaseError(f"preset {preset.name!r}: spacing {preset.spacing_m} m "
+                            f"is not a whole multiple of the DB's grid spacing {db.spacing_m} m")
     if preset.altitude == "ground" and abs(float(preset.height_above_ground_m) - db.height_m) > 1e-6:
         raise DatabaseError(f"preset {preset.name!r} puts the camera {preset.height_above_ground_m} m above ground but the DB "
                             f"{db.path} was rendered at {db.height_m} m: rebuild the DB or change the preset's height_above_ground_m")

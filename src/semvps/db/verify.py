@@ -130,7 +130,8 @@ def verify_database(path, model_files=None, *, n_threads: int = 2) -> VerifyRepo
     rep.n_positions, rep.n_units = n, spec.n_units
     try:
         levels = L.pyramid(meta["panorama"]["res_deg"], [d["res_deg"] for d in meta["levels"][1:]])
-        if [(d["height_px"], d["width_px"], d["factor"]) for d in levels] != [(d["height_px"], d["width_px"], d["factor"]) for d in meta["levels"]]:
+        if ([(d["height_px"], d["width_px"], d["factor"]) for d in levels]
+                != [(d["height_px"], d["width_px"], d["factor"]) for d in meta["levels"]]):
             P.append("metadata: the level table does not follow from pano_res_deg and levels_deg")
     except DatabaseError as e:
         P.append(f"metadata: {e}")
@@ -242,9 +243,11 @@ def verify_database(path, model_files=None, *, n_threads: int = 2) -> VerifyRepo
         if incomplete:
             P.append(f"{len(incomplete)} of {spec.n_units} chunks not completed (no checksum recorded), first: {incomplete[:_MAX_LISTED]}")
         for key, msgs in missing.items():
-            P.append(f"{key}: {len(msgs)} chunk file(s) missing: " + "; ".join(msgs[:_MAX_LISTED]) + (" …" if len(msgs) > _MAX_LISTED else ""))
+            P.append(f"{key}: {len(msgs)} chunk file(s) missing: " + "; ".join(msgs[:_MAX_LISTED])
+                     + (" …" if len(msgs) > _MAX_LISTED else ""))
         for key, msgs in bad.items():
-            P.append(f"{key}: {len(msgs)} position(s) differ from their checksums: " + "; ".join(msgs[:_MAX_LISTED]) + (" …" if len(msgs) > _MAX_LISTED else ""))
+            P.append(f"{key}: {len(msgs)} position(s) differ from their checksums: " + "; ".join(msgs[:_MAX_LISTED])
+                     + (" …" if len(msgs) > _MAX_LISTED else ""))
 
     # model files
     recorded = meta.get("model_files") or []

@@ -23,12 +23,11 @@ n_classes, params, caster)`` and return a :class:`~semvps.search.exact.SearchRes
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Callable, Protocol
 
 import numpy as np
 
-from ..classes import SKY, VOID
 from ..likelihood import PAPER_TABLE_I, SATURATED, LikelihoodParams, single_metric_params  # noqa: F401 (re-exported)
 from ..search.panoramas import SkylinePanoramas  # noqa: F401 (re-exported)
 from ..search.exact import SearchResult

@@ -6,7 +6,6 @@ both can use it without importing each other.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 

@@ -24,13 +24,15 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout-s", type=float, default=60.0)
     ap.add_argument("--max-body-bytes", type=int, default=10_000_000)
     ap.add_argument("--segmenter", help="ONNX segmentation model (with its sidecar config)")
-    ap.add_argument("--allow-preset", action="append", default=None, help=f"allowed search presets (default {', '.join(DEFAULT_ALLOWED_PRESETS)})")
+    ap.add_argument("--allow-preset", action="append", default=None,
+                    help=f"allowed search presets (default {', '.join(DEFAULT_ALLOWED_PRESETS)})")
     ap.add_argument("--default-preset", default=None)
     ap.add_argument("--pano-res-deg", type=float, default=0.25)
     ap.add_argument("--header-timeout-s", type=float, default=10.0, help="a request head must arrive within this")
     ap.add_argument("--body-timeout-s", type=float, default=20.0, help="a request body must arrive within this (408)")
     ap.add_argument("--keep-alive-s", type=float, default=5.0, help="idle keep-alive connections close after this")
-    ap.add_argument("--limit-concurrency", type=int, default=None, help="connections beyond this get 503 (default 8 x (workers + queue) + 16)")
+    ap.add_argument("--limit-concurrency", type=int, default=None,
+                    help="connections beyond this get 503 (default 8 x (workers + queue) + 16)")
     ap.add_argument("--request-memory-mb", type=float, default=None, help="per-request memory budget (default: from the working size)")
     ap.add_argument("--server-memory-mb", type=float, default=None, help="server-wide memory budget (default 768)")
     ap.add_argument("--working-width-px", type=int, default=250)

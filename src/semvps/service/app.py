@@ -307,7 +307,8 @@ class _CatchAll:
         except Exception as e:
             log.exception("internal error on %s %s", scope.get("method"), scope.get("path"))
             if not started:
-                await _error(500, "internal_error", f"internal error ({type(e).__name__}); the server log has the details")(scope, receive, send)
+                await _error(500, "internal_error",
+                             f"internal error ({type(e).__name__}); the server log has the details")(scope, receive, send)
 
 
 def _static_dir() -> Path:

@@ -345,7 +345,8 @@ class MapData(_Out):
     triangles: list[list[float]] = Field(description="building roofs seen from above: [x0, y0, x1, y1, x2, y2] local metres")
     n_triangles: int
     truncated: bool
-    lonlat_from_local: Optional[list[list[float]]] = Field(description="affine [[a, b, c], [d, e, f]]: lon = a x + b y + c, lat = d x + e y + f")
+    lonlat_from_local: Optional[list[list[float]]] = Field(
+        description="affine [[a, b, c], [d, e, f]]: lon = a x + b y + c, lat = d x + e y + f")
     local_from_lonlat: Optional[list[list[float]]]
     affine_max_error_m: Optional[float]
 
