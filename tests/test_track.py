@@ -180,3 +180,22 @@ def test_semvps_track_end_to_end_with_plots(walk, tmp_path):
     g = np.array([np.asarray(f.position_model[:2]) for f in seq.frames]) - t
     assert np.linalg.norm(e, axis=1).mean() < 0.5 * np.linalg.norm(g, axis=1).mean()
     assert (tmp_path / "plots" / "track.png").stat().st_size > 10_000
+
+
+def test_a_bad_row_is_reported_in_its_place(walk, tmp_path):
+    """One unreadable cell fails that frame only (status failed, the reason names row and column)."""
+    city, loc, seq = walk
+    csv = write_frames_csv(tmp_path / "seq" / "FRAMES.csv", seq)
+    lines = csv.read_text().splitlines()
+    cells = lines[2].split(",")
+    cells[2] = "east"  # row 3 (the 2nd frame): column E
+    lines[2] = ",".join(cells)
+    csv.write_text("\n".join(lines) + "\n")
+    with pytest.raises(FramesError, match="row 3: column 'E' = 'east' is not a number"):
+        read_frames(csv)
+    rows = read_frames(csv, bad_rows="report")
+    assert rows[1].error and not rows[0].error and len(rows) == len(seq.frames)
+    res = track(loc, rows, SMALL_CAM, palette="ids", config=FAST, online=True)
+    js = res.to_json()
+    assert js["frames"][1]["status"] == "failed" and "column 'E'" in js["frames"][1]["reason"]
+    assert sum(f["pose"] is not None for f in js["frames"]) == len(seq.frames) - 1

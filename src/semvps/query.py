@@ -43,13 +43,17 @@ class LabelImage:
 
     ``source`` says how it was read (e.g. ``"rgb:cityscapes (auto)"``); ``unknown_colors``
     holds the colours (or single-channel values) that were not in the palette, with their
-    pixel counts (they are VOID when ``unknown="void"``).
+    pixel counts (they are VOID when ``unknown="void"``). ``producible_classes`` holds the
+    ids of the class set that the image's source can ever produce when it was read through a
+    palette mapping (Cityscapes, ADE20K, a TOML mapping: Cityscapes can produce no glass),
+    None when every class is possible (class ids, the class set's own palette).
     """
 
     labels: np.ndarray
     source: str
     warnings: tuple[str, ...] = ()
     unknown_colors: dict = field(default_factory=dict)
+    producible_classes: tuple[int, ...] | None = None
 
 
 # --- opening images safely ---------------------------------------------------------------
@@ -189,8 +193,10 @@ def read_label_image(
             if mapping is None:  # auto / ids
                 mapping = mp.materials_mapping(class_set)
                 how = "ids"
+                producible = None
             else:
                 how = f"ids:{mapping.name}"
+                producible = producible_classes(mapping, class_set)
             labels, unk = mp.map_ids(values, mapping, class_set)
             if alpha is not None:
                 labels[~alpha] = VOID
@@ -204,7 +210,7 @@ def read_label_image(
                 msg = (f"label image {name}: values not in {how} ({valid_desc}): "
                        f"{mp.describe_counts(unk)}{hint}")
                 labels = _unknown_policy(labels, unknown, msg, warnings)
-            return LabelImage(labels, how, tuple(warnings), dict(unk))
+            return LabelImage(labels, how, tuple(warnings), dict(unk), producible)
 
         # colour image
         rgba = np.asarray(im.convert("RGBA")) if mode != "RGB" else None
@@ -228,9 +234,18 @@ def read_label_image(
             hint = " (JPEG compression changes colours; save label images as PNG)" if fmt.upper() == "JPEG" else ""
             msg = f"label image {name}: {len(unk)} colours not in the {used.name} palette: {mp.describe_counts(unk)}{hint}"
             labels = _unknown_policy(labels, unknown, msg, warnings)
-        return LabelImage(labels, how, tuple(warnings), dict(unk))
+        return LabelImage(labels, how, tuple(warnings), dict(unk), producible_classes(used, class_set))
     finally:
         im.close()
+
+
+def producible_classes(mapping, class_set: ClassSet = MATERIALS) -> tuple[int, ...] | None:
+    """The ids of ``class_set`` a source speaking ``mapping`` can ever produce (sorted), or
+    None when it can produce every class (the class set's own palette / ids): what
+    :mod:`semvps.classcompat` needs to know about a query's source
+    (:meth:`semvps.segment.mappings.Mapping.output_classes`)."""
+    out = tuple(sorted(int(c) for c in mapping.output_classes(class_set)))
+    return None if set(out) >= set(range(class_set.n)) else out
 
 
 def _palette_mapping(palette, class_set: ClassSet):
@@ -613,13 +628,21 @@ def to_working_resolution(labels: np.ndarray, intrinsics: Intrinsics, width_px: 
 
 @dataclass(frozen=True)
 class Query:
-    """A query ready to localize: labels (H, W) uint8 and the camera at that size."""
+    """A query ready to localize: labels (H, W) uint8 and the camera at that size.
+
+    ``producible_classes``: ids (in the query's class set) of every class the query's source
+    can ever produce -- from its palette mapping (a Cityscapes segmenter gives no glass;
+    :func:`producible_classes`); None where every class is possible (id PNGs, the paper's
+    palette). :meth:`semvps.Localizer.localize` resolves model / query class compatibility
+    with it (:mod:`semvps.classcompat`).
+    """
 
     labels: np.ndarray
     intrinsics: Intrinsics
     warnings: tuple[str, ...] = ()
     source: str = ""
     camera_source: str = ""
+    producible_classes: tuple[int, ...] | None = None
 
 
 def load_query(
@@ -673,4 +696,4 @@ def load_query(
             labels = undistort_labels(labels, k, d)
     if working_width_px:
         labels, k = to_working_resolution(labels, k, working_width_px)
-    return Query(labels, k, tuple(warnings), li.source, cam_src)
+    return Query(labels, k, tuple(warnings), li.source, cam_src, li.producible_classes)

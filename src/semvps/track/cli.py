@@ -44,7 +44,7 @@ def track_command(
         from .frames import read_frames
         from .run import track
 
-        rows = read_frames(frames)
+        rows = read_frames(frames, bad_rows="report")  # a bad row is reported in its place; the rest runs
         scene = load_scene(model, crs)
         with Localizer(scene, db) as loc:
             res = track(loc, rows, camera, palette=palette, online=online)

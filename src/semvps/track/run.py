@@ -154,7 +154,7 @@ def track(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: st
     intrinsics)`` pair, a Query, or None (= unreadable) instead of reading ``image``."""
     t_all = time.perf_counter()
     if not isinstance(frames, (list, tuple)):
-        frames = read_frames(frames)
+        frames = read_frames(frames, bad_rows="report")
     frames = list(frames)
     if queries is not None and len(queries) != len(frames):
         raise FramesError(f"queries: need one per frame ({len(frames)}), got {len(queries)}")
@@ -169,7 +169,7 @@ def track(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: st
     pairs_world, pairs_odom = [], []
     alpha = None
     theta = None
-    dts = np.diff([f.t_s for f in frames])
+    dts = np.diff([f.t_s for f in frames if not f.error])
     dt_med = float(np.median(dts[dts > 0])) if np.any(dts > 0) else 1.0
     inflation = max(1.0, opt.gnss_correlation_s / max(dt_med, 1e-3))
     inflation = min(inflation, float(len(frames)))
@@ -179,6 +179,8 @@ def track(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: st
         out = outs[fi]
         # -- the query -----------------------------------------------------------------------
         try:
+            if f.error:  # a row whose cells could not be read (read_frames(bad_rows="report"))
+                raise FramesError(f.error)
             if queries is not None:
                 q = queries[fi]
                 if q is None:
