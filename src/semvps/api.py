@@ -360,9 +360,13 @@ class Localizer:
 
     # -- the one localization path ----------------------------------------------------------
     def localize(self, query: Query | tuple, prior: Prior | Pose, config: Config | str | None = None, *,
-                 progress: Progress | None = None, prior_accuracy_m: float | None = None) -> LocalizationResult:
+                 progress: Progress | None = None, prior_accuracy_m: float | None = None,
+                 search_region: tuple[Pose, SearchPreset] | None = None, refine: bool | None = None) -> LocalizationResult:
         """Localize one query (a :class:`~semvps.query.Query` or ``(labels, intrinsics)``)
-        around a prior.  The CLI, the service, the evaluation and the demo call this."""
+        around a prior.  The CLI, the service, the evaluation, the demo and the sequence filter
+        call this.  ``search_region=(centre, preset)`` searches that region instead of the one
+        the prior's accuracies give, without escalation (a filter's predicted region);
+        ``refine`` overrides the configuration's."""
         cfg = get_config(config)
         t0 = time.perf_counter()
         labels, k = (query.labels, query.intrinsics) if hasattr(query, "labels") else query
@@ -370,7 +374,14 @@ class Localizer:
             prior = Prior(position_model=tuple(self.scene.to_model(np.asarray(prior.position_m))), yaw_deg=prior.yaw_deg,
                           pitch_deg=prior.pitch_deg, roll_deg=prior.roll_deg, accuracy_m=prior_accuracy_m)
         pose = self.prior_pose(prior)
-        region, preset = region_and_preset(prior, cfg)
+        if search_region is not None:
+            pose, preset = search_region
+            region = rg.Region(preset.radius_m, preset.yaw_range_deg, f"given region {preset.name}")
+            cfg = cfg.with_(escalate=False)
+        else:
+            region, preset = region_and_preset(prior, cfg)
+        if refine is not None:
+            cfg = cfg.with_(refine=bool(refine))
         if preset.altitude == "prior" and not prior.has_height:
             raise LocalizeError(f"configuration {cfg.name!r} (preset {preset.name}) takes the camera height from the "
                                 "prior: give its height (U or h)")

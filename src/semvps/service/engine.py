@@ -33,7 +33,7 @@ from ..classes import VOID
 from ..frames import Pose, wrap_deg
 from ..geo import GeoError
 from ..localize import LocalizeError
-from ..query import QueryError
+from ..query import Query, QueryError
 from ..search.region import MAX_ACCURACY_M, RegionError
 from . import geopose as gp
 from . import imaging as im
@@ -124,6 +124,7 @@ class Prepared:
     warnings: list[str] = field(default_factory=list)
     decode_s: float = 0.0
     mem_bytes: int = 0
+    producible_classes: tuple[int, ...] | None = None  # the classes the label image's palette can produce
 
 
 class ResultStore:
@@ -707,7 +708,7 @@ class Engine:
             raise ServiceError(503, "memory_busy", f"the server's memory budget ({self.budget.total / 2**20:.0f} MiB) is "
                                "taken by requests in progress: retry later")
         try:
-            labels, k = self._decode(req, fmt, data, w, h, k, dist, cfg, warnings, (pitch, float(wrap_deg(roll))))
+            labels, k, producible = self._decode(req, fmt, data, w, h, k, dist, cfg, warnings, (pitch, float(wrap_deg(roll))))
         except BaseException:
             self.budget.release(need)
             raise
@@ -715,6 +716,7 @@ class Engine:
             request_id=rid, labels=np.ascontiguousarray(labels, dtype=np.uint8), intrinsics=k, prior=prior,
             prior_pose=prior_pose, prior_latlon=(g.latitude, g.longitude), prior_source=osrc, config=cfg,
             visualize=bool(req.visualize), warnings=warnings, decode_s=time.perf_counter() - t0, mem_bytes=need,
+            producible_classes=producible,
         )
 
     def release(self, prep: Prepared | None) -> None:
@@ -736,12 +738,12 @@ class Engine:
                 labels = self.segmenter.segment(rgb, rectify_with=(k, tilt[0], tilt[1]))
                 if dist is not None:
                     labels = undistort_labels(labels, k, dist)
-                return labels, k
+                return labels, k, None
             if fmt == "GRAY8":
                 labels = labels_from_array(np.frombuffer(data, np.uint8).reshape(h, w), cs).astype(np.uint8)
                 if dist is not None:
                     labels = undistort_labels(labels, k, dist)
-                return labels, k
+                return labels, k, None
             if fmt == "RGBA32":  # raw RGBA pixels in the palette: re-wrapped as a PNG for the palette reader
                 from PIL import Image
 
@@ -769,7 +771,7 @@ class Engine:
                     if fmt == "JPG":
                         warnings.append("cameraReadings[0].imageBytes is JPEG: lossy compression changes label colours; "
                                         "send label images as PNG")
-                    return q.labels, q.intrinsics
+                    return q.labels, q.intrinsics, q.producible_classes
             bio = io.BytesIO(data)
             bio.name = "cameraReadings[0].imageBytes"
             q = load_query(bio, palette=req.palette, unknown=req.unknown, camera_spec=k, exif=False,
@@ -778,7 +780,7 @@ class Engine:
             labels, k = q.labels, q.intrinsics
             if cfg.working_width_px and cfg.working_width_px < k.width:
                 labels, k = to_working_resolution(labels, k, cfg.working_width_px)
-            return labels, k
+            return labels, k, q.producible_classes
         except (QueryError, ValueError) as e:
             if isinstance(e, ServiceError):
                 raise
@@ -794,7 +796,8 @@ class Engine:
 
         progress(0, 0)
         try:
-            return self.localizer.localize((prep.labels, prep.intrinsics), prep.prior, prep.config, progress=progress)
+            query = Query(prep.labels, prep.intrinsics, producible_classes=prep.producible_classes)
+            return self.localizer.localize(query, prep.prior, prep.config, progress=progress)
         except (LocalizeError, QueryError, RegionError) as e:
             raise _unprocessable(str(e), "cannot_localize") from None
 

@@ -21,7 +21,8 @@ import numpy as np
 from ..api import Config, Localizer, Prior, get_config
 from ..camera import Intrinsics
 from ..frames import Pose, wrap_deg
-from ..localize import LocalizeError, localize as search_and_score
+from ..localize import LocalizeError
+from ..query import Query
 from ..search.candidates import SearchPreset
 from ..uncertainty import DEFAULT_TEMPERATURE, sigma_from_accuracy
 from .filter import FrameObservation, estimate_from, forward_backward, forward_step, predict_moments
@@ -191,7 +192,7 @@ def track(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: st
                 from ..api import load_query
 
                 q = load_query(f.image, palette=palette, camera=camera, class_set=scene.class_set)
-            labels, k = (q.labels, q.intrinsics) if hasattr(q, "labels") else q
+            query = q if hasattr(q, "labels") else Query(*q)  # keeps what its palette can produce
             prior = _prior(f)
             prior_pose = localizer.prior_pose(prior)
         except (ValueError, OSError) as e:
@@ -214,20 +215,14 @@ def track(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: st
                           prior_pose.pitch_deg, prior_pose.roll_deg)
                 preset = SearchPreset("track", float(radius), cfg.spacing_m, float(yr), cfg.yaw_step_deg)
                 try:
-                    cands = localizer.candidates(pp, preset)
-                    res = search_and_score(
-                        localizer.caster, labels, k, pp, preset, geo=localizer.geo, working_width_px=cfg.working_width_px,
-                        bf_threshold_px=cfg.bf_threshold_px, params=cfg.params, pano_res_deg=cfg.pano_res_deg,
-                        scorer=cfg.scorer, refine=opt.refine_predicted, panoramas=localizer.db, candidates=cands,
-                        temperature=cfg.temperature, top_k=cfg.top_k, schedule=cfg.schedule, backend=cfg.backend,
-                        method=cfg.method)
+                    res = localizer.localize(query, prior, cfg, search_region=(pp, preset), refine=opt.refine_predicted)
                     where = "predicted"
                     out.search = {"region": "predicted", "radius_m": float(radius), "yaw_range_deg": float(yr)}
                 except LocalizeError:
                     res = None
         if res is None:
             try:
-                res = localizer.localize((labels, k), prior, cfg)
+                res = localizer.localize(query, prior, cfg)
             except (ValueError, OSError) as e:
                 out.status, out.reason = "failed", str(e).splitlines()[0]
                 continue

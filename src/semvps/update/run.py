@@ -80,16 +80,15 @@ def _prior(frame: Frame):
 
 def _query(frame: Frame, camera, palette: str, class_set):
     from ..api import load_query
-    from ..query import camera_from_spec
+    from ..query import Query, camera_from_spec
 
     if frame.labels is not None:
         lab = np.asarray(frame.labels)
         if lab.ndim != 2 or lab.dtype != np.uint8:
             raise SemvpsError(f"{frame.name}: labels must be (H, W) uint8, got {lab.dtype} {lab.shape}")
         h, w = lab.shape
-        return lab, camera_from_spec(camera, w, h)
-    q = load_query(frame.image, palette=palette, camera=camera, class_set=class_set)
-    return q.labels, q.intrinsics
+        return Query(lab, camera_from_spec(camera, w, h))
+    return load_query(frame.image, palette=palette, camera=camera, class_set=class_set)  # keeps what its palette can produce
 
 
 def update_model(localizer, frames: Iterable[Frame], camera: str | Intrinsics | None = None, *, palette: str = "auto",
@@ -120,14 +119,15 @@ def update_model(localizer, frames: Iterable[Frame], camera: str | Intrinsics | 
             rec["reason"] = f"unreadable row: {fr.error}"
             continue
         try:
-            labels, k = _query(fr, camera, palette, scene.class_set)
+            query = _query(fr, camera, palette, scene.class_set)
+            labels, k = query.labels, query.intrinsics
         except (SemvpsError, ValueError, OSError) as e:
             rec["reason"] = f"unreadable image: {e}"
             continue
         try:
             prior = _prior(fr)
             ta = time.perf_counter()
-            res = localizer.localize((labels, k), prior, cfg)
+            res = localizer.localize(query, prior, cfg)
             t_loc += time.perf_counter() - ta
         except (SemvpsError, ValueError) as e:
             rec["reason"] = f"failed to localize: {e}"
