@@ -389,7 +389,35 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
         "alley) a repetitive facade elsewhere can outscore every grid candidate near the truth. Sub-grid refinement "
         "(`semvps.search.refine`) or a finer grid is not part of this evaluation.")
     add("")
+    from .materials import load_materials_study, materials_markdown
+    from .updates import TITLE as UPDATES_TITLE, load_updates, updates_markdown
+
+    upd = load_updates(run_dir)
+    if upd:
+        add(UPDATES_TITLE)
+        add("")
+        add(updates_markdown(upd))
+        add("")
+        for rel in upd.get("plots", []) or []:
+            src = Path(run_dir) / rel
+            if src.exists():
+                shutil.copyfile(src, img / f"eval-{src.name}")
+                add(f"![facades coloured by change](img/eval-{src.name})")
+                add("")
     from .sequences import load_sequences, sequences_markdown
+
+    mat_dir = Path(run_dir) / "materials"
+    if (mat_dir / "config.json").exists():
+        add("## What materials buy: material labels vs an LoD2 model and a generic segmenter vs skyline")
+        add("")
+        add("The paper's central claim (`semvps.evaluate.materials`), on the same queries: the material-labelled model with "
+            "paper-palette queries; the model with its materials stripped (LoD2-like: every facade `stone`, no glass, metal "
+            "or foliage) with queries from a generic segmenter (the paper palette mapped to Cityscapes classes and back, as the "
+            "shipped `cityscapes` palette does); skyline matching [21]; and, for foliage, the class-compatibility rule off "
+            "(query foliage scored against a model without trees) beside on. All `auto`, honest stated accuracies.")
+        add("")
+        add(materials_markdown(load_materials_study(mat_dir)))
+        add("")
 
     seqs = load_sequences(run_dir)
     if seqs:
@@ -605,7 +633,7 @@ def _region_words(pr: dict) -> str:
 def regenerate(*, n_queries: int = 30, n_draws: int = 180, draws_per_location: int = 6, run_dir: str | Path = "out/evaluation",
                montecarlo_dir: str | Path = "out/montecarlo", docs_dir: str | Path = "docs", preset: str = "auto",
                seed: int = 0, temperature: float | None = None, overwrite: bool = False, progress=None,
-               sequences: bool = True) -> Path:
+               sequences: bool = True, materials_queries: int = 10, update_queries: int = 40) -> Path:
     """Evaluate, calibrate, run the Monte-Carlo study and write ``docs/evaluation.md`` (see the module docs)."""
     import datetime
     import os
@@ -629,6 +657,15 @@ def regenerate(*, n_queries: int = 30, n_draws: int = 180, draws_per_location: i
         from .sequences import sequence_study
 
         sequence_study(seed=seed, out_dir=run_dir, overwrite=overwrite, progress=progress)
+    if update_queries > 0:
+        from .updates import update_study
+
+        update_study(n_queries=update_queries, seed=seed, out_dir=run_dir, overwrite=overwrite, progress=progress)
+    if materials_queries > 0:
+        from .materials import materials_study
+
+        materials_study(n_queries=materials_queries, seed=seed, out_dir=Path(run_dir) / "materials", overwrite=overwrite,
+                        progress=progress)
     t3 = time.perf_counter()
     timing = {"date": datetime.date.today().isoformat(), "total_min": (t3 - t0) / 60, "evaluate_min": (t1 - t0) / 60,
               "calibrate_min": (t2 - t1) / 60, "montecarlo_min": (t3 - t2) / 60,
@@ -662,12 +699,14 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", default="auto")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--overwrite", action="store_true")
+    ap.add_argument("--materials-queries", type=int, default=10, help="queries per scenario of the materials study (0: skip)")
+    ap.add_argument("--no-sequences", action="store_true", help="skip the sequence study")
     a = ap.parse_args(argv)
     try:
         if a.regenerate:
             p = regenerate(n_queries=a.queries, n_draws=a.draws, draws_per_location=a.draws_per_location, run_dir=a.run,
                            montecarlo_dir=a.montecarlo, docs_dir=a.docs, preset=a.preset, seed=a.seed, overwrite=a.overwrite,
-                           progress=_print_progress)
+                           progress=_print_progress, sequences=not a.no_sequences, materials_queries=a.materials_queries)
         else:
             tpath = Path(a.run) / "regenerate-timing.json"
             p = write_report(a.run, montecarlo_dir=a.montecarlo, calibration_path=a.params or Path(a.run) / "params.json",
