@@ -221,3 +221,107 @@ def test_cascade_helpers():
     picked = _nms(np.array([0, 1, 2]), np.array([0, 0, 0]), np.array([0.9, 0.8, 0.7]),
                   np.array([[0, 0], [1, 0], [5, 5]]), np.zeros(1), 3, 1, 4.0)
     assert picked == [(0, 0), (2, 0)]  # position 1 is within a step of position 0
+    from semvps.search.fast.selection import _neighbourhoods
+
+    centre = int(np.flatnonzero((ij == [0, 0]).all(axis=1))[0]) if ((ij == [0, 0]).all(axis=1)).any() else 0
+    kk, qq = _neighbourhoods(ij, np.array([centre, centre]), 2, 2)  # a stride-2 lattice around the centre
+    off = ij[qq] - ij[centre]
+    assert set(kk.tolist()) <= {0, 1} and np.all(np.abs(off) <= 2) and np.all(off % 2 == 0)
+    full = {tuple(v) for v in ij.tolist() if max(abs(v[0] - ij[centre][0]), abs(v[1] - ij[centre][1])) <= 2
+            and (v[0] - ij[centre][0]) % 2 == 0 and (v[1] - ij[centre][1]) % 2 == 0}
+    assert {tuple(v) for v in ij[qq[kk == 0]].tolist()} == full
+    _, q1 = _neighbourhoods(ij, np.array([centre]), 1)  # stride 1: the whole 3x3 neighbourhood
+    assert sorted(q1.tolist()) == np.flatnonzero(np.abs(ij - ij[centre]).max(axis=1) <= 1).tolist()
+
+
+def test_schedule_for_region_bounds_the_first_level():
+    from semvps.search.fast import DEFAULT_SCHEDULE, _coarse_positions, schedule_for_region
+
+    assert schedule_for_region(40.0, 1.0, 30.0, 1.0) is DEFAULT_SCHEDULE  # paper-imu: today's cascade
+    sch = schedule_for_region(150.0, 1.0, 180.0, 1.0)  # the auto region's cap, compass-free
+    n = 150
+    i, j = np.meshgrid(np.arange(-n, n + 1), np.arange(-n, n + 1), indexing="ij")
+    ij = np.column_stack([i.ravel(), j.ravel()])
+    ij = ij[(ij**2).sum(axis=1) <= n * n]  # ~70 700 grid nodes
+    first, later = sch.levels[0], sch.levels[1:]
+    sub = _coarse_positions(ij, first.position_stride)
+    assert 1000 <= len(sub) <= 3000 < len(ij) // 20
+    # every column shift of a position at once: the yaw step is the first level's cell
+    assert first.yaw_step_deg == pytest.approx(180.0 / round(180.0 / first.res_deg))
+    # the later levels' neighbourhoods reach every node the sub-grid skipped
+    from scipy.ndimage import distance_transform_cdt
+
+    grid = np.ones((2 * n + 1, 2 * n + 1), bool)
+    grid[tuple((ij[sub] + n).T)] = False
+    d = distance_transform_cdt(grid, metric="chessboard")[tuple((ij + n).T)]
+    inner = (ij**2).sum(axis=1) <= (n - 2 * first.position_stride) ** 2
+    assert d[inner].max() == first.position_stride // 2  # inside the disc
+    assert d.max() <= first.position_stride - 1  # at the rim, where the sub-grid's nodes fall outside
+    assert later[0].radius_steps >= d[inner].max() and later[0].position_stride <= d[inner].max()
+    assert later[0].radius_steps + later[1].radius_steps >= d.max()
+    assert all(lv.keep >= 32 for lv in later)
+    # grows with the disc, bounded
+    strides = [schedule_for_region(r, 1.0, 180.0, 1.0).levels[0].position_stride for r in (10, 40, 70, 100, 150)]
+    assert strides == sorted(strides) and strides[-1] <= 6
+    with pytest.raises(ValueError, match="radius_m"):
+        schedule_for_region(0.0, 1.0, 30.0, 1.0)
+    with pytest.raises(ValueError, match="yaw_range_deg"):
+        schedule_for_region(40.0, 1.0, float("nan"), 1.0)
+
+
+def test_full_circle_finds_a_query_whose_prior_yaw_is_170_deg_off(cities):
+    from semvps.search.fast import schedule_for_region
+
+    city, model_rc, _ = cities["street"]
+    xy = city.sample_street_position(np.random.default_rng(21), margin_m=3.0)
+    truth = Pose((float(xy[0]) + 0.3, float(xy[1]) - 0.2, 1.5), 63.4, 1.0, -0.5)
+    q = model_rc.perspective(truth, K).labels  # rendered from the model at a known pose
+    prior = Pose((float(xy[0]) + 1.0, float(xy[1]) + 1.0, 1.5), float(wrap_deg(truth.yaw_deg + 170.0)), 1.0, -0.5)
+    preset = SearchPreset("t", 3.0, 1.0, 180.0, 1.0, altitude="prior")  # compass-free: ±180° around the prior
+    c = make_candidates(model_rc, prior, preset)
+    assert len(c.yaw_deg) == 361
+    sch = schedule_for_region(preset.radius_m, preset.spacing_m, preset.yaw_range_deg, preset.yaw_step_deg)
+    fr = fast_search(q, K, c, RenderedPanoramas(model_rc), n_classes=6, schedule=sch, pano_res_deg=0.5,
+                     pitch_deg=truth.pitch_deg, roll_deg=truth.roll_deg)
+    best = fr.best_pose
+    assert abs(wrap_deg(best.yaw_deg - truth.yaw_deg)) <= 1.0
+    assert math.hypot(best.position_m[0] - truth.position_m[0], best.position_m[1] - truth.position_m[1]) <= 1.0
+    lv0 = fr.stats["levels"][0]
+    assert lv0["yaws"] >= 90 and lv0["candidates_scored"] == lv0["positions"] * lv0["yaws"]  # every 4° of the circle
+    # the exact hill climb's values are exact too, and the answer is the best of them
+    assert fr.stats["exact"] == int((fr.stage == 3).sum()) == fr.stats["polished"] + 16
+    assert fr.best_likelihood == pytest.approx(fr.likelihood[fr.stage == 3].max())
+    np.testing.assert_array_equal(fr.best_scores, fr.scores[fr.best_position_index, fr.best_rotation_index])
+
+
+def test_large_region_finds_a_query_60_m_from_the_prior(cities):
+    from semvps.search.fast import schedule_for_region
+
+    city, model_rc, _ = cities["street"]
+    rng = np.random.default_rng(5)
+    lo, hi = city.model.bounds_m()[:, :2]
+    for _ in range(200):  # a truth on a street with a prior 60 m away inside the city
+        xy = city.sample_street_position(rng, margin_m=3.0)
+        ang = rng.uniform(0, 2 * np.pi)
+        pxy = xy + 60.0 * np.array([np.sin(ang), np.cos(ang)])
+        if np.all(pxy > lo + 5) and np.all(pxy < hi - 5):
+            break
+    truth = Pose((float(xy[0]), float(xy[1]), 1.5), 211.3 - 360.0)
+    q = model_rc.perspective(truth, K).labels
+    prior = Pose((float(pxy[0]), float(pxy[1]), 1.5), float(wrap_deg(truth.yaw_deg - 12.0)))
+    preset = SearchPreset("t", 70.0, 1.0, 20.0, 2.0, altitude="prior")
+    c = make_candidates(model_rc, prior, preset)
+    sch = schedule_for_region(preset.radius_m, preset.spacing_m, preset.yaw_range_deg, preset.yaw_step_deg)
+    assert sch.levels[0].position_stride >= 3
+    fr = fast_search(q, K, c, RenderedPanoramas(model_rc), n_classes=6, schedule=sch, pano_res_deg=0.5)
+    best = fr.best_pose
+    assert math.hypot(best.position_m[0] - truth.position_m[0], best.position_m[1] - truth.position_m[1]) <= 1.5
+    assert abs(wrap_deg(best.yaw_deg - truth.yaw_deg)) <= 2.0
+    # what each level scored, as the engine reports it under search.levels
+    levels = fr.stats["levels"]
+    assert isinstance(levels, list) and len(levels) == len(sch.levels)
+    for lv in levels:
+        assert isinstance(lv, dict) and lv["candidates_scored"] > 0 and lv["positions"] > 0
+    assert levels[0]["positions"] < len(c.positions_m) / 5
+    assert fr.stats["exact"] == int((fr.stage == 3).sum()) >= 16
+    assert sum(lv["candidates_scored"] for lv in levels) < c.n_candidates / 8

@@ -149,12 +149,14 @@ def free_space(caster: RayCaster, points_m: np.ndarray, wall_clearance_m: float 
     up_o = (pts[:, None, :] + ring[None]).reshape(-1, 3)
     up = caster.cast(up_o, np.broadcast_to([0.0, 0.0, 1.0], up_o.shape))
     ok = ~(up.t.reshape(len(pts), len(ring)) < up_check_m).any(axis=1)
+    # the wall rays only where the vertical check passed (inside a building it never does)
+    sel = np.flatnonzero(ok)
     a = np.linspace(0, 2 * np.pi, n_dirs, endpoint=False)
     dirs = np.column_stack([np.sin(a), np.cos(a), np.zeros_like(a)])
-    o = np.repeat(pts, n_dirs, axis=0)
-    d = np.tile(dirs, (len(pts), 1))
+    o = np.repeat(pts[sel], n_dirs, axis=0)
+    d = np.tile(dirs, (len(sel), 1))
     h = caster.cast(o, d)
-    ok &= (h.t.reshape(len(pts), n_dirs) >= wall_clearance_m).all(axis=1)
+    ok[sel] = (h.t.reshape(len(sel), n_dirs) >= wall_clearance_m).all(axis=1)
     return ok
 
 
@@ -177,7 +179,8 @@ def make_candidates(
     else:
         z = np.full(len(xy), float(prior.position_m[2]))
     pts = np.column_stack([xy, np.where(has_ground, z, prior.position_m[2])])
-    ok = has_ground & free_space(caster, pts, wall_clearance_m)
+    ok = has_ground.copy()
+    ok[has_ground] = free_space(caster, pts[has_ground], wall_clearance_m)  # only where a camera could stand
     dy, dp, dr = preset.offsets()
     return CandidateSet(
         positions_m=pts[ok],

@@ -10,6 +10,12 @@ inside a box of one grid cell (and ``tilt_limit_deg`` for pitch/roll) around the
 (the exactly re-ranked ones for a fast search) and keeps the best refined pose.
 
 Altitude is not refined (the paper's IMU-aided search takes it from the prior/ground).
+
+Cost: ray casting (~45 perspective images per refinement; Embree holds the GIL, so the
+caster's threads do not add throughput).  The trial poses of a step are cast in one batch
+(the start with the first step's), with the camera's rays computed once, and a pose the
+search steps back to is not cast again; the poses visited and the answer are those of
+evaluating every trial one by one.
 """
 
 from __future__ import annotations
@@ -21,11 +27,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera import Intrinsics
+from ..classes import VOID
 from ..frames import Pose, wrap_deg
 from ..likelihood import PAPER_TABLE_I, LikelihoodParams, likelihood
 from ..metrics import QueryScorer
 from ..render import RayCaster
 from .exact import SearchResult
+from .fast.query_prep import camera_rays
 
 __all__ = ["RefineResult", "refine_pose", "refine_search"]
 
@@ -43,6 +51,29 @@ class RefineResult:
 
 def _clip(v: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return np.minimum(np.maximum(v, lo), hi)
+
+
+def _render_many(caster: RayCaster, poses: list[Pose], intrinsics: Intrinsics, rays_cam: np.ndarray,
+                 pixels: np.ndarray | None = None) -> np.ndarray:
+    """(N, H, W) label images at ``poses``: what ``caster.perspective(pose, intrinsics).labels``
+    gives for each (the same ray directions, expression for expression), cast in one batch.
+    ``pixels`` (flat indices): cast only these, VOID elsewhere."""
+    h, w = rays_cam.shape[:2]
+    if not (hasattr(caster, "cast") and hasattr(caster, "labels_from_hits")):
+        return np.stack([caster.perspective(p, intrinsics).labels for p in poses])
+    rays = rays_cam.reshape(-1, 3) if pixels is None else rays_cam.reshape(-1, 3)[pixels]
+    n = len(rays)
+    # float32 as the caster takes them (the same rounding of the same float64 values)
+    dirs = np.empty((len(poses), n, 3), np.float32)
+    for i, p in enumerate(poses):
+        dirs[i] = rays @ p.world_from_camera.T
+    origins = np.repeat(np.array([p.position_m for p in poses], np.float64).astype(np.float32), n, axis=0)
+    lab = caster.labels_from_hits(caster.cast(origins, dirs.reshape(-1, 3))).reshape(len(poses), n)
+    if pixels is None:
+        return lab.reshape(len(poses), h, w)
+    out = np.full((len(poses), h * w), VOID, np.uint8)
+    out[:, pixels] = lab
+    return out.reshape(len(poses), h, w)
 
 
 def refine_pose(
@@ -69,6 +100,7 @@ def refine_pose(
 
     ``box_m`` / ``box_deg``: how far from ``start`` x, y and yaw may move (one grid step by
     default: the grid search already chose this cell); steps start at half the box.
+    ``scorer``: a :class:`QueryScorer` of this very ``query`` (built here when None).
     """
     t0 = time.perf_counter()
     q = np.asarray(query)
@@ -91,30 +123,56 @@ def refine_pose(
         full[:d] = v
         return Pose((float(full[0]), float(full[1]), z), float(wrap_deg(full[2])), float(full[3]), float(full[4]))
 
-    def evaluate(vs: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        imgs = np.stack([caster.perspective(pose_of(v), intrinsics).labels for v in vs])
-        s = sc.score_many(imgs)
-        return s, likelihood(s, params)
+    rays_cam = camera_rays(intrinsics)  # once: every trial pose shares the camera
+    # where the query is void the scorer voids the candidate too (metrics.QueryScorer: the
+    # common valid domain), so those pixels are not cast: the scores are the same
+    q_valid = np.flatnonzero(q.ravel() != VOID)
+    pixels = q_valid if len(q_valid) < q.size else None
+    # scored trials: a step back to where the search came from is not rendered again (it
+    # differs from the stored one by float rounding of x + s - s only)
+    seen: dict[tuple, tuple[np.ndarray, float]] = {}
 
-    s, l = evaluate([x0[:d]])
-    best_v, best_s, best_l = x0[:d].copy(), s[0], float(l[0])
+    def evaluate(vs: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        keys = [tuple(np.round(v, 9).tolist()) for v in vs]
+        new = [i for i, key in enumerate(keys) if key not in seen]
+        if new:
+            imgs = _render_many(caster, [pose_of(vs[i]) for i in new], intrinsics, rays_cam, pixels)
+            s_new = sc.score_many(imgs)
+            for i, si, li in zip(new, s_new, likelihood(s_new, params)):
+                seen[keys[i]] = (si, float(li))
+        return np.stack([seen[key][0] for key in keys]), np.array([seen[key][1] for key in keys])
+
+    def pattern(v0: np.ndarray, st: np.ndarray) -> list[np.ndarray]:
+        trials = []
+        for i in range(d):
+            if st[i] < min_step[i]:
+                continue
+            for sgn in (1.0, -1.0):
+                v = v0.copy()
+                v[i] += sgn * st[i]
+                v = _clip(v, lo, hi)
+                if not np.allclose(v, v0):
+                    trials.append(v)
+        return trials
+
+    # the start and the first pattern around it in one batch (the pattern does not depend
+    # on the start's value)
+    first = pattern(x0[:d], step) if max_evaluations > 1 and np.any(step >= min_step) else []
+    first = first[: max(1, max_evaluations - 1)] if first else []
+    s0, l0 = evaluate([x0[:d]] + first)
+    best_v, best_s, best_l = x0[:d].copy(), s0[0], float(l0[0])
     start_l = best_l
     n_eval = 1
     while n_eval < max_evaluations and np.any(step >= min_step):
-        trials = []
-        for i in range(d):
-            if step[i] < min_step[i]:
-                continue
-            for sgn in (1.0, -1.0):
-                v = best_v.copy()
-                v[i] += sgn * step[i]
-                v = _clip(v, lo, hi)
-                if not np.allclose(v, best_v):
-                    trials.append(v)
-        if not trials:
-            break
-        trials = trials[: max(1, max_evaluations - n_eval)]
-        s, l = evaluate(trials)
+        if first:
+            trials, s, l = first, s0[1:], l0[1:]
+            first = []
+        else:
+            trials = pattern(best_v, step)
+            if not trials:
+                break
+            trials = trials[: max(1, max_evaluations - n_eval)]
+            s, l = evaluate(trials)
         n_eval += len(trials)
         i = int(np.argmax(l))
         if l[i] > best_l:

@@ -76,6 +76,22 @@ module returns the same answer much faster, in three stages:
    narrower than the coarse grid (one position whose neighbours one step away all score
    far lower) can be missed: the price of not scoring every position.
 
+   Larger regions (:func:`schedule_for_region`, what the engine's ``auto`` region uses):
+   the default cascade up to the paper's space (40 m at 1 m, ±30°); beyond it the first
+   level keeps 4° cells and 4° yaws — every column shift of a panorama, the whole circle
+   in one pass when compass-free, in blocks of shifts about as wide as the query's
+   footprint (a Toeplitz stack for S shifts has footprint + S - 1 columns per shift) — on
+   a sub-grid whose stride grows with the disc (<= 3000 nodes: 4 at 100 m, 5 at 150 m);
+   an intermediate 4° level on half-stride lattices around its best 96-128 hypotheses,
+   the default's 2° level over 5x5 neighbourhoods and its 1° level; then, after the
+   exact re-ranking, an exact hill climb on the grid from the 4 best re-ranked positions
+   (:attr:`FastSchedule.polish_radius_steps`).  Measured on 100 m compass-free queries
+   (bench/search.py): the coarse levels bring the truth's neighbourhood through, but the
+   1° level's optimum can sit a step or two from the exact one (foliage, whose trees the
+   model lacks); the hill climb recovers it.  9° or 6° first-level cells were cheaper but
+   ranked the truth's neighbourhood far lower (foliage: beyond the 400th hypothesis for 9°
+   where 4° had it within the first 30).
+
 3. **Exact re-ranking**: the ``top_k`` best candidates of the last fast level are scored by
    :class:`semvps.metrics.QueryScorer` on perspective images gathered from the panoramas
    at ``pano_res_deg`` with the gnomonic lookup, exactly as ``exact_search`` does (the
@@ -84,7 +100,8 @@ module returns the same answer much faster, in three stages:
    borders, tested).  The result is the exact scorer's argmax among them.
 
 The returned :class:`FastSearchResult` is a :class:`~semvps.search.exact.SearchResult`:
-``scores``/``likelihood`` cover every candidate so heatmaps work.  They hold the exact
+``scores``/``likelihood`` cover every candidate so heatmaps work (``scores``, three times
+the likelihood's size, is built on first use).  They hold the exact
 values where re-ranked (``stage`` 3), else the finest fast level's approximation that scored
 the candidate (2: a later level, 1: the first level), else the first level's value at the
 nearest first-level position, yaw and pitch/roll (0: never scored itself).  Levels scored

@@ -24,7 +24,8 @@ from .bands import _Bands
 from .levels import _Level
 from .query_prep import _check_inputs, _PreparedQuery
 from .schedule import DEFAULT_SCHEDULE, FastSchedule, FastSearchResult, Level
-from .selection import _coarse_positions, _grid_step, _merge_windows, _nearest_on_grid, _nms, _split_offsets, _subset, _top_unique
+from .selection import (_coarse_positions, _grid_step, _merge_windows, _nearest_on_grid, _neighbourhoods, _nms, _split_offsets,
+                        _subset, _top_unique)
 from .stages import _exact_rerank, _Search
 
 
@@ -136,7 +137,18 @@ def _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg,
             yaw0 = _subset(S_.Y, lv.yaw_step_deg, yaw_step) if lv.yaw_step_deg > 0 else all_yaw
             n_c = columns(yaw0, lv.res_deg)
             lo, S = int(n_c.min()), int(n_c.max() - n_c.min() + 1)
-            lp, lr, ls, info = S_.stage(lv.res_deg, pos0, np.full(len(pos0), lo), S, yaw0, tps, lv.bf)
+            # a long run of shifts (the full circle) in blocks of about the footprint's width:
+            # a Toeplitz stack for S shifts holds (footprint + S - 1) columns per shift, so one
+            # block of 90 shifts at 4° costs ~2x the GEMM work of three blocks of 30
+            wf = S_.footprint_cols(lv.res_deg, int(tps[0]))
+            nb = max(1, int(round(S / wf))) if S >= 2 * wf else 1
+            Sb = -(-S // nb)
+            starts = lo + Sb * np.arange(nb)
+            lp, lr, ls, info = S_.stage(lv.res_deg, np.repeat(pos0, nb), np.tile(starts, len(pos0)), Sb, yaw0, tps, lv.bf)
+            if nb * Sb > 2 * int(round(180.0 / lv.res_deg)):  # blocks overlap around the circle: keep one value each
+                _, keep_ = np.unique(lp.astype(np.int64) * NR + lr, return_index=True)
+                lp, lr, ls = lp[keep_], lr[keep_], ls[keep_]
+            info = {**info, "shift_blocks": nb}
             first = (pos0, yaw0, tps)
             info = {**info, "positions": int(len(pos0)), "yaws": int(len(yaw0))}
         else:
@@ -151,17 +163,19 @@ def _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg,
             else:
                 best = sel[np.argsort(-pl[sel], kind="stable")[: int(lv.keep)]]
                 hyps = [(int(p_), int(m_)) for p_, m_ in zip(pp[best], m_of[best])]
-            centres = [(int(q_), m) for p, m in hyps
-                       for q_ in (np.flatnonzero(np.abs(ij - ij[p]).max(axis=1) <= int(lv.radius_steps)) if lv.radius_steps else [p])]
+            hp = np.array([p for p, _ in hyps], np.int64)
+            hm = np.array([m for _, m in hyps], np.int64)
+            kk, qq = _neighbourhoods(ij, hp, int(lv.radius_steps), int(lv.position_stride))
             H = max(2, int(round(180.0 / lv.res_deg)))
             cell = 180.0 / H
             S = int(math.ceil(2.0 * lv.yaw_halfwidth_deg / cell - 1e-9)) + 1
-            jobs = np.array([[p, int(np.floor((S_.offsets[m] - lv.yaw_halfwidth_deg) / cell + 1e-7))]
-                             for p, m in centres], np.int64).reshape(-1, 2)
+            first_col = np.floor((S_.offsets[hm[kk]] - lv.yaw_halfwidth_deg) / cell + 1e-7).astype(np.int64)
+            jobs = np.column_stack([qq, first_col]).reshape(-1, 2)
             jobs, S = _merge_windows(jobs, S)
             yaws = _subset(S_.Y, lv.yaw_step_deg, yaw_step) if lv.yaw_step_deg > 0 else all_yaw
             lp, lr, ls, info = S_.stage(lv.res_deg, jobs[:, 0], jobs[:, 1], S, yaws, tps, lv.bf)
-            info = {**info, "hypotheses": [[int(p), int(m)] for p, m in hyps]}
+            info = {**info, "positions": int(len(np.unique(jobs[:, 0]))),
+                    "hypotheses": [[int(p), int(m)] for p, m in hyps]}
         ll = level_likelihood(ls, lv.bf)
         results.append((lp, lr, ls, ll))
         name = f"level{li}_s"
@@ -178,25 +192,32 @@ def _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg,
     t0, f0 = time.perf_counter(), S_.panorama_s
     top = _top_unique(lp, lr, ll, NR, int(top_k))
     ex_scores, ex_lik = _exact_rerank(S_, top, NR, H_e, W_e, bf_threshold_px, params)
+    n_top = len(top)
+    if coarse_to_fine and sch.polish_radius_steps > 0 and sch.polish_rounds > 0:
+        top, ex_scores, ex_lik = _polish(S_, top, ex_scores, ex_lik, ij, NR, sch, H_e, W_e, bf_threshold_px, params)
     timing["exact_s"] = time.perf_counter() - t0 - (S_.panorama_s - f0)
-    stats["reranked"] = int(len(top))
+    stats["reranked"] = stats["exact"] = int(len(top))
+    stats["polished"] = int(len(top) - n_top)
     if progress:
         progress(n_stages, n_stages)
 
     # every candidate's value: exact > later levels > first level > nearest first-level value
     t0 = time.perf_counter()
-    scores = np.zeros((P, NR, 3))
-    lik = np.zeros((P, NR))
+    filled = coarse_to_fine and first is not None and len(results) > 0  # every value written below
+    lik = np.empty((P, NR)) if filled else np.zeros((P, NR))
     stage = np.zeros((P, NR), np.int8)
-    if coarse_to_fine and first is not None and len(results) > 0:
+    first_table = None
+    if filled:
         cpos, cyaw, ctp = first
         cp, cr, cs, cl = results[0]
         nct = len(ctp)
-        grid = np.zeros((len(cpos), len(cyaw) * nct, 4))
+        R0 = len(cyaw) * nct  # first-level rotations per first-level position
         pi = np.searchsorted(cpos, cp)
         ri = np.searchsorted(cyaw, cr // S_.TP) * nct + np.searchsorted(ctp, cr % S_.TP)
-        grid[pi, ri, :3] = cs
-        grid[pi, ri, 3] = cl
+        g_sc = np.zeros((len(cpos) * R0, 3))
+        g_lik = np.zeros(len(cpos) * R0)
+        g_sc[pi * R0 + ri] = cs
+        g_lik[pi * R0 + ri] = cl
         near_p = _nearest_on_grid(ij, cpos)
         near_m = np.argmin(np.abs(wrap_deg(S_.offsets[:, None] - S_.offsets[cyaw][None, :])), axis=1)  # (Y,)
         tp_all = np.arange(S_.TP)
@@ -204,27 +225,72 @@ def _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg,
             S_.rolls[tp_all % S_.Rr][:, None] - S_.rolls[ctp % S_.Rr][None, :]) ** 2
         near_t = np.argmin(dt, axis=1)  # (TP,)
         near_r = (near_m[:, None] * nct + near_t[None, :]).ravel()  # rotation r = m * TP + tp
-        for a0 in range(0, P, 256):  # in slices: paper-full has ~9 M candidates
-            g = grid[near_p[a0 : a0 + 256]][:, near_r]
-            scores[a0 : a0 + 256] = g[..., :3]
-            lik[a0 : a0 + 256] = g[..., 3]
-    for li_, (lp_, lr_, ls_, ll_) in enumerate(results):
-        scores[lp_, lr_] = ls_
+        # each first-level position's values for every rotation (small: first-level positions
+        # x NR), then whole rows gathered straight into the output (paper-full has ~9 M
+        # candidates, a 150 m disc with the full circle ~25 M)
+        np.take(g_lik.reshape(len(cpos), R0)[:, near_r], near_p, axis=0, out=lik, mode="clip")
+        first_table = (g_sc.reshape(len(cpos), R0, 3), near_p, near_r)
+    for li_, (lp_, lr_, _, ll_) in enumerate(results):
         lik[lp_, lr_] = ll_
         stage[lp_, lr_] = 1 if li_ == 0 and coarse_to_fine else 2
     tp_, tr_ = top // NR, top % NR
-    scores[tp_, tr_] = ex_scores
     lik[tp_, tr_] = ex_lik
     stage[tp_, tr_] = 3
     b_ = int(np.argmax(ex_lik))
+
+    def build_scores() -> np.ndarray:
+        """(P, NR, 3) scores with the same precedence as the likelihood (built on first use)."""
+        scores = np.zeros((P, NR, 3)) if first_table is None else np.empty((P, NR, 3))
+        if first_table is not None:
+            g, n_p, n_r = first_table
+            np.take(g[:, n_r], n_p, axis=0, out=scores, mode="clip")
+        for lp_, lr_, ls_, _ in results:
+            scores[lp_, lr_] = ls_
+        scores[tp_, tr_] = ex_scores
+        return scores
+
     timing["fill_s"] = time.perf_counter() - t0
     timing["panoramas_s"] = S_.panorama_s
     timing["total_s"] = time.perf_counter() - t_start
     timing["search_s"] = timing["total_s"] - S_.panorama_s
     stats["scored_fast"] = int((stage >= 1).sum())
     stats["reranked_ids"] = top.tolist()
-    return FastSearchResult(candidates, scores, lik, int(tp_[b_]), int(tr_[b_]), timing, stage=stage, stats=stats)
+    return FastSearchResult(candidates, None, lik, int(tp_[b_]), int(tr_[b_]), timing, stage=stage, stats=stats,
+                            scores_builder=build_scores, best_exact_scores=np.array(ex_scores[b_]))
 
+
+def _polish(S_: _Search, top, ex_scores, ex_lik, ij, NR, sch: FastSchedule, H_e, W_e, bf_threshold_px, params):
+    """The exact hill climb of :attr:`FastSchedule.polish_radius_steps`: from each start,
+    exact values of the grid neighbourhood (positions within the radius, yaws within the
+    half-width, the same pitch/roll) of the current best, until it stops moving."""
+    r = int(sch.polish_radius_steps)
+    order = np.argsort(-ex_lik, kind="stable")
+    starts: list[int] = []
+    for o in order:  # the best exact candidates, more than one grid step apart
+        p = int(top[o]) // NR
+        if all(np.abs(ij[p] - ij[int(q) // NR]).max() > 1 for q in starts):
+            starts.append(int(top[o]))
+        if len(starts) >= int(sch.polish_starts):
+            break
+    for cur in starts:
+        for _ in range(int(sch.polish_rounds)):
+            p, rot = divmod(cur, NR)
+            m, tp = divmod(rot, S_.TP)
+            _, qq = _neighbourhoods(ij, np.array([p]), r)
+            ms = np.flatnonzero(np.abs(wrap_deg(S_.offsets - S_.offsets[m])) <= sch.polish_yaw_halfwidth_deg + 1e-9)
+            ids = (qq[:, None].astype(np.int64) * NR + ms[None, :] * S_.TP + tp).ravel()
+            new = np.setdiff1d(ids, top)
+            if len(new):
+                sc_, lk_ = _exact_rerank(S_, new, NR, H_e, W_e, bf_threshold_px, params)
+                top = np.concatenate([top, new])
+                ex_scores = np.concatenate([ex_scores, sc_])
+                ex_lik = np.concatenate([ex_lik, lk_])
+            at = np.flatnonzero(np.isin(top, ids))
+            nxt = int(top[at[int(np.argmax(ex_lik[at]))]])
+            if nxt == cur:
+                break
+            cur = nxt
+    return top, ex_scores, ex_lik
 
 
 def scan_yaws(

@@ -6,6 +6,7 @@ See :mod:`semvps.search.fast` for the method.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -62,6 +63,15 @@ def _bit_dtype(n: int):
     return np.uint8 if n <= 8 else np.uint16 if n <= 16 else np.uint32 if n <= 32 else np.uint64
 
 
+@functools.lru_cache(maxsize=16)
+def camera_rays(intrinsics: Intrinsics) -> np.ndarray:
+    """``intrinsics.rays_in_camera()`` (H, W, 3), computed once per camera (read-only): every
+    search and refinement of a working-size query shares it."""
+    r = intrinsics.rays_in_camera()
+    r.setflags(write=False)
+    return r
+
+
 def _rounded_rotation(yaw_deg: float, pitch_deg: float, roll_deg: float) -> np.ndarray:
     """The rotation exactly as :func:`semvps.projection.perspective_lut` keys and rebuilds it."""
     return np.round(world_from_camera_rotation(yaw_deg, pitch_deg, roll_deg), 9) + 0.0
@@ -114,12 +124,12 @@ class _PreparedQuery:
             R = _rounded_rotation(*key[:3])
             if precise:
                 if self._rays is None:
-                    self._rays = self.intrinsics.rays_in_camera()
+                    self._rays = camera_rays(self.intrinsics)
                 az, el = azimuth_elevation_from_dirs(self._rays @ R.T)  # as equirect_coords_from_dirs
                 hit = (R, az.ravel(), el.ravel())
             else:
                 if self._rays32 is None:
-                    self._rays32 = self.intrinsics.rays_in_camera().reshape(-1, 3).astype(np.float32)
+                    self._rays32 = camera_rays(self.intrinsics).reshape(-1, 3).astype(np.float32)
                 d = self._rays32 @ R.T.astype(np.float32)
                 az = np.degrees(np.arctan2(d[:, 0], d[:, 1]))
                 el = np.degrees(np.arcsin(np.clip(d[:, 2], -1.0, 1.0)))

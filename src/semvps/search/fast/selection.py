@@ -55,6 +55,30 @@ def _coarse_positions(grid_ij: np.ndarray, stride: int) -> np.ndarray:
     return np.flatnonzero(keep)
 
 
+def _neighbourhoods(grid_ij: np.ndarray, centres: np.ndarray, radius: int, stride: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Grid positions around each centre: those within ``radius`` steps (Chebyshev) whose
+    offset from the centre is a multiple of ``stride`` along both axes (a lattice around the
+    centre; stride 1: the whole neighbourhood).  Returns (centre number k, position index)
+    pairs, ordered by k, then by offset."""
+    ij = np.asarray(grid_ij, np.int64)
+    c = np.asarray(centres, np.int64).reshape(-1)
+    if radius <= 0 or len(c) == 0:
+        return np.arange(len(c)), c.copy()
+    lo = ij.min(axis=0)
+    shape = ij.max(axis=0) - lo + 1
+    where = -np.ones(tuple(shape), np.int64)
+    where[tuple((ij - lo).T)] = np.arange(len(ij))
+    s = max(1, int(stride))
+    k = np.arange(-(radius // s), radius // s + 1) * s
+    di, dj = np.meshgrid(k, k, indexing="ij")
+    a = (ij[c] - lo)[:, None, :] + np.stack([di.ravel(), dj.ravel()], axis=1)[None]  # (C, n, 2)
+    inside = ((a >= 0) & (a < shape)).all(axis=-1)
+    idx = np.full(inside.shape, -1, np.int64)
+    idx[inside] = where[a[inside][:, 0], a[inside][:, 1]]
+    kk, jj = np.nonzero(idx >= 0)
+    return kk, idx[kk, jj]
+
+
 def _covering_columns(starts: np.ndarray, L: int, W: int, margin: int) -> tuple[int, int] | None:
     """The smallest circular column range (first, width) holding every window [start, start + L)
     plus ``margin`` columns each side; None when that is (nearly) the whole circle."""

@@ -42,6 +42,14 @@ class _Search:
         self.panorama_s += time.perf_counter() - t
         return np.asarray(p)
 
+    def footprint_cols(self, res_deg: float, tp: int) -> int:
+        """Panorama columns the query covers at the reference yaw (a level's window width)."""
+        from .levels import _choose_window
+
+        H = max(2, int(round(180.0 / res_deg)))
+        rot = self.pq.rotation(self.yaw_ref, *self.tilt(tp), precise=False)
+        return max(1, _choose_window([self.pq.indices(rot, H)], H, 2 * H).wf)
+
     def tilt(self, tp: int) -> tuple[float, float]:
         return float(self.pitches[tp // self.Rr]), float(self.rolls[tp % self.Rr])
 
@@ -69,7 +77,9 @@ class _Search:
         cols = _covering_columns(np.mod(level.win.c0 + job_nlo, W), level.L, W, level.margin_cols)
         bands = _Bands(self.be, self.panoramas(upos, H), level, cols=cols)
         sc = level.score(bands, inv.ravel(), job_nlo, self.n_threads)  # (J, len(tps) * len(used), n_out, 3)
-        rel = n_m[None, :] - job_nlo[:, None]  # (J, Ys) columns from each job's first shift
+        # (J, Ys) columns from each job's first shift, modulo the circle: a window that crosses
+        # the ±180° seam of the yaw offsets holds the yaws on its other side too
+        rel = np.mod(n_m[None, :] - job_nlo[:, None], W)
         ok = (rel >= 0) & (rel < n_out * step) & (rel % step == 0)
         jj, mm = np.nonzero(ok)
         xs = np.array([ph_pos[int(u)] for u in ph_idx], np.int64)[mm]
