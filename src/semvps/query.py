@@ -430,7 +430,8 @@ def exif_camera(source, sensor_width_mm: float | None = None) -> tuple[Intrinsic
         sx = w / px_w if px_w else 1.0
         sy = h / px_h if px_h else sx
         fx, fy = f_mm * per_mm_x * sx, f_mm * per_mm_y * sy
-        note = f"EXIF FocalLength {f_mm:g} mm x FocalPlaneXResolution {fpx:g}/{'inch' if unit in (1, 2) else {3: 'cm', 4: 'mm', 5: 'um'}[unit]}"
+        per = "inch" if unit in (1, 2) else {3: "cm", 4: "mm", 5: "um"}[unit]
+        note = f"EXIF FocalLength {f_mm:g} mm x FocalPlaneXResolution {fpx:g}/{per}"
     elif f_mm and sensor_width_mm:
         if not (math.isfinite(sensor_width_mm) and sensor_width_mm > 0):
             raise QueryError(f"sensor_width_mm must be finite and > 0, got {sensor_width_mm}")
@@ -440,7 +441,10 @@ def exif_camera(source, sensor_width_mm: float | None = None) -> tuple[Intrinsic
         fx = fy = f35 * math.hypot(w, h) / _DIAG_35MM
         note = f"EXIF FocalLengthIn35mmFilm {f35:g} mm (diagonal convention)"
     if fx is None:
-        have = "no EXIF at all" if not exif else (f"FocalLength {f_mm:g} mm but no FocalPlaneXResolution or sensor width" if f_mm else "no focal length tags")
+        if not exif:
+            have = "no EXIF at all"
+        else:
+            have = f"FocalLength {f_mm:g} mm but no FocalPlaneXResolution or sensor width" if f_mm else "no focal length tags"
         raise QueryError(f"{name}: cannot get the camera from EXIF ({have}); it needs FocalLengthIn35mmFilm, "
                          "or FocalLength with FocalPlaneXResolution or a sensor width; "
                          "or give the camera as fov_deg=..,width=..,height=.. or fx=..,fy=..,cx=..,cy=..")

@@ -237,7 +237,8 @@ def _goal_lines(summary: dict, mc: dict | None) -> list[str]:
             out.append("  - combined is better than every single metric and than skyline matching here.")
     y = g["all"]["methods"]["combined"]["yaw_mae_deg"]
     ym = g["all"]["methods"]["combined"]["yaw_median_deg"]
-    out.append(f"- yaw: mean |error| {_f(y, 1)}° (median {_f(ym, 1)}°) over all queries — {'meets' if y is not None and y <= GOALS['yaw_deg'] else '**misses**'} "
+    meets = "meets" if y is not None and y <= GOALS["yaw_deg"] else "**misses**"
+    out.append(f"- yaw: mean |error| {_f(y, 1)}° (median {_f(ym, 1)}°) over all queries — {meets} "
                f"the goal of ≤ {GOALS['yaw_deg']:g}°; {'better' if y is not None and y < 2.3 else '**worse**'} than the paper's 2.3°.")
     if mc:
         lv = mc["regional"].get("level")
@@ -274,7 +275,7 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
     img = Path(img_dir) if img_dir is not None else out_md.parent / "img"
     img.mkdir(parents=True, exist_ok=True)
     summary = summarize(run.records, run.config)
-    files = write_tables(summary, img)
+    write_tables(summary, img)
     plot_error_cdf(img / "eval-error-cdf.png", run.records)
     pics = _copy_images(Path(run_dir), img, summary["scenarios"])
     cal = json.loads(Path(calibration_path).read_text()) if calibration_path and Path(calibration_path).exists() else None
@@ -299,7 +300,8 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
     if timing:
         add(f"Last regeneration: {timing.get('date', '')}, {timing.get('total_min', float('nan')):.1f} min wall-clock on "
             f"{timing.get('machine', 'this machine')} (evaluation {timing.get('evaluate_min', float('nan')):.1f} min, "
-            f"calibration {timing.get('calibrate_min', float('nan')):.1f} min, Monte-Carlo {timing.get('montecarlo_min', float('nan')):.1f} min; "
+            f"calibration {timing.get('calibrate_min', float('nan')):.1f} min, "
+            f"Monte-Carlo {timing.get('montecarlo_min', float('nan')):.1f} min; "
             "queries already in the run folders are kept, so a rerun only adds what is missing).")
     add("")
     add("## Headline")
@@ -321,7 +323,8 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
     if str(cfg.get("query_source", "reality")).startswith("reality"):
         add("- Query: rendered from the city's **reality** (the model plus trees, pedestrians, vehicles and re-clad facades; "
             "pedestrians and vehicles void, as an ideal segmentation drops them) by the paper's camera (120° diagonal, 1000x750), "
-            f"matched at {cfg['working_width_px']} px wide against the **model** (reality ≠ model, paper Table IV). Noise: `{cfg['noise']}`.")
+            f"matched at {cfg['working_width_px']} px wide against the **model** (reality ≠ model, paper Table IV). "
+            f"Noise: `{cfg['noise']}`.")
     else:
         add("- Query: rendered from the **model** itself at the truth (no reality/model discrepancy) by the paper's camera "
             f"(120° diagonal, 1000x750), matched at {cfg['working_width_px']} px wide. Noise: `{cfg['noise']}`.")
@@ -366,15 +369,16 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
     add("|---|---|---|---|---|---|---|")
     for s in [*summary["scenarios"], "all"]:
         x = g[s]
-        add(f"| {s} | {_f(x['gnss_mean_error_m'], 1)} | {_f(x['truth_outside_disc'], pct=True)} | {_f(x['truth_outside_yaw_range'], pct=True)} | "
+        add(f"| {s} | {_f(x['gnss_mean_error_m'], 1)} | {_f(x['truth_outside_disc'], pct=True)} | "
+            f"{_f(x['truth_outside_yaw_range'], pct=True)} | "
             f"{_f(x['truth_outside_search_space'], pct=True)} | {_f(x['imu_yaw_mae_deg'], 1)} | {_f(x['truth_disagreement'], pct=True)} |")
     add("")
     add("Why the combined method's errors above 5 m happened, one cause per query (`report._failure_analysis`): the truth "
         "outside the search space; the **matcher missed** a grid candidate next to the truth (within 1 step in position and "
         "yaw, scored exactly) that beats the returned pose; **grid-limited**: only the exact truth (off the 1 m / 1° grid, and "
         "with the true pitch / roll instead of the IMU's) beats the returned pose, the likelihood peak at the truth being "
-        "narrower than the grid; the **metric prefers a wrong pose** (it scores at least as high as the exact truth: reality ≠ model, repetitive "
-        "facades).")
+        "narrower than the grid; the **metric prefers a wrong pose** (it scores at least as high as the exact truth: "
+        "reality ≠ model, repetitive facades).")
     add("")
     add("| scenario | queries | errors > 5 m | truth outside search space | matcher missed | grid-limited | metric prefers a wrong pose | "
         "likelihood gap truth − estimate when right (≤ 2 m) |")
@@ -487,7 +491,8 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
     for s in [*summary["scenarios"], "all"]:
         c = g[s]["combined"]
         st = c.get("status", {})
-        add(f"| {s} | {_f(c.get('coverage_68'), pct=True)} | {_f(c.get('median_radius_68_m'), 1)} | {_f(c.get('yaw_coverage'), pct=True)} | "
+        add(f"| {s} | {_f(c.get('coverage_68'), pct=True)} | {_f(c.get('median_radius_68_m'), 1)} | "
+            f"{_f(c.get('yaw_coverage'), pct=True)} | "
             f"{_f(c.get('median_yaw_accuracy_deg'), 1)} | {st.get('ok', 0)} / {st.get('low_confidence', 0)} / {st.get('failed', 0)} | "
             f"{_f(c.get('ok', {}).get('mean'))} | {_f(c.get('not_ok', {}).get('mean'))} | {_f(c.get('ok_precision_5m'), pct=True)} | "
             f"{_f(c.get('bad_flagged_5m'), pct=True)} |")
@@ -516,7 +521,8 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
         add("|---|---|---|---|")
         for k, paper in (("regional", "25 %"), ("contour", "20 %"), ("pixel", "–")):
             b = bd[k]
-            add(f"| {k} | {_f((b.get('logistic') or {}).get('level_50'), pct=True)} | {_f(b.get('first_bin_below_half'), pct=True)} | {paper} |")
+            lvl = (b.get("logistic") or {}).get("level_50")
+            add(f"| {k} | {_f(lvl, pct=True)} | {_f(b.get('first_bin_below_half'), pct=True)} | {paper} |")
         add("")
         add("Per 5 % bin of regional error: " + "; ".join(
             f"{100 * b['lo']:.0f}-{100 * b['hi']:.0f} %: n={b['n']}, median {b['median_error_m']:.1f} m, {100 * b['success']:.0f} % ≤ 5 m"
@@ -594,10 +600,12 @@ def _caveats(summary: dict, mc: dict | None) -> list[str]:
                   if m in gm and gm[m]["mean"] is not None and gm[m]["mean"] <= gm["combined"]["mean"]]
         if better:
             out.append(f"- **{s_}**: the combined method is not better than {', '.join(better)} on the mean "
-                       f"({_f(gm['combined']['mean'])} m vs {', '.join(_f(gm[m]['mean']) for m in ('dice', 'jaccard', 'bf', 'skyline') if METHODS[m].label in better)} m).")
+                       f"({_f(gm['combined']['mean'])} m vs "
+                       f"{', '.join(_f(gm[m]['mean']) for m in ('dice', 'jaccard', 'bf', 'skyline') if METHODS[m].label in better)} m).")
     st = g["all"]["combined"]
     if st.get("ok", {}).get("mean") is not None:
-        out.append(f"- **status**: `ok` results still average {_f(st['ok']['mean'])} m ({_f(st.get('ok_precision_5m'), pct=True)} within 5 m); "
+        out.append(f"- **status**: `ok` results still average {_f(st['ok']['mean'])} m "
+                   f"({_f(st.get('ok_precision_5m'), pct=True)} within 5 m); "
                    f"the rule flags {_f(st.get('bad_flagged_5m'), pct=True)} of the errors above 5 m. Confidently wrong matches (a compact "
                    "posterior at a repetitive facade in the alley, or around a wrong place when the truth is outside the disc) "
                    "pass both tests; in the foliage scene the trees of reality alone make correct matches disagree on 25-35 % "

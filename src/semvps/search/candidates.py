@@ -64,7 +64,8 @@ class SearchPreset:
             n = int(np.floor(rng / step + 1e-9))
             return np.arange(-n, n + 1) * step
 
-        return grid(self.yaw_range_deg, self.yaw_step_deg), grid(self.pitch_range_deg, self.pitch_step_deg), grid(self.roll_range_deg, self.roll_step_deg)
+        return (grid(self.yaw_range_deg, self.yaw_step_deg), grid(self.pitch_range_deg, self.pitch_step_deg),
+                grid(self.roll_range_deg, self.roll_step_deg))
 
 
 #: Named presets (data, not code). paper-full is §3.6; paper-imu keeps altitude, pitch and
@@ -139,7 +140,8 @@ def ground_below(caster: RayCaster, xy_m: np.ndarray, max_surfaces: int = 16) ->
     return z, np.isfinite(z)
 
 
-def free_space(caster: RayCaster, points_m: np.ndarray, wall_clearance_m: float = 0.5, n_dirs: int = 16, up_check_m: float = 1e4) -> np.ndarray:
+def free_space(caster: RayCaster, points_m: np.ndarray, wall_clearance_m: float = 0.5, n_dirs: int = 16,
+               up_check_m: float = 1e4) -> np.ndarray:
     """True where a camera can stand: nothing above it or within the clearance of it (no roof,
     no overhang: five vertical rays, at the point and ``wall_clearance_m`` east/west/north/south)
     and no wall within the clearance (``n_dirs`` horizontal rays)."""

@@ -23,7 +23,6 @@ class _Bands:
     """Candidate panoramas' label, boundary-bit and dilated-boundary-bit maps on a level's rows."""
 
     def __init__(self, be: Backend, panos: np.ndarray, level: _Level, cols: tuple[int, int] | None = None):
-        xp = be.xp
         self.be, self.n = be, level.pq.n
         win = level.win
         H, W, r0, R = win.H, win.W, win.r0, win.R
@@ -49,7 +48,7 @@ class _Bands:
 
     def _boundaries(self, lab, level: _Level, off: int, R: int, rd: int, rb0: int, rb1: int) -> None:
         """Class-bit boundary maps (and their dilation) of the band."""
-        xp, be, cols, m = self.be.xp, self.be, self.cols, level.m_cells
+        xp, cols, m = self.be.xp, self.cols, level.m_cells
         nv = (lab != VOID) if bool((lab == VOID).any()) else None  # rendered panoramas have no void
         if cols is None:
             e = lab != xp.roll(lab, -1, axis=2)  # edge j | j+1 (wraps)
@@ -98,7 +97,9 @@ class _Bands:
             if np.any(start + L > self.width):
                 raise ValueError("internal: a window leaves the candidate band's columns")
             W = 10**9  # the held range never wraps: take plain slices
-        srcs = [self.lab] + ([self.bnd] if with_boundary else []) + ([self.dil if self.dil is not None else self.bnd] if with_dilated else [])
+        srcs = [self.lab] + ([self.bnd] if with_boundary else [])
+        if with_dilated:
+            srcs.append(self.dil if self.dil is not None else self.bnd)
         outs = [xp.empty((J, R, L), a.dtype) for a in srcs]
         for s in np.unique(start).tolist():
             sel = np.flatnonzero(start == s)

@@ -109,7 +109,6 @@ def _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg,
     pitch_step, roll_step = _grid_step(S_.pitches), _grid_step(S_.rolls)
     sch = schedule
     all_yaw = np.arange(S_.Y)
-    all_tp = np.arange(S_.TP)
     levels = list(sch.levels) if coarse_to_fine else [Level(sch.single_res_deg)]
     n_stages = len(levels) + 1
 

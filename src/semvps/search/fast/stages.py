@@ -97,7 +97,7 @@ class _Search:
 
 def _exact_rerank(S_: _Search, top: np.ndarray, NR: int, H: int, W: int, bf_threshold_px, params):
     """Exact eq. 9-18 of the candidates ``top`` (flat ids) on images gathered from the panoramas."""
-    pq, c = S_.pq, S_.c
+    pq = S_.pq
     scorer = QueryScorer(pq.q, n_classes=pq.n, threshold_px=bf_threshold_px)
     pos, rot = top // NR, top % NR
     upos, inv = np.unique(pos, return_inverse=True)
