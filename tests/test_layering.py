@@ -4,14 +4,14 @@ import cycle between modules at import time.
 Layers, lowest first (a module may import its own layer or a lower one):
 
 * core: classes, frames, camera, geo, errors, io, metrics, likelihood, projection
-* L1:   citymodel, render, search, db (and ``database``, its second name), query, priors,
+* L1:   citymodel, render, search, db, query, priors,
         rectify, segment, uncertainty, viz
 * L2:   api, localize, track, update (the engine; ``api`` holds the public ``Localizer``)
 * L3:   cli, service, evaluate, demo, __main__ (front ends)
 
 Two more rules: the front ends stand on the engine, not on one another (only the command
 line, ``cli``, and ``python -m semvps`` import the others, to run their commands), and
-nothing imports ``semvps.database``, the second name of ``semvps.db``.
+nothing imports ``semvps.database`` (removed: it was a second name of ``semvps.db``).
 
 Every ``import`` and ``from ... import`` counts, at module level and inside functions,
 relative and absolute (``if TYPE_CHECKING:`` imports too: a type is a dependency).  The
@@ -31,7 +31,7 @@ PACKAGE = "semvps"
 
 LAYERS: dict[str, set[str]] = {
     "core": {"classes", "frames", "camera", "geo", "errors", "io", "metrics", "likelihood", "projection"},
-    "L1": {"citymodel", "classcompat", "render", "search", "db", "database", "query", "priors", "rectify", "segment", "uncertainty", "viz"},
+    "L1": {"citymodel", "classcompat", "render", "search", "db", "query", "priors", "rectify", "segment", "uncertainty", "viz"},
     "L2": {"api", "localize", "track", "update"},
     "L3": {"cli", "service", "evaluate", "demo", "__main__"},
 }
