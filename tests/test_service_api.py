@@ -362,3 +362,27 @@ def test_api_key_is_required_when_set():
         r = c.post("/v1/localize", json=geopose_request(), headers={"X-API-Key": "s3cret"})
         assert r.status_code == 200, r.text
         assert c.get("/").status_code == 200  # the viewer page itself is public; it asks for the key
+
+
+def test_depth_when_asked_is_the_models_range_at_the_answer(client):
+    """Paper §5.2 "precise AR": the answer carries the model's depth at the estimated pose (16-bit mm PNG)."""
+    from PIL import Image
+
+    req = geopose_request()
+    assert client.post("/v1/localize", json=req).json()["depth"] is None
+    req["depth"] = True
+    body = client.post("/v1/localize", json=req).json()
+    d = body["depth"]
+    mm = np.asarray(Image.open(io.BytesIO(base64.b64decode(d["png_base64"]))))
+    assert mm.dtype == np.uint16 and mm.shape == (d["height"], d["width"]) == tuple(body["working_size_px"][::-1])
+    # independent truth: ray-cast the model at the returned pose with the working camera
+    import semvps
+    from semvps.frames import Pose
+
+    labels, k, truth, latlon, heading = query_case()
+    kw = k.scaled(body["working_size_px"][0] / k.width)
+    p = body["pose"]
+    with semvps.Localizer(semvps.load_scene(SCENE)) as loc:
+        ref = loc.depth_at(Pose(tuple(p["position_local"]), p["yaw_deg"], p["pitch_deg"], p["roll_deg"]), kw)
+    fin = np.isfinite(ref) & (ref < 65.0)
+    assert np.abs(mm[fin] / 1000.0 - ref[fin]).max() < 0.002 and (mm[~np.isfinite(ref)] == 0).all()

@@ -162,6 +162,22 @@ def _accuracy(v: float | None) -> float | None:
     return None if v is None or v == 0 else float(v)
 
 
+def _depth_json(depth_m: np.ndarray | None) -> dict | None:
+    """The model's depth at the answer as a 16-bit PNG of millimetres (0 = sky or beyond 65.5 m)."""
+    if depth_m is None:
+        return None
+    from PIL import Image
+
+    d = np.asarray(depth_m, dtype=np.float64)
+    fin = np.isfinite(d)
+    mm = np.where(fin & (d * 1000.0 < 65535.5), np.round(d * 1000.0), 0).astype(np.uint16)
+    buf = io.BytesIO()
+    Image.fromarray(mm).save(buf, format="PNG")
+    return {"width": int(d.shape[1]), "height": int(d.shape[0]), "encoding": "png16", "unit": "mm along the pixel's ray",
+            "png_base64": base64.b64encode(buf.getvalue()).decode("ascii"),
+            "min_m": float(d[fin].min()) if fin.any() else None, "median_m": float(np.median(d[fin])) if fin.any() else None}
+
+
 class Engine:
     """One scene (its Localizer, optional segmenter and panorama DB), loaded once."""
 
@@ -667,6 +683,8 @@ class Engine:
         warnings: list[str] = []
         self._check_sensor_ids(req)
         cfg = self.config_for(req.preset, req.scorer, req.working_width_px)
+        if getattr(req, "depth", False):
+            cfg = cfg.with_(depth=True)
         cams = req.sensorReadings.cameraReadings
         if len(cams) != 1:
             raise _unprocessable(f"give exactly one camera reading (sensorReadings.cameraReadings), got {len(cams)}",
@@ -840,6 +858,7 @@ class Engine:
             "method": str(getattr(res, "method", prep.config.method)),
             "search": search,
             "classes_used": None if res.classes_used is None else [str(c) for c in res.classes_used],
+            "depth": _depth_json(res.depth_m),
             "working_size_px": [int(v) for v in res.working_size_px],
             "timing_s": t,
             "pose": {

@@ -177,6 +177,8 @@ class GeoPoseRequest(_In):
     working_width_px: Optional[int] = Field(None, ge=16, le=1000)
     image_kind: Literal["labels", "photo"] = "labels"
     visualize: bool = Field(False, description="keep images for GET /v1/results/{id} (the viewer)")
+    depth: bool = Field(False, description="also return the model's depth at the answer (paper §5.2 precise AR): a 16-bit "
+                                           "PNG of millimetres along each pixel's ray at the working resolution, 0 = sky")
 
 
 # --- response ---------------------------------------------------------------------------
@@ -263,6 +265,7 @@ class GeoPoseResponse(_Out):
     method: str = "combined"
     search: Optional[dict] = Field(None, description="region {radius_m, yaw_range_deg, source, ...}, escalations, per-level counts")
     classes_used: Optional[list[str]] = None
+    depth: Optional[dict] = Field(None, description="when asked: {width, height, encoding, unit, png_base64, min_m, median_m}")
     working_size_px: list[int]
     timing_s: dict[str, float]
     pose: PoseDetail
