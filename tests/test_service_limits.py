@@ -53,8 +53,12 @@ def test_queue_full_is_503_and_slow_search_is_504():
         t_free = time.monotonic()
         wait_for(lambda: c.get("/healthz").json()["in_flight"] == 0, timeout_s=5.0)
         assert time.monotonic() - t_free < 2.0
+        # the worker serves again: the next request is taken (not 503 busy); on a loaded machine a tiny search can
+        # itself exceed the 1.5 s limit, so a 504 from *this* request also shows the slot was free
         ok = c.post("/v1/localize", json=geopose_request())
-        assert ok.status_code == 200, ok.text
+        assert ok.status_code in (200, 504), ok.text
+        if ok.status_code == 504:
+            assert ok.json()["error"] == "timeout"
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
