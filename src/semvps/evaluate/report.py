@@ -54,7 +54,7 @@ PAPER_TABLE_VI = {
     "all": {"vps": (2.3, 1.4, 1.3), "imu": (20.6, 1.0, 1.0)},
 }
 #: The project's goals (mean horizontal error in m per scenario; mean |yaw| error in deg).
-GOALS = {"street": 1.0, "foliage": 2.8, "alley": 8.0, "yaw_deg": 1.2}
+GOALS = {"street": 1.0, "foliage": 3.0, "alley": 6.0, "yaw_deg": 1.5}  # issue "Search where the phone can actually be"
 _LOC = {"foliage": "Loc. 1", "street": "Loc. 2", "alley": "Loc. 3"}
 from .summary import _ORDER  # noqa: E402  the paper's table order
 
@@ -391,7 +391,9 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
     add("A positive gap when right means the exact truth scores clearly higher than the best grid candidate: the 1 m / 1° "
         "grid and the IMU's tilt limit the accuracy of correct matches, and where the peak is narrow (close walls: the "
         "alley) a repetitive facade elsewhere can outscore every grid candidate near the truth. Sub-grid refinement "
-        "(`semvps.search.refine`) or a finer grid is not part of this evaluation.")
+        "(`semvps.search.refine`, on in this run) polishes only the best grid candidates, so it cannot recover a truth "
+        "whose neighbourhood the grid did not rank near the top: refining more starts (with pitch / roll) or a finer grid "
+        "where walls are close are the next steps.")
     add("")
     from .materials import load_materials_study, materials_markdown
     from .updates import TITLE as UPDATES_TITLE, load_updates, updates_markdown
@@ -412,14 +414,6 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
 
     mat_dir = Path(run_dir) / "materials"
     if (mat_dir / "config.json").exists():
-        add("## What materials buy: material labels vs an LoD2 model and a generic segmenter vs skyline")
-        add("")
-        add("The paper's central claim (`semvps.evaluate.materials`), on the same queries: the material-labelled model with "
-            "paper-palette queries; the model with its materials stripped (LoD2-like: every facade `stone`, no glass, metal "
-            "or foliage) with queries from a generic segmenter (the paper palette mapped to Cityscapes classes and back, as the "
-            "shipped `cityscapes` palette does); skyline matching [21]; and, for foliage, the class-compatibility rule off "
-            "(query foliage scored against a model without trees) beside on. All `auto`, honest stated accuracies.")
-        add("")
         add(materials_markdown(load_materials_study(mat_dir)))
         add("")
 
@@ -592,8 +586,8 @@ def _caveats(summary: dict, mc: dict | None) -> list[str]:
     y = g["all"]["methods"]["combined"]
     if y["yaw_mae_deg"] is not None and y["yaw_mae_deg"] > GOALS["yaw_deg"]:
         out.append(f"- **yaw**: mean |error| {_f(y['yaw_mae_deg'], 1)}° (median {_f(y['yaw_median_deg'], 1)}°) vs the goal "
-                   f"{GOALS['yaw_deg']:g}°: queries whose IMU yaw error exceeds the ±30° window cannot be recovered and "
-                   "wrong-position matches carry wrong yaws; the median is the typical case.")
+                   f"{GOALS['yaw_deg']:g}°: wrong-position matches (the alley's look-alikes) carry wrong yaws; the median "
+                   "is the typical case.")
     for s_ in summary["scenarios"]:
         gm = g[s_]["methods"]
         better = [METHODS[m].label for m in ("dice", "jaccard", "bf", "skyline")
@@ -616,9 +610,10 @@ def _caveats(summary: dict, mc: dict | None) -> list[str]:
     if mc and mc["regional"].get("level") is not None and mc["regional"]["level"] < 0.20:
         out.append(f"- **segmentation robustness**: positioning breaks down at {_f(mc['regional']['level'], pct=True)} regional error, "
                    "earlier than the paper's 25 %.")
+    n_q = int((summary.get("config") or {}).get("n_queries") or 0)
     out.append("- The paper's figures come from 9 real images (3 per location) with ground truth good to ±1 m / ±2°; ours from "
-               "30 synthetic queries per scene whose truths are exact and whose priors are drawn from the paper's error sizes, "
-               "not its 3 fixed priors per location. Means over 30 draws with heavy tails move by metres between seeds.")
+               f"{n_q} synthetic queries per scene whose truths are exact and whose priors are drawn from the paper's error sizes, "
+               f"not its 3 fixed priors per location. Means over {n_q} draws with heavy tails move by metres between seeds.")
     out.append("- 3DMA GNSS and WLS (Table III) are not reimplemented; the GNSS column is the drawn prior.")
     return out
 
