@@ -7,14 +7,16 @@ estimate and of the IMU); Table I (calibrated Gaussians beside the paper's); the
 posterior's coverage and the status rule; the Monte-Carlo breakdown (Fig. 6); Table V
 style heatmaps.
 
-Regenerate the committed report (about 22 minutes on 2 cores from scratch; a rerun keeps
+Regenerate the committed report (about 51 minutes on 2 cores from scratch; a rerun keeps
 finished queries and takes about a minute)::
 
     python -m semvps.evaluate.report --regenerate
 
-which runs :func:`~.run.evaluate` (3 scenarios x 30 queries, paper-imu) into
-``out/evaluation``, :func:`~.calibrate.calibrate_runs`, :func:`~.montecarlo.montecarlo`
-into ``out/montecarlo`` and :func:`write_report` into ``docs/evaluation.md`` and
+which runs :func:`~.run.evaluate` (3 scenarios x 20 queries, every method through
+``Localizer.localize``, configuration ``auto``) into ``out/evaluation``,
+:func:`~.calibrate.calibrate_runs`, :func:`~.montecarlo.montecarlo` (60 draws, paper-imu)
+into ``out/montecarlo``, the sequence, model-update and materials studies (6 queries per
+scenario) into ``out/evaluation``, and :func:`write_report` into ``docs/evaluation.md`` and
 ``docs/img/eval-*``.  Finished queries are kept on a rerun (``--overwrite`` redoes them).
 """
 
@@ -301,7 +303,7 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
         add(f"Last regeneration: {timing.get('date', '')}, {timing.get('total_min', float('nan')):.1f} min wall-clock on "
             f"{timing.get('machine', 'this machine')} (evaluation {timing.get('evaluate_min', float('nan')):.1f} min, "
             f"calibration {timing.get('calibrate_min', float('nan')):.1f} min, "
-            f"Monte-Carlo {timing.get('montecarlo_min', float('nan')):.1f} min; "
+            f"Monte-Carlo and the sequence, update and materials studies {timing.get('montecarlo_min', float('nan')):.1f} min; "
             "queries already in the run folders are kept, so a rerun only adds what is missing).")
     add("")
     add("## Headline")
@@ -633,10 +635,10 @@ def _region_words(pr: dict) -> str:
     return f"preset `{reg}`"
 
 
-def regenerate(*, n_queries: int = 30, n_draws: int = 180, draws_per_location: int = 6, run_dir: str | Path = "out/evaluation",
+def regenerate(*, n_queries: int = 20, n_draws: int = 60, draws_per_location: int = 6, run_dir: str | Path = "out/evaluation",
                montecarlo_dir: str | Path = "out/montecarlo", docs_dir: str | Path = "docs", preset: str = "auto",
                seed: int = 0, temperature: float | None = None, overwrite: bool = False, progress=None,
-               sequences: bool = True, materials_queries: int = 10, update_queries: int = 40) -> Path:
+               sequences: bool = True, materials_queries: int = 6, update_queries: int = 40) -> Path:
     """Evaluate, calibrate, run the Monte-Carlo study and write ``docs/evaluation.md`` (see the module docs)."""
     import datetime
     import os
@@ -696,13 +698,13 @@ def main(argv=None) -> int:
     ap.add_argument("--montecarlo", default="out/montecarlo", help="Monte-Carlo run folder")
     ap.add_argument("--params", default=None, help="calibration params JSON (default: RUN/params.json)")
     ap.add_argument("--docs", default="docs", help="folder of evaluation.md (images go to DOCS/img)")
-    ap.add_argument("--queries", type=int, default=30)
-    ap.add_argument("--draws", type=int, default=180)
+    ap.add_argument("--queries", type=int, default=20)
+    ap.add_argument("--draws", type=int, default=60)
     ap.add_argument("--draws-per-location", type=int, default=6)
     ap.add_argument("--preset", default="auto")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--overwrite", action="store_true")
-    ap.add_argument("--materials-queries", type=int, default=10, help="queries per scenario of the materials study (0: skip)")
+    ap.add_argument("--materials-queries", type=int, default=6, help="queries per scenario of the materials study (0: skip)")
     ap.add_argument("--no-sequences", action="store_true", help="skip the sequence study")
     a = ap.parse_args(argv)
     try:
