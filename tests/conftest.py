@@ -19,6 +19,18 @@ def data_path(*parts: str) -> Path:
     return p
 
 
+def bare_obj(scene: Scene, folder: Path) -> tuple[Path, Path]:
+    """``scene`` as OBJ+MTL (``export.save_obj``) and the same file stripped of its materials and
+    groups (no mtllib / usemtl / g lines), as a plain LoD2 mesh export is: (with MTL, bare)."""
+    from semvps.citymodel.export import save_obj
+
+    p = save_obj(scene, Path(folder) / f"{scene.name or 'scene'}.obj")
+    lines = [ln for ln in p.read_text().splitlines() if not ln.startswith(("mtllib", "usemtl", "g "))]
+    bare = p.with_name(p.stem + "_bare.obj")
+    bare.write_text("\n".join(lines) + "\n")
+    return p, bare
+
+
 def box_scene(half_x: float = 5.0, half_y: float = 4.0, height: float = 6.0, origin=(0.0, 0.0, 0.0)) -> Scene:
     """A closed box room [-hx, hx] x [-hy, hy] x [0, h], inward-facing; class per side:
     floor 5 (others), ceiling 3 (metal), north wall 2 (glass), south 1 (stone), east 4 (foliage), west 0 (sky)."""

@@ -9,13 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from semvps.citymodel.export import save_obj
 from semvps.citymodel.load import load_model
 from semvps.citymodel.surfaces import find_mesh_terrain, types_from_normals
 from semvps.citymodel.synthetic import make_city
 from semvps.classes import COARSE, FINE, OTHERS, STONE
 
-from conftest import data_path
+from conftest import bare_obj, data_path
 
 
 def _obj(path: Path, verts, faces) -> Path:
@@ -145,10 +144,7 @@ def test_synthetic_city_obj_without_mtl(tmp_path):
     (no mtllib / usemtl / group names): every wall stone, roofs and ground others, the
     city's ground kept as its terrain."""
     city = make_city("street", 0)
-    p = save_obj(city.model, tmp_path / "street.obj")
-    lines = [ln for ln in p.read_text().splitlines() if not ln.startswith(("mtllib", "usemtl", "g "))]
-    bare = tmp_path / "street_bare.obj"
-    bare.write_text("\n".join(lines) + "\n")
+    p, bare = bare_obj(city.model, tmp_path)
     m = load_model(bare, crs="local")
     r = m.report
     assert not r.ground_added

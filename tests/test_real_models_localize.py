@@ -26,7 +26,7 @@ from semvps.render import RayCaster
 from semvps.search.candidates import free_space, ground_below
 from semvps.segment import mappings as mp
 
-from conftest import data_path
+from conftest import bare_obj, data_path
 
 #: What a Cityscapes segmenter calls each paper class (the inverse of the shipped preset:
 #: stone and glass are "building", metal is "pole", foliage "vegetation", others "road").
@@ -157,13 +157,8 @@ def test_bare_obj_of_a_synthetic_city_localizes_a_cityscapes_query(tmp_path):
     """The synthetic street city exported as OBJ and stripped of its MTL (every surface typed from
     its normal: walls stone, roofs and ground others); the query is the city with its materials
     as a Cityscapes segmenter sees it (stone and glass both "building", metal "pole")."""
-    from semvps.citymodel.export import save_obj
-
     city = make_city("street", 0)
-    p = save_obj(city.model, tmp_path / "street.obj")
-    lines = [ln for ln in p.read_text().splitlines() if not ln.startswith(("mtllib", "usemtl", "g "))]
-    bare = tmp_path / "street_bare.obj"
-    bare.write_text("\n".join(lines) + "\n")
+    _, bare = bare_obj(city.model, tmp_path)
     m = load_model(bare, crs="local")
     scene = m.scene
     assert m.report.area_per_class_m2["glass"] == 0 and m.report.area_per_class_m2["stone"] > 0

@@ -229,6 +229,7 @@ def save_depth(path: Path, depth_m: np.ndarray) -> list[Path]:
     from PIL import Image
 
     from .io import atomic_write
+    from .render import depth_mm_uint16
 
     path = Path(path)
 
@@ -237,8 +238,7 @@ def save_depth(path: Path, depth_m: np.ndarray) -> list[Path]:
             np.save(f, np.asarray(depth_m, dtype=np.float32))
 
     atomic_write(path, write_npy)
-    d = np.asarray(depth_m, dtype=np.float64)
-    mm = np.where(np.isfinite(d) & (d * 1000.0 < 65535.5), np.round(d * 1000.0), 0).astype(np.uint16)
+    mm = depth_mm_uint16(depth_m)
     png = path.with_suffix(".png")
     atomic_write(png, lambda tmp: Image.fromarray(mm).save(tmp, format="PNG"))
     return [path, png]

@@ -14,9 +14,8 @@ from .frames import Pose, wrap_deg
 from .io import atomic_write_json
 from .api import Config, Localizer, Prior, get_config, scene_geo  # noqa: F401 (scene_geo: re-exported)
 from .localize import LocalizationResult, horizontal_error_m, yaw_error_deg
-from .search.candidates import get_preset
 from .render import RayCaster
-from .search.candidates import SearchPreset, ground_below
+from .search.candidates import SearchPreset, get_preset, ground_below
 from . import viz
 
 from .citymodel.phone import (  # noqa: F401 (re-exported for the demo's users)

@@ -34,3 +34,17 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
 
 def atomic_write_json(path: str | Path, data) -> Path:
     return atomic_write_text(path, json.dumps(data, indent=2))
+
+
+def check_resume(path: str | Path, current: dict, keys, *, overwrite: bool, where: str | Path, what: str,
+                 mismatch: str = "a different configuration") -> dict | None:
+    """The stored JSON at ``path`` when it may be resumed (None when there is none or ``overwrite``);
+    ValueError naming the keys when it was made with other values of ``keys``."""
+    p = Path(path)
+    if overwrite or not p.exists():
+        return None
+    old = json.loads(p.read_text())
+    diff = [k for k in keys if old.get(k) != current.get(k)]
+    if diff:
+        raise ValueError(f"{where} holds {what} with {mismatch} ({', '.join(diff)}); use another folder or overwrite=True")
+    return old

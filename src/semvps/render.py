@@ -183,3 +183,10 @@ class RayCaster:
         faces = self.cube(pose.position_m, face_px).labels
         pano = projection.cube_to_equirect(faces, pano_height_px, 2 * pano_height_px, interpolation="nearest")
         return projection.equirect_to_perspective(pano, intrinsics, pose.world_from_camera, interpolation="nearest")
+
+
+def depth_mm_uint16(range_m: np.ndarray) -> np.ndarray:
+    """A range image (m, inf = sky) as 16-bit millimetres: 0 = sky or beyond 65.535 m (the PNG encoding
+    the CLI's ``--depth`` and the service's ``depth`` use)."""
+    d = np.asarray(range_m, dtype=np.float64)
+    return np.where(np.isfinite(d) & (d * 1000.0 < 65535.5), np.round(d * 1000.0), 0).astype(np.uint16)

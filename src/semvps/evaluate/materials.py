@@ -44,7 +44,7 @@ import numpy as np
 
 from ..classes import MATERIALS, VOID
 from ..frames import Pose, wrap_deg
-from ..io import atomic_write_json, atomic_write_text
+from ..io import atomic_write_json, atomic_write_text, check_resume
 from .scenarios import PAPER_CAMERA, SCENARIOS, draw_query
 
 __all__ = ["CASES", "CASE_LABELS", "strip_materials", "generic_segmenter", "materials_study", "summarize_materials",
@@ -215,12 +215,7 @@ def materials_study(
         "machine": {"python": platform.python_version(), "platform": platform.platform(), "processor": platform.machine()},
     }
     cpath = out / "config.json"
-    if cpath.exists() and not overwrite:
-        old = json.loads(cpath.read_text())
-        diff = [k for k in _RESUME_KEYS if old.get(k) != cfg.get(k)]
-        if diff:
-            raise ValueError(f"{out} holds a materials study with a different configuration ({', '.join(diff)}); "
-                             "use another folder or overwrite=True")
+    check_resume(cpath, cfg, _RESUME_KEYS, overwrite=overwrite, where=out, what="a materials study")
     (out / "records").mkdir(parents=True, exist_ok=True)
     atomic_write_json(cpath, cfg)
 

@@ -71,14 +71,6 @@ def check_methods(methods) -> tuple[str, ...]:
     return ms
 
 
-def method_params(method: Method, params: LikelihoodParams) -> LikelihoodParams:
-    if method.skyline:
-        return PAPER_TABLE_I
-    if method.metrics is not None and len(method.metrics) == 1:
-        return single_metric_params(params, method.metrics[0])
-    return params
-
-
 class SearchFn(Protocol):
     name: str
 

@@ -33,7 +33,7 @@ import numpy as np
 
 from ..classes import VOID
 from ..frames import Pose, wrap_deg
-from ..io import atomic_write, atomic_write_json
+from ..io import atomic_write, atomic_write_json, check_resume
 from ..likelihood import PAPER_TABLE_I, LikelihoodParams, likelihood
 from ..metrics import QueryScorer
 from .. import uncertainty as unc
@@ -47,8 +47,6 @@ __all__ = ["EvalProgress", "EvaluationResult", "evaluate", "load_run", "record_n
 EvalProgress = Callable[[int, int, str], None]
 #: Queries per scenario whose heatmaps (Table V style) and match overlays are plotted.
 N_HEATMAPS = 2
-#: Presets the exact search can run in reasonable time (used when the fast matcher is missing).
-_EXACT_FALLBACK_PRESET = "small"
 
 
 def record_name(scenario: str, index: int) -> str:
@@ -103,17 +101,6 @@ def _config(scenarios, n_queries, seed, noise, base, methods, search_name, param
 #: Config keys that change a query's record (a resume must match them).
 _RESUME_KEYS = ("seed", "noise", "preset", "methods", "search", "params", "working_width_px", "pano_res_deg", "camera",
                 "query_source")
-
-
-def _check_resume(run_dir: Path, cfg: dict, overwrite: bool) -> None:
-    p = run_dir / "config.json"
-    if not p.exists() or overwrite:
-        return
-    old = json.loads(p.read_text())
-    diff = [k for k in _RESUME_KEYS if old.get(k) != cfg.get(k)]
-    if diff:
-        raise ValueError(f"{run_dir} holds a run with a different configuration ({', '.join(diff)}); "
-                         "use another folder or overwrite=True")
 
 
 def _save_arrays(path: Path, res, q: EvalQuery, est_xy) -> None:
@@ -333,7 +320,7 @@ def evaluate(
     cfg = _config(scenarios, n_queries, seed, nz, base, methods, base.scorer, params, temperature, working_width_px,
                   pano_res_deg, PAPER_CAMERA, note, query_source)
     cfg["machine"] = {"python": platform.python_version(), "platform": platform.platform(), "processor": platform.machine()}
-    _check_resume(run_dir, cfg, overwrite)
+    check_resume(run_dir / "config.json", cfg, _RESUME_KEYS, overwrite=overwrite, where=run_dir, what="a run")
     (run_dir / "records").mkdir(parents=True, exist_ok=True)
     atomic_write_json(run_dir / "config.json", cfg)
     total = len(scenarios) * int(n_queries)

@@ -30,7 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera import Intrinsics
-from ..citymodel.phone import CAMERA_HEIGHT_M, GNSS_MEAN_ERROR_M, IMU_TILT_STD_DEG, IMU_YAW_MEAN_ABS_ERROR_DEG
+from ..citymodel.phone import (CAMERA_HEIGHT_M, GNSS_MEAN_ERROR_M, IMU_TILT_STD_DEG, IMU_YAW_MEAN_ABS_ERROR_DEG,
+                               stated_yaw_accuracy_deg)
 from ..frames import Pose, wrap_deg
 from ..query import to_working_resolution
 from ..render import RayCaster
@@ -89,7 +90,7 @@ class EvalQuery:
     @property
     def prior_yaw_accuracy_deg(self) -> float:
         """The compass's stated accuracy (68 % half-width) of the drawn IMU yaw error: ~1 sigma."""
-        return imu_yaw_sigma_deg() * 0.9945
+        return stated_yaw_accuracy_deg()
 
     def truth_in_disc(self, preset: SearchPreset) -> bool:
         return self.gnss_error_m <= preset.radius_m

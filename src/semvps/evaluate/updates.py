@@ -44,14 +44,16 @@ from typing import Callable
 import numpy as np
 
 from ..frames import Pose, wrap_deg
-from ..io import atomic_write_json
+from ..citymodel.phone import GNSS_MEAN_ERROR_M, IMU_TILT_STD_DEG, IMU_YAW_MEAN_ABS_ERROR_DEG
+from ..io import atomic_write_json, check_resume
 
 __all__ = ["GNSS_MEAN_M", "YAW_MEAN_ABS_DEG", "TILT_STD_DEG", "DETECTION_HEADER", "TITLE", "street_poses", "facing_changes", "prior_of",
            "facade_errors", "update_study", "load_updates", "updates_markdown", "result_path"]
 
-GNSS_MEAN_M = 8.0
-YAW_MEAN_ABS_DEG = 20.0
-TILT_STD_DEG = 1.0
+GNSS_MEAN_M = GNSS_MEAN_ERROR_M["street"]  # the phone error model of every synthetic study (citymodel.phone)
+YAW_MEAN_ABS_DEG = IMU_YAW_MEAN_ABS_ERROR_DEG
+TILT_STD_DEG = IMU_TILT_STD_DEG
+#: what the study's phone states (kept as the results were measured; the honest 68 % radius would be 9.6 m)
 STATED_ACCURACY_M = 8.6
 STATED_YAW_ACCURACY_DEG = 25.0
 #: A heading for the section of ``docs/evaluation.md`` (:func:`updates_markdown` writes none).
@@ -274,12 +276,9 @@ def update_study(city_seed: int = 5, n_queries: int = 40, n_heldout: int = 20, n
                         "stated_accuracy_m": STATED_ACCURACY_M, "stated_yaw_accuracy_deg": STATED_YAW_ACCURACY_DEG},
               "config": cfg.name, "config_spec": _config_spec(cfg)}
     path = result_path(out_dir, city_seed)
-    if path.exists() and not overwrite:
-        old = json.loads(path.read_text())
-        diff = [key for key in _RESUME_KEYS if old.get(key) != params.get(key)]
-        if diff:
-            raise ValueError(f"{path} holds an update study with other parameters ({', '.join(diff)}); "
-                             "use another folder or overwrite=True")
+    old = check_resume(path, params, _RESUME_KEYS, overwrite=overwrite, where=path, what="an update study",
+                       mismatch="other parameters")
+    if old is not None:
         if progress:
             progress(1, 1, f"update study street-{city_seed}: kept {path}")
         return old

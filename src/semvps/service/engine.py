@@ -168,9 +168,11 @@ def _depth_json(depth_m: np.ndarray | None) -> dict | None:
         return None
     from PIL import Image
 
+    from ..render import depth_mm_uint16
+
     d = np.asarray(depth_m, dtype=np.float64)
     fin = np.isfinite(d)
-    mm = np.where(fin & (d * 1000.0 < 65535.5), np.round(d * 1000.0), 0).astype(np.uint16)
+    mm = depth_mm_uint16(d)
     buf = io.BytesIO()
     Image.fromarray(mm).save(buf, format="PNG")
     return {"width": int(d.shape[1]), "height": int(d.shape[0]), "encoding": "png16", "unit": "mm along the pixel's ray",
