@@ -11,6 +11,12 @@ for throughput), so the HTTP + queueing overhead shows as ratios.
 * ``--sessions N``: N clients, each a tracking session walking a street of the synthetic
   city (``POST /v1/sessions``, then a frame a second of walk time), instead of single requests.
 
+Besides the latencies it prints the median of the server's own ``timing_s`` keys (where a
+request's time goes: queue, decode, the search levels, refinement), how many answers
+escalated the region, the machine's load average at the start and the end, and the server's
+RSS sampled every ``--rss-every-s``: the growth over the second half of the run, per 1000
+requests (an extrapolation when the run is shorter), next to the growth since the warm-up.
+
 The server is a separate process (``python -m semvps.service``) bound to 127.0.0.1 on a free
 port; traffic never leaves loopback; the run is bounded in count and time and stops the
 server at the end.
@@ -22,6 +28,7 @@ Run: ``.venv/bin/python bench/service_load.py [--clients 2] [--duration-s 60] [-
 from __future__ import annotations
 
 import argparse
+import collections
 import os
 import signal
 import socket
@@ -47,6 +54,13 @@ def rss_mb(pid: int) -> dict:
                 k, v = line.split(":", 1)
                 out[k] = int(v.split()[0]) / 1024.0
     return {"rss_mb": out.get("VmRSS"), "peak_rss_mb": out.get("VmHWM")}
+
+
+def load_avg() -> str:
+    try:
+        return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+    except OSError:
+        return "n/a"
 
 
 def percentile(xs: list[float], q: float) -> float:
@@ -140,10 +154,15 @@ def main() -> None:
     ap.add_argument("--db", type=Path, default=None, help="panorama DB built from the model")
     ap.add_argument("--make-db", type=Path, default=None, help="build a DB around the query first (then serve it)")
     ap.add_argument("--sessions", type=int, default=0, help="N session clients walking a street (replaces --clients)")
+    ap.add_argument("--warmup", type=int, default=3, help="requests before the RSS 'before' figure")
+    ap.add_argument("--rss-every-s", type=float, default=1.0, help="RSS sampling period of the server")
+    ap.add_argument("--server-env", action="append", default=[], metavar="NAME=VALUE",
+                    help="environment variable for the server process (repeatable; e.g. MALLOC_ARENA_MAX=8)")
     a = ap.parse_args()
     if not (1 <= a.clients <= 64 and 0 < a.duration_s <= 1800 and 1 <= a.max_requests <= 100_000 and 0 <= a.sessions <= 64):
         ap.error("clients 1..64, sessions 0..64, duration 0..1800 s, max-requests 1..100000")
     n_clients = a.sessions or a.clients
+    load_start = load_avg()
 
     city, labels, k, latlon, heading, truth, walk = make_queries(20 if a.sessions else 0)
     acc = a.accuracy_m if a.accuracy_m > 0 else None
@@ -192,9 +211,18 @@ def main() -> None:
     cmd = [sys.executable, "-m", "semvps.service", "--model", SCENE, "--host", "127.0.0.1", "--port", str(port),
            "--workers", str(a.workers), "--queue-size", str(qsize), "--allow-preset", a.preset, "--default-preset", a.preset,
            "--pano-res-deg", str(a.pano_res_deg), "--log-level", "warning", "--max-sessions", str(max(64, n_clients))]
+    # one API key per client: the server allows 16 sessions per key (each phone its own key)
+    keys = [f"bench-client-{i}" for i in range(n_clients)]
+    cmd += ["--api-key", ",".join(keys)]
     if db is not None:
         cmd += ["--db", str(db)]
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    env = dict(os.environ)
+    for kv in a.server_env:
+        name, sep, value = kv.partition("=")
+        if not sep or not name:
+            ap.error(f"--server-env wants NAME=VALUE, got {kv!r}")
+        env[name] = value
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
     url = f"http://127.0.0.1:{port}"
     errors_seen: list[str] = []
     try:
@@ -209,8 +237,8 @@ def main() -> None:
                 raise SystemExit(f"server did not start: {proc.stderr.read().decode(errors='replace')[-2000:]}")
             time.sleep(0.1)
         startup_s = time.monotonic() - t0
-        with httpx.Client(base_url=url, timeout=120) as c:
-            for _ in range(3):  # warm-up
+        with httpx.Client(base_url=url, timeout=120, headers={"X-API-Key": keys[0]}) as c:
+            for _ in range(max(0, a.warmup)):  # warm-up
                 r = c.post("/v1/localize", json=body)
                 r.raise_for_status()
         before = rss_mb(proc.pid)
@@ -218,6 +246,9 @@ def main() -> None:
 
         lat: list[float] = []
         codes: dict[int, int] = {}
+        server_t: dict[str, list[float]] = collections.defaultdict(list)
+        escalated = [0]
+        rss_samples: list[tuple[int, float]] = []  # (requests answered, RSS MB)
         transport_errors = [0]
         pos_err: list[float] = []
         lock = threading.Lock()
@@ -232,18 +263,24 @@ def main() -> None:
                 issued[0] += 1
                 return True
 
-        def record(code, dt, err=None, text=""):
+        def record(code, dt, err=None, text="", js=None):
             with lock:
                 codes[code] = codes.get(code, 0) + 1
                 if code == 200:
                     lat.append(dt)
+                    if js is not None:
+                        for key, v in (js.get("timing_s") or {}).items():
+                            if isinstance(v, (int, float)):
+                                server_t[key].append(float(v))
+                        if (js.get("search") or {}).get("escalations"):
+                            escalated[0] += 1
                     if err is not None:
                         pos_err.append(err)
                 elif len(errors_seen) < 5:
                     errors_seen.append(f"{code}: {text[:200]}")
 
-        def client() -> None:
-            with httpx.Client(base_url=url, timeout=120) as c:
+        def client(ci: int) -> None:
+            with httpx.Client(base_url=url, timeout=120, headers={"X-API-Key": keys[ci]}) as c:
                 while take():
                     t = time.perf_counter()
                     try:
@@ -252,11 +289,16 @@ def main() -> None:
                         with lock:
                             transport_errors[0] += 1
                         continue
-                    record(r.status_code, time.perf_counter() - t, text=r.text)
+                    dt = time.perf_counter() - t
+                    record(r.status_code, dt, text=r.text, js=r.json() if r.status_code == 200 else None)
 
         def session_client(ci: int) -> None:
-            with httpx.Client(base_url=url, timeout=120) as c:
-                sid = c.post("/v1/sessions", json={"preset": a.preset}).json()["id"]
+            with httpx.Client(base_url=url, timeout=120, headers={"X-API-Key": keys[ci]}) as c:
+                r = c.post("/v1/sessions", json={"preset": a.preset})
+                if r.status_code != 201:
+                    record(r.status_code, 0.0, text=f"POST /v1/sessions: {r.text}")
+                    return
+                sid = r.json()["id"]
                 i, step, t_s = ci % len(walk), 1, 0.0
                 while take():
                     b = dict(walk_bodies[i], t_s=t_s)
@@ -267,11 +309,13 @@ def main() -> None:
                         with lock:
                             transport_errors[0] += 1
                         continue
+                    dt = time.perf_counter() - t
                     err = None
-                    if r.status_code == 200 and r.json().get("filtered"):
-                        f = np.asarray(r.json()["filtered"]["position_local"][:2])
+                    js = r.json() if r.status_code == 200 else None
+                    if js is not None and js.get("filtered"):
+                        f = np.asarray(js["filtered"]["position_local"][:2])
                         err = float(np.hypot(*(f - np.asarray(walk[i][3].position_m[:2]))))
-                    record(r.status_code, time.perf_counter() - t, err, r.text)
+                    record(r.status_code, dt, err, r.text, js)
                     if not 0 <= i + step < len(walk):
                         step = -step
                     i += step
@@ -279,16 +323,29 @@ def main() -> None:
                 c.get(f"/v1/sessions/{sid}")
                 c.delete(f"/v1/sessions/{sid}")
 
+        done = threading.Event()
+
+        def sample_rss() -> None:
+            while not done.wait(a.rss_every_s):
+                with lock:
+                    n_ok = codes.get(200, 0)
+                rss_samples.append((n_ok, rss_mb(proc.pid)["rss_mb"]))
+
         t_start = time.perf_counter()
-        target = session_client if a.sessions else (lambda i: client())
+        target = session_client if a.sessions else client
         threads = [threading.Thread(target=target, args=(i,), name=f"client-{i}") for i in range(n_clients)]
+        sampler = threading.Thread(target=sample_rss, name="rss", daemon=True)
+        sampler.start()
         for th in threads:
             th.start()
         for th in threads:
             th.join()
         wall = time.perf_counter() - t_start
+        done.set()
+        sampler.join()
         after = rss_mb(proc.pid)
-        with httpx.Client(base_url=url, timeout=10) as c:
+        rss_samples.append((codes.get(200, 0), after["rss_mb"]))
+        with httpx.Client(base_url=url, timeout=10, headers={"X-API-Key": keys[0]}) as c:
             health = c.get("/healthz").json()
     finally:
         proc.send_signal(signal.SIGTERM)
@@ -300,6 +357,14 @@ def main() -> None:
 
     n = sum(codes.values())
     ok = codes.get(200, 0)
+    load_end = load_avg()
+    # RSS growth over the second half of the run (past the caches' filling), per 1000 requests
+    half = [(k_, v) for k_, v in rss_samples if k_ >= ok / 2]
+    slope = None
+    if len(half) >= 2 and half[-1][0] > half[0][0]:
+        ks, vs = np.array(half, float).T
+        slope = float(np.polyfit(ks, vs, 1)[0]) * 1000.0 if len(set(ks)) > 1 else None
+    breakdown = {key: statistics.median(v) for key, v in sorted(server_t.items()) if v}
     res = {
         "config": {"scene": SCENE, "clients": a.clients, "sessions": a.sessions, "workers": a.workers, "queue_size": qsize,
                    "preset": a.preset, "accuracy_m": a.accuracy_m, "pano_res_deg": a.pano_res_deg,
@@ -324,6 +389,11 @@ def main() -> None:
         "server_rss_before_mb": before["rss_mb"], "server_rss_after_mb": after["rss_mb"],
         "server_rss_growth_mb": after["rss_mb"] - before["rss_mb"], "server_peak_rss_mb": after["peak_rss_mb"],
         "server_in_flight_after": health["in_flight"],
+        "server_rss_growth_second_half_mb_per_1000": slope,
+        "server_rss_samples": rss_samples,
+        "server_timing_median_s": breakdown,
+        "escalated": escalated[0],
+        "load_average_start": load_start, "load_average_end": load_end,
     }
     path = write_json("service_load", res)
     L = res["latency_s"]
@@ -336,8 +406,14 @@ def main() -> None:
     if res["session_filtered_error_m"]:
         print(f"filtered position error p50 {res['session_filtered_error_m']['p50']:.2f} m, "
               f"p95 {res['session_filtered_error_m']['p95']:.2f} m")
-    print(f"server RSS {before['rss_mb']:.0f} -> {after['rss_mb']:.0f} MB ({res['server_rss_growth_mb']:+.1f} MB), "
-          f"peak {after['peak_rss_mb']:.0f} MB")
+    print(f"server RSS {before['rss_mb']:.0f} -> {after['rss_mb']:.0f} MB ({res['server_rss_growth_mb']:+.1f} MB over {ok} "
+          f"answers), peak {after['peak_rss_mb']:.0f} MB; second half: "
+          + (f"{slope:+.1f} MB per 1000 answers" + (" (extrapolated)" if ok < 1000 else "") if slope is not None else "n/a"))
+    keys = ["queue_s", "decode_s", "localize_s", "candidates_s", "query_s", "level0_s", "level1_s", "level2_s", "level3_s",
+            "exact_s", "panoramas_s", "refine_s", "total_s"]
+    print("server timing medians (ms): " + ", ".join(f"{key[:-2]} {breakdown[key] * 1e3:.0f}" for key in keys if key in breakdown)
+          + f"; escalated {escalated[0]} of {ok}")
+    print(f"load average (1/5/15 min): start {load_start}, end {load_end}")
     for e in errors_seen:
         print("  error:", e)
     print(f"wrote {path}")

@@ -193,3 +193,22 @@ def test_evaluation_combined_is_the_cli_localize(tiny_run, street):
     got = rec["methods"]["combined"]["pose"]
     assert np.allclose(res.pose.position_m, got["position_local_m"], atol=1e-9)
     assert res.pose.yaw_deg == pytest.approx(got["yaw_deg"], abs=1e-9)
+
+
+def test_a_failed_localization_is_summarized_with_the_region_it_would_have_searched(tmp_path, monkeypatch):
+    """A query whose search fails (LocalizeError) is a failed record; the summary still counts
+    whether its truth lay inside the region (it used to stop with a KeyError)."""
+    from semvps.api import Localizer
+    from semvps.localize import LocalizeError
+
+    def fail(self, *a, **kw):
+        raise LocalizeError("no free camera position (test)")
+
+    monkeypatch.setattr(Localizer, "localize", fail)
+    r = evaluate(scenarios=("street",), n_queries=1, seed=0, preset=TINY, out_dir=tmp_path / "ev", pano_res_deg=0.5,
+                 n_heatmaps=0, methods=("combined",))
+    rec = r.records[0]
+    assert rec["methods"]["combined"]["failed"] and rec["methods"]["combined"]["status"] == "failed"
+    assert rec["truth_in_disc"] == (rec["gnss_error_m"] <= TINY.radius_m)
+    g = r.summary()["groups"]["street"]
+    assert g["n"] == 1 and g["truth_outside_disc"] == (0.0 if rec["truth_in_disc"] else 1.0)

@@ -83,3 +83,46 @@ def test_cube_path_agrees_with_direct_perspective():
                 edge |= ndimage.binary_dilation(m, iterations=2) & ~ndimage.binary_erosion(m, iterations=2)
             agree = (direct == via)[~edge].mean()
             assert agree >= 0.99, agree
+
+
+def test_cast_labels_equals_labels_from_hits_and_with_classes_equals_a_rebuilt_caster():
+    """The label-only cast is the full cast's labels; a caster sharing the BVH with remapped
+    classes renders what a caster built from the remapped scene renders."""
+    from semvps.citymodel import synthetic
+    from semvps.classcompat import remap_scene
+
+    scene = synthetic.make_city("street", 0).model
+    rng = np.random.default_rng(3)
+    centre = np.array([0.0, 0.0, 1.6])
+    dirs = rng.normal(size=(150_001, 3))  # not a multiple of the chunk size nor of the threads
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    lut = np.arange(256, dtype=np.uint8)
+    lut[[1, 2, 3]] = [3, 3, 1]  # stone and glass -> metal, metal -> stone
+    with RayCaster(scene) as rc:
+        full = rc.labels_from_hits(rc.cast(centre, dirs))
+        assert np.array_equal(rc.cast_labels(centre, dirs), full)
+        assert len(np.unique(full)) >= 3  # the rays see several classes: the check means something
+        k = Intrinsics.from_fov(90, 96, 72, kind="horizontal")
+        mapped = rc.with_classes(remap_scene(scene, lut))
+        with RayCaster(remap_scene(scene, lut)) as rebuilt:
+            for yaw in (0.0, 90.0, 200.0):
+                a = mapped.perspective(Pose(tuple(centre), yaw), k).labels
+                assert np.array_equal(a, rebuilt.perspective(Pose(tuple(centre), yaw), k).labels)
+                assert np.array_equal(a, lut[rc.perspective(Pose(tuple(centre), yaw), k).labels])
+        mapped.close()
+        assert np.array_equal(rc.cast_labels(centre, dirs[:10]), full[:10])  # closing the copy leaves the original working
+        other = synthetic.make_city("street", 1).model
+        with pytest.raises(ValueError, match="does not have the geometry"):
+            rc.with_classes(other)
+
+
+def test_apply_lut_equals_numpy_indexing():
+    from semvps.search.panoramas import apply_lut
+
+    rng = np.random.default_rng(0)
+    lut = rng.integers(0, 256, 256).astype(np.uint8)
+    for shape in ((7, 33, 65), (2, 3), (5,)):
+        a = rng.integers(0, 256, shape).astype(np.uint8)
+        assert np.array_equal(apply_lut(lut, a), lut[a])
+    b = rng.integers(0, 6, (4, 10, 20)).astype(np.uint8)[:, ::2]  # not contiguous
+    assert np.array_equal(apply_lut(lut, b), lut[b])

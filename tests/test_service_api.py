@@ -62,6 +62,7 @@ def test_localize_roundtrip_matches_localize(client):
     assert body["scorer"] == ref.scorer == "fast" and body["preset"] == "tiny" and body["method"] == "combined"
     assert body["search"]["region"]["radius_m"] == 2.0 and body["search"]["escalations"] == []
     assert body["classes_used"] == ref.classes_used
+    assert body["class_set"] == ref.class_set == "materials"
     assert body["prior"]["accuracy_m"] == 1.5
     # and the estimate is where the query was rendered (model-rendered query, tiny search)
     assert math.hypot(*(np.array(body["pose"]["position_local"][:2]) - truth.position_m[:2])) < 1.0

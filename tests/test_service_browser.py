@@ -143,3 +143,90 @@ def test_viewer_submits_a_query_and_shows_the_result(browser_page, tmp_path):
     assert not foreign, f"the pages asked for non-loopback resources: {foreign}"
     # the one console error allowed is the browser's note on the deliberate 415 above
     assert [e for e in errors if "status of 415" not in e] == [], errors
+
+
+def test_viewer_session_draws_a_walk_frame_by_frame(browser_page, tmp_path):
+    """The sessions panel: start a session, send three frames of a walk (each with its own GNSS
+    prior and t_s), and the page lists them with their status and draws the filtered poses
+    where the walker was (read back from the page's state and its canvas)."""
+    import math
+
+    import numpy as np
+
+    from test_service_common import walk_case
+
+    s = shared_server()
+    page = browser_page
+    frames = walk_case(3)
+    errors = []
+    page.on("console", lambda m: errors.append(f"{m.text} {m.location.get('url', '')}") if m.type == "error" else None)
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(s.url + "/")
+    page.wait_for_function("document.body.dataset.state === 'ready'", timeout=20_000)
+    assert page.is_disabled("#frame-submit")  # no session yet
+    page.click("#session-start")
+    page.wait_for_function("document.getElementById('session-form').dataset.state === 'ready'", timeout=20_000)
+    sid = page.get_attribute("#session-id", "data-id")
+    assert sid and sid in page.inner_text("#session-id")
+    page.select_option("#preset", "tiny")
+    for i, (labels, _k, _truth, (lat, lon), heading) in enumerate(frames):
+        f = tmp_path / f"frame{i}.png"
+        f.write_bytes(png_bytes(labels))
+        page.set_input_files("#frame-image", str(f))
+        page.fill("#lat", f"{lat:.8f}")
+        page.fill("#lon", f"{lon:.8f}")
+        page.fill("#heading", f"{heading:.3f}")
+        page.fill("#accuracy", "3")
+        page.fill("#frame-t", f"{float(i):g}")
+        page.click("#frame-submit")
+        page.wait_for_function(f"document.querySelectorAll('#session-frames li').length === {i + 1} && "
+                               "document.getElementById('session-form').dataset.state === 'ready'", timeout=60_000)
+        assert page.get_attribute(f"#session-frames li:nth-child({i + 1})", "data-status") in ("ok", "low_confidence"), \
+            page.inner_text("#session-status")
+    # the DOM lists three frames with their status; the last frame's table is shown
+    items = page.locator("#session-frames li")
+    assert items.count() == 3
+    for i in range(3):
+        assert items.nth(i).get_attribute("data-t") == f"{float(i):g}"
+        assert items.nth(i).inner_text().split()[0] in ("ok", "low_confidence")
+    assert page.get_attribute("#session-result", "data-status") in ("ok", "low_confidence")
+    assert page.input_value("#frame-t") == "3"  # t_s moved on by Δt
+    track = page.evaluate("window.semvpsViewer.session()")
+    assert track["id"] == sid and len(track["frames"]) == 3 and len(track["smoothed"]) == 3
+    bg = page.evaluate("""() => { const c = document.getElementById('map'); const d = c.getContext('2d').getImageData(2, 2, 1, 1).data;
+                                  return [d[0], d[1], d[2]]; }""")
+    for f, (_, _, truth, _, _) in zip(track["frames"], frames):
+        t = np.asarray(truth.position_m[:2])
+        # the filtered pose and the smoothed track where the walker was; the GNSS prior where it was sent (1 m off)
+        assert math.hypot(*(np.array(f["filtered"]) - t)) < 2.0, f
+        assert math.hypot(*(np.array(f["smoothed"]) - t)) < 2.0, f
+        assert np.array(f["gnss"]) - t == pytest.approx([0.7, -0.5], abs=0.1)
+        assert 0 < f["accuracy_m"] < 5 and math.isfinite(f["likelihood"])
+        # the canvas holds a likelihood-coloured dot at each filtered pose (not the background there)
+        x, y = (int(round(v)) for v in f["filtered_px"])
+        assert 0 <= x < 560 and 0 <= y < 560
+        rgb = page.evaluate(f"Array.from(document.getElementById('map').getContext('2d').getImageData({x}, {y}, 1, 1).data.slice(0, 3))")
+        assert rgb != bg and max(abs(a - b) for a, b in zip(rgb, bg)) > 40, (rgb, bg)
+    assert page.evaluate("document.getElementById('map-legend').hidden") is False
+    shot = tmp_path / "viewer-session.png"
+    page.screenshot(path=str(shot), full_page=True)
+    assert shot.stat().st_size > 20_000
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(shot, ARTIFACTS / "viewer-session.png")
+    # an error replaces the last result: a frame back in time is refused (422), listed as such, the table empties
+    page.fill("#frame-t", "0.5")
+    page.click("#frame-submit")
+    page.wait_for_function("document.querySelectorAll('#session-frames li').length === 4 && "
+                           "document.getElementById('session-form').dataset.state === 'ready'", timeout=60_000)
+    assert page.get_attribute("#session-frames li:nth-child(4)", "data-status") == "error"
+    assert "invalid_t_s" in page.inner_text("#session-status")
+    assert page.inner_text("#session-result").strip() == ""
+    assert page.get_attribute("#session-result", "data-status") is None
+    # the server's track still has the three accepted frames; ending the session deletes it
+    with s.client() as c:
+        assert len(c.get(f"/v1/sessions/{sid}").json()["frames"]) == 3
+        page.click("#session-end")
+        page.wait_for_function("document.getElementById('session-form').dataset.state === 'ended'", timeout=20_000)
+        assert c.get(f"/v1/sessions/{sid}").status_code == 404
+    assert page.is_disabled("#frame-submit")
+    assert [e for e in errors if "status of 422" not in e] == [], errors

@@ -18,7 +18,7 @@ from test_service_common import geopose_request, need, png_bytes, query_case, sh
 
 schemathesis = need("schemathesis", "pip install -e '.[test]'")
 
-TYPED_ERRORS = {400, 401, 404, 405, 413, 415, 422, 503, 504}
+TYPED_ERRORS = {400, 401, 404, 405, 409, 413, 415, 422, 503, 504}  # 409: learning off or no evidence yet
 SETTINGS = dict(deadline=None, database=None, derandomize=True, suppress_health_check=list(HealthCheck))
 
 

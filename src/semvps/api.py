@@ -28,7 +28,7 @@ from .classes import VOID
 from .citymodel.scene import Scene
 from .frames import Pose, wrap_deg
 from .geo import GeoFrame
-from .likelihood import PAPER_TABLE_I, LikelihoodParams
+from .likelihood import LikelihoodParams, params_for_class_set
 from .localize import METHOD_NAMES, LocalizationResult, LocalizeError, check_prior, localize as search_and_score
 from .query import Query
 from .render import RayCaster
@@ -36,7 +36,8 @@ from .search import region as rg
 from .search.candidates import PRESETS, CandidateSet, SearchPreset, get_preset, make_candidates
 from .search.panoramas import MappedPanoramas
 
-__all__ = ["load_scene", "load_query", "Prior", "Config", "CONFIGS", "DEFAULT_CONFIG", "Localizer", "scene_geo"]
+__all__ = ["load_scene", "load_query", "Prior", "Config", "CONFIGS", "DEFAULT_CONFIG", "Localizer", "scene_geo", "choose_class_set",
+           "scene_in_class_set", "query_in_class_set"]
 
 Progress = Callable[[int, int], None]
 
@@ -50,12 +51,19 @@ def scene_geo(scene: Scene) -> GeoFrame | None:
 
 
 def load_scene(spec: str | Path | list, crs: str | None = None, *, lod: str | None = None,
-               rules: str | Path | None = None) -> Scene:
+               rules: str | Path | None = None, class_set=None) -> Scene:
     """A city model: a CityJSON / CityGML / OBJ / glTF / PLY / VRML97 file, a folder of tiles,
     a comma-separated list of files, or ``synthetic:PRESET[:SEED][:model|reality]``.
 
-    ``crs`` supplies (or overrides) the model's CRS, e.g. ``"EPSG:2326"``.
+    ``crs`` supplies (or overrides) the model's CRS, e.g. ``"EPSG:2326"``. ``class_set``
+    (``"materials"``, ``"coarse"``, ``"fine"`` or a ClassSet; None: the rules', default
+    materials) labels a model file with that set's shipped rules; a synthetic city is
+    relabelled into it (:func:`scene_in_class_set`).
     """
+    if class_set is not None:
+        from .classes import get_class_set
+
+        class_set = get_class_set(class_set)
     if isinstance(spec, (list, tuple)):
         paths = [Path(p) for p in spec]
     else:
@@ -72,25 +80,68 @@ def load_scene(spec: str | Path | list, crs: str | None = None, *, lod: str | No
             which = parts[3] if len(parts) > 3 else "model"
             if which not in ("model", "reality"):
                 raise LocalizeError(f"scene {text!r}: the last part must be 'model' or 'reality'")
-            return getattr(synthetic.make_city(preset, seed), which)
+            sc = getattr(synthetic.make_city(preset, seed), which)
+            if class_set is None:
+                return sc
+            return scene_in_class_set(sc, class_set, building_faces=synthetic.is_building_id(sc.face_object))
         paths = [Path(p) for p in text.split(",")]
     for p in paths:
         if not p.exists():
             raise LocalizeError(f"model {str(p)!r} not found")
     from .citymodel.load import load_model
 
-    return load_model(paths if len(paths) > 1 else paths[0], crs=crs, lod=lod, rules=rules).scene
+    return load_model(paths if len(paths) > 1 else paths[0], crs=crs, lod=lod, rules=rules, class_set=class_set).scene
 
 
 def load_query(path, palette: str = "auto", camera: str | Intrinsics | None = None, *, unknown: str = "error",
                exif=True, distortion=None, class_set=None, max_pixels: int | None = None) -> Query:
     """A label image as segmenters write it (class ids, the paper palette, Cityscapes, ADE20K
-    or a TOML mapping) and its camera (``camera`` spec, else the photo's EXIF, else 120°)."""
-    from .classes import MATERIALS
+    or a TOML mapping) and its camera (``camera`` spec, else the photo's EXIF, else 120°).
+    ``class_set``: the set to read it into (a name or ClassSet; default materials)."""
+    from .classes import MATERIALS, get_class_set
     from .query import DEFAULT_MAX_PIXELS, load_query as _load
 
     return _load(path, palette=palette, unknown=unknown, camera_spec=camera, exif=exif, distortion=distortion,
-                 class_set=class_set or MATERIALS, max_pixels=max_pixels or DEFAULT_MAX_PIXELS)
+                 class_set=get_class_set(class_set) if class_set is not None else MATERIALS,
+                 max_pixels=max_pixels or DEFAULT_MAX_PIXELS)
+
+
+def choose_class_set(scene: Scene, query: Query):
+    """The class set ``--class-set auto`` picks for this model and query
+    (:func:`semvps.classcompat.choose_class_set`: coarse for an LoD2 model with a generic
+    segmenter, fine when both carry fine materials, else materials); a ``ClassSetChoice``
+    with ``.class_set`` and ``.reason``."""
+    from .classcompat import choose_for_scene
+
+    return choose_for_scene(scene, getattr(query, "class_set", None) or scene.class_set,
+                            getattr(query, "producible_classes", None), getattr(query, "labels", None))
+
+
+def scene_in_class_set(scene: Scene, class_set, *, building_faces=None) -> Scene:
+    """``scene`` relabelled into ``class_set`` (by :func:`semvps.classes.class_set_lut`);
+    ``building_faces`` (bool per face) stay building surfaces (roofs and doors are
+    ``building`` in coarse, as the coarse rules label them; ``load_scene`` passes a synthetic
+    city's buildings). A model file is better reloaded with ``load_scene(..., class_set=)``:
+    its rules label it directly."""
+    from .classcompat import scene_in_class_set as _convert
+    from .classes import get_class_set
+
+    return _convert(scene, get_class_set(class_set), building_faces=building_faces)
+
+
+def query_in_class_set(query: Query, class_set) -> Query:
+    """``query`` with its labels converted into ``class_set`` (reload the label image with
+    ``load_query(..., class_set=)`` where you can: a palette preset maps into each set directly)."""
+    from .classes import MATERIALS, class_set_lut, get_class_set
+
+    cs = get_class_set(class_set)
+    src = getattr(query, "class_set", None) or MATERIALS
+    if src == cs:
+        return query
+    lut = class_set_lut(src, cs)
+    prod = query.producible_classes
+    prod = None if prod is None else tuple(sorted({int(lut[i]) for i in prod} - {VOID}))
+    return replace(query, labels=lut[np.asarray(query.labels, dtype=np.uint8)], producible_classes=prod, class_set=cs)
 
 
 # ----------------------------------------------------------------------------- prior
@@ -181,7 +232,7 @@ class Config:
     backend: str = "numpy"
     refine: bool = True
     escalate: bool = True
-    params: LikelihoodParams = PAPER_TABLE_I
+    params: LikelihoodParams | None = None  # None: the class set's Table I (semvps.likelihood.params_for_class_set)
     temperature: float | None = None
     working_width_px: int | None = 250
     bf_threshold_px: float | None = None
@@ -210,7 +261,7 @@ class Config:
 
     def to_json(self) -> dict:
         d = asdict(self)
-        d["params"] = self.params.source if hasattr(self.params, "source") else str(self.params)
+        d["params"] = "Table I of the class set" if self.params is None else getattr(self.params, "source", str(self.params))
         d["schedule"] = None if self.schedule is None else repr(self.schedule)
         if isinstance(self.region, SearchPreset):
             d["region"] = asdict(self.region) | {"name": str(self.region.name)}
@@ -387,7 +438,8 @@ class Localizer:
                                 "prior: give its height (U or h)")
         report = SearchReport(region.to_json())
         labels, caster, panoramas, resolution = self._resolve_classes(np.asarray(labels), cfg,
-                                                                      getattr(query, "producible_classes", None))
+                                                                      getattr(query, "producible_classes", None),
+                                                                      getattr(query, "class_set", None))
         res = self._search(labels, k, pose, preset, cfg, prior, progress, caster, panoramas)
         report.levels = _level_stats(res.search)
         if cfg.escalate:
@@ -412,6 +464,7 @@ class Localizer:
         if resolution is not None:
             res.classes_used = list(resolution.classes_used)
             res.warnings = list(resolution.warnings)
+        res.class_set = self.scene.class_set.name
         res.preset = cfg.name if cfg.region == "auto" else str(preset.name)
         res.region_radius_m = float(region.radius_m)
         if cfg.depth:
@@ -423,10 +476,17 @@ class Localizer:
         """The model's range image (m along each pixel's ray, inf = sky) at a pose and camera."""
         return self.caster.perspective(pose, intrinsics, with_range=True).range_m
 
-    def _resolve_classes(self, labels: np.ndarray, cfg: Config, query_classes=None):
-        """(query labels, caster, panoramas, resolution) after model/query class compatibility."""
+    def _resolve_classes(self, labels: np.ndarray, cfg: Config, query_classes=None, query_class_set=None):
+        """(query labels, caster, panoramas, resolution) after model/query class compatibility
+        (a query in another class set than the model's is converted into the model's)."""
         from .classcompat import ClassCompatibilityError, resolve_for_scene
 
+        if query_class_set is not None and query_class_set != self.scene.class_set and labels.dtype == np.uint8:
+            from .classes import class_set_lut
+
+            lut = class_set_lut(query_class_set, self.scene.class_set)
+            labels = lut[labels]
+            query_classes = None if query_classes is None else sorted({int(lut[i]) for i in query_classes} - {VOID})
         if not cfg.class_compat or labels.dtype != np.uint8 or labels.ndim != 2:
             return labels, self.caster, self.db, None
         try:
@@ -445,8 +505,7 @@ class Localizer:
             if caster is None:
                 from .classcompat import remap_scene
 
-                caster = RayCaster(remap_scene(self.scene, r.model_mapping))
-                caster.cast(np.zeros((1, 3)), np.array([[0.0, 0.0, -1.0]]))
+                caster = self.caster.with_classes(remap_scene(self.scene, r.model_mapping))  # the BVH shared
                 self._mapped_casters[key] = caster
         panoramas = None if self.db is None else MappedPanoramas(self.db, r.model_mapping)
         return r.apply(labels), caster, panoramas, r
@@ -461,7 +520,8 @@ class Localizer:
             schedule = schedule_for_region(preset.radius_m, preset.spacing_m, preset.yaw_range_deg, preset.yaw_step_deg)
         return search_and_score(
             caster, labels, k, pose, preset, geo=self.geo, working_width_px=cfg.working_width_px,
-            bf_threshold_px=cfg.bf_threshold_px, params=cfg.params, pano_res_deg=cfg.pano_res_deg, progress=progress,
+            bf_threshold_px=cfg.bf_threshold_px, params=cfg.params or params_for_class_set(self.scene.class_set),
+            pano_res_deg=cfg.pano_res_deg, progress=progress,
             scorer=cfg.scorer, refine=cfg.refine, panoramas=panoramas, candidates=cands, prior_accuracy_m=prior.accuracy_m,
             temperature=cfg.temperature, top_k=cfg.top_k, schedule=schedule, backend=cfg.backend, method=cfg.method)
 

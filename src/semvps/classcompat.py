@@ -60,7 +60,7 @@ if TYPE_CHECKING:  # typing only: this module needs no city-model code
 
 __all__ = [
     "ClassCompatibilityError", "ClassResolution", "resolve_classes", "resolve_for_scene", "model_class_area_m2",
-    "remap_scene", "DEFAULT_MIN_AREA_M2",
+    "remap_scene", "DEFAULT_MIN_AREA_M2", "AUTO", "ClassSetChoice", "choose_class_set", "choose_for_scene", "scene_in_class_set",
 ]
 
 #: A model "has" a class with at least this much labelled area.
@@ -327,3 +327,128 @@ def remap_scene(scene: "Scene", model_mapping: np.ndarray) -> "Scene":
     (geometry shared, not copied): render it instead of applying the LUT to every rendering."""
     lut = np.asarray(model_mapping, dtype=np.uint8).reshape(256)
     return replace(scene, face_class=lut[scene.face_class], label_textures=[lut[t] for t in scene.label_textures])
+
+
+# ----------------------------------------------------------------------------- which class set to match in
+
+#: What ``--class-set`` may name besides a class set: pick one from the model and the query.
+AUTO = "auto"
+#: A generic segmenter's metal is street furniture (poles, signs, lights; semvps.segment.mappings),
+#: not a facade material: it does not count as telling facade materials apart.
+_STREET_FURNITURE = frozenset({"metal"})
+
+
+@dataclass(frozen=True)
+class ClassSetChoice:
+    """The class set a model / query pair is matched in (:func:`choose_class_set`) and why."""
+
+    class_set: ClassSet
+    reason: str
+    model_facades: tuple[str, ...] = ()   # the model's facade classes (>= min area), in its own class set
+    query_facades: tuple[str, ...] = ()   # the facade materials the query can produce (paper's names, metal excluded)
+
+    @property
+    def name(self) -> str:
+        return self.class_set.name
+
+    def to_json(self) -> dict:
+        return {"class_set": self.name, "reason": self.reason, "model_facades": list(self.model_facades),
+                "query_facades": list(self.query_facades)}
+
+
+def _fine_only() -> frozenset[str]:
+    from .classes import FINE, MATERIALS
+
+    return frozenset(n for n in FINE.names if n not in MATERIALS.names)
+
+
+def choose_class_set(
+    model_class_set: ClassSet,
+    model_class_area_m2: dict | np.ndarray,
+    query_class_set: ClassSet | None = None,
+    query_classes: Iterable[int | str] | None = None,
+    query_labels: np.ndarray | None = None,
+    *,
+    min_area_m2: float = DEFAULT_MIN_AREA_M2,
+) -> ClassSetChoice:
+    """The class set ``auto`` stands for, from the model's labelled area per class and what the
+    query can produce (its palette's classes, ``query_classes``, plus those in ``query_labels``;
+    None: every class of ``query_class_set``). The rule, first that applies:
+
+    1. a model labelled ``coarse`` (or ``skyline``) stays in its set: it can produce nothing finer;
+    2. **fine** when the model's rules gave it one of the fine set's own facade materials
+       (concrete, wood, brick: ``>= min_area_m2``) and the query can produce one too;
+    3. **coarse** when the model's facades carry at most one facade class (an LoD2 model: walls,
+       roofs, terrain) and the query cannot tell facade materials apart (at most one facade class
+       besides metal, which a generic segmenter gives only for poles and signs: Cityscapes has no
+       glass) -- no facade material could be matched on either side;
+    4. **materials** (the paper's six) otherwise; compatibility (:func:`resolve_classes`) still
+       merges what one side lacks.
+
+    Pure bookkeeping on a few class names (a bincount of the query labels at most): well under 1 ms.
+    """
+    from .classes import CLASS_SETS, COARSE, FINE, MATERIALS, to_materials_names
+
+    mcs = model_class_set
+    qcs = query_class_set or mcs
+    area = _area_vector(model_class_area_m2, mcs)
+    model_facades = tuple(mcs.names[i] for i in mcs.ids_with_role("facade") if area[i] >= min_area_m2)
+    if mcs.name not in (MATERIALS.name, FINE.name) and mcs.name in CLASS_SETS:
+        return ClassSetChoice(mcs, f"the model is labelled in the {mcs.name!r} class set: it can produce nothing finer",
+                              model_facades)
+    can = set(range(qcs.n)) if query_classes is None else _class_ids(query_classes, qcs, "query_classes")
+    if query_labels is not None:
+        q = np.asarray(query_labels, dtype=np.uint8)
+        can |= {int(i) for i in np.nonzero(np.bincount(q.reshape(-1), minlength=256)[: qcs.n])[0]}
+    q_names = {qcs.names[i] for i in can}
+    fine_only = _fine_only()
+    model_fine = sorted(set(model_facades) & fine_only) if mcs.name == FINE.name else []
+    query_fine = sorted(q_names & fine_only) if qcs.name == FINE.name else []
+    try:
+        q_to_m = to_materials_names(qcs)
+        m_to_m = to_materials_names(mcs)
+    except KeyError:
+        q_to_m = m_to_m = None
+    if q_to_m is None:  # a class set of one's own: nothing to choose
+        return ClassSetChoice(mcs, f"class set {mcs.name!r} has no mapping to the paper's: matched as loaded", model_facades)
+    q_fac = sorted({q_to_m[n] for n in q_names if qcs.roles[qcs.names.index(n)] == "facade"} - _STREET_FURNITURE
+                   | ({n for n in query_fine}))
+    m_fac = sorted({m_to_m[n] for n in model_facades} | set(model_fine))
+    if model_fine and query_fine:
+        return ClassSetChoice(FINE, f"the model carries fine facade materials ({', '.join(model_fine)}) and the query can "
+                                    f"produce them ({', '.join(query_fine)})", model_facades, tuple(q_fac))
+    if len(m_fac) <= 1 and len(q_fac) <= 1:
+        return ClassSetChoice(COARSE, f"the model's facades carry {len(m_fac)} facade class ({', '.join(m_fac) or 'none'}) "
+                                      f"and the query cannot tell facade materials apart "
+                                      f"({', '.join(q_fac) or 'no facade class'})", model_facades, tuple(q_fac))
+    why = (f"the model's facades carry {len(m_fac)} facade classes ({', '.join(m_fac)})" if len(m_fac) > 1 else
+           f"the query can tell facade materials apart ({', '.join(q_fac)})")
+    return ClassSetChoice(MATERIALS, why, model_facades, tuple(q_fac))
+
+
+def choose_for_scene(scene: "Scene", query_class_set: ClassSet | None = None, query_classes=None, query_labels=None,
+                     *, min_area_m2: float = DEFAULT_MIN_AREA_M2) -> ClassSetChoice:
+    """:func:`choose_class_set` with the scene's class set and labelled areas (cached on the scene)."""
+    return choose_class_set(scene.class_set, model_class_area_m2(scene), query_class_set, query_classes, query_labels,
+                            min_area_m2=min_area_m2)
+
+
+def scene_in_class_set(scene: "Scene", class_set: ClassSet, *, building_faces: np.ndarray | None = None) -> "Scene":
+    """``scene`` relabelled into ``class_set`` (:func:`semvps.classes.class_set_lut`; geometry
+    shared). ``building_faces`` (bool per face): faces of buildings, which never become a
+    ground-role class (the paper's ``others`` on a roof or door is ``building`` in coarse, as
+    the coarse rules label roofs). The same scene when it is already in ``class_set``."""
+    if scene.class_set == class_set:
+        return scene
+    lut = class_set_lut(scene.class_set, class_set)
+    fc = lut[scene.face_class]
+    if building_faces is not None:
+        b = np.asarray(building_faces, dtype=bool)
+        if b.shape != fc.shape:
+            raise ValueError(f"building_faces: expected {fc.shape[0]} flags (one per face), got shape {b.shape}")
+        ground = np.isin(fc, class_set.ids_with_role("ground"))
+        facade = class_set.ids_with_role("facade")
+        if facade:
+            fc = np.where(b & ground, np.uint8(facade[0]), fc).astype(np.uint8)
+    return replace(scene, face_class=fc, label_textures=[lut[t] for t in scene.label_textures], class_set=class_set,
+                   name=f"{scene.name}-{class_set.name}")

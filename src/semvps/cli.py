@@ -89,11 +89,11 @@ def _angle(value: float, name: str, lo: float = -360.0, hi: float = 360.0) -> fl
     return float(value)
 
 
-def load_scene(spec: str, crs: str | None = None, lod: str | None = None, rules: Path | None = None):
+def load_scene(spec: str, crs: str | None = None, lod: str | None = None, rules: Path | None = None, class_set=None):
     """A model file/folder, or ``synthetic:PRESET[:SEED][:model|reality]`` (the engine's :func:`semvps.load_scene`)."""
     from .api import load_scene as _load
 
-    return _load(spec, crs, lod=lod, rules=rules)
+    return _load(spec, crs, lod=lod, rules=rules, class_set=class_set)
 
 
 def _prior_position(scene, latlon: str | None, position: str | None, names=("--prior-latlon", "--prior-position")):
@@ -284,6 +284,10 @@ def localize(
     rules: Optional[Path] = typer.Option(None, help="material rules TOML (default: the shipped rules)"),
     exif: Optional[Path] = typer.Option(None, help="photo whose EXIF gives the camera (default: the query file's own EXIF)"),
     distortion: Optional[str] = typer.Option(None, help="lens distortion to remove first, e.g. k1=-0.12,k2=0.03"),
+    class_set: str = typer.Option(
+        "auto", help="class set to match in: auto (from the model and the query: coarse for LoD2 + a generic segmenter) | "
+        "materials | coarse | fine",
+    ),
 ):
     """Localize a segmented photo against a city model."""
     from . import viz
@@ -307,9 +311,28 @@ def localize(
             from .uncertainty import load_temperature
 
             cfg = cfg.with_(params=LikelihoodParams.load(params), temperature=load_temperature(params))
-        sc = load_scene(model, crs, lod, rules)
+        from .classes import get_class_set
+
+        try:
+            want = None if class_set.strip().lower() == "auto" else get_class_set(class_set)
+        except KeyError as e:
+            raise UserError(f"--class-set {class_set}: {e.args[0]} or auto") from None
+        sc = load_scene(model, crs, lod, rules, class_set=want)
         q_in = api_load_query(query, palette=palette, camera=camera, unknown=unknown, exif=exif or True,
                               distortion=distortion, class_set=sc.class_set)
+        if want is None:
+            from .api import choose_class_set
+
+            choice = choose_class_set(sc, q_in)
+            if choice.class_set != sc.class_set and rules is not None:  # the user's rules say what the model is labelled in
+                console.print(f"class set {sc.class_set.name} (auto: the --rules file's; without it: {choice.name}, "
+                              f"{choice.reason})", highlight=False)
+            else:
+                if choice.class_set != sc.class_set:  # reload both in the chosen set: rules and palettes map into it directly
+                    sc = load_scene(model, crs, lod, None, class_set=choice.class_set)
+                    q_in = api_load_query(query, palette=palette, camera=camera, unknown=unknown, exif=exif or True,
+                                          distortion=distortion, class_set=sc.class_set)
+                console.print(f"class set {choice.name} (auto: {choice.reason})", highlight=False)
         for w in q_in.warnings:
             console.print(f"[yellow]warning:[/] {w}", highlight=False)
         if prior_nmea is not None:
@@ -476,14 +499,25 @@ def calibrate(
     out: Path = typer.Option(..., "--out", help="params JSON to write (give it to localize/evaluate --params)"),
     no_temperature: bool = typer.Option(False, help="fit Table I only, not the posterior temperature"),
     target_coverage: float = typer.Option(0.68, help="coverage the 68 % radius should reach"),
+    class_set: str = typer.Option(
+        "materials", help="class set to fit Table I in: materials (the runs' scores) | coarse (their ground truths re-rendered "
+        "in the coarse set; no temperature fit)",
+    ),
 ):
     """Fit Table I (Gaussian per metric at the ground truth) and the posterior temperature from runs."""
-    from .evaluate.calibrate import calibrate_runs
+    from .evaluate.calibrate import CALIBRATED_SETS, calibrate_runs
     from .likelihood import PAPER_TABLE_I
 
     with user_errors():
-        cal = calibrate_runs(runs, out, fit_temp=not no_temperature, target_coverage=target_coverage)
-    tab = Table(title=f"Table I from {cal.n_queries} ground truths")
+        if class_set not in CALIBRATED_SETS:
+            raise UserError(f"--class-set {class_set}: choose from {', '.join(CALIBRATED_SETS)} (fine keeps the paper's Table I: "
+                            "the synthetic cities carry no fine-only materials)")
+        cmd = " ".join(["semvps calibrate", *(str(r) for r in runs), "--out", str(out)]
+                       + (["--class-set", class_set] if class_set != "materials" else [])
+                       + (["--no-temperature"] if no_temperature else []))
+        cal = calibrate_runs(runs, out, fit_temp=not no_temperature, target_coverage=target_coverage, class_set=class_set,
+                             source=cmd)
+    tab = Table(title=f"Table I from {cal.n_queries} ground truths" + (f", class set {class_set}" if class_set != "materials" else ""))
     for c in ("metric", "mean", "std", "paper mean", "paper std"):
         tab.add_column(c, justify="right")
     for m in ("dice", "jaccard", "bf"):
@@ -528,6 +562,10 @@ def serve(
         None, envvar="SEMVPS_API_KEY", help="clients must send it as X-API-Key (env SEMVPS_API_KEY; comma-separated: one per client)",
     ),
     log_level: str = typer.Option("info", help="uvicorn log level"),
+    learn: bool = typer.Option(False, "--learn", help="learn surface changes from the traffic (off by default; needs --learn-out)"),
+    learn_out: Optional[Path] = typer.Option(
+        None, "--learn-out", help="with --learn: folder where POST /v1/model/updates writes updated models (never a client path)",
+    ),
 ):
     """Serve localization over HTTP (OSCP GeoPose): POST /v1/localize and /geopose, sessions, viewer at /, API docs at /docs."""
     with user_errors():
@@ -546,6 +584,10 @@ def serve(
             _config(name, "--allow-preset")
         if default_preset is not None:
             _config(default_preset, "--default-preset")
+        if learn and learn_out is None:
+            raise UserError("--learn needs --learn-out DIR: the folder where POST /v1/model/updates writes the updated models")
+        if learn_out is not None and not learn:
+            raise UserError("--learn-out is used only with --learn (learning is off by default)")
         mb = 2**20
         code = run_server(model, host=host, port=port, api_key=api_key, workers=workers, queue_size=queue_size,
                           timeout_s=timeout_s, max_body_bytes=max_body_bytes, crs=crs, db=db, segmenter=segmenter,
@@ -554,7 +596,8 @@ def serve(
                           keep_alive_s=keep_alive_s, limit_concurrency=limit_concurrency,
                           request_memory_bytes=None if request_memory_mb is None else int(request_memory_mb * mb),
                           server_memory_bytes=None if server_memory_mb is None else int(server_memory_mb * mb),
-                          working_width_px=working_width_px, max_sessions=max_sessions, session_ttl_s=session_ttl_s)
+                          working_width_px=working_width_px, max_sessions=max_sessions, session_ttl_s=session_ttl_s,
+                          learn_out=learn_out if learn else None)
     if code:
         fail("the service did not start (the log above says why)")
 

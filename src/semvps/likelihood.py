@@ -2,6 +2,12 @@
 
 Each metric's score goes through the CDF of a Gaussian fitted to scores at the true pose
 (Table I); the likelihood is the product of the three probabilities.
+
+Table I is per class set (:func:`params_for_class_set`): ``materials`` (and every set
+without a shipped fit) uses the paper's Table I; a set with a file
+``semvps/data/likelihood_<set>.json`` (written by ``semvps calibrate --class-set <set>``,
+its ``source`` names the command) uses that fit: scores over four coarse classes are not
+distributed like scores over the paper's six.
 """
 
 from __future__ import annotations
@@ -60,6 +66,28 @@ class LikelihoodParams:
 
 
 PAPER_TABLE_I = LikelihoodParams()
+
+_DATA = Path(__file__).resolve().parent / "data"
+_PER_SET: dict[str, LikelihoodParams] = {}
+
+
+def shipped_params_path(class_set: str) -> Path:
+    """Where the shipped Table I of a class set lives (it may not exist: then the paper's applies)."""
+    name = getattr(class_set, "name", class_set)
+    return _DATA / f"likelihood_{name}.json"
+
+
+def params_for_class_set(class_set) -> LikelihoodParams:
+    """Table I of a class set (a name or ClassSet): the shipped fit
+    (``semvps/data/likelihood_<set>.json``) where there is one, else the paper's Table I
+    (``materials``: always the paper's)."""
+    name = str(getattr(class_set, "name", class_set))
+    if name == "materials":
+        return PAPER_TABLE_I
+    if name not in _PER_SET:
+        p = shipped_params_path(name)
+        _PER_SET[name] = LikelihoodParams.load(p) if p.is_file() else PAPER_TABLE_I
+    return _PER_SET[name]
 
 
 def metric_probabilities(scores: np.ndarray, params: LikelihoodParams = PAPER_TABLE_I) -> np.ndarray:

@@ -58,6 +58,7 @@ class LocalizationResult:
     classes_used: list[str] | None = None  # the class set actually matched (after model/query compatibility)
     method: str = "combined"
     warnings: list[str] = field(default_factory=list)  # what the engine changed about the inputs (class merges)
+    class_set: str | None = None  # the class set matched in (semvps.classes), and so Table I's
 
     @property
     def working_size_px(self) -> tuple[int, int]:
@@ -90,6 +91,7 @@ class LocalizationResult:
             "refined": self.grid_pose is not None and self.grid_pose != self.pose,
             "working_size_px": list(self.working_size_px),
             "search": self.search_report.to_json() if self.search_report is not None else None,
+            "class_set": self.class_set,
             "classes_used": self.classes_used,
             "warnings": list(self.warnings),
             "method": self.method,

@@ -638,7 +638,8 @@ class Query:
     can ever produce -- from its palette mapping (a Cityscapes segmenter gives no glass;
     :func:`producible_classes`); None where every class is possible (id PNGs, the paper's
     palette). :meth:`semvps.Localizer.localize` resolves model / query class compatibility
-    with it (:mod:`semvps.classcompat`).
+    with it (:mod:`semvps.classcompat`). ``class_set``: the set the labels are ids of (None:
+    the model's); a query in another set than the model's is converted into the model's.
     """
 
     labels: np.ndarray
@@ -647,6 +648,7 @@ class Query:
     source: str = ""
     camera_source: str = ""
     producible_classes: tuple[int, ...] | None = None
+    class_set: ClassSet | None = None
 
 
 def load_query(
@@ -700,4 +702,4 @@ def load_query(
             labels = undistort_labels(labels, k, d)
     if working_width_px:
         labels, k = to_working_resolution(labels, k, working_width_px)
-    return Query(labels, k, tuple(warnings), li.source, cam_src, li.producible_classes)
+    return Query(labels, k, tuple(warnings), li.source, cam_src, li.producible_classes, class_set)

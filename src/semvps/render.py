@@ -1,7 +1,9 @@
 """Label (and range) rendering of a Scene by ray casting on Embree (``embreex``).
 
 One :class:`RayCaster` per scene: the BVH is built once and shared; ``cast`` splits the
-rays over a thread pool (embreex releases the GIL, so both cores work).
+rays over a thread pool in about equal chunks (embreex releases the GIL, so both cores work).
+:meth:`RayCaster.with_classes` gives a caster of the same geometry with other face classes
+(a class-remapped copy of the scene) sharing the BVH: nothing is rebuilt.
 
 Outputs:
 * labels: uint8 class ids; rays that hit nothing see ``sky`` (paper §3.1: "Sky is
@@ -79,6 +81,26 @@ class RayCaster:
         self._pool = ThreadPoolExecutor(self._n_threads) if self._n_threads > 1 else None
         self._has_textures = scene.face_uv is not None and bool(scene.label_textures)
 
+    def with_classes(self, scene: Scene) -> "RayCaster":
+        """A caster of ``scene``, which must be this caster's geometry with other face classes
+        and label textures (:func:`semvps.classcompat.remap_scene`), sharing this caster's BVH
+        (Embree scenes are safe to intersect from many threads). Its own thread pool; closing
+        either leaves the other working."""
+        g = self.scene
+        same = scene.faces is g.faces or (scene.faces.shape == g.faces.shape and np.array_equal(scene.faces, g.faces))
+        same = same and (scene.vertices_m is g.vertices_m or (scene.vertices_m.shape == g.vertices_m.shape
+                                                               and np.array_equal(scene.vertices_m, g.vertices_m)))
+        if not same:
+            raise ValueError(f"with_classes: scene {scene.name!r} does not have the geometry of {g.name!r}")
+        c = object.__new__(RayCaster)
+        c.scene = scene
+        c._embree = self._embree
+        c._face_class = scene.face_class
+        c._n_threads = self._n_threads
+        c._pool = ThreadPoolExecutor(c._n_threads) if c._n_threads > 1 else None
+        c._has_textures = scene.face_uv is not None and bool(scene.label_textures)
+        return c
+
     def close(self) -> None:
         if self._pool is not None:
             self._pool.shutdown(wait=False)
@@ -94,33 +116,71 @@ class RayCaster:
     def _cast_chunk(self, origins: np.ndarray, dirs: np.ndarray):
         return self._embree.run(origins, dirs, output=1)
 
-    def cast(self, origins_m: np.ndarray, dirs: np.ndarray) -> Hits:
-        """Closest hit of each ray. origins (N, 3) or (3,), dirs (N, 3) unit vectors, local frame."""
+    @staticmethod
+    def _rays(origins_m, dirs) -> tuple[np.ndarray, np.ndarray]:
         dirs = np.ascontiguousarray(np.asarray(dirs, dtype=np.float32).reshape(-1, 3))
         origins = np.asarray(origins_m, dtype=np.float32)
         origins = np.ascontiguousarray(np.broadcast_to(origins.reshape(-1, 3), dirs.shape))
+        return origins, dirs
+
+    def _chunks(self, n: int) -> list[tuple[int, int]]:
+        """(start, end) of about equal chunks of at most ``_CHUNK`` rays, a multiple of the
+        threads in number (three 64 k chunks on two threads would leave one idle a third of the time)."""
+        k = -(-n // _CHUNK)
+        if self._pool is not None and n >= 4096:
+            k = -(-max(k, 1) // self._n_threads) * self._n_threads
+        k = max(1, k)
+        b = np.linspace(0, n, k + 1).round().astype(np.int64)
+        return [(int(s), int(e)) for s, e in zip(b[:-1], b[1:]) if e > s]
+
+    def _run(self, work, chunks) -> None:
+        if self._pool is None or len(chunks) == 1:
+            for c in chunks:
+                work(c)
+        else:
+            list(self._pool.map(work, chunks))
+
+    def cast(self, origins_m: np.ndarray, dirs: np.ndarray) -> Hits:
+        """Closest hit of each ray. origins (N, 3) or (3,), dirs (N, 3) unit vectors, local frame."""
+        origins, dirs = self._rays(origins_m, dirs)
         n = len(dirs)
         prim = np.empty(n, np.int32)
         t = np.empty(n, np.float32)
         u = np.empty(n, np.float32)
         v = np.empty(n, np.float32)
-        starts = list(range(0, n, _CHUNK))
 
-        def work(s: int) -> None:
-            e = min(n, s + _CHUNK)
+        def work(c: tuple[int, int]) -> None:
+            s, e = c
             r = self._cast_chunk(origins[s:e], dirs[s:e])
             prim[s:e] = r["primID"]
             t[s:e] = r["tfar"]
             u[s:e] = r["u"]
             v[s:e] = r["v"]
 
-        if self._pool is None or len(starts) == 1:
-            for s in starts:
-                work(s)
-        else:
-            list(self._pool.map(work, starts))
+        self._run(work, self._chunks(n))
         t[prim < 0] = np.inf
         return Hits(prim, t, u, v)
+
+    def cast_labels(self, origins_m: np.ndarray, dirs: np.ndarray, sky: int = 0) -> np.ndarray:
+        """``labels_from_hits(cast(origins, dirs), sky)``: the class each ray sees. Without label
+        textures only the hit faces are asked of Embree (no distances, barycentrics, normals)."""
+        if self._has_textures:
+            return self.labels_from_hits(self.cast(origins_m, dirs), sky)
+        origins, dirs = self._rays(origins_m, dirs)
+        n = len(dirs)
+        out = np.empty(n, np.uint8)
+        fc = self._face_class
+
+        def work(c: tuple[int, int]) -> None:
+            s, e = c
+            prim = self._embree.run(origins[s:e], dirs[s:e])  # face index, -1 where nothing is hit
+            hit = prim >= 0
+            lab = np.full(e - s, sky, np.uint8)
+            lab[hit] = fc[prim[hit]]
+            out[s:e] = lab
+
+        self._run(work, self._chunks(n))
+        return out
 
     def labels_from_hits(self, hits: Hits, sky: int = 0) -> np.ndarray:
         """Class per ray: face class, or the label texture sampled nearest at the hit UV; sky where nothing is hit."""
@@ -156,9 +216,10 @@ class RayCaster:
     # -- images -------------------------------------------------------------------
     def render_dirs(self, position_m, dirs_world: np.ndarray, with_range: bool = True) -> Rendering:
         shape = dirs_world.shape[:-1]
+        if not with_range:
+            return Rendering(self.cast_labels(np.asarray(position_m, dtype=float), dirs_world.reshape(-1, 3)).reshape(shape), None)
         hits = self.cast(np.asarray(position_m, dtype=float), dirs_world.reshape(-1, 3))
-        labels = self.labels_from_hits(hits).reshape(shape)
-        return Rendering(labels, hits.t.reshape(shape) if with_range else None)
+        return Rendering(self.labels_from_hits(hits).reshape(shape), hits.t.reshape(shape))
 
     def panorama(self, position_m, height_px: int, width_px: int | None = None, with_range: bool = False) -> Rendering:
         """Equirectangular label panorama (H, 2H by default) at a position."""

@@ -10,6 +10,15 @@
   68 % (ties: the lower negative log posterior density at the truth).  A two-fold split
   (even / odd query indices) reports the held-out coverage too.
 
+* Table I of another class set (``class_set="coarse"``): the runs' ground truths (scenario,
+  index, truth pose, camera, working width, noise) re-rendered in that set -- the query from
+  the city's reality as a generic segmenter sees it, the candidate from the model as its
+  rules label it (:func:`semvps.evaluate.materials.coarse_city`), class compatibility
+  applied as :meth:`semvps.Localizer.localize` does -- and scored. The posterior
+  temperature is not refitted then (the runs' likelihood arrays are the paper set's).
+  ``fine``: the synthetic cities carry no concrete, wood nor brick, so a fit in ``fine``
+  would be the paper set's fit again; ``fine`` keeps the paper's Table I.
+
 The params JSON written by :func:`calibrate` is what ``LikelihoodParams.load`` reads
 (``dice`` / ``jaccard`` / ``bf`` with ``mean`` and ``std``, ``source``), plus
 ``posterior_temperature`` (read by :func:`semvps.uncertainty.load_temperature`) and a
@@ -30,7 +39,10 @@ from ..likelihood import PAPER_TABLE_I, Gaussian, LikelihoodParams
 from .. import uncertainty as unc
 
 __all__ = ["TEMPERATURE_GRID", "Calibration", "fit_table_i", "load_records", "load_arrays", "coverage_curve",
-           "fit_temperature", "calibrate", "calibrate_runs"]
+           "fit_temperature", "calibrate", "calibrate_runs", "truth_scores_in_class_set", "CALIBRATED_SETS"]
+
+#: Class sets :func:`calibrate_runs` can re-score the synthetic ground truths in (besides the paper's).
+CALIBRATED_SETS = ("materials", "coarse")
 
 #: Temperatures tried by :func:`fit_temperature` (log-spaced 1 .. 1000).
 TEMPERATURE_GRID = tuple(float(v) for v in np.round(np.logspace(0, 3, 31), 3))
@@ -140,6 +152,63 @@ def fit_temperature(arrays: list[dict], target: float = 0.68, temperatures=TEMPE
     }
 
 
+def _run_config(run_dir: str) -> dict:
+    p = Path(run_dir) / "config.json"
+    try:
+        return json.loads(p.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"cannot read the run's configuration {p}: {e}") from None
+
+
+def truth_scores_in_class_set(recs: list[dict], class_set: str) -> np.ndarray:
+    """(N, 3) [dice, jaccard, bf] at each record's ground truth, re-rendered in ``class_set``
+    (see the module docstring); records in the order given."""
+    from ..api import Localizer
+    from ..camera import Intrinsics
+    from ..citymodel import synthetic
+    from ..classcompat import resolve_for_scene
+    from ..classes import get_class_set
+    from ..frames import Pose
+    from ..metrics import QueryScorer
+    from ..query import to_working_resolution
+    from ..render import RayCaster
+    from .materials import coarse_city
+    from .noise import parse_noise
+    from .scenarios import query_rng
+
+    cs = get_class_set(class_set)
+    if cs.name not in CALIBRATED_SETS or cs.name == "materials":
+        raise ValueError(f"class set {cs.name!r}: re-scoring the synthetic ground truths is implemented for "
+                         f"{', '.join(s for s in CALIBRATED_SETS if s != 'materials')} (the paper's set: use the runs' own scores)")
+    out = np.full((len(recs), 3), np.nan)
+    by_city: dict[tuple[str, int], list[int]] = {}
+    cfgs = {d: _run_config(d) for d in {r["_run_dir"] for r in recs}}
+    for k, r in enumerate(recs):
+        by_city.setdefault((r["scenario"], int(cfgs[r["_run_dir"]]["seed"])), []).append(k)
+    for (scen, seed), idx in by_city.items():
+        city = synthetic.make_city(scen, seed)
+        model, real = coarse_city(city)
+        with Localizer(model) as loc, RayCaster(real) as real_rc:
+            for k in idx:
+                r, cfg = recs[k], cfgs[recs[k]["_run_dir"]]
+                cam = cfg["camera"]
+                k_full = Intrinsics.from_fov(float(cam["fov_deg"]), int(cam["width"]), int(cam["height"]))
+                t = r["truth"]
+                truth = Pose(tuple(t["position_local_m"]), t["yaw_deg"], t["pitch_deg"], t["roll_deg"])
+                q = real_rc.perspective(truth, k_full).labels
+                ww = cfg.get("working_width_px")
+                kq = k_full
+                if ww and ww < k_full.width:
+                    q, kq = to_working_resolution(q, k_full, int(ww))
+                nz = parse_noise(cfg.get("noise", "ideal"))
+                if nz.kind != "ideal":
+                    q = nz.apply(q, query_rng(seed, scen, int(r["index"]), stream=1))
+                res = resolve_for_scene(loc.scene, q)  # what localize matches
+                ideal = res.apply_model(loc.caster.perspective(truth, kq).labels)
+                out[k] = QueryScorer(res.apply(q), n_classes=cs.n).score_many(ideal[None])[0]
+    return out
+
+
 @dataclass
 class Calibration:
     params: LikelihoodParams
@@ -148,28 +217,46 @@ class Calibration:
     per_scenario: dict = field(default_factory=dict)
     temperature_fit: dict | None = None
     path: Path | None = None
+    class_set: str = "materials"
+    runs: dict = field(default_factory=dict)  # run folder -> what made it (scenarios, queries, seed, noise, preset)
 
     def to_json(self) -> dict:
         d = self.params.to_dict()
         d["posterior_temperature"] = self.temperature
+        d["class_set"] = self.class_set
         d["calibration"] = {
             "n_queries": self.n_queries, "what": "scores of the candidate image at the exact ground-truth pose (paper §3.10)",
-            "paper_table_i": PAPER_TABLE_I.to_dict(), "per_scenario": self.per_scenario,
+            "class_set": self.class_set, "runs": self.runs, "paper_table_i": PAPER_TABLE_I.to_dict(),
+            "per_scenario": self.per_scenario,
             "temperature_fit": self.temperature_fit,
         }
         return d
 
 
 def calibrate_runs(run_dirs, out_path: str | Path | None = None, *, fit_temp: bool = True, target_coverage: float = 0.68,
-                   temperatures=TEMPERATURE_GRID) -> Calibration:
-    """Fit Table I and the posterior temperature from evaluation runs; write the params JSON to ``out_path``."""
+                   temperatures=TEMPERATURE_GRID, class_set: str = "materials", source: str | None = None) -> Calibration:
+    """Fit Table I and the posterior temperature from evaluation runs; write the params JSON to ``out_path``.
+
+    ``class_set``: the set to fit Table I in (``materials``: the runs' own truth scores;
+    ``coarse``: re-rendered, :func:`truth_scores_in_class_set`; no temperature fit then).
+    ``source``: the command that made them, for the params' ``source`` (the number of ground
+    truths is appended; default: ``semvps calibrate`` and the runs used)."""
+    from ..classes import get_class_set
+
+    cs_name = get_class_set(class_set).name
     recs = load_records(run_dirs)
-    sc = np.array([[r["truth_scores"][m] for m in _METRICS] for r in recs], float)
     names = sorted({r["_run_dir"] for r in recs})
-    params = fit_table_i(sc, source=f"semvps calibrate: {len(recs)} ground truths from {', '.join(names)}")
+    if cs_name == "materials":
+        sc = np.array([[r["truth_scores"][m] for m in _METRICS] for r in recs], float)
+    else:
+        sc = truth_scores_in_class_set(recs, cs_name)
+        fit_temp = False
+    what = f" in class set {cs_name}" if cs_name != "materials" else ""
+    params = fit_table_i(sc, source=f"{source}: {len(recs)} ground truths{what}" if source else
+                         f"semvps calibrate: {len(recs)} ground truths{what} from {', '.join(names)}")
     per = {}
     for s in sorted({r["scenario"] for r in recs}):
-        x = np.array([[r["truth_scores"][m] for m in _METRICS] for r in recs if r["scenario"] == s], float)
+        x = np.array([sc[k] for k, r in enumerate(recs) if r["scenario"] == s], float)
         per[s] = {m: {"mean": float(x[:, k].mean()), "std": float(x[:, k].std(ddof=1)) if len(x) > 1 else None, "n": len(x)}
                   for k, m in enumerate(_METRICS)}
     tfit = None
@@ -179,7 +266,12 @@ def calibrate_runs(run_dirs, out_path: str | Path | None = None, *, fit_temp: bo
         if arrays:
             tfit = fit_temperature(arrays, target_coverage, temperatures)
             temp = tfit["temperature"]
-    cal = Calibration(params, temp, len(recs), per, tfit)
+    runs = {}
+    for d in names:
+        c = _run_config(d)
+        runs[d] = {k: c.get(k) for k in ("scenarios", "n_queries", "seed", "noise", "query_source", "working_width_px")}
+        runs[d]["preset"] = (c.get("preset") or {}).get("name")
+    cal = Calibration(params, temp, len(recs), per, tfit, class_set=cs_name, runs=runs)
     if out_path is not None:
         cal.path = atomic_write_json(out_path, cal.to_json())
     return cal

@@ -13,6 +13,12 @@ reality != model), every case localizes through :meth:`semvps.Localizer.localize
   segmenter gives them (:func:`generic_segmenter`: mapped to the Cityscapes classes and back
   through the shipped ``cityscapes`` preset: glass is "building" -> stone, metal "pole" ->
   metal; the query's source can produce no glass);
+* ``coarse``    -- the same LoD2 user in the ``coarse`` class set (sky / building /
+  vegetation / ground, :func:`coarse_city`): the model as the coarse rules label an LoD2
+  model (walls and roofs ``building``, terrain ``ground``), the queries as a generic
+  segmenter sees the reality in that set (buildings ``building`` whatever their material,
+  trees ``vegetation``, streets ``ground``), matched with the coarse set's Table I
+  (:func:`semvps.likelihood.params_for_class_set`);
 * ``skyline``   -- skyline matching [21] (``CONFIGS["skyline"]``) on the material model;
 * ``no-compat`` -- (the scenarios in ``compat_scenarios``, default foliage) the ``materials``
   case with the compatibility rule off (``class_compat=False``: query foliage counts as a
@@ -47,14 +53,15 @@ from ..frames import Pose, wrap_deg
 from ..io import atomic_write_json, atomic_write_text, check_resume
 from .scenarios import PAPER_CAMERA, SCENARIOS, draw_query
 
-__all__ = ["CASES", "CASE_LABELS", "strip_materials", "generic_segmenter", "materials_study", "summarize_materials",
+__all__ = ["CASES", "CASE_LABELS", "strip_materials", "generic_segmenter", "coarse_city", "materials_study", "summarize_materials",
            "materials_markdown", "load_materials_study"]
 
 #: The cases, in table order (``no-compat`` only for ``compat_scenarios``).
-CASES: tuple[str, ...] = ("materials", "lod2", "skyline", "no-compat")
+CASES: tuple[str, ...] = ("materials", "lod2", "coarse", "skyline", "no-compat")
 CASE_LABELS = {
     "materials": "materials model + paper-palette query",
     "lod2": "LoD2-like model (materials stripped) + generic segmenter (Cityscapes)",
+    "coarse": "LoD2-like model + generic segmenter, coarse class set (sky / building / vegetation / ground), its Table I",
     "skyline": "skyline matching [21]",
     "no-compat": "materials model + paper-palette query, compatibility rule off",
 }
@@ -114,6 +121,29 @@ def generic_segmenter(labels: np.ndarray) -> tuple[np.ndarray, tuple[int, ...]]:
     return lut[np.asarray(labels, dtype=np.uint8)], producible
 
 
+def coarse_city(city):
+    """(model, reality) of a synthetic city in the ``coarse`` class set: buildings (walls, roofs,
+    doors) ``building``, the ground ``ground``, trees ``vegetation``; the reality's pedestrians
+    and vehicles void (a generic segmenter's people and cars are void in the coarse presets).
+    What the coarse rules make of an LoD2 model, and what a generic segmenter sees."""
+    from ..api import scene_in_class_set
+    from ..citymodel.phone import dynamic_as_void
+    from ..citymodel.synthetic import is_building_id
+    from ..classes import COARSE
+
+    real = dynamic_as_void(city.reality)
+    return (scene_in_class_set(city.model, COARSE, building_faces=is_building_id(city.model.face_object)),
+            scene_in_class_set(real, COARSE, building_faces=is_building_id(real.face_object)))
+
+
+def coarse_query(q, reality_caster) -> np.ndarray:
+    """Query ``q`` (:func:`draw_query`) as the coarse reality renders it at the same truth and camera."""
+    from ..query import to_working_resolution
+
+    full = reality_caster.perspective(q.truth, PAPER_CAMERA).labels
+    return to_working_resolution(full, PAPER_CAMERA, q.intrinsics.width)[0] if q.intrinsics.width < PAPER_CAMERA.width else full
+
+
 # ----------------------------------------------------------------------------- one query
 
 
@@ -123,7 +153,7 @@ def _case_record(loc, q, labels, producible, cfg) -> dict:
     from .run import eval_prior
 
     t0 = time.perf_counter()
-    query = Query(labels, q.intrinsics, source="evaluation", producible_classes=producible)
+    query = Query(labels, q.intrinsics, source="evaluation", producible_classes=producible, class_set=loc.scene.class_set)
     try:
         res = loc.localize(query, eval_prior(loc, q), cfg)
     except LocalizeError as e:
@@ -137,7 +167,7 @@ def _case_record(loc, q, labels, producible, cfg) -> dict:
         "pose": {"position_local_m": [float(v) for v in e.position_m], "yaw_deg": float(e.yaw_deg)},
         "horizontal_error_m": float(math.hypot(e.position_m[0] - q.truth.position_m[0], e.position_m[1] - q.truth.position_m[1])),
         "yaw_error_deg": float(wrap_deg(e.yaw_deg - q.truth.yaw_deg)),
-        "likelihood": float(res.scores["likelihood"]),
+        "likelihood": float(res.scores["likelihood"]), "class_set": res.class_set,
         "classes_used": list(res.classes_used) if res.classes_used is not None else None,
         "warnings": list(res.warnings), "region_radius_m": float(rep["region"]["radius_m"]),
         "region_yaw_range_deg": float(rep["region"]["yaw_range_deg"]),
@@ -161,7 +191,9 @@ def _run_case(case: str, q, locs: dict) -> dict:
     producible = None
     if case == "lod2":
         labels, producible = generic_segmenter(labels)
-    loc = locs["lod2" if case == "lod2" else "materials"]
+    if case == "coarse":
+        labels = coarse_query(q, locs["coarse-reality"])
+    loc = locs[case if case in ("lod2", "coarse") else "materials"]
     return _case_record(loc, q, labels, producible, _case_config(case))
 
 
@@ -236,6 +268,10 @@ def materials_study(
                     if not locs:
                         locs["materials"] = Localizer(city.model)
                         locs["lod2"] = Localizer(strip_materials(city.model))
+                        if "coarse" in cases:
+                            coarse_model, coarse_real = coarse_city(city)
+                            locs["coarse"] = Localizer(coarse_model)
+                            locs["coarse-reality"] = RayCaster(coarse_real)
                         real_rc = RayCaster(dynamic_as_void(city.reality))
                     q = draw_query(city, sc, i, seed=int(seed), model_caster=locs["materials"].caster,
                                    reality_caster=real_rc, working_width_px=int(working_width_px), source="reality")
@@ -351,6 +387,11 @@ def materials_markdown(result: dict) -> str:
         "foliage `others`), queries from a generic segmenter (paper classes -> Cityscapes -> back through the shipped "
         "`cityscapes` preset: glass is `building` -> stone, metal is `pole` -> metal, foliage is `vegetation`; "
         "the compatibility rule matches sky / stone / others).",
+        "- **coarse**: the same LoD2 user in the `coarse` class set (sky / building / vegetation / ground): walls and "
+        "roofs `building`, terrain `ground`; the queries as a generic segmenter sees the reality in that set (buildings "
+        "`building` whatever their material, trees `vegetation`); the coarse set's default Table I "
+        "(`semvps.likelihood.params_for_class_set`: the paper's; the fit in `likelihood_coarse_fitted.json` ranked "
+        "worse, README).",
         "- **skyline**: skyline matching [21] (`CONFIGS[\"skyline\"]`) on the material model.",
         "- **no compat**: the materials case with `Config(class_compat=False)` (query foliage counts as a mismatch).",
         "",
@@ -361,7 +402,8 @@ def materials_markdown(result: dict) -> str:
         "status ok among > 2 m | failed | time / query (s) |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    names = {"materials": "materials", "lod2": "LoD2 + generic segmenter", "skyline": "skyline [21]",
+    names = {"materials": "materials", "lod2": "LoD2 + generic segmenter", "coarse": "LoD2 + generic segmenter, coarse set",
+             "skyline": "skyline [21]",
              "no-compat": "materials, no compat rule"}
     for s, cases in summ.items():
         for c in CASES:
@@ -390,13 +432,14 @@ def materials_markdown(result: dict) -> str:
     if fol and fol["mean_m"] is not None:
         goals.append(f"- foliage, compatibility rule on, `auto`: mean {fol['mean_m']:.2f} m — "
                      f"{'**meets**' if fol['mean_m'] <= 3.0 else '**misses**'} the goal of ≤ 3.0 m.")
-    st = summ.get("street", {}).get("lod2")
-    if st and st["mean_m"] is not None:
-        okv = st["ok_among_within_2m"]
-        goals.append(f"- street, materials stripped + generic segmenter, `auto`: mean {st['mean_m']:.2f} m — "
-                     f"{'**meets**' if st['mean_m'] <= 2.0 else '**misses**'} the goal of ≤ 2.0 m; status ok in "
-                     f"{_pct(okv)} of the queries within 2 m — "
-                     f"{'**meets**' if okv is not None and okv >= 0.8 else '**misses**'} the goal of ≥ 80 %.")
+    for case, what in (("lod2", ""), ("coarse", " (coarse class set, its Table I)")):
+        st = summ.get("street", {}).get(case)
+        if st and st["mean_m"] is not None:
+            okv = st["ok_among_within_2m"]
+            goals.append(f"- street, materials stripped + generic segmenter{what}, `auto`: mean {st['mean_m']:.2f} m — "
+                         f"{'**meets**' if st['mean_m'] <= 2.0 else '**misses**'} the goal of ≤ 2.0 m; status ok in "
+                         f"{_pct(okv)} of the queries within 2 m — "
+                         f"{'**meets**' if okv is not None and okv >= 0.8 else '**misses**'} the goal of ≥ 80 %.")
     for s, cases in summ.items():
         if s == "all" or "materials" not in cases or "lod2" not in cases:
             continue

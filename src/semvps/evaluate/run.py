@@ -204,6 +204,13 @@ def _run_query(q: EvalQuery, *, loc, base, methods, params: LikelihoodParams, ru
         except LocalizeError as e:
             rec["methods"][m_name] = {"pose": _pose_json(q.prior), **_errors(q.prior, q.truth), "time_s": 0.0, "failed": True,
                                       "status": "failed", "reason": str(e), "inside_68": False}
+            if m_name == "combined":  # reachability of the region the search would have covered
+                from ..api import region_and_preset
+
+                reg = region_and_preset(eval_prior(loc, q, m.accuracy_scale), cfg)[0]
+                rec["truth_in_disc"] = bool(q.gnss_error_m <= reg.radius_m)
+                rec["truth_in_yaw_range"] = bool(abs(q.imu_yaw_error_deg) <= reg.yaw_range_deg)
+                rec["truth_in_search_space"] = bool(rec["truth_in_disc"] and rec["truth_in_yaw_range"])
             continue
         dt = time.perf_counter() - t0
         best = res.pose

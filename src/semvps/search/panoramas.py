@@ -68,6 +68,17 @@ class FallbackPanoramas:
         return self.primary.panoramas(positions_m, height_px)
 
 
+def apply_lut(lut: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """``lut[a]`` for a uint8 array: cv2.LUT where it applies (about 3x faster than numpy's
+    fancy indexing on a batch of panoramas, same values)."""
+    a = np.asarray(a)
+    if a.dtype != np.uint8 or a.ndim < 2 or a.size == 0 or not a.flags.c_contiguous:
+        return lut[a]
+    import cv2
+
+    return cv2.LUT(a.reshape(-1, a.shape[-1]), lut).reshape(a.shape)
+
+
 class SkylinePanoramas:
     """A :class:`PanoramaProvider` mapping another provider's MATERIALS panoramas to the
     2-class SKYLINE set (sky 0, everything else 1, void kept): the skyline baseline [21]."""
@@ -79,7 +90,7 @@ class SkylinePanoramas:
         self._lut = lut
 
     def panoramas(self, positions_m: np.ndarray, height_px: int) -> np.ndarray:
-        return self._lut[self.inner.panoramas(positions_m, height_px)]
+        return apply_lut(self._lut, self.inner.panoramas(positions_m, height_px))
 
 
 class MappedPanoramas:
@@ -91,4 +102,4 @@ class MappedPanoramas:
         self.levels = getattr(inner, "levels", None)
 
     def panoramas(self, positions_m: np.ndarray, height_px: int) -> np.ndarray:
-        return self._lut[self.inner.panoramas(positions_m, height_px)]
+        return apply_lut(self._lut, self.inner.panoramas(positions_m, height_px))

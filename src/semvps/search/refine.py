@@ -11,8 +11,8 @@ inside a box of one grid cell (and ``tilt_limit_deg`` for pitch/roll) around the
 
 Altitude is not refined (the paper's IMU-aided search takes it from the prior/ground).
 
-Cost: ray casting (~45 perspective images per refinement; Embree holds the GIL, so the
-caster's threads do not add throughput).  The trial poses of a step are cast in one batch
+Cost: ray casting (~45-60 perspective images per refinement, the caster's threads in
+parallel: embreex releases the GIL).  The trial poses of a step are cast in one batch
 (the start with the first step's), with the camera's rays computed once, and a pose the
 search steps back to is not cast again; the poses visited and the answer are those of
 evaluating every trial one by one.
@@ -59,7 +59,7 @@ def _render_many(caster: RayCaster, poses: list[Pose], intrinsics: Intrinsics, r
     gives for each (the same ray directions, expression for expression), cast in one batch.
     ``pixels`` (flat indices): cast only these, VOID elsewhere."""
     h, w = rays_cam.shape[:2]
-    if not (hasattr(caster, "cast") and hasattr(caster, "labels_from_hits")):
+    if not hasattr(caster, "cast_labels"):
         return np.stack([caster.perspective(p, intrinsics).labels for p in poses])
     rays = rays_cam.reshape(-1, 3) if pixels is None else rays_cam.reshape(-1, 3)[pixels]
     n = len(rays)
@@ -68,7 +68,7 @@ def _render_many(caster: RayCaster, poses: list[Pose], intrinsics: Intrinsics, r
     for i, p in enumerate(poses):
         dirs[i] = rays @ p.world_from_camera.T
     origins = np.repeat(np.array([p.position_m for p in poses], np.float64).astype(np.float32), n, axis=0)
-    lab = caster.labels_from_hits(caster.cast(origins, dirs.reshape(-1, 3))).reshape(len(poses), n)
+    lab = caster.cast_labels(origins, dirs.reshape(-1, 3)).reshape(len(poses), n)
     if pixels is None:
         return lab.reshape(len(poses), h, w)
     out = np.full((len(poses), h * w), VOID, np.uint8)

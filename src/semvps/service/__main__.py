@@ -40,9 +40,13 @@ def main(argv=None) -> int:
     ap.add_argument("--session-ttl-s", type=float, default=300.0)
     ap.add_argument("--api-key", default=os.environ.get("SEMVPS_API_KEY"))
     ap.add_argument("--log-level", default="info")
+    ap.add_argument("--learn", action="store_true", help="learn surface changes from the traffic (needs --learn-out)")
+    ap.add_argument("--learn-out", default=None, help="with --learn: folder where POST /v1/model/updates writes updated models")
     a = ap.parse_args(argv)
     if a.model is None:
         ap.error("--model is required (a --db is read beside its model)")
+    if a.learn != (a.learn_out is not None):
+        ap.error("--learn needs --learn-out DIR (where updated models are written), and --learn-out is used only with --learn")
     from .server import serve
 
     try:
@@ -53,7 +57,8 @@ def main(argv=None) -> int:
                      keep_alive_s=a.keep_alive_s, limit_concurrency=a.limit_concurrency,
                      request_memory_bytes=None if a.request_memory_mb is None else int(a.request_memory_mb * 2**20),
                      server_memory_bytes=None if a.server_memory_mb is None else int(a.server_memory_mb * 2**20),
-                     working_width_px=a.working_width_px, max_sessions=a.max_sessions, session_ttl_s=a.session_ttl_s)
+                     working_width_px=a.working_width_px, max_sessions=a.max_sessions, session_ttl_s=a.session_ttl_s,
+                     learn_out=a.learn_out if a.learn else None)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -28,7 +28,8 @@ OSCP path), ``POST /v1/localize/upload`` (multipart: an image file + form fields
 ``POST /v1/sessions``, ``POST /v1/sessions/{id}/frames``, ``GET`` / ``DELETE
 /v1/sessions/{id}`` (tracking a moving phone); ``GET /v1/results/{id}`` and
 ``/v1/results/{id}/{query|candidate|disagreement}.png`` (visualised results),
-``GET /v1/info``, ``GET /v1/map``, ``GET /healthz``, ``GET /`` (the viewer),
+``GET /v1/model/evidence`` and ``POST /v1/model/updates`` (learning from the traffic, off
+by default: :mod:`.learning`), ``GET /v1/info``, ``GET /v1/map``, ``GET /healthz``, ``GET /`` (the viewer),
 ``GET /docs`` (Swagger UI served from the package, no CDN) and ``GET /openapi.json``.
 A request whose ``Accept`` names ``application/vnd.oscp+json`` (the OSCP GeoPose
 protocol's media type, ``version=2.0``) is answered with that content type.
@@ -59,6 +60,7 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from . import learning
 from . import schemas as S
 from .engine import Cancelled, Engine, ServiceError
 from .sessions import PREDICTION_MAX_ACCURACY_M, SessionError, SessionStore, key_id
@@ -362,6 +364,8 @@ def create_app(
     max_sessions_per_key: int = 16,
     session_ttl_s: float = 300.0,
     server_limits: dict | None = None,
+    learn_out: str | Path | None = None,
+    learn_queue_size: int = learning.DEFAULT_QUEUE_SIZE,
 ) -> FastAPI:
     """The service for one scene: a spec (``synthetic:street:2``, a model path) or a Scene.
 
@@ -370,6 +374,8 @@ def create_app(
     ``request_memory_bytes`` / ``server_memory_bytes``: the memory budgets (default: derived
     from the working size, :func:`semvps.service.engine.request_budget_bytes`; 768 MiB).
     ``server_limits``: the HTTP server's own timeouts and limits, for ``/v1/info``.
+    ``learn_out``: learn from the traffic and write updated models there (None = off;
+    :mod:`semvps.service.learning`).
     """
     from .engine import DEFAULT_ALLOWED_PRESETS, DEFAULT_SERVICE_MAX_PIXELS
 
@@ -392,6 +398,7 @@ def create_app(
         server_budget=server_memory_bytes,
     )
     sessions = SessionStore(max_sessions=max_sessions, max_per_key=max_sessions_per_key, ttl_s=session_ttl_s)
+    learner = learning.Learner(learn_out, queue_size=learn_queue_size)
     limits = {"max_body_bytes": int(max_body_bytes), "timeout_s": float(timeout_s), "workers": int(workers), "queue_size": qsize,
               "body_timeout_s": float(body_timeout_s), "server": dict(server_limits or {}),
               "sessions": {"max_sessions": sessions.max_sessions, "max_per_key": sessions.max_per_key,
@@ -402,6 +409,7 @@ def create_app(
     async def lifespan(app: FastAPI):
         try:
             await asyncio.get_running_loop().run_in_executor(None, engine.start)
+            learner.start(engine)
         except BaseException:
             engine.close()
             raise
@@ -414,6 +422,7 @@ def create_app(
             yield
         finally:
             pool.shutdown()
+            learner.stop()
             engine.close()
 
     swagger = _swagger_dir()
@@ -482,6 +491,7 @@ def create_app(
                 res = engine.localize(prep, cancel, deadline)
                 t1 = time.perf_counter()
                 out = engine.response(prep, res, {"queue_s": t0 - t_arrive})
+                learner.submit(prep, res)  # learning (off by default): queued, never waited for
                 if prep.visualize:
                     rid = engine.visualize(prep, res, out)
                     out["result_id"] = rid
@@ -638,6 +648,7 @@ def create_app(
                     except OverflowError as e:
                         raise ServiceError(409, "session_full", str(e)) from None
                     out = engine.response(prep, res, {"queue_s": t0 - t_arrive})
+                    learner.submit(prep, res)
                 finally:
                     engine.release(prep)
             finally:
@@ -671,6 +682,8 @@ def create_app(
         sessions.delete(session_id, _owner(request))
         return Response(status_code=204)
 
+    learning.register(app, learner, auth, _COMMON_ERRORS)  # GET /v1/model/evidence, POST /v1/model/updates
+
     # -- results, info, map, health, viewer ---------------------------------------------------------
     @app.get("/v1/results/{result_id}", response_model=S.ResultData, responses={**_COMMON_ERRORS, 404: _ERR},
              dependencies=auth, tags=["viewer"])
@@ -694,7 +707,7 @@ def create_app(
     @app.get("/v1/info", response_model=S.Info, responses=_COMMON_ERRORS, dependencies=auth, tags=["service"])
     async def info():
         """Coverage (WGS84 polygon), class set and palette, CRS, presets, limits, version."""
-        return engine.info(limits, api_key is not None)
+        return {**engine.info(limits, api_key is not None), "learning": learner.info()}
 
     @app.get("/v1/map", response_model=S.MapData, responses=_COMMON_ERRORS, dependencies=auth, tags=["viewer"])
     async def map_data():

@@ -87,6 +87,27 @@ def request_budget_bytes(working_width_px: int | None) -> int:
     return max(32 << 20, int(side * side * 4 + ww * ww * im.WORKING_BYTES_PER_PX))
 
 
+#: glibc malloc arenas the service allows (unless MALLOC_ARENA_MAX is set): by default every thread
+#: that allocates (workers, ray-casting and scoring threads) may get an arena of its own (up to 8 x
+#: cores), each keeping its high-water mark of the large per-request arrays; measured on the
+#: synthetic street with a DB: RSS +250 MB over the first 20 session frames with the default, flat with 2.
+MALLOC_ARENAS = 2
+
+
+def limit_malloc_arenas(n: int = MALLOC_ARENAS) -> bool:
+    """Cap glibc's malloc arenas at ``n`` (``mallopt(M_ARENA_MAX)``) unless the environment sets
+    MALLOC_ARENA_MAX; False where that is not possible (not glibc)."""
+    import ctypes
+    import os
+
+    if os.environ.get("MALLOC_ARENA_MAX"):
+        return False
+    try:
+        return bool(ctypes.CDLL(None).mallopt(-8, int(n)))  # M_ARENA_MAX = -8 (malloc.h)
+    except (OSError, AttributeError):
+        return False
+
+
 class MemoryBudget:
     """A server-wide byte budget: requests reserve their estimate before decoding and give it
     back when done; a reservation that does not fit is refused (503), never queued."""
@@ -125,6 +146,7 @@ class Prepared:
     decode_s: float = 0.0
     mem_bytes: int = 0
     producible_classes: tuple[int, ...] | None = None  # the classes the label image's palette can produce
+    motion: object | None = None  # the priorPoses' motion.PriorChoice (None without timed priorPoses)
 
 
 class ResultStore:
@@ -241,6 +263,7 @@ class Engine:
     # -- life cycle ---------------------------------------------------------------------------
     def start(self) -> None:
         """Load the scene, build the BVH, open and check the DB, load the segmenter (once, at start-up)."""
+        limit_malloc_arenas()
         spec = self.scene_spec
         if isinstance(spec, (str, Path)):
             scene = load_scene(str(spec), self.crs)
@@ -454,7 +477,8 @@ class Engine:
                 f"lat {b[1]:.6f}..{b[3]:.6f}, lon {b[0]:.6f}..{b[2]:.6f} (GET /v1/info has the coverage polygon)")
 
     def _prior_position(self, req, cfg: Config, warnings: list[str]):
-        """(local position, the reading, accuracy_m) of the geolocation prior; 422 outside the coverage."""
+        """(local position, the reading, accuracy_m, motion choice) of the position prior: the GNSS
+        reading, or the timed ``priorPoses``' prediction (:mod:`.motion`); 422 outside the coverage."""
         r = req.sensorReadings
         if not r.geolocationReadings:
             raise _unprocessable("no geolocation prior: give sensorReadings.geolocationReadings[0] with latitude and "
@@ -473,6 +497,7 @@ class Engine:
         if not (x0 <= p[0] <= x1 and y0 <= p[1] <= y1):
             raise _unprocessable(self.outside_message(g.latitude, g.longitude), "outside_coverage")
         acc = _accuracy(g.accuracy)
+        preset = None
         if cfg.region != "auto":
             from ..search.candidates import get_preset
 
@@ -483,7 +508,17 @@ class Engine:
             if acc is not None and acc > preset.radius_m:
                 warnings.append(f"the GNSS accuracy ({acc:g} m) exceeds the search radius of preset {cfg.name!r} "
                                 f"({preset.radius_m:g} m): the true position may lie outside the search")
-        return p, g, acc
+        from . import motion
+
+        try:
+            choice = motion.motion_prior(req, p[:2], acc, None if preset is None else preset.radius_m, self.bounds_xy,
+                                         self.geo.local_from_latlon, warnings, time.time())
+        except motion.MotionError as e:
+            raise _unprocessable(str(e), "invalid_prior_poses") from None
+        if choice is not None and choice.source == "priorPoses":
+            p = np.array([choice.xy_m[0], choice.xy_m[1], p[2]])
+            acc = choice.accuracy_m
+        return p, g, acc, choice
 
     def _orientation(self, req, p_local, g, warnings: list[str]):
         """(grid yaw or None, pitch, roll, yaw accuracy or None, source) of the orientation prior.
@@ -692,9 +727,12 @@ class Engine:
             raise _unprocessable(f"give exactly one camera reading (sensorReadings.cameraReadings), got {len(cams)}",
                                  "camera_readings")
         cam = cams[0]
-        p_local, g, acc = self._prior_position(req, cfg, warnings)
+        p_local, g, acc, motion = self._prior_position(req, cfg, warnings)
         yaw, pitch, roll, yaw_acc, osrc = self._orientation(req, p_local, g, warnings)
         latlon = (g.latitude, g.longitude) + ((g.altitude,) if g.altitude is not None else ())
+        if motion is not None and motion.source == "priorPoses":  # the prediction centres the search
+            lat, lon, h = self.geo.latlon_from_local(p_local)
+            latlon = (lat, lon) + ((h,) if g.altitude is not None else ())
         try:
             prior = Prior(latlon=latlon, yaw_deg=yaw, pitch_deg=pitch, roll_deg=float(wrap_deg(roll)), accuracy_m=acc,
                           yaw_accuracy_deg=yaw_acc)
@@ -734,9 +772,9 @@ class Engine:
             raise
         return Prepared(
             request_id=rid, labels=np.ascontiguousarray(labels, dtype=np.uint8), intrinsics=k, prior=prior,
-            prior_pose=prior_pose, prior_latlon=(g.latitude, g.longitude), prior_source=osrc, config=cfg,
+            prior_pose=prior_pose, prior_latlon=latlon[:2], prior_source=osrc, config=cfg,
             visualize=bool(req.visualize), warnings=warnings, decode_s=time.perf_counter() - t0, mem_bytes=need,
-            producible_classes=producible,
+            producible_classes=producible, motion=motion,
         )
 
     def release(self, prep: Prepared | None) -> None:
@@ -860,6 +898,7 @@ class Engine:
             "method": str(getattr(res, "method", prep.config.method)),
             "search": search,
             "classes_used": None if res.classes_used is None else [str(c) for c in res.classes_used],
+            "class_set": getattr(res, "class_set", None),
             "depth": _depth_json(res.depth_m),
             "working_size_px": [int(v) for v in res.working_size_px],
             "timing_s": t,
@@ -883,6 +922,8 @@ class Engine:
                 "pitch_deg": float(pr.pitch_deg), "roll_deg": float(pr.roll_deg),
                 "accuracy_m": prep.prior.accuracy_m, "yaw_accuracy_deg": prep.prior.yaw_accuracy_deg,
                 "source": prep.prior_source,
+                "position_source": "gnss" if prep.motion is None else prep.motion.source,
+                "motion": None if prep.motion is None else prep.motion.to_json(),
             },
             "warnings": list(prep.warnings),
             "result_id": None,

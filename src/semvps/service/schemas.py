@@ -156,6 +156,10 @@ class PriorAccuracy(_In):
 
 
 class PriorPose(_In):
+    """An earlier answer (OSCP ``GeoPoseResp``): with a ``timestamp``, a motion prior (the service's motion model)."""
+
+    id: Optional[str] = Field(None, max_length=256)
+    timestamp: Timestamp = Field(None, description="ms since the Unix epoch (or ISO 8601); without it the pose is no motion prior")
     geopose: GeoPoseIn
     accuracy: Optional[PriorAccuracy] = None
 
@@ -167,7 +171,10 @@ class GeoPoseRequest(_In):
     sensors: list[Sensor] = Field(default_factory=list, max_length=64)
     sensorReadings: SensorReadings
     priorPoses: list[PriorPose] = Field(default_factory=list, max_length=16,
-                                        description="orientation prior (the latest) when no orientation reading is given")
+                                        description="earlier answers: with timestamps, a constant-velocity motion prior "
+                                                    "that centres the search (unless stale or inconsistent with the GNSS "
+                                                    "reading); the latest's quaternion is the orientation prior when no "
+                                                    "orientation reading is given")
     # semvps extensions
     preset: Optional[str] = Field(None, max_length=32, description="configuration (auto, tiny, small, ...); see GET /v1/info "
                                                                     "for the allowed ones and the default (auto)")
@@ -246,6 +253,8 @@ class Prior(_Out):
     accuracy_m: Optional[float] = Field(None, description="the stated 68 % horizontal accuracy (null = not stated)")
     yaw_accuracy_deg: Optional[float] = None
     source: str
+    position_source: str = Field("gnss", description="gnss | priorPoses: what centred the search (the motion prior)")
+    motion: Optional[dict] = Field(None, description="the priorPoses' prediction and why it was (not) used")
 
 
 class GeoPoseResponse(_Out):
@@ -265,6 +274,7 @@ class GeoPoseResponse(_Out):
     method: str = "combined"
     search: Optional[dict] = Field(None, description="region {radius_m, yaw_range_deg, source, ...}, escalations, per-level counts")
     classes_used: Optional[list[str]] = None
+    class_set: Optional[str] = Field(None, description="the class set matched in (materials, coarse, fine)")
     depth: Optional[dict] = Field(None, description="when asked: {width, height, encoding, unit, png_base64, min_m, median_m}")
     working_size_px: list[int]
     timing_s: dict[str, float]
@@ -338,6 +348,7 @@ class Info(_Out):
     quaternion_frame: str
     height_datum: str
     auth: dict
+    learning: Optional[dict] = Field(None, description="whether the service learns from its traffic (--learn) and where")
 
 
 class MapData(_Out):
@@ -421,3 +432,51 @@ class TrackFrame(_Out):
 class SessionTrack(_Out):
     session: SessionInfo
     frames: list[TrackFrame]
+
+
+# -- learning (semvps.service.learning: --learn --learn-out DIR) ------------------------------------
+
+class LearnChange(_Out):
+    surface_group: int = Field(description="the pooled surface (object, class, plane) the decision was made on")
+    object: int
+    old_class: str
+    new_class: str
+    faces: int = Field(description="triangles of the surface that change")
+    share: float = Field(description="posterior mean share of the new class")
+    views: int = Field(description="views that voted for the new class (at most the kept view ids)")
+    views_against: int
+    pixels: int
+
+
+class LearnSummary(_Out):
+    views: int = Field(description="views folded into the evidence (used + skipped)")
+    views_used: int
+    views_skipped: int = Field(description="views that contributed nothing (not ok, or disagreeing with the model)")
+    skip_reasons: dict[str, int]
+    faces: int
+    faces_seen: int = Field(description="faces with a weighted vote from a used view")
+    faces_seen_2_views: int
+    records_kept: int = Field(description="per-view records kept (the last 1000)")
+    faces_changed: int = Field(description="faces a write would relabel now")
+    objects_changed: int
+    changes_by_class: dict[str, int] = Field(description="'old->new': faces")
+
+
+class LearnEvidence(LearnSummary):
+    learning: bool
+    views_received: int = Field(description="answered queries handed to the learning thread")
+    views_dropped: int = Field(description="answered queries not learnt from: the learning queue was full")
+    views_failed: int = Field(description="views whose evidence could not be cast (logged)")
+    views_queued: int = Field(description="views waiting in the queue or being cast (not in the counts above yet)")
+    top_changes: list[LearnChange]
+
+
+class LearnWrite(_Out):
+    written_at: str = Field(description="UTC, ISO 8601 (also in the file names)")
+    format: str = Field(description="obj (OBJ + MTL) | cityjson (the model is a CityJSON file)")
+    model: str = Field(description="the updated model, in the server's --learn-out folder")
+    mtl: Optional[str]
+    changes: str = Field(description="its CHANGES.json: every change with its evidence, the kept view records")
+    summary: LearnSummary
+    top_changes: list[LearnChange]
+    write_s: float

@@ -22,8 +22,9 @@ import numpy as np
 from ..camera import Intrinsics
 from ..citymodel.scene import Scene
 from ..errors import SemvpsError
-from .decide import Change, DecisionRule, decide
-from .evidence import Evidence, EvidenceParams, ViewEvidence, view_evidence, view_weight
+from .accumulate import EvidenceAccumulator
+from .decide import Change, DecisionRule
+from .evidence import Evidence, EvidenceParams
 from .frames import Frame
 from .write import updated_scene
 
@@ -106,23 +107,20 @@ def update_model(localizer, frames: Iterable[Frame], camera: str | Intrinsics | 
         raise SemvpsError("no frames to update the model from (the frame table is empty)")
     cfg = get_config(config)
     scene = localizer.scene
-    ev = Evidence(localizer.caster, params)
-    records: list[dict] = []
+    acc = EvidenceAccumulator(localizer, params, rule, max_records=None, max_view_ids=None, keep_views=True)
     t0 = time.perf_counter()
-    t_loc = t_ev = 0.0
+    t_loc = 0.0
     for i, fr in enumerate(frames):
-        rec = {"index": fr.index, "image": fr.name, "used": False, "reason": ""}
-        records.append(rec)
         if progress:
             progress(i, len(frames))
         if fr.error:
-            rec["reason"] = f"unreadable row: {fr.error}"
+            acc.record_skip(f"unreadable row: {fr.error}", name=fr.name, index=fr.index)
             continue
         try:
             query = _query(fr, camera, palette, scene.class_set)
             labels, k = query.labels, query.intrinsics
         except (SemvpsError, ValueError, OSError) as e:
-            rec["reason"] = f"unreadable image: {e}"
+            acc.record_skip(f"unreadable image: {e}", name=fr.name, index=fr.index)
             continue
         try:
             prior = _prior(fr)
@@ -130,31 +128,15 @@ def update_model(localizer, frames: Iterable[Frame], camera: str | Intrinsics | 
             res = localizer.localize(query, prior, cfg)
             t_loc += time.perf_counter() - ta
         except (SemvpsError, ValueError) as e:
-            rec["reason"] = f"failed to localize: {e}"
+            acc.record_skip(f"failed to localize: {e}", name=fr.name, index=fr.index)
             continue
-        acc = res.uncertainty.horizontal_accuracy_m if res.uncertainty is not None else None
-        rec["localization"] = {"status": res.status, "reason": res.reason, "horizontal_accuracy_m": acc,
-                               "position_local_m": [float(v) for v in res.pose.position_m], "yaw_deg": res.pose.yaw_deg,
-                               "pitch_deg": res.pose.pitch_deg, "roll_deg": res.pose.roll_deg}
-        w = view_weight(res.status, acc, params)
-        if w <= 0:
-            rec["reason"] = f"localization {res.status}" + (f" ({res.reason})" if res.reason else "") + ": contributes nothing"
-            continue
-        tb = time.perf_counter()
-        v: ViewEvidence = view_evidence(ev, labels, k, res.pose, w, index=fr.index, name=fr.name)
-        t_ev += time.perf_counter() - tb
-        rec["evidence"] = v.to_json()
-        if v.weight <= 0:
-            rec["reason"] = v.reason
-            continue
-        ev.add(v)
-        rec["used"] = True
-        rec["weight"] = v.weight
+        acc.add(labels, k, res, name=fr.name, index=fr.index)
     if progress:
         progress(len(frames), len(frames))
     tc = time.perf_counter()
-    changes = decide(ev, rule)
+    changes = acc.changes()
     t_dec = time.perf_counter() - tc
-    return UpdateResult(updated_scene(scene, changes), scene, changes, records, ev, rule, params, cfg.name,
+    t_ev = acc.evidence_s
+    return UpdateResult(updated_scene(scene, changes), scene, changes, acc.records(), acc.evidence, rule, params, cfg.name,
                         {"localize_s": round(t_loc, 3), "evidence_s": round(t_ev, 3), "decide_s": round(t_dec, 3),
                          "total_s": round(time.perf_counter() - t0, 3)})

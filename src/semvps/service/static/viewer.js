@@ -3,7 +3,7 @@
 
 (function () {
   const $ = (id) => document.getElementById(id);
-  const state = { info: null, map: null, result: null, view: null, prior: null, estimate: null, candidates: null };
+  const state = { info: null, map: null, result: null, view: null, prior: null, estimate: null, candidates: null, session: null };
 
   // --- the one colour map of likelihood (viridis control points, linearly interpolated) ------
   // The map's squares, the heatmap and both legends use it, scaled to the same [lo, hi].
@@ -116,6 +116,7 @@
         ctx.beginPath(); ctx.arc(px, py, c.radius_m * state.view.s, 0, 2 * Math.PI); ctx.stroke(); ctx.setLineDash([]);
       }
     }
+    drawSession();
     const L = 34;
     if (state.prior) {
       if (Number.isFinite(state.prior.yaw)) arrow(state.prior.x, state.prior.y, state.prior.yaw, L, "#d7191c");
@@ -227,6 +228,7 @@
     for (const id of ["img-query", "img-candidate", "img-disagreement"]) { const im = $(id); im.hidden = true; im.removeAttribute("src"); }
     const cv = $("heatmap"); cv.getContext("2d").clearRect(0, 0, cv.width, cv.height);
     $("heat-legend").hidden = true; $("map-legend").hidden = true;
+    sessionLegend();
     drawMap();
   }
   function showImage(id, src) { const im = $(id); im.src = src; im.hidden = false; }
@@ -244,7 +246,8 @@
     const fd = new FormData();
     fd.append("image", file, file.name);
     const add = (name, id) => { const v = $(id).value.trim(); if (v !== "") fd.append(name, v); };
-    add("lat", "lat"); add("lon", "lon"); add("heading_deg", "heading");  // empty heading: compass-free add("pitch_deg", "pitch"); add("roll_deg", "roll");
+    add("lat", "lat"); add("lon", "lon"); add("heading_deg", "heading");  // empty heading: compass-free
+    add("pitch_deg", "pitch"); add("roll_deg", "roll");
     add("accuracy_m", "accuracy"); add("fov_deg", "fov"); add("preset", "preset"); add("palette", "palette");
     fd.append("visualize", "true");
     if (/\.jpe?g$/i.test(file.name)) fd.append("image_format", "JPG");
@@ -279,6 +282,259 @@
       $("submit").disabled = false;
     }
   });
+
+  // --- sessions: a walk, frame by frame ----------------------------------------------------------
+  // state.session = { id, ended, frames: [{ n, name, t_s, status, error, gnss, filtered, likelihood, ... }],
+  //                   smoothed: [{x, y, yaw}] | null }. Frames go to POST /v1/sessions/{id}/frames as
+  // OSCP GeoPose JSON with the prior fields of the query form; GET /v1/sessions/{id} gives the smoothed track.
+  const SESSION_COLOR = { gnss: "#d7191c", filtered: "#2b83ba", smoothed: "#542788" };
+  function sessionPoints() {
+    const s = state.session;
+    if (!s) return [];
+    const pts = [];
+    for (const f of s.frames) { if (f.gnss) pts.push(f.gnss); if (f.filtered) pts.push(f.filtered); }
+    for (const p of s.smoothed || []) if (p) pts.push(p);
+    return pts;
+  }
+  function likelihoodRange() {
+    const v = state.session ? state.session.frames.filter((f) => f.filtered && Number.isFinite(f.likelihood)).map((f) => f.likelihood) : [];
+    return v.length ? [Math.min(...v), Math.max(...v)] : null;
+  }
+  function sessionLegend() {
+    const r = likelihoodRange();
+    if (state.candidates || !r) return;
+    legend($("map-legend"), r[0], r[1], "likelihood of each session frame's answer");
+  }
+  function drawSession() {
+    const s = state.session;
+    if (!s || !state.view) return;
+    const sc = state.view.s, r = likelihoodRange();
+    const line = (pts, color, width, dash) => {
+      const q = pts.filter(Boolean);
+      if (q.length < 2) return;
+      ctx.strokeStyle = color; ctx.lineWidth = width; ctx.setLineDash(dash || []);
+      ctx.beginPath();
+      q.forEach((p, i) => { const [px, py] = toPx(p.x, p.y); if (i) ctx.lineTo(px, py); else ctx.moveTo(px, py); });
+      ctx.stroke(); ctx.setLineDash([]);
+    };
+    // the 68 % circles first, then the lines, then the points on top
+    for (const f of s.frames) {
+      if (!f.filtered || !Number.isFinite(f.filtered.acc)) continue;
+      const [px, py] = toPx(f.filtered.x, f.filtered.y);
+      ctx.fillStyle = "rgba(43,131,186,0.10)"; ctx.strokeStyle = "rgba(43,131,186,0.7)"; ctx.lineWidth = 1;
+      ctx.beginPath(); ctx.arc(px, py, Math.max(2, f.filtered.acc * sc), 0, 2 * Math.PI); ctx.fill(); ctx.stroke();
+    }
+    line(s.frames.map((f) => f.gnss), SESSION_COLOR.gnss, 1, [3, 3]);
+    line(s.frames.map((f) => f.filtered), SESSION_COLOR.filtered, 1.5);
+    line(s.smoothed || [], SESSION_COLOR.smoothed, 2.5);
+    for (const p of s.smoothed || []) {
+      if (!p) continue;
+      const [px, py] = toPx(p.x, p.y);
+      ctx.fillStyle = SESSION_COLOR.smoothed; ctx.beginPath(); ctx.arc(px, py, 2.5, 0, 2 * Math.PI); ctx.fill();
+    }
+    for (const f of s.frames) {
+      if (f.gnss) {
+        const [px, py] = toPx(f.gnss.x, f.gnss.y);
+        ctx.fillStyle = SESSION_COLOR.gnss; ctx.strokeStyle = "#000"; ctx.lineWidth = 1;
+        ctx.beginPath(); ctx.arc(px, py, 4, 0, 2 * Math.PI); ctx.fill(); ctx.stroke();
+      }
+      if (f.filtered) {
+        arrow(f.filtered.x, f.filtered.y, f.filtered.yaw, 24, SESSION_COLOR.filtered);
+        const [px, py] = toPx(f.filtered.x, f.filtered.y);
+        const t = r && r[1] > r[0] ? (f.likelihood - r[0]) / (r[1] - r[0]) : 1;
+        ctx.fillStyle = cmap(LIKELIHOOD, t); ctx.strokeStyle = "#000"; ctx.lineWidth = 1.2;
+        ctx.beginPath(); ctx.arc(px, py, 6, 0, 2 * Math.PI); ctx.fill(); ctx.stroke();
+      }
+    }
+  }
+  // keep every session point in view (refit only when one falls outside)
+  function followSession() {
+    const pts = sessionPoints();
+    if (!pts.length || !state.view) return;
+    const m = 20, inside = pts.every((p) => { const [px, py] = toPx(p.x, p.y); return px > m && py > m && px < canvas.width - m && py < canvas.height - m; });
+    if (inside && state.view.s > 2) return;
+    const xs = pts.map((p) => p.x), ys = pts.map((p) => p.y);
+    const cx = (Math.min(...xs) + Math.max(...xs)) / 2, cy = (Math.min(...ys) + Math.max(...ys)) / 2;
+    const half = Math.max(12, (Math.max(...xs) - Math.min(...xs)) / 2 + 6, (Math.max(...ys) - Math.min(...ys)) / 2 + 6);
+    fitView(cx - half, cy - half, cx + half, cy + half);
+  }
+
+  function setSessionStatus(text, cls) { const el = $("session-status"); el.textContent = text; el.className = cls || ""; }
+  function sessionButtons(busy) {
+    const live = !!(state.session && state.session.id && !state.session.ended);
+    $("session-start").disabled = busy; $("session-end").disabled = busy || !live;
+    $("frame-submit").disabled = busy || !live; $("session-smooth").disabled = busy || !live;
+    $("session-form").dataset.state = busy ? "busy" : live ? "ready" : (state.session ? "ended" : "none");
+  }
+  function clearSessionResult() { $("session-result").tBodies[0].innerHTML = ""; delete $("session-result").dataset.status; }
+  function listFrames() {
+    const s = state.session;
+    $("session-frames").innerHTML = s ? s.frames.map((f) => {
+      const p = f.filtered, acc = p ? ` · ±${fmt(p.acc, 1)} m` : "", sm = f.smoothed ? " · smoothed" : "";
+      const what = f.status === "error" ? f.error : f.status === "pending" ? "sending…"
+        : `${p ? `${fmt(p.lat, 6)}, ${fmt(p.lon, 6)}, ${fmt(p.yaw_true, 1)}°` : "no filtered pose"}${acc} · L ${fmt(f.likelihood, 3)} · prior: ${f.prior_from}${sm}`;
+      const data = p ? ` data-x="${p.x}" data-y="${p.y}"` : "";
+      return `<li class="${f.status}" data-status="${f.status}" data-t="${f.t_s}"${data}><span class="badge ${f.status}">${f.status}</span> ` +
+        `t ${fmt(f.t_s, 2)} s · ${escapeHtml(f.name)} — ${escapeHtml(what)}</li>`;
+    }).join("") : "";
+  }
+  function escapeHtml(s) { return String(s).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" })[c]); }
+  function showFrameResult(b, f) {
+    const a = b.accuracy, p = b.filtered;
+    const rows = [
+      ["frame", `#${f.n + 1} of session (${b.session.frames} accepted) · t ${fmt(b.t_s, 2)} s`],
+      ["status", `<span class="badge ${b.status}">${b.status}</span> ${escapeHtml(b.reason || "")}`],
+      ["filtered", p ? `${fmt(p.lat, 7)}, ${fmt(p.lon, 7)} · yaw ${fmt(f.filtered.yaw_true, 1)}° · ±${fmt(p.horizontal_accuracy_m, 2)} m (${p.source})` : "—"],
+      ["this frame", `${fmt(b.pose.lat, 7)}, ${fmt(b.pose.lon, 7)} · ±${fmt(a.horizontal_m, 2)} m, yaw ±${fmt(a.yaw_deg, 1)}°`],
+      ["prior", `${b.prior_from}${b.prior.position_source && b.prior.position_source !== "gnss" ? ` (${b.prior.position_source})` : ""}`],
+      ["scores", `dice ${fmt(b.scores.dice, 3)} · L ${fmt(b.scores.likelihood, 4)}`],
+      ["time", `${fmt(b.timing_s.total_s, 2)} s`],
+    ];
+    if (b.warnings && b.warnings.length) rows.push(["warnings", b.warnings.map(escapeHtml).join("<br>")]);
+    $("session-result").tBodies[0].innerHTML = rows.map(([k, v]) => `<tr><th>${k}</th><td>${v}</td></tr>`).join("");
+    $("session-result").dataset.status = b.status;
+  }
+  async function sessionFetch(url, opts) {
+    const r = await fetch(url, { ...opts, headers: { ...headers(), ...(opts && opts.body ? { "Content-Type": "application/json" } : {}) } });
+    if (r.status === 204) return null;
+    const body = await r.json().catch(() => ({ message: `HTTP ${r.status}` }));
+    if (!r.ok) throw new Error(`${r.status} ${body.error || ""}: ${body.message || ""}`);
+    return body;
+  }
+  async function fileBase64(file) {
+    const buf = new Uint8Array(await file.arrayBuffer());
+    let s = "";
+    for (let i = 0; i < buf.length; i += 0x8000) s += String.fromCharCode.apply(null, buf.subarray(i, i + 0x8000));
+    return btoa(s);
+  }
+  function num(id) { const v = $(id).value.trim(); return v === "" ? null : Number(v); }
+  function frameBody(b64, file, t_s, n) {
+    const heading = num("heading"), fov = num("fov"), lat = num("lat"), lon = num("lon");
+    const cam = { sensorId: "camera", imageFormat: /\.jpe?g$/i.test(file.name) ? "JPG" : "PNG", imageBytes: b64 };
+    if (fov !== null) cam.params = { fov_deg: fov };
+    const body = {
+      id: `viewer-${state.session.id}-${n}`, timestamp: Date.now(), type: "geopose",
+      sensors: [{ id: "camera", type: "camera" }, { id: "gnss", type: "geolocation" }, { id: "imu", type: "orientation" }],
+      sensorReadings: {
+        cameraReadings: [cam],
+        geolocationReadings: [{ sensorId: "gnss", latitude: lat, longitude: lon, accuracy: num("accuracy") }],
+        orientationReadings: heading === null ? [] : [{ sensorId: "imu", yaw: heading, pitch: num("pitch") ?? 0, roll: num("roll") ?? 0 }],
+      },
+      palette: $("palette").value, t_s,
+    };
+    if ($("preset").value) body.preset = $("preset").value;
+    return body;
+  }
+  function gnssLocal() {
+    const lat = num("lat"), lon = num("lon");
+    if (!state.map || !state.map.local_from_lonlat || lat === null || lon === null) return null;
+    const p = localFromLonlat(lon, lat);
+    return { x: p.x, y: p.y, acc: num("accuracy") };
+  }
+  function trackPose(p) {
+    if (!p) return null;
+    const conv = state.lastConvergence || 0;
+    return { x: p.position_local[0], y: p.position_local[1], yaw: p.yaw_deg, yaw_true: p.yaw_deg - conv, lat: p.lat, lon: p.lon,
+             acc: p.horizontal_accuracy_m, status: p.status };
+  }
+  function redraw() { followSession(); sessionLegend(); listFrames(); drawMap(); }
+
+  async function startSession() {
+    sessionButtons(true);
+    const old = state.session;
+    if (old && old.id && !old.ended) sessionFetch(`/v1/sessions/${old.id}`, { method: "DELETE" }).catch(() => {});
+    state.session = null; clearSessionResult(); $("session-id").textContent = "no session";
+    try {
+      const preset = $("preset").value;
+      const info = await sessionFetch("/v1/sessions", { method: "POST", body: JSON.stringify(preset ? { preset } : {}) });
+      state.session = { id: info.id, info, ended: false, frames: [], smoothed: null };
+      $("session-id").textContent = `session ${info.id} · expires ${new Date(info.expires).toLocaleTimeString()} (${info.ttl_s} s after the last frame)`;
+      $("session-id").dataset.id = info.id;
+      setSessionStatus("Session started: choose frame images and send them.", "ok");
+    } catch (err) {
+      delete $("session-id").dataset.id;
+      setSessionStatus(String(err.message || err), "error");
+    } finally {
+      redraw(); sessionButtons(false);
+    }
+  }
+  async function fetchSmoothed() {
+    const s = state.session;
+    const t = await sessionFetch(`/v1/sessions/${s.id}`);
+    s.smoothed = t.frames.map((r) => trackPose(r.smoothed));
+    // the server's track lists the frames it accepted, in order: the ones not refused
+    const accepted = s.frames.filter((f) => f.status !== "error" && f.status !== "pending");
+    accepted.forEach((f, i) => { f.smoothed = s.smoothed[i] || null; });
+  }
+  async function sendFrames(e) {
+    e.preventDefault();
+    const s = state.session, files = Array.from($("frame-image").files);
+    if (!s || !s.id || s.ended) { setSessionStatus("Start a session first.", "error"); return; }
+    if (!files.length) { setSessionStatus("Choose one or more frame images first.", "error"); return; }
+    sessionButtons(true);
+    let t_s = num("frame-t") ?? 0;
+    const dt = num("frame-dt") ?? 1;
+    try {
+      for (const file of files) {
+        const f = { n: s.frames.length, name: file.name, t_s, status: "pending", gnss: gnssLocal(), filtered: null, smoothed: null };
+        s.frames.push(f); redraw();
+        setSessionStatus(`Frame ${f.n + 1} (t ${t_s} s)…`);
+        let b;
+        try {
+          b = await sessionFetch(`/v1/sessions/${s.id}/frames`, { method: "POST", body: JSON.stringify(frameBody(await fileBase64(file), file, t_s, f.n)) });
+        } catch (err) {
+          // an error replaces the previous result: the last frame's table goes, the frame is listed as refused
+          f.status = "error"; f.error = String(err.message || err);
+          clearSessionResult();
+          setSessionStatus(f.error, "error");
+          return;
+        }
+        state.lastConvergence = b.pose.grid_convergence_deg || 0;
+        f.status = b.status; f.likelihood = b.scores.likelihood; f.prior_from = b.prior_from;
+        f.filtered = trackPose(b.filtered); f.answer = { x: b.pose.position_local[0], y: b.pose.position_local[1], acc: b.accuracy.horizontal_m };
+        showFrameResult(b, f);
+        if ($("session-auto-smooth").checked) {
+          try { await fetchSmoothed(); } catch (err) { s.smoothed = null; setSessionStatus(String(err.message || err), "error"); return; }
+        }
+        setSessionStatus(`Frame ${f.n + 1}: ${b.status}, filtered ±${fmt(b.filtered ? b.filtered.horizontal_accuracy_m : null, 1)} m in ${fmt(b.timing_s.total_s, 2)} s`, b.status);
+        t_s += dt;
+        $("frame-t").value = String(t_s);
+        redraw();
+      }
+    } finally {
+      redraw(); sessionButtons(false);
+    }
+  }
+  $("session-form").addEventListener("submit", sendFrames);
+  $("session-start").addEventListener("click", startSession);
+  $("session-smooth").addEventListener("click", async () => {
+    sessionButtons(true);
+    try { await fetchSmoothed(); setSessionStatus(`Smoothed track: ${state.session.smoothed.filter(Boolean).length} poses.`, "ok"); } catch (err) {
+      state.session.smoothed = null; setSessionStatus(String(err.message || err), "error");
+    } finally { redraw(); sessionButtons(false); }
+  });
+  $("session-end").addEventListener("click", async () => {
+    sessionButtons(true);
+    try {
+      await sessionFetch(`/v1/sessions/${state.session.id}`, { method: "DELETE" });
+      state.session.ended = true; $("session-id").textContent = `session ${state.session.id} ended (its track stays drawn until the next start)`;
+      setSessionStatus("Session ended.", "ok");
+    } catch (err) { setSessionStatus(String(err.message || err), "error"); } finally { redraw(); sessionButtons(false); }
+  });
+
+  // a read-only hook for tests and the console: the session as drawn (local metres and canvas pixels)
+  window.semvpsViewer = {
+    session() {
+      const s = state.session;
+      if (!s) return null;
+      const px = (p) => (p && state.view ? toPx(p.x, p.y) : null);
+      return { id: s.id, ended: s.ended, frames: s.frames.map((f) => ({ t_s: f.t_s, name: f.name, status: f.status, error: f.error || null,
+        gnss: f.gnss ? [f.gnss.x, f.gnss.y] : null, filtered: f.filtered ? [f.filtered.x, f.filtered.y] : null,
+        yaw_deg: f.filtered ? f.filtered.yaw : null, accuracy_m: f.filtered ? f.filtered.acc : null, likelihood: f.likelihood ?? null,
+        smoothed: f.smoothed ? [f.smoothed.x, f.smoothed.y] : null, filtered_px: px(f.filtered), gnss_px: px(f.gnss) })),
+        smoothed: (s.smoothed || []).map((p) => (p ? [p.x, p.y] : null)) };
+    },
+  };
 
   // --- start -----------------------------------------------------------------------------------
   async function start() {
