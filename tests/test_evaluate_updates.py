@@ -138,3 +138,94 @@ def test_imports_no_front_end():
             "(['semvps','cli'], ['semvps','service'], ['semvps','demo'])]; print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+# ----------------------------------------------------------------------------- scenarios
+
+
+@pytest.fixture(scope="module")
+def foliage(study):
+    """A tiny study on the foliage city (its default seed), next to the street's in the same folder."""
+    out = study[0]
+    presets = []
+    real_make = synthetic.make_city
+
+    def spy(preset, seed=0, *a, **k):
+        presets.append((preset, seed))
+        return real_make(preset, seed, *a, **k)
+
+    with pytest.MonkeyPatch.context() as mp:
+        _tiny_prior_errors(mp)
+        mp.setattr(synthetic, "make_city", spy)
+        res = U.update_study(n_queries=4, n_heldout=1, n_new=1, seed=0, out_dir=out, scenario="foliage", **KW)
+    return out, res, presets
+
+
+def test_scenario_reaches_the_city(study, foliage):
+    out, res, presets = foliage
+    assert presets == [("foliage", U.DEFAULT_CITY_SEED["foliage"])]
+    assert res["scenario"] == "foliage" and res["city_seed"] == U.DEFAULT_CITY_SEED["foliage"] != CITY_SEED
+    path = out / "updates" / f"foliage-{res['city_seed']}.json"
+    assert path == U.result_path(out, res["city_seed"], "foliage") and path.exists()
+    assert res["plots"] and res["plots"][0].endswith(f"foliage-{res['city_seed']}-changes.png") and (out / res["plots"][0]).exists()
+    # scored against the foliage city's own truth, not the street's
+    city = synthetic.make_city("foliage", res["city_seed"])
+    changed = city.reality.face_class[: city.model.n_faces] != city.model.face_class
+    assert res["detection"]["faces"] == city.model.n_faces and res["detection"]["faces_changed_in_reality"] == int(changed.sum())
+    assert res["detection"]["faces"] != study[1]["detection"]["faces"]
+    # each scenario loads its own result; the street's is untouched
+    assert U.load_updates(out, scenario="foliage") == json.loads(path.read_text())
+    assert U.load_updates(out)["scenario"] == "street" and U.load_updates(out) == json.loads(json.dumps(study[1]))
+    assert U.load_updates(out, scenario="alley") == {}
+    assert f"synthetic foliage city, seed {res['city_seed']}" in U.updates_markdown(res)
+
+
+def test_a_stored_result_of_another_scenario_is_not_taken(study, tmp_path, monkeypatch):
+    _, res, _ = study
+    _tiny_prior_errors(monkeypatch)
+    p = U.result_path(tmp_path, CITY_SEED)  # street-5.json, but written by a foliage study
+    p.parent.mkdir(parents=True)
+    p.write_text(json.dumps({**res, "scenario": "foliage"}))
+    monkeypatch.setattr(synthetic, "make_city", lambda *a, **k: pytest.fail("must not build a city"))
+    with pytest.raises(ValueError, match="scenario"):
+        U.update_study(**ARGS, out_dir=tmp_path, **KW)
+
+
+def test_unknown_scenario_is_a_clear_error(tmp_path, monkeypatch):
+    monkeypatch.setattr(synthetic, "make_city", lambda *a, **k: pytest.fail("must not build a city"))
+    for call in (lambda: U.update_study(out_dir=tmp_path, scenario="suburb", **KW), lambda: U.result_path(tmp_path, 0, "suburb"),
+                 lambda: U.load_updates(tmp_path, scenario="suburb")):
+        with pytest.raises(ValueError, match=r"unknown scenario 'suburb' \(choose from street, foliage, alley\)"):
+            call()
+    assert not (tmp_path / "updates").exists()
+    import semvps.evaluate.run as run_mod
+    from semvps.evaluate import report
+
+    monkeypatch.setattr(run_mod, "evaluate", lambda *a, **k: pytest.fail("must fail before evaluating"))
+    with pytest.raises(ValueError, match="update_scenarios: unknown 'suburb'"):
+        report.regenerate(run_dir=tmp_path, update_scenarios=("street", "suburb"))
+
+
+def test_scenarios_markdown_has_a_row_per_scenario(study, foliage):
+    s, f = study[1], foliage[1]
+    md = U.scenarios_markdown([s, f])
+    lines = md.splitlines()
+    assert lines[0] == U.SCENARIOS_HEADER and set(lines[1]) == {"|", "-"}
+    ncol = U.SCENARIOS_HEADER.count("|")
+    rows = [ln for ln in lines if ln.startswith("| street (") or ln.startswith("| foliage (")]
+    assert [r.split(" |")[0] for r in rows] == [f"| street ({CITY_SEED})", f"| foliage ({f['city_seed']})"]
+    assert all(r.count("|") == ncol for r in rows) and lines[1].count("|") == ncol
+    for r, res in zip(rows, (s, f)):
+        det, held, nq = res["detection"], res["heldout"], res["new_queries"]
+        cells = [c.strip() for c in r.strip("|").split("|")]
+        assert cells[1] == f"{res['frames_used']} / {len(res['frame_skips'])}"
+        assert cells[2].endswith(f"({det['true_positives']} / {det['predicted']})")
+        assert cells[3] == U._f(det["recall_seen"], 3) and cells[4] == U._f(det["recall_seen_2_views"], 3)
+        assert cells[5] == f"{U._pct(held['wrong_share_before'], 2)} → {U._pct(held['wrong_share_after'], 2)}"
+        assert cells[6] == f"{det['false_positives']} / {held['unchanged_wrong_after']}"
+        assert cells[7] == f"{nq['original']['mean_m']:.2f} → {nq['updated']['mean_m']:.2f}"
+    goals = [ln for ln in lines if ln.startswith("- ")]
+    assert len(goals) == 3 and all("street " in g and "foliage " in g for g in goals)
+    assert U.scenarios_markdown([]) == U.scenarios_markdown([{}]) == ""
+    # the street's own section reads as before, goal lines optional
+    assert "Goals (issue 15)" in U.updates_markdown(s) and "Goals" not in U.updates_markdown(s, goals=False)

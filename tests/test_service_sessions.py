@@ -91,3 +91,20 @@ def test_sessions_expire():
     with pytest.raises(Exception, match="no session"):
         st.get(s.id, "owner")
     assert len(st) == 0
+
+
+def test_a_steady_walk_without_odometry_does_not_lag(server):
+    """No odometry: the constant-velocity model keeps the filtered pose on a 1.5 m/s walk (a
+    zero-mean random walk trails it by metres when each frame's likelihood is broad)."""
+    frames = walk_case(8)
+    errs = []
+    with server.client() as c:
+        sid = c.post("/v1/sessions", headers=KA).json()["id"]
+        for i, (labels, k, truth, latlon, heading) in enumerate(frames):
+            b = _frame(i, labels, k, latlon, heading, float(i))
+            b["sensorReadings"]["geolocationReadings"][0]["accuracy"] = 10.0  # a phone's GNSS in a street
+            r = c.post(f"/v1/sessions/{sid}/frames", json=b, headers=KA)
+            assert r.status_code == 200, r.text
+            errs.append(math.hypot(*(np.array(r.json()["filtered"]["position_local"][:2]) - truth.position_m[:2])))
+        c.delete(f"/v1/sessions/{sid}", headers=KA)
+    assert max(errs[2:]) < 1.0, errs

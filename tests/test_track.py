@@ -200,3 +200,40 @@ def test_a_bad_row_is_reported_in_its_place(walk, tmp_path):
     js = res.to_json()
     assert js["frames"][1]["status"] == "failed" and "column 'E'" in js["frames"][1]["reason"]
     assert sum(f["pose"] is not None for f in js["frames"]) == len(seq.frames) - 1
+
+
+def test_constant_velocity_from_recent_estimates():
+    """Least-squares velocity of the last three estimates in the window, speed-clamped."""
+    from semvps.track.motion import VELOCITY_WINDOW_S, velocity_from, velocity_point
+
+    walk = [(t, (1.2 * t + 5.0, -0.5 * t)) for t in range(6)]  # 1.2 m/s east, 0.5 m/s south
+    assert velocity_from(walk, 5.0) == pytest.approx([1.2, -0.5])
+    # only the last three count: a reversal shows at once
+    back = walk[:4] + [(4, (1.2 * 2 + 5.0, -1.0)), (5, (1.2 * 1 + 5.0, -0.5))]
+    v = velocity_from(back, 5.0)
+    assert v[0] == pytest.approx(((1.2 * 1) - (1.2 * 3)) / 2)
+    # too few, too close in time, or too old: no velocity
+    assert velocity_from(walk[:1], 0.0) is None
+    assert velocity_from([(0.0, (0, 0)), (0.1, (1, 0))], 0.1) is None
+    assert velocity_from(walk[:2], 1.0 + VELOCITY_WINDOW_S + 0.5) is None
+    # a car's speed from a pedestrian: clamped to the pedestrian limit, direction kept
+    fast = [(t, (10.0 * t, 0.0)) for t in range(3)]
+    assert velocity_from(fast, 2.0, "pedestrian") == pytest.approx([2.0, 0.0])
+    assert velocity_from(fast, 2.0, "vehicle") == pytest.approx([10.0, 0.0])
+    # an ok answer near the filter's estimate stands in for it; a far or untrusted one does not
+    assert velocity_point((0, 0), (1.0, 1.0), "ok") == pytest.approx([1.0, 1.0])
+    assert velocity_point((0, 0), (30.0, 0.0), "ok") == pytest.approx([0.0, 0.0])
+    assert velocity_point((0, 0), (1.0, 1.0), "low_confidence") == pytest.approx([0.0, 0.0])
+
+
+def test_step_without_odometry_moves_by_the_velocity():
+    from semvps.track.frames import Frame
+
+    def fr(t):
+        return Frame(0, None, float(t), (0.0, 0.0), None, None, 10.0, 0.0, 0.0, None, None)
+
+    p = MotionParams()
+    s0 = step_between(fr(0), fr(2), p, None)
+    s1 = step_between(fr(0), fr(2), p, None, velocity_m_s=(1.5, 0.0))
+    assert np.allclose(s0.displacement_m, 0) and s1.displacement_m == pytest.approx([3.0, 0.0])
+    assert s1.sigma_m == s0.sigma_m  # the spread stays the speed limit's: a stop is still predicted

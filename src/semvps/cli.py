@@ -566,6 +566,8 @@ def serve(
     learn_out: Optional[Path] = typer.Option(
         None, "--learn-out", help="with --learn: folder where POST /v1/model/updates writes updated models (never a client path)",
     ),
+    warm_up: bool = typer.Option(True, "--warm-up/--no-warm-up",
+                                 help="with --db: one self-localization at start-up, then fill the DB cache nearest its centre"),
 ):
     """Serve localization over HTTP (OSCP GeoPose): POST /v1/localize and /geopose, sessions, viewer at /, API docs at /docs."""
     with user_errors():
@@ -597,7 +599,7 @@ def serve(
                           request_memory_bytes=None if request_memory_mb is None else int(request_memory_mb * mb),
                           server_memory_bytes=None if server_memory_mb is None else int(server_memory_mb * mb),
                           working_width_px=working_width_px, max_sessions=max_sessions, session_ttl_s=session_ttl_s,
-                          learn_out=learn_out if learn else None)
+                          learn_out=learn_out if learn else None, warm_up=warm_up)
     if code:
         fail("the service did not start (the log above says why)")
 

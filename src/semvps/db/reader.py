@@ -243,6 +243,39 @@ class PanoramaDB:
             out[k] = blocks[i // c][i - (i // c) * c]
         return out
 
+    def cached_levels(self) -> list[int]:
+        """The label levels that have blocks in the cache now (what the searches so far read)."""
+        with self._lock:
+            return sorted({int(k[0][1]) for k in self._cache if k[0][0] == "labels"})
+
+    def prefetch(self, center_xy, levels, max_bytes: int | None = None) -> int:
+        """Fill the cache with the blocks of ``levels`` nearest ``center_xy`` (local frame) until
+        it holds ``max_bytes`` (default: the cache's size): the service's start-up warm-up, so
+        the first requests hit the cache and the cache's memory is taken at start, not during
+        traffic.  Returns the bytes cached."""
+        levels = [int(lv) for lv in levels]
+        for lv in levels:
+            self._level(lv)
+        cap = min(int(self.cache_bytes if max_bytes is None else max_bytes), self.cache_bytes)
+        if not levels or cap <= 0 or not self.n_positions:
+            return self._cache_used
+        c = np.asarray(center_xy, dtype=float).reshape(-1)[:2]
+        order = np.argsort(np.hypot(*(self.positions_local[:, :2] - c).T), kind="stable")
+        chunks = list(dict.fromkeys((order // self.chunk_positions).tolist()))  # nearest first, each once
+        per_chunk = sum(self.chunk_positions * int(np.prod(self.level_shape(lv))) for lv in levels)  # uint8 bytes
+        k = 0
+        while k < len(chunks):
+            with self._lock:
+                room = (cap - self._cache_used) // max(per_chunk, 1)
+            if room < 1:  # never overfill: the LRU would evict the nearest blocks first
+                break
+            idx = np.asarray(chunks[k:k + min(int(room), 64)], dtype=np.int64) * self.chunk_positions
+            idx = idx[idx < self.n_positions]
+            for lv in levels:
+                self.read(idx, lv)
+            k += min(int(room), 64)
+        return self._cache_used
+
     def read(self, indices, level: int = 0) -> np.ndarray:
         """(n, H, W) uint8 label panoramas of the positions ``indices`` at ``level``."""
         self._level(level)

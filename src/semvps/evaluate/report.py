@@ -15,8 +15,10 @@ finished queries and takes about a minute)::
 which runs :func:`~.run.evaluate` (3 scenarios x 20 queries, every method through
 ``Localizer.localize``, configuration ``auto``) into ``out/evaluation``,
 :func:`~.calibrate.calibrate_runs`, :func:`~.montecarlo.montecarlo` (60 draws, paper-imu)
-into ``out/montecarlo``, the sequence, model-update and materials studies (6 queries per
-scenario) into ``out/evaluation``, and :func:`write_report` into ``docs/evaluation.md`` and
+into ``out/montecarlo``, the sequence study, the model-update study (40 queries on each of
+street, foliage and alley; the 51 minutes predate foliage and alley, add about 4 minutes
+each if they take the street's time) and the materials study (6 queries per scenario) into
+``out/evaluation``, and :func:`write_report` into ``docs/evaluation.md`` and
 ``docs/img/eval-*``.  Finished queries are kept on a rerun (``--overwrite`` redoes them).
 """
 
@@ -398,20 +400,32 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
         "where walls are close are the next steps.")
     add("")
     from .materials import load_materials_study, materials_markdown
-    from .updates import TITLE as UPDATES_TITLE, load_updates, updates_markdown
+    from .updates import SCENARIOS as UPDATE_SCENARIOS, TITLE as UPDATES_TITLE, load_updates, scenarios_markdown, updates_markdown
 
-    upd = load_updates(run_dir)
-    if upd:
+    upds = [u for u in (load_updates(run_dir, scenario=s) for s in UPDATE_SCENARIOS) if u]
+    if upds:
         add(UPDATES_TITLE)
         add("")
-        add(updates_markdown(upd))
-        add("")
-        for rel in upd.get("plots", []) or []:
-            src = Path(run_dir) / rel
-            if src.exists():
-                shutil.copyfile(src, img / f"eval-{src.name}")
-                add(f"![facades coloured by change](img/eval-{src.name})")
+        several = len(upds) > 1
+        if several:
+            add("One study per synthetic scenario, each on its own city and street (the same phone, query seed and decision "
+                "rule); the first scenario in detail below.")
+            add("")
+            add(scenarios_markdown(upds))
+            add("")
+        for i, upd in enumerate(upds):
+            if i == 0:
+                if several:
+                    add(f"### The {upd.get('scenario', 'street')} study in detail")
+                    add("")
+                add(updates_markdown(upd, goals=not several))
                 add("")
+            for rel in upd.get("plots", []) or []:
+                src = Path(run_dir) / rel
+                if src.exists():
+                    shutil.copyfile(src, img / f"eval-{src.name}")
+                    add(f"![facades coloured by change: {upd.get('scenario', 'street')}](img/eval-{src.name})")
+                    add("")
     from .sequences import load_sequences, sequences_markdown
 
     mat_dir = Path(run_dir) / "materials"
@@ -638,8 +652,10 @@ def _region_words(pr: dict) -> str:
 def regenerate(*, n_queries: int = 20, n_draws: int = 60, draws_per_location: int = 6, run_dir: str | Path = "out/evaluation",
                montecarlo_dir: str | Path = "out/montecarlo", docs_dir: str | Path = "docs", preset: str = "auto",
                seed: int = 0, temperature: float | None = None, overwrite: bool = False, progress=None,
-               sequences: bool = True, materials_queries: int = 6, update_queries: int = 40) -> Path:
-    """Evaluate, calibrate, run the Monte-Carlo study and write ``docs/evaluation.md`` (see the module docs)."""
+               sequences: bool = True, materials_queries: int = 6, update_queries: int = 40,
+               update_scenarios=("street", "foliage", "alley")) -> Path:
+    """Evaluate, calibrate, run the Monte-Carlo study and write ``docs/evaluation.md`` (see the module docs).
+    ``update_scenarios``: the synthetic scenarios of the model-update study (each with its default city seed)."""
     import datetime
     import os
     import platform
@@ -647,7 +663,11 @@ def regenerate(*, n_queries: int = 20, n_draws: int = 60, draws_per_location: in
     from .calibrate import calibrate_runs
     from .montecarlo import montecarlo
     from .run import evaluate
+    from .updates import SCENARIOS as UPDATE_SCENARIOS
 
+    bad = [s for s in update_scenarios if s not in UPDATE_SCENARIOS]
+    if bad:
+        raise ValueError(f"update_scenarios: unknown {', '.join(map(repr, bad))} (choose from {', '.join(UPDATE_SCENARIOS)})")
     t0 = time.perf_counter()
     evaluate(n_queries=n_queries, seed=seed, preset=preset, out_dir=run_dir, temperature=temperature, overwrite=overwrite,
              progress=progress)
@@ -665,7 +685,8 @@ def regenerate(*, n_queries: int = 20, n_draws: int = 60, draws_per_location: in
     if update_queries > 0:
         from .updates import update_study
 
-        update_study(n_queries=update_queries, seed=seed, out_dir=run_dir, overwrite=overwrite, progress=progress)
+        for sc in update_scenarios:
+            update_study(n_queries=update_queries, seed=seed, out_dir=run_dir, overwrite=overwrite, progress=progress, scenario=sc)
     if materials_queries > 0:
         from .materials import materials_study
 

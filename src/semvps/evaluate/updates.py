@@ -1,7 +1,8 @@
 """The model learns from the photos, measured (issue 15 item 4): change detection from localized queries.
 
-On the synthetic street city (``city_seed``), whose *reality* re-clads a known share of
-facades (truth: the model faces whose class differs in ``city.reality``):
+On a synthetic city (``scenario``: street, foliage or alley, :func:`semvps.citymodel.synthetic.make_city`;
+``city_seed``), whose *reality* re-clads a known share of facades (truth: the model faces whose
+class differs in ``city.reality``):
 
 1. ``n_queries`` phone-like queries walk along one street (by default the one whose facing
    walls changed most): truth positions on the street every few metres, the phone 1.5 m
@@ -21,14 +22,24 @@ facades (truth: the model faces whose class differs in ``city.reality``):
 4. New queries (``n_new`` other poses on the same street, same prior model) localized on the
    original and on the updated model: horizontal and yaw errors, status.
 
-Resumable: the result is ``OUT/updates/street-<city_seed>.json`` (atomic write), kept on a
+The default city seed per scenario (:data:`DEFAULT_CITY_SEED`): street 5 (as measured first),
+foliage 2, alley 4: of seeds 0-7, those whose ``auto`` street shows the most changed facade
+pixels in a 20-view preview (foliage 2: 14.8 %, 5 of its 8 facing walls changed; alley 4:
+10.4 %, 8 of 30; street 5: 15.6 %, seed 4 would give 17.9 %); at foliage seed 0 the trees hide
+most of the one changed facing wall (2.0 %).  Every scenario uses the same phone error model
+(the street's GNSS error, ``GNSS_MEAN_M``), so the scenes differ, not the priors.
+
+Resumable: the result is ``OUT/updates/<scenario>-<city_seed>.json`` (atomic write), kept on a
 rerun with the same parameters unless ``overwrite``; the plan of the changes goes to
-``OUT/updates/img/street-<city_seed>-changes.png`` (:func:`semvps.update.plots.plot_changes`).
-:func:`updates_markdown` writes the tables for ``docs/evaluation.md``.
+``OUT/updates/img/<scenario>-<city_seed>-changes.png`` (:func:`semvps.update.plots.plot_changes`).
+:func:`updates_markdown` writes the tables of one study for ``docs/evaluation.md``,
+:func:`scenarios_markdown` the comparison of several (one row per scenario).
 
     from semvps.evaluate.updates import update_study, updates_markdown
     res = update_study(city_seed=5, n_queries=40, out_dir="out/evaluation")
     print(updates_markdown(res))
+    alley = update_study(scenario="alley", out_dir="out/evaluation")  # city seed 4
+    print(scenarios_markdown([res, alley]))
 """
 
 from __future__ import annotations
@@ -47,8 +58,9 @@ from ..frames import Pose, wrap_deg
 from ..citymodel.phone import GNSS_MEAN_ERROR_M, IMU_TILT_STD_DEG, IMU_YAW_MEAN_ABS_ERROR_DEG
 from ..io import atomic_write_json, check_resume
 
-__all__ = ["GNSS_MEAN_M", "YAW_MEAN_ABS_DEG", "TILT_STD_DEG", "DETECTION_HEADER", "TITLE", "street_poses", "facing_changes", "prior_of",
-           "facade_errors", "update_study", "load_updates", "updates_markdown", "result_path"]
+__all__ = ["GNSS_MEAN_M", "YAW_MEAN_ABS_DEG", "TILT_STD_DEG", "DETECTION_HEADER", "SCENARIOS_HEADER", "TITLE", "SCENARIOS",
+           "DEFAULT_CITY_SEED", "street_poses", "facing_changes", "prior_of", "facade_errors", "update_study", "load_updates",
+           "updates_markdown", "scenarios_markdown", "result_path"]
 
 GNSS_MEAN_M = GNSS_MEAN_ERROR_M["street"]  # the phone error model of every synthetic study (citymodel.phone)
 YAW_MEAN_ABS_DEG = IMU_YAW_MEAN_ABS_ERROR_DEG
@@ -60,6 +72,13 @@ STATED_YAW_ACCURACY_DEG = 25.0
 TITLE = "## The model learns from the photos: change detection from localized queries (issue 15)"
 #: The header of the detection table in :func:`updates_markdown`.
 DETECTION_HEADER = "| changed faces (truth: the reality) | by count | by area |"
+#: The synthetic scenarios the study runs on (``make_city`` presets) and each one's default city seed.
+SCENARIOS = ("street", "foliage", "alley")
+DEFAULT_CITY_SEED = {"street": 5, "foliage": 2, "alley": 4}
+#: The header of the comparison table in :func:`scenarios_markdown`.
+SCENARIOS_HEADER = ("| scenario (city seed) | frames used / skipped | precision | recall among seen | recall among seen by 2+ views | "
+                    "wrong facade px before → after (held-out) | false repaints (faces / px) | new queries mean (m) before → after | "
+                    "median (m) before → after |")
 #: Result keys that must match to keep a stored result.
 _RESUME_KEYS = ("version", "scenario", "city_seed", "seed", "queries", "n_heldout", "n_new", "street_spec", "camera", "prior",
                 "config_spec")
@@ -238,21 +257,29 @@ def _detection(model, res, truth_cls: np.ndarray) -> tuple[dict, np.ndarray, lis
 # ----------------------------------------------------------------------------- the study
 
 
-def result_path(out_dir: str | Path, city_seed: int) -> Path:
-    """Where :func:`update_study` keeps its result: ``OUT/updates/street-<city_seed>.json``."""
-    return Path(out_dir) / "updates" / f"street-{int(city_seed)}.json"
+def _scenario(scenario: str) -> str:
+    s = str(scenario).lower()
+    if s not in SCENARIOS:
+        raise ValueError(f"update study: unknown scenario {scenario!r} (choose from {', '.join(SCENARIOS)})")
+    return s
+
+
+def result_path(out_dir: str | Path, city_seed: int, scenario: str = "street") -> Path:
+    """Where :func:`update_study` keeps its result: ``OUT/updates/<scenario>-<city_seed>.json``."""
+    return Path(out_dir) / "updates" / f"{_scenario(scenario)}-{int(city_seed)}.json"
 
 
 def _config_spec(cfg) -> dict:
     return json.loads(json.dumps(cfg.to_json(), default=str))
 
 
-def update_study(city_seed: int = 5, n_queries: int = 40, n_heldout: int = 20, n_new: int = 15, seed: int = 0,
+def update_study(city_seed: int | None = None, n_queries: int = 40, n_heldout: int = 20, n_new: int = 15, seed: int = 0,
                  out_dir: str | Path = "out/evaluation", *, config="auto", overwrite: bool = False, progress: Progress | None = None,
                  plots: bool | str | Path = True, street: str = "auto", width_px: int = 640, fov_deg: float = 120.0,
-                 dump: str | Path | None = None) -> dict:
-    """Run the study (see the module docstring) and return its result (also written to
-    :func:`result_path`).  A stored result with the same parameters is returned as it is
+                 dump: str | Path | None = None, scenario: str = "street") -> dict:
+    """Run the study (see the module docstring) on ``scenario`` (street, foliage or alley) and
+    return its result (also written to :func:`result_path`).  ``city_seed``: None = the
+    scenario's :data:`DEFAULT_CITY_SEED` (street 5).  A stored result with the same parameters is returned as it is
     (nothing is localized) unless ``overwrite``; one with other parameters raises
     ``ValueError``.  ``config``: a :class:`semvps.Config` or its name.  ``plots``: True =
     ``OUT/updates/img/``, a folder, or False.  ``street``: ``auto`` (most changed facing
@@ -267,24 +294,26 @@ def update_study(city_seed: int = 5, n_queries: int = 40, n_heldout: int = 20, n
     for name, v, lo in (("n_queries", n_queries, 1), ("n_heldout", n_heldout, 0), ("n_new", n_new, 0)):
         if int(v) < lo:
             raise ValueError(f"{name} must be >= {lo}, got {v}")
+    scenario = _scenario(scenario)
+    city_seed = DEFAULT_CITY_SEED[scenario] if city_seed is None else int(city_seed)
     cfg = get_config(config)
     k = Intrinsics.from_fov(float(fov_deg), int(width_px), int(width_px) * 3 // 4)
-    params = {"version": _VERSION, "scenario": "street", "city_seed": int(city_seed), "seed": int(seed), "queries": int(n_queries),
+    params = {"version": _VERSION, "scenario": scenario, "city_seed": int(city_seed), "seed": int(seed), "queries": int(n_queries),
               "n_heldout": int(n_heldout), "n_new": int(n_new), "street_spec": str(street),
               "camera": {"fov_deg_diagonal": float(fov_deg), "width": k.width, "height": k.height},
               "prior": {"gnss_mean_m": GNSS_MEAN_M, "yaw_mean_abs_deg": YAW_MEAN_ABS_DEG, "tilt_std_deg": TILT_STD_DEG,
                         "stated_accuracy_m": STATED_ACCURACY_M, "stated_yaw_accuracy_deg": STATED_YAW_ACCURACY_DEG},
               "config": cfg.name, "config_spec": _config_spec(cfg)}
-    path = result_path(out_dir, city_seed)
+    path = result_path(out_dir, city_seed, scenario)
     old = check_resume(path, params, _RESUME_KEYS, overwrite=overwrite, where=path, what="an update study",
                        mismatch="other parameters")
     if old is not None:
         if progress:
-            progress(1, 1, f"update study street-{city_seed}: kept {path}")
+            progress(1, 1, f"update study {scenario}-{city_seed}: kept {path}")
         return old
 
     t0 = time.perf_counter()
-    city = synthetic.make_city("street", int(city_seed))
+    city = synthetic.make_city(scenario, int(city_seed))
     model, reality = city.model, city.reality
     F = model.n_faces
     truth_cls = reality.face_class[:F]
@@ -346,8 +375,8 @@ def update_study(city_seed: int = 5, n_queries: int = 40, n_heldout: int = 20, n
         from ..update.plots import plot_changes
 
         img = Path(out_dir) / "updates" / "img" if plots is True else Path(plots)
-        pp = plot_changes(img / f"street-{int(city_seed)}-changes.png", res, truth_changed=changed,
-                          title=f"street (city seed {city_seed}): {len(res.changes)} faces relabelled from {res.n_used} views")
+        pp = plot_changes(img / f"{scenario}-{int(city_seed)}-changes.png", res, truth_changed=changed,
+                          title=f"{scenario} (city seed {city_seed}): {len(res.changes)} faces relabelled from {res.n_used} views")
         try:
             plot_files.append(str(pp.relative_to(Path(out_dir))))
         except ValueError:
@@ -375,15 +404,19 @@ def update_study(city_seed: int = 5, n_queries: int = 40, n_heldout: int = 20, n
     return out
 
 
-def load_updates(run_dir: str | Path, city_seed: int | None = None) -> dict:
-    """The stored result of :func:`update_study` in ``run_dir`` (``city_seed``: which; None =
-    the lowest seed stored), or ``{}`` when there is none."""
+def load_updates(run_dir: str | Path, city_seed: int | None = None, scenario: str = "street") -> dict:
+    """The stored result of :func:`update_study` on ``scenario`` in ``run_dir`` (``city_seed``:
+    which; None = the scenario's default seed when stored, else the lowest seed stored), or
+    ``{}`` when there is none."""
+    scenario = _scenario(scenario)
     d = Path(run_dir) / "updates"
+    if city_seed is None and result_path(run_dir, DEFAULT_CITY_SEED[scenario], scenario).exists():
+        city_seed = DEFAULT_CITY_SEED[scenario]
     if city_seed is not None:
-        p = result_path(run_dir, city_seed)
+        p = result_path(run_dir, city_seed, scenario)
         return json.loads(p.read_text()) if p.exists() else {}
     found = []
-    for p in d.glob("street-*.json") if d.exists() else []:
+    for p in d.glob(f"{scenario}-*.json") if d.exists() else []:
         try:
             found.append((int(p.stem.split("-", 1)[1]), p))
         except ValueError:
@@ -419,10 +452,10 @@ def _rule_line(r: dict) -> str:
             "low-confidence localizations contribute nothing.")
 
 
-def updates_markdown(result: dict) -> str:
+def updates_markdown(result: dict, goals: bool = True) -> str:
     """The study as Markdown: set-up, the detection table (against the reality's truth), the
     held-out pixels before / after, the new queries on the original vs the updated model,
-    timing, the decision rule, and the issue's goals (met or missed).  ``""`` for ``{}``."""
+    timing, the decision rule, and (``goals``) the issue's goals (met or missed).  ``""`` for ``{}``."""
     if not result:
         return ""
     det, held, nq = result["detection"], result["heldout"], result["new_queries"]
@@ -432,7 +465,8 @@ def updates_markdown(result: dict) -> str:
     pr = result.get("prior") or {"gnss_mean_m": GNSS_MEAN_M, "yaw_mean_abs_deg": YAW_MEAN_ABS_DEG}
     whose = "the paper's" if pr.get("gnss_mean_m") == GNSS_MEAN_M else "simulated"
     L = [
-        f"Module `semvps.evaluate.updates` (`update_study`): synthetic street city, seed {result['city_seed']} (its reality "
+        f"Module `semvps.evaluate.updates` (`update_study`): synthetic {result.get('scenario', 'street')} city, "
+        f"seed {result['city_seed']} (its reality "
         f"re-clads facades; truth: the model faces whose class differs in the reality). {n} phone-like queries walk along "
         f"the {stt['axis']} street at {stt['center_m']:.0f} m ({stt['facing_walls_exposed_changed'][0]} exposed walls face it, "
         f"{stt['facing_walls_exposed_changed'][1]} changed), {cam['width']}×{cam['height']} px, {cam['fov_deg_diagonal']:g}° "
@@ -497,6 +531,8 @@ def updates_markdown(result: dict) -> str:
         L.append("")
     if result.get("decision_rule"):
         L += [_rule_line(result["decision_rule"]), ""]
+    if not goals:
+        return "\n".join(L)
     goals = []
     p, r = det["precision"], det["recall_seen"]
     if p is not None and r is not None:
@@ -515,4 +551,53 @@ def updates_markdown(result: dict) -> str:
     if goals:
         small = f" (small sample: {n} queries)" if n < 40 else ""
         L += [f"Goals (issue 15){small}:", "", *goals, ""]
+    return "\n".join(L)
+
+
+def _arrow(a, b, fmt) -> str:
+    return f"{fmt(a)} → {fmt(b)}"
+
+
+def scenarios_markdown(results: list[dict]) -> str:
+    """Several studies (one per scenario) side by side: one row per result (precision, recall
+    among seen and among seen by 2+ views, held-out wrong facade pixels before / after, false
+    repaints, new queries before / after, frames used), then issue 15's goals (stated for the
+    street) for each scenario beside the street's.  ``""`` when ``results`` holds none."""
+    results = [r for r in results if r]
+    if not results:
+        return ""
+    L = [SCENARIOS_HEADER, "|" + "---|" * SCENARIOS_HEADER.count(" | ") + "---|"]
+    for r in results:
+        det, held, nq = r["detection"], r["heldout"], r["new_queries"]
+        o, u = nq["original"], nq["updated"]
+        L.append(f"| {r.get('scenario', 'street')} ({r['city_seed']}) | {r['frames_used']} / {len(r.get('frame_skips', []))} | "
+                 f"{_f(det['precision'], 3)} ({det['true_positives']} / {det['predicted']}) | {_f(det['recall_seen'], 3)} | "
+                 f"{_f(det['recall_seen_2_views'], 3)} | "
+                 f"{_arrow(held['wrong_share_before'], held['wrong_share_after'], lambda v: _pct(v, 2))} | "
+                 f"{det.get('false_positives', 0)} / {held['unchanged_wrong_after']} | "
+                 f"{_arrow(o.get('mean_m'), u.get('mean_m'), _f)} | {_arrow(o.get('median_m'), u.get('median_m'), _f)} |")
+    L.append("")
+    pr, rb, nw = [], [], []
+    for r in results:
+        det, held, nq = r["detection"], r["heldout"], r["new_queries"]
+        name = r.get("scenario", "street")
+        p, rc = det["precision"], det["recall_seen"]
+        met = p is not None and rc is not None and p >= 0.9 and rc >= 0.7
+        pr.append(f"{name} {_f(p, 3)} / {_f(rc, 3)} {'**meets**' if met else '**misses**'}")
+        x = held.get("after_over_before")
+        grow = held["unchanged_wrong_after"]
+        rb.append(f"{name} {_f(x, 3)} {'**meets**' if x is not None and x <= 0.5 else '**misses**'}, "
+                  f"{grow} px on unchanged faces ({'**no growth**' if grow == 0 else '**growth**'})")
+        o, u = nq["original"], nq["updated"]
+        if o.get("n") and u.get("n"):
+            ok = u["mean_m"] <= o["mean_m"] + 1e-9
+            nw.append(f"{name} {u['mean_m']:.2f} vs {o['mean_m']:.2f} m {'**at least as accurate**' if ok else '**less accurate**'}")
+        else:
+            nw.append(f"{name} –")
+    small = min(r["queries"] for r in results)
+    L += [f"Goals (issue 15; stated for the street, the other scenarios beside it)"
+          f"{f' (small sample: {small} queries)' if small < 40 else ''}:", "",
+          "- precision (goal ≥ 0.9) / recall (goal ≥ 0.7) on seen changed faces: " + "; ".join(pr) + ".",
+          "- wrong facade pixels at held-out views after / before (goal ≤ 0.5): " + "; ".join(rb) + ".",
+          "- new queries, mean on the updated vs the original model (goal: at least as accurate): " + "; ".join(nw) + ".", ""]
     return "\n".join(L)

@@ -42,6 +42,7 @@ def main(argv=None) -> int:
     ap.add_argument("--log-level", default="info")
     ap.add_argument("--learn", action="store_true", help="learn surface changes from the traffic (needs --learn-out)")
     ap.add_argument("--learn-out", default=None, help="with --learn: folder where POST /v1/model/updates writes updated models")
+    ap.add_argument("--no-warm-up", action="store_true", help="skip the start-up self-localization and DB cache fill")
     a = ap.parse_args(argv)
     if a.model is None:
         ap.error("--model is required (a --db is read beside its model)")
@@ -58,7 +59,7 @@ def main(argv=None) -> int:
                      request_memory_bytes=None if a.request_memory_mb is None else int(a.request_memory_mb * 2**20),
                      server_memory_bytes=None if a.server_memory_mb is None else int(a.server_memory_mb * 2**20),
                      working_width_px=a.working_width_px, max_sessions=a.max_sessions, session_ttl_s=a.session_ttl_s,
-                     learn_out=a.learn_out if a.learn else None)
+                     learn_out=a.learn_out if a.learn else None, warm_up=not a.no_warm_up)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

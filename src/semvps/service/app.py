@@ -366,6 +366,7 @@ def create_app(
     server_limits: dict | None = None,
     learn_out: str | Path | None = None,
     learn_queue_size: int = learning.DEFAULT_QUEUE_SIZE,
+    warm_up: bool = True,
 ) -> FastAPI:
     """The service for one scene: a spec (``synthetic:street:2``, a model path) or a Scene.
 
@@ -395,7 +396,7 @@ def create_app(
         scene, crs=crs, db=db, segmenter=segmenter, pano_res_deg=pano_res_deg, working_width_px=working_width_px,
         max_pixels=max_pixels or DEFAULT_SERVICE_MAX_PIXELS, allowed_presets=tuple(allowed_presets or DEFAULT_ALLOWED_PRESETS),
         default_preset=default_preset, results_capacity=results_capacity, request_budget=request_memory_bytes,
-        server_budget=server_memory_bytes,
+        server_budget=server_memory_bytes, warm_up=warm_up,
     )
     sessions = SessionStore(max_sessions=max_sessions, max_per_key=max_sessions_per_key, ttl_s=session_ttl_s)
     learner = learning.Learner(learn_out, queue_size=learn_queue_size)

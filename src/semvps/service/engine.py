@@ -220,6 +220,7 @@ class Engine:
         results_capacity: int = 32,
         request_budget: int | None = None,
         server_budget: int | None = None,
+        warm_up: bool = True,
     ):
         if not pano_res_deg > 0:
             raise ValueError(f"pano_res_deg must be > 0, got {pano_res_deg}")
@@ -251,6 +252,8 @@ class Engine:
             raise ValueError(f"the per-request memory budget ({self.request_budget} B) exceeds the server-wide one "
                              f"({self.budget.total} B)")
         self.results = ResultStore(results_capacity)
+        self.warm_up = bool(warm_up)
+        self.warm_up_report: dict = {}
         self.localizer: Localizer | None = None
         self.scene = None
         self.caster = None
@@ -286,10 +289,37 @@ class Engine:
         self._warm()
 
     def _warm(self) -> None:
-        """Load what the first request would otherwise wait for: the DB's positions and KD-tree."""
-        if self.db is not None:
-            c = 0.5 * (np.array(self.bounds_xy[:2]) + np.array(self.bounds_xy[2:]))
-            self.db.within(c, 1.0)
+        """Load what the first request would otherwise wait for: the DB's positions and KD-tree;
+        with a DB and ``warm_up``, one localization of a query rendered from the model at the
+        stored position nearest the DB's centre (default configuration, a 10 m / 15° prior)
+        fills the per-query caches, then the DB's panorama cache is filled with the levels that
+        search read, nearest the centre first (:meth:`semvps.db.PanoramaDB.prefetch`).  The
+        first requests do not pay for it, and the cache's bounded memory is taken at start-up
+        instead of growing with the traffic."""
+        if self.db is None:
+            return
+        t0 = time.perf_counter()
+        pos = self.db.positions_local
+        c = pos[:, :2].mean(axis=0) if len(pos) else 0.5 * (np.array(self.bounds_xy[:2]) + np.array(self.bounds_xy[2:]))
+        self.db.within(c, 1.0)
+        if not self.warm_up or not len(pos):
+            return
+        try:
+            i = int(np.argmin(np.hypot(*(pos[:, :2] - c).T)))
+            k = Intrinsics.from_fov(70.0, self.working_width_px or 250, (self.working_width_px or 250) * 3 // 4)
+            truth = Pose(tuple(float(v) for v in pos[i]), 0.0)
+            labels = self.caster.perspective(truth, k).labels
+            prior = Prior(position_model=tuple(self.scene.to_model(np.asarray(pos[i]) + np.array([1.0, -1.0, 0.0]))),
+                          yaw_deg=8.0, accuracy_m=10.0, yaw_accuracy_deg=15.0)
+            res = self.localizer.localize((labels, k), prior, self.config_for(None))
+            levels = self.db.cached_levels()
+            cached = self.db.prefetch(c, levels)
+            self.warm_up_report = {"seconds": round(time.perf_counter() - t0, 3), "levels": levels, "cache_bytes": int(cached),
+                                   "self_localization_error_m": round(float(np.hypot(*(np.asarray(res.pose.position_m[:2])
+                                                                                       - pos[i, :2]))), 3)}
+        except (LocalizeError, ValueError) as e:  # a warm-up is an optimisation: the service still starts
+            self.warm_up_report = {"skipped": str(e)}
+            self.notes.append(f"cache warm-up skipped: {e}")
 
     def close(self) -> None:
         if self.localizer is not None:
@@ -363,6 +393,7 @@ class Engine:
                 "bounds_model": [[float(v) for v in sc.to_model(lo)], [float(v) for v in sc.to_model(hi)]],
                 "panorama_db": str(self.db_path) if self.db_path is not None else None,
                 "notes": list(self.notes),
+                "warm_up": dict(self.warm_up_report),
             },
             "crs": sc.crs,
             "coverage": self.coverage,

@@ -46,10 +46,10 @@ def _track_pieces():
     """semvps.track's filter pieces (the sequence filter of ``semvps track``)."""
     from ..track.filter import FrameObservation, estimate_from, forward_backward, forward_step, predict_moments
     from ..track.frames import Frame
-    from ..track.motion import MotionParams, step_between, yaw_offset_from_pairs
+    from ..track.motion import MotionParams, step_between, velocity_from, yaw_offset_from_pairs
 
     return FrameObservation, estimate_from, forward_backward, forward_step, predict_moments, Frame, MotionParams, \
-        step_between, yaw_offset_from_pairs
+        step_between, yaw_offset_from_pairs, velocity_from
 
 
 @dataclass
@@ -61,6 +61,7 @@ class _Kept:
     obs: object | None = None  # FrameObservation while inside the window
     frame: object | None = None  # the track.frames.Frame of the motion model
     step: object | None = None
+    velocity: object | None = None  # the velocity the step into this frame was predicted with
 
 
 class OnlineTrack:
@@ -71,7 +72,8 @@ class OnlineTrack:
         from ..uncertainty import DEFAULT_TEMPERATURE
 
         pieces = _track_pieces()
-        self._FO, self._estimate, self._fb, self._forward, self._predict, self._Frame, MP, self._step, self._theta = pieces
+        (self._FO, self._estimate, self._fb, self._forward, self._predict, self._Frame, MP, self._step, self._theta,
+         self._velocity) = pieces
         self.params = MP(mode=motion)
         self.window = max(2, int(window))
         self.temperature = float(temperature or DEFAULT_TEMPERATURE)
@@ -89,7 +91,7 @@ class OnlineTrack:
         if last is None or self._alpha is None or len(self.frames) < 2:
             return None
         f = self._frame(t_s, odometry, yaw_deg, len(self.frames))
-        step = self._step(last.frame, f, self.params, self._theta_now())
+        step = self._step(last.frame, f, self.params, self._theta_now(), velocity_m_s=self._velocity_now(t_s))
         xy, cov, yaw, ystd = self._predict(self._alpha, last.obs, step)
         sd = math.sqrt(max(float(np.linalg.eigvalsh(cov).max()), 0.0))
         return np.asarray(xy, float), 1.51 * sd, float(yaw), float(ystd)
@@ -107,13 +109,14 @@ class OnlineTrack:
                     "status": result.status}
         f = self._frame(t_s, odometry, yaw_deg, len(self.frames))
         last = self._last_obs()
-        step = None if last is None else self._step(last.frame, f, self.params, self._theta_now())
+        vel = self._velocity_now(t_s)
+        step = None if last is None else self._step(last.frame, f, self.params, self._theta_now(), velocity_m_s=vel)
         dts = [k.t_s for k in self.frames[-10:]] + [t_s]
         dt = float(np.median(np.diff(dts))) if len(dts) > 1 else 1.0
         infl = min(max(1.0, self.gnss_correlation_s / max(dt, 1e-3)), float(len(self.frames) + 1))
         gs = None if gnss_accuracy_m is None else sigma_from_accuracy(gnss_accuracy_m) * math.sqrt(infl)
         obs = self._observation(len(self.frames), result, gnss_xy, gs)
-        kept = _Kept(t_s, measured, None, obs=obs, frame=f, step=step)
+        kept = _Kept(t_s, measured, None, obs=obs, frame=f, step=step, velocity=vel)
         if result.status == "failed" or obs is None:
             kept.obs = None
             self.frames.append(kept)
@@ -142,7 +145,8 @@ class OnlineTrack:
             steps = [None]
             theta = self._theta_now()
             for a, b in zip(idx, idx[1:]):
-                steps.append(self._step(self.frames[a].frame, self.frames[b].frame, self.params, theta))
+                steps.append(self._step(self.frames[a].frame, self.frames[b].frame, self.params, theta,
+                                        velocity_m_s=self.frames[b].velocity))
             fb = self._fb(obs, steps, kidnap=self.params.kidnap, smooth=True)
             for i, g in zip(idx, fb.smoothed):
                 xyz, yaw, unc = self._estimate(g, self.frames[i].obs, temperature=self.temperature)
@@ -161,6 +165,14 @@ class OnlineTrack:
             return None
         w, o = zip(*self._pairs[-50:])
         return self._theta(list(w), list(o))
+
+    def _velocity_now(self, t_s: float):
+        """The constant-velocity model's velocity from the recent filtered estimates (or None)."""
+        from ..track.motion import velocity_point
+
+        hist = [(k.t_s, velocity_point(k.filtered["position_local_m"], k.measured["position_local_m"], k.measured["status"]))
+                for k in self.frames[-8:] if k.filtered is not None]
+        return self._velocity(hist, t_s, self.params.mode)
 
     def _last_obs(self) -> _Kept | None:
         for k in reversed(self.frames):

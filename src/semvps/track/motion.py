@@ -10,7 +10,10 @@ with the scale, by the filter's evidence (:func:`semvps.track.filter.fit_odometr
 The yaw change is ``odom_yaw_t - odom_yaw_s`` (VIO yaw drifts slowly: a few tenths of a
 degree per step).  Without odometry the displacement is 0 with a sigma from the speed
 limit (pedestrian 2 m/s, vehicle 15 m/s) and the yaw change is the IMU yaw difference
-(a constant compass bias cancels).
+(a constant compass bias cancels).  Given the recent estimates (:func:`velocity_from`), the
+displacement is their constant velocity times dt (a walker keeps walking: with a zero mean
+the estimate lags a 1.5 m/s walk by several metres when each frame's likelihood is broad);
+the sigma stays the speed limit's, so a stop or a turn is still inside the prediction.
 """
 
 from __future__ import annotations
@@ -23,7 +26,12 @@ import numpy as np
 from ..frames import wrap_deg
 from .frames import Frame
 
-__all__ = ["MotionParams", "MAX_SPEED_M_S", "Step", "rotate_cw", "step_between", "yaw_offset_from_pairs"]
+__all__ = ["MotionParams", "MAX_SPEED_M_S", "Step", "rotate_cw", "step_between", "velocity_from", "velocity_point",
+           "yaw_offset_from_pairs"]
+
+#: The constant-velocity model looks this far back (s) over at most this many estimates.
+VELOCITY_WINDOW_S = 5.0
+VELOCITY_MAX_ESTIMATES = 3
 
 #: Speed limits of the motion models (m/s); the random walk's per-axis sigma is half of
 #: ``max_speed * dt`` so that ~95 % of the steps stay below the limit.
@@ -68,8 +76,46 @@ def rotate_cw(xy: np.ndarray, theta_deg: float) -> np.ndarray:
     return np.stack([c * x + s * y, -s * x + c * y], axis=-1)
 
 
-def step_between(a: Frame, b: Frame, params: MotionParams, theta_deg: float | None, scale: float = 1.0) -> Step:
-    """The motion model from frame ``a`` to frame ``b`` (``theta_deg`` None: odometry unusable)."""
+#: A frame's own answer stands for it in the velocity fit when it says ``ok`` and lies within
+#: this of the filter's estimate (it follows a stop or a turn at once; the filter's estimate,
+#: fed back, would keep the old velocity going); else the filter's estimate does.
+VELOCITY_ANSWER_GATE_M = 8.0
+
+
+def velocity_point(filtered_xy, answer_xy=None, answer_status: str | None = None) -> np.ndarray:
+    """The position a frame contributes to :func:`velocity_from` (see :data:`VELOCITY_ANSWER_GATE_M`)."""
+    f = np.asarray(filtered_xy, float)[:2]
+    if answer_xy is not None and answer_status == "ok":
+        a = np.asarray(answer_xy, float)[:2]
+        if float(np.hypot(*(a - f))) <= VELOCITY_ANSWER_GATE_M:
+            return a
+    return f
+
+
+def velocity_from(history, t_s: float, mode: str = "pedestrian") -> np.ndarray | None:
+    """Least-squares constant velocity (east, north m/s) of the recent estimates ``history`` =
+    [(t_s, (x, y)), ...] (the last :data:`VELOCITY_MAX_ESTIMATES` within
+    :data:`VELOCITY_WINDOW_S` before ``t_s``), its speed clamped to the mode's limit; None
+    with fewer than two or a time span under 0.2 s."""
+    h = [(float(t), np.asarray(xy, float)[:2]) for t, xy in history if t_s - VELOCITY_WINDOW_S <= float(t) <= t_s]
+    h = h[-VELOCITY_MAX_ESTIMATES:]
+    if len(h) < 2:
+        return None
+    t = np.array([x[0] for x in h])
+    if t.max() - t.min() < 0.2:
+        return None
+    xy = np.stack([x[1] for x in h])
+    tc = t - t.mean()
+    v = (tc[:, None] * (xy - xy.mean(axis=0))).sum(axis=0) / float((tc**2).sum())
+    speed = float(np.hypot(*v))
+    vmax = MAX_SPEED_M_S[mode]
+    return v * (vmax / speed) if speed > vmax else v
+
+
+def step_between(a: Frame, b: Frame, params: MotionParams, theta_deg: float | None, scale: float = 1.0,
+                 velocity_m_s=None) -> Step:
+    """The motion model from frame ``a`` to frame ``b`` (``theta_deg`` None: odometry unusable;
+    ``velocity_m_s``: the recent estimates' velocity, used without odometry)."""
     dt = max(0.0, b.t_s - a.t_s)
     if a.odom is not None and b.odom is not None and theta_deg is not None:
         d_odom = np.array([b.odom[0] - a.odom[0], b.odom[1] - a.odom[1]])
@@ -80,9 +126,10 @@ def step_between(a: Frame, b: Frame, params: MotionParams, theta_deg: float | No
         return Step(d, sig, float(wrap_deg(b.odom[3] - a.odom[3])), params.odom_yaw_sigma_deg, "odometry")
     vmax = MAX_SPEED_M_S[params.mode]
     sig = math.hypot(0.5 * vmax * dt, params.min_sigma_m)
+    d = np.zeros(2) if velocity_m_s is None else np.asarray(velocity_m_s, float).reshape(2) * dt
     if a.yaw_deg is not None and b.yaw_deg is not None:
-        return Step(np.zeros(2), sig, float(wrap_deg(b.yaw_deg - a.yaw_deg)), params.imu_yaw_sigma_deg, "imu")
-    return Step(np.zeros(2), sig, 0.0, params.free_yaw_sigma_deg, "random-walk")
+        return Step(d, sig, float(wrap_deg(b.yaw_deg - a.yaw_deg)), params.imu_yaw_sigma_deg, "imu")
+    return Step(d, sig, 0.0, params.free_yaw_sigma_deg, "random-walk")
 
 
 def yaw_offset_from_pairs(world_yaw_deg, odom_yaw_deg, weights=None, window_deg: float = 8.0) -> float | None:

@@ -27,7 +27,7 @@ from ..search.candidates import SearchPreset
 from ..uncertainty import DEFAULT_TEMPERATURE, sigma_from_accuracy
 from .filter import FrameObservation, estimate_from, forward_backward, forward_step, predict_moments
 from .frames import Frame, FramesError, read_frames
-from .motion import MotionParams, Step, step_between, yaw_offset_from_pairs
+from .motion import MotionParams, Step, step_between, velocity_from, velocity_point, yaw_offset_from_pairs
 
 __all__ = ["TrackOptions", "FrameOutput", "TrackResult", "track"]
 
@@ -54,6 +54,7 @@ class TrackOptions:
     temperature: float = DEFAULT_TEMPERATURE  # per-frame likelihood tempering (uncertainty.py)
     gnss_correlation_s: float = 30.0  # GNSS variance inflated by frames per this time
     motion: MotionParams = MotionParams()
+    constant_velocity: bool = True  # without odometry: predict with the recent estimates' velocity (motion.velocity_from)
     refine_predicted: bool = True  # sub-grid refinement in predicted-region frames (see SNAP_M)
     snap_refined: bool = True
     fit_odometry: bool = True
@@ -167,6 +168,8 @@ def track(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: st
     obs: list[FrameObservation] = []
     obs_frames: list[Frame] = []
     steps: list[Step | None] = []
+    vels: list = []  # the velocity each step into obs[i] was predicted with (None: zero mean)
+    history: list[tuple[float, np.ndarray]] = []  # (t_s, online xy) of the observed frames
     pairs_world, pairs_odom = [], []
     alpha = None
     theta = None
@@ -200,9 +203,10 @@ def track(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: st
             continue
         # -- the motion from the previous observed frame ----------------------------------
         step = None
+        vel = velocity_from(history, f.t_s, mp.mode) if opt.constant_velocity else None
         if obs:
             theta = yaw_offset_from_pairs(pairs_world, pairs_odom) if pairs_odom else None
-            step = step_between(obs_frames[-1], f, mp, theta)
+            step = step_between(obs_frames[-1], f, mp, theta, velocity_m_s=vel)
         # -- search: the predicted region, else the prior's own ------------------------------
         res, where = None, "prior"
         if step is not None and opt.predicted_region and len(obs) >= opt.n_init:
@@ -236,12 +240,14 @@ def track(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: st
         o = _observation(f, res, gxy, gs, opt.temperature)
         o.extras["where"] = where
         if step is None and obs:
-            step = step_between(obs_frames[-1], f, mp, None)
+            step = step_between(obs_frames[-1], f, mp, None, velocity_m_s=vel)
         alpha, _, _ = forward_step(alpha, obs[-1] if obs else None, o, step, mp.kidnap)
         obs.append(o)
         obs_frames.append(f)
         steps.append(step)
+        vels.append(vel)
         out.online = _est_dict(alpha, o, opt.temperature, res if opt.snap_refined else None)
+        history.append((f.t_s, velocity_point(out.online["position_local_m"], res.pose.position_m, res.status)))
         out.status, out.reason = out.online["status"], out.online["reason"]
         if f.odom is not None:
             pairs_world.append(out.online["yaw_deg"])
@@ -261,13 +267,14 @@ def track(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: st
             best = -np.inf
             for dth in opt.theta_grid_deg:
                 for sc in opt.scale_grid:
-                    st = [None] + [step_between(obs_frames[i - 1], obs_frames[i], mp, theta0 + dth, sc)
+                    st = [None] + [step_between(obs_frames[i - 1], obs_frames[i], mp, theta0 + dth, sc, vels[i])
                                    for i in range(1, len(obs))]
                     ev = forward_backward(obs, st, kidnap=mp.kidnap, smooth=False).log_evidence
                     if ev > best:
                         best, best_theta, best_scale = ev, float(wrap_deg(theta0 + dth)), sc
             fit["yaw_offset_deg"], fit["scale"], fit["log_evidence"] = best_theta, best_scale, float(best)
-        st = [None] + [step_between(obs_frames[i - 1], obs_frames[i], mp, best_theta, best_scale) for i in range(1, len(obs))]
+        st = [None] + [step_between(obs_frames[i - 1], obs_frames[i], mp, best_theta, best_scale, vels[i])
+                       for i in range(1, len(obs))]
         fb = forward_backward(obs, st, kidnap=mp.kidnap, smooth=True)
         for o, g in zip(obs, fb.smoothed):
             fo = outs[o.frame_index]
@@ -275,7 +282,7 @@ def track(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: st
             fo.status, fo.reason = fo.smoothed["status"], fo.smoothed["reason"]
     filt = {"representation": "HMM over each frame's candidate grid (positions x yaws), separable Gaussian motion",
             "smoother": None if online else "forward-backward", "odometry": fit,
-            "motion_model": "odometry" if pairs_odom else mp.mode,
+            "motion_model": "odometry" if pairs_odom else mp.mode + (" constant velocity" if opt.constant_velocity else " random walk"),
             "gnss": {"model": "inflated variance", "correlation_s": opt.gnss_correlation_s, "variance_inflation": inflation},
             "temperature": opt.temperature, "kidnap": mp.kidnap,
             "frames_predicted_region": int(sum(1 for o in obs if o.extras.get("where") == "predicted")),
