@@ -229,3 +229,25 @@ def test_scenarios_markdown_has_a_row_per_scenario(study, foliage):
     assert U.scenarios_markdown([]) == U.scenarios_markdown([{}]) == ""
     # the street's own section reads as before, goal lines optional
     assert "Goals (issue 15)" in U.updates_markdown(s) and "Goals" not in U.updates_markdown(s, goals=False)
+
+
+def test_report_section_shows_every_stored_scenario(study, foliage, tmp_path):
+    from semvps.evaluate.report import _updates_section
+
+    out = study[0]
+    img = tmp_path / "img"
+    img.mkdir()
+    text = "\n".join(_updates_section(out, img))
+    assert text.startswith(U.TITLE) and U.SCENARIOS_HEADER in text
+    assert U.scenarios_markdown([study[1], foliage[1]]) in text  # street first, then foliage (SCENARIOS order)
+    assert "### The street study in detail" in text and U.updates_markdown(study[1], goals=False) in text
+    assert text.count(U.DETECTION_HEADER) == 1  # the others only in the comparison
+    for res in (study[1], foliage[1]):
+        name = Path(res["plots"][0]).name
+        assert (img / f"eval-{name}").exists() and f"(img/eval-{name})" in text
+    # a run folder with the street's study alone renders it as before (with its goal lines)
+    solo = tmp_path / "solo"
+    (solo / "updates").mkdir(parents=True)
+    (solo / "updates" / f"street-{CITY_SEED}.json").write_text(json.dumps(study[1]))
+    assert "\n".join(_updates_section(solo, img)).startswith(f"{U.TITLE}\n\n{U.updates_markdown(study[1])}")
+    assert _updates_section(tmp_path / "empty", img) == []

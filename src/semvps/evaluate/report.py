@@ -399,33 +399,8 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
         "whose neighbourhood the grid did not rank near the top: refining more starts (with pitch / roll) or a finer grid "
         "where walls are close are the next steps.")
     add("")
+    L.extend(_updates_section(run_dir, img))
     from .materials import load_materials_study, materials_markdown
-    from .updates import SCENARIOS as UPDATE_SCENARIOS, TITLE as UPDATES_TITLE, load_updates, scenarios_markdown, updates_markdown
-
-    upds = [u for u in (load_updates(run_dir, scenario=s) for s in UPDATE_SCENARIOS) if u]
-    if upds:
-        add(UPDATES_TITLE)
-        add("")
-        several = len(upds) > 1
-        if several:
-            add("One study per synthetic scenario, each on its own city and street (the same phone, query seed and decision "
-                "rule); the first scenario in detail below.")
-            add("")
-            add(scenarios_markdown(upds))
-            add("")
-        for i, upd in enumerate(upds):
-            if i == 0:
-                if several:
-                    add(f"### The {upd.get('scenario', 'street')} study in detail")
-                    add("")
-                add(updates_markdown(upd, goals=not several))
-                add("")
-            for rel in upd.get("plots", []) or []:
-                src = Path(run_dir) / rel
-                if src.exists():
-                    shutil.copyfile(src, img / f"eval-{src.name}")
-                    add(f"![facades coloured by change: {upd.get('scenario', 'street')}](img/eval-{src.name})")
-                    add("")
     from .sequences import load_sequences, sequences_markdown
 
     mat_dir = Path(run_dir) / "materials"
@@ -583,6 +558,32 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
     add("")
     p = atomic_write_text(out_md, "\n".join(L))
     return p
+
+
+def _updates_section(run_dir: str | Path, img: Path) -> list[str]:
+    """The model-update section: the studies stored in ``run_dir`` (one per scenario), side by
+    side when there are several, the first in detail, every plan copied to ``img``."""
+    from .updates import SCENARIOS, TITLE, load_updates, scenarios_markdown, updates_markdown
+
+    upds = [u for u in (load_updates(run_dir, scenario=s) for s in SCENARIOS) if u]
+    if not upds:
+        return []
+    L = [TITLE, ""]
+    several = len(upds) > 1
+    if several:
+        L += ["One study per synthetic scenario, each on its own city and street (the same phone, query seed and decision "
+              "rule); the first scenario in detail below.", "", scenarios_markdown(upds), ""]
+    for i, upd in enumerate(upds):
+        if i == 0:
+            if several:
+                L += [f"### The {upd.get('scenario', 'street')} study in detail", ""]
+            L += [updates_markdown(upd, goals=not several), ""]
+        for rel in upd.get("plots", []) or []:
+            src = Path(run_dir) / rel
+            if src.exists():
+                shutil.copyfile(src, img / f"eval-{src.name}")
+                L += [f"![facades coloured by change ({upd.get('scenario', 'street')})](img/eval-{src.name})", ""]
+    return L
 
 
 def _caveats(summary: dict, mc: dict | None) -> list[str]:
