@@ -9,7 +9,7 @@ vs the updated model.
 
 Run: ``.venv/bin/python bench/update_model.py [--city-seed 0] [--n-queries 40] [--n-heldout 20]
 [--n-new 15] [--config auto] [--seed 0] [--out-dir out/evaluation] [--overwrite]``; the study's
-result is OUT_DIR/updates/street-<city seed>.json (kept on a rerun with the same parameters
+result is OUT_DIR/updates/<scenario>-<city seed>.json (kept on a rerun with the same parameters
 unless --overwrite; its plot in OUT_DIR/updates/img/, or --plots DIR), and the same JSON
 with the machine's description goes to bench/results/<--out>.json.
 """
@@ -23,7 +23,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import write_json  # noqa: E402
 
-from semvps.evaluate.updates import update_study  # noqa: E402
+from semvps.evaluate.updates import result_path, update_study  # noqa: E402
 
 
 def _progress(done: int, total: int, msg: str) -> None:
@@ -36,7 +36,8 @@ def main(argv=None) -> int:
     ap.add_argument("--n-heldout", type=int, default=20)
     ap.add_argument("--n-new", type=int, default=15)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--city-seed", type=int, default=0)
+    ap.add_argument("--scenario", default="street", help="street | foliage | alley")
+    ap.add_argument("--city-seed", type=int, default=None, help="default: the scenario's (semvps.evaluate.updates.DEFAULT_CITY_SEED)")
     ap.add_argument("--config", default="auto")
     ap.add_argument("--street", default="auto", help="auto (most changed facades) or AXIS:CENTER_M, e.g. 0:-42")
     ap.add_argument("--width", type=int, default=640)
@@ -50,7 +51,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     try:
         out = update_study(a.city_seed, a.n_queries, a.n_heldout, a.n_new, a.seed, a.out_dir, config=a.config,
-                           overwrite=a.overwrite, progress=None if a.quiet else _progress,
+                           scenario=a.scenario, overwrite=a.overwrite, progress=None if a.quiet else _progress,
                            plots=a.plots if a.plots is not None else True, street=a.street, width_px=a.width,
                            fov_deg=a.fov_deg, dump=a.dump)
     except ValueError as e:
@@ -70,7 +71,7 @@ def main(argv=None) -> int:
     print(f"held-out facade pixels wrong: before {f(held['wrong_share_before'], 4)} after {f(held['wrong_share_after'], 4)} "
           f"(ratio {f(held['after_over_before'])}); unchanged faces wrong after {f(held['unchanged_wrong_share_after'], 5)}")
     print(f"new queries: original {nq['original']}\n             updated  {nq['updated']}")
-    print(f"timing {out['timing_s']}; wrote {p} and {Path(a.out_dir) / 'updates' / f'street-{a.city_seed}.json'}")
+    print(f"timing {out['timing_s']}; wrote {p} and {result_path(a.out_dir, out['city_seed'], a.scenario)}")
     return 0
 
 
