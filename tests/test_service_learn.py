@@ -153,11 +153,12 @@ def test_a_full_queue_drops_and_never_blocks_the_answer(tmp_path):
 
         lr.acc.add = slow_add
         prep = SimpleNamespace(labels=np.zeros((4, 4), np.uint8), intrinsics=None, request_id="r")
-        lr.submit(prep, None)
+        res = SimpleNamespace(pose=None, status="ok", reason="", uncertainty=None)
+        lr.submit(prep, res)
         assert entered.wait(5)
         t0 = time.perf_counter()
         for _ in range(3):
-            lr.submit(prep, None)
+            lr.submit(prep, res)
         assert time.perf_counter() - t0 < 0.05  # the answer never waits for the learning thread
         c = lr._counts()
         assert (c["views_received"], c["views_dropped"], c["views_queued"]) == (2, 2, 2)  # one being cast, one waiting

@@ -36,6 +36,7 @@ import threading
 import time
 from datetime import datetime, timezone
 from pathlib import Path
+from types import SimpleNamespace
 
 from .engine import ServiceError
 
@@ -102,8 +103,10 @@ class Learner:
         never blocks (a full queue drops the view, counted)."""
         if self.acc is None or self._stop.is_set():
             return
+        # only what the evidence needs: the result's search arrays are not kept alive in the queue
+        light = SimpleNamespace(pose=res.pose, status=res.status, reason=res.reason, uncertainty=res.uncertainty)
         try:
-            self._q.put_nowait((prep.labels, prep.intrinsics, res, str(prep.request_id)))
+            self._q.put_nowait((prep.labels, prep.intrinsics, light, str(prep.request_id)))
         except queue.Full:
             with self._count_lock:
                 self.dropped += 1
