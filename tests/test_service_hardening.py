@@ -162,3 +162,18 @@ def test_large_label_image_is_decoded_to_the_working_size():
     lw, kw = to_working_resolution(big, kb, 250)
     ref = direct_localize(lw, kw, latlon, heading)
     np.testing.assert_allclose(r.json()["pose"]["position_model"], ref.position_model_m, atol=1e-9)
+
+
+def test_a_boolean_is_not_a_number():
+    """JSON true where a number belongs is a 422 naming the field (pydantic alone reads it as 1)."""
+    s = shared_server()
+    with s.client() as c:
+        r = c.post("/v1/sessions", json={"ttl_s": True})
+        assert r.status_code == 422 and "ttl_s" in r.json()["message"], r.text
+        body = geopose_request()
+        body["sensorReadings"]["geolocationReadings"][0]["accuracy"] = True
+        r = c.post("/v1/localize", json=body)
+        assert r.status_code == 422 and "accuracy" in r.json()["message"], r.text
+        body["sensorReadings"]["geolocationReadings"][0]["accuracy"] = 3.0
+        body["visualize"] = True  # a real boolean field still takes one
+        assert c.post("/v1/localize", json=body).status_code == 200

@@ -22,9 +22,10 @@ number must be finite (NaN / Infinity are refused with 422).
 
 from __future__ import annotations
 
-from typing import Literal, Optional, Union
+import typing
+from typing import Any, Literal, Optional, Union
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 _NUM = 1e9  # bound for free-form numbers (timestamps aside)
 _MAX_ACCURACY_M = 10_000.0  # semvps.search.region.MAX_ACCURACY_M
@@ -32,8 +33,25 @@ _MAX_ACCURACY_M = 10_000.0  # semvps.search.region.MAX_ACCURACY_M
 Timestamp = Optional[Union[float, str]]
 
 
+def _admits_bool(annotation) -> bool:
+    """Whether a field's type takes a JSON boolean (bool, Any, or a union / container holding one)."""
+    if annotation is bool or annotation is Any:
+        return True
+    return any(_admits_bool(a) for a in typing.get_args(annotation))
+
+
 class _In(BaseModel):
     model_config = ConfigDict(extra="ignore", allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_boolean_for_a_number(cls, v, info: ValidationInfo):
+        """JSON ``true`` is not the number 1 (pydantic's lax mode would take it for one)."""
+        if isinstance(v, bool):
+            f = cls.model_fields.get(info.field_name)
+            if f is not None and not _admits_bool(f.annotation):
+                raise ValueError(f"{info.field_name} must not be a boolean")
+        return v
 
 
 class _Out(BaseModel):
