@@ -256,3 +256,23 @@ def test_cli_class_set_auto_and_explicit(zurich, zurich_view, tmp_path):
     assert "auto:" not in r.output
     d = json.loads((tmp_path / "m.json").read_text())
     assert d["class_set"] == "materials" and d["classes_used"] == ["sky", "stone", "others"]
+
+
+def test_track_picks_the_class_set_from_the_model_and_its_first_frame(zurich, zurich_view, tmp_path):
+    """`semvps track --class-set auto` on an LoD2 model with Cityscapes frames: coarse, as `localize`."""
+    truth, cs_png, _ = zurich_view
+    e, n = zurich.to_model(np.asarray(truth.position_m))[:2]
+    csv = tmp_path / "FRAMES.csv"
+    csv.write_text("image,t_s,E,N,accuracy_m,yaw_deg,pitch_deg,roll_deg\n"
+                   + "".join(f"{cs_png},{t},{e + 1.0},{n},3,{truth.yaw_deg + 2.0},0,0\n" for t in (0.0, 1.0)))
+    base = ["track", "--model", str(data_path("citymodels", "zurich_subset_lod2.city.json")), "--frames", str(csv),
+            "--camera", CAMERA, "--palette", "cityscapes"]
+    r = runner.invoke(app, [*base, "--json", str(tmp_path / "t.json")], catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    assert "class set coarse (auto, from cityscapes.png:" in r.output
+    d = json.loads((tmp_path / "t.json").read_text())
+    for row in d["frames"]:
+        assert row["status"] != "failed"
+        assert np.hypot(row["pose"]["position_model"][0] - e, row["pose"]["position_model"][1] - n) <= 2.0
+    r = runner.invoke(app, [*base, "--json", str(tmp_path / "x.json"), "--class-set", "nope"], catch_exceptions=False)
+    assert r.exit_code == 2 and "--class-set nope: unknown class set 'nope'" in " ".join(r.output.split())

@@ -26,6 +26,32 @@ def _user_errors():
         raise typer.Exit(2)
 
 
+def _scene_in_class_set(model: str, crs, class_set: str, rows, camera, palette):
+    """The model loaded in the class set to match in: the named one, or (``auto``) the one
+    :func:`semvps.api.choose_class_set` picks for the model and the first readable frame."""
+    from ..api import choose_class_set, load_query, load_scene
+    from ..classes import get_class_set
+
+    try:
+        want = None if class_set.strip().lower() == "auto" else get_class_set(class_set)
+    except KeyError as e:
+        raise ValueError(f"--class-set {class_set}: {e.args[0]} or auto") from None
+    scene = load_scene(model, crs, class_set=want)
+    if want is not None:
+        return scene
+    for f in rows:
+        if f.error or f.image is None or not f.image.is_file():
+            continue
+        try:
+            q = load_query(f.image, palette=palette, camera=camera, class_set=scene.class_set)
+        except (ValueError, OSError):
+            continue
+        choice = choose_class_set(scene, q)
+        typer.echo(f"class set {choice.name} (auto, from {f.image.name}: {choice.reason})")
+        return scene if choice.class_set == scene.class_set else load_scene(model, crs, class_set=choice.class_set)
+    return scene
+
+
 def track_command(
     model: str = typer.Option(..., help="model file/folder or synthetic:PRESET[:SEED]"),
     frames: Path = typer.Option(..., help="FRAMES.csv: image,t_s,E,N[,U] or lat,lon[,h], IMU and odometry columns"),
@@ -36,16 +62,20 @@ def track_command(
     palette: str = typer.Option("auto", help="label palette: auto | ids | materials | cityscapes | ade20k | mapping.toml"),
     online: bool = typer.Option(False, "--online", help="filtered poses (each frame from the frames up to it); default: smoothed"),
     plots: Optional[Path] = typer.Option(None, help="folder for the track map PNG"),
+    class_set: str = typer.Option(
+        "auto", help="class set to match in: auto (from the model and the first readable frame, as `semvps localize`) | "
+        "materials | coarse | fine",
+    ),
 ):
     """Localize a sequence of frames (a walk, a drive, a photo burst) with a filter and a smoother."""
     with _user_errors():
-        from ..api import Localizer, load_scene
+        from ..api import Localizer
         from ..io import atomic_write_json
         from .frames import read_frames
         from .run import track
 
         rows = read_frames(frames, bad_rows="report")  # a bad row is reported in its place; the rest runs
-        scene = load_scene(model, crs)
+        scene = _scene_in_class_set(model, crs, class_set, rows, camera, palette)
         with Localizer(scene, db) as loc:
             res = track(loc, rows, camera, palette=palette, online=online)
         out = res.to_json()
