@@ -53,3 +53,32 @@ def write_json(name: str, data: dict) -> Path:
     tmp.write_text(json.dumps({"machine": machine_info(), **data}, indent=2))
     tmp.replace(p)
     return p
+
+
+def server_env(pairs, error) -> dict:
+    """The environment of a benchmarked server: this one plus ``NAME=VALUE`` pairs (``error``
+    is called with a message for a malformed one, e.g. ``argparse``'s ``ap.error``)."""
+    env = dict(os.environ)
+    for kv in pairs:
+        name, sep, value = kv.partition("=")
+        if not sep or not name:
+            error(f"--server-env wants NAME=VALUE, got {kv!r}")
+        env[name] = value
+    return env
+
+
+def wait_healthy(url: str, proc, timeout_s: float = 180.0) -> float:
+    """Poll ``url/healthz`` until the server answers 200; seconds it took (SystemExit with its
+    stderr's tail when the process dies or ``timeout_s`` passes)."""
+    import httpx
+
+    t0 = time.monotonic()
+    while True:
+        try:
+            if httpx.get(url + "/healthz", timeout=1).status_code == 200:
+                return time.monotonic() - t0
+        except httpx.TransportError:
+            pass
+        if proc.poll() is not None or time.monotonic() - t0 > timeout_s:
+            raise SystemExit(f"server did not start: {proc.stderr.read().decode(errors='replace')[-2000:]}")
+        time.sleep(0.1)

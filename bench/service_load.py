@@ -40,7 +40,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import median_time, write_json  # noqa: E402
+from _common import median_time, server_env, wait_healthy, write_json  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SCENE = "synthetic:street:2"
@@ -216,27 +216,12 @@ def main() -> None:
     cmd += ["--api-key", ",".join(keys)]
     if db is not None:
         cmd += ["--db", str(db)]
-    env = dict(os.environ)
-    for kv in a.server_env:
-        name, sep, value = kv.partition("=")
-        if not sep or not name:
-            ap.error(f"--server-env wants NAME=VALUE, got {kv!r}")
-        env[name] = value
+    env = server_env(a.server_env, ap.error)
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
     url = f"http://127.0.0.1:{port}"
     errors_seen: list[str] = []
     try:
-        t0 = time.monotonic()
-        while True:
-            try:
-                if httpx.get(url + "/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if proc.poll() is not None or time.monotonic() - t0 > 180:
-                raise SystemExit(f"server did not start: {proc.stderr.read().decode(errors='replace')[-2000:]}")
-            time.sleep(0.1)
-        startup_s = time.monotonic() - t0
+        startup_s = wait_healthy(url, proc)
         with httpx.Client(base_url=url, timeout=120, headers={"X-API-Key": keys[0]}) as c:
             for _ in range(max(0, a.warmup)):  # warm-up
                 r = c.post("/v1/localize", json=body)

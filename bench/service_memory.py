@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import base64
 import io
-import os
 import signal
 import socket
 import subprocess
@@ -35,7 +34,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import write_json  # noqa: E402
+from _common import server_env, wait_healthy, write_json  # noqa: E402
 from service_load import REPO, SCENE, load_avg, make_queries, rss_mb  # noqa: E402
 
 KINDS = ("png_rgb", "png_rgb_noisy", "png_rgba", "png_gray", "jpg_labels", "jpg_photo")
@@ -133,27 +132,13 @@ def main() -> None:
            "--pano-res-deg", str(a.pano_res_deg), "--log-level", "warning"]
     if a.db is not None:
         cmd += ["--db", str(a.db)]
-    env = dict(os.environ)
-    for kv in a.server_env:
-        name, sep, value = kv.partition("=")
-        if not sep or not name:
-            ap.error(f"--server-env wants NAME=VALUE, got {kv!r}")
-        env[name] = value
+    env = server_env(a.server_env, ap.error)
     load_start = load_avg()
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
     url = f"http://127.0.0.1:{port}"
     per_kind: dict[str, dict] = {}
     try:
-        t0 = time.monotonic()
-        while True:
-            try:
-                if httpx.get(url + "/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if proc.poll() is not None or time.monotonic() - t0 > 180:
-                raise SystemExit(f"server did not start: {proc.stderr.read().decode(errors='replace')[-2000:]}")
-            time.sleep(0.1)
+        wait_healthy(url, proc)
         base = rss_mb(proc.pid)
         print(f"server up; RSS {base['rss_mb']:.0f} MB before any request")
         for kind in a.kinds:

@@ -24,17 +24,6 @@ def _fail(msg: str) -> None:
     raise typer.Exit(2)
 
 
-def _is_cityjson(path: Path) -> bool:
-    if path.suffix.lower() not in (".json", ".cityjson"):
-        return False
-    try:
-        with open(path, "rb") as fh:
-            head = fh.read(4096).decode("utf-8", "ignore")
-    except OSError:
-        return False
-    return '"CityJSON"' in head
-
-
 def update_model_command(
     model: str = typer.Option(..., "--model", help="city model file/folder (CityJSON, CityGML, OBJ, ...) or synthetic:PRESET[:SEED]"),
     crs: Optional[str] = typer.Option(None, "--crs", help="CRS where the model file has none, e.g. EPSG:2326"),
@@ -48,6 +37,7 @@ def update_model_command(
     """Update a city model's surface labels from localized, segmented photos (issue 15)."""
     from ..api import Localizer, load_scene
     from ..io import atomic_write_json
+    from .accumulate import is_cityjson
     from .frames import read_frames
     from .run import update_model
     from .write import write_cityjson, write_obj
@@ -57,7 +47,7 @@ def update_model_command(
         if kind not in (".obj", ".json"):
             raise SemvpsError(f"--out {str(out)!r}: write .obj (OBJ + MTL) or .json (CityJSON), got {out.suffix or 'no suffix'!r}")
         src = Path(model) if not model.startswith("synthetic:") else None
-        if kind == ".json" and (src is None or not _is_cityjson(src)):
+        if kind == ".json" and (src is None or not is_cityjson(src)):
             raise SemvpsError(f"--out {str(out)!r}: CityJSON output needs a CityJSON --model; write .obj instead")
         table = read_frames(frames)
         scene = load_scene(model, crs)
