@@ -81,3 +81,19 @@ def block_scene(ground_z: float = 0.0) -> Scene:
     box(0, 0, g, 10, 10, g + 20, 1)
     box(0, -3, g + 4, 10, 0, g + 4.5, 3)
     return Scene(np.array(verts, float), np.array(faces), np.array(cls, np.uint8), name="block")
+
+
+@pytest.fixture(scope="module")
+def zurich():
+    """The shipped Zurich LoD2 subset (CityJSON, EPSG:2056), as loaded with the default rules."""
+    from semvps.citymodel.load import load_model
+
+    return load_model(data_path("citymodels", "zurich_subset_lod2.city.json")).scene
+
+
+@pytest.fixture(scope="module")
+def rotterdam():
+    """The shipped Rotterdam subset (CityJSON without a CRS: EPSG:7415 given)."""
+    from semvps.citymodel.load import load_model
+
+    return load_model(data_path("citymodels", "rotterdam_subset.city.json"), crs="EPSG:7415").scene

@@ -34,16 +34,6 @@ runner = CliRunner()
 
 
 @pytest.fixture(scope="module")
-def zurich():
-    return load_model(data_path("citymodels", "zurich_subset_lod2.city.json")).scene
-
-
-@pytest.fixture(scope="module")
-def rotterdam():
-    return load_model(data_path("citymodels", "rotterdam_subset.city.json"), crs="EPSG:7415").scene
-
-
-@pytest.fixture(scope="module")
 def zurich_view(zurich, tmp_path_factory):
     """(truth pose, Cityscapes PNG, paper-palette PNG) of a street view of the Zurich model."""
     d = tmp_path_factory.mktemp("zurich")

@@ -26,7 +26,7 @@ from semvps.render import RayCaster
 from semvps.search.candidates import free_space, ground_below
 from semvps.segment import mappings as mp
 
-from conftest import bare_obj, data_path
+from conftest import bare_obj
 
 #: What a Cityscapes segmenter calls each paper class (the inverse of the shipped preset:
 #: stone and glass are "building", metal is "pole", foliage "vegetation", others "road").
@@ -130,16 +130,6 @@ def check_lod2_result(query, res) -> None:
     # has no metal nor foliage -> matched on sky, stone, others
     assert res.classes_used == ["sky", "stone", "others"]
     assert res.to_json()["classes_used"] == ["sky", "stone", "others"]
-
-
-@pytest.fixture(scope="module")
-def zurich():
-    return load_model(data_path("citymodels", "zurich_subset_lod2.city.json")).scene
-
-
-@pytest.fixture(scope="module")
-def rotterdam():
-    return load_model(data_path("citymodels", "rotterdam_subset.city.json"), crs="EPSG:7415").scene
 
 
 @pytest.mark.parametrize("which", ["zurich", "rotterdam"])
