@@ -132,6 +132,14 @@ def test_track_smoothing_beats_gnss_and_runs_with_unknown_yaw_offset(walk, tmp_p
     fr = js["frames"][0]
     assert {"image", "t_s", "pose", "status", "horizontal_accuracy_m", "yaw_accuracy_deg"} <= set(fr)
     assert fr["pose"]["crs"] == "EPSG:2326" and fr["pose"]["lat"] is not None
+    # the map's odometry path, aligned by the filter's yaw offset and scale, follows the truth's shape
+    from semvps.track.plots import odometry_path, plot_track
+
+    od = odometry_path(res)
+    assert od is not None and od.shape == t.shape
+    steps_od, steps_t = np.diff(od, axis=0), np.diff(t, axis=0)
+    assert np.abs(steps_od - steps_t).max() < 0.25 * np.linalg.norm(steps_t, axis=1).min()
+    assert plot_track(tmp_path / "track.png", res, seq.truths).stat().st_size > 10_000
 
 
 def test_missing_image_is_failed_row_and_rest_runs(walk, tmp_path):

@@ -1,4 +1,6 @@
-"""Truth-free map of a track: buildings, GNSS fixes, estimates with 68 % circles and yaw arrows."""
+"""Truth-free map of a track: buildings, GNSS fixes, estimates with 68 % circles and yaw arrows,
+and the odometry path as the filter aligned it (its yaw offset and scale, anchored at the
+first estimate)."""
 
 from __future__ import annotations
 
@@ -8,7 +10,26 @@ import numpy as np
 
 from ..viz import _plt, _savefig_atomic, footprint_triangles
 
-__all__ = ["plot_track"]
+__all__ = ["plot_track", "odometry_path"]
+
+
+def odometry_path(res) -> np.ndarray | None:
+    """(N, 2) local-frame path of the frames' odometry, rotated by the filter's yaw offset,
+    scaled by its scale and anchored at the first frame with both odometry and an estimate;
+    None without odometry or without that fit."""
+    from .motion import rotate_cw
+
+    fit = (res.filter or {}).get("odometry") or {}
+    theta, scale = fit.get("yaw_offset_deg"), fit.get("scale") or 1.0
+    if theta is None:
+        return None
+    rows = [(f.frame.odom, getattr(f, res.mode)) for f in res.frames if f.frame.odom is not None]
+    anchor = next(((o, est) for o, est in rows if est is not None), None)
+    if anchor is None:
+        return None
+    o0, e0 = np.array(anchor[0][:2], float), np.array(anchor[1]["position_local_m"][:2], float)
+    d = np.array([o[:2] for o, _ in rows], float) - o0
+    return e0 + float(scale) * rotate_cw(d, float(theta))
 
 
 def plot_track(path, res, truths=None, title: str = "") -> Path:
@@ -41,6 +62,12 @@ def plot_track(path, res, truths=None, title: str = "") -> Path:
         e = np.array(e)
         ax.plot(e[:, 0], e[:, 1], "-X", color="#2b83ba", ms=6, label=f"estimate ({res.mode}, 68 % circles)")
         pts.append(e)
+    od = odometry_path(res)
+    if od is not None:
+        fit = res.filter["odometry"]
+        ax.plot(od[:, 0], od[:, 1], "--", color="#7b3294", lw=1.2,
+                label=f"odometry (aligned: yaw offset {fit['yaw_offset_deg']:.1f}°, scale {fit.get('scale') or 1.0:.3f})")
+        pts.append(od)
     if truths is not None:
         t = np.array([p.position_m[:2] for p in truths])
         ax.plot(t[:, 0], t[:, 1], "*", color="#1a9641", ms=8, label="truth")
