@@ -17,11 +17,9 @@ from __future__ import annotations
 import base64
 import binascii
 import io
-import math
 import threading
 import time
 import uuid
-from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -35,7 +33,11 @@ from ..geo import GeoError
 from ..localize import LocalizeError
 from ..query import Query, QueryError
 from ..search.region import MAX_ACCURACY_M, RegionError
+from . import answers
+from .cameras import CAMERA_MODELS, camera_from_request
+from .errors import Cancelled, ServiceError, unprocessable as _unprocessable
 from . import geopose as gp
+from .answers import HEIGHT_DATUM, ResultStore
 from . import imaging as im
 from .sensors import MAGNETOMETER_YAW_ACCURACY_DEG, SensorError, tilt_compensated_heading_deg
 
@@ -50,32 +52,8 @@ MAX_DOWNSCALE = 16
 #: Server-wide memory budget for decoding and matching (all requests in the workers together).
 DEFAULT_SERVER_BUDGET_BYTES = 768 << 20
 IMAGE_FORMATS = ("PNG", "JPG", "GRAY8", "RGBA32")
-CAMERA_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "UNKNOWN_CAMERA")
-HEIGHT_DATUM = "the model's vertical datum (heights pass through unchanged; usually orthometric, not the WGS84 ellipsoid)"
 _MIN_SIDE_PX = 8
 _MAX_ASPECT = 5.0
-_FOV_RANGE_DEG = (1.0, 175.0)
-#: Physical ranges of lens parameters (OpenCV / COLMAP order); beyond them no phone lens lies.
-DISTORTION_RANGES = {"k1": 2.0, "k2": 5.0, "p1": 0.1, "p2": 0.1}
-_PIXEL_ASPECT = (1 / 3, 3.0)
-
-
-class ServiceError(Exception):
-    """An input problem with its HTTP status and a machine-readable code."""
-
-    def __init__(self, status: int, code: str, message: str):
-        super().__init__(message)
-        self.status = int(status)
-        self.code = code
-        self.message = message
-
-
-class Cancelled(Exception):
-    """Raised from the search's progress callback when the request timed out or the server stops."""
-
-
-def _unprocessable(msg: str, code: str = "invalid_input") -> ServiceError:
-    return ServiceError(422, code, msg)
 
 
 def request_budget_bytes(working_width_px: int | None) -> int:
@@ -149,57 +127,9 @@ class Prepared:
     motion: object | None = None  # the priorPoses' motion.PriorChoice (None without timed priorPoses)
 
 
-class ResultStore:
-    """The last ``capacity`` visualised results (for GET /v1/results/{id}), thread-safe."""
-
-    def __init__(self, capacity: int = 32):
-        self.capacity = max(0, int(capacity))
-        self._d: OrderedDict[str, dict] = OrderedDict()
-        self._lock = threading.Lock()
-
-    def put(self, rid: str, data: dict) -> None:
-        if self.capacity == 0:
-            return
-        with self._lock:
-            self._d[rid] = data
-            self._d.move_to_end(rid)
-            while len(self._d) > self.capacity:
-                self._d.popitem(last=False)
-
-    def get(self, rid: str) -> dict | None:
-        with self._lock:
-            return self._d.get(rid)
-
-
-def _png_bytes(rgb: np.ndarray) -> bytes:
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(rgb)).save(buf, format="PNG")
-    return buf.getvalue()
-
-
 def _accuracy(v: float | None) -> float | None:
     """A stated accuracy: 0 or absent (None) = not stated (OSCP clients send 0.0 for "unknown")."""
     return None if v is None or v == 0 else float(v)
-
-
-def _depth_json(depth_m: np.ndarray | None) -> dict | None:
-    """The model's depth at the answer as a 16-bit PNG of millimetres (0 = sky or beyond 65.5 m)."""
-    if depth_m is None:
-        return None
-    from PIL import Image
-
-    from ..render import depth_mm_uint16
-
-    d = np.asarray(depth_m, dtype=np.float64)
-    fin = np.isfinite(d)
-    mm = depth_mm_uint16(d)
-    buf = io.BytesIO()
-    Image.fromarray(mm).save(buf, format="PNG")
-    return {"width": int(d.shape[1]), "height": int(d.shape[0]), "encoding": "png16", "unit": "mm along the pixel's ray",
-            "png_base64": base64.b64encode(buf.getvalue()).decode("ascii"),
-            "min_m": float(d[fin].min()) if fin.any() else None, "median_m": float(np.median(d[fin])) if fin.any() else None}
 
 
 class Engine:
@@ -615,76 +545,6 @@ class Engine:
             raise _unprocessable(f"pitch prior {pitch} is outside [-90, 90]")
         return float(wrap_deg(yaw_true + conv)), float(pitch), float(roll), yaw_acc, src
 
-    def _camera(self, cam, w: int, h: int, warnings: list[str]):
-        """Intrinsics at the image size and lens distortion (or None) from the OSCP params."""
-        from ..query import BrownConrady, camera_from_spec
-
-        size = cam.size
-        if size is not None and not (size[0] == 0 and size[1] == 0):
-            sw, sh = int(size[0]), int(size[1])
-            if (sw, sh) != (w, h):
-                raise _unprocessable(f"cameraReadings[0].size says {sw}x{sh} but the image is {w}x{h}", "size_mismatch")
-        pr = cam.params
-        dist = None
-        model = (pr.model or "").upper() if pr is not None else ""
-        vals = list(pr.modelParams or []) if pr is not None else []
-        field_ = "cameraReadings[0].params.modelParams"
-        try:
-            if pr is not None and pr.fov_deg is not None and not vals:
-                k = Intrinsics.from_fov(pr.fov_deg, w, h)
-            elif not vals or model in ("", "UNKNOWN_CAMERA", "UNKNOWN"):
-                if vals:
-                    raise _unprocessable("cameraReadings[0].params.modelParams given without a camera model "
-                                         f"({', '.join(CAMERA_MODELS)})", "unsupported_camera")
-                k = Intrinsics.from_fov(120.0, w, h)
-                warnings.append(f"no camera intrinsics given: assuming the paper's 120° diagonal field of view at {w}x{h}")
-            else:
-                need = {"PINHOLE": 4, "SIMPLE_PINHOLE": 3, "SIMPLE_RADIAL": 4, "RADIAL": 5, "OPENCV": 8}
-                if model not in need:
-                    raise _unprocessable(f"camera model {model!r} is not supported ({', '.join(CAMERA_MODELS)})",
-                                         "unsupported_camera")
-                if len(vals) != need[model]:
-                    raise _unprocessable(f"camera model {model} takes {need[model]} modelParams, got {len(vals)}",
-                                         "invalid_camera")
-                if model in ("PINHOLE", "OPENCV"):
-                    fx, fy, cx, cy = vals[:4]
-                    rest = vals[4:]
-                    names = ["k1", "k2", "p1", "p2"]
-                else:
-                    fx = fy = vals[0]
-                    cx, cy = vals[1:3]
-                    rest = vals[3:]
-                    names = ["k1", "k2"]
-                for i, f in ((0, fx), (1, fy)):
-                    if not f > 0:
-                        raise _unprocessable(f"{field_}[{i}] (focal length) = {f:g} px must be > 0", "invalid_camera")
-                if not _PIXEL_ASPECT[0] <= fy / fx <= _PIXEL_ASPECT[1]:
-                    raise _unprocessable(f"{field_}[1] (fy) = {fy:g} px against fx = {fx:g} px: a pixel aspect of "
-                                         f"{fy / fx:.3g} is outside the physical {_PIXEL_ASPECT[0]:.2f}..{_PIXEL_ASPECT[1]:g}",
-                                         "invalid_camera")
-                for j, (nm, v) in enumerate(zip(names, rest)):
-                    lim = DISTORTION_RANGES[nm]
-                    if not -lim <= v <= lim:
-                        raise _unprocessable(f"{field_}[{len(vals) - len(rest) + j}] ({nm}) = {v:g} is outside the "
-                                             f"physical range [-{lim:g}, {lim:g}] of a phone lens", "invalid_camera")
-                k = camera_from_spec(Intrinsics(fx, fy, cx, cy, w, h), w, h)
-                if rest:
-                    d = BrownConrady.parse(rest if model == "OPENCV" else (rest + [0.0])[:2])
-                    dist = None if d.is_zero else d
-                    if dist is not None:
-                        _check_monotonic(dist, k, field_)
-        except (QueryError, ValueError) as e:
-            if isinstance(e, ServiceError):
-                raise
-            raise _unprocessable(f"camera: {e}", "invalid_camera") from None
-        fov = k.diagonal_fov_deg
-        if not (_FOV_RANGE_DEG[0] <= fov <= _FOV_RANGE_DEG[1]):
-            raise _unprocessable(f"camera: diagonal field of view {fov:.2f}° is outside {_FOV_RANGE_DEG[0]}..{_FOV_RANGE_DEG[1]}°",
-                                 "invalid_camera")
-        if not (-w <= k.cx <= 2 * w and -h <= k.cy <= 2 * h):
-            raise _unprocessable(f"camera: principal point ({k.cx:g}, {k.cy:g}) is far outside the {w}x{h} image", "invalid_camera")
-        return k, dist
-
     def _image_header(self, cam, data: bytes, warnings: list[str]):
         """Check format and size before decoding: 415 / 413; returns (format, width, height, bytes a pixel).
 
@@ -781,7 +641,7 @@ class Engine:
         if min(w, h) < _MIN_SIDE_PX or max(w / h, h / w) > _MAX_ASPECT:
             raise _unprocessable(f"image is {w}x{h}: needs at least {_MIN_SIDE_PX} px a side and an aspect ratio within 1:{_MAX_ASPECT:g}",
                                  "unsupported_size")
-        k, dist = self._camera(cam, w, h, warnings)
+        k, dist = camera_from_request(cam, w, h, warnings)
         photo = req.image_kind == "photo"
         if photo and self.segmenter is None:
             raise _unprocessable("image_kind 'photo' needs a server started with --segmenter MODEL.onnx", "no_segmenter")
@@ -891,110 +751,12 @@ class Engine:
             raise _unprocessable(str(e), "cannot_localize") from None
 
     def response(self, prep: Prepared, res, timing: dict[str, float]) -> dict:
-        """The GeoPose response (a dict shaped as schemas.GeoPoseResponse)."""
-        pose = res.pose
-        conv = self.geo.grid_convergence_deg(pose.position_m) if self.geo is not None else None
-        q, q_gl = gp.geopose_quaternions(pose.world_from_camera, conv or 0.0)
-        lat, lon, h = res.latlon_h if res.latlon_h else (None, None, float(res.position_model_m[2]))
-        acc = gp.likelihood_spread(res.search)
-        if getattr(res, "uncertainty", None) is not None:  # the posterior's (semvps.uncertainty), calibrated
-            acc.update(horizontal_m=res.uncertainty.horizontal_accuracy_m, yaw_deg=res.uncertainty.yaw_accuracy_deg,
-                       method="posterior (likelihood^beta x GNSS prior), semvps.uncertainty")
-        geopose = None
-        if lat is not None and res.status != "failed":
-            geopose = {"position": {"lat": lat, "lon": lon, "h": h},
-                       "quaternion": dict(zip("xyzw", q))}
-        t = {k: float(v) for k, v in res.timing_s.items() if isinstance(v, (int, float)) and math.isfinite(v)}
-        t["localize_s"] = t.pop("total_s", 0.0)
-        t.update(timing)
-        t["decode_s"] = prep.decode_s
-        s = res.scores
-        pr = prep.prior_pose
-        rep = res.search_report.to_json() if getattr(res, "search_report", None) is not None else None
-        search = None if rep is None else {"region": rep["region"], "escalations": rep["escalations"], "levels": rep["levels"]}
-        return {
-            "id": prep.request_id,
-            "timestamp": int(time.time() * 1000),
-            "type": "geopose",
-            "geopose": geopose,
-            "accuracy": {"position": acc["horizontal_m"], "orientation": acc["yaw_deg"], **acc},
-            "status": res.status,
-            "reason": res.reason,
-            "scores": {k: float(s[k]) for k in ("dice", "jaccard", "bf", "likelihood")},
-            "disagreement": float(res.disagreement),
-            "candidates_evaluated": int(res.candidates_evaluated),
-            "positions_evaluated": int(len(res.search.candidates.positions_m)),
-            "preset": str(res.preset or prep.config.name),
-            "scorer": str(res.scorer),
-            "method": str(getattr(res, "method", prep.config.method)),
-            "search": search,
-            "classes_used": None if res.classes_used is None else [str(c) for c in res.classes_used],
-            "class_set": getattr(res, "class_set", None),
-            "depth": _depth_json(res.depth_m),
-            "working_size_px": [int(v) for v in res.working_size_px],
-            "timing_s": t,
-            "pose": {
-                "lat": lat, "lon": lon, "h": h,
-                "yaw_deg": float(pose.yaw_deg), "pitch_deg": float(pose.pitch_deg), "roll_deg": float(pose.roll_deg),
-                "yaw_true_deg": float(wrap_deg(pose.yaw_deg - conv)) if conv is not None else None,
-                "grid_convergence_deg": conv,
-                "position_model": [float(v) for v in res.position_model_m],
-                "position_local": [float(v) for v in pose.position_m],
-                "crs": res.crs,
-                "height_datum": HEIGHT_DATUM,
-                "quaternion_frame": gp.QUATERNION_FRAME,
-                "quaternion_opengl": dict(zip("xyzw", q_gl)),
-            },
-            "prior": {
-                "lat": prep.prior_latlon[0] if prep.prior_latlon else None,
-                "lon": prep.prior_latlon[1] if prep.prior_latlon else None,
-                "position_local": [float(v) for v in pr.position_m],
-                "yaw_deg": None if prep.prior.yaw_deg is None else float(pr.yaw_deg),
-                "pitch_deg": float(pr.pitch_deg), "roll_deg": float(pr.roll_deg),
-                "accuracy_m": prep.prior.accuracy_m, "yaw_accuracy_deg": prep.prior.yaw_accuracy_deg,
-                "source": prep.prior_source,
-                "position_source": "gnss" if prep.motion is None else prep.motion.source,
-                "motion": None if prep.motion is None else prep.motion.to_json(),
-            },
-            "warnings": list(prep.warnings),
-            "result_id": None,
-            "result_url": None,
-        }
+        """The GeoPose response (a dict shaped as schemas.GeoPoseResponse): :func:`.answers.response`."""
+        return answers.response(self, prep, res, timing)
 
     def visualize(self, prep: Prepared, res, response: dict) -> str:
-        """Keep the images and the likelihood grid of a result for GET /v1/results/{id}."""
-        from ..query import resample_labels_nearest
-        from ..viz import disagreement_rgb
-
-        cs = self.scene.class_set
-        q = getattr(res, "query_labels", None)
-        cand = getattr(res, "best_labels", None)
-        if q is None or cand is None:
-            kk = getattr(res, "intrinsics", None)
-            if kk is None:
-                k = prep.intrinsics
-                kk = k.scaled(res.working_size_px[0] / k.width)
-            q = resample_labels_nearest(prep.labels, kk.width, kk.height)
-            cand = self.caster.perspective(res.pose, kk).labels
-        c = res.search.candidates
-        vals = res.search.position_likelihood()
-        rid = uuid.uuid4().hex
-        pngs = {"query": _png_bytes(cs.colorize(q)), "candidate": _png_bytes(cs.colorize(cand)),
-                "disagreement": _png_bytes(disagreement_rgb(q, cand))}
-        radius = res.region_radius_m if getattr(res, "region_radius_m", None) else float(np.max(np.hypot(
-            *(np.asarray(c.positions_m)[:, :2] - np.asarray(prep.prior_pose.position_m[:2])).T)) if len(c.positions_m) else 0.0)
-        data = {
-            "id": rid,
-            "response": response,
-            "png": pngs,
-            "heatmap": {"grid_ij": np.asarray(c.grid_ij).astype(int).tolist(), "spacing_m": float(c.spacing_m),
-                        "values": [float(v) for v in vals], "best_index": int(res.search.best_position_index),
-                        "label": "likelihood (eq. 20), best over rotations"},
-            "candidates": {"positions_local": np.round(np.asarray(c.positions_m)[:, :2], 3).tolist(),
-                           "values": [float(v) for v in vals], "radius_m": float(radius)},
-        }
-        self.results.put(rid, data)
-        return rid
+        """Keep the images and the likelihood grid of a result for GET /v1/results/{id}: :func:`.answers.visualize`."""
+        return answers.visualize(self, prep, res, response)
 
     def result_json(self, rid: str) -> dict | None:
         d = self.results.get(rid)
@@ -1008,19 +770,6 @@ class Engine:
         if d is None:
             return None
         return d["png"].get(name)
-
-
-def _check_monotonic(dist, k: Intrinsics, field_: str) -> None:
-    """Radial distortion must map the image's radius one-to-one (d r_d / d r > 0 out to the corners)."""
-    x = max(k.cx, k.width - k.cx) / k.fx
-    y = max(k.cy, k.height - k.cy) / k.fy
-    r = np.linspace(0.0, math.hypot(x, y), 256)
-    r2 = r * r
-    d = 1 + 3 * dist.k1 * r2 + 5 * dist.k2 * r2 * r2 + 7 * dist.k3 * r2 * r2 * r2
-    if np.any(d <= 0):
-        rr = float(r[np.argmax(d <= 0)])
-        raise _unprocessable(f"{field_} (k1 = {dist.k1:g}, k2 = {dist.k2:g}): the radial distortion folds back at "
-                             f"{rr:.2f} focal lengths from the centre, inside the image: no physical lens", "invalid_camera")
 
 
 __all__ = ["Engine", "ServiceError", "Cancelled", "Prepared", "MemoryBudget", "request_budget_bytes", "MAX_ACCURACY_M"]
