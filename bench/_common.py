@@ -82,3 +82,31 @@ def wait_healthy(url: str, proc, timeout_s: float = 180.0) -> float:
         if proc.poll() is not None or time.monotonic() - t0 > timeout_s:
             raise SystemExit(f"server did not start: {proc.stderr.read().decode(errors='replace')[-2000:]}")
         time.sleep(0.1)
+
+
+def stop_server(proc) -> None:
+    """SIGTERM a benchmarked server; kill it if it has not exited within 60 s."""
+    import signal
+    import subprocess
+
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(10)
+
+
+def run_threads(threads, sampler, done) -> float:
+    """Start ``sampler`` and the client ``threads``, join the clients, then set ``done`` and
+    join the sampler; the clients' wall-clock seconds."""
+    sampler.start()
+    t0 = time.perf_counter()
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    wall = time.perf_counter() - t0
+    done.set()
+    sampler.join()
+    return wall

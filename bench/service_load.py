@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import collections
 import os
-import signal
 import socket
 import statistics
 import subprocess
@@ -40,7 +39,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import median_time, server_env, wait_healthy, write_json  # noqa: E402
+from _common import median_time, run_threads, server_env, stop_server, wait_healthy, write_json  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SCENE = "synthetic:street:2"
@@ -316,29 +315,15 @@ def main() -> None:
                     n_ok = codes.get(200, 0)
                 rss_samples.append((n_ok, rss_mb(proc.pid)["rss_mb"]))
 
-        t_start = time.perf_counter()
         target = session_client if a.sessions else client
         threads = [threading.Thread(target=target, args=(i,), name=f"client-{i}") for i in range(n_clients)]
-        sampler = threading.Thread(target=sample_rss, name="rss", daemon=True)
-        sampler.start()
-        for th in threads:
-            th.start()
-        for th in threads:
-            th.join()
-        wall = time.perf_counter() - t_start
-        done.set()
-        sampler.join()
+        wall = run_threads(threads, threading.Thread(target=sample_rss, name="rss", daemon=True), done)
         after = rss_mb(proc.pid)
         rss_samples.append((codes.get(200, 0), after["rss_mb"]))
         with httpx.Client(base_url=url, timeout=10, headers={"X-API-Key": keys[0]}) as c:
             health = c.get("/healthz").json()
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(60)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10)
+        stop_server(proc)
 
     n = sum(codes.values())
     ok = codes.get(200, 0)

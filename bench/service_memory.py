@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import base64
 import io
-import signal
 import socket
 import subprocess
 import sys
@@ -34,7 +33,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import server_env, wait_healthy, write_json  # noqa: E402
+from _common import run_threads, server_env, stop_server, wait_healthy, write_json  # noqa: E402
 from service_load import REPO, SCENE, load_avg, make_queries, rss_mb  # noqa: E402
 
 KINDS = ("png_rgb", "png_rgb_noisy", "png_rgba", "png_gray", "jpg_labels", "jpg_photo")
@@ -173,17 +172,8 @@ def main() -> None:
                                 samples.append(f"{r.status_code}: {r.text[:200]}")
 
             before = rss_mb(proc.pid)
-            th_s = threading.Thread(target=sample, daemon=True)
-            th_s.start()
-            ths = [threading.Thread(target=client) for _ in range(a.clients)]
-            t_start = time.perf_counter()
-            for th in ths:
-                th.start()
-            for th in ths:
-                th.join()
-            wall = time.perf_counter() - t_start
-            done.set()
-            th_s.join()
+            wall = run_threads([threading.Thread(target=client) for _ in range(a.clients)],
+                               threading.Thread(target=sample, daemon=True), done)
             after = rss_mb(proc.pid)
             lat.sort()
             per_kind[kind] = {"status_codes": {str(c_): v for c_, v in sorted(codes.items())}, "error_samples": samples,
@@ -198,12 +188,7 @@ def main() -> None:
             for e in samples:
                 print("   ", e)
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(60)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10)
+        stop_server(proc)
     hwm = max((d["server_hwm_mb"] for d in per_kind.values()), default=float("nan"))
     res = {"config": {"scene": SCENE, "clients": a.clients, "workers": a.workers, "requests_per_client": a.requests,
                       "image_px": list(size), "max_pixels": a.max_pixels, "preset": a.preset, "db": None if a.db is None else str(a.db),

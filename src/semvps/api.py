@@ -132,16 +132,22 @@ def scene_in_class_set(scene: Scene, class_set, *, building_faces=None) -> Scene
 def query_in_class_set(query: Query, class_set) -> Query:
     """``query`` with its labels converted into ``class_set`` (reload the label image with
     ``load_query(..., class_set=)`` where you can: a palette preset maps into each set directly)."""
-    from .classes import MATERIALS, class_set_lut, get_class_set
+    from .classes import MATERIALS, get_class_set
 
     cs = get_class_set(class_set)
     src = getattr(query, "class_set", None) or MATERIALS
     if src == cs:
         return query
-    lut = class_set_lut(src, cs)
-    prod = query.producible_classes
-    prod = None if prod is None else tuple(sorted({int(lut[i]) for i in prod} - {VOID}))
-    return replace(query, labels=lut[np.asarray(query.labels, dtype=np.uint8)], producible_classes=prod, class_set=cs)
+    labels, prod = _labels_in_class_set(np.asarray(query.labels, dtype=np.uint8), query.producible_classes, src, cs)
+    return replace(query, labels=labels, producible_classes=prod, class_set=cs)
+
+
+def _labels_in_class_set(labels: np.ndarray, producible, src, dst) -> tuple[np.ndarray, tuple[int, ...] | None]:
+    """uint8 labels of class set ``src`` and the classes its source can produce (None: all), in ``dst``."""
+    from .classes import class_set_lut
+
+    lut = class_set_lut(src, dst)
+    return lut[labels], None if producible is None else tuple(sorted({int(lut[i]) for i in producible} - {VOID}))
 
 
 # ----------------------------------------------------------------------------- prior
@@ -482,11 +488,7 @@ class Localizer:
         from .classcompat import ClassCompatibilityError, resolve_for_scene
 
         if query_class_set is not None and query_class_set != self.scene.class_set and labels.dtype == np.uint8:
-            from .classes import class_set_lut
-
-            lut = class_set_lut(query_class_set, self.scene.class_set)
-            labels = lut[labels]
-            query_classes = None if query_classes is None else sorted({int(lut[i]) for i in query_classes} - {VOID})
+            labels, query_classes = _labels_in_class_set(labels, query_classes, query_class_set, self.scene.class_set)
         if not cfg.class_compat or labels.dtype != np.uint8 or labels.ndim != 2:
             return labels, self.caster, self.db, None
         try:

@@ -61,21 +61,27 @@ def _n_threads() -> int:
     return max(1, min(8, os.cpu_count() or 1))
 
 
+def _build_bvh(scene: Scene):
+    """The Embree scene of ``scene``'s triangles (local frame, float32: exact to ~mm for scenes a
+    few km across, the origin being shifted)."""
+    try:
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
+    except ImportError as e:  # pragma: no cover - embreex is a core dependency
+        raise RuntimeError("semvps needs the 'embreex' package for rendering: pip install embreex") from e
+    bvh = rtcore_scene.EmbreeScene()
+    TriangleMesh(bvh, scene.triangles_m().astype(np.float32))
+    return bvh
+
+
 class RayCaster:
     """Build the Embree BVH of a scene once; cast rays; turn hits into labels."""
 
-    def __init__(self, scene: Scene, n_threads: int | None = None):
-        try:
-            from embreex import rtcore_scene
-            from embreex.mesh_construction import TriangleMesh
-        except ImportError as e:  # pragma: no cover - embreex is a core dependency
-            raise RuntimeError("semvps needs the 'embreex' package for rendering: pip install embreex") from e
+    def __init__(self, scene: Scene, n_threads: int | None = None, *, _bvh=None):
         if scene.n_faces == 0:
             raise ValueError(f"scene {scene.name!r} has no triangles to render")
         self.scene = scene
-        self._embree = rtcore_scene.EmbreeScene()
-        # Local-frame float32 is exact to ~mm for scenes a few km across (origin shifted).
-        TriangleMesh(self._embree, scene.triangles_m().astype(np.float32))
+        self._embree = _bvh if _bvh is not None else _build_bvh(scene)
         self._face_class = scene.face_class
         self._n_threads = n_threads or _n_threads()
         self._pool = ThreadPoolExecutor(self._n_threads) if self._n_threads > 1 else None
@@ -92,14 +98,7 @@ class RayCaster:
                                                                and np.array_equal(scene.vertices_m, g.vertices_m)))
         if not same:
             raise ValueError(f"with_classes: scene {scene.name!r} does not have the geometry of {g.name!r}")
-        c = object.__new__(RayCaster)
-        c.scene = scene
-        c._embree = self._embree
-        c._face_class = scene.face_class
-        c._n_threads = self._n_threads
-        c._pool = ThreadPoolExecutor(c._n_threads) if c._n_threads > 1 else None
-        c._has_textures = scene.face_uv is not None and bool(scene.label_textures)
-        return c
+        return RayCaster(scene, self._n_threads, _bvh=self._embree)
 
     def close(self) -> None:
         if self._pool is not None:

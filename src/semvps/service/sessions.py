@@ -46,10 +46,10 @@ def _track_pieces():
     """semvps.track's filter pieces (the sequence filter of ``semvps track``)."""
     from ..track.filter import FrameObservation, estimate_from, forward_backward, forward_step, predict_moments
     from ..track.frames import Frame
-    from ..track.motion import MotionParams, step_between, velocity_from, yaw_offset_from_pairs
+    from ..track.motion import MotionParams, step_between, velocity_from, velocity_point, yaw_offset_from_pairs
 
     return FrameObservation, estimate_from, forward_backward, forward_step, predict_moments, Frame, MotionParams, \
-        step_between, yaw_offset_from_pairs, velocity_from
+        step_between, yaw_offset_from_pairs, velocity_from, velocity_point
 
 
 @dataclass
@@ -73,7 +73,7 @@ class OnlineTrack:
 
         pieces = _track_pieces()
         (self._FO, self._estimate, self._fb, self._forward, self._predict, self._Frame, MP, self._step, self._theta,
-         self._velocity) = pieces
+         self._velocity, self._velocity_point) = pieces
         self.params = MP(mode=motion)
         self.window = max(2, int(window))
         self.temperature = float(temperature or DEFAULT_TEMPERATURE)
@@ -168,9 +168,7 @@ class OnlineTrack:
 
     def _velocity_now(self, t_s: float):
         """The constant-velocity model's velocity from the recent filtered estimates (or None)."""
-        from ..track.motion import velocity_point
-
-        hist = [(k.t_s, velocity_point(k.filtered["position_local_m"], k.measured["position_local_m"], k.measured["status"]))
+        hist = [(k.t_s, self._velocity_point(k.filtered["position_local_m"], k.measured["position_local_m"], k.measured["status"]))
                 for k in self.frames[-8:] if k.filtered is not None]
         return self._velocity(hist, t_s, self.params.mode)
 
