@@ -17,6 +17,7 @@ import semvps
 import semvps.update
 from semvps.citymodel import synthetic
 from semvps.evaluate import updates as U
+from semvps.evaluate import updates_report as R
 
 CITY_SEED = 5
 ARGS = dict(city_seed=CITY_SEED, n_queries=8, n_heldout=3, n_new=2, seed=0)
@@ -220,8 +221,8 @@ def test_scenarios_markdown_has_a_row_per_scenario(study, foliage):
         cells = [c.strip() for c in r.strip("|").split("|")]
         assert cells[1] == f"{res['frames_used']} / {len(res['frame_skips'])}"
         assert cells[2].endswith(f"({det['true_positives']} / {det['predicted']})")
-        assert cells[3] == U._f(det["recall_seen"], 3) and cells[4] == U._f(det["recall_seen_2_views"], 3)
-        assert cells[5] == f"{U._pct(held['wrong_share_before'], 2)} → {U._pct(held['wrong_share_after'], 2)}"
+        assert cells[3] == R._f(det["recall_seen"], 3) and cells[4] == R._f(det["recall_seen_2_views"], 3)
+        assert cells[5] == f"{R._pct(held['wrong_share_before'], 2)} → {R._pct(held['wrong_share_after'], 2)}"
         assert cells[6] == f"{det['false_positives']} / {held['unchanged_wrong_after']}"
         assert cells[7] == f"{nq['original']['mean_m']:.2f} → {nq['updated']['mean_m']:.2f}"
     goals = [ln for ln in lines if ln.startswith("- ")]
