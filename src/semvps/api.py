@@ -172,6 +172,9 @@ class Prior:
     accuracy_m: float | None = None
     yaw_accuracy_deg: float | None = None
     latlon: tuple[float, ...] | None = None
+    #: stated 68 % vertical accuracy of the prior's altitude (m; GST's sigma_alt, GeoPose
+    #: ``altitudeAccuracy``); with an altitude it puts the cameras at that altitude
+    altitude_accuracy_m: float | None = None
 
     def __post_init__(self) -> None:
         if (self.position_model is None) == (self.latlon is None):
@@ -193,6 +196,7 @@ class Prior:
                 raise LocalizeError(f"Prior.{k} = {a!r}: must be a finite angle in [{lo}, {hi}] degrees")
         rg.check_accuracy(self.accuracy_m, "Prior.accuracy_m", max_value=rg.MAX_ACCURACY_M, unit="m")
         rg.check_accuracy(self.yaw_accuracy_deg, "Prior.yaw_accuracy_deg", max_value=1e6, unit="deg")
+        rg.check_accuracy(self.altitude_accuracy_m, "Prior.altitude_accuracy_m", max_value=rg.MAX_ACCURACY_M, unit="m")
 
     @property
     def has_height(self) -> bool:
@@ -247,6 +251,10 @@ class Config:
     #: match only on classes both the model and the query can produce (semvps.classcompat):
     #: a facade material the model lacks merges into its facade class, foliage it lacks is void
     class_compat: bool = True
+    #: ``ok`` only when the 68 % radius is at most this (m); above it the answer is ``low_confidence``
+    ok_max_accuracy_m: float = 5.0
+    #: camera height above the ground (m) where the prior states no altitude with an accuracy
+    camera_height_m: float = 1.5
 
     def __post_init__(self) -> None:
         if not isinstance(self.region, SearchPreset) and self.region != "auto" and self.region not in PRESETS:

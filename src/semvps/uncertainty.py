@@ -41,7 +41,8 @@ Status rule (:func:`status_rule`):
   breaks down beyond 20-25 % segmentation error and the method should then be disabled),
   or the posterior is multi-modal: a second local maximum of the position marginal more
   than :data:`MODE_SEPARATION_STEPS` grid steps from the first holds more than
-  :data:`MULTIMODAL_SHARE` of the mass (within one grid step around it);
+  :data:`MULTIMODAL_SHARE` of the mass (within one grid step around it), or the 68 % radius
+  is above :data:`OK_MAX_ACCURACY_M` (``Config.ok_max_accuracy_m``);
 * ``ok`` otherwise.
 """
 
@@ -58,6 +59,7 @@ __all__ = [
     "DISAGREEMENT_THRESHOLD",
     "MODE_SEPARATION_STEPS",
     "MULTIMODAL_SHARE",
+    "OK_MAX_ACCURACY_M",
     "R68_PER_SIGMA",
     "Posterior",
     "Uncertainty",
@@ -87,6 +89,9 @@ MODE_SEPARATION_STEPS = 3
 #: ... and holds more than this share of the posterior mass (within one grid step of it; at
 #: beta = 4 a threshold of 0.2 flags about half the errors > 5 m and a third of the good matches).
 MULTIMODAL_SHARE = 0.2
+#: ``ok`` only when the 68 % radius is at most this (m): an app that trusts ``ok`` (as apps
+#: threshold ARCore's accuracy) must get an answer within a few metres.
+OK_MAX_ACCURACY_M = 5.0
 #: 68 % radius of a circular 2-D Gaussian in units of its per-axis sigma: sqrt(-2 ln 0.32).
 R68_PER_SIGMA = math.sqrt(-2.0 * math.log(1.0 - 0.68))
 #: Sub-samples per grid-cell side used to spread a candidate's mass over its cell.
@@ -274,7 +279,8 @@ def second_mode(post: Posterior, separation_steps: int = MODE_SEPARATION_STEPS) 
 
 def status_rule(*, has_candidates: bool, valid_pixels: int, disagreement: float | None,
                 second_mode_share: float | None, disagreement_threshold: float = DISAGREEMENT_THRESHOLD,
-                multimodal_share: float = MULTIMODAL_SHARE) -> tuple[str, str]:
+                multimodal_share: float = MULTIMODAL_SHARE, horizontal_accuracy_m: float | None = None,
+                ok_max_accuracy_m: float | None = OK_MAX_ACCURACY_M) -> tuple[str, str]:
     """``(status, reason)``: ``failed`` / ``low_confidence`` / ``ok`` (see the module docs)."""
     if not has_candidates:
         return "failed", "no candidate positions (inside buildings or off the model)"
@@ -285,6 +291,8 @@ def status_rule(*, has_candidates: bool, valid_pixels: int, disagreement: float 
         reasons.append(f"best candidate disagrees with the query on {disagreement:.0%} of pixels (> {disagreement_threshold:.0%})")
     if second_mode_share is not None and second_mode_share > multimodal_share:
         reasons.append(f"multi-modal posterior: a second mode holds {second_mode_share:.0%} of the mass (> {multimodal_share:.0%})")
+    if ok_max_accuracy_m is not None and horizontal_accuracy_m is not None and not horizontal_accuracy_m <= ok_max_accuracy_m:
+        reasons.append(f"68 % radius {horizontal_accuracy_m:.1f} m is above {ok_max_accuracy_m:g} m")
     if reasons:
         return "low_confidence", "; ".join(reasons)
     return "ok", ""
@@ -328,7 +336,8 @@ class Uncertainty:
 def estimate_uncertainty(post: Posterior, estimate_xy_m, *, disagreement: float | None = None,
                          valid_pixels: int = 1, mass: float = 0.68,
                          disagreement_threshold: float = DISAGREEMENT_THRESHOLD,
-                         multimodal_share: float = MULTIMODAL_SHARE) -> Uncertainty:
+                         multimodal_share: float = MULTIMODAL_SHARE,
+                         ok_max_accuracy_m: float | None = OK_MAX_ACCURACY_M) -> Uncertainty:
     """Accuracies, posterior moments and status of a reported position ``estimate_xy_m``."""
     r = radius_containing(post, estimate_xy_m, mass)
     yaws, yw = post.yaw_weights
@@ -337,7 +346,7 @@ def estimate_uncertainty(post: Posterior, estimate_xy_m, *, disagreement: float 
     sm = second_mode(post)
     status, reason = status_rule(has_candidates=True, valid_pixels=valid_pixels, disagreement=disagreement,
                                  second_mode_share=sm["share"], disagreement_threshold=disagreement_threshold,
-                                 multimodal_share=multimodal_share)
+                                 multimodal_share=multimodal_share, horizontal_accuracy_m=r, ok_max_accuracy_m=ok_max_accuracy_m)
     return Uncertainty(
         horizontal_accuracy_m=r, yaw_accuracy_deg=yacc,
         mean_position_m=[float(v) for v in post.mean_m()],
