@@ -3,7 +3,7 @@
 :func:`build_part` triangulates one file's polygons (:mod:`.triangulate`), types untyped
 surfaces from their normals (:mod:`.surfaces`), labels them with the rules (:mod:`.labels`:
 label textures, names, semantics, objects, default) and returns arrays in the scene's
-local frame; :func:`ground_surface` makes the ground a model without terrain gets;
+local frame (the ground a model without terrain gets is :mod:`.ground`'s);
 :func:`assemble` concatenates the parts into a :class:`~.scene.Scene`.
 """
 
@@ -23,7 +23,7 @@ from .surfaces import (BUILDING_TYPES, INFERRED_TYPES, MESH_TYPES, NOT_INFERRED,
                        find_mesh_terrain, types_from_normals)
 from .triangulate import triangulate_packed
 
-__all__ = ["choose_origin", "LabelCache", "build_part", "ground_class", "ground_surface", "assemble", "has_terrain",
+__all__ = ["choose_origin", "LabelCache", "build_part", "ground_class", "assemble", "has_terrain", "is_mesh_soup",
            "class_source"]
 
 
@@ -111,6 +111,12 @@ def has_terrain(pk: PackedSoup) -> bool:
     tt = {s.types[t].lstrip("+") for t in np.unique(pk.pt).tolist() if t >= 0}
     ss = {s.semantics[x] for x in np.unique(pk.ps).tolist() if x >= 0}
     return bool(tt & TERRAIN_TYPES) or bool(ss & TERRAIN_SEMANTICS)
+
+
+def is_mesh_soup(soup: PolygonSoup) -> bool:
+    """Whether a file's polygons all come from a mesh reader (OBJ / glTF / PLY / VRML): its
+    objects are meshes, not buildings."""
+    return bool(soup.types) and all(t.lstrip("+") in MESH_TYPES for t in soup.types)
 
 
 def build_part(pk: PackedSoup, rules, origin: np.ndarray, cache: LabelCache, report: ModelReport, obj_offset: int) -> dict | None:
@@ -243,45 +249,8 @@ def build_part(pk: PackedSoup, rules, origin: np.ndarray, cache: LabelCache, rep
         out["uv"] = face_uv
     out["cls"] = fcls.astype(np.uint8)
     out["terrain"] = own_terrain
+    out["mesh"] = is_mesh_soup(soup)
     return out
-
-
-def ground_quad(lo: np.ndarray, hi: np.ndarray, margin: float, origin: np.ndarray, cls: int) -> dict:
-    x0, y0, x1, y1, z = lo[0] - margin, lo[1] - margin, hi[0] + margin, hi[1] + margin, lo[2]
-    v = np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]]) - origin
-    return {"verts": v, "faces": np.array([[0, 1, 2], [0, 2, 3]]), "obj": np.full(2, -1, np.int32),
-            "cls": np.full(2, cls, np.uint8), "tex": np.full(2, -1, np.int32), "uv": None}
-
-
-def ground_surface(parts: list[dict], lo: np.ndarray, hi: np.ndarray, margin: float, origin: np.ndarray, cls: int) -> dict:
-    """A terrain guessed from the buildings: a Delaunay TIN through every object's base points
-    (its vertices within 0.3 m of its lowest one), extended ``margin`` beyond the bbox at the
-    nearest base height. On a sloping site (Zurich: 396-621 m) a flat quad at the lowest
-    vertex would put most streets tens of metres above "the ground"; the TIN follows them.
-    Falls back to the flat quad with fewer than 3 objects."""
-    from scipy.spatial import Delaunay, QhullError, cKDTree
-
-    pts = []
-    for p in parts:
-        obj, v, f = p["obj"], p["verts"], p["faces"]
-        for o in np.unique(obj[obj >= 0]):
-            vv = v[np.unique(f[obj == o])]
-            pts.append(vv[vv[:, 2] <= vv[:, 2].min() + 0.3])
-    base = np.unique(np.concatenate(pts), axis=0) if pts else np.zeros((0, 3))
-    if len(pts) < 3 or len(np.unique(base[:, :2], axis=0)) < 3:
-        return ground_quad(lo, hi, margin, origin, cls)
-    _, first = np.unique(np.round(base[:, :2], 3), axis=0, return_index=True)
-    base = base[first]
-    x0, y0, x1, y1 = lo[0] - margin - origin[0], lo[1] - margin - origin[1], hi[0] + margin - origin[0], hi[1] + margin - origin[1]
-    corners = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
-    _, near = cKDTree(base[:, :2]).query(corners)
-    v = np.concatenate([base, np.column_stack([corners, base[near, 2]])])
-    try:
-        tri = Delaunay(v[:, :2]).simplices
-    except QhullError:
-        return ground_quad(lo, hi, margin, origin, cls)
-    return {"verts": v, "faces": tri.astype(np.int64), "obj": np.full(len(tri), -1, np.int32),
-            "cls": np.full(len(tri), cls, np.uint8), "tex": np.full(len(tri), -1, np.int32), "uv": None}
 
 
 def assemble(parts: list[dict], origin, crs, rules, textures: list[np.ndarray], name: str) -> Scene:

@@ -51,7 +51,8 @@ import numpy as np
 
 from ..errors import ModelError  # defined there, re-exported here
 from . import citygml, cityjson, mesh, vrml
-from .builder import LabelCache, assemble, build_part, choose_origin, ground_class, ground_surface, has_terrain
+from .builder import LabelCache, assemble, build_part, choose_origin, ground_class, has_terrain
+from .ground import GroundInfo, ground_surface
 from .crs import resolve_crs
 from .labels import load_rules
 from .report import LoadedModel, ModelReport
@@ -291,10 +292,13 @@ def load_model(paths, crs: str | None = None, lod=None, rules=None, bbox_m=None,
             warnings.add("crs", f"{files[0]}: {e}")
     # ground: terrain objects / surfaces in the files, or a mesh's own terrain (.surfaces)
     terrain = any(has_terrain(pk) for pk in packs) or any(p.get("terrain", False) for p in parts)
+    ground = GroundInfo("own terrain" if terrain else "none")
     if rules.add_ground == "always" or (rules.add_ground == "auto" and not terrain):
-        parts.append(ground_surface(parts, mlo, mhi, rules.ground_margin_m, origin, ground_class(rules)))
+        g, ground = ground_surface(parts, mlo, mhi, rules.ground_margin_m, origin, ground_class(rules))
+        parts.append(g)
         scene = assemble(parts, origin, scene_crs, rules, cache.textures, name)
         report.ground_added = True
+    report.ground = ground.to_dict()
     report.missing_textures = sorted({t for pk in packs for t, m in zip(pk.soup.textures, pk.soup.texture_missing) if m})
     report.label_textures = list(cache.paths)
     report.warning_counts = dict(warnings.counts)

@@ -42,6 +42,9 @@ class ModelReport:
     nonplanar_polygons: int = 0
     invalid_polygons: int = 0  # NaN vertices, indices out of range, malformed geometry
     ground_added: bool = False
+    # how the ground was made (.ground.GroundInfo.to_dict()): method ("terrain file", "own terrain",
+    # "tin", "flat", "none"), relief_m, bases, base_points, buildings (a mesh's split), description
+    ground: dict = field(default_factory=dict)
     rules: str = ""
     warning_counts: dict[str, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
