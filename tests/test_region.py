@@ -49,6 +49,69 @@ def test_absurd_accuracy_is_an_error_naming_the_parameter(bad):
         semvps.Prior(position_model=(0.0, 0.0), yaw_deg=0.0, accuracy_m=bad)
 
 
+@pytest.mark.parametrize("r,expected", [(10.05, 20.05), (16.0, 26.0), (17.0, 27.2), (20.0, 32.0), (50.0, 80.0),
+                                         (93.0, 148.8), (94.0, 150.0), (120.0, 150.0), (150.0, 150.0)])
+def test_escalated_ring_is_1_6_times_at_least_10_m_more_at_most_150(r, expected):
+    """The next ring: max(1.6 r, r + 10 m), capped at 150 m (the README's sentence, below); yaw: the full circle."""
+    reg = rg.Region(r, 12.0, "stated accuracy")
+    e = rg.escalated(reg)
+    assert e.radius_m == pytest.approx(expected, abs=1e-6)
+    assert e.yaw_range_deg == 180.0 and e.compass_free
+    assert e.capped == (expected >= 150.0)
+    assert e.source.startswith("stated accuracy; escalated to") and f"{expected:g} m" in e.source
+    assert rg.escalated(e).radius_m == min(150.0, max(1.6 * e.radius_m, e.radius_m + 10.0))
+
+
+def test_escalated_keeps_what_the_first_region_said():
+    capped = rg.region_from_accuracy(100.0, 5.0)
+    e = rg.escalated(capped)
+    assert capped.capped and e.capped and e.uncapped_radius_m == pytest.approx(201.04, abs=0.01) and e.radius_m == 150.0
+    assert rg.escalated(rg.Region(10.0, 30.0, "x"), factor=3.0).radius_m == 30.0
+    js = e.to_json()
+    assert js == {"radius_m": 150.0, "yaw_range_deg": 180.0, "source": e.source, "capped": True,
+                  "uncapped_radius_m": e.uncapped_radius_m, "compass_free": True}
+
+
+def test_readme_states_the_escalated_radius_the_code_uses():
+    """The README's sentence gives the factor, the minimum step and the cap; the code must apply those numbers."""
+    import re
+    from pathlib import Path
+
+    text = " ".join((Path(__file__).resolve().parents[1] / "README.md").read_text().split())
+    m = re.search(r"next ring \((\d+(?:\.\d+)?)x the radius and at least (\d+) m more, at most (\d+) m\)", text)
+    assert m, "README: the escalation sentence ('next ring (1.6x the radius and at least 10 m more, at most 150 m)') is gone"
+    factor, step, cap = (float(v) for v in m.groups())
+    assert (factor, step, cap) == (rg.ESCALATION_FACTOR, rg.ESCALATION_MIN_STEP_M, rg.MAX_RADIUS_M)
+    for r in (10.05, 12.0, 20.0, 40.0, 100.0, 150.0):
+        assert rg.escalated(rg.Region(r, 30.0, "")).radius_m == pytest.approx(min(cap, max(factor * r, r + step)))
+    # the README's own example: the floor disc of a 5 m accuracy escalates to 20.05 m, not 16.08 m
+    assert rg.escalated(rg.region_from_accuracy(5.0, 5.0)).radius_m == pytest.approx(20.05, abs=0.01)
+
+
+def test_region_clamps_and_reports_its_source():
+    r = rg.region_from_accuracy(4.0, 2.0)
+    assert (r.radius_m, r.yaw_range_deg, r.capped) == (10.0, 6.0, False)
+    assert r.uncapped_radius_m == pytest.approx(8.04, abs=0.01)
+    assert r.source == "horizontal: 2.01 x stated 4.0 m; yaw: 3 x stated 2.0°"
+    assert rg.region_from_accuracy(None, None).source == "horizontal: paper default 40 m; yaw: paper default ±30°"
+    assert "no compass" in rg.region_from_accuracy(5.0, None, compass_free=True).source
+    assert rg.radius_from_accuracy_m(150.0 / rg.RADIUS_99_PER_68) == (pytest.approx(150.0), False, pytest.approx(150.0))
+    assert rg.radius_from_accuracy_m(10.0 / rg.RADIUS_99_PER_68)[0] == pytest.approx(10.0)
+    assert rg.yaw_range_from_accuracy_deg(60.0) == 180.0 and rg.yaw_range_from_accuracy_deg(59.0) == 177.0
+    assert rg.region_from_accuracy(None, 1e5).yaw_range_deg == 180.0
+
+
+@pytest.mark.parametrize("value,ok", [(None, True), (5, True), ("7.5", True), (10_000.0, True), (10_000.5, False),
+                                      ("abc", False), (0.0, False), (-1.0, False), (float("nan"), False)])
+def test_check_accuracy_bounds(value, ok):
+    if ok:
+        v = rg.check_accuracy(value, "accuracy_m", max_value=rg.MAX_ACCURACY_M, unit="m")
+        assert v is None if value is None else v == float(value)
+    else:
+        with pytest.raises(rg.RegionError, match="accuracy_m"):
+            rg.check_accuracy(value, "accuracy_m", max_value=rg.MAX_ACCURACY_M, unit="m")
+
+
 @pytest.fixture(scope="module")
 def street():
     from semvps.citymodel import synthetic

@@ -7,6 +7,10 @@ the radius holding a share ``p`` of the mass is ``sigma * sqrt(-2 ln(1 - p))``, 
 radius is ``A * sqrt(ln 0.01 / ln 0.32) = 2.01 A``; the disc is that, clamped to
 [10 m, 150 m].  Yaw: ``±min(180°, 3 Y)`` (3 sigma of a 1-D Gaussian, 99.7 %); 180° is
 compass-free.  Unknown accuracies give the paper's fixed 40 m / ±30° (§3.6).
+
+Escalation (:func:`escalated`): the next ring is ``min(150 m, max(1.6 r, r + 10 m))`` and the
+full circle of yaw: 1.6x the radius, at least 10 m more (a 10.05 m disc, the floor, escalates
+to 20.05 m, not 16.08 m: a ring 6 m wider would rarely reach a truth the first disc missed).
 """
 
 from __future__ import annotations
@@ -23,6 +27,9 @@ YAW_SIGMAS = 3.0
 #: The paper's fixed search space (§3.6), used when the prior states no accuracy.
 PAPER_RADIUS_M = 40.0
 PAPER_YAW_RANGE_DEG = 30.0
+#: The escalated radius: ``max(ESCALATION_FACTOR r, r + ESCALATION_MIN_STEP_M)``, at most MAX_RADIUS_M.
+ESCALATION_FACTOR = 1.6
+ESCALATION_MIN_STEP_M = 10.0
 #: Accuracies above this are taken as input errors, not as a phone's statement.
 MAX_ACCURACY_M = 10_000.0
 
@@ -90,8 +97,9 @@ def region_from_accuracy(accuracy_m: float | None, yaw_accuracy_deg: float | Non
     return Region(radius, yaw, "; ".join(parts), capped, raw)
 
 
-def escalated(region: Region, factor: float = 1.6) -> Region:
-    """The next ring: the radius x ``factor`` (capped) and the full circle of yaw."""
-    r = float(min(MAX_RADIUS_M, max(region.radius_m * factor, region.radius_m + 10.0)))
+def escalated(region: Region, factor: float = ESCALATION_FACTOR) -> Region:
+    """The next ring: the radius x ``factor``, at least ``ESCALATION_MIN_STEP_M`` more, at most
+    ``MAX_RADIUS_M``, and the full circle of yaw."""
+    r = float(min(MAX_RADIUS_M, max(region.radius_m * factor, region.radius_m + ESCALATION_MIN_STEP_M)))
     return Region(r, 180.0, region.source + f"; escalated to {r:g} m, ±180°", region.capped or r >= MAX_RADIUS_M,
                   region.uncapped_radius_m)
