@@ -33,7 +33,11 @@ mesh's own terrain) gets a ground surface: a TIN through the buildings' base poi
 follows a sloping site), reaching ``[geometry] ground_margin_m`` (1 km) beyond the model's
 bounding box, labelled ``others`` (``ground`` in the coarse class set; object id -1); with
 fewer than 3 objects, a flat quad at the lowest vertex. Rays below the horizon must hit
-something: without it, a camera between buildings would see "sky" on the street. ``[geometry] add_ground`` in the
+something: without it, a camera between buildings would see "sky" on the street. A mesh
+(OBJ / glTF / PLY / VRML: one mesh for a district, or grouped by material) is split into
+buildings by connectivity for this, and its base points are the bottoms of its walls
+(:mod:`.ground`). ``terrain=DTM.tif`` uses a terrain raster as the ground instead
+(:mod:`.terrain`); ``report.ground`` says how the ground was made. ``[geometry] add_ground`` in the
 rules ("auto", "always", "never") controls it; the report says when it was added.
 
 Bad input never raises anything but :class:`ModelError` (a ``ValueError``) naming the file
@@ -152,7 +156,8 @@ def read_soup(path: Path, rules, lod=None) -> PolygonSoup:
 
 
 
-def load_model(paths, crs: str | None = None, lod=None, rules=None, bbox_m=None, class_set: str | None = None) -> LoadedModel:
+def load_model(paths, crs: str | None = None, lod=None, rules=None, bbox_m=None, class_set: str | None = None,
+               terrain=None) -> LoadedModel:
     """Read city model file(s) or a folder of tiles into one labelled Scene and a report.
 
     paths:  a file, a folder (every model file in it), or a list of them.
@@ -168,9 +173,15 @@ def load_model(paths, crs: str | None = None, lod=None, rules=None, bbox_m=None,
             sections a user's rules file leaves out (see :func:`.labels.load_rules`).
     bbox_m: (xmin, ymin, xmax, ymax) or (xmin, ymin, zmin, xmax, ymax, zmax) in the model
             CRS: keep only objects whose bounding box intersects it.
+    terrain: a GeoTIFF DTM (any CRS) to use as the ground (:mod:`.terrain`): reprojected to
+            the model's CRS, triangulated over the model's extent, labelled as the added
+            ground; no TIN is guessed then.
     """
     rules = load_rules(rules, class_set=class_set)
     files = _expand(paths)
+    terrain_file = None if terrain is None else Path(terrain)
+    if terrain_file is not None and not terrain_file.is_file():
+        raise ModelError(f"terrain {terrain_file}: no such file")
     box = None
     if bbox_m is not None:
         try:
@@ -293,7 +304,16 @@ def load_model(paths, crs: str | None = None, lod=None, rules=None, bbox_m=None,
     # ground: terrain objects / surfaces in the files, or a mesh's own terrain (.surfaces)
     terrain = any(has_terrain(pk) for pk in packs) or any(p.get("terrain", False) for p in parts)
     ground = GroundInfo("own terrain" if terrain else "none")
-    if rules.add_ground == "always" or (rules.add_ground == "auto" and not terrain):
+    if terrain_file is not None:
+        from .terrain import terrain_part
+
+        if terrain:
+            warnings.add("terrain", f"{files[0]}: the model has its own terrain; the terrain file {terrain_file} is added too")
+        g, ground = terrain_part(terrain_file, scene_crs, mlo, mhi, origin, ground_class(rules), rules.ground_margin_m)
+        parts.append(g)
+        scene = assemble(parts, origin, scene_crs, rules, cache.textures, name)
+        report.ground_added = True
+    elif rules.add_ground == "always" or (rules.add_ground == "auto" and not terrain):
         g, ground = ground_surface(parts, mlo, mhi, rules.ground_margin_m, origin, ground_class(rules))
         parts.append(g)
         scene = assemble(parts, origin, scene_crs, rules, cache.textures, name)
