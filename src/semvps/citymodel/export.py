@@ -40,3 +40,33 @@ def save_obj(scene: Scene, path: str | Path) -> Path:
     atomic_write_text(mtl, "\n".join(mlines))
     atomic_write_text(path, "\n".join(lines) + "\n")
     return path
+
+
+def save_bare_obj(scene: Scene, path: str | Path, *, unshared: bool = False, buildings_only: bool = True) -> Path:
+    """Save ``scene`` as one bare mesh, as many LoD2 downloads are: ``v`` and ``f`` lines
+    only (no groups, objects, materials or MTL), model-CRS coordinates. ``buildings_only``:
+    leave out faces of object id < 0 (the ground) and of trees and traffic (ids from
+    500 000); ``unshared``: every face written with its own three vertices."""
+    path = Path(path)
+    if path.suffix.lower() != ".obj":
+        raise ValueError(f"save_bare_obj writes .obj files, got {path}")
+    faces = scene.faces
+    if buildings_only:
+        o = scene.face_object
+        faces = faces[(o >= 0) & (o < 500_000)]
+    if not len(faces):
+        raise ValueError(f"scene {scene.name!r}: no faces to write")
+    v = scene.to_model(scene.vertices_m)
+    if unshared:
+        v = v[faces].reshape(-1, 3)
+        faces = np.arange(len(v)).reshape(-1, 3)
+    else:
+        used = np.unique(faces)
+        remap = np.full(len(v), -1, np.int64)
+        remap[used] = np.arange(len(used))
+        v, faces = v[used], remap[faces]
+    lines = [f"# {scene.name}; CRS {scene.crs or 'none'}; x east, y north, z up (m)"]
+    lines.extend(f"v {x:.4f} {y:.4f} {z:.4f}" for x, y, z in v)
+    lines.extend(f"f {a} {b} {c}" for a, b, c in faces + 1)
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    return path

@@ -10,9 +10,11 @@ Base points.  For city objects (CityJSON / CityGML buildings) each object's vert
 0.3 m of its lowest one (a building's footprint at its ground level).  For meshes, whose
 objects are not buildings (one mesh for a district, an OBJ grouped by material), a vertex is
 a base point when it is at the bottom of a wall (within 0.3 m of the lowest corner of a
-near-vertical face it belongs to), nothing of the model lies below it (no vertex of its
-column lower by more than 0.3 m, no surface hit by a ray cast down from 5 cm below it: a
-building part on a roof, a chimney or a dormer is no base), and it is not far above its
+near-vertical face it belongs to, and no wall goes on below it: a ray through the face's
+plane just below the corner hits nothing; facades tiled in rows of panels have such
+corners at every row), nothing of the model lies below it (no vertex of its column lower
+by more than 0.3 m, no surface hit by a ray cast down from 5 cm below it: a building part
+on a roof, a chimney or a dormer is no base), and it is not far above its
 neighbours (an arcade's underside: more than 2 m + 25 % of the distance above the median of
 its 12 nearest base points).  This follows a sloping street along every wall, not only at
 each building's lowest corner.
@@ -120,28 +122,49 @@ def base_points(verts: np.ndarray, faces: np.ndarray, wall_max_nz: float = 0.5) 
     wall = ok & (nz < wall_max_nz)
     if not wall.any():
         return np.zeros((0, 3))
-    tw = t[wall]
-    low = tw[:, :, 2] <= tw[:, :, 2].min(axis=1, keepdims=True) + BASE_TOL_M
-    cand = tw[low]
-    cand = np.unique(np.round(cand, 3), axis=0)
-    # nothing of the model in the candidate's column lower by more than BASE_TOL_M
-    cell = 0.05
-    allv = np.unique(np.round(t.reshape(-1, 3), 3), axis=0)
-    ckey = np.round(allv[:, :2] / cell).astype(np.int64)
-    qkey = np.round(cand[:, :2] / cell).astype(np.int64)
-    keys, inv = np.unique(np.concatenate([ckey, qkey]), axis=0, return_inverse=True)
-    inv = np.asarray(inv).reshape(-1)
-    colmin = np.full(len(keys), np.inf)
-    np.minimum.at(colmin, inv[:len(ckey)], allv[:, 2])
-    cand = cand[colmin[inv[len(ckey):]] >= cand[:, 2] - BASE_TOL_M]
-    if not len(cand):
-        return cand
-    # nothing below: a ray cast down from 5 cm below the point hits no surface of the model
     from ..render import RayCaster  # same layer; imported here, not at module import
     from .scene import Scene
 
+    tw = t[wall]
+    nw = n[wall] / ln[wall][:, None]
+    low = tw[:, :, 2] <= tw[:, :, 2].min(axis=1, keepdims=True) + BASE_TOL_M
+    fi, ci = np.nonzero(low)
+    pv = tw[fi, ci]
     sc = Scene(V, F, np.zeros(len(F), np.uint8), name="ground-probe")
     with RayCaster(sc, n_threads=1) as rc:
+        # the wall goes on below the corner? A ray from 2 cm in front of the face, 2 cm into
+        # its span from the corner and 5 cm below it, through the face's plane at 45 deg down
+        nh = nw[fi].copy()
+        nh[:, 2] = 0.0
+        nh /= np.maximum(np.linalg.norm(nh, axis=1), 1e-12)[:, None]
+        inward = tw[fi].mean(axis=1) - pv
+        inward[:, 2] = 0.0
+        inward -= np.einsum("ij,ij->i", inward, nh)[:, None] * nh
+        inward /= np.maximum(np.linalg.norm(inward, axis=1), 1e-12)[:, None]
+        start = pv + 0.02 * nh + 0.02 * inward - np.array([0.0, 0.0, 0.05])
+        d = -nh - np.array([0.0, 0.0, 1.0])
+        d /= np.linalg.norm(d, axis=1)[:, None]
+        h = rc.cast(start, d)
+        below = (h.prim >= 0) & (h.t < 0.1)
+        key = np.round(pv, 3)
+        ukey, inv = np.unique(key, axis=0, return_inverse=True)
+        inv = np.asarray(inv).reshape(-1)
+        bad = np.zeros(len(ukey), bool)
+        np.logical_or.at(bad, inv, below)
+        cand = ukey[~bad]
+        # nothing of the model in the candidate's column lower by more than BASE_TOL_M
+        cell = 0.05
+        allv = np.unique(np.round(t.reshape(-1, 3), 3), axis=0)
+        ckey = np.round(allv[:, :2] / cell).astype(np.int64)
+        qkey = np.round(cand[:, :2] / cell).astype(np.int64)
+        keys, kinv = np.unique(np.concatenate([ckey, qkey]), axis=0, return_inverse=True)
+        kinv = np.asarray(kinv).reshape(-1)
+        colmin = np.full(len(keys), np.inf)
+        np.minimum.at(colmin, kinv[:len(ckey)], allv[:, 2])
+        cand = cand[colmin[kinv[len(ckey):]] >= cand[:, 2] - BASE_TOL_M]
+        if not len(cand):
+            return cand
+        # nothing below: a ray cast down from 5 cm below the point hits no surface (a part on a roof)
         h = rc.cast(cand - np.array([0.0, 0.0, 0.05]), np.broadcast_to([0.0, 0.0, -1.0], cand.shape))
     cand = cand[~(h.prim >= 0)]
     return _drop_high_outliers(cand)

@@ -291,10 +291,17 @@ class SyntheticCity:
     trees: list[Tree]
     dynamic_objects: list[DynamicObject]
     extent_m: np.ndarray  # [[xmin, ymin], [xmax, ymax]]
+    #: the terrain's grade (dz/dx, dz/dy): (0, 0) for a flat city; the ground is z = gx x + gy y
+    grade: tuple[float, float] = (0.0, 0.0)
     _edges: np.ndarray = field(init=False, repr=False)  # (E, 2, 2) all footprint edges
 
     def __post_init__(self) -> None:
         self._edges = _footprint_edges(self.buildings)
+
+    def ground_height_m(self, xy_m: np.ndarray) -> np.ndarray:
+        """(N, 2) -> (N,) height of the terrain (local frame)."""
+        p = np.asarray(xy_m, dtype=float).reshape(-1, 2)
+        return p[:, 0] * self.grade[0] + p[:, 1] * self.grade[1]
 
     @property
     def changed_walls(self) -> list[Wall]:
@@ -934,19 +941,44 @@ def _place_traffic(rng: np.random.Generator, p: CityParams, streets: list[Street
 # the city
 
 
+#: Grade range of a sloping city (``PRESET-slope``): 5-10 %.
+SLOPE_GRADE_RANGE = (0.05, 0.10)
+_SLOPE_SALT = 404
+
+
 def make_city(preset: Preset | str = "street", seed: int = 0, size_m: float | None = None,
-              params: CityParams | None = None) -> SyntheticCity:
+              params: CityParams | None = None, slope: float | None = None) -> SyntheticCity:
     """Generate a synthetic city (model and reality) for a preset.
 
     ``size_m`` overrides the preset's side length (the city is a square of that side,
     centred on local (0, 0)); ``params`` replaces the preset's numbers altogether.
+
+    ``slope`` (a grade, 0.08 = 8 %) or a preset named ``PRESET-slope`` (``street-slope``:
+    a grade drawn in :data:`SLOPE_GRADE_RANGE` from its own random stream) sets the city on
+    a tilted plane, z = grade · (x, y), in a direction drawn from the seed: every vertex of
+    the model and the reality is raised by the terrain below it (walls stay vertical and
+    meet the ground along their whole bottom edge, roofs and floors follow the grade; the
+    ground is the tilted plane). Everything else, and a flat city's output, is unchanged.
     """
+    name_in = str(preset).lower()
+    if name_in.endswith("-slope"):
+        name_in = name_in[: -len("-slope")]
+        if slope is None:
+            slope = float("nan")  # drawn below
     try:
-        preset = Preset(str(preset).lower())
+        preset = Preset(name_in)
     except ValueError:
         raise ValueError(f"unknown preset {preset!r} (choose from {', '.join(p.value for p in Preset)})") from None
     if int(seed) != seed or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    grade = (0.0, 0.0)
+    if slope is not None:
+        rng_slope = np.random.default_rng([int(seed), _PRESET_SALT[preset], _SLOPE_SALT])
+        g = float(rng_slope.uniform(*SLOPE_GRADE_RANGE)) if math.isnan(slope) else float(slope)
+        if not (math.isfinite(g) and 0.0 <= g <= 0.5):
+            raise ValueError(f"slope must be a grade in [0, 0.5], got {slope!r}")
+        a = float(rng_slope.uniform(0.0, 2.0 * math.pi))
+        grade = (g * math.cos(a), g * math.sin(a))
     p = params or PRESETS[preset]
     if size_m is not None:
         if not (math.isfinite(size_m) and size_m > 0):
@@ -1018,8 +1050,11 @@ def make_city(preset: Preset | str = "street", seed: int = 0, size_m: float | No
     g = extent + np.array([[-GROUND_MARGIN_M, -GROUND_MARGIN_M], [GROUND_MARGIN_M, GROUND_MARGIN_M]])
     mesh.add(np.c_[_rect(g[0, 0], g[0, 1], g[1, 0], g[1, 1]), np.zeros(4)], [[0, 1, 2], [0, 2, 3]], OTHERS, GROUND_ID)
     V, F, C, O, W = mesh.arrays()
+    if grade != (0.0, 0.0):
+        V = V.copy()
+        V[:, 2] += V[:, 0] * grade[0] + V[:, 1] * grade[1]
     origin = np.asarray(SYNTHETIC_ORIGIN_M, dtype=float)
-    name = f"synthetic-{preset.value}-{seed}"
+    name = f"synthetic-{preset.value}{'-slope' if grade != (0.0, 0.0) else ''}-{seed}"
     model = Scene(V, F, C, origin, SYNTHETIC_CRS, MATERIALS, O, name=name + "-model")
 
     # ---- which walls are exposed (not hidden entirely behind a neighbour)
@@ -1082,6 +1117,9 @@ def make_city(preset: Preset | str = "street", seed: int = 0, size_m: float | No
         v, f = _box_mesh(d)
         extra.add(v, f, OTHERS, d.object_id)
     EV, EF, EC, EO, _ = extra.arrays()
+    if grade != (0.0, 0.0) and len(EV):
+        EV = EV.copy()
+        EV[:, 2] += EV[:, 0] * grade[0] + EV[:, 1] * grade[1]
     reality = Scene(np.concatenate([V, EV]), np.concatenate([F, EF]), np.concatenate([rc, EC]), origin, SYNTHETIC_CRS,
                     MATERIALS, np.concatenate([O, EO]), name=name + "-reality")
-    return SyntheticCity(preset, int(seed), p, model, reality, buildings, walls, W, streets, open_spaces, trees, dyn, extent)
+    return SyntheticCity(preset, int(seed), p, model, reality, buildings, walls, W, streets, open_spaces, trees, dyn, extent, grade)

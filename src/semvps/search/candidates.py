@@ -2,8 +2,10 @@
 
 Positions on a square grid inside a disc around the prior; positions inside a building,
 under an overhang or within ``wall_clearance_m`` of a wall are dropped; the camera
-height comes from the ground below (lowest surface under the point) plus
-``height_above_ground_m``, or from the prior's altitude. Rotations on a regular grid
+height comes from the ground below (lowest surface under the point) plus the camera
+height (``camera_height_m``, default the preset's ``height_above_ground_m``), or from the
+prior's altitude (``altitude_m``: a prior with a stated vertical accuracy).
+:func:`height_warning` compares the two. Rotations on a regular grid
 around the prior's yaw/pitch/roll.
 """
 
@@ -100,6 +102,8 @@ class CandidateSet:
     roll_deg: np.ndarray  # (R,)
     spacing_m: float
     n_dropped: int  # grid points inside buildings / under overhangs / at walls
+    #: (P,) height of the ground below each position (local frame; NaN where unknown, as from a DB)
+    ground_m: np.ndarray | None = None
 
     @property
     def n_rotations(self) -> int:
@@ -162,13 +166,61 @@ def free_space(caster: RayCaster, points_m: np.ndarray, wall_clearance_m: float 
     return ok
 
 
+def ground_height_m(caster: RayCaster, position_m) -> float | None:
+    """Height of the ground (the lowest surface) below one local-frame point (x, y[, z]),
+    or None where nothing is below it (off the model)."""
+    p = np.asarray(position_m, dtype=float).reshape(-1)
+    z, ok = ground_below(caster, p[None, :2])
+    return float(z[0]) if ok[0] else None
+
+
+def camera_altitude_m(ground_m: float | None, camera_height_m: float, prior_altitude_m: float | None = None,
+                      altitude_accuracy_m: float | None = None) -> tuple[float | None, str]:
+    """Where the cameras stand (local-frame height) and why: at the prior's altitude when it
+    has one with a stated vertical accuracy (``"prior"``), else the ground + the camera
+    height (``"ground"``; None when the ground is unknown)."""
+    if prior_altitude_m is not None and altitude_accuracy_m is not None:
+        return float(prior_altitude_m), "prior"
+    return (None if ground_m is None else float(ground_m) + float(camera_height_m)), "ground"
+
+
+def height_warning(prior_altitude_m: float | None, ground_m: float | None, camera_height_m: float,
+                   altitude_accuracy_m: float | None) -> str | None:
+    """A warning when the prior's altitude and the ground + camera height disagree by more
+    than the stated vertical accuracy + 1 m (both heights named; local-frame values, the
+    caller adds the origin for model heights), else None. Without a stated accuracy the
+    altitude is not trusted and nothing is compared."""
+    if prior_altitude_m is None or ground_m is None or altitude_accuracy_m is None:
+        return None
+    expect = float(ground_m) + float(camera_height_m)
+    diff = float(prior_altitude_m) - expect
+    if abs(diff) <= float(altitude_accuracy_m) + 1.0:
+        return None
+    return (f"the prior's altitude {prior_altitude_m:.2f} m (±{altitude_accuracy_m:g} m) is {abs(diff):.1f} m "
+            f"{'above' if diff > 0 else 'below'} the model's ground + camera height ({ground_m:.2f} + {camera_height_m:g} = "
+            f"{expect:.2f} m): the cameras stand at the prior's altitude; check the model's ground (--terrain) or the altitude")
+
+
 def make_candidates(
     caster: RayCaster,
     prior: Pose,
     preset: SearchPreset,
     wall_clearance_m: float = 0.5,
+    *,
+    camera_height_m: float | None = None,
+    altitude_m: float | None = None,
 ) -> CandidateSet:
-    """Candidate positions on a disc around the prior and rotations around its angles."""
+    """Candidate positions on a disc around the prior and rotations around its angles.
+
+    Heights: ``altitude_m`` (local frame; the prior's altitude when it states a vertical
+    accuracy) puts every camera at that height; else ``preset.altitude == "prior"`` at the
+    prior pose's height; else the ground below each position + ``camera_height_m`` (default
+    ``preset.height_above_ground_m``). ``CandidateSet.ground_m`` keeps the ground below
+    each position either way (a height search steps from it)."""
+    if camera_height_m is not None and not (np.isfinite(camera_height_m) and 0.0 <= camera_height_m <= 1000.0):
+        raise ValueError(f"camera_height_m must be in [0, 1000] m, got {camera_height_m}")
+    if altitude_m is not None and not np.isfinite(altitude_m):
+        raise ValueError(f"altitude_m must be finite, got {altitude_m}")
     n = int(np.floor(preset.radius_m / preset.spacing_m + 1e-9))
     i, j = np.meshgrid(np.arange(-n, n + 1), np.arange(-n, n + 1), indexing="ij")
     i, j = i.ravel(), j.ravel()
@@ -176,8 +228,10 @@ def make_candidates(
     i, j = i[keep], j[keep]
     xy = np.column_stack([prior.position_m[0] + i * preset.spacing_m, prior.position_m[1] + j * preset.spacing_m])
     zg, has_ground = ground_below(caster, xy)
-    if preset.altitude == "ground":
-        z = zg + preset.height_above_ground_m
+    if altitude_m is not None:
+        z = np.full(len(xy), float(altitude_m))
+    elif preset.altitude == "ground":
+        z = zg + (preset.height_above_ground_m if camera_height_m is None else float(camera_height_m))
     else:
         z = np.full(len(xy), float(prior.position_m[2]))
     pts = np.column_stack([xy, np.where(has_ground, z, prior.position_m[2])])
@@ -192,4 +246,5 @@ def make_candidates(
         roll_deg=prior.roll_deg + dr,
         spacing_m=preset.spacing_m,
         n_dropped=int((~ok).sum()),
+        ground_m=zg[ok],
     )
