@@ -253,10 +253,10 @@ def main() -> None:
                 if code == 200:
                     lat.append(dt)
                     if js is not None:
-                        for key, v in (js.get("timing_s") or {}).items():
+                        for key, v in (js["semvps"].get("timing_s") or {}).items():
                             if isinstance(v, (int, float)):
                                 server_t[key].append(float(v))
-                        if (js.get("search") or {}).get("escalations"):
+                        if (js["semvps"].get("search") or {}).get("escalations"):
                             escalated[0] += 1
                     if err is not None:
                         pos_err.append(err)
@@ -296,8 +296,8 @@ def main() -> None:
                     dt = time.perf_counter() - t
                     err = None
                     js = r.json() if r.status_code == 200 else None
-                    if js is not None and js.get("filtered"):
-                        f = np.asarray(js["filtered"]["position_local"][:2])
+                    if js is not None and js["semvps"].get("filtered"):
+                        f = np.asarray(js["semvps"]["filtered"]["position_local"][:2])
                         err = float(np.hypot(*(f - np.asarray(walk[i][3].position_m[:2]))))
                     record(r.status_code, dt, err, r.text, js)
                     if not 0 <= i + step < len(walk):

@@ -46,30 +46,32 @@ def test_localize_roundtrip_matches_localize(client):
     assert r.status_code == 200, r.text
     body = r.json()
     ref = direct_localize(labels, k, latlon, heading)
-    assert body["status"] == ref.status == "ok"
+    assert body["semvps"]["status"] == ref.status == "ok"
     assert body["id"] == "test-1" and body["type"] == "geopose"
-    np.testing.assert_allclose(body["pose"]["position_model"], ref.position_model_m, atol=1e-9)
-    assert body["pose"]["yaw_deg"] == pytest.approx(ref.pose.yaw_deg, abs=1e-9)
-    assert body["pose"]["pitch_deg"] == pytest.approx(ref.pose.pitch_deg, abs=1e-9)
-    assert body["pose"]["roll_deg"] == pytest.approx(ref.pose.roll_deg, abs=1e-9)
+    np.testing.assert_allclose(body["semvps"]["pose"]["position_model"], ref.position_model_m, atol=1e-9)
+    assert body["semvps"]["pose"]["yaw_deg"] == pytest.approx(ref.pose.yaw_deg, abs=1e-9)
+    assert body["semvps"]["pose"]["pitch_deg"] == pytest.approx(ref.pose.pitch_deg, abs=1e-9)
+    assert body["semvps"]["pose"]["roll_deg"] == pytest.approx(ref.pose.roll_deg, abs=1e-9)
     lat, lon, h = ref.latlon_h
     pos = body["geopose"]["position"]
     assert (pos["lat"], pos["lon"], pos["h"]) == pytest.approx((lat, lon, h), abs=1e-12)
     for m in ("dice", "jaccard", "bf", "likelihood"):
-        assert body["scores"][m] == pytest.approx(ref.scores[m], abs=1e-12)
-    assert body["candidates_evaluated"] == ref.candidates_evaluated
+        assert body["semvps"]["scores"][m] == pytest.approx(ref.scores[m], abs=1e-12)
+    assert body["semvps"]["candidates_evaluated"] == ref.candidates_evaluated
     # what ran, from the result itself
-    assert body["scorer"] == ref.scorer == "fast" and body["preset"] == "tiny" and body["method"] == "combined"
-    assert body["search"]["region"]["radius_m"] == 2.0 and body["search"]["escalations"] == []
-    assert body["classes_used"] == ref.classes_used
-    assert body["class_set"] == ref.class_set == "materials"
-    assert body["prior"]["accuracy_m"] == 1.5
+    ours = body["semvps"]
+    assert ours["scorer"] == ref.scorer == "fast" and ours["preset"] == "tiny" and ours["method"] == "combined"
+    assert body["semvps"]["search"]["region"]["radius_m"] == 2.0 and body["semvps"]["search"]["escalations"] == []
+    assert body["semvps"]["classes_used"] == ref.classes_used
+    assert body["semvps"]["class_set"] == ref.class_set == "materials"
+    assert body["semvps"]["prior"]["accuracy_m"] == 1.5
     # and the estimate is where the query was rendered (model-rendered query, tiny search)
-    assert math.hypot(*(np.array(body["pose"]["position_local"][:2]) - truth.position_m[:2])) < 1.0
-    acc = body["accuracy"]
-    assert acc["position"] == acc["horizontal_m"] > 0 and acc["orientation"] == acc["yaw_deg"] > 0
-    assert acc["confidence"] == 0.68
-    assert set(body["timing_s"]) >= {"queue_s", "decode_s", "localize_s", "total_s"}
+    assert math.hypot(*(np.array(body["semvps"]["pose"]["position_local"][:2]) - truth.position_m[:2])) < 1.0
+    acc, detail = body["accuracy"], body["semvps"]["accuracy"]
+    assert set(acc) == {"position", "orientation"}  # the protocol's GeoPoseAccuracy exactly; ours under semvps
+    assert acc["position"] == detail["horizontal_m"] > 0 and acc["orientation"] == detail["yaw_deg"] > 0
+    assert detail["confidence"] == 0.68
+    assert set(body["semvps"]["timing_s"]) >= {"queue_s", "decode_s", "localize_s", "total_s"}
 
 
 def test_geopose_quaternion_is_world_from_camera_in_true_enu(client):
@@ -77,7 +79,7 @@ def test_geopose_quaternion_is_world_from_camera_in_true_enu(client):
     from semvps.service.geopose import matrix_from_quaternion, rot_z
 
     body = client.post("/v1/localize", json=geopose_request()).json()
-    p = body["pose"]
+    p = body["semvps"]["pose"]
     q = body["geopose"]["quaternion"]
     R = matrix_from_quaternion((q["x"], q["y"], q["z"], q["w"]))
     want = rot_z(p["grid_convergence_deg"]) @ world_from_camera_rotation(p["yaw_deg"], p["pitch_deg"], p["roll_deg"])
@@ -97,20 +99,20 @@ def test_multipart_upload_gives_the_same_pose(client):
                           "cx": k.cx, "cy": k.cy, "preset": "tiny", "accuracy_m": 1.5, "visualize": "true"})
     assert r.status_code == 200, r.text
     up = r.json()
-    assert up["pose"]["position_model"] == js["pose"]["position_model"]
-    assert up["pose"]["yaw_deg"] == js["pose"]["yaw_deg"]
+    assert up["semvps"]["pose"]["position_model"] == js["semvps"]["pose"]["position_model"]
+    assert up["semvps"]["pose"]["yaw_deg"] == js["semvps"]["pose"]["yaw_deg"]
     # the visualised result
-    res = client.get(up["result_url"])
+    res = client.get(up["semvps"]["result_url"])
     assert res.status_code == 200, res.text
     d = res.json()
     assert set(d["images"]) == {"query", "candidate", "disagreement"}
     for uri in d["images"].values():
         assert uri.startswith("data:image/png;base64,")
         assert base64.b64decode(uri.split(",", 1)[1])[:8] == b"\x89PNG\r\n\x1a\n"
-    assert len(d["heatmap"]["values"]) == up["positions_evaluated"] == len(d["candidates"]["positions_local"])
-    png = client.get(f"{up['result_url']}/candidate.png")
+    assert len(d["heatmap"]["values"]) == up["semvps"]["positions_evaluated"] == len(d["candidates"]["positions_local"])
+    png = client.get(f"{up['semvps']['result_url']}/candidate.png")
     assert png.status_code == 200 and png.headers["content-type"] == "image/png"
-    assert client.get(f"{up['result_url']}/nope.png").status_code == 404
+    assert client.get(f"{up['semvps']['result_url']}/nope.png").status_code == 404
     assert client.get("/v1/results/0123456789abcdef").status_code == 404
 
 
@@ -125,9 +127,9 @@ def test_orientation_from_gravity_and_heading(client):
     r = client.post("/v1/localize", json=body)
     assert r.status_code == 200, r.text
     ref = client.post("/v1/localize", json=geopose_request()).json()
-    assert r.json()["prior"]["source"] == "gravityReadings + headingReadings"
-    assert r.json()["prior"]["yaw_deg"] == pytest.approx(ref["prior"]["yaw_deg"], abs=1e-9)
-    assert r.json()["pose"]["position_model"] == ref["pose"]["position_model"]
+    assert r.json()["semvps"]["prior"]["source"] == "gravityReadings + headingReadings"
+    assert r.json()["semvps"]["prior"]["yaw_deg"] == pytest.approx(ref["semvps"]["prior"]["yaw_deg"], abs=1e-9)
+    assert r.json()["semvps"]["pose"]["position_model"] == ref["semvps"]["pose"]["position_model"]
 
 
 def test_prior_pose_quaternion_as_orientation_prior(client):
@@ -137,8 +139,9 @@ def test_prior_pose_quaternion_as_orientation_prior(client):
     body["priorPoses"] = [{"geopose": ref["geopose"]}]
     r = client.post("/v1/localize", json=body)
     assert r.status_code == 200, r.text
-    assert r.json()["prior"]["source"] == "priorPoses"
-    assert r.json()["prior"]["yaw_deg"] == pytest.approx(ref["pose"]["yaw_deg"], abs=1e-3)  # convergence at prior vs estimate
+    assert r.json()["semvps"]["prior"]["source"] == "priorPoses"
+    # the grid convergence at the prior vs at the estimate
+    assert r.json()["semvps"]["prior"]["yaw_deg"] == pytest.approx(ref["semvps"]["pose"]["yaw_deg"], abs=1e-3)
 
 
 def test_gray8_raw_ids(client):
@@ -147,7 +150,7 @@ def test_gray8_raw_ids(client):
     body = geopose_request(image=labels.tobytes(), fmt="GRAY8")
     r = client.post("/v1/localize", json=body)
     assert r.status_code == 200, r.text
-    assert r.json()["pose"]["position_model"] == png["pose"]["position_model"]
+    assert r.json()["semvps"]["pose"]["position_model"] == png["semvps"]["pose"]["position_model"]
 
 
 def test_healthz_info_map_docs(client):
@@ -313,7 +316,7 @@ def test_unknown_colours_and_labels_are_422(client):
     err(client.post("/v1/localize", json=geopose_request(image=png_bytes(bad))), 422, "invalid_image")
     # unknown='void' turns them into void and localizes anyway
     r = client.post("/v1/localize", json=geopose_request(image=png_bytes(bad), unknown="void"))
-    assert r.status_code == 200 and r.json()["warnings"]
+    assert r.status_code == 200 and r.json()["semvps"]["warnings"]
 
 
 def test_all_void_query_is_refused_with_the_reason(client):
@@ -328,8 +331,8 @@ def test_scorer_is_what_ran(client):
     for scorer in ("exact", "fast"):
         r = client.post("/v1/localize", json=geopose_request(scorer=scorer))
         assert r.status_code == 200, r.text
-        assert r.json()["scorer"] == scorer
-    assert client.post("/v1/localize", json=geopose_request()).json()["scorer"] == "fast"  # the default
+        assert r.json()["semvps"]["scorer"] == scorer
+    assert client.post("/v1/localize", json=geopose_request()).json()["semvps"]["scorer"] == "fast"  # the default
     err(client.post("/v1/localize", json=geopose_request(scorer="magic")), 422, "scorer_unavailable")
 
 
@@ -370,19 +373,19 @@ def test_depth_when_asked_is_the_models_range_at_the_answer(client):
     from PIL import Image
 
     req = geopose_request()
-    assert client.post("/v1/localize", json=req).json()["depth"] is None
+    assert client.post("/v1/localize", json=req).json()["semvps"]["depth"] is None
     req["depth"] = True
     body = client.post("/v1/localize", json=req).json()
-    d = body["depth"]
+    d = body["semvps"]["depth"]
     mm = np.asarray(Image.open(io.BytesIO(base64.b64decode(d["png_base64"]))))
-    assert mm.dtype == np.uint16 and mm.shape == (d["height"], d["width"]) == tuple(body["working_size_px"][::-1])
+    assert mm.dtype == np.uint16 and mm.shape == (d["height"], d["width"]) == tuple(body["semvps"]["working_size_px"][::-1])
     # independent truth: ray-cast the model at the returned pose with the working camera
     import semvps
     from semvps.frames import Pose
 
     labels, k, truth, latlon, heading = query_case()
-    kw = k.scaled(body["working_size_px"][0] / k.width)
-    p = body["pose"]
+    kw = k.scaled(body["semvps"]["working_size_px"][0] / k.width)
+    p = body["semvps"]["pose"]
     with semvps.Localizer(semvps.load_scene(SCENE)) as loc:
         ref = loc.depth_at(Pose(tuple(p["position_local"]), p["yaw_deg"], p["pitch_deg"], p["roll_deg"]), kw)
     fin = np.isfinite(ref) & (ref < 65.0)

@@ -81,7 +81,13 @@ class LiveServer:
         self.thread.join(30)
 
     def client(self, **kw) -> "httpx.Client":
-        return httpx.Client(base_url=self.url, timeout=kw.pop("timeout", 60.0), **kw)
+        """An httpx client of this server; every 200 GeoPose answer it gets is checked against the
+        protocol's schema (``geopose_protocol.check_answer``)."""
+        from geopose_protocol import check_answer
+
+        hooks = kw.pop("event_hooks", {})
+        hooks = {**hooks, "response": [*hooks.get("response", []), check_answer]}
+        return httpx.Client(base_url=self.url, timeout=kw.pop("timeout", 60.0), event_hooks=hooks, **kw)
 
     def __enter__(self):
         return self.start()

@@ -125,10 +125,10 @@ def test_near_valid_requests_get_no_500(body):
     with s.client() as c:
         r = c.post("/v1/localize", json=body)
     _check(r, repr({k: v for k, v in body.items() if k != "sensorReadings"}))
-    event(f"status {r.status_code} {r.json().get('error', '') if r.status_code >= 400 else r.json()['status']}")
+    event(f"status {r.status_code} {r.json().get('error', '') if r.status_code >= 400 else r.json()['semvps']['status']}")
     if r.status_code == 200:
         b = r.json()
-        assert b["status"] in ("ok", "low_confidence", "failed")
+        assert b["semvps"]["status"] in ("ok", "low_confidence", "failed")
         if b["geopose"] is not None:
             q = b["geopose"]["quaternion"]
             assert abs(q["x"] ** 2 + q["y"] ** 2 + q["z"] ** 2 + q["w"] ** 2 - 1) < 1e-9

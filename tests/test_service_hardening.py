@@ -158,10 +158,10 @@ def test_large_label_image_is_decoded_to_the_working_size():
     with shared_server().client() as c:
         r = c.post("/v1/localize", json=body)
     assert r.status_code == 200, r.text
-    assert r.json()["working_size_px"] == [250, 188]
+    assert r.json()["semvps"]["working_size_px"] == [250, 188]
     lw, kw = to_working_resolution(big, kb, 250)
     ref = direct_localize(lw, kw, latlon, heading)
-    np.testing.assert_allclose(r.json()["pose"]["position_model"], ref.position_model_m, atol=1e-9)
+    np.testing.assert_allclose(r.json()["semvps"]["pose"]["position_model"], ref.position_model_m, atol=1e-9)
 
 
 def test_a_boolean_is_not_a_number():

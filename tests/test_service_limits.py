@@ -94,7 +94,7 @@ def test_graceful_shutdown_finishes_in_flight_requests():
         th.join(60)
         r = out["r"]
         assert r.status_code == 200, r.text
-        assert r.json()["preset"] == "small"
+        assert r.json()["semvps"]["preset"] == "small"
         # uvicorn re-raises the captured SIGTERM once shut down (exit by the signal) or exits 0
         assert proc.wait(30) in (0, -signal.SIGTERM)
         log = proc.stdout.read().decode(errors="replace")

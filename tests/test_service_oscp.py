@@ -12,6 +12,7 @@ import uuid
 import numpy as np
 import pytest
 
+from geopose_protocol import VALIDATED, parse_geopose_resp
 from test_service_common import SCENE, LiveServer, geopose_request, png_bytes, query_case, shared_server
 
 OSCP = "application/vnd.oscp+json; version=2.0"
@@ -65,13 +66,24 @@ def test_reference_client_request_gets_a_pose_within_2_m(shipped_server):
     assert r.headers["content-type"].startswith("application/vnd.oscp+json")
     b = r.json()
     assert b["type"] == "geopose" and b["id"] == body["id"]
-    assert set(b["accuracy"]) >= {"position", "orientation"} and set(b["geopose"]) == {"position", "quaternion"}
-    err = math.hypot(*(np.array(b["pose"]["position_local"][:2]) - truth.position_m[:2]))
-    assert err < 2.0, (err, b["status"], b["reason"])
+    # the protocol's objects exactly (the strict schema checked it already, in the client's hook), ours under semvps
+    assert set(b) == {"id", "timestamp", "type", "geopose", "accuracy", "semvps"}
+    assert set(b["accuracy"]) == {"position", "orientation"} and set(b["geopose"]) == {"position", "quaternion"}
+    # a client written from the README, building each protocol object from the keys it finds, parses it
+    assert VALIDATED["geopose"] >= 1  # the client's hook checked this answer against the protocol's schema
+    resp = parse_geopose_resp(b)
+    assert resp.id == body["id"] and resp.type == "geopose"
+    assert resp.accuracy.position == b["semvps"]["accuracy"]["horizontal_m"] > 0
+    assert resp.accuracy.orientation == b["semvps"]["accuracy"]["yaw_deg"] > 0
+    q = resp.geopose.quaternion
+    assert math.isclose(math.hypot(q.x, q.y, q.z, q.w), 1.0, abs_tol=1e-9)
+    assert (resp.geopose.position.lat, resp.geopose.position.lon) == (b["semvps"]["pose"]["lat"], b["semvps"]["pose"]["lon"])
+    err = math.hypot(*(np.array(b["semvps"]["pose"]["position_local"][:2]) - truth.position_m[:2]))
+    assert err < 2.0, (err, b["semvps"]["status"], b["semvps"]["reason"])
     # accuracy 0.0 = unknown (the paper's 40 m), no orientation = compass-free (the full circle)
-    assert b["prior"]["accuracy_m"] is None and b["prior"]["yaw_deg"] is None
-    assert b["search"]["region"]["compass_free"] is True and b["preset"] == "auto" and b["scorer"] == "fast"
-    assert any("RGBA32" in w and "PNG" in w for w in b["warnings"]), b["warnings"]
+    assert b["semvps"]["prior"]["accuracy_m"] is None and b["semvps"]["prior"]["yaw_deg"] is None
+    assert b["semvps"]["search"]["region"]["compass_free"] is True and b["semvps"]["preset"] == "auto" and b["semvps"]["scorer"] == "fast"
+    assert any("RGBA32" in w and "PNG" in w for w in b["semvps"]["warnings"]), b["semvps"]["warnings"]
 
 
 def test_geopose_alias_and_plain_json():
@@ -81,7 +93,7 @@ def test_geopose_alias_and_plain_json():
         b = c.post("/v1/localize", json=geopose_request())
     assert a.status_code == b.status_code == 200
     assert a.headers["content-type"] == b.headers["content-type"] == "application/json"
-    assert a.json()["pose"]["position_model"] == b.json()["pose"]["position_model"]
+    assert a.json()["semvps"]["pose"]["position_model"] == b.json()["semvps"]["pose"]["position_model"]
 
 
 def test_accuracy_zero_is_unknown_and_stated_accuracy_is_used():
@@ -93,11 +105,11 @@ def test_accuracy_zero_is_unknown_and_stated_accuracy_is_used():
     with s.client() as c:
         r = c.post("/v1/localize", json=body)
         assert r.status_code == 200, r.text
-        assert r.json()["prior"]["accuracy_m"] is None and r.json()["prior"]["yaw_accuracy_deg"] is None
+        assert r.json()["semvps"]["prior"]["accuracy_m"] is None and r.json()["semvps"]["prior"]["yaw_accuracy_deg"] is None
         sr["geolocationReadings"][0]["accuracy"] = 4.0
         sr["orientationReadings"][0]["yawAccuracy"] = 7.0
         r = c.post("/v1/localize", json=body).json()
-        assert r["prior"]["accuracy_m"] == 4.0 and r["prior"]["yaw_accuracy_deg"] == 7.0
+        assert r["semvps"]["prior"]["accuracy_m"] == 4.0 and r["semvps"]["prior"]["yaw_accuracy_deg"] == 7.0
 
 
 def test_no_orientation_is_compass_free():
@@ -108,10 +120,10 @@ def test_no_orientation_is_compass_free():
         r = c.post("/v1/localize", json=body)
     assert r.status_code == 200, r.text
     b = r.json()
-    assert b["prior"]["yaw_deg"] is None and "compass-free" in b["prior"]["source"]
-    assert b["search"]["region"]["yaw_range_deg"] == 180.0
+    assert b["semvps"]["prior"]["yaw_deg"] is None and "compass-free" in b["semvps"]["prior"]["source"]
+    assert b["semvps"]["search"]["region"]["yaw_range_deg"] == 180.0
     labels, k, truth, *_ = query_case()
-    assert math.hypot(*(np.array(b["pose"]["position_local"][:2]) - truth.position_m[:2])) < 1.0
+    assert math.hypot(*(np.array(b["semvps"]["pose"]["position_local"][:2]) - truth.position_m[:2])) < 1.0
 
 
 def test_accelerometer_and_magnetometer_give_the_heading():
@@ -130,9 +142,9 @@ def test_accelerometer_and_magnetometer_give_the_heading():
         sr["magnetometerReadings"] = [{"sensorId": "mag", "x": mag[0], "y": mag[1], "z": mag[2]}]
         with s.client() as c:
             r = c.post("/v1/localize", json=body)
-            want = c.post("/v1/localize", json=ref).json()["prior"]
+            want = c.post("/v1/localize", json=ref).json()["semvps"]["prior"]
         assert r.status_code == 200, r.text
-        p = r.json()["prior"]
+        p = r.json()["semvps"]["prior"]
         assert "magnetometer" in p["source"]
         assert p["yaw_deg"] == pytest.approx(want["yaw_deg"], abs=1e-6)
         assert p["pitch_deg"] == pytest.approx(pitch, abs=1e-6) and p["roll_deg"] == pytest.approx(roll, abs=1e-6)
@@ -176,12 +188,12 @@ def test_image_format_that_disagrees_with_the_bytes_is_sniffed():
         for fmt in ("RGBA32", "JPG", "GRAY8", "unknown"):
             r = c.post("/v1/localize", json=geopose_request(image=png_bytes(labels), fmt=fmt))
             assert r.status_code == 200, (fmt, r.text)
-            assert r.json()["pose"]["position_model"] == ref["pose"]["position_model"]
-            assert any(f"{fmt!r}" in w and "PNG" in w for w in r.json()["warnings"]), r.json()["warnings"]
+            assert r.json()["semvps"]["pose"]["position_model"] == ref["semvps"]["pose"]["position_model"]
+            assert any(f"{fmt!r}" in w and "PNG" in w for w in r.json()["semvps"]["warnings"]), r.json()["semvps"]["warnings"]
         # raw RGBA32 pixels in the palette
         from semvps.classes import MATERIALS
 
         rgba = np.concatenate([MATERIALS.colorize(labels), np.full((*labels.shape, 1), 255, np.uint8)], axis=2)
         r = c.post("/v1/localize", json=geopose_request(image=rgba.tobytes(), fmt="RGBA32"))
         assert r.status_code == 200, r.text
-        assert r.json()["pose"]["position_model"] == ref["pose"]["position_model"]
+        assert r.json()["semvps"]["pose"]["position_model"] == ref["semvps"]["pose"]["position_model"]

@@ -162,7 +162,7 @@ def _request(preset="small", ages_s=(1.0, 2.0), gnss_accuracy_m=15.0, poses=True
 
 def _error_m(body) -> float:
     truth = _case()[2]
-    return float(np.hypot(*(np.array(body["pose"]["position_local"][:2]) - truth.position_m[:2])))
+    return float(np.hypot(*(np.array(body["semvps"]["pose"]["position_local"][:2]) - truth.position_m[:2])))
 
 
 @pytest.fixture(scope="module")
@@ -178,17 +178,17 @@ def test_prior_poses_beat_a_gnss_reading_25_m_off(client):
     with_ = client.post("/v1/localize", json=_request())
     assert without.status_code == 200 and with_.status_code == 200, (without.text, with_.text)
     w, p = without.json(), with_.json()
-    assert w["prior"]["position_source"] == "gnss" and w["prior"]["motion"] is None
-    assert p["prior"]["position_source"] == "priorPoses", p["warnings"]
-    assert any("constant-velocity prediction" in s for s in p["warnings"])
+    assert w["semvps"]["prior"]["position_source"] == "gnss" and w["semvps"]["prior"]["motion"] is None
+    assert p["semvps"]["prior"]["position_source"] == "priorPoses", p["semvps"]["warnings"]
+    assert any("constant-velocity prediction" in s for s in p["semvps"]["warnings"])
     # the search centre is the constant-velocity extrapolation 2 p(-1 s) - p(-2 s) of the poses
     past = _case()[6]
-    assert np.array(p["prior"]["position_local"][:2]) == pytest.approx(2 * past[0] - past[1], abs=0.02)
-    m = p["prior"]["motion"]["prediction"]
+    assert np.array(p["semvps"]["prior"]["position_local"][:2]) == pytest.approx(2 * past[0] - past[1], abs=0.02)
+    m = p["semvps"]["prior"]["motion"]["prediction"]
     assert m["n_poses"] == 2 and math.hypot(*m["velocity_mps"]) == pytest.approx(math.hypot(1.4, 0.5 / 1.0), abs=0.01)
-    assert p["prior"]["accuracy_m"] == pytest.approx(m["accuracy_m"]) and p["prior"]["accuracy_m"] < 15.0
-    assert _error_m(p) < 1.5, p["pose"]
-    assert _error_m(w) > 10.0, w["pose"]  # the 6 m search around the GNSS reading cannot reach the walker
+    assert p["semvps"]["prior"]["accuracy_m"] == pytest.approx(m["accuracy_m"]) and p["semvps"]["prior"]["accuracy_m"] < 15.0
+    assert _error_m(p) < 1.5, p["semvps"]["pose"]
+    assert _error_m(w) > 10.0, w["semvps"]["pose"]  # the 6 m search around the GNSS reading cannot reach the walker
 
 
 def test_stale_or_inconsistent_prior_poses_are_ignored(client):
@@ -197,14 +197,14 @@ def test_stale_or_inconsistent_prior_poses_are_ignored(client):
         r = client.post("/v1/localize", json=body)
         assert r.status_code == 200, r.text
         b = r.json()
-        assert b["prior"]["position_source"] == "gnss"
-        assert any(why in s and "the GNSS prior centres the search" in s for s in b["warnings"]), b["warnings"]
-        assert b["prior"]["motion"]["source"] == "gnss"
+        assert b["semvps"]["prior"]["position_source"] == "gnss"
+        assert any(why in s and "the GNSS prior centres the search" in s for s in b["semvps"]["warnings"]), b["semvps"]["warnings"]
+        assert b["semvps"]["prior"]["motion"]["source"] == "gnss"
         if gnss_local is None:
-            gnss_local = b["prior"]["position_local"]
-        assert b["prior"]["position_local"] == pytest.approx(gnss_local)
+            gnss_local = b["semvps"]["prior"]["position_local"]
+        assert b["semvps"]["prior"]["position_local"] == pytest.approx(gnss_local)
     ref = client.post("/v1/localize", json=_request("tiny", poses=False)).json()
-    assert ref["prior"]["position_local"] == pytest.approx(gnss_local)
+    assert ref["semvps"]["prior"]["position_local"] == pytest.approx(gnss_local)
 
 
 def test_untimed_prior_poses_are_no_motion_prior(client):
@@ -212,8 +212,8 @@ def test_untimed_prior_poses_are_no_motion_prior(client):
     for p in body["priorPoses"]:
         del p["timestamp"]
     b = client.post("/v1/localize", json=body).json()
-    assert b["prior"]["position_source"] == "gnss"
-    assert any("carry no timestamp" in s for s in b["warnings"]), b["warnings"]
+    assert b["semvps"]["prior"]["position_source"] == "gnss"
+    assert any("carry no timestamp" in s for s in b["semvps"]["warnings"]), b["semvps"]["warnings"]
 
 
 @pytest.mark.parametrize("edit, field", [

@@ -31,7 +31,7 @@ def test_photo_is_segmented_then_localized(tmp_path):
         r = c.post("/v1/localize", json=geopose_request(image=buf.getvalue(), fmt="JPG", image_kind="photo"))
         assert r.status_code == 200, r.text
         b = r.json()
-        assert b["status"] in ("ok", "low_confidence") and b["geopose"] is not None
+        assert b["semvps"]["status"] in ("ok", "low_confidence") and b["geopose"] is not None
         # a PNG photo works too
         buf2 = io.BytesIO()
         Image.fromarray(photo).save(buf2, format="PNG")

@@ -40,8 +40,8 @@ def test_a_walk_is_tracked_and_smoothed(server):
             r = c.post(f"/v1/sessions/{sid}/frames", json=_frame(i, labels, k, latlon, heading, float(i), odom), headers=KA)
             assert r.status_code == 200, r.text
             b = r.json()
-            assert b["session"]["frames"] == i + 1 and b["t_s"] == float(i)
-            f = b["filtered"]
+            assert b["semvps"]["session"]["frames"] == i + 1 and b["semvps"]["t_s"] == float(i)
+            f = b["semvps"]["filtered"]
             assert f is not None and f["source"] == "filter"
             assert math.hypot(*(np.array(f["position_local"][:2]) - truth.position_m[:2])) < 1.5, (i, f)
         # another key: as unknown as a missing id
@@ -105,6 +105,6 @@ def test_a_steady_walk_without_odometry_does_not_lag(server):
             b["sensorReadings"]["geolocationReadings"][0]["accuracy"] = 10.0  # a phone's GNSS in a street
             r = c.post(f"/v1/sessions/{sid}/frames", json=b, headers=KA)
             assert r.status_code == 200, r.text
-            errs.append(math.hypot(*(np.array(r.json()["filtered"]["position_local"][:2]) - truth.position_m[:2])))
+            errs.append(math.hypot(*(np.array(r.json()["semvps"]["filtered"]["position_local"][:2]) - truth.position_m[:2])))
         c.delete(f"/v1/sessions/{sid}", headers=KA)
     assert max(errs[2:]) < 1.0, errs

@@ -18,8 +18,10 @@ import numpy as np
 from ..frames import wrap_deg
 from . import geopose as gp
 
-__all__ = ["HEIGHT_DATUM", "ResultStore", "response", "visualize"]
+__all__ = ["HEIGHT_DATUM", "SEMVPS_KEY", "ResultStore", "extras", "protocol_response", "response", "visualize"]
 
+#: the one key of ours beside the protocol's objects in a GeoPose response
+SEMVPS_KEY = "semvps"
 HEIGHT_DATUM = "the model's vertical datum (heights pass through unchanged; usually orthometric, not the WGS84 ellipsoid)"
 
 
@@ -72,7 +74,7 @@ def _depth_json(depth_m: np.ndarray | None) -> dict | None:
 
 
 def response(engine, prep, res, timing: dict[str, float]) -> dict:
-    """The GeoPose response (a dict shaped as schemas.GeoPoseResponse)."""
+    """The GeoPose response (a dict shaped as schemas.GeoPoseResponse): :func:`protocol_response`."""
     pose = res.pose
     conv = engine.geo.grid_convergence_deg(pose.position_m) if engine.geo is not None else None
     q, q_gl = gp.geopose_quaternions(pose.world_from_camera, conv or 0.0)
@@ -93,14 +95,10 @@ def response(engine, prep, res, timing: dict[str, float]) -> dict:
     pr = prep.prior_pose
     rep = res.search_report.to_json() if getattr(res, "search_report", None) is not None else None
     search = None if rep is None else {"region": rep["region"], "escalations": rep["escalations"], "levels": rep["levels"]}
-    return {
-        "id": prep.request_id,
-        "timestamp": int(time.time() * 1000),
-        "type": "geopose",
-        "geopose": geopose,
-        "accuracy": {"position": acc["horizontal_m"], "orientation": acc["yaw_deg"], **acc},
+    extras = {
         "status": res.status,
         "reason": res.reason,
+        "accuracy": acc,
         "scores": {k: float(s[k]) for k in ("dice", "jaccard", "bf", "likelihood")},
         "disagreement": float(res.disagreement),
         "candidates_evaluated": int(res.candidates_evaluated),
@@ -141,6 +139,29 @@ def response(engine, prep, res, timing: dict[str, float]) -> dict:
         "result_id": None,
         "result_url": None,
     }
+    return protocol_response(prep.request_id, geopose, acc["horizontal_m"], acc["yaw_deg"], extras)
+
+
+def protocol_response(request_id: str, geopose: dict | None, position_m: float, orientation_deg: float,
+                      extras: dict) -> dict:
+    """The OSCP ``GeoPoseResp``: exactly the protocol's keys (``id``, ``timestamp`` in ms, ``type``,
+    ``geopose`` {position {lat, lon, h}, quaternion {x, y, z, w}}, ``accuracy`` {position, orientation})
+    and one key of ours beside them, ``semvps``, holding everything else (status, the detailed
+    accuracy, scores, search, timing, pose detail, prior, warnings). ``geopose`` is null when no pose
+    was found (status ``failed``, or a scene without CRS)."""
+    return {
+        "id": request_id,
+        "timestamp": int(time.time() * 1000),
+        "type": "geopose",
+        "geopose": geopose,
+        "accuracy": {"position": float(position_m), "orientation": float(orientation_deg)},
+        SEMVPS_KEY: extras,
+    }
+
+
+def extras(answer: dict) -> dict:
+    """Our part of a GeoPose response (``answer["semvps"]``): status, scores, pose detail, ..."""
+    return answer[SEMVPS_KEY]
 
 
 def visualize(engine, prep, res, response: dict) -> str:

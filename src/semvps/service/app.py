@@ -493,12 +493,12 @@ def create_app(
                 learner.submit(prep, res)  # learning (off by default): queued, never waited for
                 if prep.visualize:
                     rid = engine.visualize(prep, res, out)
-                    out["result_id"] = rid
-                    out["result_url"] = f"/v1/results/{rid}"
-                    out["timing_s"]["visualize_s"] = time.perf_counter() - t1
+                    out["semvps"]["result_id"] = rid
+                    out["semvps"]["result_url"] = f"/v1/results/{rid}"
+                    out["semvps"]["timing_s"]["visualize_s"] = time.perf_counter() - t1
             finally:
                 engine.release(prep)
-            out["timing_s"]["total_s"] = time.perf_counter() - t_arrive
+            out["semvps"]["timing_s"]["total_s"] = time.perf_counter() - t_arrive
             return out
 
         return _negotiate(request, await _run(request, job, req))

@@ -228,8 +228,13 @@ class GeoPose(_Out):
 
 
 class Accuracy(_Out):
+    """OSCP ``GeoPoseAccuracy``: exactly the protocol's two keys."""
+
     position: float = Field(description="OSCP: metres (here the 68th-percentile horizontal radius)")
     orientation: float = Field(description="OSCP: degrees (here the 68th-percentile yaw accuracy)")
+
+
+class AccuracyDetail(_Out):
     horizontal_m: float
     yaw_deg: float
     confidence: float
@@ -275,12 +280,9 @@ class Prior(_Out):
     motion: Optional[dict] = Field(None, description="the priorPoses' prediction and why it was (not) used")
 
 
-class GeoPoseResponse(_Out):
-    id: str
-    timestamp: int = Field(description="milliseconds since the Unix epoch")
-    type: Literal["geopose"] = "geopose"
-    geopose: Optional[GeoPose] = Field(description="null when status is failed or the scene has no CRS")
-    accuracy: Accuracy
+class Extras(_Out):
+    """Ours, beside the protocol's objects: ``semvps`` in a GeoPose response."""
+
     status: Literal["ok", "low_confidence", "failed"]
     reason: str
     scores: Scores
@@ -298,9 +300,21 @@ class GeoPoseResponse(_Out):
     timing_s: dict[str, float]
     pose: PoseDetail
     prior: Prior
+    accuracy: AccuracyDetail
     warnings: list[str]
     result_id: Optional[str] = None
     result_url: Optional[str] = None
+
+
+class GeoPoseResponse(_Out):
+    """OSCP ``GeoPoseResp``: the protocol's keys exactly, plus ours under ``semvps``."""
+
+    id: str
+    timestamp: int = Field(description="milliseconds since the Unix epoch")
+    type: Literal["geopose"] = "geopose"
+    geopose: Optional[GeoPose] = Field(description="null when semvps.status is failed or the scene has no CRS")
+    accuracy: Accuracy
+    semvps: Extras
 
 
 class ErrorResponse(_Out):
@@ -433,11 +447,15 @@ class TrackPose(_Out):
     source: str
 
 
-class SessionFrameResponse(GeoPoseResponse):
+class SessionFrameExtras(Extras):
     session: SessionInfo
     t_s: float
     filtered: Optional[TrackPose] = Field(description="the filtered pose at this frame (null when no frame matched yet)")
     prior_from: str = Field(description="gnss | prediction: where this frame's search was centred")
+
+
+class SessionFrameResponse(GeoPoseResponse):
+    semvps: SessionFrameExtras
 
 
 class TrackFrame(_Out):

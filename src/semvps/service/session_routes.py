@@ -95,8 +95,8 @@ def register(app, *, engine, sessions, learner, run, negotiate, auth: list, erro
             finally:
                 s.lock.release()
             sessions.touch(s)
-            out.update(session=s.info(), t_s=float(body.t_s), filtered=_track_pose(est), prior_from=prior_from)
-            out["timing_s"]["total_s"] = time.perf_counter() - t_arrive
+            out["semvps"].update(session=s.info(), t_s=float(body.t_s), filtered=_track_pose(est), prior_from=prior_from)
+            out["semvps"]["timing_s"]["total_s"] = time.perf_counter() - t_arrive
             return out
 
         return negotiate(request, await run(request, job, body))

@@ -201,6 +201,8 @@
   }
 
   // --- result table ----------------------------------------------------------------------------
+  // a GeoPose response is the protocol's objects plus ours under "semvps": the viewer reads ours (with the geopose)
+  function ours(answer) { return { ...answer.semvps, geopose: answer.geopose }; }
   function fmt(v, d) { return v === null || v === undefined ? "—" : Number(v).toFixed(d); }
   function showResult(r) {
     const p = r.pose, q = r.geopose ? r.geopose.quaternion : null, a = r.accuracy, t = r.timing_s;
@@ -255,8 +257,9 @@
     setStatus("Localizing…");
     try {
       const r = await fetch("/v1/localize/upload", { method: "POST", body: fd, headers: headers() });
-      const body = await r.json().catch(() => ({ message: `HTTP ${r.status}` }));
-      if (!r.ok) throw new Error(`${r.status} ${body.error || ""}: ${body.message || ""}`);
+      const answer = await r.json().catch(() => ({ message: `HTTP ${r.status}` }));
+      if (!r.ok) throw new Error(`${r.status} ${answer.error || ""}: ${answer.message || ""}`);
+      const body = ours(answer);
       const res = await getJSON(body.result_url);
       state.result = res;
       showImage("img-query", res.images.query);
@@ -481,7 +484,7 @@
         setSessionStatus(`Frame ${f.n + 1} (t ${t_s} s)…`);
         let b;
         try {
-          b = await sessionFetch(`/v1/sessions/${s.id}/frames`, { method: "POST", body: JSON.stringify(frameBody(await fileBase64(file), file, t_s, f.n)) });
+          b = ours(await sessionFetch(`/v1/sessions/${s.id}/frames`, { method: "POST", body: JSON.stringify(frameBody(await fileBase64(file), file, t_s, f.n)) }));
         } catch (err) {
           // an error replaces the previous result: the last frame's table goes, the frame is listed as refused
           f.status = "error"; f.error = String(err.message || err);
