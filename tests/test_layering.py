@@ -6,7 +6,7 @@ Layers, lowest first (a module may import its own layer or a lower one):
 * core: classes, frames, camera, geo, errors, io, metrics, likelihood, projection
 * L1:   citymodel, render, search, db, query, priors,
         rectify, segment, uncertainty, viz
-* L2:   api, localize, track, update (the engine; ``api`` holds the public ``Localizer``)
+* L2:   api, localize, pipeline, track, update (the engine; ``api`` holds the public ``Localizer``)
 * L3:   cli, service, evaluate, demo, __main__ (front ends)
 
 Two more rules: the front ends stand on the engine, not on one another (only the command
@@ -32,7 +32,7 @@ PACKAGE = "semvps"
 LAYERS: dict[str, set[str]] = {
     "core": {"classes", "frames", "camera", "geo", "errors", "io", "metrics", "likelihood", "projection"},
     "L1": {"citymodel", "classcompat", "render", "search", "db", "query", "priors", "rectify", "segment", "uncertainty", "viz"},
-    "L2": {"api", "localize", "track", "update"},
+    "L2": {"api", "localize", "pipeline", "track", "update"},
     "L3": {"cli", "service", "evaluate", "demo", "__main__"},
 }
 RANK = {name: i for i, layer in enumerate(LAYERS) for name in LAYERS[layer]}

@@ -4,9 +4,17 @@ import pytest
 from semvps.camera import Intrinsics
 from semvps.citymodel import synthetic
 from semvps.frames import Pose
-from semvps.localize import LocalizeError, localize
+from semvps.api import Config, Localizer
+from semvps.localize import LocalizeError
 from semvps.render import RayCaster
 from semvps.search.candidates import SearchPreset, make_candidates
+
+
+def localize(rc, query, k, prior, preset, *, scorer="fast", refine=True):
+    """One search of exactly ``preset`` around ``prior`` through the public engine (no escalation)."""
+    loc = Localizer(rc.scene, caster=rc)  # not closed: the caster is the fixture's
+    cfg = Config(name="t", region=preset, scorer=scorer, refine=refine, escalate=False)
+    return loc.localize((query, k), prior, cfg, search_region=(prior, preset))
 
 
 @pytest.fixture(scope="module")
@@ -16,8 +24,8 @@ def street():
         yield city, rc
 
 
-@pytest.mark.parametrize("scorer, render", [("exact", "panorama"), ("exact", "direct"), ("fast", "panorama")])
-def test_query_from_model_at_grid_pose_is_found_exactly(street, scorer, render):
+@pytest.mark.parametrize("scorer", ["exact", "fast"])
+def test_query_from_model_at_grid_pose_is_found_exactly(street, scorer):
     """A query rendered from the model itself at a candidate pose: the exact search returns that pose."""
     city, rc = street
     rng = np.random.default_rng(5)
@@ -31,7 +39,7 @@ def test_query_from_model_at_grid_pose_is_found_exactly(street, scorer, render):
         truth = cands.pose(3, 5)
         work = k.scaled(0.25)
         query = rc.perspective(truth, k).labels
-        res = localize(rc, query, k, prior, preset, render=render, scorer=scorer, refine=False)
+        res = localize(rc, query, k, prior, preset, scorer=scorer, refine=False)
         assert res.pose.position_m == pytest.approx(truth.position_m)
         assert res.pose.yaw_deg == pytest.approx(truth.yaw_deg)
         # the query is rendered at 1000x750 and matched at 250x188 (nearest downsampling), so not exactly 1
@@ -46,11 +54,11 @@ def test_localize_rejects_bad_input(street):
     prior = Pose((0.0, 0.0, 1.5))
     preset = SearchPreset("t", 2.0, 1.0, 2.0, 2.0)
     with pytest.raises(LocalizeError, match="query is 100x150 px but the camera is 200x150"):
-        localize(rc, np.zeros((150, 100), np.uint8), k, prior, preset)
-    with pytest.raises(LocalizeError, match=r"labels \[7\] not in class set"):
+        localize(rc, np.ones((150, 100), np.uint8), k, prior, preset)
+    with pytest.raises(ValueError, match=r"\[7\] not in class set"):
         localize(rc, np.full((150, 200), 7, np.uint8), k, prior, preset)
     with pytest.raises(LocalizeError, match="outside the scene"):
-        localize(rc, np.zeros((150, 200), np.uint8), k, Pose((1e5, 0.0, 1.5)), preset)
+        localize(rc, np.ones((150, 200), np.uint8), k, Pose((1e5, 0.0, 1.5)), preset)
 
 
 def test_refinement_moves_an_off_grid_truth_closer(street):

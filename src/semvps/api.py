@@ -14,10 +14,9 @@ others give for the same inputs.
 
 from __future__ import annotations
 
-import math
 import threading
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -26,15 +25,21 @@ import numpy as np
 from .camera import Intrinsics
 from .classes import VOID
 from .citymodel.scene import Scene
-from .frames import Pose, wrap_deg
-from .geo import GeoFrame
-from .likelihood import LikelihoodParams, params_for_class_set
-from .localize import METHOD_NAMES, LocalizationResult, LocalizeError, check_prior, localize as search_and_score
+from .frames import Pose
+from .likelihood import params_for_class_set
+from .localize import LocalizationResult, LocalizeError
+from .pipeline import basins as stage_refine
+from .pipeline import judge as stage_judge
+from .pipeline import plan as stage_plan
+from .pipeline import search as stage_search
+from .pipeline.config import CONFIGS, DEFAULT_CONFIG, Config, Prior, get_config, scene_geo  # noqa: F401 (public names)
+from .pipeline.plan import auto_preset, region_and_preset  # noqa: F401 (used by the evaluation)
+from .pipeline.prior_density import prior_density
 from .query import Query
 from .render import RayCaster
-from .search import region as rg
-from .search.candidates import PRESETS, CandidateSet, SearchPreset, get_preset, make_candidates
+from .search.candidates import CandidateSet, SearchPreset
 from .search.panoramas import MappedPanoramas
+from .uncertainty import DEFAULT_TEMPERATURE
 
 __all__ = ["load_scene", "load_query", "Prior", "Config", "CONFIGS", "DEFAULT_CONFIG", "Localizer", "scene_geo", "choose_class_set",
            "scene_in_class_set", "query_in_class_set"]
@@ -43,11 +48,6 @@ Progress = Callable[[int, int], None]
 
 
 # ----------------------------------------------------------------------------- scenes and queries
-
-
-def scene_geo(scene: Scene) -> GeoFrame | None:
-    """The scene's local frame <-> model CRS <-> WGS84, or None for a scene without a CRS."""
-    return GeoFrame(scene.crs, tuple(float(v) for v in scene.origin_m)) if scene.crs else None
 
 
 def load_scene(spec: str | Path | list, crs: str | None = None, *, lod: str | None = None,
@@ -150,186 +150,8 @@ def _labels_in_class_set(labels: np.ndarray, producible, src, dst) -> tuple[np.n
     return lut[labels], None if producible is None else tuple(sorted({int(lut[i]) for i in producible} - {VOID}))
 
 
-# ----------------------------------------------------------------------------- prior
-
-
-@dataclass(frozen=True)
-class Prior:
-    """The phone's GNSS/IMU prior.
-
-    Position: ``position_model`` (E, N[, U]) in the model CRS, or ``latlon`` (lat, lon[, h])
-    in WGS84 (h in the model's vertical datum).  ``yaw_deg`` is the heading of the optical
-    axis clockwise from grid north (None: no compass, the full circle is searched);
-    pitch/roll from gravity.  ``accuracy_m`` is the stated 68 % horizontal radius
-    (``Location.getAccuracy()``), ``yaw_accuracy_deg`` the 68 % compass half-width
-    (``getBearingAccuracyDegrees()``); None = not stated.
-    """
-
-    position_model: tuple[float, ...] | None = None
-    yaw_deg: float | None = None
-    pitch_deg: float = 0.0
-    roll_deg: float = 0.0
-    accuracy_m: float | None = None
-    yaw_accuracy_deg: float | None = None
-    latlon: tuple[float, ...] | None = None
-    #: stated 68 % vertical accuracy of the prior's altitude (m; GST's sigma_alt, GeoPose
-    #: ``altitudeAccuracy``); with an altitude it puts the cameras at that altitude
-    altitude_accuracy_m: float | None = None
-
-    def __post_init__(self) -> None:
-        if (self.position_model is None) == (self.latlon is None):
-            raise LocalizeError("Prior needs exactly one of position_model=(E, N[, U]) or latlon=(lat, lon[, h])")
-        name, v = ("position_model", self.position_model) if self.latlon is None else ("latlon", self.latlon)
-        try:
-            vals = [float(x) for x in v]
-        except (TypeError, ValueError):
-            raise LocalizeError(f"Prior.{name} must be 2 or 3 numbers, got {v!r}") from None
-        if not 2 <= len(vals) <= 3 or not all(math.isfinite(x) for x in vals):
-            raise LocalizeError(f"Prior.{name} must be 2 or 3 finite numbers, got {v!r}")
-        if self.latlon is not None and not (-90 <= vals[0] <= 90 and -180 <= vals[1] <= 180):
-            raise LocalizeError(f"Prior.latlon {v!r}: latitude must be in [-90, 90] and longitude in [-180, 180]")
-        for k, lo, hi in (("yaw_deg", -360, 360), ("pitch_deg", -90, 90), ("roll_deg", -360, 360)):
-            a = getattr(self, k)
-            if a is None and k == "yaw_deg":
-                continue
-            if not (isinstance(a, (int, float)) and math.isfinite(a) and lo <= a <= hi):
-                raise LocalizeError(f"Prior.{k} = {a!r}: must be a finite angle in [{lo}, {hi}] degrees")
-        rg.check_accuracy(self.accuracy_m, "Prior.accuracy_m", max_value=rg.MAX_ACCURACY_M, unit="m")
-        rg.check_accuracy(self.yaw_accuracy_deg, "Prior.yaw_accuracy_deg", max_value=1e6, unit="deg")
-        rg.check_accuracy(self.altitude_accuracy_m, "Prior.altitude_accuracy_m", max_value=rg.MAX_ACCURACY_M, unit="m")
-
-    @property
-    def has_height(self) -> bool:
-        return len(self.position_model if self.latlon is None else self.latlon) == 3
-
-    def pose(self, scene: Scene, geo: GeoFrame | None = None) -> Pose:
-        """The prior as a local-frame Pose (yaw 0 when there is no compass; height: the given
-        one, else the scene origin's — the search puts cameras on the ground anyway)."""
-        if self.latlon is not None:
-            geo = geo or scene_geo(scene)
-            if geo is None:
-                raise LocalizeError(f"a latlon prior needs a scene with a CRS; scene {scene.name!r} has none (give its CRS)")
-            p = geo.local_from_latlon(*self.latlon[:2], self.latlon[2] if len(self.latlon) > 2 else None)
-        else:
-            v = [float(x) for x in self.position_model]
-            p = scene.to_local(np.array([v[0], v[1], v[2] if len(v) > 2 else scene.origin_m[2]]))
-        return Pose(tuple(float(x) for x in p), float(self.yaw_deg or 0.0), float(self.pitch_deg), float(self.roll_deg))
-
-
-# ----------------------------------------------------------------------------- configuration
-
-
-@dataclass(frozen=True)
-class Config:
-    """Everything one localization run needs besides the scene, query and prior.
-
-    ``region``: ``"auto"`` (the disc and yaw range from the prior's stated accuracies,
-    :mod:`semvps.search.region`) or a fixed preset name (``paper-imu``, ``paper-full``,
-    ``demo``, ``small``, ``tiny``).  ``method``: what the search ranks by (``combined`` =
-    eq. 20; ``dice`` / ``jaccard`` / ``bf`` one metric; ``skyline`` sky vs non-sky [21]).
-    ``escalate``: search once more over the next ring and the full yaw circle when the
-    answer lies on the region's rim or is not trusted.
-    """
-
-    name: str = "auto"
-    region: str | SearchPreset = "auto"  # "auto", a preset name, or a SearchPreset of one's own
-    spacing_m: float = 1.0  # grid spacing of the auto region (the paper's)
-    yaw_step_deg: float = 1.0
-    scorer: str = "fast"
-    method: str = "combined"
-    schedule: object | None = None  # a semvps.search.fast.FastSchedule (None: the default cascade)
-    top_k: int = 16
-    backend: str = "numpy"
-    refine: bool = True
-    escalate: bool = True
-    params: LikelihoodParams | None = None  # None: the class set's Table I (semvps.likelihood.params_for_class_set)
-    temperature: float | None = None
-    working_width_px: int | None = 250
-    bf_threshold_px: float | None = None
-    pano_res_deg: float = 0.25
-    depth: bool = False  # also render the model's range image at the answer (result.depth_m)
-    #: match only on classes both the model and the query can produce (semvps.classcompat):
-    #: a facade material the model lacks merges into its facade class, foliage it lacks is void
-    class_compat: bool = True
-    #: ``ok`` only when the 68 % radius is at most this (m); above it the answer is ``low_confidence``
-    ok_max_accuracy_m: float = 5.0
-    #: camera height above the ground (m) where the prior states no altitude with an accuracy
-    camera_height_m: float = 1.5
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.region, SearchPreset) and self.region != "auto" and self.region not in PRESETS:
-            raise LocalizeError(f"config {self.name!r}: region {self.region!r} is not 'auto' nor a preset ({', '.join(PRESETS)})")
-        if self.scorer not in ("fast", "exact"):
-            raise LocalizeError(f"config {self.name!r}: scorer must be 'fast' or 'exact', got {self.scorer!r}")
-        if self.method not in METHOD_NAMES:
-            raise LocalizeError(f"config {self.name!r}: method must be one of {', '.join(METHOD_NAMES)}, got {self.method!r}")
-        if not (self.spacing_m > 0 and self.yaw_step_deg > 0 and self.pano_res_deg > 0):
-            raise LocalizeError(f"config {self.name!r}: spacing_m, yaw_step_deg and pano_res_deg must be > 0")
-        if int(self.top_k) < 1:
-            raise LocalizeError(f"config {self.name!r}: top_k must be >= 1, got {self.top_k}")
-        if self.working_width_px is not None and int(self.working_width_px) < 16:
-            raise LocalizeError(f"config {self.name!r}: working_width_px must be >= 16 or None, got {self.working_width_px}")
-
-    def with_(self, **kw) -> "Config":
-        return replace(self, **kw)
-
-    def to_json(self) -> dict:
-        d = asdict(self)
-        d["params"] = "Table I of the class set" if self.params is None else getattr(self.params, "source", str(self.params))
-        d["schedule"] = None if self.schedule is None else repr(self.schedule)
-        if isinstance(self.region, SearchPreset):
-            d["region"] = asdict(self.region) | {"name": str(self.region.name)}
-        return d
-
-
-DEFAULT_CONFIG = Config()
-#: Named configurations.  ``auto`` is the one default of the CLI, the Python API, the service
-#: and ``semvps evaluate``; ``paper-imu`` is the paper's fixed space (40 m / 1 m, ±30° / 1°,
-#: pitch/roll/altitude from the IMU); the baselines rank the same search by one metric or
-#: by sky / non-sky.
-CONFIGS: dict[str, Config] = {
-    "auto": DEFAULT_CONFIG,
-    "paper-imu": Config(name="paper-imu", region="paper-imu", escalate=False),
-    "paper-full": Config(name="paper-full", region="paper-full", escalate=False),
-    "demo": Config(name="demo", region="demo", escalate=False),
-    "small": Config(name="small", region="small", escalate=False),
-    "tiny": Config(name="tiny", region="tiny", escalate=False),
-    "exact": Config(name="exact", scorer="exact", region="small", escalate=False),
-    "dice": Config(name="dice", method="dice"),
-    "jaccard": Config(name="jaccard", method="jaccard"),
-    "bf": Config(name="bf", method="bf"),
-    "skyline": Config(name="skyline", method="skyline", refine=False),
-}
-
-
-def get_config(name: str | Config | None) -> Config:
-    if name is None:
-        return DEFAULT_CONFIG
-    if isinstance(name, Config):
-        return name
-    if isinstance(name, SearchPreset):  # a search space of one's own, searched as given
-        return Config(name=str(name.name), region=name, escalate=False)
-    try:
-        return CONFIGS[str(name)]
-    except KeyError:
-        raise LocalizeError(f"unknown configuration {name!r} (known: {', '.join(CONFIGS)})") from None
-
-
-def auto_preset(region: rg.Region, config: Config) -> SearchPreset:
-    """The grid of an ``auto`` region: ``config.spacing_m`` / ``yaw_step_deg``, camera on the
-    ground (+1.5 m: a phone's GNSS height is worse than the terrain model's)."""
-    return SearchPreset("auto", region.radius_m, config.spacing_m, region.yaw_range_deg, config.yaw_step_deg)
-
-
-def region_and_preset(prior: Prior, config: Config) -> tuple[rg.Region, SearchPreset]:
-    if config.region == "auto":
-        region = rg.region_from_accuracy(prior.accuracy_m, prior.yaw_accuracy_deg, compass_free=prior.yaw_deg is None,
-                                         names=("Prior.accuracy_m", "Prior.yaw_accuracy_deg"))
-        return region, auto_preset(region, config)
-    p = config.region if isinstance(config.region, SearchPreset) else get_preset(config.region)
-    if prior.yaw_deg is None:  # no compass: a fixed preset still searches the full circle
-        p = p.with_(yaw_range_deg=180.0)
-    return rg.Region(p.radius_m, p.yaw_range_deg, f"preset {p.name}"), p
+# ----------------------------------------------------------------------------- prior and configuration
+# (defined in semvps.pipeline.config, the engine's inputs; re-exported here as the public names)
 
 
 # ----------------------------------------------------------------------------- the engine
@@ -408,20 +230,11 @@ class Localizer:
         return prior if isinstance(prior, Pose) else prior.pose(self.scene, self.geo)
 
     def candidates(self, prior_pose: Pose, preset: SearchPreset) -> CandidateSet:
-        check_prior(prior_pose, self.scene, margin_m=preset.radius_m)
-        if self.db is not None:
-            from .db import candidates_from_db
+        """The candidate poses of a region around a local prior pose (the plan stage's)."""
+        from .search.region import Region
 
-            c = candidates_from_db(self.db, prior_pose, preset)
-        else:
-            c = make_candidates(self.caster, prior_pose, preset)
-        if len(c.positions_m) == 0:
-            n_nodes = int(c.n_dropped)
-            where = "in the panorama DB" if self.db is not None else "in the model"
-            raise LocalizeError(
-                f"no free camera position within {preset.radius_m:g} m of the prior ({n_nodes} grid nodes at "
-                f"{preset.spacing_m:g} m tried {where}: all inside buildings, under roofs, at walls or off the model)")
-        return c
+        plan = stage_plan.Plan(prior_pose, Region(preset.radius_m, preset.yaw_range_deg, str(preset.name)), preset, False)
+        return stage_plan.plan_candidates(self.caster, self.db, plan)
 
     # -- the one localization path ----------------------------------------------------------
     def localize(self, query: Query | tuple, prior: Prior | Pose, config: Config | str | None = None, *,
@@ -431,56 +244,59 @@ class Localizer:
         around a prior.  The CLI, the service, the evaluation, the demo and the sequence filter
         call this.  ``search_region=(centre, preset)`` searches that region instead of the one
         the prior's accuracies give, without escalation (a filter's predicted region);
-        ``refine`` overrides the configuration's."""
+        ``refine`` overrides the configuration's.
+
+        The stages (:mod:`semvps.pipeline`): *plan* (prior -> region -> candidates),
+        *search* (the cascade, ranked by the log posterior), *refine* (the distinct basins
+        refined below the grid, the pick) and *judge* (posterior, accuracy, status); then,
+        when the answer is on the region's rim or not trusted, once more over the next ring.
+        """
         cfg = get_config(config)
         t0 = time.perf_counter()
         labels, k = (query.labels, query.intrinsics) if hasattr(query, "labels") else query
         if isinstance(prior, Pose):  # internal callers with a local-frame prior
             prior = Prior(position_model=tuple(self.scene.to_model(np.asarray(prior.position_m))), yaw_deg=prior.yaw_deg,
                           pitch_deg=prior.pitch_deg, roll_deg=prior.roll_deg, accuracy_m=prior_accuracy_m)
-        pose = self.prior_pose(prior)
-        if search_region is not None:
-            pose, preset = search_region
-            region = rg.Region(preset.radius_m, preset.yaw_range_deg, f"given region {preset.name}")
-            cfg = cfg.with_(escalate=False)
-        else:
-            region, preset = region_and_preset(prior, cfg)
         if refine is not None:
             cfg = cfg.with_(refine=bool(refine))
-        if preset.altitude == "prior" and not prior.has_height:
-            raise LocalizeError(f"configuration {cfg.name!r} (preset {preset.name}) takes the camera height from the "
-                                "prior: give its height (U or h)")
-        report = SearchReport(region.to_json())
+        plan = stage_plan.make_plan(prior, self.prior_pose(prior), cfg, search_region)
+        if np.asarray(labels).ndim == 2 and np.asarray(labels).dtype == np.uint8:
+            stage_search.check_query_image(labels, k)
         labels, caster, panoramas, resolution = self._resolve_classes(np.asarray(labels), cfg,
                                                                       getattr(query, "producible_classes", None),
                                                                       getattr(query, "class_set", None))
-        res = self._search(labels, k, pose, preset, cfg, prior, progress, caster, panoramas)
-        report.levels = _level_stats(res.search)
-        if cfg.escalate:
-            why = self._escalation_reason(res, pose, preset)
-            if why and (region.radius_m < rg.MAX_RADIUS_M or region.yaw_range_deg < 180.0):
-                bigger = rg.escalated(region)
-                p2 = auto_preset(bigger, cfg) if cfg.region == "auto" else preset.with_(radius_m=bigger.radius_m, yaw_range_deg=180.0)
-                try:
-                    res2 = self._search(labels, k, pose, p2, cfg, prior, progress, caster, panoramas)
-                except LocalizeError:
-                    res2 = None
-                taken = res2 is not None and res2.scores["likelihood"] > res.scores["likelihood"]
-                report.escalations.append({"reason": why, "radius_m": bigger.radius_m, "yaw_range_deg": bigger.yaw_range_deg,
-                                           "likelihood_before": res.scores["likelihood"],
-                                           "likelihood_after": None if res2 is None else res2.scores["likelihood"],
-                                           "taken": bool(taken)})
-                if taken:
-                    res, region, preset = res2, bigger, p2
-                    report.region = bigger.to_json()
-                    report.levels = _level_stats(res.search)
+        q, kw = stage_search.working_query(caster, labels, k, cfg.working_width_px)
+        density = prior_density(plan.prior_pose, prior.accuracy_m, prior.yaw_accuracy_deg, has_compass=prior.yaw_deg is not None,
+                                floor=cfg.prior_floor)
+        res = self._run(q, kw, plan, cfg, density, progress, caster, panoramas)
+        report = SearchReport(plan.region.to_json(), levels=_level_stats(res.search))
+        why = stage_plan.escalation_reason(res.grid_pose or res.pose, res.status, res.reason, plan) if plan.escalate else ""
+        bigger = stage_plan.escalated_plan(plan, cfg) if why else None
+        if bigger is not None:
+            try:
+                res2 = self._run(q, kw, bigger, cfg, density, progress, caster, panoramas)
+            except LocalizeError:
+                res2 = None
+            key = "log_posterior" if cfg.pick == "posterior" else "likelihood"
+            taken = res2 is not None and res2.scores[key] > res.scores[key]
+            report.escalations.append({"reason": why, "radius_m": bigger.region.radius_m,
+                                       "yaw_range_deg": bigger.region.yaw_range_deg, "compared_by": key,
+                                       "likelihood_before": res.scores["likelihood"],
+                                       "likelihood_after": None if res2 is None else res2.scores["likelihood"],
+                                       "log_posterior_before": res.scores["log_posterior"],
+                                       "log_posterior_after": None if res2 is None else res2.scores["log_posterior"],
+                                       "taken": bool(taken)})
+            if taken:
+                res, plan = res2, bigger
+                report.region = bigger.region.to_json()
+                report.levels = _level_stats(res.search)
         res.search_report = report
         if resolution is not None:
             res.classes_used = list(resolution.classes_used)
             res.warnings = list(resolution.warnings)
         res.class_set = self.scene.class_set.name
-        res.preset = cfg.name if cfg.region == "auto" else str(preset.name)
-        res.region_radius_m = float(region.radius_m)
+        res.preset = cfg.name if cfg.region == "auto" else str(plan.preset.name)
+        res.region_radius_m = float(plan.region.radius_m)
         if cfg.depth:
             res.depth_m = self.depth_at(res.pose, k)
         res.timing_s["total_s"] = time.perf_counter() - t0
@@ -520,33 +336,28 @@ class Localizer:
         panoramas = None if self.db is None else MappedPanoramas(self.db, r.model_mapping)
         return r.apply(labels), caster, panoramas, r
 
-    def _search(self, labels, k, pose: Pose, preset: SearchPreset, cfg: Config, prior: Prior, progress,
-                caster: RayCaster, panoramas) -> LocalizationResult:
-        cands = self.candidates(pose, preset)
+    def _run(self, q: np.ndarray, k: Intrinsics, plan: stage_plan.Plan, cfg: Config, density, progress,
+             caster: RayCaster, panoramas) -> LocalizationResult:
+        """One search of a plan: candidates, search, refine and pick, judge."""
+        t0 = time.perf_counter()
+        cands = stage_plan.plan_candidates(caster, self.db if panoramas is not None else None, plan)
+        t_cand = time.perf_counter() - t0
+        preset = plan.preset
         schedule = cfg.schedule
         if schedule is None and cfg.scorer == "fast":
             from .search.fast import schedule_for_region
 
             schedule = schedule_for_region(preset.radius_m, preset.spacing_m, preset.yaw_range_deg, preset.yaw_step_deg)
-        return search_and_score(
-            caster, labels, k, pose, preset, geo=self.geo, working_width_px=cfg.working_width_px,
-            bf_threshold_px=cfg.bf_threshold_px, params=cfg.params or params_for_class_set(self.scene.class_set),
-            pano_res_deg=cfg.pano_res_deg, progress=progress,
-            scorer=cfg.scorer, refine=cfg.refine, panoramas=panoramas, candidates=cands, prior_accuracy_m=prior.accuracy_m,
-            temperature=cfg.temperature, top_k=cfg.top_k, schedule=schedule, backend=cfg.backend, method=cfg.method)
-
-    @staticmethod
-    def _escalation_reason(res: LocalizationResult, prior_pose: Pose, preset: SearchPreset) -> str:
-        """Why the answer is not to be trusted as it stands ('' when it is)."""
-        g = res.grid_pose or res.pose
-        d = math.hypot(g.position_m[0] - prior_pose.position_m[0], g.position_m[1] - prior_pose.position_m[1])
-        reasons = []
-        if d >= preset.radius_m - 1.5 * preset.spacing_m:
-            reasons.append(f"best position on the rim ({d:.1f} m of {preset.radius_m:g} m)")
-        if preset.yaw_range_deg < 180.0:
-            dy = abs(float(wrap_deg(g.yaw_deg - prior_pose.yaw_deg)))
-            if dy >= preset.yaw_range_deg - 1.5 * preset.yaw_step_deg:
-                reasons.append(f"best yaw at the edge of the range ({dy:.0f}° of ±{preset.yaw_range_deg:g}°)")
-        if res.status == "low_confidence":
-            reasons.append(res.reason)
-        return "; ".join(reasons)
+        beta = float(cfg.pick_temperature)
+        rank_prior = None
+        if cfg.pick == "posterior":
+            rank_prior = (density.log_position(cands.positions_m), density.log_yaw(cands.rotations()[:, 0]), beta)
+        st = stage_search.run_search(
+            caster, q, k, cands, scorer=cfg.scorer, method=cfg.method,
+            params=cfg.params or params_for_class_set(self.scene.class_set), panoramas=panoramas,
+            bf_threshold_px=cfg.bf_threshold_px, pano_res_deg=cfg.pano_res_deg, top_k=cfg.top_k, schedule=schedule,
+            backend=cfg.backend, progress=progress, rank_prior=rank_prior, candidates_s=t_cand)
+        chosen = stage_refine.refine_and_pick(caster, st, rule=cfg.pick, n_basins=cfg.basins, density=density, beta=beta,
+                                              refine=cfg.refine, bf_threshold_px=cfg.bf_threshold_px)
+        return stage_judge.judge(caster, st, chosen, density, temperature=cfg.temperature or DEFAULT_TEMPERATURE, ok_max_accuracy_m=cfg.ok_max_accuracy_m,
+                                 geo=self.geo, preset_name=str(preset.name), scorer=cfg.scorer)

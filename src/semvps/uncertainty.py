@@ -159,12 +159,16 @@ def posterior(
     spacing_m: float = 1.0,
     yaw_step_deg: float | None = None,
     log_likelihood: bool = False,
+    log_prior_position: np.ndarray | None = None,
+    log_prior_rotation: np.ndarray | None = None,
 ) -> Posterior:
     """``post ∝ likelihood**temperature × N(xy | prior_xy, prior_sigma²)`` over ``(P, NR)`` candidates.
 
     ``likelihood`` holds eq. 20 values (or their logarithms with ``log_likelihood=True``);
     ``yaw_deg`` the yaw of each of the NR rotation indices.  Without ``prior_sigma_m`` the
-    position prior is flat.
+    position prior is flat.  ``log_prior_position`` (P,) and ``log_prior_rotation`` (NR,)
+    add any other prior's log density (the engine's heavy-tailed GNSS and compass,
+    :mod:`semvps.pipeline.prior_density`).
     """
     L = np.asarray(likelihood, dtype=np.float64)
     pos = np.asarray(positions_m, dtype=np.float64).reshape(-1, np.asarray(positions_m).shape[-1])
@@ -187,6 +191,10 @@ def posterior(
             raise ValueError(f"prior_sigma_m must be > 0, got {prior_sigma_m!r}")
         d2 = ((pos[:, :2] - np.asarray(prior_xy_m, dtype=float)[:2]) ** 2).sum(axis=1)
         logp = logp - 0.5 * d2[:, None] / s**2
+    if log_prior_position is not None:
+        logp = logp + np.asarray(log_prior_position, dtype=np.float64).reshape(-1)[:, None]
+    if log_prior_rotation is not None:
+        logp = logp + np.asarray(log_prior_rotation, dtype=np.float64).reshape(-1)[None, :]
     logp = np.where(np.isfinite(logp), logp, -np.inf)
     m = logp.max()
     if not np.isfinite(m):

@@ -49,6 +49,8 @@ class Method:
 
 METHODS: dict[str, Method] = {m.name: m for m in (
     Method("combined", "VPS combined (eq. 20)", ("dice", "jaccard", "bf")),
+    Method("paper-likelihood", "combined, the paper's pick (likelihood argmax)", ("dice", "jaccard", "bf"),
+           config="paper-likelihood"),
     Method("paper-imu", "combined, paper's fixed space (40 m, ±30°)", ("dice", "jaccard", "bf"), config="paper-imu"),
     Method("optimistic", "combined, stated accuracy 2x too optimistic", ("dice", "jaccard", "bf"), accuracy_scale=0.5),
     Method("dice", "Dice only", ("dice",), config="dice"),
@@ -58,7 +60,7 @@ METHODS: dict[str, Method] = {m.name: m for m in (
     Method("gnss", "GNSS/IMU prior (NMEA)", None),
 )}
 ALL_METHODS: tuple[str, ...] = tuple(METHODS)
-VPS_METHODS: tuple[str, ...] = ("combined", "paper-imu", "optimistic", "dice", "jaccard", "bf", "skyline")
+VPS_METHODS: tuple[str, ...] = ("combined", "paper-likelihood", "paper-imu", "optimistic", "dice", "jaccard", "bf", "skyline")
 
 
 def check_methods(methods) -> tuple[str, ...]:

@@ -151,6 +151,8 @@ def method_config(m, base):
     if m.config == "paper-imu":
         return CONFIGS["paper-imu"].with_(params=base.params, temperature=base.temperature, scorer=base.scorer,
                                           working_width_px=base.working_width_px, pano_res_deg=base.pano_res_deg)
+    if m.config == "paper-likelihood":
+        return base.with_(name=f"{base.name}+paper-likelihood", pick="likelihood", basins=1)
     if m.skyline:
         return base.with_(name=f"{base.name}+skyline", method="skyline", refine=False)
     if m.metrics is not None and len(m.metrics) == 1:

@@ -48,6 +48,7 @@ def fast_search(
     n_threads: int | None = None,
     caster=None,
     progress: Progress | None = None,
+    rank_prior: tuple[np.ndarray, np.ndarray, float] | None = None,
 ) -> FastSearchResult:
     """The search of :func:`~semvps.search.exact.exact_search`, fast (see the module docs).
 
@@ -67,20 +68,28 @@ def fast_search(
     ``timing_s``: ``query_s``, ``level<i>_s``, ``exact_s``, ``fill_s`` (excluding the time
     spent in the panorama provider), ``panoramas_s`` (in the provider: rendering or reading),
     ``search_s`` (= ``total_s`` - ``panoramas_s``) and ``total_s`` (wall).
+
+    ``rank_prior = (log_prior_position (P,), log_prior_rotation (NR,), beta)``: each level
+    keeps (and the exact re-ranking takes) its hypotheses by the log posterior
+    ``beta * log L + log_prior_position + log_prior_rotation`` instead of by ``L`` (the
+    ``auto`` pick, :mod:`semvps.pipeline.judge`); the stored values stay likelihoods and
+    ``best_*`` stays the exact likelihood's argmax among the re-ranked candidates.
     """
     be = get_backend(backend)
     if n_threads is None:
         n_threads = min(8, os.cpu_count() or 1)
     if be.name != "numpy":
         return _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg, roll_deg, bf_threshold_px,
-                            params, top_k, coarse_to_fine, pano_res_deg, schedule, be, 1, caster, progress)
+                            params, top_k, coarse_to_fine, pano_res_deg, schedule, be, 1, caster, progress, rank_prior)
     with limit_blas_threads(1):
         return _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg, roll_deg, bf_threshold_px,
-                            params, top_k, coarse_to_fine, pano_res_deg, schedule, be, int(n_threads), caster, progress)
+                            params, top_k, coarse_to_fine, pano_res_deg, schedule, be, int(n_threads), caster, progress,
+                            rank_prior)
 
 
 def _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg, roll_deg, bf_threshold_px,
-                 params, top_k, coarse_to_fine, pano_res_deg, schedule, be, n_threads, caster, progress) -> FastSearchResult:
+                 params, top_k, coarse_to_fine, pano_res_deg, schedule, be, n_threads, caster, progress,
+                 rank_prior=None) -> FastSearchResult:
     t_start = time.perf_counter()
     q = _check_inputs(query, intrinsics, n_classes)
     n_classes = int(n_classes)
@@ -125,6 +134,13 @@ def _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg,
         """eq. 20 for a level; without BF, the product of the Dice and Jaccard CDFs."""
         return likelihood(sc, params) if with_bf else likelihood(sc, params, ("dice", "jaccard"))
 
+    def rank(p_, r_, l_):
+        """What hypotheses are kept by: the likelihood, or the log posterior with ``rank_prior``."""
+        if rank_prior is None:
+            return l_
+        lp_pos, lp_rot, beta = rank_prior
+        return float(beta) * np.log(np.clip(l_, 1e-300, None)) + lp_pos[p_] + lp_rot[r_]
+
     ij = np.asarray(candidates.grid_ij)
     results = []  # per level: (pos, rot, scores, likelihood)
     first = None  # the first level's sub-grid, for filling never-scored candidates
@@ -151,7 +167,8 @@ def _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg,
             first = (pos0, yaw0, tps)
             info = {**info, "positions": int(len(pos0)), "yaws": int(len(yaw0))}
         else:
-            pp, pr, _, pl = results[-1]
+            pp, pr, _, pl_lik = results[-1]
+            pl = rank(pp, pr, pl_lik)
             m_of = pr // S_.TP
             key = pp.astype(np.int64) * S_.Y + m_of
             order = np.argsort(-pl, kind="stable")
@@ -189,7 +206,7 @@ def _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg,
 
     # exact re-ranking of the top-K fast candidates
     t0, f0 = time.perf_counter(), S_.panorama_s
-    top = _top_unique(lp, lr, ll, NR, int(top_k))
+    top = _top_unique(lp, lr, rank(lp, lr, ll), NR, int(top_k))
     ex_scores, ex_lik = _exact_rerank(S_, top, NR, H_e, W_e, bf_threshold_px, params)
     n_top = len(top)
     if coarse_to_fine and sch.polish_radius_steps > 0 and sch.polish_rounds > 0:

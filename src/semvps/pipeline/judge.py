@@ -1,0 +1,66 @@
+"""Stage 4, *judge*: the posterior over the candidates, the accuracy of the picked pose, and
+the status an app reads.
+
+The posterior is the tempered likelihood times the prior's density
+(:mod:`semvps.pipeline.prior_density`), normalised over the candidates
+(:func:`semvps.uncertainty.posterior`); the 68 % radius is taken around the picked
+(refined) pose, and the status follows :func:`semvps.uncertainty.status_rule`: ``ok`` only
+for a unimodal posterior, a match that agrees with the query and a 68 % radius of at most
+``Config.ok_max_accuracy_m``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..classes import VOID, to_skyline
+from ..geo import GeoFrame
+from ..localize import LOW_CONFIDENCE_DISAGREEMENT, LocalizationResult
+from ..render import RayCaster
+from ..uncertainty import Posterior, Uncertainty, estimate_uncertainty, posterior
+from .basins import Pick
+from .prior_density import PriorDensity
+from .search import SearchStage
+
+__all__ = ["search_posterior", "judge"]
+
+
+def search_posterior(stage: SearchStage, density: PriorDensity, temperature: float) -> Posterior:
+    """The posterior over a search's candidates: ``L ** beta x GNSS x compass``."""
+    res = stage.result
+    c = res.candidates
+    rots = c.rotations()
+    dy = np.unique(np.round(c.yaw_deg, 9))
+    step = float(np.min(np.abs(np.diff(dy)))) if len(dy) > 1 else 0.0
+    return posterior(res.likelihood, c.positions_m, rots[:, 0], temperature=temperature, grid_ij=c.grid_ij,
+                     spacing_m=c.spacing_m, yaw_step_deg=step, log_prior_position=density.log_position(c.positions_m),
+                     log_prior_rotation=density.log_yaw(rots[:, 0]))
+
+
+def judge(caster: RayCaster, stage: SearchStage, chosen: Pick, density: PriorDensity, *, temperature: float,
+          ok_max_accuracy_m: float, geo: GeoFrame | None, preset_name: str, scorer: str) -> LocalizationResult:
+    """The :class:`~semvps.localize.LocalizationResult` of a picked pose."""
+    scene = caster.scene
+    best = chosen.best
+    q, k = stage.query, stage.intrinsics
+    img = caster.perspective(best.pose, k).labels
+    if stage.method == "skyline":
+        img = to_skyline(img)
+    valid = (q != VOID) & (img != VOID)
+    disagreement = float((q[valid] != img[valid]).mean()) if valid.any() else 1.0
+    post = search_posterior(stage, density, temperature)
+    unc: Uncertainty = estimate_uncertainty(post, best.pose.position_m[:2], disagreement=disagreement,
+                                            valid_pixels=int(valid.sum()), disagreement_threshold=LOW_CONFIDENCE_DISAGREEMENT,
+                                            ok_max_accuracy_m=ok_max_accuracy_m)
+    s = best.scores
+    res = stage.result
+    timing = {**stage.timing_s, "refine_s": chosen.refine_s}
+    return LocalizationResult(
+        pose=best.pose, position_model_m=scene.to_model(np.asarray(best.pose.position_m)),
+        latlon_h=geo.latlon_from_local(best.pose.position_m) if geo is not None else None, crs=scene.crs,
+        scores={"dice": float(s[0]), "jaccard": float(s[1]), "bf": float(s[2]), "likelihood": float(best.likelihood),
+                "log_posterior": float(best.log_posterior)},
+        status=unc.status, reason=unc.reason, disagreement=disagreement,
+        candidates_evaluated=int(res.candidates.n_candidates), search=res, timing_s=timing, preset=preset_name,
+        query_labels=stage.query_labels, intrinsics=k, best_labels=img, scorer=scorer, grid_pose=best.grid_pose,
+        uncertainty=unc, method=stage.method, pick=chosen.rule, basins=[b.to_json() for b in chosen.basins])

@@ -1,0 +1,114 @@
+"""Stage 1, *plan*: the prior -> the search region -> the candidate poses.
+
+The region is the ``auto`` disc and yaw range from the prior's stated accuracies
+(:mod:`semvps.search.region`) or a fixed preset; the candidates are the free grid nodes
+of the disc (:func:`semvps.search.candidates.make_candidates`) or a panorama DB's
+positions there (:func:`semvps.db.candidates_from_db`).  :func:`escalation_reason` and
+:func:`escalated_plan` give the next ring when an answer is on the rim or not trusted.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from ..frames import Pose, wrap_deg
+from ..localize import LocalizeError, check_prior
+from ..render import RayCaster
+from ..search import region as rg
+from ..search.candidates import CandidateSet, SearchPreset, get_preset, make_candidates
+from .config import Config, Prior
+
+__all__ = ["Plan", "auto_preset", "region_and_preset", "make_plan", "plan_candidates", "escalation_reason", "escalated_plan"]
+
+
+@dataclass(frozen=True)
+class Plan:
+    """Where to search: the prior as a local pose, the region and its grid, and why."""
+
+    prior_pose: Pose
+    region: rg.Region
+    preset: SearchPreset
+    escalate: bool  # whether a second, bigger search may follow
+
+
+def auto_preset(region: rg.Region, config: Config) -> SearchPreset:
+    """The grid of an ``auto`` region: ``config.spacing_m`` / ``yaw_step_deg``, camera on the
+    ground + ``config.camera_height_m``."""
+    return SearchPreset("auto", region.radius_m, config.spacing_m, region.yaw_range_deg, config.yaw_step_deg,
+                        height_above_ground_m=float(config.camera_height_m))
+
+
+def region_and_preset(prior: Prior, config: Config) -> tuple[rg.Region, SearchPreset]:
+    if config.region == "auto":
+        region = rg.region_from_accuracy(prior.accuracy_m, prior.yaw_accuracy_deg, compass_free=prior.yaw_deg is None,
+                                         names=("Prior.accuracy_m", "Prior.yaw_accuracy_deg"))
+        return region, auto_preset(region, config)
+    p = config.region if isinstance(config.region, SearchPreset) else get_preset(config.region)
+    if prior.yaw_deg is None:  # no compass: a fixed preset still searches the full circle
+        p = p.with_(yaw_range_deg=180.0)
+    return rg.Region(p.radius_m, p.yaw_range_deg, f"preset {p.name}"), p
+
+
+def make_plan(prior: Prior, prior_pose: Pose, config: Config,
+              search_region: tuple[Pose, SearchPreset] | None = None) -> Plan:
+    """The plan of a prior (``search_region=(centre, preset)``: that region, not escalated)."""
+    if search_region is not None:
+        pose, preset = search_region
+        return Plan(pose, rg.Region(preset.radius_m, preset.yaw_range_deg, f"given region {preset.name}"), preset, False)
+    region, preset = region_and_preset(prior, config)
+    if preset.altitude == "prior" and not prior.has_height:
+        raise LocalizeError(f"configuration {config.name!r} (preset {preset.name}) takes the camera height from the "
+                            "prior: give its height (U or h)")
+    return Plan(prior_pose, region, preset, bool(config.escalate))
+
+
+def plan_candidates(caster: RayCaster, db, plan: Plan) -> CandidateSet:
+    """The candidate poses of a plan: the model's free grid nodes, or the DB's positions."""
+    prior_pose, preset = plan.prior_pose, plan.preset
+    check_prior(prior_pose, caster.scene, margin_m=preset.radius_m)
+    if db is not None:
+        from ..db import candidates_from_db
+
+        c = candidates_from_db(db, prior_pose, preset)
+    else:
+        c = make_candidates(caster, prior_pose, preset)
+    if len(c.positions_m) == 0:
+        where = "in the panorama DB" if db is not None else "in the model"
+        raise LocalizeError(
+            f"no free camera position within {preset.radius_m:g} m of the prior ({int(c.n_dropped)} grid nodes at "
+            f"{preset.spacing_m:g} m tried {where}: all inside buildings, under roofs, at walls or off the model)")
+    return c
+
+
+def escalation_reason(grid_pose: Pose, status: str, reason: str, plan: Plan) -> str:
+    """Why an answer is not to be trusted as it stands ('' when it is): the best grid pose on
+    the rim of the disc or of the yaw range, or a low-confidence match (a wide 68 % radius
+    alone does not escalate: a bigger region cannot narrow it)."""
+    prior_pose, preset = plan.prior_pose, plan.preset
+    d = math.hypot(grid_pose.position_m[0] - prior_pose.position_m[0], grid_pose.position_m[1] - prior_pose.position_m[1])
+    reasons = []
+    if d >= preset.radius_m - 1.5 * preset.spacing_m:
+        reasons.append(f"best position on the rim ({d:.1f} m of {preset.radius_m:g} m)")
+    if preset.yaw_range_deg < 180.0:
+        dy = abs(float(wrap_deg(grid_pose.yaw_deg - prior_pose.yaw_deg)))
+        if dy >= preset.yaw_range_deg - 1.5 * preset.yaw_step_deg:
+            reasons.append(f"best yaw at the edge of the range ({dy:.0f}° of ±{preset.yaw_range_deg:g}°)")
+    if status == "low_confidence":
+        match_reasons = [r for r in reason.split("; ") if r and "68 % radius" not in r]
+        reasons.extend(match_reasons)
+    return "; ".join(reasons)
+
+
+def escalated_plan(plan: Plan, config: Config) -> Plan | None:
+    """The next ring (:func:`semvps.search.region.escalated`), or None when the region is
+    already the largest (150 m and the full circle)."""
+    region = plan.region
+    if not (region.radius_m < rg.MAX_RADIUS_M or region.yaw_range_deg < 180.0):
+        return None
+    bigger = rg.escalated(region)
+    if config.region == "auto":
+        preset = auto_preset(bigger, config)
+    else:
+        preset = plan.preset.with_(radius_m=bigger.radius_m, yaw_range_deg=180.0)
+    return Plan(plan.prior_pose, bigger, preset, False)
