@@ -17,13 +17,11 @@
 from __future__ import annotations
 
 import json
-import shutil
 import threading
 import time
 import uuid
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -33,6 +31,7 @@ from ..geo import GeoFrame, model_to_lonlat
 from ..render import RayCaster
 from ..search.candidates import free_space, ground_below
 from . import layout as L
+from . import store as S
 from .area import Area
 from .layout import DatabaseError
 
@@ -225,11 +224,19 @@ class _Spec:
                      int(meta["panorama"]["width_px"]), bool(meta["depth"]["stored"]), tuple(meta["checksums"]["columns"]))
 
 
-def _open_arrays(path: str, spec: _Spec, mode: str = "r+") -> dict:
+def _open_arrays(where, spec: _Spec, mode: str = "r+") -> dict:
     import zarr
 
+    store = S.open_store(S.location(where), read_only=False)
     keys = [k for k, _ in spec.levels] + (["depth/0"] if spec.depth else []) + ["checksums"]
-    return {k: zarr.open_array(store=str(path), path=k, mode=mode) for k in keys}
+    return {k: zarr.open_array(store=store, path=k, mode=mode) for k in keys}
+
+
+def _positions(where) -> np.ndarray:
+    import zarr
+
+    store = S.open_store(S.location(where), read_only=False)
+    return np.asarray(zarr.open_array(store=store, path="positions_local", mode="r")[:])
 
 
 def _render_unit(caster: RayCaster, arrs: dict, spec: _Spec, positions: np.ndarray, u: int) -> int:
@@ -318,14 +325,11 @@ def _dask_render_units(path: str, build_id: str, scene: Scene, scene_sha: str, u
     with _WORKER_LOCK:
         st = _WORKER_STORES.get((path, build_id))
         if st is None:
-            meta = L.read_root_attrs(Path(path))
+            meta = S.read_root_attrs(S.location(path))
             if meta is None or meta.get("build_id") != build_id:
                 raise DatabaseError(f"the DB at {path} is not the one being built (build id changed); is the path shared by all workers?")
             spec = _Spec.from_meta(meta)
-            import zarr
-
-            pos = np.asarray(zarr.open_array(store=path, path="positions_local", mode="r")[:])
-            st = (spec, _open_arrays(path, spec), pos)
+            st = (spec, _open_arrays(path, spec), _positions(path))
             _WORKER_STORES.clear()
             _WORKER_STORES[(path, build_id)] = st
         caster = _WORKER_CASTERS.get(scene_sha)
@@ -385,33 +389,20 @@ def _scene_and_caster(scene_or_caster) -> tuple[Scene, RayCaster, bool]:
     raise DatabaseError(f"build_database needs a Scene or a RayCaster, got {type(scene_or_caster).__name__}")
 
 
-def _discard(path: Path) -> None:
-    """Remove a DB: rename it out of the way first (atomic), then delete, so a kill never leaves half a DB at ``path``."""
-    tmp = path.with_name(f".{path.name}.discard-{uuid.uuid4().hex[:8]}")
-    path.rename(tmp)
-    shutil.rmtree(tmp, ignore_errors=True)
-
-
-def _prepare_out(out: Path, overwrite: bool) -> dict | None:
-    """Existing metadata (None for a new DB); the folder exists and is writable afterwards."""
-    if out.exists() and not out.is_dir():
+def _prepare_out(out: S.Location, overwrite: bool) -> dict | None:
+    """Existing metadata (None for a new DB); the folder (prefix) is writable afterwards."""
+    if out.is_local and out.local_path.exists() and not out.local_path.is_dir():
         raise DatabaseError(f"--out {out} exists and is not a folder (a DB is a .zarr folder)")
     meta = None
-    if out.is_dir():
-        meta = L.read_root_attrs(out)
-        if meta is None and any(out.iterdir()):
+    if S.exists(out):
+        meta = S.read_root_attrs(out)
+        if meta is None and not S.is_empty(out):
             raise DatabaseError(f"{out} exists and is not a semvps panorama DB: "
                                 "refusing to write into it (even with overwrite); choose another --out")
         if meta is not None and overwrite:
-            _discard(out)
+            S.discard(out)
             meta = None
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / f".semvps-write-probe-{uuid.uuid4().hex[:8]}"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as e:
-        raise DatabaseError(f"cannot write the DB at {out}: {e.strerror or e}") from None
+    S.make_writable(out)
     return meta
 
 
@@ -431,10 +422,10 @@ def _fingerprint_diff(old: dict, new: dict) -> list[str]:
     return diffs
 
 
-def _init_store(out: Path, plan: GridPlan, fp: dict, meta: dict, spec: _Spec, levels: list, labels_level: int) -> None:
+def _init_store(out: S.Location, plan: GridPlan, fp: dict, meta: dict, spec: _Spec, levels: list, labels_level: int) -> None:
     import zarr
 
-    g = zarr.open_group(store=str(out), mode="w")
+    g = zarr.open_group(store=S.open_store(out, read_only=False), mode="w")
     g.attrs.put({L.ATTRS_KEY: {"format": L.FORMAT, "format_version": L.FORMAT_VERSION, "status": L.STATUS_INITIALIZING,
                                "build_id": meta["build_id"], "fingerprint": fp}})
     n, c = spec.n_positions, spec.chunk
@@ -526,7 +517,7 @@ def build_database(
         area = Area.coerce(area, frame)
         if out is None:
             raise DatabaseError("out: give the DB folder (e.g. city.zarr)")
-        out = Path(out).absolute()
+        out = S.location(out)
         models = L.model_file_records(model_files)
         sha = L.scene_sha256(scene)
         fp = {
@@ -549,20 +540,21 @@ def build_database(
                 raise DatabaseError(f"the DB at {out} was built with different settings or model: " + "; ".join(diffs)
                                     + ". Pass overwrite=True (--overwrite) to rebuild it, or choose another --out")
             if meta.get("status") == L.STATUS_COMPLETE:
-                nbytes = L.dir_bytes(out)
+                nbytes = S.total_bytes(out)
                 n = int(meta["n_positions"])
                 if progress:
                     progress(n, n)
                 return DBBuildReport(str(out), L.STATUS_COMPLETE, n, int(meta["grid"]["n_grid_nodes"]), meta["grid"]["excluded"],
                                      0, n, time.perf_counter() - t_start, 0.0, nbytes, nbytes / max(1, n), meta["levels"],
                                      "none (already complete)", False, True, [])
-            if meta.get("status") != L.STATUS_BUILDING:  # killed while initializing: nothing rendered yet
-                _discard(out)
-                out.mkdir(parents=True)
+            if meta.get("status") != L.STATUS_BUILDING:  # killed while initializing (or discarding): nothing to keep
+                S.discard(out)
+                S.make_writable(out)
                 meta = None
             else:
                 resumed = True
-                L.remove_partials(out)
+                if out.is_local:  # object stores have no partial objects: a PUT is whole or absent
+                    L.remove_partials(out.local_path)
         if meta is None:
             plan = plan_grid(caster, area, s, h, c, backface_test)
             n = len(plan.positions_local)
@@ -601,8 +593,8 @@ def build_database(
             spec = _Spec.from_meta(meta)
         import zarr
 
-        positions = np.asarray(zarr.open_array(store=str(out), path="positions_local", mode="r")[:])
-        arrs = _open_arrays(str(out), spec)
+        positions = _positions(out)
+        arrs = _open_arrays(out, spec)
         todo = incomplete_units(arrs["checksums"], spec)
         n_total = spec.n_positions
         already = n_total - int(sum(_unit_size(spec, int(u)) for u in todo))
@@ -624,16 +616,17 @@ def build_database(
             if scheduler is None:
                 _run_local(caster, arrs, spec, positions, todo, int(n_workers), on_done)
             else:
-                where = _run_dask(scene, sha, str(out), meta["build_id"], spec, todo, scheduler.strip(), int(n_workers), on_done)
+                where = _run_dask(scene, sha, out.url, meta["build_id"], spec, todo, scheduler.strip(), int(n_workers), on_done)
         t_render = time.perf_counter() - t_render
         left = incomplete_units(arrs["checksums"], spec)
         if len(left):
             raise DatabaseError(f"the build of {out} ended with {len(left)} of {spec.n_units} chunks unfinished "
                                 f"(first: {left[:5].tolist()}); run it again to resume")
-        nbytes = L.dir_bytes(out)
+        nbytes = S.total_bytes(out)
         meta = dict(meta, status=L.STATUS_COMPLETE, completed_utc=L.utc_now(), bytes_on_disk=nbytes,
                     bytes_per_position=nbytes / max(1, n_total))
-        zarr.open_group(store=str(out), mode="r+").attrs.put({L.ATTRS_KEY: meta})
+        # the completion marker, written last: every chunk and checksum is in the store before it
+        zarr.open_group(store=S.open_store(out, read_only=False), mode="r+").attrs.put({L.ATTRS_KEY: meta})
         n_new = n_total - already
         return DBBuildReport(str(out), L.STATUS_COMPLETE, n_total, int(meta["grid"]["n_grid_nodes"]), meta["grid"]["excluded"],
                              n_new, already, time.perf_counter() - t_start, n_new / t_render if t_render > 0 and n_new else 0.0,

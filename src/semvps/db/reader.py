@@ -12,6 +12,7 @@ from ..classes import ClassSet
 from ..frames import Pose, wrap_deg
 from ..geo import GeoFrame
 from . import layout as L
+from . import store as S
 from .layout import DatabaseError
 
 #: Decoded chunks kept in memory by default (bytes).
@@ -31,10 +32,19 @@ class PanoramaDB:
     LRU cache of ``cache_bytes``. Thread-safe.
     """
 
-    def __init__(self, path: str | Path, meta: dict, cache_bytes: int = DEFAULT_CACHE_BYTES):
-        self.path = Path(path)
+    def __init__(self, path: str | Path, meta: dict, cache_bytes: int = DEFAULT_CACHE_BYTES, *,
+                 cache_dir: str | Path | None = None, cache_dir_bytes: int = S.DEFAULT_CACHE_DIR_BYTES):
+        self.location = S.location(path)
+        #: a Path for a local DB, the URL (str) for one on an object store
+        self.path = self.location.local_path if self.location.is_local else self.location.url
         self.meta = meta
         self.cache_bytes = int(cache_bytes)
+        self.cache_dir = None if cache_dir is None else Path(cache_dir)
+        self.cache_dir_bytes = int(cache_dir_bytes)
+        self.store_stats = S.StoreStats()
+        self._zstore = None
+        self._mem_hits = 0
+        self._mem_misses = 0
         self._lock = threading.RLock()
         self._arrays: dict = {}
         self._lazy: dict = {}
@@ -53,20 +63,26 @@ class PanoramaDB:
 
     # -- opening --------------------------------------------------------------------------------
     @classmethod
-    def open(cls, path: str | Path, *, require_complete: bool = True, cache_bytes: int = DEFAULT_CACHE_BYTES) -> "PanoramaDB":
-        p = Path(path)
-        if not p.exists():
+    def open(cls, path: str | Path, *, require_complete: bool = True, cache_bytes: int = DEFAULT_CACHE_BYTES,
+             cache_dir: str | Path | None = None, cache_dir_bytes: int = S.DEFAULT_CACHE_DIR_BYTES) -> "PanoramaDB":
+        """Open a DB at a path or URL (``s3://``, ``gs://``, ``az://``, ``file://``; :mod:`.store`):
+        reads its metadata only. ``cache_bytes`` bounds the decoded chunks kept in memory;
+        ``cache_dir`` adds a disk copy (at most ``cache_dir_bytes``) of the objects read."""
+        p = S.location(path)
+        if p.is_local and not p.local_path.exists():
             raise DatabaseError(f"panorama DB {p} not found")
-        meta = L.read_root_attrs(p)
+        meta = S.read_root_attrs(p)
         if meta is None:
-            raise DatabaseError(f"{p} is not a semvps panorama DB (no {L.FORMAT} metadata in {p / 'zarr.json'})")
+            if not p.is_local and not S.exists(p):
+                raise DatabaseError(f"panorama DB {p} not found")
+            raise DatabaseError(f"{p} is not a semvps panorama DB (no {L.FORMAT} metadata in {p}/zarr.json)")
         if int(meta.get("format_version", 0)) > L.FORMAT_VERSION:
             raise DatabaseError(f"{p}: DB format version {meta.get('format_version')} is newer than this semvps reads ({L.FORMAT_VERSION})")
         if require_complete and meta.get("status") != L.STATUS_COMPLETE:
             raise DatabaseError(f"panorama DB {p} is not complete (status {meta.get('status')!r}): run the build again to finish it")
         if meta.get("status") == L.STATUS_INITIALIZING:
             raise DatabaseError(f"panorama DB {p} was never initialised (killed while starting): run the build again")
-        return cls(p, meta, cache_bytes)
+        return cls(p, meta, cache_bytes, cache_dir=cache_dir, cache_dir_bytes=cache_dir_bytes)
 
     def _executor(self):
         with self._lock:
@@ -105,8 +121,11 @@ class PanoramaDB:
             if a is None:
                 import zarr
 
+                if self._zstore is None:
+                    self._zstore = S.open_store(self.location, read_only=True, stats=self.store_stats, cache_dir=self.cache_dir,
+                                                cache_dir_bytes=self.cache_dir_bytes, build_id=self.meta.get("build_id"))
                 try:
-                    a = zarr.open_array(store=str(self.path), path=key, mode="r")
+                    a = zarr.open_array(store=self._zstore, path=key, mode="r")
                 except (FileNotFoundError, KeyError) as e:
                     raise DatabaseError(f"panorama DB {self.path}: array {key!r} is missing ({e})") from None
                 self._arrays[key] = a
@@ -221,6 +240,9 @@ class PanoramaDB:
                     self._cache.move_to_end((cache_tag, ch))
                     blocks[ch] = b
         need = [ch for ch in chunks.tolist() if ch not in blocks]
+        with self._lock:
+            self._mem_hits += len(blocks)
+            self._mem_misses += len(need)
         if need:
             # contiguous runs of chunks: one zarr read each (zarr fetches a run's chunks concurrently);
             # several runs in a small thread pool (zarr's per-call overhead dominates small reads)
@@ -242,6 +264,15 @@ class PanoramaDB:
         for k, i in enumerate(idx.tolist()):
             out[k] = blocks[i // c][i - (i // c) * c]
         return out
+
+    def cache_stats(self) -> dict:
+        """What the reader's caches hold and what it read from its store (``/v1/info``'s ``db_cache``)."""
+        with self._lock:
+            mem = {"bytes": int(self._cache_used), "capacity_bytes": self.cache_bytes, "chunks": len(self._cache),
+                   "hits": self._mem_hits, "misses": self._mem_misses}
+        return {"location": str(self.location), "memory": mem, "store": self.store_stats.to_json(),
+                "cache_dir": None if self.cache_dir is None else str(self.cache_dir),
+                "cache_dir_capacity_bytes": None if self.cache_dir is None else self.cache_dir_bytes}
 
     def cached_levels(self) -> list[int]:
         """The label levels that have blocks in the cache now (what the searches so far read)."""

@@ -12,6 +12,7 @@ import numpy as np
 
 from ..geo import model_to_lonlat
 from . import layout as L
+from . import store as S
 from .layout import DatabaseError
 
 _MAX_LISTED = 10
@@ -33,16 +34,19 @@ class VerifyReport:
         return asdict(self)
 
 
-def _open_meta(path: Path) -> dict:
-    if not path.exists():
+def _open_meta(path: S.Location) -> dict:
+    if (path.is_local and not path.local_path.exists()) or (not path.is_local and not S.exists(path)):
         raise DatabaseError(f"panorama DB {path} not found")
-    meta = L.read_root_attrs(path)
+    meta = S.read_root_attrs(path)
     if meta is None:
-        raise DatabaseError(f"{path} is not a semvps panorama DB (no {L.FORMAT} metadata in {path / 'zarr.json'})")
+        raise DatabaseError(f"{path} is not a semvps panorama DB (no {L.FORMAT} metadata in {path}/zarr.json)")
     return meta
 
 
-def _top_level_bytes(path: Path) -> dict[str, int]:
+def _top_level_bytes(loc: S.Location) -> dict[str, int]:
+    if not loc.is_local:
+        return S.top_level_bytes(loc)
+    path = loc.local_path
     out: dict[str, int] = {}
     for entry in sorted(os.listdir(path)):
         p = path / entry
@@ -55,12 +59,26 @@ def _top_level_bytes(path: Path) -> dict[str, int]:
     return out
 
 
+def _chunk_presence(loc: S.Location, keys):
+    """``present(key)``: is that object in the store (local: a file; remote: one listing per array)."""
+    if loc.is_local:
+        root = loc.local_path
+        return lambda key: (root / key).is_file()
+    fs = S.filesystem(loc)
+    fs.invalidate_cache(loc.path)
+    have = set()
+    for k in keys:
+        have.update(f[len(loc.path) + 1:] for f in fs.find(loc.key_path(k)))
+    return lambda key: key in have
+
+
 def db_info(path) -> dict:
     """What a DB holds: status, counts, levels, grid, CRS, bounds, sizes, provenance."""
     import zarr
 
-    path = Path(path)
+    path = S.location(path)
     meta = _open_meta(path)
+    store = S.open_store(path, read_only=True)
     info = {"path": str(path), "status": meta.get("status"), "build_id": meta.get("build_id"),
             "created_utc": meta.get("created_utc"), "completed_utc": meta.get("completed_utc"),
             "semvps_version": meta.get("semvps_version")}
@@ -71,14 +89,14 @@ def db_info(path) -> dict:
 
     spec = _Spec.from_meta(meta)
     try:
-        cs = zarr.open_array(store=str(path), path="checksums", mode="r")
+        cs = zarr.open_array(store=store, path="checksums", mode="r")
         left = incomplete_units(cs, spec)
     except (FileNotFoundError, KeyError):
         left = np.arange(spec.n_units)
     n = spec.n_positions
-    pos = np.asarray(zarr.open_array(store=str(path), path="positions_local", mode="r")[:])
-    ll = np.asarray(zarr.open_array(store=str(path), path="positions_latlon", mode="r")[:])
-    nbytes = L.dir_bytes(path)
+    pos = np.asarray(zarr.open_array(store=store, path="positions_local", mode="r")[:])
+    ll = np.asarray(zarr.open_array(store=store, path="positions_latlon", mode="r")[:])
+    nbytes = S.total_bytes(path)
     info.update({
         "n_positions": n, "n_units": spec.n_units, "n_units_complete": spec.n_units - len(left),
         "chunk_positions": spec.chunk,
@@ -106,8 +124,9 @@ def verify_database(path, model_files=None, *, n_threads: int = 2) -> VerifyRepo
     import zarr
 
     t0 = time.perf_counter()
-    path = Path(path)
+    path = S.location(path)
     meta = _open_meta(path)
+    store = S.open_store(path, read_only=True)
     rep = VerifyReport(str(path), False)
     P = rep.problems
     status = meta.get("status")
@@ -148,7 +167,7 @@ def verify_database(path, model_files=None, *, n_threads: int = 2) -> VerifyRepo
                    "checksums": ((n, len(spec.columns)), "int64")})
     for k, (shape, dt) in expect.items():
         try:
-            a = zarr.open_array(store=str(path), path=k, mode="r")
+            a = zarr.open_array(store=store, path=k, mode="r")
         except (FileNotFoundError, KeyError, ValueError) as e:
             P.append(f"array {k} missing or unreadable ({type(e).__name__})")
             continue
@@ -185,6 +204,7 @@ def verify_database(path, model_files=None, *, n_threads: int = 2) -> VerifyRepo
         if unreadable:
             P.append(f"checksums: {len(unreadable)} chunk(s) unreadable (damaged), units {unreadable[:_MAX_LISTED]}")
         incomplete, missing, bad = [], {}, {}
+        present = _chunk_presence(path, spec.columns)
 
         def check_units(us: range):
             """Units ``us`` (consecutive): one read per array, unit by unit only where that read fails."""
@@ -199,10 +219,10 @@ def verify_database(path, model_files=None, *, n_threads: int = 2) -> VerifyRepo
                 a = arrays[k]
                 for u in us:
                     cc = (u,) + (0,) * (a.ndim - 1)
-                    f = L.chunk_file(path, k, a, cc)
-                    if u not in open_units and not f.is_file():  # an unfinished unit's files may be missing
+                    f = f"{k}/{a.metadata.encode_chunk_key(cc)}"
+                    if u not in open_units and not present(f):  # an unfinished unit's files may be missing
                         res.append(("missing", k, f"{k} chunk {'/'.join(map(str, cc))} (positions {u * c}-{min(n, (u + 1) * c) - 1}): "
-                                                  f"file {f.relative_to(path)} missing"))
+                                                  f"{'file' if path.is_local else 'object'} {f} missing"))
                 try:
                     parts = [(s0, np.asarray(a[s0:e0]))]
                 except Exception:  # a corrupt chunk somewhere in the block: find it
@@ -221,8 +241,8 @@ def verify_database(path, model_files=None, *, n_threads: int = 2) -> VerifyRepo
                     for w in np.flatnonzero((crc != want) & (want != L.CHECKSUM_FILL)).tolist():
                         i = s_ + w
                         u = i // c
-                        f = L.chunk_file(path, k, a, (u,) + (0,) * (a.ndim - 1))
-                        if f.is_file():  # a missing file is reported above
+                        f = f"{k}/{a.metadata.encode_chunk_key((u,) + (0,) * (a.ndim - 1))}"
+                        if present(f):  # a missing file is reported above
                             res.append(("bad", k, f"{k} position {i}: checksum {int(crc[w]):08x}, recorded {int(want[w]):08x}"))
             return res, e0 - s0
 
