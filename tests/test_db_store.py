@@ -164,3 +164,15 @@ def test_remote_errors_name_the_location(s3):
     fs.pipe_file("city/junk/readme.txt", b"hello")
     with pytest.raises(DatabaseError, match="is not a semvps panorama DB"):
         PanoramaDB.open(f"{s3}/junk")
+
+
+def test_cli_db_info_and_verify_take_a_url(dbs):
+    from typer.testing import CliRunner
+
+    from semvps.cli import app
+
+    _, url, a, _ = dbs
+    r = CliRunner().invoke(app, ["db", "verify", url])
+    assert r.exit_code == 0 and f"{url}: OK" in r.output and f"{a.n_positions} positions" in r.output, r.output
+    r = CliRunner().invoke(app, ["db", "info", url, "--json"])
+    assert r.exit_code == 0 and url in r.output, r.output

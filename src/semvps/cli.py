@@ -273,7 +273,8 @@ def localize(
     scorer: str = typer.Option("fast", help="fast (FFT panorama scorer + exact re-ranking) | exact (every candidate, the reference)"),
     refine: bool = typer.Option(True, help="refine position and yaw below the grid by exact rendering"),
     escalate: bool = typer.Option(True, help="search the next ring and the full yaw circle when the answer is on the rim or not trusted"),
-    db: Optional[Path] = typer.Option(None, help="panorama DB (semvps build) of --model: candidates and panoramas are read from it"),
+    db: Optional[str] = typer.Option(None, help="panorama DB (semvps build) of --model, a folder or URL (s3://, gs://, az://, "
+                                                "file://): candidates and panoramas are read from it"),
     params: Optional[Path] = typer.Option(None, help="likelihood params JSON from `semvps calibrate` (default: paper Table I)"),
     plots: Optional[Path] = typer.Option(None, help="folder for match / heatmap / map PNGs"),
     depth: Optional[Path] = typer.Option(None, help="write the model's depth at the answer: OUT.npy (m) and OUT.png (16-bit mm)"),
@@ -535,7 +536,8 @@ def calibrate(
 @app.command()
 def serve(
     model: Optional[str] = typer.Option(None, help="model file/folder or synthetic:PRESET[:SEED] (loaded once, at start-up)"),
-    db: Optional[Path] = typer.Option(None, help="panorama DB (Zarr) built from --model: candidates and panoramas from it"),
+    db: Optional[str] = typer.Option(None, help="panorama DB (Zarr) built from --model, a folder or URL (s3://, gs://, az://, "
+                                                "file://): candidates and panoramas from it"),
     host: str = typer.Option("127.0.0.1", help="bind address; anything but loopback needs --api-key"),
     port: int = typer.Option(8000, help="TCP port"),
     workers: int = typer.Option(2, help="localization worker threads"),
@@ -640,7 +642,7 @@ def _model_files(models: list[str]) -> list[Path]:
 @app.command()
 def build(
     models: list[str] = typer.Argument(..., help="model file(s) or folder, or synthetic:PRESET[:SEED]"),
-    out: Path = typer.Option(..., "--out", help="the DB folder to write (DB.zarr)"),
+    out: str = typer.Option(..., "--out", help="the DB to write: a folder (DB.zarr) or URL (s3://bucket/prefix/DB.zarr, ...)"),
     center: Optional[str] = typer.Option(None, help="LAT,LON (WGS84) centre of a disc; with --radius-m"),
     radius_m: Optional[float] = typer.Option(None, help="radius of the disc around --center (m)"),
     bbox: Optional[str] = typer.Option(None, help="XMIN,YMIN,XMAX,YMAX in the model CRS (m)"),
@@ -702,7 +704,7 @@ app.add_typer(db_app, name="db")
 
 @db_app.command("info")
 def db_info_cmd(
-    db: Path = typer.Argument(..., help="the DB folder (DB.zarr)"),
+    db: str = typer.Argument(..., help="the DB: a folder (DB.zarr) or URL (s3://, gs://, az://, file://)"),
     as_json: bool = typer.Option(False, "--json", help="print the full info as JSON"),
 ):
     """What a DB holds: positions, levels, grid, CRS, bounds, size, provenance."""
@@ -740,7 +742,7 @@ def db_info_cmd(
 
 @db_app.command("verify")
 def db_verify_cmd(
-    db: Path = typer.Argument(..., help="the DB folder (DB.zarr)"),
+    db: str = typer.Argument(..., help="the DB: a folder (DB.zarr) or URL (s3://, gs://, az://, file://)"),
     model: Optional[list[Path]] = typer.Option(
         None, "--model", help="model file(s) to compare with the recorded hashes (default: the recorded paths)",
     ),

@@ -322,6 +322,7 @@ class Engine:
                 "bounds_local": [[float(v) for v in lo], [float(v) for v in hi]],
                 "bounds_model": [[float(v) for v in sc.to_model(lo)], [float(v) for v in sc.to_model(hi)]],
                 "panorama_db": str(self.db_path) if self.db_path is not None else None,
+                "db_cache": self.db.cache_stats() if hasattr(self.db, "cache_stats") else None,
                 "notes": list(self.notes),
                 "warm_up": dict(self.warm_up_report),
             },
