@@ -8,6 +8,14 @@ a grid in EPSG:7415, loads it with ``semvps.citymodel.load.load_model``, and pri
 triangles per second (best of ``--repeat`` timed runs) and the peak memory of one more run
 under tracemalloc (Python and numpy allocations) plus the process's peak RSS. Writes the
 numbers with Python / numpy / platform versions to the JSON file.
+
+The bare-mesh case (``--bare-mesh-triangles 20000``; 0 skips it) writes the buildings of such
+a file, about that many triangles, as one OBJ without groups and with every face's own
+vertices (as many LoD2 downloads are), and loads it twice, best of ``--repeat`` each: with
+the ground as today's models get it (split into buildings by connectivity, TIN through the
+wall bottoms: ``citymodel.ground``) and, as the baseline in the same run, with
+``add_ground = "never"`` (the load without that work; before the split, such a mesh got a
+flat quad, which costs nothing). It prints the ratio; the issue's goal is <= 2x.
 """
 
 from __future__ import annotations
@@ -72,10 +80,38 @@ def make_cityjson(n: int, path: Path, seed: int = 0) -> dict:
     return {"buildings": n, "vertices": len(verts), "surfaces": 7 * n, "bytes": path.stat().st_size}
 
 
+def bare_mesh_case(n_triangles: int, tmp: Path, repeat: int) -> dict:
+    """Load a ~``n_triangles`` bare mesh (one OBJ, no groups, unshared vertices) with and without the added ground."""
+    from semvps.citymodel.load import load_model
+
+    src = tmp / "bare_src.city.json"
+    make_cityjson(max(3, int(round(n_triangles / 16))), src, seed=1)  # 16 triangles a gabled building
+    sc = load_model(src, rules={"geometry": {"add_ground": "never"}}).scene
+    v = sc.to_model(sc.vertices_m)[sc.faces].reshape(-1, 3)
+    obj = tmp / "bare.obj"
+    obj.write_text("\n".join([f"v {x:.3f} {y:.3f} {z:.3f}" for x, y, z in v]
+                             + [f"f {3 * i + 1} {3 * i + 2} {3 * i + 3}" for i in range(sc.n_faces)]) + "\n")
+
+    def best(rules):
+        ts, r = [], None
+        for _ in range(max(1, repeat)):
+            t0 = time.perf_counter()
+            r = load_model(obj, crs="EPSG:7415", rules=rules)
+            ts.append(time.perf_counter() - t0)
+        return min(ts), r
+
+    best(None)  # warm-up (imports, the ray caster's first build)
+    t_base, _ = best({"geometry": {"add_ground": "never"}})
+    t_new, r = best(None)
+    return {"triangles": sc.n_faces, "bytes": obj.stat().st_size, "baseline_no_ground_s": round(t_base, 4),
+            "with_split_and_tin_s": round(t_new, 4), "ratio": round(t_new / t_base, 3), "ground": r.report.ground}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--buildings", type=int, default=10000)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--bare-mesh-triangles", type=int, default=20000, help="the bare-mesh case's size (0: skip it)")
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "results" / "load_models.json")
     a = ap.parse_args(argv)
 
@@ -96,6 +132,7 @@ def main(argv=None) -> int:
         load_model(path)
         _, peak = tracemalloc.get_traced_memory()
         tracemalloc.stop()
+        bare = bare_mesh_case(a.bare_mesh_triangles, Path(tmp), a.repeat) if a.bare_mesh_triangles > 0 else None
     best = min(times)
     rep = res.report
     model_tris = rep.triangles
@@ -114,6 +151,7 @@ def main(argv=None) -> int:
         "peak_rss_mb": round(rss_kb / 1024, 1),
         "objects": rep.objects,
         "area_per_class_m2": rep.area_per_class_m2,
+        "bare_mesh": bare,
         "python": sys.version.split()[0],
         "numpy": np.__version__,
         "platform": platform.platform(),
@@ -125,6 +163,10 @@ def main(argv=None) -> int:
     print(f"{info['buildings']} buildings, {info['bytes'] / 1e6:.1f} MB: {model_tris} triangles in {best:.3f} s "
           f"= {out['triangles_per_s']:,} triangles/s ({out['mb_per_s']} MB/s); peak traced {out['peak_traced_mb']} MB, "
           f"peak RSS {out['peak_rss_mb']} MB -> {a.out}")
+    if bare:
+        print(f"bare mesh, {bare['triangles']} triangles, unshared vertices: {bare['with_split_and_tin_s']:.3f} s with the split and "
+              f"the TIN ({bare['ground']['description']}) vs {bare['baseline_no_ground_s']:.3f} s without a ground: "
+              f"ratio {bare['ratio']:.2f} (goal <= 2)")
     return 0
 
 

@@ -69,6 +69,26 @@ class GroundInfo:
                 "description": self.line()}
 
 
+def _row_ids(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Integer rows (N, k) -> (index of each distinct row's first occurrence, (N,) id of
+    each row's distinct value): np.unique(axis=0) through one int64 key (much faster)."""
+    q = np.asarray(q, np.int64)
+    if not len(q):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    lo = q.min(axis=0)
+    dims = q.max(axis=0) - lo + 1
+    if float(np.prod(dims.astype(np.float64))) < 2.0**62:
+        key = np.ravel_multi_index(tuple((q - lo).T), tuple(int(d) for d in dims))
+        _, first, inv = np.unique(key, return_index=True, return_inverse=True)
+    else:
+        _, first, inv = np.unique(q, axis=0, return_index=True, return_inverse=True)
+    return first, np.asarray(inv).reshape(-1)
+
+
+def _mm(p: np.ndarray) -> np.ndarray:
+    return np.round(np.asarray(p, np.float64) * 1000.0).astype(np.int64)
+
+
 def building_components(verts: np.ndarray, faces: np.ndarray, tol_m: float = WELD_TOL_M) -> tuple[int, np.ndarray]:
     """Split a triangle mesh into connected components after welding vertices closer than
     ``tol_m`` (two quantizations half a cell apart, so that no pair within ``tol_m`` is cut
@@ -84,8 +104,7 @@ def building_components(verts: np.ndarray, faces: np.ndarray, tol_m: float = WEL
     keys = []
     off = 0
     for q in (np.round(V / tol_m), np.floor(V / tol_m)):
-        _, k = np.unique(q.astype(np.int64), axis=0, return_inverse=True)
-        k = np.asarray(k).reshape(-1)
+        _, k = _row_ids(q.astype(np.int64))
         keys.append(k + off)
         off += int(k.max()) + 1
     rows = np.tile(np.repeat(np.arange(nf), 3), 2)
@@ -146,20 +165,18 @@ def base_points(verts: np.ndarray, faces: np.ndarray, wall_max_nz: float = 0.5) 
         d /= np.linalg.norm(d, axis=1)[:, None]
         h = rc.cast(start, d)
         below = (h.prim >= 0) & (h.t < 0.1)
-        key = np.round(pv, 3)
-        ukey, inv = np.unique(key, axis=0, return_inverse=True)
-        inv = np.asarray(inv).reshape(-1)
+        first, inv = _row_ids(_mm(pv))
+        ukey = np.round(pv[first], 3)
         bad = np.zeros(len(ukey), bool)
         np.logical_or.at(bad, inv, below)
         cand = ukey[~bad]
         # nothing of the model in the candidate's column lower by more than BASE_TOL_M
         cell = 0.05
-        allv = np.unique(np.round(t.reshape(-1, 3), 3), axis=0)
+        allv = V[np.unique(F)]
         ckey = np.round(allv[:, :2] / cell).astype(np.int64)
         qkey = np.round(cand[:, :2] / cell).astype(np.int64)
-        keys, kinv = np.unique(np.concatenate([ckey, qkey]), axis=0, return_inverse=True)
-        kinv = np.asarray(kinv).reshape(-1)
-        colmin = np.full(len(keys), np.inf)
+        kfirst, kinv = _row_ids(np.concatenate([ckey, qkey]))
+        colmin = np.full(len(kfirst), np.inf)
         np.minimum.at(colmin, kinv[:len(ckey)], allv[:, 2])
         cand = cand[colmin[kinv[len(ckey):]] >= cand[:, 2] - BASE_TOL_M]
         if not len(cand):
@@ -222,12 +239,12 @@ def ground_surface(parts: list[dict], lo: np.ndarray, hi: np.ndarray, margin: fl
             ob = object_base_points(v, f, p["obj"])
             pts.extend(ob)
             n_bases += len(ob)
-    base = np.unique(np.concatenate(pts), axis=0) if pts else np.zeros((0, 3))
-    if n_bases < 3 or len(np.unique(np.round(base[:, :2], 3), axis=0)) < 3:
+    base = np.concatenate(pts) if pts else np.zeros((0, 3))
+    first, _ = _row_ids(_mm(base[:, :2]))
+    if n_bases < 3 or len(first) < 3:
         g = ground_quad(lo, hi, margin, origin, cls)
         return g, GroundInfo("flat", 0.0, n_bases, len(base), n_buildings)
-    _, first = np.unique(np.round(base[:, :2], 3), axis=0, return_index=True)
-    base = base[first]
+    base = base[np.sort(first)]
     x0, y0, x1, y1 = lo[0] - margin - origin[0], lo[1] - margin - origin[1], hi[0] + margin - origin[0], hi[1] + margin - origin[1]
     corners = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
     _, near = cKDTree(base[:, :2]).query(corners)
