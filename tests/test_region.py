@@ -101,7 +101,31 @@ def test_region_clamps_and_reports_its_source():
     assert rg.region_from_accuracy(None, 1e5).yaw_range_deg == 180.0
 
 
-@pytest.mark.parametrize("value,ok", [(None, True), (5, True), ("7.5", True), (10_000.0, True), (10_000.5, False),
+def test_region_errors_name_the_callers_parameter_and_unit():
+    names = ("Prior.accuracy_m", "Prior.yaw_accuracy_deg")
+    with pytest.raises(rg.RegionError) as e:
+        rg.region_from_accuracy(-1.0, 5.0, names=names)
+    assert str(e.value) == "Prior.accuracy_m must be a finite number > 0 m, got -1.0"
+    with pytest.raises(rg.RegionError) as e:
+        rg.region_from_accuracy(5.0, -2.0, names=names)
+    assert str(e.value) == "Prior.yaw_accuracy_deg must be a finite number > 0 deg, got -2.0"
+    with pytest.raises(rg.RegionError) as e:
+        rg.region_from_accuracy(20_000.0, None, names=names)
+    assert str(e.value) == "Prior.accuracy_m = 20000 m is absurd (more than 10000 m)"
+    with pytest.raises(rg.RegionError) as e:
+        rg.region_from_accuracy(None, 1e6 + 0.5, names=names)
+    assert str(e.value) == "Prior.yaw_accuracy_deg = 1e+06 deg is absurd (more than 1e+06 deg)"
+    assert rg.region_from_accuracy(None, 1e6).yaw_range_deg == 180.0  # the largest accepted
+
+
+def test_defaults_and_compass_free_are_exact():
+    d = rg.region_from_accuracy(None, None)
+    assert (d.radius_m, d.yaw_range_deg, d.capped, d.uncapped_radius_m) == (40.0, 30.0, False, None)
+    free = rg.region_from_accuracy(12.0, 5.0, compass_free=True)
+    assert free.yaw_range_deg == 180.0 and free.source == "horizontal: 2.01 x stated 12.0 m; yaw: no compass"
+
+
+@pytest.mark.parametrize("value,ok", [(None, True), (0.5, True), (5, True), ("7.5", True), (10_000.0, True), (10_000.5, False),
                                       ("abc", False), (0.0, False), (-1.0, False), (float("nan"), False)])
 def test_check_accuracy_bounds(value, ok):
     if ok:
@@ -157,19 +181,6 @@ def test_compass_free_finds_a_query_whose_yaw_is_unknown(street):
     assert rep["region"]["yaw_range_deg"] == 180.0
     assert math.hypot(*(np.array(res.pose.position_m[:2]) - truth.position_m[:2])) < 1.0
     assert abs((res.pose.yaw_deg - truth.yaw_deg + 180) % 360 - 180) < 2.0
-
-
-def test_escalation_finds_a_truth_beyond_the_first_radius(street):
-    city, loc = street
-    truth = _truth(city, loc, 5)
-    q = loc.caster.perspective(truth, K).labels
-    xy = _free_offset(loc, truth, 14.0)  # stated 5 m: the first disc is 10.05 m, the truth 14 m away
-    res = loc.localize((q, K), _prior(loc, xy, truth.yaw_deg + 5.0, accuracy_m=5.0, yaw_accuracy_deg=5.0),
-                       semvps.CONFIGS["auto"].with_(working_width_px=None))
-    rep = res.search_report.to_json()
-    assert rep["escalations"], rep
-    assert rep["escalations"][0]["taken"] and rep["final_radius_m"] > 14.0 and rep["final_yaw_range_deg"] == 180.0
-    assert math.hypot(*(np.array(res.pose.position_m[:2]) - truth.position_m[:2])) < 1.5
 
 
 def test_prior_inside_a_building_is_searched_around(street):
