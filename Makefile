@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean chromium serve bench-service
+.PHONY: demo test lint bench clean chromium serve bench-service mutation
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (set PYTHON=...)"; exit 2; }
@@ -36,3 +36,10 @@ serve: $(STAMP)
 
 bench-service: $(STAMP)
 	$(BIN)/python bench/service_load.py
+
+# mutmut on the core decision modules, each against its own fast unit tests (tests/mutation_run.py MODULES;
+# ~20 min on 2 cores, results in out/mutation/summary.json, survivors explained in docs/testing.md).
+# Not in `make test`.  `make mutation MODULES="uncertainty region"` runs some.
+mutation: $(STAMP)
+	$(BIN)/pip install --quiet -e '.[mutation]'
+	nice -n 15 $(BIN)/python tests/mutation_run.py $(MODULES)
