@@ -51,14 +51,15 @@ Progress = Callable[[int, int], None]
 
 
 def load_scene(spec: str | Path | list, crs: str | None = None, *, lod: str | None = None,
-               rules: str | Path | None = None, class_set=None) -> Scene:
+               rules: str | Path | None = None, class_set=None, terrain: str | Path | None = None) -> Scene:
     """A city model: a CityJSON / CityGML / OBJ / glTF / PLY / VRML97 file, a folder of tiles,
     a comma-separated list of files, or ``synthetic:PRESET[:SEED][:model|reality]``.
 
     ``crs`` supplies (or overrides) the model's CRS, e.g. ``"EPSG:2326"``. ``class_set``
     (``"materials"``, ``"coarse"``, ``"fine"`` or a ClassSet; None: the rules', default
     materials) labels a model file with that set's shipped rules; a synthetic city is
-    relabelled into it (:func:`scene_in_class_set`).
+    relabelled into it (:func:`scene_in_class_set`).  ``terrain``: a GeoTIFF DTM (any CRS)
+    used as the ground (:mod:`semvps.citymodel.terrain`).
     """
     if class_set is not None:
         from .classes import get_class_set
@@ -71,6 +72,8 @@ def load_scene(spec: str | Path | list, crs: str | None = None, *, lod: str | No
         if text.startswith("synthetic:"):
             from .citymodel import synthetic
 
+            if terrain is not None:
+                raise LocalizeError(f"scene {text!r}: a synthetic city makes its own ground; --terrain is for model files")
             parts = text.split(":")
             preset = parts[1] if len(parts) > 1 and parts[1] else "street"
             try:
@@ -90,7 +93,8 @@ def load_scene(spec: str | Path | list, crs: str | None = None, *, lod: str | No
             raise LocalizeError(f"model {str(p)!r} not found")
     from .citymodel.load import load_model
 
-    return load_model(paths if len(paths) > 1 else paths[0], crs=crs, lod=lod, rules=rules, class_set=class_set).scene
+    return load_model(paths if len(paths) > 1 else paths[0], crs=crs, lod=lod, rules=rules, class_set=class_set,
+                      terrain=terrain).scene
 
 
 def load_query(path, palette: str = "auto", camera: str | Intrinsics | None = None, *, unknown: str = "error",
@@ -294,6 +298,9 @@ class Localizer:
         if resolution is not None:
             res.classes_used = list(resolution.classes_used)
             res.warnings = list(resolution.warnings)
+        w = self._height_warning(plan, prior, cfg)
+        if w:
+            res.warnings.append(w)
         res.class_set = self.scene.class_set.name
         res.preset = cfg.name if cfg.region == "auto" else str(plan.preset.name)
         res.region_radius_m = float(plan.region.radius_m)
@@ -301,6 +308,18 @@ class Localizer:
             res.depth_m = self.depth_at(res.pose, k)
         res.timing_s["total_s"] = time.perf_counter() - t0
         return res
+
+    def _height_warning(self, plan: stage_plan.Plan, prior: Prior, cfg: Config) -> str | None:
+        """The prior's altitude against the ground + camera height below it (None when they agree
+        within the stated vertical accuracy + 1 m, or nothing can be compared)."""
+        if not prior.has_height or prior.altitude_accuracy_m is None:
+            return None
+        from .search.candidates import ground_height_m, height_warning
+
+        oz = float(self.scene.origin_m[2])  # the message names model heights
+        g = ground_height_m(self.caster, plan.prior_pose.position_m)
+        return height_warning(float(plan.prior_pose.position_m[2]) + oz, None if g is None else g + oz,
+                              float(cfg.camera_height_m), prior.altitude_accuracy_m)
 
     def depth_at(self, pose: Pose, intrinsics: Intrinsics) -> np.ndarray:
         """The model's range image (m along each pixel's ray, inf = sky) at a pose and camera."""
@@ -359,5 +378,6 @@ class Localizer:
             backend=cfg.backend, progress=progress, rank_prior=rank_prior, candidates_s=t_cand)
         chosen = stage_refine.refine_and_pick(caster, st, rule=cfg.pick, n_basins=cfg.basins, density=density, beta=beta,
                                               refine=cfg.refine, bf_threshold_px=cfg.bf_threshold_px)
-        return stage_judge.judge(caster, st, chosen, density, temperature=cfg.temperature or DEFAULT_TEMPERATURE, ok_max_accuracy_m=cfg.ok_max_accuracy_m,
+        return stage_judge.judge(caster, st, chosen, density, temperature=cfg.temperature or DEFAULT_TEMPERATURE,
+                                 ok_max_accuracy_m=cfg.ok_max_accuracy_m,
                                  geo=self.geo, preset_name=str(preset.name), scorer=cfg.scorer)

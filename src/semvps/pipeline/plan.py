@@ -30,6 +30,9 @@ class Plan:
     region: rg.Region
     preset: SearchPreset
     escalate: bool  # whether a second, bigger search may follow
+    #: the cameras' local height when the prior states its altitude with a vertical accuracy
+    #: (None: the ground below each candidate + the preset's camera height)
+    altitude_m: float | None = None
 
 
 def auto_preset(region: rg.Region, config: Config) -> SearchPreset:
@@ -60,7 +63,8 @@ def make_plan(prior: Prior, prior_pose: Pose, config: Config,
     if preset.altitude == "prior" and not prior.has_height:
         raise LocalizeError(f"configuration {config.name!r} (preset {preset.name}) takes the camera height from the "
                             "prior: give its height (U or h)")
-    return Plan(prior_pose, region, preset, bool(config.escalate))
+    altitude = float(prior_pose.position_m[2]) if (prior.has_height and prior.altitude_accuracy_m is not None) else None
+    return Plan(prior_pose, region, preset, bool(config.escalate), altitude)
 
 
 def plan_candidates(caster: RayCaster, db, plan: Plan) -> CandidateSet:
@@ -72,7 +76,7 @@ def plan_candidates(caster: RayCaster, db, plan: Plan) -> CandidateSet:
 
         c = candidates_from_db(db, prior_pose, preset)
     else:
-        c = make_candidates(caster, prior_pose, preset)
+        c = make_candidates(caster, prior_pose, preset, altitude_m=plan.altitude_m)
     if len(c.positions_m) == 0:
         where = "in the panorama DB" if db is not None else "in the model"
         raise LocalizeError(
@@ -111,4 +115,4 @@ def escalated_plan(plan: Plan, config: Config) -> Plan | None:
         preset = auto_preset(bigger, config)
     else:
         preset = plan.preset.with_(radius_m=bigger.radius_m, yaw_range_deg=180.0)
-    return Plan(plan.prior_pose, bigger, preset, False)
+    return Plan(plan.prior_pose, bigger, preset, False, plan.altitude_m)
