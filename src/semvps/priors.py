@@ -36,13 +36,16 @@ def _finite(x, what: str) -> float:
 class GnssPrior:
     """A GNSS fix: WGS84 degrees, height in metres (or None), horizontal accuracy in metres
     (1-sigma-like radius; None = unknown). ``h_m`` from NMEA is the altitude above mean sea
-    level (GGA field 9), the usual vertical datum of city models; check yours."""
+    level (GGA field 9), the usual vertical datum of city models; check yours.
+    ``altitude_accuracy_m``: the stated 1-sigma (68 %) vertical error of ``h_m`` (GST field 8;
+    None = not stated), what :class:`semvps.Prior`'s ``altitude_accuracy_m`` takes."""
 
     lat_deg: float
     lon_deg: float
     h_m: float | None = None
     horizontal_accuracy_m: float | None = None
     source: str = ""
+    altitude_accuracy_m: float | None = None
 
     def __post_init__(self) -> None:
         lat = _finite(self.lat_deg, "latitude")
@@ -57,6 +60,12 @@ class GnssPrior:
             a = _finite(self.horizontal_accuracy_m, "horizontal accuracy")
             if a <= 0:
                 raise QueryError(f"horizontal accuracy must be > 0 m, got {a}")
+        if self.altitude_accuracy_m is not None:
+            if self.h_m is None:
+                raise QueryError("an altitude accuracy needs an altitude (h_m)")
+            a = _finite(self.altitude_accuracy_m, "altitude accuracy")
+            if a <= 0:
+                raise QueryError(f"altitude accuracy must be > 0 m, got {a}")
 
     @property
     def search_radius_m(self) -> float:
@@ -221,25 +230,46 @@ def gst_accuracy_m(sentence: str) -> float:
     return RADIUS_68_PER_SIGMA * math.sqrt((vals[0] ** 2 + vals[1] ** 2) / 2.0)
 
 
+def gst_altitude_sigma_m(sentence: str) -> float | None:
+    """The 1-sigma altitude error (m) of an NMEA GST sentence (field 8), None when the
+    receiver leaves it empty; the vertical 68 % accuracy (a 1-D Gaussian's 68 % is 1 sigma)."""
+    kind, f = _split_nmea(sentence)
+    if kind != "GST":
+        raise QueryError(f"expected an NMEA GST sentence, got {f[0]!r}")
+    t = f[8].strip() if len(f) > 8 else ""
+    if not t:
+        return None
+    try:
+        v = float(t)
+    except ValueError:
+        raise QueryError(f"NMEA GST field 8 (altitude error sigma) {t!r} is not a number") from None
+    if not (math.isfinite(v) and v > 0):
+        raise QueryError(f"NMEA GST field 8 (altitude error sigma) {t!r} must be > 0 m")
+    return v
+
+
 def gnss_from_nmea(sentences) -> GnssPrior:
     """A GNSS prior from NMEA sentences (a string with one per line, or a list): the position
     from the last GGA (else RMC); the accuracy from a GST when present (its stated error),
-    else the GGA's HDOP x 5 m."""
+    else the GGA's HDOP x 5 m; the altitude accuracy from the GST's altitude sigma (field 8)
+    when the fix has an altitude (GGA), else None."""
     lines = [ln.strip() for ln in (sentences.splitlines() if isinstance(sentences, str) else sentences) if ln and ln.strip()]
     if not lines:
         raise QueryError("no NMEA sentence given")
     fix: GnssPrior | None = None
     gst: float | None = None
+    gst_alt: float | None = None
     for ln in lines:
         kind, _ = _split_nmea(ln)
         if kind == "GST":
-            gst = gst_accuracy_m(ln)
+            gst, gst_alt = gst_accuracy_m(ln), gst_altitude_sigma_m(ln)
         elif kind in ("GGA", "RMC") and (fix is None or kind == "GGA" or fix.source.endswith("RMC")):
             fix = parse_nmea(ln)
     if fix is None:
         raise QueryError("the NMEA sentences hold no GGA or RMC fix")
     if gst is not None:
-        fix = GnssPrior(fix.lat_deg, fix.lon_deg, fix.h_m, gst, source=fix.source + " + GST")
+        fix = GnssPrior(fix.lat_deg, fix.lon_deg, fix.h_m, gst, source=fix.source + " + GST",
+                        altitude_accuracy_m=gst_alt if fix.h_m is not None else None)
     return fix
 
 
