@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import threading
 import time
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -15,7 +14,8 @@ import pytest
 
 from test_service_common import FAST, LiveServer, geopose_request, png_bytes, shared_server
 
-KEY = {"X-API-Key": "learn-key"}
+KEY = {"X-API-Key": "learn-key"}  # an admin key (--learn-admin-keys)
+KEY2 = {"X-API-Key": "learn-key-2"}  # a second client: a change needs views of two keys
 N_QUERIES = 10
 
 
@@ -68,22 +68,25 @@ def test_learns_from_traffic_and_writes_true_changes_on_request(world, tmp_path)
     import semvps
 
     out = tmp_path / "learnt"
-    with LiveServer(world.model, api_key="learn-key", learn_out=out, **FAST) as s, s.client() as c:
+    with LiveServer(world.model, api_key="learn-key,learn-key-2", learn_admin_keys="learn-key", learn_out=out, **FAST) as s, \
+            s.client() as c:
         info = c.get("/v1/info", headers=KEY).json()
         assert info["learning"]["enabled"] and info["learning"]["output_format"] == "obj"
         for path in ("/v1/model/evidence",):
             assert c.get(path).status_code == 401  # the API key, as everywhere
         assert c.post("/v1/model/updates").status_code == 401
+        for r in (c.get("/v1/model/evidence", headers=KEY2), c.post("/v1/model/updates", headers=KEY2)):
+            assert r.status_code == 403 and r.json()["error"] == "forbidden", r.text  # not an admin key
         early = c.post("/v1/model/updates", headers=KEY)  # nothing learnt yet: nothing written
         assert early.status_code == 409 and early.json()["error"] == "no_evidence", early.text
         assert list(out.iterdir()) == []
         # the traffic: the JSON route, the OSCP path, the multipart upload, session frames
         qs = world.queries
         for i, q in enumerate(qs[:5]):
-            r = c.post("/v1/localize" if i % 2 == 0 else "/geopose", json=_body(q, i), headers=KEY)
+            r = c.post("/v1/localize" if i % 2 == 0 else "/geopose", json=_body(q, i), headers=KEY if i % 2 else KEY2)
             assert r.status_code == 200, r.text
         lab, k, (lat, lon), heading, p = qs[5]
-        r = c.post("/v1/localize/upload", headers=KEY, files={"image": ("q.png", png_bytes(lab), "image/png")},
+        r = c.post("/v1/localize/upload", headers=KEY2, files={"image": ("q.png", png_bytes(lab), "image/png")},
                    data={"lat": lat, "lon": lon, "heading_deg": heading, "pitch_deg": p.pitch_deg, "roll_deg": p.roll_deg,
                          "accuracy_m": 1.5, "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "preset": "tiny"})
         assert r.status_code == 200, r.text
@@ -102,17 +105,20 @@ def test_learns_from_traffic_and_writes_true_changes_on_request(world, tmp_path)
         w = c.post("/v1/model/updates", headers=KEY)
         assert w.status_code == 201, w.text
         w = w.json()
-    written = {Path(w["model"]), Path(w["mtl"]), Path(w["changes"])}
-    assert set(out.iterdir()) == written and all(p.parent == out for p in written)
-    assert Path(w["model"]).name.startswith("updated-") and Path(w["model"]).suffix == ".obj"
-    rep = json.loads(Path(w["changes"]).read_text())
+        again = c.post("/v1/model/updates", headers=KEY)  # nothing new since: nothing written
+        assert again.status_code == 200 and again.json()["written"] is False, again.text
+    assert w["written"] and all("/" not in w[k] for k in ("model", "mtl", "changes"))  # names, no server path
+    written = {out / w["model"], out / w["mtl"], out / w["changes"]}
+    assert set(out.iterdir()) == written
+    assert w["model"].startswith("updated-") and w["model"].endswith(".obj")
+    rep = json.loads((out / w["changes"]).read_text())
     faces = np.array([ch["face"] for ch in rep["changes"]], np.int64)
     assert len(faces) == w["summary"]["faces_changed"] == ev["faces_changed"]
     precision = float(world.truth[faces].mean())
     assert precision >= 0.9, (precision, rep["summary"])
     # the written model: semvps reads it, the same faces, the changed ones relabelled (faces come back grouped by class)
     m = world.model
-    back = semvps.load_scene(w["model"], crs=m.crs)
+    back = semvps.load_scene(out / w["model"], crs=m.crs)
     assert back.n_faces == m.n_faces
     from scipy.spatial import cKDTree
 

@@ -568,6 +568,15 @@ def serve(
     learn_out: Optional[Path] = typer.Option(
         None, "--learn-out", help="with --learn: folder where POST /v1/model/updates writes updated models (never a client path)",
     ),
+    learn_keep: int = typer.Option(5, "--learn-keep", help="with --learn: updated model versions kept (older ones deleted)"),
+    learn_admin_keys: Optional[str] = typer.Option(
+        None, "--learn-admin-keys", help="with --learn on a keyed server: the API keys (comma-separated) that may read the "
+        "evidence and write (none by default)",
+    ),
+    learn_write_interval_s: float = typer.Option(10.0, "--learn-write-interval-s", help="with --learn: a write at most this often"),
+    max_client_connections: int = typer.Option(16, help="open connections per client address (more are closed at once)"),
+    max_client_requests: Optional[int] = typer.Option(
+        None, help="requests one client (key, else address) may have admitted at once (default (workers + queue) / 2)"),
     warm_up: bool = typer.Option(True, "--warm-up/--no-warm-up",
                                  help="with --db: one self-localization at start-up, then fill the DB cache nearest its centre"),
 ):
@@ -601,7 +610,9 @@ def serve(
                           request_memory_bytes=None if request_memory_mb is None else int(request_memory_mb * mb),
                           server_memory_bytes=None if server_memory_mb is None else int(server_memory_mb * mb),
                           working_width_px=working_width_px, max_sessions=max_sessions, session_ttl_s=session_ttl_s,
-                          learn_out=learn_out if learn else None, warm_up=warm_up)
+                          learn_out=learn_out if learn else None, warm_up=warm_up, learn_keep=learn_keep,
+                          learn_admin_keys=learn_admin_keys, learn_write_interval_s=learn_write_interval_s,
+                          max_client_connections=max_client_connections, max_client_requests=max_client_requests)
     if code:
         fail("the service did not start (the log above says why)")
 

@@ -42,6 +42,11 @@ def main(argv=None) -> int:
     ap.add_argument("--log-level", default="info")
     ap.add_argument("--learn", action="store_true", help="learn surface changes from the traffic (needs --learn-out)")
     ap.add_argument("--learn-out", default=None, help="with --learn: folder where POST /v1/model/updates writes updated models")
+    ap.add_argument("--learn-keep", type=int, default=5, help="with --learn: updated model versions kept")
+    ap.add_argument("--learn-admin-keys", default=None, help="with --learn on a keyed server: keys that may read and write")
+    ap.add_argument("--learn-write-interval-s", type=float, default=10.0, help="with --learn: a write at most this often")
+    ap.add_argument("--max-client-connections", type=int, default=16, help="open connections per client address")
+    ap.add_argument("--max-client-requests", type=int, default=None, help="admitted requests per client (default half)")
     ap.add_argument("--no-warm-up", action="store_true", help="skip the start-up self-localization and DB cache fill")
     a = ap.parse_args(argv)
     if a.model is None:
@@ -59,7 +64,9 @@ def main(argv=None) -> int:
                      request_memory_bytes=None if a.request_memory_mb is None else int(a.request_memory_mb * 2**20),
                      server_memory_bytes=None if a.server_memory_mb is None else int(a.server_memory_mb * 2**20),
                      working_width_px=a.working_width_px, max_sessions=a.max_sessions, session_ttl_s=a.session_ttl_s,
-                     learn_out=a.learn_out if a.learn else None, warm_up=not a.no_warm_up)
+                     learn_out=a.learn_out if a.learn else None, warm_up=not a.no_warm_up, learn_keep=a.learn_keep,
+                     learn_admin_keys=a.learn_admin_keys, learn_write_interval_s=a.learn_write_interval_s,
+                     max_client_connections=a.max_client_connections, max_client_requests=a.max_client_requests)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

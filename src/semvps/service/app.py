@@ -44,7 +44,6 @@ import json
 import logging
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
 from importlib import resources
 from pathlib import Path
@@ -61,7 +60,9 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from . import learning, session_routes
 from . import schemas as S
 from .engine import Cancelled, Engine, ServiceError
-from .sessions import SessionError, SessionStore
+from .pool import Pool as _Pool
+from .pool import heavy_reason
+from .sessions import SessionError, SessionStore, client_id
 
 log = logging.getLogger("semvps.service")
 
@@ -115,65 +116,6 @@ def check_bind(host: str, api_key) -> None:
 
 def _error(status: int, code: str, message: str, rid: str | None = None, headers: dict | None = None) -> JSONResponse:
     return JSONResponse({"error": code, "message": message, "status": status, "id": rid}, status_code=status, headers=headers)
-
-
-class _Pool:
-    """``workers`` threads, at most ``workers + queue_size`` requests admitted at once."""
-
-    def __init__(self, workers: int, queue_size: int):
-        self.workers = workers
-        self.queue_size = queue_size
-        self.executor = ThreadPoolExecutor(workers, thread_name_prefix="semvps-localize")
-        self._slots = threading.BoundedSemaphore(workers + queue_size)
-        self._lock = threading.Lock()
-        self._cancels: set[threading.Event] = set()
-        self.admitted = 0
-        self.closing = False
-
-    async def run(self, fn, timeout_s: float):
-        """Run ``fn(cancel_event, deadline)`` in the pool; 503 when full, 504 past the timeout."""
-        if self.closing:
-            raise ServiceError(503, "shutting_down", "the server is shutting down")
-        if not self._slots.acquire(blocking=False):
-            raise ServiceError(503, "busy", f"all {self.workers} workers are busy and {self.queue_size} requests are "
-                               "queued: retry later")
-        cancel = threading.Event()
-        deadline = time.monotonic() + timeout_s
-        with self._lock:
-            self.admitted += 1
-            self._cancels.add(cancel)
-
-        def done(_f) -> None:
-            with self._lock:
-                self.admitted -= 1
-                self._cancels.discard(cancel)
-            self._slots.release()
-
-        try:
-            fut = self.executor.submit(fn, cancel, deadline)
-        except RuntimeError:  # executor shut down
-            done(None)
-            raise ServiceError(503, "shutting_down", "the server is shutting down") from None
-        fut.add_done_callback(done)
-        try:
-            return await asyncio.wait_for(asyncio.wrap_future(fut), timeout=max(0.001, deadline - time.monotonic()))
-        except asyncio.TimeoutError:
-            cancel.set()
-            raise ServiceError(504, "timeout", f"localization took longer than {timeout_s:g} s and was stopped") from None
-        except Cancelled:
-            if self.closing:
-                raise ServiceError(503, "shutting_down", "the server is shutting down") from None
-            raise ServiceError(504, "timeout", f"localization took longer than {timeout_s:g} s and was stopped") from None
-        except asyncio.CancelledError:  # client went away or server stopping
-            cancel.set()
-            raise
-
-    def shutdown(self) -> None:
-        self.closing = True
-        with self._lock:
-            for c in self._cancels:
-                c.set()
-        self.executor.shutdown(wait=True, cancel_futures=True)
 
 
 def _wanted_types(path: str) -> tuple[str, ...] | None:
@@ -364,6 +306,11 @@ def create_app(
     server_limits: dict | None = None,
     learn_out: str | Path | None = None,
     learn_queue_size: int = learning.DEFAULT_QUEUE_SIZE,
+    learn_keep: int = learning.DEFAULT_KEEP,
+    learn_write_interval_s: float = learning.DEFAULT_MIN_INTERVAL_S,
+    learn_admin_keys=None,
+    learn_min_keys: int | None = None,
+    max_client_requests: int | None = None,
     warm_up: bool = True,
 ) -> FastAPI:
     """The service for one scene: a spec (``synthetic:street:2``, a model path) or a Scene.
@@ -373,8 +320,12 @@ def create_app(
     ``request_memory_bytes`` / ``server_memory_bytes``: the memory budgets (default: derived
     from the working size, :func:`semvps.service.engine.request_budget_bytes`; 768 MiB).
     ``server_limits``: the HTTP server's own timeouts and limits, for ``/v1/info``.
+    ``max_client_requests``: requests one client may have admitted at once (default half of
+    ``workers + queue_size``; :mod:`semvps.service.pool`: a queue per client, heavy ones limited).
     ``learn_out``: learn from the traffic and write updated models there (None = off;
-    :mod:`semvps.service.learning`).
+    :mod:`semvps.service.learning`); ``learn_keep`` versions kept, a write at most every
+    ``learn_write_interval_s``, only by ``learn_admin_keys`` on a keyed server, a change from
+    ``learn_min_keys`` clients (default 2 with keys, else 1).
     """
     from .engine import DEFAULT_ALLOWED_PRESETS, DEFAULT_SERVICE_MAX_PIXELS
 
@@ -397,7 +348,11 @@ def create_app(
         server_budget=server_memory_bytes, warm_up=warm_up,
     )
     sessions = SessionStore(max_sessions=max_sessions, max_per_key=max_sessions_per_key, ttl_s=session_ttl_s)
-    learner = learning.Learner(learn_out, queue_size=learn_queue_size)
+    admin = api_keys(learn_admin_keys)
+    if set(admin) - set(keys):
+        raise ValueError("--learn-admin-keys must be among the server's API keys (--api-key)")
+    learner = learning.Learner(learn_out, queue_size=learn_queue_size, keep=learn_keep, min_interval_s=learn_write_interval_s,
+                               admin_keys=admin, keyed=bool(keys), min_keys=learn_min_keys)
     limits = {"max_body_bytes": int(max_body_bytes), "timeout_s": float(timeout_s), "workers": int(workers), "queue_size": qsize,
               "body_timeout_s": float(body_timeout_s), "server": dict(server_limits or {}),
               "sessions": {"max_sessions": sessions.max_sessions, "max_per_key": sessions.max_per_key,
@@ -414,7 +369,7 @@ def create_app(
             raise
         for n in engine.notes:
             log.warning("%s", n)
-        pool = _Pool(workers, qsize)
+        pool = _Pool(workers, qsize, max_client_requests=max_client_requests)
         app.state.pool = pool
         log.info("semvps service ready: scene %s, %d workers, queue %d", engine.scene_name, workers, qsize)
         try:
@@ -455,7 +410,7 @@ def create_app(
     # -- errors -------------------------------------------------------------------------------
     @app.exception_handler(ServiceError)
     async def _service_error(request: Request, e: ServiceError):
-        headers = {"Retry-After": "1"} if e.status == 503 else None
+        headers = {"Retry-After": "1"} if e.status in (429, 503) else None
         return _error(e.status, e.code, e.message, getattr(e, "request_id", None), headers=headers)
 
     @app.exception_handler(SessionError)
@@ -477,6 +432,11 @@ def create_app(
         log.exception("internal error on %s %s", request.method, request.url.path)
         return _error(500, "internal_error", f"internal error ({type(e).__name__}); the server log has the details")
 
+    def _client(request: Request) -> str:
+        """The request's client (hashed key on a keyed server, else its address): owner of what it makes."""
+        return client_id(request.headers.get("x-api-key"), request.client.host if request.client else None,
+                         api_key is not None)
+
     # -- the work -------------------------------------------------------------------------------
     async def _localize(request: Request, req: S.GeoPoseRequest, image_bytes: bytes | None):
         t_arrive = time.perf_counter()
@@ -490,7 +450,7 @@ def create_app(
                 res = engine.localize(prep, cancel, deadline)
                 t1 = time.perf_counter()
                 out = engine.response(prep, res, {"queue_s": t0 - t_arrive})
-                learner.submit(prep, res)  # learning (off by default): queued, never waited for
+                learner.submit(prep, res, client=_client(request))  # learning (off by default): queued, never waited for
                 if prep.visualize:
                     rid = engine.visualize(prep, res, out)
                     out["semvps"]["result_id"] = rid
@@ -506,7 +466,7 @@ def create_app(
     async def _run(request: Request, job, req) -> dict:
         pool: _Pool = request.app.state.pool
         try:
-            return await pool.run(job, timeout_s)
+            return await pool.run(job, timeout_s, client=_client(request), heavy=heavy_reason(req, engine.working_width_px))
         except ServiceError as e:
             e.request_id = req.id or None
             raise
@@ -583,7 +543,7 @@ def create_app(
 
     # -- sessions (semvps.service.session_routes) ------------------------------------------------------
     session_routes.register(app, engine=engine, sessions=sessions, learner=learner, run=_run, negotiate=_negotiate, auth=auth,
-                            errors=_SESSION_ERRORS, track_errors={**_COMMON_ERRORS, 404: _ERR})
+                            errors=_SESSION_ERRORS, track_errors={**_COMMON_ERRORS, 404: _ERR}, keyed=api_key is not None)
 
     learning.register(app, learner, auth, _COMMON_ERRORS)  # GET /v1/model/evidence, POST /v1/model/updates
 

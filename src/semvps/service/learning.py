@@ -16,8 +16,19 @@ Routes (the API key is needed, as for every other route):
   faces seen, the changes a write would make now and the top few changed surfaces;
 * ``POST /v1/model/updates``: decide now and write ``DIR/updated-<UTC time>.obj`` (+ ``.mtl``),
   or ``.json`` when the model is a CityJSON file, with ``DIR/updated-<UTC time>.CHANGES.json``
-  beside it; answers the paths and the summary.  The output folder is the server's own,
-  never a path from the client.  The evidence is kept (a later write includes it).
+  beside it (201); answers the file names (in the server's folder, never its absolute path)
+  and the summary.  The output folder is the server's own, never a path from the client.
+  The evidence is kept (a later write includes it).  Nothing is written when the decision
+  changes no face, or the same faces to the same classes as the last write (200, ``written:
+  false``, the summary); at most ``keep`` versions are kept (the oldest deleted); a write
+  comes at most every ``min_interval_s`` (429 ``too_many_writes`` with Retry-After).
+
+Who may: on a server with API keys, both routes need a key named in ``admin_keys`` (``semvps
+serve --learn-admin-keys``; none by default: 403 ``forbidden``); on an unkeyed (loopback)
+server anyone local may read and write.  Every view carries its client (the hashed key, else
+the hashed address) and its labels' content hash; copies count once, and on a keyed server
+a change needs views from ``min_keys`` (default 2) clients
+(:class:`semvps.update.accumulate.EvidenceAccumulator`).
 
 Errors: 409 ``learning_off`` (the server was started without ``--learn``), 409
 ``no_evidence`` (no view has been used yet: nothing is written), 500 ``write_failed`` (the
@@ -38,6 +49,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from types import SimpleNamespace
 
+from fastapi import Request
+
 from .engine import ServiceError
 
 __all__ = ["Learner", "register", "DEFAULT_QUEUE_SIZE"]
@@ -46,13 +59,27 @@ log = logging.getLogger("semvps.service.learning")
 
 DEFAULT_QUEUE_SIZE = 64
 TOP_CHANGES = 5
+DEFAULT_KEEP = 5
+DEFAULT_MIN_INTERVAL_S = 10.0
 
 
 class Learner:
     """The service's learning option: a bounded queue, one thread, an accumulator, explicit writes."""
 
-    def __init__(self, out_dir: str | Path | None = None, *, queue_size: int = DEFAULT_QUEUE_SIZE, max_records: int = 1000):
+    def __init__(self, out_dir: str | Path | None = None, *, queue_size: int = DEFAULT_QUEUE_SIZE, max_records: int = 1000,
+                 keep: int = DEFAULT_KEEP, min_interval_s: float = DEFAULT_MIN_INTERVAL_S, admin_keys=(),
+                 keyed: bool = False, min_keys: int | None = None):
         self.enabled = out_dir is not None
+        if int(keep) < 1:
+            raise ValueError(f"--learn-keep must be >= 1, got {keep}")
+        if not min_interval_s >= 0:
+            raise ValueError(f"the learning write interval must be >= 0 s, got {min_interval_s}")
+        self.keep, self.min_interval_s = int(keep), float(min_interval_s)
+        self.keyed = bool(keyed)
+        self._admin = tuple(k.encode() for k in admin_keys)
+        self.min_keys = int(min_keys) if min_keys is not None else (2 if self.keyed else 1)
+        self._last_write = -float("inf")
+        self._last_signature: str | None = None
         self.out_dir = None if out_dir is None else Path(out_dir)
         if int(queue_size) < 1:
             raise ValueError(f"learning queue size must be >= 1, got {queue_size}")
@@ -86,7 +113,7 @@ class Learner:
         path = Path(spec) if isinstance(spec, (str, Path)) and not str(spec).startswith("synthetic:") else None
         self.model_format = "cityjson" if is_cityjson(path) else "obj"
         self.acc = EvidenceAccumulator(engine.localizer, model_path=path if self.model_format == "cityjson" else None,
-                                       max_records=self.max_records)
+                                       max_records=self.max_records, min_keys=self.min_keys)
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="semvps-learn", daemon=True)
         self._thread.start()
@@ -98,15 +125,15 @@ class Learner:
             self._thread = None
 
     # -- the hook: after an answer -----------------------------------------------------------
-    def submit(self, prep, res) -> None:
-        """Hand one answered query (its prepared labels and camera, the result) to the thread;
-        never blocks (a full queue drops the view, counted)."""
+    def submit(self, prep, res, client: str | None = None) -> None:
+        """Hand one answered query (its prepared labels and camera, the result, its client's
+        hashed id) to the thread; never blocks (a full queue drops the view, counted)."""
         if self.acc is None or self._stop.is_set():
             return
         # only what the evidence needs: the result's search arrays are not kept alive in the queue
         light = SimpleNamespace(pose=res.pose, status=res.status, reason=res.reason, uncertainty=res.uncertainty)
         try:
-            self._q.put_nowait((prep.labels, prep.intrinsics, light, str(prep.request_id)))
+            self._q.put_nowait((prep.labels, prep.intrinsics, light, str(prep.request_id), client))
         except queue.Full:
             with self._count_lock:
                 self.dropped += 1
@@ -117,11 +144,13 @@ class Learner:
     def _run(self) -> None:
         while not self._stop.is_set():
             try:
-                labels, k, res, name = self._q.get(timeout=0.2)
+                labels, k, res, name, client = self._q.get(timeout=0.2)
             except queue.Empty:
                 continue
             try:
-                self.acc.add(labels, k, res, name=name)
+                from ..update.accumulate import content_hash
+
+                self.acc.add(labels, k, res, name=name, key=client, content_hash=content_hash(labels))
             except Exception:  # a view that cannot be cast must not stop learning
                 log.exception("learning: the evidence of view %s could not be cast", name)
                 with self._count_lock:
@@ -131,6 +160,14 @@ class Learner:
                     self.processed += 1
 
     # -- the routes' work ----------------------------------------------------------------------
+    def allowed(self, got: str | None) -> bool:
+        """Whether a request with API key ``got`` may read the evidence and write (module docstring)."""
+        if not self.keyed:
+            return True
+        from .app import key_matches
+
+        return bool(self._admin) and key_matches(None if got is None else got.encode(), self._admin)
+
     def _require(self):
         if not self.enabled:
             raise ServiceError(409, "learning_off", "learning is off: start the server with --learn --learn-out DIR to "
@@ -149,11 +186,28 @@ class Learner:
         summary, changes = acc.snapshot()
         return {"learning": True, **self._counts(), **summary, "top_changes": acc.top_changes(changes, TOP_CHANGES)}
 
-    def write(self) -> dict:
+    def write(self) -> tuple[int, dict]:
+        """(HTTP status, answer): 201 and the files written, or 200 and the summary when nothing
+        changed (module docstring)."""
+        import hashlib
+
         from ..errors import SemvpsError
 
         acc = self._require()
         with self._write_lock:
+            summary, changes = acc.snapshot()
+            if not summary["views_used"]:
+                raise ServiceError(409, "no_evidence", f"no view has been used yet ({summary['views']} received, all "
+                                   "skipped): nothing to write")
+            sig = hashlib.sha256(repr(sorted((c.face, c.new_class) for c in changes)).encode()).hexdigest()
+            if not changes or sig == self._last_signature:
+                why = "no face would change" if not changes else "the same changes as the last written version"
+                return 200, {"written": False, "reason": why, "summary": summary,
+                             "top_changes": acc.top_changes(changes, TOP_CHANGES)}
+            wait = self._last_write + self.min_interval_s - time.monotonic()
+            if wait > 0:
+                raise ServiceError(429, "too_many_writes", f"a model was written less than {self.min_interval_s:g} s ago: "
+                                   f"retry in {wait:.1f} s")
             now = datetime.now(timezone.utc)
             stem = "updated-" + now.strftime("%Y%m%dT%H%M%S.%fZ")
             out = self.out_dir / (stem + (".json" if self.model_format == "cityjson" else ".obj"))
@@ -166,15 +220,34 @@ class Learner:
             except OSError as e:
                 log.error("learning: writing %s failed: %s", out, e)
                 raise ServiceError(500, "write_failed", f"the updated model could not be written ({e.strerror or e})") from None
-        return {"written_at": now.isoformat().replace("+00:00", "Z"), "format": self.model_format,
-                "model": doc["outputs"]["model"], "mtl": doc["outputs"].get("mtl"), "changes": str(report),
-                "summary": doc["summary"], "top_changes": acc.top_changes(doc["changes"], TOP_CHANGES),
-                "write_s": time.perf_counter() - t0}
+            self._last_write, self._last_signature = time.monotonic(), sig
+            removed = self._prune()
+        mtl = doc["outputs"].get("mtl")
+        return 201, {"written": True, "written_at": now.isoformat().replace("+00:00", "Z"), "format": self.model_format,
+                     "model": Path(doc["outputs"]["model"]).name, "mtl": None if mtl is None else Path(mtl).name,
+                     "changes": report.name, "removed": removed, "summary": doc["summary"],
+                     "top_changes": acc.top_changes(doc["changes"], TOP_CHANGES), "write_s": time.perf_counter() - t0}
+
+    def _prune(self) -> list[str]:
+        """Delete the versions beyond the newest ``keep`` (their model, MTL and CHANGES.json); the names removed."""
+        stems = sorted({p.name.split(".")[0] + "." + p.name.split(".")[1] for p in self.out_dir.glob("updated-*.CHANGES.json")})
+        removed = []
+        for stem in stems[: max(0, len(stems) - self.keep)]:
+            for suffix in (".obj", ".mtl", ".json", ".CHANGES.json"):
+                p = self.out_dir / (stem + suffix)
+                try:
+                    p.unlink()
+                    removed.append(p.name)
+                except FileNotFoundError:
+                    pass
+        return removed
 
     def info(self) -> dict:
         """What GET /v1/info says about learning."""
         return {"enabled": self.enabled, "output_format": self.model_format if self.enabled else None,
-                "queue_size": self.queue_size if self.enabled else None,
+                "queue_size": self.queue_size if self.enabled else None, "keep": self.keep if self.enabled else None,
+                "min_write_interval_s": self.min_interval_s if self.enabled else None,
+                "admin_only": self.keyed, "min_keys": self.min_keys if self.enabled else None,
                 "routes": ["GET /v1/model/evidence", "POST /v1/model/updates"]}
 
 
@@ -185,14 +258,25 @@ def register(app, learner: Learner, auth: list, errors: dict) -> None:
 
     from . import schemas as S
 
-    @app.get("/v1/model/evidence", response_model=S.LearnEvidence, responses={**errors, 409: errors[422]},
+    from fastapi.responses import JSONResponse
+
+    def _admin(request: Request) -> None:
+        if not learner.allowed(request.headers.get("x-api-key")):
+            raise ServiceError(403, "forbidden", "learning is for the keys named by --learn-admin-keys (this key is not one)")
+
+    @app.get("/v1/model/evidence", response_model=S.LearnEvidence, responses={**errors, 403: errors[422], 409: errors[422]},
              dependencies=auth, tags=["learning"])
-    async def model_evidence():
+    async def model_evidence(request: Request):
         """What the service has learnt from its traffic so far, and what a write would change now (409 when learning is off)."""
+        _admin(request)
         return await asyncio.get_running_loop().run_in_executor(None, learner.evidence)
 
-    @app.post("/v1/model/updates", response_model=S.LearnWrite, status_code=201, responses={**errors, 409: errors[422]},
+    @app.post("/v1/model/updates", response_model=S.LearnWrite, status_code=201,
+              responses={**errors, 200: {"model": S.LearnWrite}, 403: errors[422], 409: errors[422], 429: errors[422]},
               dependencies=auth, tags=["learning"])
-    async def model_updates():
-        """Decide now and write the updated model and its CHANGES.json into the server's --learn-out folder."""
-        return await asyncio.get_running_loop().run_in_executor(None, learner.write)
+    async def model_updates(request: Request):
+        """Decide now and write the updated model and its CHANGES.json into the server's --learn-out folder
+        (201); 200 and nothing written when no face would change, or the same faces as the last write."""
+        _admin(request)
+        status, out = await asyncio.get_running_loop().run_in_executor(None, learner.write)
+        return JSONResponse(S.LearnWrite.model_validate(out).model_dump(mode="json"), status_code=status)

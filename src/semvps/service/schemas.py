@@ -452,6 +452,8 @@ class SessionFrameExtras(Extras):
     t_s: float
     filtered: Optional[TrackPose] = Field(description="the filtered pose at this frame (null when no frame matched yet)")
     prior_from: str = Field(description="gnss | prediction: where this frame's search was centred")
+    restart: Optional[str] = Field(None, description="why the filter restarted at this frame from its own answer (a time "
+                                   "gap over the server's limit), null when it did not")
 
 
 class SessionFrameResponse(GeoPoseResponse):
@@ -508,11 +510,15 @@ class LearnEvidence(LearnSummary):
 
 
 class LearnWrite(_Out):
-    written_at: str = Field(description="UTC, ISO 8601 (also in the file names)")
-    format: str = Field(description="obj (OBJ + MTL) | cityjson (the model is a CityJSON file)")
-    model: str = Field(description="the updated model, in the server's --learn-out folder")
-    mtl: Optional[str]
-    changes: str = Field(description="its CHANGES.json: every change with its evidence, the kept view records")
+    written: bool = Field(description="false: nothing changed (no face, or the same faces as the last write), no file written")
+    reason: Optional[str] = Field(None, description="why nothing was written")
+    written_at: Optional[str] = Field(None, description="UTC, ISO 8601 (also in the file names)")
+    format: Optional[str] = Field(None, description="obj (OBJ + MTL) | cityjson (the model is a CityJSON file)")
+    model: Optional[str] = Field(None, description="the updated model's file name in the server's --learn-out folder")
+    mtl: Optional[str] = None
+    changes: Optional[str] = Field(None, description="its CHANGES.json's file name: every change with its evidence, the "
+                                   "kept view records")
+    removed: list[str] = Field([], description="files of older versions deleted (beyond --learn-keep)")
     summary: LearnSummary
     top_changes: list[LearnChange]
-    write_s: float
+    write_s: Optional[float] = None

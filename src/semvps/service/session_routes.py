@@ -15,17 +15,19 @@ from fastapi import Request, Response
 
 from . import schemas as S
 from .errors import ServiceError
-from .sessions import PREDICTION_MAX_ACCURACY_M, key_id
+from .sessions import PREDICTION_MAX_ACCURACY_M, client_id
 
 __all__ = ["register"]
 
 
-def register(app, *, engine, sessions, learner, run, negotiate, auth: list, errors: dict, track_errors: dict) -> None:
+def register(app, *, engine, sessions, learner, run, negotiate, auth: list, errors: dict, track_errors: dict,
+             keyed: bool = False) -> None:
     """Add the session routes to ``app`` (``run``: the app's worker-pool runner; ``negotiate``:
-    its media-type negotiation; ``auth``: the API-key dependencies)."""
+    its media-type negotiation; ``auth``: the API-key dependencies; ``keyed``: whether the
+    server has API keys: sessions belong to the key, else to the client's address)."""
 
     def _owner(request: Request) -> str:
-        return key_id(request.headers.get("x-api-key"))
+        return client_id(request.headers.get("x-api-key"), request.client.host if request.client else None, keyed)
 
     def _track_pose(est: dict | None) -> dict | None:
         if not est or est.get("position_local_m") is None:
@@ -53,7 +55,9 @@ def register(app, *, engine, sessions, learner, run, negotiate, auth: list, erro
     async def session_frame(request: Request, session_id: str, body: S.SessionFrameRequest):
         """One frame of a session: the /v1/localize body plus ``t_s`` (and optional ``odometry``);
         the answer is that frame's search result and the filtered pose."""
-        s = sessions.get(session_id, _owner(request))
+        owner = _owner(request)
+        s = sessions.get(session_id, owner)
+        sessions.check_memory()
         if body.preset is None and s.preset is not None:
             body = body.model_copy(update={"preset": s.preset})
         t_arrive = time.perf_counter()
@@ -89,13 +93,14 @@ def register(app, *, engine, sessions, learner, run, negotiate, auth: list, erro
                     except OverflowError as e:
                         raise ServiceError(409, "session_full", str(e)) from None
                     out = engine.response(prep, res, {"queue_s": t0 - t_arrive})
-                    learner.submit(prep, res)
+                    learner.submit(prep, res, client=owner)
                 finally:
                     engine.release(prep)
             finally:
                 s.lock.release()
             sessions.touch(s)
-            out["semvps"].update(session=s.info(), t_s=float(body.t_s), filtered=_track_pose(est), prior_from=prior_from)
+            out["semvps"].update(session=s.info(), t_s=float(body.t_s), filtered=_track_pose(est), prior_from=prior_from,
+                                 restart=est.get("restart"))
             out["semvps"]["timing_s"]["total_s"] = time.perf_counter() - t_arrive
             return out
 

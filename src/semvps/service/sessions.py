@@ -9,7 +9,13 @@ same observation, motion model and forward step as ``semvps track --online``: an
 each frame's scored candidate grid, Gaussian motion from odometry or a pedestrian random
 walk, GNSS as an inflated-variance term), run one frame at a time. Memory is bounded: only
 the last ``window`` frames keep their (pruned, float32) likelihood grids for the smoother;
-older frames keep their estimate only.
+older frames keep their estimate only. A time gap over ``max_gap_s`` (default 30 s) restarts
+the filter from that frame's own answer (the frame's answer says so: ``restart``), so no
+kernel, prediction or smoother step spans it; the motion kernel's normaliser is closed-form
+(:func:`semvps.track.filter._norm_1d`), so no allocation grows with ``t_s``.
+``memory_bytes`` is measured: the kept objects' sizes (``sys.getsizeof`` over the frame
+records, their arrays' ``nbytes``) plus the largest working memory the smoother has
+allocated for the session (its arrays, measured after each run).
 
 :class:`SessionStore` holds the sessions: bounded in number (per server and per API key),
 each expiring ``ttl_s`` after its last frame, owned by the API key that made it (another
@@ -21,6 +27,7 @@ from __future__ import annotations
 import hashlib
 import math
 import secrets
+import sys
 import threading
 import time
 from collections import OrderedDict
@@ -40,6 +47,36 @@ DEFAULT_TTL_S = 300.0
 DEFAULT_MAX_FRAMES = 10_000
 #: The motion prior replaces the GNSS prior once the prediction's 68 % radius is below this.
 PREDICTION_MAX_ACCURACY_M = 12.0
+#: A frame more than this after the previous one restarts the filter from its own answer.
+DEFAULT_MAX_GAP_S = 30.0
+#: All sessions' measured memory together (a frame beyond it is a 503 ``sessions_memory_full``).
+DEFAULT_SESSIONS_MEMORY_BYTES = 256 * 2**20
+
+
+def measured_bytes(obj, _seen: set | None = None) -> int:
+    """The memory ``obj`` holds: ``sys.getsizeof`` of it and of what it refers to (dicts, lists,
+    tuples, objects' attributes), numpy arrays with their buffers (a view: its base's), each object once."""
+    seen = set() if _seen is None else _seen
+    stack, n = [obj], 0
+    while stack:
+        o = stack.pop()
+        if o is None or id(o) in seen:
+            continue
+        seen.add(id(o))
+        if isinstance(o, np.ndarray):
+            n += sys.getsizeof(o)  # an array that owns its buffer counts it (numpy's __sizeof__)
+            if o.base is not None:
+                stack.append(o.base)
+            continue
+        n += sys.getsizeof(o)
+        if isinstance(o, dict):
+            stack.extend(o.keys())
+            stack.extend(o.values())
+        elif isinstance(o, (list, tuple, set, frozenset)):
+            stack.extend(o)
+        elif hasattr(o, "__dict__") and not isinstance(o, type):
+            stack.append(vars(o))
+    return n
 
 
 def _track_pieces():
@@ -62,13 +99,16 @@ class _Kept:
     frame: object | None = None  # the track.frames.Frame of the motion model
     step: object | None = None
     velocity: object | None = None  # the velocity the step into this frame was predicted with
+    restart: str | None = None  # why the filter restarted at this frame (a time gap), else None
+    nbytes: int = 0  # measured_bytes of this record (updated when it changes)
 
 
 class OnlineTrack:
     """The per-session filter (see the module docstring). Not thread-safe: the store locks it."""
 
     def __init__(self, *, window: int = DEFAULT_WINDOW, temperature: float | None = None, motion: str = "pedestrian",
-                 gnss_correlation_s: float = 30.0, max_frames: int = DEFAULT_MAX_FRAMES):
+                 gnss_correlation_s: float = 30.0, max_frames: int = DEFAULT_MAX_FRAMES,
+                 max_gap_s: float = DEFAULT_MAX_GAP_S):
         from ..uncertainty import DEFAULT_TEMPERATURE
 
         pieces = _track_pieces()
@@ -79,6 +119,10 @@ class OnlineTrack:
         self.temperature = float(temperature or DEFAULT_TEMPERATURE)
         self.gnss_correlation_s = float(gnss_correlation_s)
         self.max_frames = int(max_frames)
+        if not max_gap_s > 0:
+            raise ValueError(f"max_gap_s must be > 0, got {max_gap_s}")
+        self.max_gap_s = float(max_gap_s)
+        self.smoother_bytes = 0  # the largest working memory a smoother run allocated (measured)
         self.frames: list[_Kept] = []
         self._alpha = None
         self._pairs: list[tuple[float, float]] = []
@@ -88,7 +132,7 @@ class OnlineTrack:
     def prediction(self, t_s: float, odometry=None, yaw_deg: float | None = None):
         """(xy, 68 % radius m, yaw, yaw std deg) predicted for a frame at ``t_s``, or None."""
         last = self._last_obs()
-        if last is None or self._alpha is None or len(self.frames) < 2:
+        if last is None or self._alpha is None or len(self.frames) < 2 or self._gap(t_s) is not None:
             return None
         f = self._frame(t_s, odometry, yaw_deg, len(self.frames))
         step = self._step(last.frame, f, self.params, self._theta_now(), velocity_m_s=self._velocity_now(t_s))
@@ -108,21 +152,25 @@ class OnlineTrack:
         measured = {"position_local_m": [float(v) for v in result.pose.position_m], "yaw_deg": float(result.pose.yaw_deg),
                     "status": result.status}
         f = self._frame(t_s, odometry, yaw_deg, len(self.frames))
-        last = self._last_obs()
-        vel = self._velocity_now(t_s)
+        restart = self._gap(t_s)
+        if restart is not None:  # nothing spans the gap: the filter starts again from this frame
+            self._alpha = None
+            self._pairs.clear()
+        last = None if restart is not None else self._last_obs()
+        vel = None if restart is not None else self._velocity_now(t_s)
         step = None if last is None else self._step(last.frame, f, self.params, self._theta_now(), velocity_m_s=vel)
-        dts = [k.t_s for k in self.frames[-10:]] + [t_s]
+        seg = self.frames[self._segment_start():] if restart is None else []
+        dts = [k.t_s for k in seg[-10:]] + [t_s]
         dt = float(np.median(np.diff(dts))) if len(dts) > 1 else 1.0
-        infl = min(max(1.0, self.gnss_correlation_s / max(dt, 1e-3)), float(len(self.frames) + 1))
+        infl = min(max(1.0, self.gnss_correlation_s / max(dt, 1e-3)), float(len(seg) + 1))
         gs = None if gnss_accuracy_m is None else sigma_from_accuracy(gnss_accuracy_m) * math.sqrt(infl)
         obs = self._observation(len(self.frames), result, gnss_xy, gs)
-        kept = _Kept(t_s, measured, None, obs=obs, frame=f, step=step, velocity=vel)
+        kept = _Kept(t_s, measured, None, obs=obs, frame=f, step=step, velocity=vel, restart=restart)
         if result.status == "failed" or obs is None:
             kept.obs = None
-            self.frames.append(kept)
-            self.n_frames += 1
-            self._trim()
-            return {"status": "failed", "reason": result.reason or "the frame did not match", "from": "none"}
+            self._append(kept)
+            return {"status": "failed", "reason": result.reason or "the frame did not match", "from": "none",
+                    "restart": restart}
         self._alpha, _, _ = self._forward(self._alpha, last.obs if last is not None else None, obs, step, self.params.kidnap)
         xyz, yaw, unc = self._estimate(self._alpha, obs, temperature=self.temperature)
         est = {"position_local_m": [float(v) for v in xyz], "yaw_deg": float(yaw),
@@ -131,35 +179,82 @@ class OnlineTrack:
         kept.filtered = est
         if odometry is not None:
             self._pairs.append((est["yaw_deg"], float(odometry[3])))
-        self.frames.append(kept)
-        self.n_frames += 1
-        self._trim()
-        return est
+        self._append(kept)
+        return {**est, "restart": restart}
 
     def track(self) -> list[dict]:
         """Every frame so far: its measurement, its filtered and its smoothed estimate (the
         smoother runs over the frames still in the window; older ones keep their last)."""
-        idx = [i for i, k in enumerate(self.frames) if k.obs is not None]
-        if len(idx) >= 2:
+        theta = self._theta_now()
+        for idx in self._chains():  # one smoother run per stretch without a restart
+            if len(idx) == 1:
+                self.frames[idx[0]].smoothed = self.frames[idx[0]].filtered
+                self._measure(self.frames[idx[0]])
+                continue
             obs = [self.frames[i].obs for i in idx]
             steps = [None]
-            theta = self._theta_now()
             for a, b in zip(idx, idx[1:]):
                 steps.append(self._step(self.frames[a].frame, self.frames[b].frame, self.params, theta,
                                         velocity_m_s=self.frames[b].velocity))
             fb = self._fb(obs, steps, kidnap=self.params.kidnap, smooth=True)
+            # measured: the run's marginals (filtered, smoothed, the scaled observations of the same shapes)
+            # and its largest transition (the (P_a, P_b, 2) displacements, Tp, Ty)
+            work = 3 * sum(a.nbytes for a in fb.filtered) + max(
+                3 * obs[t - 1].positions_m.shape[0] * obs[t].positions_m.shape[0] * 8
+                + 2 * obs[t - 1].yaw_deg.size * obs[t].yaw_deg.size * 8 for t in range(1, len(obs)))
+            self.smoother_bytes = max(self.smoother_bytes, int(work))
             for i, g in zip(idx, fb.smoothed):
                 xyz, yaw, unc = self._estimate(g, self.frames[i].obs, temperature=self.temperature)
                 self.frames[i].smoothed = {"position_local_m": [float(v) for v in xyz], "yaw_deg": float(yaw),
                                            "horizontal_accuracy_m": float(unc.horizontal_accuracy_m),
                                            "yaw_accuracy_deg": float(unc.yaw_accuracy_deg), "status": unc.status,
                                            "reason": unc.reason, "from": "smoother"}
-        elif len(idx) == 1:
-            self.frames[idx[0]].smoothed = self.frames[idx[0]].filtered
+                self._measure(self.frames[i])
         return [{"t_s": k.t_s, "measured": k.measured, "filtered": k.filtered,
                  "smoothed": k.smoothed if k.smoothed is not None else k.filtered} for k in self.frames]
 
     # -- internals -------------------------------------------------------------------------------
+    def _gap(self, t_s: float) -> str | None:
+        """Why a frame at ``t_s`` restarts the filter (a gap over ``max_gap_s``), else None."""
+        if not self.frames:
+            return None
+        gap = float(t_s) - self.frames[-1].t_s
+        if gap > self.max_gap_s:
+            return (f"{gap:g} s since the previous frame (more than {self.max_gap_s:g} s): the filter restarted from "
+                    "this frame's own answer")
+        return None
+
+    def _segment_start(self) -> int:
+        """Index of the first frame of the current stretch (since the last restart)."""
+        for i in range(len(self.frames) - 1, -1, -1):
+            if self.frames[i].restart is not None:
+                return i
+        return 0
+
+    def _chains(self) -> list[list[int]]:
+        """The observed frames' indices, split at restarts."""
+        out: list[list[int]] = []
+        cur: list[int] = []
+        for i, k in enumerate(self.frames):
+            if k.restart is not None and cur:
+                out.append(cur)
+                cur = []
+            if k.obs is not None:
+                cur.append(i)
+        if cur:
+            out.append(cur)
+        return out
+
+    def _append(self, kept: _Kept) -> None:
+        self.frames.append(kept)
+        self.n_frames += 1
+        self._trim()
+        self._measure(kept)
+
+    @staticmethod
+    def _measure(k: _Kept) -> None:
+        k.nbytes = measured_bytes(k)
+
     def _theta_now(self):
         if not self._pairs:
             return None
@@ -216,22 +311,27 @@ class OnlineTrack:
                 if k.smoothed is None:
                     k.smoothed = k.filtered
                 k.obs = None
+                self._measure(k)
         # the motion model needs the frame of the last observation only: drop older Frame objects' odometry refs
         while len(self.frames) > self.max_frames:
             self.frames.pop(0)
 
     def nbytes(self) -> int:
-        n = 0
-        for k in self.frames:
-            n += 400
-            if k.obs is not None:
-                n += k.obs.loglik.nbytes + k.obs.positions_m.nbytes + k.obs.yaw_deg.nbytes
-        return n
+        """Measured memory (see the module docstring): the frame records plus the smoother's peak."""
+        return int(sum(k.nbytes for k in self.frames)) + int(self.smoother_bytes)
 
 
 def key_id(api_key: str | None) -> str:
     """A session owner's id: a hash of the API key (the key itself is never stored)."""
     return hashlib.sha256((api_key or "").encode()).hexdigest()[:16]
+
+
+def client_id(api_key: str | None, address: str | None, keyed: bool) -> str:
+    """Who a request is, for ownership and per-client caps: the hashed API key on a keyed server
+    (the gate has checked it), else the client's address (a header anyone may set is no identity)."""
+    if keyed:
+        return "key:" + key_id(api_key)
+    return "addr:" + hashlib.sha256((address or "").encode()).hexdigest()[:16]
 
 
 @dataclass
@@ -263,11 +363,13 @@ class SessionStore:
 
     def __init__(self, *, max_sessions: int = DEFAULT_MAX_SESSIONS, max_per_key: int = DEFAULT_MAX_SESSIONS_PER_KEY,
                  ttl_s: float = DEFAULT_TTL_S, window: int = DEFAULT_WINDOW, max_frames: int = DEFAULT_MAX_FRAMES,
+                 max_gap_s: float = DEFAULT_MAX_GAP_S, max_memory_bytes: int = DEFAULT_SESSIONS_MEMORY_BYTES,
                  clock=time.time):
         if max_sessions < 1 or max_per_key < 1 or not ttl_s > 0:
             raise ValueError("max_sessions and max_per_key must be >= 1 and ttl_s > 0")
         self.max_sessions, self.max_per_key, self.ttl_s = int(max_sessions), int(max_per_key), float(ttl_s)
         self.window, self.max_frames = int(window), int(max_frames)
+        self.max_gap_s, self.max_memory_bytes = float(max_gap_s), int(max_memory_bytes)
         self.clock = clock
         self._d: OrderedDict[str, Session] = OrderedDict()
         self._lock = threading.Lock()
@@ -284,14 +386,15 @@ class SessionStore:
             self._expire()
             mine = sum(1 for s in self._d.values() if s.owner == owner)
             if mine >= self.max_per_key:
-                raise SessionError(429, "too_many_sessions", f"this API key holds {mine} sessions, the most allowed "
+                raise SessionError(429, "too_many_sessions", f"this client holds {mine} sessions, the most allowed "
                                    f"({self.max_per_key}): DELETE one or let it expire ({self.ttl_s:g} s without frames)")
             if len(self._d) >= self.max_sessions:
                 raise SessionError(503, "sessions_full", f"the server holds its maximum of {self.max_sessions} sessions: "
                                    "retry later")
             now = self.clock()
             s = Session(secrets.token_urlsafe(12), owner, now, now + ttl, ttl,
-                        OnlineTrack(window=self.window, motion=motion, max_frames=self.max_frames), preset)
+                        OnlineTrack(window=self.window, motion=motion, max_frames=self.max_frames,
+                                    max_gap_s=self.max_gap_s), preset)
             self._d[s.id] = s
             return s
 
@@ -303,6 +406,18 @@ class SessionStore:
                 raise SessionError(404, "not_found", f"no session {sid!r} (sessions expire {self.ttl_s:g} s after their "
                                    "last frame)")
             return s
+
+    def memory_bytes(self) -> int:
+        """All sessions' measured memory."""
+        with self._lock:
+            return int(sum(s.tracker.nbytes() for s in self._d.values()))
+
+    def check_memory(self) -> None:
+        """503 ``sessions_memory_full`` when the sessions hold their memory budget already."""
+        used = self.memory_bytes()
+        if used >= self.max_memory_bytes:
+            raise SessionError(503, "sessions_memory_full", f"the sessions hold {used} bytes, their budget of "
+                               f"{self.max_memory_bytes}: retry later, or DELETE a session")
 
     def touch(self, s: Session) -> None:
         with self._lock:
@@ -325,6 +440,7 @@ class SessionStore:
             self._expire()
             return {"sessions": len(self._d), "max_sessions": self.max_sessions, "max_per_key": self.max_per_key,
                     "ttl_s": self.ttl_s, "window_frames": self.window, "max_frames": self.max_frames,
+                    "max_gap_s": self.max_gap_s, "max_memory_bytes": self.max_memory_bytes,
                     "memory_bytes": int(sum(s.tracker.nbytes() for s in self._d.values()))}
 
 

@@ -58,13 +58,27 @@ class FrameObservation:
         return int(self.loglik.size)
 
 
+#: Above this ratio sigma / step the kernel's mass on the grid is its integral, sqrt(2 pi) sigma / step, to
+#: better than 1e-30 (Poisson summation: the first correction is 2 exp(-2 pi^2 (sigma / step)^2)).
+_CLOSED_FORM_RATIO = 3.0
+
+
 def _norm_1d(sigma: float, step: float) -> float:
     """Sum of exp(-x²/2σ²) over a grid of ``step`` through 0: the kernel's mass on an
-    unbounded grid (so that a transition row sums to ~1 away from the region's rim)."""
+    unbounded grid (so that a transition row sums to ~1 away from the region's rim).
+
+    Closed form for a wide kernel (its memory and time do not grow with σ, whatever the time
+    gap that made it); a direct sum of at most ~2·(8·3 + 2) + 1 terms for a narrow one."""
     if step <= 0:
         return 1.0
-    k = np.arange(-int(8 * sigma / step) - 2, int(8 * sigma / step) + 3)
-    return float(np.exp(-0.5 * (k * step / max(sigma, 1e-9)) ** 2).sum())
+    sigma = max(float(sigma), 1e-9)
+    if not math.isfinite(sigma):
+        return math.inf
+    if sigma / step > _CLOSED_FORM_RATIO:
+        return math.sqrt(2.0 * math.pi) * sigma / step
+    n = int(8 * sigma / step) + 2
+    k = np.arange(-n, n + 1)
+    return float(np.exp(-0.5 * (k * step / sigma) ** 2).sum())
 
 
 def transition(a: FrameObservation, b: FrameObservation, step: Step) -> tuple[np.ndarray, np.ndarray, float]:

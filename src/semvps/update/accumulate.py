@@ -27,6 +27,14 @@ instead of the stored views, so memory is bounded whatever the traffic:
 * the last ``max_records`` per-view records (None = all) and, with ``keep_views``, every
   :class:`.evidence.ViewEvidence` (the batch call keeps them for its plots and tests).
 
+Copies count once (traffic a client can repeat at will): a view may carry the (hashed) key of
+its client and a content hash of its labels; a view whose content hash was seen (the last
+``max_hashes``), or whose pose is within ``dup_distance_m`` and ``dup_angle_deg`` (yaw, pitch
+and roll) of an earlier view of the same key (its last ``max_poses_per_key``), is recorded
+as a duplicate and contributes nothing.  With ``min_keys`` > 1 a surface changes only when
+views of at least that many keys agree on the new class (one client cannot decide a change
+alone); the default 1 keeps the batch rule of :func:`.decide.decide`.
+
 Thread-safe: :meth:`add` casts the view's rays outside the lock (the caster is shared
 read-only) and folds its votes in under it.  Concurrent adds give the same votes as
 sequential ones up to the order of float additions.
@@ -34,9 +42,10 @@ sequential ones up to the order of float additions.
 
 from __future__ import annotations
 
+import hashlib
 import threading
 import time
-from collections import Counter, deque
+from collections import Counter, OrderedDict, deque
 from pathlib import Path
 
 import numpy as np
@@ -46,10 +55,24 @@ from ..io import atomic_write_json
 from .decide import Change, DecisionRule, _view_shares, surface_groups
 from .evidence import Evidence, EvidenceParams, ViewEvidence, view_evidence, view_weight
 
-__all__ = ["EvidenceAccumulator", "is_cityjson"]
+__all__ = ["EvidenceAccumulator", "is_cityjson", "content_hash"]
 
 DEFAULT_MAX_RECORDS = 1000
 DEFAULT_MAX_VIEW_IDS = 32
+#: Near-identical views of one key: within this distance and these angles count once.
+DUP_DISTANCE_M = 0.2
+DUP_ANGLE_DEG = 0.5
+DEFAULT_MAX_HASHES = 100_000
+DEFAULT_MAX_POSES_PER_KEY = 256
+DEFAULT_MAX_KEYS = 10_000
+
+
+def content_hash(labels: np.ndarray) -> str:
+    """A content hash of a label image: SHA-256 of its shape, dtype and bytes (hex, 32 characters)."""
+    a = np.ascontiguousarray(labels)
+    h = hashlib.sha256(f"{a.shape}|{a.dtype.str}|".encode())
+    h.update(a.tobytes())
+    return h.hexdigest()[:32]
 
 
 def is_cityjson(path: str | Path | None) -> bool:
@@ -81,7 +104,10 @@ class EvidenceAccumulator:
 
     def __init__(self, source, params: EvidenceParams = EvidenceParams(), rule: DecisionRule = DecisionRule(), *,
                  model_path: str | Path | None = None, max_records: int | None = DEFAULT_MAX_RECORDS,
-                 max_view_ids: int | None = DEFAULT_MAX_VIEW_IDS, keep_views: bool = False):
+                 max_view_ids: int | None = DEFAULT_MAX_VIEW_IDS, keep_views: bool = False, min_keys: int = 1,
+                 dup_distance_m: float = DUP_DISTANCE_M, dup_angle_deg: float = DUP_ANGLE_DEG,
+                 max_hashes: int = DEFAULT_MAX_HASHES, max_poses_per_key: int = DEFAULT_MAX_POSES_PER_KEY,
+                 max_keys: int = DEFAULT_MAX_KEYS):
         caster = getattr(source, "caster", source)
         if not hasattr(caster, "cast") or not hasattr(caster, "scene"):
             raise TypeError(f"EvidenceAccumulator needs a Localizer or a RayCaster, got {type(source).__name__}")
@@ -93,6 +119,13 @@ class EvidenceAccumulator:
         self.max_records = None if max_records is None else int(max_records)
         self.max_view_ids = None if max_view_ids is None else int(max_view_ids)
         self.keep_views = bool(keep_views)
+        if int(min_keys) < 1 or min(int(max_hashes), int(max_poses_per_key), int(max_keys)) < 1:
+            raise ValueError("EvidenceAccumulator: min_keys, max_hashes, max_poses_per_key and max_keys must be >= 1")
+        if not (dup_distance_m >= 0 and dup_angle_deg >= 0):
+            raise ValueError("EvidenceAccumulator: dup_distance_m and dup_angle_deg must be >= 0")
+        self.min_keys = int(min_keys)
+        self.dup_distance_m, self.dup_angle_deg = float(dup_distance_m), float(dup_angle_deg)
+        self.max_hashes, self.max_poses_per_key, self.max_keys = int(max_hashes), int(max_poses_per_key), int(max_keys)
         self.evidence = Evidence(caster, params)
         self.scene = sc = caster.scene
         F, C = sc.n_faces, self.evidence.n_classes
@@ -124,6 +157,9 @@ class EvidenceAccumulator:
             self._face_views = np.zeros(F, np.int32)  # views with a weighted vote on the face
             self._voters: dict[int, list[tuple[int, int]]] = {}  # surface -> [(view index, class bitmask of its majority)]
             self._positions: dict[tuple[int, int], list[np.ndarray]] = {}  # (surface, class) -> independent positions
+            self._keys: dict[tuple[int, int], set] = {}  # (surface, class) -> keys of agreeing views (at most min_keys)
+            self._hashes: OrderedDict[str, int] = OrderedDict()  # content hash -> view index (the last max_hashes)
+            self._poses: OrderedDict[str, deque] = OrderedDict()  # key -> (view index, x, y, z, yaw, pitch, roll)
             self._records: deque = deque(maxlen=self.max_records)
             self._skips: Counter = Counter()
             self.evidence.views = []
@@ -153,12 +189,44 @@ class EvidenceAccumulator:
             self._keep(rec)
         return rec
 
-    def add(self, labels: np.ndarray, intrinsics, result, *, name: str = "", index: int | None = None) -> dict:
+    def _duplicate(self, rec: dict, key: str | None, chash: str | None, pose) -> str | None:  # under the lock
+        """Why the view is a copy of an earlier one (see the module docstring), else None; registers it."""
+        if chash is not None:
+            first = self._hashes.get(chash)
+            if first is not None:
+                self._hashes.move_to_end(chash)
+                return f"duplicate view: the same image as view {first}"
+            self._hashes[chash] = rec["index"]
+            while len(self._hashes) > self.max_hashes:
+                self._hashes.popitem(last=False)
+        if key is None or pose is None:
+            return None
+        p = np.array([*map(float, pose.position_m), float(pose.yaw_deg), float(pose.pitch_deg), float(pose.roll_deg)])
+        mine = self._poses.get(key)
+        if mine is not None:
+            self._poses.move_to_end(key)
+            for q in mine:
+                da = np.abs((p[3:] - q[4:] + 180.0) % 360.0 - 180.0)
+                if float(np.linalg.norm(p[:3] - q[1:4])) <= self.dup_distance_m and float(da.max()) <= self.dup_angle_deg:
+                    return (f"near-identical view: within {self.dup_distance_m:g} m and {self.dup_angle_deg:g}° of view "
+                            f"{int(q[0])} of the same key")
+        else:
+            mine = self._poses[key] = deque(maxlen=self.max_poses_per_key)
+            while len(self._poses) > self.max_keys:
+                self._poses.popitem(last=False)
+        mine.append(np.concatenate([[rec["index"]], p]))
+        return None
+
+    def add(self, labels: np.ndarray, intrinsics, result, *, name: str = "", index: int | None = None,
+            key: str | None = None, content_hash: str | None = None) -> dict:
         """Cast one localized view (``result``: a :class:`semvps.localize.LocalizationResult`
         or anything with ``pose``, ``status``, ``reason``, ``uncertainty``) and fold its votes
-        in; returns its record: ``index``, ``image`` (the name), ``used``, ``reason`` (why it
-        was skipped), ``localization``, ``evidence``, ``weight``."""
-        rec = {"index": self._index(index), "image": name, "used": False, "reason": ""}
+        in; returns its record: ``index``, ``image`` (the name), ``key`` and ``content_hash``
+        (as given: the client's hashed key, the labels' hash), ``used``, ``reason`` (why it
+        was skipped), ``localization``, ``evidence``, ``weight``.  A copy of an earlier view
+        (module docstring) is recorded, not cast."""
+        rec = {"index": self._index(index), "image": name, "key": key, "content_hash": content_hash, "used": False,
+               "reason": ""}
         unc = getattr(result, "uncertainty", None)
         acc = unc.horizontal_accuracy_m if unc is not None else None
         pose = result.pose
@@ -171,6 +239,12 @@ class EvidenceAccumulator:
             with self._lock:
                 self._keep(rec)
             return rec
+        with self._lock:
+            dup = self._duplicate(rec, key, content_hash, pose)
+            if dup is not None:
+                rec["reason"] = dup
+                self._keep(rec)
+                return rec
         t0 = time.perf_counter()
         v: ViewEvidence = view_evidence(self.evidence, labels, intrinsics, pose, w, index=rec["index"], name=name)
         fold = self._shares(v) if v.weight > 0 and len(v.faces) else None
@@ -184,7 +258,7 @@ class EvidenceAccumulator:
         with self._lock:
             self.evidence_s += dt
             if fold is not None:
-                self._fold(v, *fold)
+                self._fold(v, *fold, key=key)
             if rec["used"] and self.keep_views:
                 self.evidence.views.append(v)
             self._keep(rec)
@@ -196,7 +270,7 @@ class EvidenceAccumulator:
             if self.rule.pool_surfaces else None
         return u, s, w, pix, occ, face
 
-    def _fold(self, v: ViewEvidence, u, s, w, pix, occ, face) -> None:  # under the lock; decide.decide's sums, one view
+    def _fold(self, v: ViewEvidence, u, s, w, pix, occ, face, key: str | None = None) -> None:  # under the lock
         r = self.rule
         self._votes[u] += w[:, None] * s
         maj = (s >= r.min_view_share) & (w[:, None] > 0)
@@ -218,6 +292,10 @@ class EvidenceAccumulator:
                 kept = self._positions.setdefault((g, c), [])
                 if len(kept) < r.min_views and all(np.hypot(*(xy - k)) >= r.min_separation_m for k in kept):
                     kept.append(xy)
+                if self.min_keys > 1:
+                    ks = self._keys.setdefault((g, c), set())
+                    if len(ks) < self.min_keys:
+                        ks.add(key)
             if cap is None or len(lst) < cap:
                 lst.append((v.index, mask))
 
@@ -244,6 +322,8 @@ class EvidenceAccumulator:
             new, old = int(best[g]), int(gc[g])
             if len(self._positions.get((g, new), ())) < r.min_views:
                 continue
+            if self.min_keys > 1 and len(self._keys.get((g, new), ())) < self.min_keys:
+                continue  # one client's views alone do not decide a change
             voters = self._voters.get(g, [])
             views = sorted(i for i, m in voters if m >> new & 1)
             against = sorted(i for i, m in voters if not m >> new & 1)
