@@ -44,11 +44,23 @@ def test_prefetch_fills_nearest_first_and_never_evicts(small_db):
             db.prefetch(c, [7])
 
 
-def test_server_warms_up_with_its_db(small_db):
-    with LiveServer(SCENE, db=str(small_db), **FAST) as s, s.client() as c:
+@pytest.mark.parametrize("preset", [
+    "small",
+    pytest.param("tiny", marks=pytest.mark.xfail(strict=True, reason=(
+        "bug (service/engine.py Engine._warm): the warm-up prior's yaw is 8° off the truth, outside the tiny "
+        "preset's ±4°, so with --default-preset tiny the self-localization lands 1.8 m off, worse than its prior"))),
+])
+def test_server_warms_up_with_its_db(small_db, preset):
+    """The warm-up localizes a query rendered at a DB position (yaw 0) from a prior 1.41 m and 8° off.  The truth
+    is a DB position and so a candidate: the answer is the truth (0.0 m measured), and 0.5 m fails both the prior
+    (1.41 m) and the nearest other candidate (1 m away on the DB's 1 m grid)."""
+    with LiveServer(SCENE, db=str(small_db), **(FAST | {"default_preset": preset})) as s, s.client() as c:
         w = c.get("/v1/info").json()["scene"]["warm_up"]
-        assert w["levels"] and w["cache_bytes"] > 0 and w["self_localization_error_m"] < 3.0, w  # tiny search, 1.4 m off
+        assert w["levels"] and w["cache_bytes"] > 0, w
+        assert w["self_localization_error_m"] < 0.5, w
         r = c.post("/v1/localize", json=geopose_request())
         assert r.status_code == 200, r.text
+    if preset != "small":
+        return
     with LiveServer(SCENE, db=str(small_db), warm_up=False, **FAST) as s, s.client() as c:
         assert c.get("/v1/info").json()["scene"]["warm_up"] == {}
