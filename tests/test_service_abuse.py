@@ -427,3 +427,58 @@ def test_per_client_caps_and_turns():
     assert heavy_reason(req, 250) == "scorer exact"
     assert "working_width_px" in heavy_reason(type("R", (), {"scorer": None, "working_width_px": 1000})(), 250)
     assert heavy_reason(type("R", (), {"scorer": "fast", "working_width_px": 200})(), 250) is None
+
+
+# -- the small ones -----------------------------------------------------------------------------------
+
+
+def test_booleans_and_numeric_strings_are_not_numbers(server):
+    """In every numeric field, lists included: 422 naming the field (modelParams with true, size
+    [true, true], a numeric string)."""
+    cases = []
+    b = geopose_request()
+    b["sensorReadings"]["cameraReadings"][0]["params"]["modelParams"][0] = True
+    cases.append((b, "modelParams[0]"))
+    b = geopose_request()
+    b["sensorReadings"]["cameraReadings"][0]["size"] = [True, True]
+    cases.append((b, "size[0]"))
+    b = geopose_request()
+    b["sensorReadings"]["cameraReadings"][0]["size"] = ["200", "150"]
+    cases.append((b, "size[0]"))
+    b = geopose_request()
+    b["sensorReadings"]["geolocationReadings"][0]["latitude"] = str(b["sensorReadings"]["geolocationReadings"][0]["latitude"])
+    cases.append((b, "latitude"))
+    b = geopose_request()
+    b["sensorReadings"]["orientationReadings"][0]["yaw"] = "10"
+    cases.append((b, "yaw"))
+    b = geopose_request()
+    b["working_width_px"] = True
+    cases.append((b, "working_width_px"))
+    with server.client() as c:
+        for body, field in cases:
+            r = c.post("/v1/localize", json=body, headers=KA)
+            assert r.status_code == 422, (field, r.text)
+            assert field in r.json()["message"], (field, r.json()["message"])
+        ok = geopose_request()
+        ok["timestamp"] = "2026-01-01T00:00:00Z"  # a string where the protocol allows one
+        assert c.post("/v1/localize", json=ok, headers=KA).status_code == 200
+
+
+def test_results_belong_to_the_key_that_made_them(server):
+    with server.client() as c:
+        r = c.post("/v1/localize", json=geopose_request(visualize=True), headers=KA)
+        assert r.status_code == 200, r.text
+        rid = _x(r.json())["result_id"]
+        assert c.get(f"/v1/results/{rid}", headers=KA).status_code == 200
+        assert c.get(f"/v1/results/{rid}/query.png", headers=KA).status_code == 200
+        assert c.get(f"/v1/results/{rid}", headers=KB).status_code == 404  # as unknown as a missing one
+        assert c.get(f"/v1/results/{rid}/query.png", headers=KB).status_code == 404
+
+
+def test_without_keys_sessions_are_capped_per_address_not_per_header():
+    """On an unkeyed server the X-API-Key header is no identity: different headers from one
+    address share that address's session cap."""
+    with LiveServer(SCENE, max_sessions=8, max_sessions_per_key=2, **FAST) as s, s.client() as c:
+        codes = [c.post("/v1/sessions", headers={"X-API-Key": f"made-up-{i}"}).status_code for i in range(4)]
+        assert codes == [201, 201, 429, 429], codes
+        assert s.app.state.sessions.stats()["sessions"] == 2

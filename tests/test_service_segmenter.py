@@ -51,7 +51,7 @@ def test_panorama_db_is_opened_and_checked_against_the_scene(tmp_path):
                    levels_deg=(), n_workers=1)
     with LiveServer(SCENE, db=str(out), **FAST) as s, s.client() as c:
         info = c.get("/v1/info").json()
-        assert info["scene"]["panorama_db"] == str(out)
+        assert info["scene"]["panorama_db"] == out.name  # the name, never the server's path
         r = c.post("/v1/localize", json=geopose_request())
         assert r.status_code == 200, r.text
 

@@ -290,6 +290,7 @@ def create_app(
     max_body_bytes: int = DEFAULT_MAX_BODY_BYTES,
     max_pixels: int | None = None,
     crs: str | None = None,
+    terrain: str | Path | None = None,
     db: str | Path | None = None,
     segmenter=None,
     allowed_presets=None,
@@ -316,6 +317,7 @@ def create_app(
     """The service for one scene: a spec (``synthetic:street:2``, a model path) or a Scene.
 
     ``host`` is where the server will listen: anything but loopback needs ``api_key``.
+    ``terrain``: a GeoTIFF DTM as the model's ground (:func:`semvps.api.load_scene`).
     ``queue_size`` (default ``2 * workers``) bounds the requests waiting for a worker.
     ``request_memory_bytes`` / ``server_memory_bytes``: the memory budgets (default: derived
     from the working size, :func:`semvps.service.engine.request_budget_bytes`; 768 MiB).
@@ -345,7 +347,7 @@ def create_app(
         scene, crs=crs, db=db, segmenter=segmenter, pano_res_deg=pano_res_deg, working_width_px=working_width_px,
         max_pixels=max_pixels or DEFAULT_SERVICE_MAX_PIXELS, allowed_presets=tuple(allowed_presets or DEFAULT_ALLOWED_PRESETS),
         default_preset=default_preset, results_capacity=results_capacity, request_budget=request_memory_bytes,
-        server_budget=server_memory_bytes, warm_up=warm_up,
+        server_budget=server_memory_bytes, warm_up=warm_up, terrain=terrain,
     )
     sessions = SessionStore(max_sessions=max_sessions, max_per_key=max_sessions_per_key, ttl_s=session_ttl_s)
     admin = api_keys(learn_admin_keys)
@@ -452,7 +454,7 @@ def create_app(
                 out = engine.response(prep, res, {"queue_s": t0 - t_arrive})
                 learner.submit(prep, res, client=_client(request))  # learning (off by default): queued, never waited for
                 if prep.visualize:
-                    rid = engine.visualize(prep, res, out)
+                    rid = engine.visualize(prep, res, out, owner=_client(request))
                     out["semvps"]["result_id"] = rid
                     out["semvps"]["result_url"] = f"/v1/results/{rid}"
                     out["semvps"]["timing_s"]["visualize_s"] = time.perf_counter() - t1
@@ -550,9 +552,10 @@ def create_app(
     # -- results, info, map, health, viewer ---------------------------------------------------------
     @app.get("/v1/results/{result_id}", response_model=S.ResultData, responses={**_COMMON_ERRORS, 404: _ERR},
              dependencies=auth, tags=["viewer"])
-    async def result(result_id: str):
-        """A visualised result: the response, query / best candidate / disagreement PNGs, the likelihood grid."""
-        d = engine.result_json(result_id)
+    async def result(request: Request, result_id: str):
+        """A visualised result: the response, query / best candidate / disagreement PNGs, the likelihood grid
+        (only for the client that asked for it: its key, or its address without keys)."""
+        d = engine.result_json(result_id, _client(request))
         if d is None:
             raise ServiceError(404, "not_found", f"no result {result_id!r} (results are kept for the last "
                                f"{engine.results.capacity} visualised requests)")
@@ -560,9 +563,9 @@ def create_app(
 
     @app.get("/v1/results/{result_id}/{name}.png", responses={200: {"content": {"image/png": {}}}, **_COMMON_ERRORS, 404: _ERR},
              response_class=Response, dependencies=auth, tags=["viewer"])
-    async def result_png(result_id: str, name: str):
+    async def result_png(request: Request, result_id: str, name: str):
         """One image of a visualised result: query, candidate or disagreement."""
-        png = engine.result_png(result_id, name)
+        png = engine.result_png(result_id, name, _client(request))
         if png is None:
             raise ServiceError(404, "not_found", f"no image {name!r} of result {result_id!r} (query, candidate, disagreement)")
         return Response(png, media_type="image/png")

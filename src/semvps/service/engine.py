@@ -140,6 +140,7 @@ class Engine:
         scene,
         *,
         crs: str | None = None,
+        terrain: str | Path | None = None,
         db: str | Path | None = None,
         segmenter=None,
         pano_res_deg: float = 0.25,
@@ -158,6 +159,7 @@ class Engine:
             raise ValueError(f"max_pixels must be >= 1, got {max_pixels}")
         self.scene_spec = scene
         self.crs = crs
+        self.terrain = terrain  # a GeoTIFF DTM as the model's ground (``serve --terrain``)
         self.db_path = db
         self.segmenter_spec = segmenter
         self.pano_res_deg = float(pano_res_deg)
@@ -199,7 +201,7 @@ class Engine:
         limit_malloc_arenas()
         spec = self.scene_spec
         if isinstance(spec, (str, Path)):
-            scene = load_scene(str(spec), self.crs)
+            scene = load_scene(str(spec), self.crs, terrain=self.terrain)
         elif spec is None:
             raise ValueError("the service needs a scene: a model file/folder or synthetic:PRESET[:SEED] (with --db too)")
         else:
@@ -296,7 +298,8 @@ class Engine:
                             "description": f"disc of 2.01 x the stated 68 % accuracy, clamped to [{rg.MIN_RADIUS_M:g}, "
                                            f"{rg.MAX_RADIUS_M:g}] m ({rg.PAPER_RADIUS_M:g} m when not stated); yaw ±3 x the "
                                            f"stated yaw accuracy (±{rg.PAPER_YAW_RANGE_DEG:g}° when not stated, ±180° without "
-                                           "orientation)"})
+                                           f"orientation); cameras {cfg.camera_height_m:g} m above the ground, or at the "
+                                           "reading's altitude when it states an altitudeAccuracy"})
             else:
                 p = get_preset(cfg.region)
                 out.append({"name": name, "region": str(p.name), "radius_m": p.radius_m, "spacing_m": p.spacing_m,
@@ -321,7 +324,7 @@ class Engine:
                 "name": sc.name, "n_faces": int(sc.n_faces), "origin_model": [float(v) for v in sc.origin_m],
                 "bounds_local": [[float(v) for v in lo], [float(v) for v in hi]],
                 "bounds_model": [[float(v) for v in sc.to_model(lo)], [float(v) for v in sc.to_model(hi)]],
-                "panorama_db": str(self.db_path) if self.db_path is not None else None,
+                "panorama_db": Path(self.db_path).name if self.db_path is not None else None,  # no server path
                 "db_cache": self.db.cache_stats() if hasattr(self.db, "cache_stats") else None,
                 "notes": list(self.notes),
                 "warm_up": dict(self.warm_up_report),
@@ -626,8 +629,10 @@ class Engine:
             lat, lon, h = self.geo.latlon_from_local(p_local)
             latlon = (lat, lon) + ((h,) if g.altitude is not None else ())
         try:
+            # the reading's altitudeAccuracy (68 %, m; 0 or absent = unknown) puts the cameras at its altitude
+            vacc = _accuracy(g.altitudeAccuracy) if g.altitude is not None else None
             prior = Prior(latlon=latlon, yaw_deg=yaw, pitch_deg=pitch, roll_deg=float(wrap_deg(roll)), accuracy_m=acc,
-                          yaw_accuracy_deg=yaw_acc)
+                          yaw_accuracy_deg=yaw_acc, altitude_accuracy_m=vacc)
         except (LocalizeError, RegionError) as e:
             raise _unprocessable(f"prior: {e}", "invalid_prior") from None
         prior_pose = Pose((float(p_local[0]), float(p_local[1]), float(p_local[2])), float(yaw or 0.0), pitch, float(wrap_deg(roll)))
@@ -755,19 +760,30 @@ class Engine:
         """The GeoPose response (a dict shaped as schemas.GeoPoseResponse): :func:`.answers.response`."""
         return answers.response(self, prep, res, timing)
 
-    def visualize(self, prep: Prepared, res, response: dict) -> str:
-        """Keep the images and the likelihood grid of a result for GET /v1/results/{id}: :func:`.answers.visualize`."""
-        return answers.visualize(self, prep, res, response)
-
-    def result_json(self, rid: str) -> dict | None:
+    def visualize(self, prep: Prepared, res, response: dict, owner: str | None = None) -> str:
+        """Keep the images and the likelihood grid of a result for GET /v1/results/{id}: :func:`.answers.visualize`;
+        ``owner`` (the client that asked) is the only one who reads it back."""
+        rid = answers.visualize(self, prep, res, response)
         d = self.results.get(rid)
+        if d is not None:
+            d["owner"] = owner
+        return rid
+
+    def _result(self, rid: str, owner: str | None) -> dict | None:
+        d = self.results.get(rid)
+        if d is None or d.get("owner") != owner:  # another client's result is as unknown as a missing one
+            return None
+        return d
+
+    def result_json(self, rid: str, owner: str | None = None) -> dict | None:
+        d = self._result(rid, owner)
         if d is None:
             return None
         images = {k: "data:image/png;base64," + base64.b64encode(v).decode("ascii") for k, v in d["png"].items()}
         return {"id": d["id"], "response": d["response"], "images": images, "heatmap": d["heatmap"], "candidates": d["candidates"]}
 
-    def result_png(self, rid: str, name: str) -> bytes | None:
-        d = self.results.get(rid)
+    def result_png(self, rid: str, name: str, owner: str | None = None) -> bytes | None:
+        d = self._result(rid, owner)
         if d is None:
             return None
         return d["png"].get(name)

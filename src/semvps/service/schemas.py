@@ -33,11 +33,41 @@ _MAX_ACCURACY_M = 10_000.0  # semvps.search.region.MAX_ACCURACY_M
 Timestamp = Optional[Union[float, str]]
 
 
+def _admits(annotation, kind) -> bool:
+    """Whether a field's type takes a JSON value of Python type ``kind`` (itself, Any, or a union /
+    container holding one)."""
+    if annotation is kind or annotation is Any:
+        return True
+    return any(_admits(a, kind) for a in typing.get_args(annotation))
+
+
 def _admits_bool(annotation) -> bool:
     """Whether a field's type takes a JSON boolean (bool, Any, or a union / container holding one)."""
-    if annotation is bool or annotation is Any:
-        return True
-    return any(_admits_bool(a) for a in typing.get_args(annotation))
+    return _admits(annotation, bool)
+
+
+def _numeric(annotation) -> bool:
+    return _admits(annotation, float) or _admits(annotation, int)
+
+
+def _list_item(annotation):
+    """The item type of the list in ``annotation`` (``Optional[list[float]]`` -> float), else None."""
+    if typing.get_origin(annotation) is list:
+        args = typing.get_args(annotation)
+        return args[0] if args else Any
+    for a in typing.get_args(annotation):
+        item = _list_item(a)
+        if item is not None:
+            return item
+    return None
+
+
+def _check_number(name: str, v, annotation) -> None:
+    """JSON ``true`` is not the number 1 and ``"1.5"`` is not 1.5 (pydantic's lax mode takes both)."""
+    if isinstance(v, bool) and not _admits(annotation, bool):
+        raise ValueError(f"{name} must not be a boolean")
+    if isinstance(v, str) and _numeric(annotation) and not _admits(annotation, str):
+        raise ValueError(f"{name} must be a number, not a string")
 
 
 class _In(BaseModel):
@@ -46,11 +76,16 @@ class _In(BaseModel):
     @field_validator("*", mode="before")
     @classmethod
     def _no_boolean_for_a_number(cls, v, info: ValidationInfo):
-        """JSON ``true`` is not the number 1 (pydantic's lax mode would take it for one)."""
-        if isinstance(v, bool):
-            f = cls.model_fields.get(info.field_name)
-            if f is not None and not _admits_bool(f.annotation):
-                raise ValueError(f"{info.field_name} must not be a boolean")
+        """Booleans and numeric strings are refused for numbers, in lists too (``size: [true, true]``)."""
+        f = cls.model_fields.get(info.field_name)
+        if f is None:
+            return v
+        _check_number(info.field_name, v, f.annotation)
+        if isinstance(v, list):
+            item = _list_item(f.annotation)
+            if item is not None:
+                for i, x in enumerate(v):
+                    _check_number(f"{info.field_name}[{i}]", x, item)
         return v
 
 
