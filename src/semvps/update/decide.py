@@ -74,9 +74,12 @@ class Change:
     occluded: float  # weighted pixels of classes the face cannot take (trees, sky, void)
     surface_group: int = -1  # the pooled surface (decide.surface_groups) the decision was made on
     surface: dict | None = None  # the model file's surface (CityJSON object id, surface index), when known
+    triangle_model_m: list | None = None  # the face's 3 corners in the model CRS (write.annotate_triangles): the DB update finds it by them
 
     def to_json(self) -> dict:
         d = asdict(self)
+        if d["triangle_model_m"] is None:
+            del d["triangle_model_m"]
         d["share"] = round(self.share, 4)
         d["old_share"] = round(self.old_share, 4)
         d["votes"] = {k: round(v, 4) for k, v in self.votes.items() if v > 0}

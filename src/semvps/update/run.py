@@ -26,7 +26,7 @@ from .accumulate import EvidenceAccumulator
 from .decide import Change, DecisionRule
 from .evidence import Evidence, EvidenceParams
 from .frames import Frame
-from .write import updated_scene
+from .write import annotate_triangles, updated_scene
 
 __all__ = ["UpdateResult", "update_model"]
 
@@ -134,7 +134,7 @@ def update_model(localizer, frames: Iterable[Frame], camera: str | Intrinsics | 
     if progress:
         progress(len(frames), len(frames))
     tc = time.perf_counter()
-    changes = acc.changes()
+    changes = annotate_triangles(scene, acc.changes())
     t_dec = time.perf_counter() - tc
     t_ev = acc.evidence_s
     return UpdateResult(updated_scene(scene, changes), scene, changes, acc.records(), acc.evidence, rule, params, cfg.name,

@@ -36,7 +36,7 @@ from ..errors import ModelError
 from ..io import atomic_write_text
 from .decide import Change
 
-__all__ = ["updated_scene", "write_obj", "write_cityjson", "THEME"]
+__all__ = ["updated_scene", "annotate_triangles", "write_obj", "write_cityjson", "THEME"]
 
 THEME = "semvps-labels"
 _DEPTH = {"MultiSurface": 1, "CompositeSurface": 1, "Solid": 2, "MultiSolid": 3, "CompositeSolid": 3}
@@ -53,6 +53,18 @@ def updated_scene(scene: Scene, changes: list[Change]) -> Scene:
             tex[c.face] = -1
     return Scene(scene.vertices_m, scene.faces, cls, scene.origin_m, scene.crs, scene.class_set, scene.face_object,
                  scene.face_uv, tex, scene.label_textures, scene.name + "-updated")
+
+
+def annotate_triangles(scene: Scene, changes: list[Change]) -> list[Change]:
+    """Fill each change's ``triangle_model_m`` (its face's corners in the model CRS, 0.1 mm) from
+    ``scene`` (the scene the changes were decided on), so that CHANGES.json names each changed
+    face by geometry too: ``semvps db update --changes`` finds it in the written model, whose
+    face order is not the input's (OBJ faces are grouped by class)."""
+    if changes:
+        tri = scene.to_model(scene.triangles_m()[[c.face for c in changes]])
+        for c, t in zip(changes, tri):
+            c.triangle_model_m = [[round(float(v), 4) for v in p] for p in t]
+    return changes
 
 
 def write_obj(scene: Scene, path: str | Path) -> Path:

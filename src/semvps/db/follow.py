@@ -1,0 +1,406 @@
+"""The DB follows the model: after a label update, re-render only the positions that see a change.
+
+A model update (``semvps update-model``, the service's ``POST /v1/model/updates``) keeps the
+geometry and changes the class of some faces.  A stored panorama pixel is the class of the
+first face its ray hits; with the geometry unchanged that face is the same in the old and
+the new model, so a pixel can change only where its ray's first hit is a changed face, and
+a position none of whose pixels does so is bit-identical under the new model (its depth,
+its coarse levels: they follow from level 0).  :func:`affected_positions` finds them
+exactly and cheaply:
+
+1. the changed faces are binned into 5 m cells; each bin's corners get a bounding sphere
+   (centre ``c``, radius ``r``);
+2. from a position ``p`` a ray can meet a bin only inside the cone of half-angle
+   ``asin(r / |c - p|)`` about ``c - p`` (the whole sphere of directions when ``p`` is
+   inside the ball); the panorama pixels whose centres lie in that cone's elevation band
+   and azimuth range (``asin(sin a / cos el)``; all azimuths where the band reaches a pole)
+   are the only candidates;
+3. those pixels' rays are cast into the (new) model: the position is affected when one of
+   them first hits a changed face.
+
+This costs the rays of the windows, not the panorama's (a few % of a render for changes
+of ~5 % of the facades), never misses a changed pixel (the cone holds every ray that meets
+the bin) and never re-renders a position whose change is hidden behind other geometry.
+Rendering the affected positions with the new model then gives, for every position, the
+panorama a build from scratch on the new model gives.
+
+:func:`face_changes` compares two scenes triangle by triangle (matched on their corners in
+the model CRS to 0.1 mm, in any face order: a model written back by ``update-model`` is
+grouped by class): a different class, or a different label-texture content, makes a face
+changed; a triangle in one scene only is a geometry change, which this update refuses (the
+grid of camera positions depends on the geometry: rebuild).
+
+:func:`update_database` writes the update into the same DB, resumably: it first records
+the update (``status: updating``, the target model's hash, the units to re-render) in the
+metadata, then clears those units' checksums (verify and readers see them as unfinished),
+re-renders them through the build's own unit writer (data first, checksum last), and last
+writes the completion marker with the new model's hash and files, a new ``build_id``
+(disk caches keyed by it do not serve old chunks) and the update appended to ``updates``.
+Killed at any point and run again with the same model, it finishes what is missing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import threading
+import time
+import uuid
+from dataclasses import asdict, dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from ..citymodel.scene import Scene
+from ..projection import equirect_angles
+from ..render import RayCaster
+from . import layout as L
+from . import store as S
+from .build import _open_arrays, _positions, _run_local, _Spec, _unit_size, incomplete_units
+from .layout import DatabaseError
+
+__all__ = ["FaceDiff", "DBUpdateReport", "STATUS_UPDATING", "face_changes", "faces_matching", "changed_triangles",
+           "affected_positions", "update_database"]
+
+STATUS_UPDATING = "updating"
+_KEY_M = 1e-4  # corners matched on a 0.1 mm grid of the model CRS (what an OBJ written by semvps keeps)
+_BIN_M = 5.0  # changed faces are grouped into cells of this size for the visibility cones
+
+
+@dataclass
+class FaceDiff:
+    """Which faces of ``new`` differ from ``old``: ``changed`` (indices into ``new``)."""
+
+    changed: np.ndarray
+    n_faces: int
+    classes: dict  # "old->new": count
+
+    def to_json(self) -> dict:
+        return {"faces_changed": int(len(self.changed)), "faces": self.n_faces, "changes_by_class": dict(self.classes)}
+
+
+def _triangle_keys(scene: Scene) -> np.ndarray:
+    """(F, 9) int64: each face's corners in the model CRS on the 0.1 mm grid, corners sorted."""
+    c = np.round(scene.to_model(scene.triangles_m()) / _KEY_M).astype(np.int64)  # (F, 3, 3)
+    order = np.lexsort((c[:, :, 2], c[:, :, 1], c[:, :, 0]), axis=1)
+    return np.take_along_axis(c, order[:, :, None], axis=1).reshape(-1, 9)
+
+
+def _texture_keys(scene: Scene) -> np.ndarray:
+    """(F,) int64: a hash of each face's label texture content and UVs (0 = untextured)."""
+    out = np.zeros(scene.n_faces, np.int64)
+    if scene.face_uv is None or not scene.label_textures:
+        return out
+    th = [int.from_bytes(hashlib.sha256(np.ascontiguousarray(t).tobytes() + repr(t.shape).encode()).digest()[:7], "little")
+          for t in scene.label_textures]
+    tex = scene.face_texture
+    for f in np.flatnonzero(tex >= 0).tolist():
+        uv = np.round(scene.face_uv[f].astype(np.float64) * 1e6).astype(np.int64).tobytes()
+        out[f] = th[tex[f]] ^ int.from_bytes(hashlib.sha256(uv).digest()[:7], "little") | 1
+    return out
+
+
+def face_changes(old: Scene, new: Scene) -> FaceDiff:
+    """The faces of ``new`` whose label differs from the same triangle's in ``old`` (module docstring).
+
+    Raises :class:`DatabaseError` when the geometry differs (a triangle in one scene only)."""
+    if old.class_set.names != new.class_set.names:
+        raise DatabaseError(f"the old and new models are in different class sets ({old.class_set.name}, {new.class_set.name})")
+    ko, kn = _triangle_keys(old), _triangle_keys(new)
+    if len(ko) != len(kn):
+        raise DatabaseError(f"the geometry changed ({old.n_faces} triangles before, {new.n_faces} now): the DB can follow a "
+                            "label update only; rebuild it (semvps build --overwrite)")
+    uo, inv_o = np.unique(ko, axis=0, return_inverse=True)
+    un, inv_n = np.unique(kn, axis=0, return_inverse=True)
+    if len(uo) != len(un) or not np.array_equal(uo, un):
+        raise DatabaseError("the geometry changed (triangles moved, added or removed): the DB can follow a label update "
+                            "only; rebuild it (semvps build --overwrite)")
+    inv_o, inv_n = np.asarray(inv_o).reshape(-1), np.asarray(inv_n).reshape(-1)
+    # pair the i-th occurrence of a key in old with its i-th occurrence in new
+    so, sn = np.argsort(inv_o, kind="stable"), np.argsort(inv_n, kind="stable")
+    if not np.array_equal(inv_o[so], inv_n[sn]):
+        raise DatabaseError("the geometry changed (a triangle repeated a different number of times): rebuild the DB")
+    old_of_new = np.empty(new.n_faces, np.int64)
+    old_of_new[sn] = so
+    cls_o = old.face_class[old_of_new]
+    tex_o = _texture_keys(old)[old_of_new]
+    changed = np.flatnonzero((cls_o != new.face_class) | (tex_o != _texture_keys(new)))
+    names = list(new.class_set.names) + ["void"]
+    counts: dict[str, int] = {}
+    for a, b in zip(cls_o[changed].tolist(), new.face_class[changed].tolist()):
+        k = f"{names[min(a, len(names) - 1)]}->{names[min(b, len(names) - 1)]}"
+        counts[k] = counts.get(k, 0) + 1
+    return FaceDiff(changed, new.n_faces, counts)
+
+
+def faces_matching(scene: Scene, triangles_model_m) -> np.ndarray:
+    """Indices of ``scene``'s faces whose corners (model CRS, any order) are among ``triangles_model_m``
+    ((K, 3, 3)); raises :class:`DatabaseError` naming how many triangles match no face."""
+    t = np.asarray(triangles_model_m, dtype=np.float64).reshape(-1, 3, 3)
+    if not len(t):
+        return np.zeros(0, np.int64)
+    c = np.round(t / _KEY_M).astype(np.int64)
+    order = np.lexsort((c[:, :, 2], c[:, :, 1], c[:, :, 0]), axis=1)
+    want = np.take_along_axis(c, order[:, :, None], axis=1).reshape(-1, 9)
+    have = _triangle_keys(scene)
+    allk = np.concatenate([have, want])
+    _, inv = np.unique(allk, axis=0, return_inverse=True)
+    inv = np.asarray(inv).reshape(-1)
+    hk, wk = inv[:len(have)], inv[len(have):]
+    hit = np.isin(hk, wk)
+    missing = int((~np.isin(wk, hk)).sum())
+    if missing:
+        raise DatabaseError(f"{missing} of {len(want)} changed triangles are not faces of the new model: "
+                            "is it the model the changes were written to?")
+    return np.flatnonzero(hit)
+
+
+def changed_triangles(doc: dict, where: str = "CHANGES.json") -> np.ndarray | None:
+    """(K, 3, 3) the changed faces' corners (model CRS) of a CHANGES.json document (``update-model
+    --report``, the service's ``POST /v1/model/updates``), or None when its changes do not carry
+    ``triangle_model_m`` (then the old model is needed). Bad content: :class:`DatabaseError` naming ``where``."""
+    ch = doc.get("changes") if isinstance(doc, dict) else None
+    if not isinstance(ch, list):
+        raise DatabaseError(f"{where}: no 'changes' list (is it the report of semvps update-model?)")
+    if not ch:
+        return np.zeros((0, 3, 3))
+    if any(not isinstance(c, dict) or "triangle_model_m" not in c for c in ch):
+        return None
+    try:
+        t = np.asarray([c["triangle_model_m"] for c in ch], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise DatabaseError(f"{where}: changes[].triangle_model_m must be 3 corners of 3 numbers each") from None
+    if t.shape[1:] != (3, 3) or not np.isfinite(t).all():
+        raise DatabaseError(f"{where}: changes[].triangle_model_m must be 3 corners of 3 finite numbers, got shape {t.shape[1:]}")
+    return t
+
+
+def _bins(scene: Scene, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bounding spheres (centres (B, 3), radii (B,)) of the changed faces binned into _BIN_M cells."""
+    tri = scene.triangles_m()[faces]  # (k, 3, 3)
+    cell = np.floor(tri.mean(axis=1) / _BIN_M).astype(np.int64)
+    _, b = np.unique(cell, axis=0, return_inverse=True)
+    b = np.asarray(b).reshape(-1)
+    centres, radii = [], []
+    for i in range(int(b.max()) + 1 if len(b) else 0):
+        pts = tri[b == i].reshape(-1, 3)
+        c = 0.5 * (pts.min(0) + pts.max(0))
+        centres.append(c)
+        radii.append(float(np.linalg.norm(pts - c, axis=1).max()))
+    return np.array(centres).reshape(-1, 3), np.array(radii)
+
+
+def affected_positions(caster: RayCaster, positions_m: np.ndarray, faces: np.ndarray, height_px: int, width_px: int,
+                       progress: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, int]:
+    """(N,) bool: the positions (local frame) some of whose panorama pixels see one of
+    ``faces`` first in ``caster``'s scene, and the number of rays cast (module docstring)."""
+    pos = np.asarray(positions_m, dtype=np.float64).reshape(-1, 3)
+    out = np.zeros(len(pos), bool)
+    faces = np.unique(np.asarray(faces, dtype=np.int64))
+    if not len(faces) or not len(pos):
+        return out, 0
+    is_changed = np.zeros(caster.scene.n_faces, bool)
+    is_changed[faces] = True
+    centres, radii = _bins(caster.scene, faces)
+    az_deg, el_deg = equirect_angles(height_px, width_px)
+    from ..render import _pano_dirs
+
+    dirs = _pano_dirs(height_px, width_px)  # (H, W, 3), the build's own rays
+    margin = 1e-6
+    n_rays = 0
+    for i, p in enumerate(pos):
+        d = centres - p
+        dist = np.linalg.norm(d, axis=1)
+        mask = np.zeros((height_px, width_px), bool)
+        inside = dist <= radii * (1 + 1e-9) + 1e-6
+        if inside.any():
+            mask[:] = True
+        else:
+            a = np.arcsin(np.clip(radii / dist, 0.0, 1.0))
+            el_c = np.arcsin(np.clip(d[:, 2] / dist, -1.0, 1.0))
+            az_c = np.degrees(np.arctan2(d[:, 0], d[:, 1]))
+            for k in range(len(d)):
+                lo, hi = np.degrees(el_c[k] - a[k]) - margin, np.degrees(el_c[k] + a[k]) + margin
+                rows = np.flatnonzero((el_deg >= lo) & (el_deg <= hi))
+                if not len(rows):
+                    continue
+                if hi >= 90.0 or lo <= -90.0:
+                    mask[rows] = True
+                    continue
+                half = np.degrees(np.arcsin(min(1.0, np.sin(a[k]) / np.cos(el_c[k])))) + margin
+                if half >= 180.0:
+                    mask[rows] = True
+                    continue
+                dz = np.abs((az_deg - az_c[k] + 180.0) % 360.0 - 180.0)
+                cols = dz <= half
+                mask[rows[:, None], np.flatnonzero(cols)[None, :]] = True
+        m = mask.reshape(-1)
+        if m.any():
+            r = dirs.reshape(-1, 3)[m]
+            n_rays += len(r)
+            prim = caster.cast(p, r).prim
+            out[i] = bool(is_changed[prim[prim >= 0]].any())
+        if progress:
+            progress(i + 1, len(pos))
+    return out, n_rays
+
+
+@dataclass
+class DBUpdateReport:
+    path: str
+    status: str
+    n_positions: int
+    faces_changed: int
+    n_affected: int  # positions that see a changed face
+    n_rerendered: int  # positions rendered this run (whole units)
+    n_already_done: int  # affected units finished by an earlier, interrupted run
+    rays_cast: int  # visibility rays of the search (a panorama is height x width)
+    seconds: float
+    seconds_search: float
+    seconds_render: float
+    old_scene_sha256: str
+    new_scene_sha256: str
+    build_id: str
+    resumed: bool
+    noop: bool
+    changes: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+def _put_meta(out: S.Location, meta: dict) -> None:
+    import zarr
+
+    zarr.open_group(store=S.open_store(out, read_only=False), mode="r+").attrs.put({L.ATTRS_KEY: meta})
+
+
+def update_database(db, new_scene: Scene, *, old_scene: Scene | None = None, changed_faces=None, model_files=None,
+                    n_workers: int = 2, progress: Callable[[int, int], None] | None = None,
+                    caster: RayCaster | None = None) -> DBUpdateReport:
+    """Make the DB at ``db`` (path or URL) the one a build on ``new_scene`` gives, re-rendering only
+    the positions that see a changed face (module docstring).
+
+    The changed faces (indices into ``new_scene``) are ``changed_faces`` when given, else
+    :func:`face_changes` of ``old_scene`` (the model the DB was rendered from; its hash is
+    checked against the DB's).  ``model_files``: the new model's files, hashed into the
+    metadata (``verify_database`` checks them).  A DB in the middle of an update to this
+    same model resumes; one already rendered from ``new_scene`` is left as it is.
+    """
+    t0 = time.perf_counter()
+    out = S.location(db)
+    meta = S.read_root_attrs(out)
+    if meta is None:
+        raise DatabaseError(f"panorama DB {out} not found or not a semvps DB")
+    new_sha = L.scene_sha256(new_scene)
+    old_sha = str(meta.get("scene", {}).get("sha256", ""))
+    status = meta.get("status")
+    if L.class_set_json(new_scene.class_set)["names"] != meta["class_set"]["names"]:
+        raise DatabaseError(f"the new model is in class set {new_scene.class_set.name} {list(new_scene.class_set.names)}, "
+                            f"the DB {out} in {meta['class_set']['name']} {meta['class_set']['names']}: load it in the DB's")
+    if (new_scene.crs or None) != (meta.get("crs") or None) or not np.allclose(new_scene.origin_m, meta["origin_m"], atol=1e-6):
+        raise DatabaseError(f"the new model's CRS / origin ({new_scene.crs}, {new_scene.origin_m.tolist()}) are not the DB's "
+                            f"({meta.get('crs')}, {meta['origin_m']}): it is not the same model's geometry")
+    spec = _Spec.from_meta(meta)
+    own = caster is None
+    caster = RayCaster(new_scene) if own else caster
+    try:
+        resumed = False
+        t_search = 0.0
+        rays = 0
+        pending = meta.get("pending_update")
+        if status == STATUS_UPDATING:
+            if not isinstance(pending, dict) or pending.get("scene_sha256") != new_sha:
+                want = str((pending or {}).get("scene_sha256", "?"))[:12]
+                raise DatabaseError(f"the DB {out} is being updated to another model (sha256 {want}…, this one {new_sha[:12]}…): "
+                                    "finish that update first")
+            resumed = True
+        elif status != L.STATUS_COMPLETE:
+            raise DatabaseError(f"the DB {out} is not complete (status {status!r}): finish its build first")
+        elif old_sha == new_sha:
+            n = spec.n_positions
+            if progress:
+                progress(n, n)
+            return DBUpdateReport(str(out), L.STATUS_COMPLETE, n, 0, 0, 0, 0, 0, time.perf_counter() - t0, 0.0, 0.0,
+                                  old_sha, new_sha, str(meta.get("build_id")), False, True, {})
+        else:
+            if changed_faces is None:
+                if old_scene is None:
+                    raise DatabaseError("give the model the DB was rendered from (old_scene / --old-model) or the changed "
+                                        "faces (changed_faces / --changes)")
+                if L.scene_sha256(old_scene) != old_sha:
+                    raise DatabaseError(f"the old model (sha256 {L.scene_sha256(old_scene)[:12]}…) is not the one the DB "
+                                        f"{out} was rendered from ({old_sha[:12]}…)")
+                diff = face_changes(old_scene, new_scene)
+            else:
+                ch = np.unique(np.asarray(changed_faces, dtype=np.int64).reshape(-1))
+                if len(ch) and (ch.min() < 0 or ch.max() >= new_scene.n_faces):
+                    raise DatabaseError(f"changed faces outside 0..{new_scene.n_faces - 1}")
+                diff = FaceDiff(ch, new_scene.n_faces, {})
+            ts = time.perf_counter()
+            positions = _positions(out)
+            hit, rays = affected_positions(caster, positions, diff.changed, spec.height_px, spec.width_px)
+            t_search = time.perf_counter() - ts
+            units = np.unique(np.flatnonzero(hit) // spec.chunk).astype(np.int64)
+            pending = {"scene_sha256": new_sha, "from_scene_sha256": old_sha, "build_id": uuid.uuid4().hex,
+                       "started_utc": L.utc_now(), "units": units.tolist(), "cleared": False,
+                       "n_affected": int(hit.sum()), "rays_cast": int(rays), "seconds_search": round(t_search, 3),
+                       "changes": diff.to_json(), "model_files": L.model_file_records(model_files),
+                       "scene": {"name": new_scene.name, "sha256": new_sha, "n_faces": int(new_scene.n_faces)}}
+            meta = dict(meta, status=STATUS_UPDATING, pending_update=pending)
+            _put_meta(out, meta)
+        units = np.asarray(pending["units"], dtype=np.int64)
+        arrs = _open_arrays(out, spec)
+        if not pending.get("cleared"):
+            cs = arrs["checksums"]
+            for u in units.tolist():
+                s, e = u * spec.chunk, min(spec.n_positions, (u + 1) * spec.chunk)
+                cs[s:e] = np.full((e - s, len(spec.columns)), L.CHECKSUM_FILL, np.int64)
+            pending = dict(pending, cleared=True)
+            meta = dict(meta, pending_update=pending)
+            _put_meta(out, meta)
+        if out.is_local:
+            L.remove_partials(out.local_path)
+        todo = incomplete_units(arrs["checksums"], spec)
+        if len(set(todo.tolist()) - set(units.tolist())):
+            raise DatabaseError(f"the DB {out} has unfinished chunks outside the update ({len(todo)}): finish its build first")
+        n_todo = int(sum(_unit_size(spec, int(u)) for u in todo))
+        n_units_pos = int(sum(_unit_size(spec, int(u)) for u in units))
+        state = {"done": n_units_pos - n_todo}
+        lock = threading.Lock()
+
+        def on_done(k: int) -> None:
+            with lock:
+                state["done"] += k
+                d = state["done"]
+            if progress:
+                progress(d, n_units_pos)
+
+        if progress:
+            progress(state["done"], n_units_pos)
+        tr = time.perf_counter()
+        if len(todo):
+            _run_local(caster, arrs, spec, _positions(out), todo, int(n_workers), on_done)
+        t_render = time.perf_counter() - tr
+        left = incomplete_units(arrs["checksums"], spec)
+        if len(left):
+            raise DatabaseError(f"the update of {out} ended with {len(left)} chunks unfinished; run it again to resume")
+        record = {"from_scene_sha256": pending["from_scene_sha256"], "to_scene_sha256": new_sha,
+                  "started_utc": pending["started_utc"], "completed_utc": L.utc_now(), "positions": spec.n_positions,
+                  "positions_affected": pending["n_affected"], "units_rerendered": len(units), "changes": pending["changes"],
+                  "rays_cast": pending["rays_cast"], "seconds_search": pending["seconds_search"],
+                  "previous_build_id": meta.get("build_id")}
+        fp = dict(meta.get("fingerprint", {}), scene_sha256=new_sha)
+        nbytes = S.total_bytes(out)
+        final = {k: v for k, v in meta.items() if k != "pending_update"}
+        final.update(status=L.STATUS_COMPLETE, build_id=pending["build_id"], fingerprint=fp, scene=pending["scene"],
+                     model_files=pending["model_files"], updates=list(meta.get("updates") or []) + [record],
+                     updated_utc=record["completed_utc"], bytes_on_disk=nbytes,
+                     bytes_per_position=nbytes / max(1, spec.n_positions))
+        _put_meta(out, final)  # the completion marker, last
+        return DBUpdateReport(str(out), L.STATUS_COMPLETE, spec.n_positions, int(pending["changes"]["faces_changed"]),
+                              int(pending["n_affected"]), n_todo, n_units_pos - n_todo, int(pending["rays_cast"]),
+                              time.perf_counter() - t0, float(pending["seconds_search"]), t_render,
+                              pending["from_scene_sha256"], new_sha, pending["build_id"], resumed, False, pending["changes"])
+    finally:
+        if own:
+            caster.close()
