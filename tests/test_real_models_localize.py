@@ -117,11 +117,17 @@ def localize_rendered(scene, truth: Pose, png: Path, render_from=None):
     return query, res
 
 
-def assert_close(res, truth: Pose, what: str) -> None:
+#: Tolerances that fail the input: the prior is 2.24 m / 10° off and the nearest other grid node 1 m / 1°.
+#: A query rendered from the model itself has an exact match on the grid (measured: Zurich 0.00 m / 0.06°,
+#: Rotterdam 0.31 m / 0.38° after refinement), so half a grid step / 0.75° fails both the prior and a neighbour.
+EXACT_MAX_M, EXACT_MAX_DEG = 0.5, 0.75
+
+
+def assert_close(res, truth: Pose, what: str, max_m: float = EXACT_MAX_M, max_deg: float = EXACT_MAX_DEG) -> None:
     e = res.pose
     d = math.hypot(e.position_m[0] - truth.position_m[0], e.position_m[1] - truth.position_m[1])
     dy = abs(float(wrap_deg(e.yaw_deg - truth.yaw_deg)))
-    assert d <= 2.0 and dy <= 5.0, f"{what}: {d:.2f} m, {dy:.2f}° off ({res.status}: {res.reason})"
+    assert d <= max_m and dy <= max_deg, f"{what}: {d:.2f} m, {dy:.2f}° off (at most {max_m} m, {max_deg}°; {res.status}: {res.reason})"
 
 
 def check_lod2_result(query, res) -> None:
@@ -174,10 +180,14 @@ def test_bare_obj_of_a_synthetic_city_localizes_a_cityscapes_query(tmp_path):
     # query metal (poles, frames) has no model class: it is matched as the model's facade class
     if (query.labels == MATERIALS.id("metal")).any():
         assert "the model has no metal: query metal is matched as stone (the model's facade class)" in res.warnings
-    assert_close(res, truth_obj, "synthetic street as bare OBJ")
+    # Not an exact match: the query shows the city's materials, the bare model only what its normals give
+    # (17 % of the pixels disagree at the truth), and the refined optimum (likelihood 0.64 against 0.58 at the
+    # truth, which the grid search alone returns exactly) lies 1.0 m off.  1.5 m / 2.5° still fail the prior
+    # (2.24 m / 10°) and the grid node two steps away.
+    assert_close(res, truth_obj, "synthetic street as bare OBJ", max_m=1.5, max_deg=2.5)
 
 
-def test_nothing_in_common_but_sky_is_an_error_before_any_search(rotterdam, tmp_path, monkeypatch):
+def test_nothing_in_common_but_sky_is_an_error_before_any_search(rotterdam, tmp_path):
     """A park photo (sky and trees) against an LoD2 model (walls, roofs, ground): nothing to match."""
     labels = np.full((60, 80), MATERIALS.id("foliage"), np.uint8)
     labels[:25] = MATERIALS.id("sky")
@@ -185,14 +195,13 @@ def test_nothing_in_common_but_sky_is_an_error_before_any_search(rotterdam, tmp_
     query = semvps.load_query(png, palette="cityscapes", camera=CAMERA)
     loc = semvps.Localizer(rotterdam)
 
-    def no_search(*a, **k):
+    def no_search(done, total):  # every search reports its progress (the cascade after each level)
         raise AssertionError("searched although nothing can be matched")
 
-    monkeypatch.setattr(loc, "_search", no_search)
     c = (rotterdam.bounds_m()[0] + rotterdam.bounds_m()[1]) / 2
     prior = semvps.Prior(position_model=tuple(rotterdam.to_model(c)[:2]), yaw_deg=0.0, accuracy_m=3.0, yaw_accuracy_deg=8.0)
     with pytest.raises(LocalizeError, match="no class in common except sky") as e:
-        loc.localize(query, prior, CONFIG)
+        loc.localize(query, prior, CONFIG, progress=no_search)
     assert "materials" in str(e.value) and "foliage" in str(e.value)
     loc.close()
 
