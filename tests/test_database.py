@@ -476,4 +476,9 @@ def test_searches_read_the_db_as_their_panorama_provider(small_db, caster):
     b = exact_search(caster, query, k, cands, n_classes=n, pano_res_deg=RES)
     assert np.array_equal(a.scores, b.scores)
     f = fast_search(query, k, cands, db, n_classes=n, pano_res_deg=RES, pitch_deg=0.0, roll_deg=0.0, top_k=4)
-    assert f.best_pose is not None
+    # the query is rendered at a candidate (1 m east of the prior, 32° against the prior's 30°): both searches
+    # must return exactly it, not the prior (1 m / 2° off) nor another of the 5 positions x 5 yaws
+    truth = np.array([CENTER[0] + 1.0, CENTER[1]])
+    for r in (a, f):
+        assert np.allclose(r.best_pose.position_m[:2], truth, atol=1e-6), r.best_pose
+        assert abs(r.best_pose.yaw_deg - 32.0) < 1e-6, r.best_pose
