@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import sys
 from contextlib import contextmanager
 from pathlib import Path
@@ -19,7 +20,10 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColum
 from rich.table import Table
 from rich.text import Text
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help="semvps: semantic visual positioning against labelled 3D city models.")
+#: Plain click help (rich_markup_mode None): it wraps every option's name and help at the
+#: terminal's width (80 columns included) where rich's panels cut them with an ellipsis.
+app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None,
+                  help="semvps: semantic visual positioning against labelled 3D city models.")
 console = Console(stderr=True)
 out_console = Console()
 
@@ -36,10 +40,14 @@ _FLAG_WORDS = (
 )
 
 
+#: ``name='value'`` (a library keyword in a message) -> ``--name value`` (the flag as typed).
+_KEYWORD_RX = re.compile(r"\b([a-z][a-z0-9_]*)='([^']*)'")
+
+
 def cli_words(msg: str) -> str:
     for lib, flag in _FLAG_WORDS:
         msg = msg.replace(lib, flag)
-    return msg
+    return _KEYWORD_RX.sub(lambda m: f"--{m.group(1).replace('_', '-')} {m.group(2)}", msg)
 
 
 def fail(msg: str) -> None:
@@ -59,9 +67,15 @@ def user_errors():
         fail(msg)
 
 
+#: What one step of a search's progress is: the fast matcher reports each cascade level,
+#: the exact scorer each candidate position.
+SEARCH_UNITS = {"fast": "cascade levels", "exact": "positions"}
+
+
 @contextmanager
-def progress_bar(label: str):
-    with Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TextColumn("positions"),
+def progress_bar(label: str, unit: str):
+    """A progress bar of ``label`` counting ``unit`` (named in the bar: ``2/4 cascade levels``)."""
+    with Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TextColumn(unit),
                   TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=False) as prog:
         task = prog.add_task(label, total=None)
 
@@ -89,11 +103,20 @@ def _angle(value: float, name: str, lo: float = -360.0, hi: float = 360.0) -> fl
     return float(value)
 
 
-def load_scene(spec: str, crs: str | None = None, lod: str | None = None, rules: Path | None = None, class_set=None):
-    """A model file/folder, or ``synthetic:PRESET[:SEED][:model|reality]`` (the engine's :func:`semvps.load_scene`)."""
+def load_scene(spec: str, crs: str | None = None, lod: str | None = None, rules: Path | None = None, class_set=None,
+               terrain: Path | None = None):
+    """A model file/folder, or ``synthetic:PRESET[:SEED][:model|reality]`` (the engine's :func:`semvps.load_scene`);
+    ``terrain``: a GeoTIFF DTM as the model's ground (``--terrain``)."""
     from .api import load_scene as _load
+    from .geo import validate_crs
 
-    return _load(spec, crs, lod=lod, rules=rules, class_set=class_set)
+    crs = None if crs is None else validate_crs(crs, "--crs")
+    if terrain is not None and str(spec).startswith("synthetic:"):
+        raise UserError(f"--terrain {terrain}: a synthetic city has its own ground; give a model file")
+    return _load(spec, crs, lod=lod, rules=rules, class_set=class_set, terrain=terrain)
+
+
+_TERRAIN_HELP = "GeoTIFF DTM (any CRS) as the model's ground, instead of the TIN guessed from the building bases"
 
 
 def _prior_position(scene, latlon: str | None, position: str | None, names=("--prior-latlon", "--prior-position")):
@@ -132,7 +155,7 @@ def demo(
     with user_errors():
         cfg = _config(preset)
         console.print(f"[bold]semvps demo[/]: scenario [cyan]{scenario}[/], seed {seed}, configuration [cyan]{cfg.name}[/]")
-        with progress_bar(f"{scorer} search") as upd:
+        with progress_bar(f"{scorer} search", SEARCH_UNITS.get(scorer, "steps")) as upd:
             r = run_demo(scenario, seed, out, config=cfg, save_model=save_model, progress=upd, scorer=scorer)
     t, pr, est = r.case.truth, r.case.prior, r.result
     if not out_console.is_terminal:
@@ -171,28 +194,41 @@ def demo(
 @app.command()
 def render(
     scene: str = typer.Argument(..., help="model file/folder or synthetic:PRESET[:SEED][:model|reality]"),
-    out: Path = typer.Option(..., "--out", help="output PNG (paper palette)"),
+    out: Path = typer.Option(..., "--out", help="output PNG (in --palette)"),
     position: Optional[str] = typer.Option(None, help="E,N[,U] in the model CRS (U default: ground + 1.5 m)"),
     latlon: Optional[str] = typer.Option(None, help="LAT,LON[,H] WGS84"),
     yaw_deg: float = typer.Option(0.0), pitch_deg: float = typer.Option(0.0), roll_deg: float = typer.Option(0.0),
     camera: Optional[str] = typer.Option(None, help="fov_deg=120,width=1000,height=750 | fx=..,fy=..,cx=..,cy=..,width=..,height=.."),
     panorama: bool = typer.Option(False, help="render an equirectangular panorama instead"),
     pano_height_px: int = typer.Option(720, help="panorama height (width = 2x)"),
-    ids: bool = typer.Option(False, help="write class ids (8-bit) instead of palette colours"),
+    ids: bool = typer.Option(False, help="write class ids (8-bit) instead of palette colours (= --palette ids)"),
+    palette: str = typer.Option(
+        "materials", help="materials (the class set's own) | paper | coarse | fine | cityscapes | ade20k (what that "
+        "data set's segmenter would give) | ids",
+    ),
+    class_set: str = typer.Option("materials", help="class set to render in: materials | coarse | fine"),
     crs: Optional[str] = typer.Option(None, help="CRS of the model where the file has none, e.g. EPSG:2326"),
     lod: Optional[str] = typer.Option(None, help="LoD to read from CityJSON/CityGML (default: highest)"),
     rules: Optional[Path] = typer.Option(None, help="material rules TOML (default: the shipped rules)"),
+    terrain: Optional[Path] = typer.Option(None, help=_TERRAIN_HELP),
 ):
     """Render a label image (perspective or panorama) of a scene at a pose."""
     from .camera import parse_camera
     from .frames import Pose
     from .render import RayCaster
     from .search.candidates import ground_below
+    from .segment.mappings import OUTPUT_PALETTES, colorize
     from .viz import save_png_atomic
 
     with user_errors():
         yaw, pitch, roll = _angle(yaw_deg, "--yaw-deg"), _angle(pitch_deg, "--pitch-deg", -90, 90), _angle(roll_deg, "--roll-deg")
-        sc = load_scene(scene, crs, lod, rules)
+        pal = "ids" if ids else palette.strip().lower()
+        if pal not in OUTPUT_PALETTES:
+            raise UserError(f"--palette {palette}: choose from {', '.join(OUTPUT_PALETTES)}")
+        cs = _class_set_option(class_set)
+        if cs is None:
+            raise UserError("--class-set auto: render needs a class set (materials, coarse or fine)")
+        sc = load_scene(scene, crs, lod, rules, class_set=cs, terrain=terrain)
         p, has_z = _prior_position(sc, latlon, position, names=("--latlon", "--position"))
         with RayCaster(sc) as rc:
             if not has_z:
@@ -203,8 +239,8 @@ def render(
                 labels = rc.panorama(pose.position_m, pano_height_px).labels
             else:
                 labels = rc.perspective(pose, parse_camera(camera)).labels
-        save_png_atomic(out, labels if ids else sc.class_set.colorize(labels))
-    out_console.print(f"wrote {out} ({labels.shape[1]}x{labels.shape[0]})")
+        save_png_atomic(out, colorize(labels, pal, sc.class_set))
+    out_console.print(f"wrote {out} ({labels.shape[1]}x{labels.shape[0]}, class set {sc.class_set.name}, palette {pal})")
 
 
 def _accuracy(value: float | None, flag: str, unit: str, max_value: float) -> float | None:
@@ -244,10 +280,31 @@ def save_depth(path: Path, depth_m: np.ndarray) -> list[Path]:
     return [path, png]
 
 
+def _localize_config(preset: str, scorer: str, refine: bool, escalate: bool, working_width_px: int, camera_height_m: float,
+                     depth: bool, params: Path | None):
+    """The configuration ``semvps localize`` (and ``localize-batch``) runs with, from their flags."""
+    from .likelihood import LikelihoodParams
+
+    if not (math.isfinite(camera_height_m) and 0.0 <= camera_height_m <= 1000.0):
+        raise UserError(f"--camera-height-m {camera_height_m}: must be in [0, 1000] m")
+    if working_width_px < 0 or 0 < working_width_px < 16:
+        raise UserError(f"--working-width-px {working_width_px}: must be 0 (full resolution) or >= 16")
+    if scorer not in ("fast", "exact"):
+        raise UserError(f"--scorer {scorer}: choose fast or exact")
+    base = _config(preset)
+    cfg = base.with_(scorer=scorer, refine=refine and base.refine, working_width_px=working_width_px or None,
+                     escalate=escalate and base.escalate, depth=depth, camera_height_m=float(camera_height_m))
+    if params is not None:
+        from .uncertainty import load_temperature
+
+        cfg = cfg.with_(params=LikelihoodParams.load(params), temperature=load_temperature(params))
+    return cfg
+
+
 @app.command()
 def localize(
     model: str = typer.Option(..., help="model file/folder or synthetic:PRESET[:SEED]"),
-    query: Path = typer.Option(..., help="label PNG: 8-bit class ids or RGB in the paper palette"),
+    query: Path = typer.Option(..., help="label PNG: 8-bit class ids or RGB in a palette (--palette)"),
     json_out: Path = typer.Option(..., "--json", help="output JSON"),
     prior_latlon: Optional[str] = typer.Option(None, help="LAT,LON[,H] WGS84"),
     prior_position: Optional[str] = typer.Option(None, help="E,N[,U] in the model CRS"),
@@ -264,6 +321,14 @@ def localize(
     prior_yaw_accuracy_deg: Optional[float] = typer.Option(
         None, help="stated compass accuracy (68 %, deg): the yaw range is ±min(180, 3x it)",
     ),
+    prior_altitude_accuracy_m: Optional[float] = typer.Option(
+        None, help="stated vertical accuracy of the prior's altitude (68 %, m; with --prior-nmea default: GST's altitude "
+        "sigma): the cameras stand at that altitude",
+    ),
+    camera_height_m: float = typer.Option(
+        1.5, help="camera height above the ground where the prior has no altitude with an accuracy (m; 1.5: a phone in the hand)",
+    ),
+    terrain: Optional[Path] = typer.Option(None, help=_TERRAIN_HELP),
     camera: Optional[str] = typer.Option(None, help="camera spec (default: the query's EXIF, else 120° diagonal)"),
     preset: str = typer.Option(
         "auto", help="configuration: auto (region from the prior's accuracy) | paper-imu | paper-full | demo | "
@@ -279,7 +344,10 @@ def localize(
     plots: Optional[Path] = typer.Option(None, help="folder for match / heatmap / map PNGs"),
     depth: Optional[Path] = typer.Option(None, help="write the model's depth at the answer: OUT.npy (m) and OUT.png (16-bit mm)"),
     crs: Optional[str] = typer.Option(None, help="CRS where the model file has none, e.g. EPSG:2326"),
-    palette: str = typer.Option("auto", help="query palette: auto | ids | materials | cityscapes | ade20k | mapping.toml"),
+    palette: str = typer.Option(
+        "auto", help="query palette: auto (whichever of the class set's own, paper, coarse, Cityscapes, ADE20K, fine "
+        "explains the most pixels) | ids | materials | paper | coarse | fine | cityscapes | ade20k | mapping.toml",
+    ),
     unknown: str = typer.Option("error", help="unknown query colours: error | void"),
     lod: Optional[str] = typer.Option(None, help="LoD to read from CityJSON/CityGML (default: highest)"),
     rules: Optional[Path] = typer.Option(None, help="material rules TOML (default: the shipped rules)"),
@@ -294,7 +362,6 @@ def localize(
     from . import viz
     from .api import Localizer, Prior, load_query as api_load_query
     from .io import atomic_write_json
-    from .likelihood import LikelihoodParams
     from .search.region import MAX_ACCURACY_M
 
     with user_errors():
@@ -302,23 +369,15 @@ def localize(
         pitch, roll = _angle(prior_pitch_deg, "--prior-pitch-deg", -90, 90), _angle(prior_roll_deg, "--prior-roll-deg")
         acc = _accuracy(prior_accuracy_m, "--prior-accuracy-m", "m", MAX_ACCURACY_M)
         yacc = _accuracy(prior_yaw_accuracy_deg, "--prior-yaw-accuracy-deg", "deg", 1e6)
-        if working_width_px < 0 or 0 < working_width_px < 16:
-            raise UserError(f"--working-width-px {working_width_px}: must be 0 (full resolution) or >= 16")
-        if scorer not in ("fast", "exact"):
-            raise UserError(f"--scorer {scorer}: choose fast or exact")
-        cfg = _config(preset).with_(scorer=scorer, refine=refine and _config(preset).refine, working_width_px=working_width_px or None,
-                                    escalate=escalate and _config(preset).escalate, depth=depth is not None)
-        if params is not None:
-            from .uncertainty import load_temperature
-
-            cfg = cfg.with_(params=LikelihoodParams.load(params), temperature=load_temperature(params))
+        vacc = _accuracy(prior_altitude_accuracy_m, "--prior-altitude-accuracy-m", "m", MAX_ACCURACY_M)
+        cfg = _localize_config(preset, scorer, refine, escalate, working_width_px, camera_height_m, depth is not None, params)
         from .classes import get_class_set
 
         try:
             want = None if class_set.strip().lower() == "auto" else get_class_set(class_set)
         except KeyError as e:
             raise UserError(f"--class-set {class_set}: {e.args[0]} or auto") from None
-        sc = load_scene(model, crs, lod, rules, class_set=want)
+        sc = load_scene(model, crs, lod, rules, class_set=want, terrain=terrain)
         q_in = api_load_query(query, palette=palette, camera=camera, unknown=unknown, exif=exif or True,
                               distortion=distortion, class_set=sc.class_set)
         if want is None:
@@ -330,7 +389,7 @@ def localize(
                               f"{choice.reason})", highlight=False)
             else:
                 if choice.class_set != sc.class_set:  # reload both in the chosen set: rules and palettes map into it directly
-                    sc = load_scene(model, crs, lod, None, class_set=choice.class_set)
+                    sc = load_scene(model, crs, lod, None, class_set=choice.class_set, terrain=terrain)
                     q_in = api_load_query(query, palette=palette, camera=camera, unknown=unknown, exif=exif or True,
                                           distortion=distortion, class_set=sc.class_set)
                 console.print(f"class set {choice.name} (auto: {choice.reason})", highlight=False)
@@ -345,20 +404,27 @@ def localize(
             g = gnss_from_nmea(text)
             ll = (g.lat_deg, g.lon_deg) if g.h_m is None else (g.lat_deg, g.lon_deg, g.h_m)
             prior = Prior(latlon=ll, yaw_deg=yaw, pitch_deg=pitch, roll_deg=roll,
-                          accuracy_m=acc if acc is not None else g.horizontal_accuracy_m, yaw_accuracy_deg=yacc)
+                          accuracy_m=acc if acc is not None else g.horizontal_accuracy_m, yaw_accuracy_deg=yacc,
+                          altitude_accuracy_m=(vacc if vacc is not None else g.altitude_accuracy_m) if g.h_m is not None else None)
         else:
             p, has_z = _prior_position(sc, prior_latlon, prior_position)
             pm = sc.to_model(np.asarray(p))
             prior = Prior(position_model=tuple(float(v) for v in (pm if has_z else pm[:2])), yaw_deg=yaw, pitch_deg=pitch,
-                          roll_deg=roll, accuracy_m=acc, yaw_accuracy_deg=yacc)
-        with Localizer(sc, db=db, strict_db=False) as loc, progress_bar(f"{scorer} search") as upd:
+                          roll_deg=roll, accuracy_m=acc, yaw_accuracy_deg=yacc, altitude_accuracy_m=vacc if has_z else None)
+        db_obj = None
+        if db is not None:
+            from .db import PanoramaDB
+            from .db.mapped import db_for_class_set
+
+            db_obj = db_for_class_set(PanoramaDB.open(db), sc.class_set)
+            if db_obj.class_set.name != getattr(db_obj, "stored_class_set", db_obj.class_set).name:
+                console.print(f"panorama DB {db}: stored in class set {db_obj.stored_class_set.name}, served in "
+                              f"{sc.class_set.name} by merging its classes", highlight=False)
+        with Localizer(sc, db=db_obj, strict_db=False) as loc, progress_bar(f"{scorer} search", SEARCH_UNITS[scorer]) as upd:
             res = loc.localize(q_in, prior, cfg, progress=upd)
             if plots:
                 viz.plot_match(plots / "match.png", res.query_labels, res.best_labels, sc.class_set)
-                c = res.search.candidates
-                viz.plot_heatmap(plots / "heatmap.png", c.grid_ij, c.spacing_m, res.search.position_likelihood())
-                viz.plot_map(plots / "map.png", sc, prior=loc.prior_pose(prior), estimate=res.pose, radius_m=res.region_radius_m,
-                             positions_m=c.positions_m, values=res.search.position_likelihood())
+                _plot_search(plots, sc, loc.prior_pose(prior), res)
         if depth is not None:
             for f in save_depth(depth, res.depth_m):
                 console.print(f"wrote {f}")
@@ -371,6 +437,63 @@ def localize(
                       f"pitch {pose['pitch_deg']:.1f}°, roll {pose['roll_deg']:.1f}°; status {res.status}; wrote {json_out}")
 
 
+@app.command("localize-batch")
+def localize_batch(
+    model: str = typer.Option(..., help="model file/folder or synthetic:PRESET[:SEED] (every worker opens it once)"),
+    frames: Path = typer.Option(..., help="FRAMES.csv with the columns of `semvps track` (image, t_s, E,N[,U] or lat,lon[,h], ...)"),
+    camera: str = typer.Option(..., help="camera spec of every frame, e.g. fov_deg=60,width=640,height=480"),
+    out: Path = typer.Option(..., help="RESULTS.jsonl: one line a frame (the `localize --json` document + image, row), "
+                                       "appended as answers arrive; rows already in it are skipped"),
+    db: Optional[str] = typer.Option(None, help="panorama DB of --model, a folder or URL (s3://, gs://, az://, file://)"),
+    cache_dir: Optional[Path] = typer.Option(None, help="with --db: a disk cache of the DB's objects on each worker"),
+    scheduler: str = typer.Option("local", help="'local' (a Dask LocalCluster on 127.0.0.1) or a Dask scheduler address"),
+    workers: int = typer.Option(2, help="LocalCluster worker processes (one thread each)"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="start afresh instead of resuming --out"),
+    crs: Optional[str] = typer.Option(None, help="CRS where the model file has none, e.g. EPSG:2326"),
+    palette: str = typer.Option("auto", help="label palette: auto | ids | materials | paper | coarse | fine | cityscapes | "
+                                              "ade20k | mapping.toml"),
+    class_set: str = typer.Option("auto", help="class set: auto (per frame, as `semvps localize`) | materials | coarse | fine"),
+    preset: str = typer.Option("auto", help="configuration, as `semvps localize --preset`"),
+    working_width_px: int = typer.Option(250, help="match at this width (0 = full resolution)"),
+    scorer: str = typer.Option("fast", help="fast | exact"),
+    refine: bool = typer.Option(True, help="refine position and yaw below the grid by exact rendering"),
+    escalate: bool = typer.Option(True, help="search the next ring when the answer is on the rim or not trusted"),
+    camera_height_m: float = typer.Option(1.5, help="camera height above the ground (m)"),
+    params: Optional[Path] = typer.Option(None, help="likelihood params JSON from `semvps calibrate`"),
+):
+    """Localize every row of a frame table on its own (as `semvps localize`), on a Dask cluster, to JSON lines."""
+    from .batch import BatchSpec, run_batch
+
+    with user_errors():
+        cfg = _localize_config(preset, scorer, refine, escalate, working_width_px, camera_height_m, False, params)
+        spec = BatchSpec(model=model, camera=camera, config=cfg, db=db, crs=crs, palette=palette, class_set=class_set.strip().lower(),
+                         cache_dir=None if cache_dir is None else str(cache_dir))
+        with Progress(TextColumn("[bold]localize-batch"), BarColumn(), MofNCompleteColumn(), TextColumn("frames"),
+                      TextColumn("{task.fields[failed]} failed"), TimeElapsedColumn(), TimeRemainingColumn(),
+                      console=console, transient=False) as prog:
+            task = prog.add_task("frames", total=None, failed=0)
+            summary = run_batch(spec, frames, out, scheduler=scheduler, n_workers=workers, overwrite=overwrite,
+                                progress=lambda done, total, failed: prog.update(task, completed=done, total=total, failed=failed))
+    out_console.print(f"{summary.localized} localized, {summary.failed} failed, {summary.skipped} already in {out} "
+                      f"({summary.rows} rows; {summary.wall_s:.1f} s on {summary.where}); wrote {out}", highlight=False)
+
+
+def _plot_search(plots: Path, scene, prior_pose, res) -> None:
+    """heatmap.png and map.png of a result: one colour map, metres from the prior, the 68 % circle."""
+    from . import viz
+
+    c = res.search.candidates
+    vals = res.search.position_likelihood()
+    p0 = np.asarray(prior_pose.position_m[:2], float)
+    grid_off = np.median(np.asarray(c.positions_m)[:, :2] - p0 - np.asarray(c.grid_ij) * c.spacing_m, axis=0)
+    acc = res.uncertainty.horizontal_accuracy_m if res.uncertainty is not None else None
+    est = np.asarray(res.pose.position_m[:2], float) - p0
+    viz.plot_heatmap(plots / "heatmap.png", c.grid_ij, c.spacing_m, vals, estimate_offset_m=est, accuracy_m=acc,
+                     radius_m=res.region_radius_m, grid_offset_m=grid_off)
+    viz.plot_map(plots / "map.png", scene, prior=prior_pose, estimate=res.pose, radius_m=res.region_radius_m,
+                 positions_m=c.positions_m, values=vals, accuracy_m=acc)
+
+
 @app.command()
 def inspect(
     model: str = typer.Argument(..., help="model file(s) (comma-separated) or a folder of tiles"),
@@ -379,6 +502,8 @@ def inspect(
     lod: Optional[str] = typer.Option(None, help="LoD to read (default: highest per object)"),
     rules: Optional[Path] = typer.Option(None, help="material rules TOML (default: the shipped rules of the class set)"),
     class_set: str = typer.Option("materials", help="class set to label with: materials (the paper's six) | coarse | fine"),
+    streets: int = typer.Option(0, "--streets", help="also print N free street positions to try (most wall nearby)"),
+    terrain: Optional[Path] = typer.Option(None, help=_TERRAIN_HELP),
 ):
     """Report what a city model holds: objects, triangles, CRS, bbox (model CRS and WGS84), area per class, warnings."""
     from .citymodel.load import load_model
@@ -390,8 +515,20 @@ def inspect(
                 raise UserError(f"model {str(p)!r} not found")
         from .classes import get_class_set
 
-        rep = load_model(paths if len(paths) > 1 else paths[0], crs=crs, lod=lod, rules=rules, class_set=get_class_set(class_set)).report
+        if crs is not None:
+            from .geo import validate_crs
+
+            crs = validate_crs(crs, "--crs")
+        loaded = load_model(paths if len(paths) > 1 else paths[0], crs=crs, lod=lod, rules=rules, class_set=get_class_set(class_set),
+                            terrain=terrain)
+        rep = loaded.report
+        if streets < 0:
+            raise UserError(f"--streets {streets}: must be >= 0")
+        found = _street_positions(loaded.scene, streets) if streets else []
     d = rep.to_dict()
+    if streets:
+        d["street_positions"] = [{"position_model": list(f.position_model_m), "latlon": f.latlon,
+                                  "wall_m_within_30m": f.wall_length_m, "nearest_wall_m": f.nearest_wall_m} for f in found]
     if json_out:
         d.pop("object_ids", None)
         out_console.print_json(json.dumps(d))
@@ -410,7 +547,8 @@ def inspect(
         ("unlabelled / skipped", f"{d['unlabelled_surfaces']} / {d['skipped_surfaces']}"),
         ("label textures / missing", f"{len(d['label_textures'])} / {len(d['missing_textures'])}"),
         ("degenerate / non-planar / invalid", f"{d['degenerate_polygons']} / {d['nonplanar_polygons']} / {d['invalid_polygons']}"),
-        ("ground added", str(d["ground_added"])), ("surface types", rep.surface_types_line()),
+        ("ground added", str(d["ground_added"])), ("ground", (d.get("ground") or {}).get("description", "")),
+        ("surface types", rep.surface_types_line()),
         ("warnings", str(d["warning_counts"])),
     ]
     for k, v in rows:
@@ -422,6 +560,22 @@ def inspect(
         out_console.print(f"[yellow]warning:[/] {w}", highlight=False)
     if len(d["warnings"]) > 10:
         out_console.print(f"... {len(d['warnings']) - 10} more warnings (see --json)")
+    if streets:
+        out_console.print(f"{len(found)} street positions to try (model CRS {d['crs']}, E,N,U in m; camera 1.5 m above "
+                          "ground; give them to render --position or localize --prior-position):", highlight=False)
+        for f in found:
+            e, n, u = f.position_model_m
+            ll = f" (lat {f.latlon[0]:.6f}, lon {f.latlon[1]:.6f})" if f.latlon else ""
+            out_console.print(f"  --position {e:.1f},{n:.1f},{u:.1f}{ll}: {f.wall_length_m:.0f} m of wall within 30 m, "
+                              f"nearest {f.nearest_wall_m:.1f} m", highlight=False)
+
+
+def _street_positions(scene, n: int):
+    from .db.coverage import street_positions
+    from .render import RayCaster
+
+    with RayCaster(scene) as rc:
+        return street_positions(rc, n)
 
 
 @app.command()
@@ -430,15 +584,23 @@ def synth(
     scenario: str = typer.Option("street", help="street | foliage | alley"),
     seed: int = typer.Option(0),
     reality: bool = typer.Option(False, help="save the reality (with trees, people, vehicles) instead of the model"),
+    bare_mesh: bool = typer.Option(False, "--bare-mesh", help="the buildings as one mesh, as LoD2 downloads are: no groups, "
+                                   "materials nor ground"),
+    unshared_vertices: bool = typer.Option(False, "--unshared-vertices", help="with --bare-mesh: every face its own vertices"),
 ):
     """Save a generated city as OBJ+MTL in HK1980 Grid coordinates (EPSG:2326), material names = class names."""
     from .citymodel import synthetic
-    from .citymodel.export import save_obj
+    from .citymodel.export import save_bare_obj, save_obj
 
     with user_errors():
+        if unshared_vertices and not bare_mesh:
+            raise UserError("--unshared-vertices goes with --bare-mesh")
         city = synthetic.make_city(scenario, seed)
         sc = city.reality if reality else city.model
-        save_obj(sc, out)
+        if bare_mesh:
+            save_bare_obj(sc, out, unshared=unshared_vertices)
+        else:
+            save_obj(sc, out)
     out_console.print(f"wrote {out} ({sc.n_faces} triangles, CRS {sc.crs}; load with --crs {sc.crs})")
 
 
@@ -469,7 +631,7 @@ def evaluate(
     with user_errors():
         scen = ("street", "foliage", "alley") if scenario == "all" else tuple(s.strip() for s in scenario.split(",") if s.strip())
         ms = None if methods == "all" else tuple(m.strip() for m in methods.split(",") if m.strip())
-        with progress_bar("evaluate") as upd:
+        with progress_bar("evaluate", "queries") as upd:
             r = run_evaluate(scen, queries, seed, noise, preset, out, methods=ms, search=search,
                              params=params if params is not None else PAPER_TABLE_I, temperature=temperature,
                              query_source=query_source, overwrite=overwrite, progress=lambda d, t, msg: upd(d, t))
@@ -478,7 +640,7 @@ def evaluate(
         if sequences:
             from .evaluate.sequences import sequence_study, sequences_markdown
 
-            with progress_bar("sequences") as upd:
+            with progress_bar("sequences", "sequences") as upd:
                 seq = sequence_study(seed=seed, out_dir=out, overwrite=overwrite, progress=lambda d, t, msg: upd(d, t))
             out_console.print(sequences_markdown(seq), highlight=False)
         if report is not None:
@@ -560,6 +722,7 @@ def serve(
     max_sessions: int = typer.Option(64, help="tracking sessions open at once"),
     session_ttl_s: float = typer.Option(300.0, help="a session expires this long after its last frame"),
     crs: Optional[str] = typer.Option(None, help="CRS where the model file has none, e.g. EPSG:2326"),
+    terrain: Optional[Path] = typer.Option(None, help=_TERRAIN_HELP),
     api_key: Optional[str] = typer.Option(
         None, envvar="SEMVPS_API_KEY", help="clients must send it as X-API-Key (env SEMVPS_API_KEY; comma-separated: one per client)",
     ),
@@ -593,6 +756,10 @@ def serve(
         for p, what in ((db, "panorama DB"), (segmenter, "segmenter")):
             if p is not None and not p.exists():
                 raise UserError(f"{what} {p} not found")
+        if terrain is not None and model.startswith("synthetic:"):
+            raise UserError(f"--terrain {terrain}: a synthetic city has its own ground; give a model file")
+        if terrain is not None and not terrain.is_file():
+            raise UserError(f"--terrain {terrain}: no such file")
         for name in allow_preset or ():
             _config(name, "--allow-preset")
         if default_preset is not None:
@@ -603,8 +770,8 @@ def serve(
             raise UserError("--learn-out is used only with --learn (learning is off by default)")
         mb = 2**20
         code = run_server(model, host=host, port=port, api_key=api_key, workers=workers, queue_size=queue_size,
-                          timeout_s=timeout_s, max_body_bytes=max_body_bytes, crs=crs, db=db, segmenter=segmenter,
-                          allowed_presets=allow_preset, default_preset=default_preset, pano_res_deg=pano_res_deg,
+                          timeout_s=timeout_s, max_body_bytes=max_body_bytes, crs=crs, terrain=terrain, db=db,
+                          segmenter=segmenter, allowed_presets=allow_preset, default_preset=default_preset, pano_res_deg=pano_res_deg,
                           log_level=log_level, header_timeout_s=header_timeout_s, body_timeout_s=body_timeout_s,
                           keep_alive_s=keep_alive_s, limit_concurrency=limit_concurrency,
                           request_memory_bytes=None if request_memory_mb is None else int(request_memory_mb * mb),
@@ -641,6 +808,33 @@ def db_progress_bar(label: str):
         yield update
 
 
+def _class_set_option(name: str, flag: str = "--class-set"):
+    """None for auto, else the named class set (one-line error naming the flag)."""
+    from .classes import get_class_set
+
+    if name.strip().lower() == "auto":
+        return None
+    try:
+        return get_class_set(name.strip().lower())
+    except KeyError as e:
+        raise UserError(f"{flag} {name}: {e.args[0]} or auto") from None
+
+
+def _build_scene(spec: str, crs, lod, class_set: str, terrain: Path | None = None):
+    """The scene ``semvps build`` renders: in the named class set, or (auto) in the one
+    ``localize --class-set auto`` picks for it with a generic segmenter."""
+    from .classcompat import choose_for_generic_segmenter
+
+    want = _class_set_option(class_set)
+    sc = load_scene(spec, crs, lod, class_set=want, terrain=terrain)
+    if want is None:
+        choice = choose_for_generic_segmenter(sc)
+        if choice.class_set != sc.class_set:
+            sc = load_scene(spec, crs, lod, class_set=choice.class_set, terrain=terrain)
+        console.print(f"class set {choice.name} (auto: {choice.reason}; pass --class-set to store another)", highlight=False)
+    return sc
+
+
 def _model_files(models: list[str]) -> list[Path]:
     """The files hashed into the DB: the models named (folders expanded by the DB), an OBJ's .mtl too."""
     if any(m.startswith("synthetic:") for m in models):
@@ -669,6 +863,11 @@ def build(
     crs: Optional[str] = typer.Option(None, help="CRS of the model where the file has none, e.g. EPSG:2326"),
     lod: Optional[str] = typer.Option(None, help="LoD to read from CityJSON/CityGML"),
     json_out: Optional[Path] = typer.Option(None, "--json", help="also write the build report as JSON"),
+    class_set: str = typer.Option(
+        "auto", help="class set to store: auto (what localize --class-set auto picks for this model and a generic "
+        "segmenter: coarse for LoD2) | materials | coarse | fine",
+    ),
+    terrain: Optional[Path] = typer.Option(None, help=_TERRAIN_HELP),
 ):
     """Build (or resume) a panorama DB: label panoramas of a grid of street positions over an area."""
     from .db import Area, build_database
@@ -681,7 +880,7 @@ def build(
         if (center is None) != (radius_m is None):
             raise UserError("--center and --radius-m go together")
         levels = _floats(levels_deg, 1, 16, "--levels-deg") if levels_deg.strip() else []
-        sc = load_scene(",".join(models), crs, lod)
+        sc = _build_scene(",".join(models), crs, lod, class_set, terrain)
         if center is not None:
             lat, lon = _floats(center, 2, 2, "--center")
             area = Area.disc_latlon(lat, lon, radius_m, scene_geo(sc))
@@ -709,7 +908,7 @@ def build(
                       f"{rep.bytes_on_disk / 1e6:.1f} MB on disk, {rep.bytes_per_position / 1e3:.1f} kB/position")
 
 
-db_app = typer.Typer(no_args_is_help=True, help="Inspect and check panorama DBs.")
+db_app = typer.Typer(no_args_is_help=True, rich_markup_mode=None, help="Inspect and check panorama DBs.")
 app.add_typer(db_app, name="db")
 
 

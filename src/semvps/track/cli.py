@@ -5,6 +5,7 @@ on stderr and exit code 2."""
 
 from __future__ import annotations
 
+import math
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Optional
@@ -26,7 +27,7 @@ def _user_errors():
         raise typer.Exit(2)
 
 
-def _scene_in_class_set(model: str, crs, class_set: str, rows, camera, palette):
+def _scene_in_class_set(model: str, crs, class_set: str, rows, camera, palette, terrain=None):
     """The model loaded in the class set to match in: the named one, or (``auto``) the one
     :func:`semvps.api.choose_class_set` picks for the model and the first readable frame."""
     from ..api import choose_class_set, load_query, load_scene
@@ -36,7 +37,7 @@ def _scene_in_class_set(model: str, crs, class_set: str, rows, camera, palette):
         want = None if class_set.strip().lower() == "auto" else get_class_set(class_set)
     except KeyError as e:
         raise ValueError(f"--class-set {class_set}: {e.args[0]} or auto") from None
-    scene = load_scene(model, crs, class_set=want)
+    scene = load_scene(model, crs, class_set=want, terrain=terrain)
     if want is not None:
         return scene
     for f in rows:
@@ -48,7 +49,8 @@ def _scene_in_class_set(model: str, crs, class_set: str, rows, camera, palette):
             continue
         choice = choose_class_set(scene, q)
         typer.echo(f"class set {choice.name} (auto, from {f.image.name}: {choice.reason})")
-        return scene if choice.class_set == scene.class_set else load_scene(model, crs, class_set=choice.class_set)
+        return scene if choice.class_set == scene.class_set else load_scene(model, crs, class_set=choice.class_set,
+                                                                            terrain=terrain)
     return scene
 
 
@@ -66,6 +68,15 @@ def track_command(
         "auto", help="class set to match in: auto (from the model and the first readable frame, as `semvps localize`) | "
         "materials | coarse | fine",
     ),
+    terrain: Optional[Path] = typer.Option(
+        None, help="GeoTIFF DTM (any CRS) as the model's ground, instead of the TIN guessed from the building bases",
+    ),
+    camera_height_m: float = typer.Option(
+        1.5, help="camera height above the ground where a frame has no altitude with an accuracy (m; 1.5: a phone in the hand)",
+    ),
+    prior_altitude_accuracy_m: Optional[float] = typer.Option(
+        None, help="stated vertical accuracy of the frames' altitudes (U / h columns; 68 %, m): the cameras stand at them",
+    ),
 ):
     """Localize a sequence of frames (a walk, a drive, a photo burst) with a filter and a smoother."""
     with _user_errors():
@@ -74,10 +85,21 @@ def track_command(
         from .frames import read_frames
         from .run import track
 
+        from ..api import get_config
+        from ..search.region import MAX_ACCURACY_M, check_accuracy
+        from .run import TrackOptions
+
+        if not (math.isfinite(camera_height_m) and 0.0 <= camera_height_m <= 1000.0):
+            raise ValueError(f"--camera-height-m {camera_height_m}: must be in [0, 1000] m")
+        vacc = check_accuracy(prior_altitude_accuracy_m, "--prior-altitude-accuracy-m", max_value=MAX_ACCURACY_M, unit="m")
+        if terrain is not None and model.startswith("synthetic:"):
+            raise ValueError(f"--terrain {terrain}: a synthetic city has its own ground; give a model file")
         rows = read_frames(frames, bad_rows="report")  # a bad row is reported in its place; the rest runs
-        scene = _scene_in_class_set(model, crs, class_set, rows, camera, palette)
+        scene = _scene_in_class_set(model, crs, class_set, rows, camera, palette, terrain)
+        cfg = get_config(None).with_(camera_height_m=float(camera_height_m))
         with Localizer(scene, db) as loc:
-            res = track(loc, rows, camera, palette=palette, online=online)
+            res = track(loc, rows, camera, palette=palette, online=online, config=cfg,
+                        options=TrackOptions(altitude_accuracy_m=vacc))
         out = res.to_json()
         atomic_write_json(json_out, out)
         if plots is not None:

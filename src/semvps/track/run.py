@@ -60,6 +60,9 @@ class TrackOptions:
     fit_odometry: bool = True
     theta_grid_deg: tuple[float, ...] = tuple(np.arange(-6.0, 6.01, 1.5))
     scale_grid: tuple[float, ...] = (0.96, 0.98, 1.0, 1.02, 1.04)
+    #: stated 68 % vertical accuracy of the frames' altitudes (their U / h cells; m): the cameras
+    #: of a frame with an altitude stand at it (None: at the ground + the config's camera height)
+    altitude_accuracy_m: float | None = None
 
 
 @dataclass
@@ -110,9 +113,11 @@ class TrackResult:
         return {"mode": self.mode, "frames": rows, "filter": self.filter, "timing_s": self.timing_s}
 
 
-def _prior(f: Frame) -> Prior:
+def _prior(f: Frame, altitude_accuracy_m: float | None = None) -> Prior:
+    has_h = len(f.position_model or f.latlon or ()) == 3
     return Prior(position_model=f.position_model, latlon=f.latlon, yaw_deg=f.yaw_deg, pitch_deg=f.pitch_deg,
-                 roll_deg=f.roll_deg, accuracy_m=f.accuracy_m, yaw_accuracy_deg=f.yaw_accuracy_deg)
+                 roll_deg=f.roll_deg, accuracy_m=f.accuracy_m, yaw_accuracy_deg=f.yaw_accuracy_deg,
+                 altitude_accuracy_m=altitude_accuracy_m if has_h else None)
 
 
 def _observation(f: Frame, res, gnss_xy, gnss_sigma_m: float | None, temperature: float) -> FrameObservation:
@@ -196,7 +201,7 @@ def track(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: st
 
                 q = load_query(f.image, palette=palette, camera=camera, class_set=scene.class_set)
             query = q if hasattr(q, "labels") else Query(*q)  # keeps what its palette can produce
-            prior = _prior(f)
+            prior = _prior(f, opt.altitude_accuracy_m)
             prior_pose = localizer.prior_pose(prior)
         except (ValueError, OSError) as e:
             out.status, out.reason = "failed", str(e).splitlines()[0] if str(e) else type(e).__name__
@@ -217,7 +222,11 @@ def track(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: st
             if radius <= opt.max_radius_m:
                 pp = Pose((float(mxy[0]), float(mxy[1]), float(prior_pose.position_m[2])), float(myaw),
                           prior_pose.pitch_deg, prior_pose.roll_deg)
-                preset = SearchPreset("track", float(radius), cfg.spacing_m, float(yr), cfg.yaw_step_deg)
+                # the prior's altitude when stated (pp carries it), else the ground + the camera height
+                at_prior = prior.has_height and prior.altitude_accuracy_m is not None
+                preset = SearchPreset("track", float(radius), cfg.spacing_m, float(yr), cfg.yaw_step_deg,
+                                      altitude="prior" if at_prior else "ground",
+                                      height_above_ground_m=float(cfg.camera_height_m))
                 try:
                     res = localizer.localize(query, prior, cfg, search_region=(pp, preset), refine=opt.refine_predicted)
                     where = "predicted"

@@ -33,6 +33,9 @@ def update_model_command(
     out: Path = typer.Option(..., "--out", help="updated model: .obj (+ .mtl) for any input, .json (CityJSON) for a CityJSON input"),
     report: Optional[Path] = typer.Option(None, "--report", help="CHANGES.json: changes with evidence, frames used/skipped"),
     plots: Optional[Path] = typer.Option(None, "--plots", help="folder for the facades-by-change plan view"),
+    terrain: Optional[Path] = typer.Option(
+        None, "--terrain", help="GeoTIFF DTM (any CRS) as the model's ground, instead of the TIN guessed from the building bases",
+    ),
 ) -> None:
     """Update a city model's surface labels from localized, segmented photos (issue 15)."""
     from ..api import Localizer, load_scene
@@ -50,7 +53,7 @@ def update_model_command(
         if kind == ".json" and (src is None or not is_cityjson(src)):
             raise SemvpsError(f"--out {str(out)!r}: CityJSON output needs a CityJSON --model; write .obj instead")
         table = read_frames(frames)
-        scene = load_scene(model, crs)
+        scene = load_scene(model, crs, terrain=terrain)
         with Localizer(scene) as loc:
             res = update_model(loc, table, camera, palette=palette,
                                progress=lambda i, n: typer.echo(f"frame {i}/{n}", err=True) if i < n else None)
