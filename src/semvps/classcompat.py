@@ -452,3 +452,19 @@ def scene_in_class_set(scene: "Scene", class_set: ClassSet, *, building_faces: n
             fc = np.where(b & ground, np.uint8(facade[0]), fc).astype(np.uint8)
     return replace(scene, face_class=fc, label_textures=[lut[t] for t in scene.label_textures], class_set=class_set,
                    name=f"{scene.name}-{class_set.name}")
+
+
+#: The segmenter ``semvps build --class-set auto`` builds for: a generic street-scene network
+#: (Cityscapes' classes: no glass, metal only for poles and signs).
+GENERIC_SEGMENTER = "cityscapes"
+
+
+def choose_for_generic_segmenter(scene: "Scene", *, min_area_m2: float = DEFAULT_MIN_AREA_M2) -> ClassSetChoice:
+    """What ``localize --class-set auto`` picks for ``scene`` and a query from a generic
+    segmenter (:data:`GENERIC_SEGMENTER`'s palette): ``semvps build``'s default class set,
+    so that a DB built with the defaults serves the default localization."""
+    from .segment.mappings import preset
+
+    m = preset(GENERIC_SEGMENTER, scene.class_set)
+    return choose_for_scene(scene, scene.class_set, query_classes=sorted(m.output_classes(scene.class_set)),
+                            min_area_m2=min_area_m2)

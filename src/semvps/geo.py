@@ -7,6 +7,7 @@ thread owns one; we build with ``always_xy=True``: x = lon/east, y = lat/north).
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -24,6 +25,36 @@ def parse_crs(crs: str) -> CRS:
         return CRS.from_user_input(crs)
     except CRSError as e:
         raise GeoError(f"unknown CRS {crs!r}: {e}") from None
+
+
+_EPSG_STRICT = re.compile(r"^\s*EPSG:(\d+)\s*$", re.IGNORECASE)
+_LOOKS_EPSG = re.compile(r"^\s*(EPSG|ESRI|IGNF)\b|^\s*[\w.-]+\s*$", re.IGNORECASE)
+
+
+def validate_crs(text: str, flag: str = "--crs") -> str:
+    """A CRS a user typed, checked strictly: ``EPSG:N`` with N an integer code pyproj knows
+    (-> ``"EPSG:N"``), or a WKT / PROJ string pyproj accepts (returned as given). Anything
+    else (``EPSG:28991x``, ``EPSG:999999``, ``28992``) raises :class:`GeoError` naming
+    ``flag`` in one line -- never the nearest code a lenient parser would read into it.
+    ``"local"`` (no geo-reference, the model loaders' word) is kept."""
+    s = str(text).strip()
+    if s.lower() == "local":  # a purely local scene (no geo-reference): the loaders' own word
+        return "local"
+    m = _EPSG_STRICT.match(s)
+    if m:
+        try:
+            CRS.from_epsg(int(m.group(1)))
+        except (CRSError, ValueError, OverflowError):
+            raise GeoError(f"{flag} {s}: EPSG:{m.group(1)} is not a CRS pyproj knows") from None
+        return f"EPSG:{int(m.group(1))}"
+    if not s or _LOOKS_EPSG.match(s):  # a single token that is not EPSG:N (a typo of one)
+        raise GeoError(f"{flag} {s!r}: expected EPSG:N (N an integer, e.g. EPSG:2326) or a WKT / PROJ string")
+    try:
+        CRS.from_user_input(s)
+    except (CRSError, ValueError, TypeError) as e:
+        first = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise GeoError(f"{flag} {s!r}: not a CRS pyproj accepts ({first})") from None
+    return s
 
 
 @lru_cache(maxsize=32)

@@ -33,7 +33,7 @@ from .errors import QueryError  # defined there, re-exported here
 
 #: Largest label image / photo accepted, in pixels (checked from the header, before decoding).
 DEFAULT_MAX_PIXELS = 50_000_000
-PALETTES = ("auto", "ids", "materials", "cityscapes", "ade20k")
+PALETTES = ("auto", "ids", "materials", "paper", "coarse", "fine", "cityscapes", "ade20k")
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
 
 
@@ -204,8 +204,8 @@ def read_label_image(
             if unk:
                 hint = ""
                 if mode.startswith("P"):
-                    hint = (" (if this is a colour image saved as an indexed PNG, pass palette='materials', "
-                            "'cityscapes', 'ade20k' or a mapping file to read its colours)")
+                    hint = (" (if this is a colour image saved as an indexed PNG, pass palette='materials' "
+                            "(or cityscapes, ade20k, coarse, a mapping file) to read its colours)")
                 valid_desc = _valid_ids_desc(mapping, class_set)
                 msg = (f"label image {name}: values not in {how} ({valid_desc}): "
                        f"{mp.describe_counts(unk)}{hint}")
@@ -219,7 +219,7 @@ def read_label_image(
         if mapping is None:
             if palette == "ids":
                 raise QueryError(f"label image {name} is a colour image (mode {mode}) but palette='ids' expects "
-                                 "single-channel class ids; pass palette='materials', 'cityscapes', 'ade20k' or 'auto'")
+                                 "single-channel class ids; pass palette='auto' (or materials, cityscapes, ade20k, coarse)")
             labels, unk, amb, used = _auto_palette(rgb, valid, class_set)
             how = f"rgb:{used.name} (auto)"
         else:
@@ -262,17 +262,12 @@ def _palette_mapping(palette, class_set: ClassSet):
 
 
 def _auto_palette(rgb, valid, class_set):
+    """The palette of :func:`semvps.segment.mappings.auto_candidates` that explains the most
+    pixels (the first on a tie), read into ``class_set`` whichever set it is."""
     from .segment import mappings as mp
 
-    candidates = [mp.materials_mapping(class_set)]
-    for m in (mp.cityscapes_mapping(), mp.ade20k_mapping()):
-        try:
-            m.class_lut(class_set)
-        except QueryError:
-            continue  # the class set lacks a material these presets use
-        candidates.append(m)
     best = None
-    for m in candidates:
+    for m in mp.auto_candidates(class_set):
         labels, unk, amb = mp.map_colors(rgb, m, class_set, valid)
         bad = sum(unk.values())
         if best is None or bad < best[0]:
@@ -649,6 +644,9 @@ class Query:
     camera_source: str = ""
     producible_classes: tuple[int, ...] | None = None
     class_set: ClassSet | None = None
+    #: True when no camera was given and no EXIF focal length was found: the intrinsics are
+    #: the paper's 120° guess, and an answer on them is at best ``low_confidence``.
+    camera_guessed: bool = False
 
 
 def load_query(
@@ -674,6 +672,7 @@ def load_query(
     resolution before resampling to ``working_width_px`` (None = keep the resolution).
     """
     li = read_label_image(path, palette=palette, unknown=unknown, class_set=class_set, max_pixels=max_pixels)
+    guessed = False
     labels = li.labels
     warnings = list(li.warnings)
     h, w = labels.shape
@@ -694,12 +693,14 @@ def load_query(
         if k is None:
             k = Intrinsics.from_fov(120.0, w, h)
             cam_src = "default: 120° diagonal FOV (paper §3.5)"
-            warnings.append(f"no camera given and no usable EXIF focal length in {_name(path)}; "
-                            f"assuming the paper's 120° diagonal field of view at {w}x{h}")
+            guessed = True
+            warnings.append(f"camera guessed: no camera given and no usable EXIF focal length in {_name(path)}; "
+                            f"assuming the paper's 120° diagonal field of view at {w}x{h} (a wrong field of view "
+                            "moves the answer by metres: give the camera)")
     if distortion is not None:
         d = BrownConrady.parse(distortion)
         if not d.is_zero:
             labels = undistort_labels(labels, k, d)
     if working_width_px:
         labels, k = to_working_resolution(labels, k, working_width_px)
-    return Query(labels, k, tuple(warnings), li.source, cam_src, li.producible_classes, class_set)
+    return Query(labels, k, tuple(warnings), li.source, cam_src, li.producible_classes, class_set, guessed)

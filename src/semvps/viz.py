@@ -83,69 +83,130 @@ def footprint_triangles(scene: Scene, min_up: float = 0.7) -> np.ndarray:
     return tri[up & raised][:, :, :2]
 
 
-def plot_map(
-    path, scene: Scene, *, truth: Pose | None = None, prior: Pose | None = None, estimate: Pose | None = None,
+#: One colour map and one axis convention for every likelihood picture (heatmap, map, viewer).
+LIKELIHOOD_CMAP = "viridis"
+AXIS_X_LABEL = "east of the prior (m, model grid)"
+AXIS_Y_LABEL = "north of the prior (m, model grid)"
+#: Marks, drawn in this order (higher z on top): the truth above the estimate above the prior.
+_MARKS = {  # name: (colour, marker, size, zorder)
+    "prior": ("#d7191c", "o", 9, 5),
+    "estimate": ("#2b83ba", "X", 11, 6),
+    "truth": ("#1a9641", "*", 15, 7),
+}
+
+
+def _mark(ax, name: str, xy, label: str, yaw_deg: float | None = None, arrow_m: float = 0.0) -> None:
+    color, marker, size, z = _MARKS[name]
+    ax.plot(xy[0], xy[1], marker=marker, color=color, markersize=size, markeredgecolor="k", linestyle="none", label=label,
+            zorder=z)
+    if yaw_deg is not None and arrow_m > 0:
+        yr = np.deg2rad(yaw_deg)  # clockwise from grid north
+        ax.annotate("", xy=(xy[0] + arrow_m * np.sin(yr), xy[1] + arrow_m * np.cos(yr)), xytext=(xy[0], xy[1]),
+                    arrowprops=dict(arrowstyle="->", color=color, lw=2), zorder=z)
+
+
+def _circles(ax, centre_xy, radius_m: float | None, estimate_xy, accuracy_m: float | None) -> None:
+    from matplotlib.patches import Circle
+
+    if radius_m:
+        ax.add_patch(Circle(centre_xy, radius_m, fill=False, ls="--", color="#d7191c", lw=1, zorder=4,
+                            label=f"search region ({radius_m:.1f} m)"))
+    if accuracy_m and estimate_xy is not None and np.isfinite(accuracy_m):
+        ax.add_patch(Circle(estimate_xy, accuracy_m, fill=False, ls="-", color="#2b83ba", lw=1.5, zorder=4,
+                            label=f"68 % radius of the estimate ({accuracy_m:.1f} m)"))
+
+
+def map_figure(
+    scene: Scene, *, truth: Pose | None = None, prior: Pose | None = None, estimate: Pose | None = None,
     radius_m: float | None = None, positions_m: np.ndarray | None = None, values: np.ndarray | None = None,
-    title: str = "", value_label: str = "likelihood (best over rotations)", zoom_m: float | None = None,
-) -> Path:
-    """Top-down map: building roofs, candidate positions coloured by value, truth/prior/estimate with headings."""
+    title: str = "", value_label: str = "likelihood (eq. 20), best over rotations", zoom_m: float | None = None,
+    accuracy_m: float | None = None,
+):
+    """The figure :func:`plot_map` saves (matplotlib Figure; axes: metres from the prior)."""
     plt = _plt()
     from matplotlib.collections import PolyCollection
 
-    fig, ax = plt.subplots(figsize=(7.5, 7.5))
-    ax.add_collection(PolyCollection(footprint_triangles(scene), facecolors="#b9b9b9", edgecolors="none"))
-    if positions_m is not None and values is not None and len(positions_m):
-        sc = ax.scatter(positions_m[:, 0], positions_m[:, 1], c=values, s=18, cmap="viridis", marker="s", linewidths=0)
-        fig.colorbar(sc, ax=ax, fraction=0.046, pad=0.04, label=value_label)
     center = prior or truth or estimate
-    L = 6.0
-    for pose, color, label, marker in ((truth, "#1a9641", "truth", "*"), (prior, "#d7191c", "prior (GNSS/IMU)", "o"),
-                                       (estimate, "#2b83ba", "estimate", "X")):
-        if pose is None:
-            continue
-        x, y = pose.position_m[0], pose.position_m[1]
-        ax.plot(x, y, marker=marker, color=color, markersize=13 if marker == "*" else 10, markeredgecolor="k", linestyle="none",
-                label=label)
-        yr = np.deg2rad(pose.yaw_deg)
-        ax.annotate("", xy=(x + L * np.sin(yr), y + L * np.cos(yr)), xytext=(x, y), arrowprops=dict(arrowstyle="->", color=color, lw=2))
-    if radius_m and center is not None:
-        ax.add_patch(plt.Circle(center.position_m[:2], radius_m, fill=False, ls="--", color="#d7191c", lw=1))
-    if center is not None:
-        z = zoom_m or (radius_m * 1.6 if radius_m else 60.0)
-        ax.set_xlim(center.position_m[0] - z, center.position_m[0] + z)
-        ax.set_ylim(center.position_m[1] - z, center.position_m[1] + z)
-    else:
-        ax.autoscale()
+    c0 = np.zeros(2) if center is None else np.asarray(center.position_m[:2], float)
+    fig, ax = plt.subplots(figsize=(7.5, 7.5))
+    tri = footprint_triangles(scene)
+    ax.add_collection(PolyCollection(tri - c0 if len(tri) else tri, facecolors="#b9b9b9", edgecolors="none",
+                                     label="buildings (roofs)", zorder=1))
+    if positions_m is not None and values is not None and len(positions_m):
+        xy = np.asarray(positions_m, float)[:, :2] - c0
+        sc = ax.scatter(xy[:, 0], xy[:, 1], c=values, s=18, cmap=LIKELIHOOD_CMAP, marker="s", linewidths=0, zorder=2,
+                        label="candidate positions (colour: likelihood)")
+        fig.colorbar(sc, ax=ax, fraction=0.046, pad=0.04, label=value_label)
+    est_xy = None if estimate is None else np.asarray(estimate.position_m[:2], float) - c0
+    _circles(ax, (0.0, 0.0), radius_m, est_xy, accuracy_m)
+    for pose, name, label in ((prior, "prior", "prior (GNSS/IMU)"), (estimate, "estimate", "estimate"), (truth, "truth", "truth")):
+        if pose is not None:
+            _mark(ax, name, np.asarray(pose.position_m[:2], float) - c0, label, pose.yaw_deg, 6.0)
+    z = zoom_m or (radius_m * 1.6 if radius_m else 60.0)
+    ax.set_xlim(-z, z)
+    ax.set_ylim(-z, z)
     ax.set_aspect("equal")
-    ax.set_xlabel("east (m, local)")
-    ax.set_ylabel("north (m, local)")
-    ax.legend(loc="upper right", fontsize=9)
-    ax.set_title(title or "top-down map (grey: buildings; arrows: yaw)", fontsize=10)
+    ax.set_xlabel(AXIS_X_LABEL)
+    ax.set_ylabel(AXIS_Y_LABEL)
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title(title or "top-down map (arrows: yaw, clockwise from grid north)", fontsize=10)
+    return fig
+
+
+def plot_map(path, scene: Scene, **kw) -> Path:
+    """Top-down map: building roofs, candidate positions coloured by likelihood, truth / prior /
+    estimate with headings, the search circle and the estimate's 68 % circle, in metres from the
+    prior (the heatmap's axes and colour map). Keywords: :func:`map_figure`'s."""
+    plt = _plt()
+    fig = map_figure(scene, **kw)
     p = _savefig_atomic(fig, path)
     plt.close(fig)
     return p
 
 
-def plot_heatmap(path, grid_ij: np.ndarray, spacing_m: float, values: np.ndarray, *, truth_offset_m=None, title: str = "") -> Path:
-    """Table V-style heatmap of the likelihood over the candidate grid (best over rotations)."""
+def heatmap_figure(grid_ij: np.ndarray, spacing_m: float, values: np.ndarray, *, truth_offset_m=None, title: str = "",
+                   estimate_offset_m=None, accuracy_m: float | None = None, radius_m: float | None = None,
+                   grid_offset_m=(0.0, 0.0)):
+    """The figure :func:`plot_heatmap` saves. ``grid_offset_m``: where grid node (0, 0) lies
+    east/north of the prior (a DB grid is aligned to its nodes, not to the prior)."""
     plt = _plt()
-    i, j = grid_ij[:, 0], grid_ij[:, 1]
+    i, j = np.asarray(grid_ij)[:, 0], np.asarray(grid_ij)[:, 1]
     n = int(max(np.abs(i).max(), np.abs(j).max()))
     img = np.full((2 * n + 1, 2 * n + 1), np.nan)
     img[j + n, i + n] = values
     fig, ax = plt.subplots(figsize=(6.5, 5.5))
-    ext = (-(n + 0.5) * spacing_m, (n + 0.5) * spacing_m, -(n + 0.5) * spacing_m, (n + 0.5) * spacing_m)
-    im = ax.imshow(img, origin="lower", extent=ext, cmap="magma", interpolation="nearest")
+    ox, oy = float(grid_offset_m[0]), float(grid_offset_m[1])
+    h = (n + 0.5) * spacing_m  # one cell per grid node, spacing_m wide, centred on the node
+    im = ax.imshow(img, origin="lower", extent=(ox - h, ox + h, oy - h, oy + h), cmap=LIKELIHOOD_CMAP,
+                   interpolation="nearest", zorder=1)
     fig.colorbar(im, ax=ax, label="likelihood (eq. 20), best over rotations")
     b = int(np.nanargmax(np.where(np.isnan(values), -np.inf, values)))
-    ax.plot(i[b] * spacing_m, j[b] * spacing_m, "X", color="cyan", markersize=11, markeredgecolor="k", label="best candidate")
-    ax.plot(0, 0, "o", color="red", markersize=8, markeredgecolor="k", label="prior")
+    best = (ox + i[b] * spacing_m, oy + j[b] * spacing_m)
+    ax.plot(*best, "s", color="none", markersize=10, markeredgecolor="cyan", markeredgewidth=2, linestyle="none",
+            label="best grid candidate", zorder=5)
+    _circles(ax, (0.0, 0.0), radius_m, estimate_offset_m, accuracy_m)
+    _mark(ax, "prior", (0.0, 0.0), "prior")
+    if estimate_offset_m is not None:
+        _mark(ax, "estimate", estimate_offset_m, "estimate (refined)")
     if truth_offset_m is not None:
-        ax.plot(truth_offset_m[0], truth_offset_m[1], "*", color="lime", markersize=14, markeredgecolor="k", label="truth")
-    ax.set_xlabel("east of prior (m)")
-    ax.set_ylabel("north of prior (m)")
-    ax.legend(loc="upper right", fontsize=8)
-    ax.set_title(title or "likelihood over candidate positions (white: excluded)", fontsize=10)
+        _mark(ax, "truth", truth_offset_m, "truth")
+    ax.set_xlabel(AXIS_X_LABEL)
+    ax.set_ylabel(AXIS_Y_LABEL)
+    ax.set_aspect("equal")
+    from matplotlib.patches import Patch
+
+    handles, _ = ax.get_legend_handles_labels()
+    handles.append(Patch(facecolor="white", edgecolor="k", label="no candidate (building, wall) or not scored"))
+    ax.legend(handles=handles, loc="upper right", fontsize=7)
+    ax.set_title(title or f"likelihood over candidate positions ({spacing_m:g} m grid)", fontsize=10)
+    return fig
+
+
+def plot_heatmap(path, grid_ij: np.ndarray, spacing_m: float, values: np.ndarray, **kw) -> Path:
+    """Table V-style heatmap of the likelihood over the candidate grid (best over rotations),
+    in the map's colour map and axes (metres from the prior). Keywords: :func:`heatmap_figure`'s."""
+    plt = _plt()
+    fig = heatmap_figure(grid_ij, spacing_m, values, **kw)
     p = _savefig_atomic(fig, path)
     plt.close(fig)
     return p

@@ -58,7 +58,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..classes import MATERIALS, VOID, ClassSet, from_materials_names
+from ..classes import COARSE, MATERIALS, VOID, ClassSet, class_set_lut, from_materials_names
 from ..query import QueryError
 
 RGB = tuple[int, int, int]
@@ -399,18 +399,122 @@ def materials_mapping(class_set: ClassSet = MATERIALS) -> Mapping:
     return Mapping(class_set.name, materials_labels(class_set), {n: n for n in class_set.names})
 
 
-PRESETS = ("materials", "cityscapes", "ade20k")
+def class_set_mapping(src: ClassSet, dst: ClassSet = MATERIALS) -> Mapping:
+    """A label image in ``src``'s ids / palette read into ``dst`` (through
+    :func:`semvps.classes.class_set_lut`: coarse building -> stone, paper glass -> building ...)."""
+    lut = class_set_lut(src, dst)
+    table = {n: ("void" if lut[i] == VOID else dst.names[int(lut[i])]) for i, n in enumerate(src.names)}
+    return Mapping(src.name, materials_labels(src), table)
+
+
+def own_palette_mapping(class_set: ClassSet = MATERIALS) -> Mapping:
+    """``class_set``'s own palette plus the paper's colours translated into it (the paper's
+    blue stone is coarse building): what ``palette="materials"`` reads in any class set.
+    Ids are the set's own."""
+    m = materials_mapping(class_set)
+    if class_set.name == MATERIALS.name:
+        return m
+    own = {tuple(c) for c in class_set.colors_rgb}
+    paper = class_set_mapping(MATERIALS, class_set)
+    extra = {tuple(c): paper.class_to_material[n] for n, c in zip(MATERIALS.names, MATERIALS.colors_rgb) if tuple(c) not in own}
+    return Mapping(class_set.name, m.labels, m.class_to_material, extra)
+
+
+def auto_candidates(class_set: ClassSet = MATERIALS) -> list[Mapping]:
+    """The palettes ``palette="auto"`` tries on a colour image, in tie-break order: the class
+    set's own (with the paper's colours), the coarse set's, Cityscapes', ADE20K's, the fine
+    set's, each read into ``class_set`` whichever set it is."""
+    out = [own_palette_mapping(class_set)]
+    if class_set.name != COARSE.name:
+        out.append(class_set_mapping(COARSE, class_set))
+    for make in (cityscapes_mapping, ade20k_mapping):
+        try:
+            m = make(class_set)
+            m.class_lut(class_set)
+        except QueryError:
+            continue  # the class set lacks a class these presets use
+        out.append(m)
+    from ..classes import FINE
+
+    if class_set.name not in (FINE.name, "skyline"):
+        out.append(class_set_mapping(FINE, class_set))
+    return out
+
+
+#: Palette names every class set reads: "materials" is the set's own palette (plus the
+#: paper's colours), "paper" / "coarse" / "fine" that set's palette translated.
+PRESETS = ("materials", "paper", "coarse", "fine", "cityscapes", "ade20k")
 
 
 def preset(name: str, class_set: ClassSet = MATERIALS) -> Mapping:
+    from ..classes import CLASS_SETS
+
     key = _norm_name(name)
     if key in ("materials", _norm_name(class_set.name)):
-        return materials_mapping(class_set)
+        return own_palette_mapping(class_set)
+    if key == "paper":
+        return class_set_mapping(MATERIALS, class_set)
+    if key in CLASS_SETS and key != "skyline":
+        return class_set_mapping(CLASS_SETS[key], class_set)
     if key == "cityscapes":
         return cityscapes_mapping(class_set)
     if key in ("ade20k", "ade"):
         return ade20k_mapping(class_set)
     raise QueryError(f"unknown label set / mapping {name!r} (presets: {', '.join(PRESETS)}, or a .toml mapping file)")
+
+
+#: What a generic segmenter calls each role of a class set (a class name overrides its role):
+#: how ``semvps render --palette cityscapes|ade20k`` writes a model's labels.
+_RENDER_AS: dict[str, dict[str, str]] = {
+    "cityscapes": {"sky": "sky", "facade": "building", "vegetation": "vegetation", "ground": "road", "other": "road"},
+    "ade20k": {"sky": "sky", "facade": "building", "vegetation": "tree", "ground": "sidewalk", "other": "sidewalk",
+               "glass": "windowpane"},
+}
+#: Output palettes of ``semvps render --palette``.
+OUTPUT_PALETTES = ("materials", "paper", "coarse", "fine", "cityscapes", "ade20k", "ids")
+
+
+def output_colors(name: str, class_set: ClassSet = MATERIALS) -> np.ndarray:
+    """(256, 3) uint8: the colour each class id of ``class_set`` is written in (void included).
+
+    ``materials``: the set's own palette (the paper's for the paper's set), void white;
+    ``paper`` / ``coarse`` / ``fine``: the labels converted into that set
+    (:func:`semvps.classes.class_set_lut`) in its palette; ``cityscapes`` / ``ade20k``: the
+    colour of the class a generic segmenter of that data set gives the surface (every facade
+    material is "building", ADE20K's glass "windowpane"; ground "road" / "sidewalk"), void
+    black -- the image that segmenter would produce of the model, which ``palette="auto"``
+    reads back (with the merges that data set implies: Cityscapes has no glass).
+    """
+    from ..classes import CLASS_SETS
+
+    key = _norm_name(name)
+    out = np.zeros((256, 3), np.uint8)
+    if key in ("materials", _norm_name(class_set.name)) or key == "paper" and class_set.name == MATERIALS.name:
+        out[:] = WHITE
+        out[: class_set.n] = np.asarray(class_set.colors_rgb, np.uint8)
+        return out
+    if key == "paper" or (key in CLASS_SETS and key != "skyline"):
+        dst = MATERIALS if key == "paper" else CLASS_SETS[key]
+        lut = class_set_lut(class_set, dst)
+        pal = np.full((256, 3), WHITE, np.uint8)
+        pal[: dst.n] = np.asarray(dst.colors_rgb, np.uint8)
+        return pal[lut]
+    if key in _RENDER_AS:
+        src = cityscapes_labels() if key == "cityscapes" else ade20k_labels()
+        table = _RENDER_AS[key]
+        for i, n in enumerate(class_set.names):
+            out[i] = src.colors_rgb[src.index(table.get(n, table[class_set.role(i)]))]
+        return out  # void and unused ids: black, both data sets' "unlabelled"
+    raise QueryError(f"unknown output palette {name!r} (choose from {', '.join(OUTPUT_PALETTES)})")
+
+
+def colorize(labels: np.ndarray, name: str, class_set: ClassSet = MATERIALS) -> np.ndarray:
+    """(H, W) class ids of ``class_set`` -> (H, W, 3) uint8 in the output palette ``name``
+    (:func:`output_colors`); ``"ids"`` returns the ids unchanged."""
+    a = np.asarray(labels, dtype=np.uint8)
+    if _norm_name(name) == "ids":
+        return a
+    return output_colors(name, class_set)[a]
 
 
 # --- custom mappings ---------------------------------------------------------------------
