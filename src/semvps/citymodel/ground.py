@@ -129,10 +129,16 @@ def object_base_points(verts: np.ndarray, faces: np.ndarray, obj: np.ndarray) ->
 
 def base_points(verts: np.ndarray, faces: np.ndarray, wall_max_nz: float = 0.5) -> np.ndarray:
     """(K, 3) base points of a mesh of buildings (see the module docstring)."""
+    return _base_points_and_faces(verts, faces, wall_max_nz)[0]
+
+
+def _base_points_and_faces(verts: np.ndarray, faces: np.ndarray, wall_max_nz: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`base_points` and, per point, a face it is a corner of (its building)."""
     V = np.asarray(verts, np.float64)
     F = np.asarray(faces, np.int64).reshape(-1, 3)
+    none = (np.zeros((0, 3)), np.zeros(0, np.int64))
     if not len(F):
-        return np.zeros((0, 3))
+        return none
     t = V[F]
     n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
     ln = np.linalg.norm(n, axis=1)
@@ -140,7 +146,7 @@ def base_points(verts: np.ndarray, faces: np.ndarray, wall_max_nz: float = 0.5) 
     nz = np.abs(n[:, 2]) / np.where(ok, ln, 1.0)
     wall = ok & (nz < wall_max_nz)
     if not wall.any():
-        return np.zeros((0, 3))
+        return none
     from ..render import RayCaster  # same layer; imported here, not at module import
     from .scene import Scene
 
@@ -149,6 +155,7 @@ def base_points(verts: np.ndarray, faces: np.ndarray, wall_max_nz: float = 0.5) 
     low = tw[:, :, 2] <= tw[:, :, 2].min(axis=1, keepdims=True) + BASE_TOL_M
     fi, ci = np.nonzero(low)
     pv = tw[fi, ci]
+    face_of = np.flatnonzero(wall)[fi]  # the mesh face of each wall corner
     sc = Scene(V, F, np.zeros(len(F), np.uint8), name="ground-probe")
     with RayCaster(sc, n_threads=1) as rc:
         # the wall goes on below the corner? A ray from 2 cm in front of the face, 2 cm into
@@ -169,35 +176,40 @@ def base_points(verts: np.ndarray, faces: np.ndarray, wall_max_nz: float = 0.5) 
         ukey = np.round(pv[first], 3)
         bad = np.zeros(len(ukey), bool)
         np.logical_or.at(bad, inv, below)
-        cand = ukey[~bad]
+        cand, cface = ukey[~bad], face_of[first][~bad]
         # nothing of the model in the candidate's column lower by more than BASE_TOL_M
         cell = 0.05
-        allv = V[np.unique(F)]
+        used = np.zeros(len(V), bool)
+        used[F.reshape(-1)] = True  # the vertices faces use (np.unique(F), without its sort)
+        allv = V[used]
         ckey = np.round(allv[:, :2] / cell).astype(np.int64)
         qkey = np.round(cand[:, :2] / cell).astype(np.int64)
         kfirst, kinv = _row_ids(np.concatenate([ckey, qkey]))
         colmin = np.full(len(kfirst), np.inf)
         np.minimum.at(colmin, kinv[:len(ckey)], allv[:, 2])
-        cand = cand[colmin[kinv[len(ckey):]] >= cand[:, 2] - BASE_TOL_M]
+        keep = colmin[kinv[len(ckey):]] >= cand[:, 2] - BASE_TOL_M
+        cand, cface = cand[keep], cface[keep]
         if not len(cand):
-            return cand
+            return cand, cface
         # nothing below: a ray cast down from 5 cm below the point hits no surface (a part on a roof)
         h = rc.cast(cand - np.array([0.0, 0.0, 0.05]), np.broadcast_to([0.0, 0.0, -1.0], cand.shape))
-    cand = cand[~(h.prim >= 0)]
-    return _drop_high_outliers(cand)
+    keep = ~(h.prim >= 0)
+    cand, cface = cand[keep], cface[keep]
+    keep = _not_high_outliers(cand)
+    return cand[keep], cface[keep]
 
 
-def _drop_high_outliers(p: np.ndarray, k: int = 12, rise_m: float = 2.0, grade: float = 0.25) -> np.ndarray:
-    """Drop points more than ``rise_m + grade * d`` above the median of their ``k`` nearest
-    neighbours (``d``: the median distance to them)."""
+def _not_high_outliers(p: np.ndarray, k: int = 12, rise_m: float = 2.0, grade: float = 0.25) -> np.ndarray:
+    """(K,) False for points more than ``rise_m + grade * d`` above the median of their ``k``
+    nearest neighbours (``d``: the median distance to them)."""
     if len(p) <= k:
-        return p
+        return np.ones(len(p), bool)
     from scipy.spatial import cKDTree
 
     d, idx = cKDTree(p[:, :2]).query(p[:, :2], k=k + 1)
     zn = np.median(p[idx[:, 1:], 2], axis=1)
     dn = np.median(d[:, 1:], axis=1)
-    return p[p[:, 2] <= zn + rise_m + grade * dn]
+    return p[:, 2] <= zn + rise_m + grade * dn
 
 
 def ground_quad(lo: np.ndarray, hi: np.ndarray, margin: float, origin: np.ndarray, cls: int) -> dict:
@@ -226,15 +238,12 @@ def ground_surface(parts: list[dict], lo: np.ndarray, hi: np.ndarray, margin: fl
         if p.get("mesh", False):
             nb, comp = building_components(v, f)
             n_buildings = (n_buildings or 0) + nb
-            bp = base_points(v, f)
+            bp, bface = _base_points_and_faces(v, f)
             if len(bp):
                 pts.append(bp)
-                # bases: the buildings that gave base points (the building of each point's nearest vertex)
-                vc = np.full(len(v), -1, np.int64)
-                vc[np.asarray(f).reshape(-1)] = np.repeat(comp, 3)
-                used = np.unique(np.asarray(f).reshape(-1))
-                _, near = cKDTree(v[used]).query(bp)
-                n_bases += len(np.unique(vc[used][near]))
+                # bases: the buildings that gave base points (a point is a corner of its face, so of
+                # that face's building: vertices within the weld tolerance are one building)
+                n_bases += len(np.unique(comp[bface]))
         else:
             ob = object_base_points(v, f, p["obj"])
             pts.extend(ob)
