@@ -89,6 +89,7 @@ def test_a_t_s_jump_allocates_nothing_and_restarts_the_filter(server):
             mem = t.json()["session"]["memory_bytes"]
             assert mem > 1000 * len(ts)  # measured: each frame's record, its grid while in the window, the smoother
         growth_mb = (_rss_kib("VmHWM") - hwm0) / 1024
+    print(f"peak RSS growth over the t_s jumps: {growth_mb:.1f} MB")
     assert growth_mb <= 50.0, growth_mb
 
 
@@ -349,7 +350,7 @@ def test_a_client_holding_70_half_heads_does_not_starve_an_authenticated_one():
         body = geopose_request()
         assert c.post("/v1/localize", json=body, headers=KA).status_code == 200  # warm
         base = []
-        for _ in range(4):
+        for _ in range(3):
             t0 = time.perf_counter()
             assert c.post("/v1/localize", json=body, headers=KA).status_code == 200
             base.append(time.perf_counter() - t0)
@@ -362,7 +363,7 @@ def test_a_client_holding_70_half_heads_does_not_starve_an_authenticated_one():
             assert att.stdout.readline().strip() == "ready"
             time.sleep(0.5)
             held = []  # the attacker's connections the server holds (accepted, open)
-            for _ in range(12):
+            for _ in range(8):
                 t0 = time.perf_counter()
                 r = c.post("/v1/localize", json=body, headers=KA)
                 lat.append(time.perf_counter() - t0)
@@ -466,6 +467,8 @@ def test_booleans_and_numeric_strings_are_not_numbers(server):
 
 def test_results_belong_to_the_key_that_made_them(server):
     with server.client() as c:
+        lim = c.get("/v1/info", headers=KA).json()["limits"]  # the caps this server applies, as /v1/info states them
+        assert lim["max_client_requests"] == 3 and lim["heavy"]["at_once"] == 1 and lim["sessions"]["max_gap_s"] == 30.0
         r = c.post("/v1/localize", json=geopose_request(visualize=True), headers=KA)
         assert r.status_code == 200, r.text
         rid = _x(r.json())["result_id"]

@@ -61,7 +61,7 @@ from . import learning, session_routes
 from . import schemas as S
 from .engine import Cancelled, Engine, ServiceError
 from .pool import Pool as _Pool
-from .pool import heavy_reason
+from .pool import HEAVY_ACCURACY_M, heavy_reason
 from .sessions import SessionError, SessionStore, client_id
 
 log = logging.getLogger("semvps.service")
@@ -358,7 +358,10 @@ def create_app(
     limits = {"max_body_bytes": int(max_body_bytes), "timeout_s": float(timeout_s), "workers": int(workers), "queue_size": qsize,
               "body_timeout_s": float(body_timeout_s), "server": dict(server_limits or {}),
               "sessions": {"max_sessions": sessions.max_sessions, "max_per_key": sessions.max_per_key,
-                           "ttl_s": sessions.ttl_s, "window_frames": sessions.window, "max_frames": sessions.max_frames}}
+                           "ttl_s": sessions.ttl_s, "window_frames": sessions.window, "max_frames": sessions.max_frames,
+                           "max_gap_s": sessions.max_gap_s, "max_memory_bytes": sessions.max_memory_bytes},
+              "max_client_requests": max_client_requests or max(1, (int(workers) + qsize) // 2),
+              "heavy": {"per_client": 1, "at_once": max(1, int(workers) - 1), "compass_free_accuracy_m": HEAVY_ACCURACY_M}}
     started = time.time()
 
     @asynccontextmanager
