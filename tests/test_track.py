@@ -125,6 +125,10 @@ def test_track_smoothing_beats_gnss_and_runs_with_unknown_yaw_offset(walk, tmp_p
     assert e_sm.mean() < 0.75 * e_gnss.mean()
     assert e_sm.mean() <= single.mean() + 0.5  # smoothing never makes the track much worse than its frames
     odo = res.filter["odometry"]
+    # the fitted scale maps odometry metres to world metres: the walk's VIO over-reads by vio_scale (1.03), so the
+    # truth is 1 / 1.03 = 0.971; the fit picks from a 0.02-step grid (0.96 .. 1.04) and must land within one step of
+    # it (0.96 or 0.98): 1.0, the unfitted input, is 0.029 off and fails, and so do 1.02 and 1.04
+    assert abs(odo["scale"] - 1.0 / SequenceSpec().vio_scale) <= 0.02 + 1e-9, odo
     assert odo["used"] and abs(((odo["yaw_offset_deg"] - seq.vio_yaw_offset_deg) + 180) % 360 - 180) < 6.0
     assert res.filter["frames_predicted_region"] >= 2
     js = res.to_json()
