@@ -7,7 +7,7 @@ Layers, lowest first (a module may import its own layer or a lower one):
 * L1:   citymodel, render, search, db, query, priors,
         rectify, segment, uncertainty, viz
 * L2:   api, localize, pipeline, track, update (the engine; ``api`` holds the public ``Localizer``)
-* L3:   cli, service, evaluate, demo, __main__ (front ends)
+* L3:   cli, service, evaluate, demo, batch, __main__ (front ends)
 
 Two more rules: the front ends stand on the engine, not on one another (only the command
 line, ``cli``, and ``python -m semvps`` import the others, to run their commands), and
@@ -33,7 +33,7 @@ LAYERS: dict[str, set[str]] = {
     "core": {"classes", "frames", "camera", "geo", "errors", "io", "metrics", "likelihood", "projection"},
     "L1": {"citymodel", "classcompat", "render", "search", "db", "query", "priors", "rectify", "segment", "uncertainty", "viz"},
     "L2": {"api", "localize", "pipeline", "track", "update"},
-    "L3": {"cli", "service", "evaluate", "demo", "__main__"},
+    "L3": {"cli", "service", "evaluate", "demo", "batch", "__main__"},
 }
 RANK = {name: i for i, layer in enumerate(LAYERS) for name in LAYERS[layer]}
 LAYER_OF = {name: layer for layer, names in LAYERS.items() for name in names}

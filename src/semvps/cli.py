@@ -161,7 +161,7 @@ def demo(
     if not out_console.is_terminal:
         out_console.width = 120  # logs and pipes: don't squeeze the table to 80 columns
     tab = Table(title=f"semvps demo — {scenario}, seed {seed}")
-    for c in ("", "E (m)", "N (m)", "U (m)", "yaw°", "pitch°", "roll°", "err (m)", "yaw err°"):
+    for c in ("", "E local (m)", "N local (m)", "U (m)", "yaw° (grid)", "pitch°", "roll°", "err (m)", "yaw err°"):
         tab.add_column(c, justify="right", no_wrap=True)
 
     def row(name, p, e, ye):
@@ -172,6 +172,8 @@ def demo(
     row("prior", pr, f"{r.prior_error_m:.2f}", f"{r.prior_yaw_error_deg:.1f}")
     row("estimate", est.pose, f"{r.horizontal_error_m:.2f}", f"{r.yaw_error_deg:.1f}")
     out_console.print(tab)
+    out_console.print("E, N local: the model CRS minus the scene origin; yaw from grid north "
+                      "(result.json: position_model in the model CRS, lat/lon in WGS84)", highlight=False)
     lat, lon, h = est.latlon_h
     out_console.print(f"estimate WGS84: {lat:.7f}, {lon:.7f}, h {h:.2f} m ({est.crs}); status {est.status} {est.reason}")
     if est.uncertainty is not None:
