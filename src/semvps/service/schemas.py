@@ -217,7 +217,25 @@ class PriorPose(_In):
     accuracy: Optional[PriorAccuracy] = None
 
 
+#: The OpenAPI example of a request (/docs): a 40x30 label PNG of class ids (sky, stone with a
+#: glass window, others), a GNSS prior in WGS84 with its 68 % accuracy, a true-north compass.
+REQUEST_EXAMPLE: dict = {
+    "id": "example-1", "type": "geopose", "preset": "small",
+    "sensorReadings": {
+        "cameraReadings": [{
+            "imageFormat": "PNG", "params": {"fov_deg": 120},
+            "imageBytes": "iVBORw0KGgoAAAANSUhEUgAAACgAAAAeCAAAAAB7tgMBAAAALklEQVR42mNgGAWDEzAyEqmQiVgTWSDmQjj/qWHiUFBI/"
+                          "XCkvkIWlmEU4AOoEAAqtAExZErJ1AAAAABJRU5ErkJggg==",
+        }],
+        "geolocationReadings": [{"latitude": 22.3045772, "longitude": 114.1738513, "accuracy": 2.0}],
+        "orientationReadings": [{"yaw": -170.0, "pitch": 0.0, "roll": 0.0, "yawAccuracy": 5.0}],
+    },
+}
+
+
 class GeoPoseRequest(_In):
+    model_config = ConfigDict(extra="ignore", allow_inf_nan=False, json_schema_extra={"examples": [REQUEST_EXAMPLE]})
+
     id: str = Field("", max_length=256)
     timestamp: Timestamp = Field(None, description="milliseconds since the Unix epoch")
     type: Literal["geopose"] = "geopose"
