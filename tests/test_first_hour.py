@@ -355,3 +355,27 @@ def test_heatmap_and_map_share_colour_map_axes_circles_and_legend():
     he = next(ln for ln in axes["heatmap"].get_lines() if ln.get_label().startswith("estimate")).get_xydata()[0]
     assert me == pytest.approx(he, abs=1e-9)
     plt.close("all")
+
+
+# --- the goal: a DB built with the defaults serves localize --db on real LoD2 with a Cityscapes query
+
+
+def test_default_db_serves_a_cityscapes_query_on_rotterdam(tmp_path):
+    """Before: build wrote materials, auto picked coarse, and localize --db stopped on the class
+    set mismatch. Now the defaults agree and the answer is the rendered pose."""
+    db, q, out = tmp_path / "r.zarr", tmp_path / "q.png", tmp_path / "out.json"
+    m = ["--crs", "EPSG:7415"]
+    r = cli("build", str(ROTTERDAM), *m, "--bbox", f"{STREET_E - 2},{STREET_N - 2},{STREET_E + 2},{STREET_N + 2}", "--out", str(db))
+    assert r.exit_code == 0, r.output
+    cam = ["--camera", "fov_deg=120,width=320,height=240"]
+    r = cli("render", str(ROTTERDAM), *m, "--position", f"{STREET_E},{STREET_N}", "--yaw-deg", "30", *cam, "--palette", "cityscapes",
+            "--out", str(q))
+    assert r.exit_code == 0, r.output
+    r = cli("localize", "--model", str(ROTTERDAM), *m, "--query", str(q), *cam, "--prior-position", f"{STREET_E + 1.2},{STREET_N - 0.9}",
+            "--prior-yaw-deg", "36", "--prior-accuracy-m", "2", "--prior-yaw-accuracy-deg", "5", "--db", str(db), "--json", str(out))
+    assert r.exit_code == 0, r.output
+    assert "class set coarse (auto:" in r.output and "cascade levels" in r.output
+    d = json.loads(out.read_text())
+    assert d["class_set"] == "coarse" and d["status"] in ("ok", "low_confidence")
+    e, n = d["pose"]["position_model"][:2]
+    assert np.hypot(e - STREET_E, n - STREET_N) < 1.0 and abs(d["pose"]["yaw_deg"] - 30.0) < 3.0, d["pose"]
