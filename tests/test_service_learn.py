@@ -116,6 +116,14 @@ def test_learns_from_traffic_and_writes_true_changes_on_request(world, tmp_path)
     assert len(faces) == w["summary"]["faces_changed"] == ev["faces_changed"]
     precision = float(world.truth[faces].mean())
     assert precision >= 0.9, (precision, rep["summary"])
+    # recall among the changed faces the traffic saw from 2+ views (the study's "recall among changed faces seen by 2+ views")
+    seen2 = np.zeros_like(world.truth)
+    seen2[s.app.state.learner.acc.seen_faces(min_views=2)] = True
+    found = np.zeros_like(world.truth)
+    found[faces] = True
+    recall = float((found & world.truth & seen2).sum() / max(1, (world.truth & seen2).sum()))
+    print(f"service learning, 2 keys, {len(world.queries)} views: precision {precision:.3f}, recall (seen by 2+) {recall:.3f}")
+    assert recall >= 0.7, recall
     # the written model: semvps reads it, the same faces, the changed ones relabelled (faces come back grouped by class)
     m = world.model
     back = semvps.load_scene(out / w["model"], crs=m.crs)

@@ -348,10 +348,10 @@ class EvidenceAccumulator:
         with self._lock:
             return self._votes.copy()
 
-    def seen_faces(self) -> np.ndarray:
-        """Faces that received a weighted vote from a used view."""
+    def seen_faces(self, min_views: int = 1) -> np.ndarray:
+        """Faces that received a weighted vote from at least ``min_views`` used views."""
         with self._lock:
-            return np.flatnonzero(self._face_views > 0)
+            return np.flatnonzero(self._face_views >= max(1, int(min_views)))
 
     @staticmethod
     def change_counts(changes: list[Change]) -> dict:
