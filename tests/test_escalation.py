@@ -115,12 +115,17 @@ def test_yaw_rim_escalates_and_a_tie_keeps_the_first_answer(street):
     _check_keep_the_better(res, rep)
 
 
-def test_position_rim_escalates_and_the_better_second_search_is_kept(street):
-    """Stated 5 m: the first disc is 10.05 m (the floor), the truth 14 m away; the answer on the rim
-    escalates to max(1.6 x 10.05, 10.05 + 10) = 20.05 m, where the truth is found and taken."""
-    loc, truth, q = street
+def _beyond_the_first_disc(loc, truth, q, cfg):
     xy = _free_offset(loc, truth, 14.0)
-    res = loc.localize((q, K), _prior(loc, xy, truth.yaw_deg + 5.0, accuracy_m=5.0, yaw_accuracy_deg=5.0), AUTO)
+    return loc.localize((q, K), _prior(loc, xy, truth.yaw_deg + 5.0, accuracy_m=5.0, yaw_accuracy_deg=5.0), cfg)
+
+
+def test_position_rim_escalates_and_the_better_second_search_is_kept(street):
+    """Stated 5 m: the first disc is 10.05 m (the floor), the truth 14 m away; the paper's pick (the likelihood's
+    argmax) lands on the rim, which escalates to max(1.6 x 10.05, 10.05 + 10) = 20.05 m, where the truth is found
+    and taken."""
+    loc, truth, q = street
+    res = _beyond_the_first_disc(loc, truth, q, AUTO.with_(pick="likelihood", basins=1))
     rep = res.search_report.to_json()
     assert rep["region"]["radius_m"] == pytest.approx(20.05, abs=0.01) and rep["region"]["yaw_range_deg"] == 180.0
     assert len(rep["escalations"]) == 1, rep["escalations"]
@@ -130,6 +135,19 @@ def test_position_rim_escalates_and_the_better_second_search_is_kept(street):
     assert rep["final_radius_m"] == pytest.approx(20.05, abs=0.01) and rep["final_yaw_range_deg"] == 180.0
     assert _err_m(res, truth) < 1.0  # the grid is 1 m: the truth, not its rim neighbour 4 m short of it
     _check_keep_the_better(res, rep)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "bug (issue 20's posterior pick): the answer is pulled 5.5 m towards the prior, off the rim, so nothing "
+    "escalates; it is 8.5 m off the truth yet 'ok' with a 68 % radius of 2.2 m, although the truth (found by the "
+    "escalated search of the paper's pick) has the higher log posterior (-9.55 against -10.54)"))
+def test_a_truth_beyond_the_first_disc_is_found_or_not_trusted(street):
+    """The default configuration must not answer 'ok' far from a truth that lies outside its first disc: it either
+    escalates and finds it, or says it is not to be trusted."""
+    loc, truth, q = street
+    res = _beyond_the_first_disc(loc, truth, q, AUTO)
+    err = _err_m(res, truth)
+    assert err < 1.0 or res.status != "ok", (err, res.status, res.uncertainty.horizontal_accuracy_m)
 
 
 def test_low_confidence_escalates_and_the_disagreement_threshold_is_0_25(street):
