@@ -145,6 +145,9 @@ def test_crs_typo_is_a_one_line_error_naming_the_flag(tmp_path):
     lines = [ln for ln in r.output.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: --crs 'EPSG:28991x'"), r.output
     assert not (tmp_path / "x.png").exists()
+    for cmd in (["serve", "--model", "synthetic:street:0"], ["inspect", str(ROTTERDAM)]):
+        r = cli(*cmd, "--crs", "EPSG:28991x")
+        assert r.exit_code == 2 and r.output.startswith("error: --crs 'EPSG:28991x'"), (cmd, r.output)
 
 
 # --- 4: far from every building -----------------------------------------------------------------

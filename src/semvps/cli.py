@@ -303,6 +303,10 @@ def _localize_config(preset: str, scorer: str, refine: bool, escalate: bool, wor
     return cfg
 
 
+#: db.store.DEFAULT_CACHE_DIR_BYTES (8 GiB) bounds the folder
+_CACHE_DIR_HELP = "with --db: keep a disk copy of the DB objects read, at most 8 GiB (a rerun reads them from disk, not the store)"
+
+
 @app.command()
 def localize(
     model: str = typer.Option(..., help="model file/folder or synthetic:PRESET[:SEED]"),
@@ -342,6 +346,7 @@ def localize(
     escalate: bool = typer.Option(True, help="search the next ring and the full yaw circle when the answer is on the rim or not trusted"),
     db: Optional[str] = typer.Option(None, help="panorama DB (semvps build) of --model, a folder or URL (s3://, gs://, az://, "
                                                 "file://): candidates and panoramas are read from it"),
+    cache_dir: Optional[Path] = typer.Option(None, help=_CACHE_DIR_HELP),
     params: Optional[Path] = typer.Option(None, help="likelihood params JSON from `semvps calibrate` (default: paper Table I)"),
     plots: Optional[Path] = typer.Option(None, help="folder for match / heatmap / map PNGs"),
     depth: Optional[Path] = typer.Option(None, help="write the model's depth at the answer: OUT.npy (m) and OUT.png (16-bit mm)"),
@@ -418,7 +423,7 @@ def localize(
             from .db import PanoramaDB
             from .db.mapped import db_for_class_set
 
-            db_obj = db_for_class_set(PanoramaDB.open(db), sc.class_set)
+            db_obj = db_for_class_set(PanoramaDB.open(db, cache_dir=cache_dir), sc.class_set)
             if db_obj.class_set.name != getattr(db_obj, "stored_class_set", db_obj.class_set).name:
                 console.print(f"panorama DB {db}: stored in class set {db_obj.stored_class_set.name}, served in "
                               f"{sc.class_set.name} by merging its classes", highlight=False)
@@ -447,7 +452,7 @@ def localize_batch(
     out: Path = typer.Option(..., help="RESULTS.jsonl: one line a frame (the `localize --json` document + image, row), "
                                        "appended as answers arrive; rows already in it are skipped"),
     db: Optional[str] = typer.Option(None, help="panorama DB of --model, a folder or URL (s3://, gs://, az://, file://)"),
-    cache_dir: Optional[Path] = typer.Option(None, help="with --db: a disk cache of the DB's objects on each worker"),
+    cache_dir: Optional[Path] = typer.Option(None, help=_CACHE_DIR_HELP + " (on each worker)"),
     scheduler: str = typer.Option("local", help="'local' (a Dask LocalCluster on 127.0.0.1) or a Dask scheduler address"),
     workers: int = typer.Option(2, help="LocalCluster worker processes (one thread each)"),
     overwrite: bool = typer.Option(False, "--overwrite", help="start afresh instead of resuming --out"),
@@ -702,6 +707,7 @@ def serve(
     model: Optional[str] = typer.Option(None, help="model file/folder or synthetic:PRESET[:SEED] (loaded once, at start-up)"),
     db: Optional[str] = typer.Option(None, help="panorama DB (Zarr) built from --model, a folder or URL (s3://, gs://, az://, "
                                                 "file://): candidates and panoramas from it"),
+    cache_dir: Optional[Path] = typer.Option(None, help=_CACHE_DIR_HELP),
     host: str = typer.Option("127.0.0.1", help="bind address; anything but loopback needs --api-key"),
     port: int = typer.Option(8000, help="TCP port"),
     workers: int = typer.Option(2, help="localization worker threads"),
@@ -753,11 +759,18 @@ def serve(
             raise UserError(f"semvps serve needs the service extra: pip install 'semvps[service]' ({e.name} is missing)") from None
         if model is None:
             raise UserError("give --model MODEL (a model file/folder or synthetic:PRESET[:SEED]); --db DB reads panoramas built from it")
+        if crs is not None:
+            from .geo import validate_crs
+
+            crs = validate_crs(crs, "--crs")
         if not model.startswith("synthetic:") and not Path(model).exists():
             raise UserError(f"model {model!r} not found")
-        for p, what in ((db, "panorama DB"), (segmenter, "segmenter")):
-            if p is not None and not p.exists():
-                raise UserError(f"{what} {p} not found")
+        if db is not None and "://" not in db and not Path(db).exists():  # a URL is opened (and checked) at start-up
+            raise UserError(f"panorama DB {db} not found")
+        if segmenter is not None and not segmenter.exists():
+            raise UserError(f"segmenter {segmenter} not found")
+        if cache_dir is not None and db is None:
+            raise UserError("--cache-dir is used only with --db (it keeps a disk copy of the DB's objects)")
         if terrain is not None and model.startswith("synthetic:"):
             raise UserError(f"--terrain {terrain}: a synthetic city has its own ground; give a model file")
         if terrain is not None and not terrain.is_file():
@@ -773,7 +786,8 @@ def serve(
         mb = 2**20
         code = run_server(model, host=host, port=port, api_key=api_key, workers=workers, queue_size=queue_size,
                           timeout_s=timeout_s, max_body_bytes=max_body_bytes, crs=crs, terrain=terrain, db=db,
-                          segmenter=segmenter, allowed_presets=allow_preset, default_preset=default_preset, pano_res_deg=pano_res_deg,
+                          db_cache_dir=cache_dir, segmenter=segmenter, allowed_presets=allow_preset, default_preset=default_preset,
+                          pano_res_deg=pano_res_deg,
                           log_level=log_level, header_timeout_s=header_timeout_s, body_timeout_s=body_timeout_s,
                           keep_alive_s=keep_alive_s, limit_concurrency=limit_concurrency,
                           request_memory_bytes=None if request_memory_mb is None else int(request_memory_mb * mb),
