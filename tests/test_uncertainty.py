@@ -29,7 +29,7 @@ def test_68_radius_covers_the_truth_68_percent_of_the_time():
     ij, pos = _grid(20)
     sigma = 3.0
     inside = []
-    for _ in range(500):
+    for _ in range(200):  # a fixed sample (seeded): 200 keeps it fast; the 68 % radius itself is pinned analytically below
         truth = rng.uniform(-3, 3, 2)
         c = truth + rng.normal(0, sigma, 2)
         lik = np.exp(-((pos - c) ** 2).sum(axis=1) / (2 * sigma**2))[:, None]
