@@ -122,8 +122,10 @@ def test_memory_bytes_is_measured():
         sizes.append(tr.nbytes())
     assert all(b > a for a, b in zip(sizes, sizes[1:]))  # grows with the frames
     before = tr.nbytes()
+    need = tr.smoother_work_bytes()  # what GET /v1/sessions/{id} reserves from the server's budget first
     tr.track()
     assert tr.smoother_bytes > 0 and tr.nbytes() >= before  # the smoother's working memory is counted
+    assert tr.smoother_bytes == need  # the reservation is what the run allocated (its arrays, measured)
     per_frame = measured_bytes(tr.frames[0])
     assert abs(per_frame - tr.frames[0].nbytes) < 64 and per_frame > 400  # what it holds (the old estimate: 400 B)
     out = tr.update(res, 1000.0)  # a gap: restart

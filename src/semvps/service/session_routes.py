@@ -114,7 +114,14 @@ def register(app, *, engine, sessions, learner, run, negotiate, auth: list, erro
 
         def work():
             with s.lock:
-                rows = s.tracker.track()
+                need = s.tracker.smoother_work_bytes()  # the smoother's arrays, from the server-wide budget
+                if not engine.budget.reserve(need):
+                    raise ServiceError(503, "memory_busy", f"smoothing this track needs {need} bytes and the server's "
+                                       f"memory budget ({engine.budget.total} bytes) is in use: retry later")
+                try:
+                    rows = s.tracker.track()
+                finally:
+                    engine.budget.release(need)
             return [{"t_s": r["t_s"], "measured": _track_pose({**r["measured"], "from": "measurement"}),
                      "filtered": _track_pose(r["filtered"]), "smoothed": _track_pose(r["smoothed"])} for r in rows]
 

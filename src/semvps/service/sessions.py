@@ -197,11 +197,9 @@ class OnlineTrack:
                 steps.append(self._step(self.frames[a].frame, self.frames[b].frame, self.params, theta,
                                         velocity_m_s=self.frames[b].velocity))
             fb = self._fb(obs, steps, kidnap=self.params.kidnap, smooth=True)
-            # measured: the run's marginals (filtered, smoothed, the scaled observations of the same shapes)
-            # and its largest transition (the (P_a, P_b, 2) displacements, Tp, Ty)
-            work = 3 * sum(a.nbytes for a in fb.filtered) + max(
-                3 * obs[t - 1].positions_m.shape[0] * obs[t].positions_m.shape[0] * 8
-                + 2 * obs[t - 1].yaw_deg.size * obs[t].yaw_deg.size * 8 for t in range(1, len(obs)))
+            # measured: the run's marginals as allocated (filtered; smoothed and the scaled observations have
+            # their shapes) and its largest transition (_work_bytes)
+            work = 3 * sum(a.nbytes for a in fb.filtered) + self._work_bytes(obs) - 3 * 8 * sum(o.loglik.size for o in obs)
             self.smoother_bytes = max(self.smoother_bytes, int(work))
             for i, g in zip(idx, fb.smoothed):
                 xyz, yaw, unc = self._estimate(g, self.frames[i].obs, temperature=self.temperature)
@@ -214,6 +212,22 @@ class OnlineTrack:
                  "smoothed": k.smoothed if k.smoothed is not None else k.filtered} for k in self.frames]
 
     # -- internals -------------------------------------------------------------------------------
+    @staticmethod
+    def _work_bytes(obs: list) -> int:
+        """A smoother run's arrays over ``obs``: the marginals (filtered, smoothed and the scaled
+        observations, float64 of each frame's grid) and its largest transition (the (P_a, P_b, 2)
+        displacements, Tp, and Ty twice)."""
+        if len(obs) < 2:
+            return 0
+        marg = 3 * 8 * sum(int(o.loglik.size) for o in obs)
+        trans = max(3 * obs[t - 1].positions_m.shape[0] * obs[t].positions_m.shape[0] * 8
+                    + 2 * obs[t - 1].yaw_deg.size * obs[t].yaw_deg.size * 8 for t in range(1, len(obs)))
+        return int(marg + trans)
+
+    def smoother_work_bytes(self) -> int:
+        """What :meth:`track` will allocate (reserve it from the server's budget before calling it)."""
+        return int(sum(self._work_bytes([self.frames[i].obs for i in idx]) for idx in self._chains()))
+
     def _gap(self, t_s: float) -> str | None:
         """Why a frame at ``t_s`` restarts the filter (a gap over ``max_gap_s``), else None."""
         if not self.frames:
