@@ -20,6 +20,7 @@ from semvps.evaluate import scenarios as S
 from semvps.evaluate.methods import SkylinePanoramas, check_methods, resolve_search, single_metric_params
 from semvps.evaluate.report import summarize, table_iii_markdown, table_rows_csv, table_vi_markdown, write_report
 from semvps.evaluate.run import evaluate, load_run
+from semvps.uncertainty import status_rule
 
 TINY = SearchPreset("test-tiny", 3.0, 1.0, 6.0, 2.0)
 SMALL = SearchPreset("test-small", 6.0, 1.0, 10.0, 2.0)
@@ -118,7 +119,7 @@ def test_tiny_run_records(tiny_run):
     d, r = tiny_run
     assert len(r.records) == 2
     rec = r.records[0]
-    assert set(rec["methods"]) == {"combined", "paper-imu", "optimistic", "dice", "jaccard", "bf", "skyline", "gnss"}
+    assert set(rec["methods"]) == {"combined", "paper-likelihood", "paper-imu", "optimistic", "dice", "jaccard", "bf", "skyline", "gnss"}
     for m in rec["methods"].values():
         assert {"horizontal_error_m", "yaw_error_deg", "pitch_error_deg", "roll_error_deg"} <= set(m)
     assert rec["methods"]["gnss"]["horizontal_error_m"] == pytest.approx(rec["gnss_error_m"])
@@ -127,6 +128,27 @@ def test_tiny_run_records(tiny_run):
     assert c["status"] in ("ok", "low_confidence", "failed")
     if not c["failed"]:
         assert c["uncertainty"]["horizontal_accuracy_m"] > 0
+    # every number of a record recomputed from its poses (a record that copies the prior, or mislabels a
+    # neighbour, fails): errors, the search-space flags, the 68 % flag and the status rule
+    for rec in r.records:
+        truth, prior = np.array(rec["truth"]["position_local_m"][:2]), np.array(rec["prior"]["position_local_m"][:2])
+        assert rec["gnss_error_m"] == pytest.approx(float(np.hypot(*(prior - truth))), abs=1e-9)
+        assert rec["truth_in_disc"] == (rec["gnss_error_m"] <= TINY.radius_m)
+        c = rec["methods"]["combined"]
+        if c["failed"]:
+            continue
+        est = np.array(c["pose"]["position_local_m"][:2])
+        assert c["horizontal_error_m"] == pytest.approx(float(np.hypot(*(est - truth))), abs=1e-9)
+        dyaw = (c["pose"]["yaw_deg"] - rec["truth"]["yaw_deg"] + 180.0) % 360.0 - 180.0
+        assert abs(c["yaw_error_deg"]) == pytest.approx(abs(dyaw), abs=1e-9)
+        # the answer lies in the 3 m region around the prior (refinement moves x and y each by at most a grid step)
+        assert float(np.hypot(*(est - prior))) <= TINY.radius_m + math.sqrt(2) * TINY.spacing_m + 1e-9
+        u = c["uncertainty"]
+        assert c["inside_68"] == (c["horizontal_error_m"] <= u["horizontal_accuracy_m"])
+        status, _ = status_rule(has_candidates=True, valid_pixels=1, disagreement=c["disagreement"],
+                                second_mode_share=u["posterior"]["second_mode_share"],
+                                horizontal_accuracy_m=u["horizontal_accuracy_m"])
+        assert c["status"] == u["status"] == status, c
         assert (d / "arrays" / "street-000.npz").exists()
         assert (d / "img" / "heatmap-street-000-combined.png").exists()
     # resumable: a second call keeps the records, a different configuration is refused
