@@ -82,7 +82,8 @@ def register(app, *, engine, sessions, learner, run, negotiate, auth: list, erro
                             pl = np.array([xy[0], xy[1], prep.prior_pose.position_m[2]])
                             prep.prior = Prior(position_model=tuple(float(v) for v in engine.scene.to_model(pl)),
                                                yaw_deg=float(yaw), pitch_deg=prep.prior.pitch_deg, roll_deg=prep.prior.roll_deg,
-                                               accuracy_m=max(acc68, 1.0), yaw_accuracy_deg=max(ystd, 2.0))
+                                               accuracy_m=max(acc68, 1.0), yaw_accuracy_deg=max(ystd, 2.0),
+                                               altitude_accuracy_m=prep.prior.altitude_accuracy_m)  # a stated altitude stays
                             prior_from = "prediction"
                     res = engine.localize(prep, cancel, deadline)
                     try:
