@@ -196,6 +196,17 @@ def _level_stats(res) -> list[dict]:
     return out
 
 
+class _PositionsOf:
+    """A panorama provider (the DB, or its class-mapped view) with the DB's stored positions."""
+
+    def __init__(self, db, provider):
+        self.positions_local, self._p = db.positions_local, provider
+        self.levels = getattr(provider, "levels", None)
+
+    def panoramas(self, positions_m, height_px: int):
+        return self._p.panoramas(positions_m, height_px)
+
+
 class Localizer:
     """One scene (its ray caster, geo frame and optional panorama DB), loaded once; localizes
     queries against it.  Thread-safe for concurrent :meth:`localize` calls."""
@@ -212,7 +223,10 @@ class Localizer:
         if db is not None:
             from .db import PanoramaDB
 
-            self.db = PanoramaDB.open(db) if isinstance(db, (str, Path)) else db
+            from .db.mapped import db_for_class_set
+
+            # a DB in another class set serves this one when its classes merge into it (materials -> coarse)
+            self.db = db_for_class_set(PanoramaDB.open(db) if isinstance(db, (str, Path)) else db, self.scene.class_set)
             # the one DB check rule: rendered from this very model (class set, CRS, origin and content)
             self.db.check_scene(self.scene, strict=strict_db)
 
@@ -301,6 +315,7 @@ class Localizer:
         w = self._height_warning(plan, prior, cfg)
         if w:
             res.warnings.append(w)
+        self._trust_checks(res, plan, cfg, query)
         res.class_set = self.scene.class_set.name
         res.preset = cfg.name if cfg.region == "auto" else str(plan.preset.name)
         res.region_radius_m = float(plan.region.radius_m)
@@ -308,6 +323,27 @@ class Localizer:
             res.depth_m = self.depth_at(res.pose, k)
         res.timing_s["total_s"] = time.perf_counter() - t0
         return res
+
+    def _trust_checks(self, res: LocalizationResult, plan: stage_plan.Plan, cfg: Config, query) -> None:
+        """What the match cannot see: a prior or answer far from every building is ``failed``
+        (nothing to match); a camera that was guessed (no camera given, no EXIF) is at best
+        ``low_confidence``."""
+        from .db.coverage import far_from_buildings_reason
+
+        for what, pose in (("the prior", plan.prior_pose), ("the answer", res.pose)):
+            why = far_from_buildings_reason(self.scene, pose.position_m[:2], what, cfg.max_building_distance_m)
+            if why:
+                res.status, res.reason = "failed", why
+                if res.uncertainty is not None:
+                    res.uncertainty.status, res.uncertainty.reason = res.status, res.reason
+                return
+        if getattr(query, "camera_guessed", False):
+            res.warnings.append("camera guessed: no camera given and no EXIF; the paper's 120° phone camera was assumed "
+                                "(give --camera)")
+            if res.status == "ok":
+                res.status, res.reason = "low_confidence", "camera guessed (give --camera or a photo with EXIF)"
+                if res.uncertainty is not None:
+                    res.uncertainty.status, res.uncertainty.reason = res.status, res.reason
 
     def _height_warning(self, plan: stage_plan.Plan, prior: Prior, cfg: Config) -> str | None:
         """The prior's altitude against the ground + camera height below it (None when they agree
@@ -359,7 +395,12 @@ class Localizer:
              caster: RayCaster, panoramas) -> LocalizationResult:
         """One search of a plan: candidates, search, refine and pick, judge."""
         t0 = time.perf_counter()
-        cands = stage_plan.plan_candidates(caster, self.db if panoramas is not None else None, plan)
+        cands, coverage = stage_plan.plan_candidates_with_coverage(caster, self.db if panoramas is not None else None, plan)
+        if coverage is not None and coverage["rendered_positions"]:  # the region reaches beyond the DB's area
+            from .db.coverage import DBOrRenderedPanoramas
+            from .search.panoramas import RenderedPanoramas
+
+            panoramas = DBOrRenderedPanoramas(_PositionsOf(self.db, panoramas), RenderedPanoramas(caster))
         t_cand = time.perf_counter() - t0
         preset = plan.preset
         schedule = cfg.schedule
@@ -378,6 +419,8 @@ class Localizer:
             backend=cfg.backend, progress=progress, rank_prior=rank_prior, candidates_s=t_cand)
         chosen = stage_refine.refine_and_pick(caster, st, rule=cfg.pick, n_basins=cfg.basins, density=density, beta=beta,
                                               refine=cfg.refine, bf_threshold_px=cfg.bf_threshold_px)
-        return stage_judge.judge(caster, st, chosen, density, temperature=cfg.temperature or DEFAULT_TEMPERATURE,
-                                 ok_max_accuracy_m=cfg.ok_max_accuracy_m,
-                                 geo=self.geo, preset_name=str(preset.name), scorer=cfg.scorer)
+        res = stage_judge.judge(caster, st, chosen, density, temperature=cfg.temperature or DEFAULT_TEMPERATURE,
+                                ok_max_accuracy_m=cfg.ok_max_accuracy_m,
+                                geo=self.geo, preset_name=str(preset.name), scorer=cfg.scorer)
+        res.db_coverage = coverage
+        return res

@@ -55,6 +55,17 @@ class LocalizationResult:
     class_set: str | None = None  # the class set matched in (semvps.classes), and so Table I's
     pick: str = "likelihood"  # how the answer was picked: "posterior" or "likelihood" (Config.pick)
     basins: list[dict] = field(default_factory=list)  # the refined modes the pick chose from
+    db_coverage: dict | None = None  # with a DB: its positions and the rendered ones outside its area
+
+    @property
+    def candidates_scored(self) -> int:
+        """The (position, rotation) candidates actually scored: each fast level's, plus the exact
+        re-ranking (``candidates_evaluated`` is the grid's size; an exact search scores all)."""
+        st = getattr(self.search, "stats", None) or {}
+        levels = [lv for lv in st.get("levels", []) or [] if isinstance(lv, dict)]
+        if not levels:
+            return int(self.candidates_evaluated)
+        return int(sum(int(lv.get("candidates_scored", 0)) for lv in levels) + int(st.get("exact", 0) or 0))
 
     @property
     def working_size_px(self) -> tuple[int, int]:
@@ -81,12 +92,14 @@ class LocalizationResult:
             "posterior": self.uncertainty.to_json()["posterior"] if self.uncertainty else None,
             "disagreement": self.disagreement,
             "candidates_evaluated": self.candidates_evaluated,
+            "candidates_scored": self.candidates_scored,
             "positions_evaluated": int(len(self.search.candidates.positions_m)),
             "preset": self.preset,
             "scorer": self.scorer,
             "refined": self.grid_pose is not None and self.grid_pose != self.pose,
             "working_size_px": list(self.working_size_px),
-            "search": self.search_report.to_json() if self.search_report is not None else None,
+            "search": self.search_report.to_json() | ({"db_coverage": self.db_coverage} if self.db_coverage else {})
+            if self.search_report is not None else None,
             "class_set": self.class_set,
             "classes_used": self.classes_used,
             "warnings": list(self.warnings),

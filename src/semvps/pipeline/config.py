@@ -137,6 +137,9 @@ class Config:
     #: differ by a few per cent where the match is clear, and beta = 4 (fitted for the 68 %
     #: radius on grid values) let a 3 m nearer prior outweigh a 10 % better match
     pick_temperature: float = 16.0
+    #: a prior or an answer farther than this from every building surface is ``failed``
+    #: (nothing to match: the ground added around a model reaches ~1 km beyond it)
+    max_building_distance_m: float = 50.0
     #: ``ok`` only when the 68 % radius is at most this (m); above it the answer is ``low_confidence``
     ok_max_accuracy_m: float = 5.0
     #: camera height above the ground (m) where the prior states no altitude with an accuracy

@@ -19,7 +19,8 @@ from ..search import region as rg
 from ..search.candidates import CandidateSet, SearchPreset, get_preset, make_candidates
 from .config import Config, Prior
 
-__all__ = ["Plan", "auto_preset", "region_and_preset", "make_plan", "plan_candidates", "escalation_reason", "escalated_plan"]
+__all__ = ["Plan", "auto_preset", "region_and_preset", "make_plan", "plan_candidates", "plan_candidates_with_coverage",
+           "escalation_reason", "escalated_plan"]
 
 
 @dataclass(frozen=True)
@@ -68,21 +69,38 @@ def make_plan(prior: Prior, prior_pose: Pose, config: Config,
 
 
 def plan_candidates(caster: RayCaster, db, plan: Plan) -> CandidateSet:
-    """The candidate poses of a plan: the model's free grid nodes, or the DB's positions."""
+    """The candidate poses of a plan: the model's free grid nodes, or the DB's positions (see
+    :func:`plan_candidates_with_coverage` for a region partly outside the DB)."""
+    return plan_candidates_with_coverage(caster, db, plan)[0]
+
+
+def plan_candidates_with_coverage(caster: RayCaster, db, plan: Plan) -> tuple[CandidateSet, dict | None]:
+    """(candidates, DB coverage or None): with a DB, its positions in the region, plus the free
+    grid nodes of the region outside the DB's area (rendered on demand:
+    :class:`semvps.db.coverage.DBOrRenderedPanoramas`); the coverage says how many of each."""
     prior_pose, preset = plan.prior_pose, plan.preset
     check_prior(prior_pose, caster.scene, margin_m=preset.radius_m)
+    coverage = None
     if db is not None:
         from ..db import candidates_from_db
+        from ..db.coverage import db_lattice_pose, describe_db_extent, split_by_db
 
         c = candidates_from_db(db, prior_pose, preset)
+        cov = split_by_db(db, make_candidates(caster, db_lattice_pose(db, prior_pose), preset))
+        coverage = cov.to_json()
+        if cov.n_uncovered:
+            c = cov.merged()
+        if len(c.positions_m) == 0:
+            raise LocalizeError(
+                f"no free camera position within {preset.radius_m:g} m of the prior in the panorama DB nor in the model "
+                f"around it ({describe_db_extent(db)})")
     else:
         c = make_candidates(caster, prior_pose, preset, altitude_m=plan.altitude_m)
     if len(c.positions_m) == 0:
-        where = "in the panorama DB" if db is not None else "in the model"
         raise LocalizeError(
             f"no free camera position within {preset.radius_m:g} m of the prior ({int(c.n_dropped)} grid nodes at "
-            f"{preset.spacing_m:g} m tried {where}: all inside buildings, under roofs, at walls or off the model)")
-    return c
+            f"{preset.spacing_m:g} m tried in the model: all inside buildings, under roofs, at walls or off the model)")
+    return c, coverage
 
 
 def escalation_reason(grid_pose: Pose, status: str, reason: str, plan: Plan) -> str:
