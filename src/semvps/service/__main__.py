@@ -48,6 +48,7 @@ def main(argv=None) -> int:
     ap.add_argument("--max-client-connections", type=int, default=16, help="open connections per client address")
     ap.add_argument("--max-client-requests", type=int, default=None, help="admitted requests per client (default half)")
     ap.add_argument("--no-warm-up", action="store_true", help="skip the start-up self-localization and DB cache fill")
+    ap.add_argument("--cache-dir", default=None, help="with --db: a disk copy of the DB objects read (kept across restarts)")
     a = ap.parse_args(argv)
     if a.model is None:
         ap.error("--model is required (a --db is read beside its model)")
@@ -58,6 +59,7 @@ def main(argv=None) -> int:
     try:
         return serve(a.model, host=a.host, port=a.port, api_key=a.api_key, workers=a.workers, queue_size=a.queue_size,
                      timeout_s=a.timeout_s, max_body_bytes=a.max_body_bytes, crs=a.crs, db=a.db, segmenter=a.segmenter,
+                     db_cache_dir=a.cache_dir,
                      allowed_presets=a.allow_preset, default_preset=a.default_preset, pano_res_deg=a.pano_res_deg,
                      log_level=a.log_level, header_timeout_s=a.header_timeout_s, body_timeout_s=a.body_timeout_s,
                      keep_alive_s=a.keep_alive_s, limit_concurrency=a.limit_concurrency,

@@ -292,6 +292,7 @@ def create_app(
     crs: str | None = None,
     terrain: str | Path | None = None,
     db: str | Path | None = None,
+    db_cache_dir: str | Path | None = None,
     segmenter=None,
     allowed_presets=None,
     default_preset: str | None = None,
@@ -318,6 +319,8 @@ def create_app(
 
     ``host`` is where the server will listen: anything but loopback needs ``api_key``.
     ``terrain``: a GeoTIFF DTM as the model's ground (:func:`semvps.api.load_scene`).
+    ``db_cache_dir``: with ``db``, a bounded disk copy of the objects the DB reader fetched
+    (``PanoramaDB.open(cache_dir=)``; a restarted server reads them from disk, not from the store).
     ``queue_size`` (default ``2 * workers``) bounds the requests waiting for a worker.
     ``request_memory_bytes`` / ``server_memory_bytes``: the memory budgets (default: derived
     from the working size, :func:`semvps.service.engine.request_budget_bytes`; 768 MiB).
@@ -344,7 +347,7 @@ def create_app(
     if qsize < 0:
         raise ValueError(f"queue_size must be >= 0, got {queue_size}")
     engine = Engine(
-        scene, crs=crs, db=db, segmenter=segmenter, pano_res_deg=pano_res_deg, working_width_px=working_width_px,
+        scene, crs=crs, db=db, db_cache_dir=db_cache_dir, segmenter=segmenter, pano_res_deg=pano_res_deg, working_width_px=working_width_px,
         max_pixels=max_pixels or DEFAULT_SERVICE_MAX_PIXELS, allowed_presets=tuple(allowed_presets or DEFAULT_ALLOWED_PRESETS),
         default_preset=default_preset, results_capacity=results_capacity, request_budget=request_memory_bytes,
         server_budget=server_memory_bytes, warm_up=warm_up, terrain=terrain,

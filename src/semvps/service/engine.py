@@ -142,6 +142,7 @@ class Engine:
         crs: str | None = None,
         terrain: str | Path | None = None,
         db: str | Path | None = None,
+        db_cache_dir: str | Path | None = None,
         segmenter=None,
         pano_res_deg: float = 0.25,
         working_width_px: int = 250,
@@ -161,6 +162,7 @@ class Engine:
         self.crs = crs
         self.terrain = terrain  # a GeoTIFF DTM as the model's ground (``serve --terrain``)
         self.db_path = db
+        self.db_cache_dir = db_cache_dir  # a disk copy of the DB's objects (``serve --cache-dir``)
         self.segmenter_spec = segmenter
         self.pano_res_deg = float(pano_res_deg)
         self.working_width_px = int(working_width_px) if working_width_px else None
@@ -206,7 +208,12 @@ class Engine:
             raise ValueError("the service needs a scene: a model file/folder or synthetic:PRESET[:SEED] (with --db too)")
         else:
             scene = spec
-        self.localizer = Localizer(scene, db=self.db_path, strict_db=True)
+        db = self.db_path
+        if db is not None and self.db_cache_dir is not None:
+            from ..db import PanoramaDB
+
+            db = PanoramaDB.open(db, cache_dir=self.db_cache_dir)
+        self.localizer = Localizer(scene, db=db, strict_db=True)
         self.scene, self.caster, self.geo, self.db = scene, self.localizer.caster, self.localizer.geo, self.localizer.db
         if self.segmenter_spec is not None:
             if isinstance(self.segmenter_spec, (str, Path)):
