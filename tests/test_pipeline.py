@@ -87,8 +87,14 @@ def test_posterior_pick_prefers_the_basin_the_prior_supports_and_the_paper_pick_
     dens = prior_density(Pose((0.0, 0.0, 1.5), 0.0), 8.0, 10.0, has_compass=True)
     starts = find_basins(res, 4, density=dens, beta=16.0)
     assert (33, 1) == starts[0]  # near the prior first
-    # the far look-alike: 16 ln(0.90/0.85) = 0.91 better in likelihood, ~6 worse in prior: not within reach
-    assert (55, 1) not in starts
+    # the far look-alike (16 ln(0.90/0.85) = 0.91 better in likelihood, ~6 worse in prior) is the
+    # search's own answer, the likelihood's argmax: always refined too, and last
+    assert starts[-1] == (55, 1) and len(starts) == 2
+    near_only = _two_place_search(0.90, 0.85)
+    near_only.likelihood[55, 1], near_only.likelihood[54, 1] = 0.89, 0.90  # another far mode is the argmax
+    near_only.best_position_index = 54
+    st = find_basins(near_only, 4, density=dens, beta=16.0)
+    assert st[0] == (33, 1) and (55, 1) not in st  # a far mode out of reach of the posterior is not refined
     paper = find_basins(res, 1, density=None)
     assert paper == [(55, 1)]  # the likelihood's argmax
 

@@ -75,13 +75,15 @@ __all__ = [
     "load_temperature",
 ]
 
-#: Posterior temperature beta (see the module docs), fitted by ``semvps calibrate`` on the
-#: 3 x 30 query evaluation of docs/evaluation.md (paper-imu, Table I parameters, 1 m / 1° grid):
-#: beta = 4 puts the truth inside the 68 % radius in 70 % of the queries (67 % held out); at
-#: beta = 1 the median 68 % radius is 28 m (coverage 84 %), at beta = 30 it is 0.8 m (36 %).
-#: It depends on the grid, the working resolution and the likelihood parameters: refit with
-#: ``semvps calibrate`` when they change.
-DEFAULT_TEMPERATURE = 4.0
+#: Posterior temperature beta (see the module docs).  It was 4, fitted by ``semvps calibrate``
+#: on grid answers (paper-imu; coverage 70 %).  With the engine's posterior pick over refined
+#: basins the answers are sub-grid: on 54 evaluation queries (street, foliage; seeds 0 and 1)
+#: beta = 4 gave median 68 % radii of 4.0 m (street) and 18.9 m (foliage) around answers with a
+#: median error of 0.5 m (coverage 97-100 %, so half the good answers were not ``ok``); beta =
+#: 16, the pick's own temperature, gave 2.2 / 4.3 m (95 / 79 %) with every ``ok`` answer still
+#: within 5 m.  Refit with ``semvps calibrate`` when the grid, the working resolution or the
+#: likelihood parameters change.
+DEFAULT_TEMPERATURE = 16.0
 #: Share of disagreeing pixels above which the best match is not trusted (paper §4.4: 20-25 %).
 DISAGREEMENT_THRESHOLD = 0.25
 #: A second mode counts when it lies more than this many grid steps (Chebyshev) from the first.

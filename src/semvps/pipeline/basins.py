@@ -118,8 +118,8 @@ def find_basins(result: SearchResult, n: int, *, density: PriorDensity | None = 
             kept.append(int(o))
             if len(kept) >= int(n):
                 break
-    if density is None and best_id not in kept:  # the paper's pick always refines the search's own answer
-        kept = [best_id] + kept[: max(0, int(n) - 1)]
+    if best_id not in kept:  # the search's own answer (the likelihood's argmax) is always refined too
+        kept = [best_id] + kept[: max(0, int(n) - 1)] if density is None else kept + [best_id]
     return [divmod(k, nr) for k in kept]
 
 

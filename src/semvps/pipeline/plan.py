@@ -57,14 +57,15 @@ def region_and_preset(prior: Prior, config: Config) -> tuple[rg.Region, SearchPr
 def make_plan(prior: Prior, prior_pose: Pose, config: Config,
               search_region: tuple[Pose, SearchPreset] | None = None) -> Plan:
     """The plan of a prior (``search_region=(centre, preset)``: that region, not escalated)."""
+    altitude = float(prior_pose.position_m[2]) if (prior.has_height and prior.altitude_accuracy_m is not None) else None
     if search_region is not None:
         pose, preset = search_region
-        return Plan(pose, rg.Region(preset.radius_m, preset.yaw_range_deg, f"given region {preset.name}"), preset, False)
+        alt = float(pose.position_m[2]) if altitude is not None else None
+        return Plan(pose, rg.Region(preset.radius_m, preset.yaw_range_deg, f"given region {preset.name}"), preset, False, alt)
     region, preset = region_and_preset(prior, config)
     if preset.altitude == "prior" and not prior.has_height:
         raise LocalizeError(f"configuration {config.name!r} (preset {preset.name}) takes the camera height from the "
                             "prior: give its height (U or h)")
-    altitude = float(prior_pose.position_m[2]) if (prior.has_height and prior.altitude_accuracy_m is not None) else None
     return Plan(prior_pose, region, preset, bool(config.escalate), altitude)
 
 

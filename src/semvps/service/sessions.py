@@ -109,14 +109,14 @@ class OnlineTrack:
     def __init__(self, *, window: int = DEFAULT_WINDOW, temperature: float | None = None, motion: str = "pedestrian",
                  gnss_correlation_s: float = 30.0, max_frames: int = DEFAULT_MAX_FRAMES,
                  max_gap_s: float = DEFAULT_MAX_GAP_S):
-        from ..uncertainty import DEFAULT_TEMPERATURE
+        from ..track.run import FRAME_TEMPERATURE
 
         pieces = _track_pieces()
         (self._FO, self._estimate, self._fb, self._forward, self._predict, self._Frame, MP, self._step, self._theta,
          self._velocity, self._velocity_point) = pieces
         self.params = MP(mode=motion)
         self.window = max(2, int(window))
-        self.temperature = float(temperature or DEFAULT_TEMPERATURE)
+        self.temperature = float(temperature or FRAME_TEMPERATURE)
         self.gnss_correlation_s = float(gnss_correlation_s)
         self.max_frames = int(max_frames)
         if not max_gap_s > 0:

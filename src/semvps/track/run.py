@@ -24,7 +24,7 @@ from ..frames import Pose, wrap_deg
 from ..localize import LocalizeError
 from ..query import Query
 from ..search.candidates import SearchPreset
-from ..uncertainty import DEFAULT_TEMPERATURE, sigma_from_accuracy
+from ..uncertainty import sigma_from_accuracy
 from .filter import FrameObservation, estimate_from, forward_backward, forward_step, predict_moments
 from .frames import Frame, FramesError, read_frames
 from .motion import MotionParams, Step, step_between, velocity_from, velocity_point, yaw_offset_from_pairs
@@ -42,6 +42,11 @@ SNAP_M = 1.5
 SNAP_DEG = 4.0
 
 
+#: Per-frame likelihood tempering of the filter: 4, the value the sequence study was tuned with
+#: (the single-photo posterior's temperature is semvps.uncertainty.DEFAULT_TEMPERATURE, 16 since
+#: the posterior pick; the filter fuses many frames, whose likelihoods are correlated).
+FRAME_TEMPERATURE = 4.0
+
 @dataclass(frozen=True)
 class TrackOptions:
     n_init: int = 2  # frames searched in their full GNSS region before the prediction takes over
@@ -51,7 +56,7 @@ class TrackOptions:
     region_sigmas: float = 2.5
     min_yaw_range_deg: float = 6.0
     yaw_sigmas: float = 3.0
-    temperature: float = DEFAULT_TEMPERATURE  # per-frame likelihood tempering (uncertainty.py)
+    temperature: float = FRAME_TEMPERATURE  # per-frame likelihood tempering (uncertainty.py)
     gnss_correlation_s: float = 30.0  # GNSS variance inflated by frames per this time
     motion: MotionParams = MotionParams()
     constant_velocity: bool = True  # without odometry: predict with the recent estimates' velocity (motion.velocity_from)

@@ -70,10 +70,12 @@ def fast_search(
     ``search_s`` (= ``total_s`` - ``panoramas_s``) and ``total_s`` (wall).
 
     ``rank_prior = (log_prior_position (P,), log_prior_rotation (NR,), beta)``: each level
-    keeps (and the exact re-ranking takes) its hypotheses by the log posterior
-    ``beta * log L + log_prior_position + log_prior_rotation`` instead of by ``L`` (the
-    ``auto`` pick, :mod:`semvps.pipeline.judge`); the stored values stay likelihoods and
-    ``best_*`` stays the exact likelihood's argmax among the re-ranked candidates.
+    keeps (and the exact re-ranking takes) the hypotheses it keeps by ``L`` *and* half as many
+    more by the log posterior ``beta * log L + log_prior_position + log_prior_rotation`` (the
+    ``auto`` pick, :mod:`semvps.pipeline.basins`, chooses among both: ranking by the posterior
+    alone let the prior prune a clear match far from it at the coarse levels, where the
+    likelihood is approximate); the stored values stay likelihoods and ``best_*`` stays the
+    exact likelihood's argmax among the re-ranked candidates.
     """
     be = get_backend(backend)
     if n_threads is None:
@@ -167,18 +169,24 @@ def _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg,
             first = (pos0, yaw0, tps)
             info = {**info, "positions": int(len(pos0)), "yaws": int(len(yaw0))}
         else:
-            pp, pr, _, pl_lik = results[-1]
-            pl = rank(pp, pr, pl_lik)
+            pp, pr, _, pl = results[-1]
             m_of = pr // S_.TP
             key = pp.astype(np.int64) * S_.Y + m_of
             order = np.argsort(-pl, kind="stable")
             _, firsts = np.unique(key[order], return_index=True)
-            sel = order[firsts]  # best tilt of each distinct (position, yaw)
-            if lv.nms_radius_steps >= 0:
-                hyps = _nms(pp[sel], m_of[sel], pl[sel], ij, S_.offsets, int(lv.keep), int(lv.nms_radius_steps), float(lv.nms_yaw_deg))
-            else:
-                best = sel[np.argsort(-pl[sel], kind="stable")[: int(lv.keep)]]
-                hyps = [(int(p_), int(m_)) for p_, m_ in zip(pp[best], m_of[best])]
+            sel = order[firsts]  # best tilt of each distinct (position, yaw) (the prior does not depend on tilt)
+
+            def keep_by(values, n):
+                if lv.nms_radius_steps >= 0:
+                    return _nms(pp[sel], m_of[sel], values[sel], ij, S_.offsets, int(n), int(lv.nms_radius_steps),
+                                float(lv.nms_yaw_deg))
+                best = sel[np.argsort(-values[sel], kind="stable")[: int(n)]]
+                return [(int(p_), int(m_)) for p_, m_ in zip(pp[best], m_of[best])]
+
+            hyps = keep_by(pl, lv.keep)
+            if rank_prior is not None:  # the likelihood's best (as without a prior) and the posterior's best
+                extra = [h for h in keep_by(rank(pp, pr, pl), max(1, int(lv.keep) // 2)) if h not in set(hyps)]
+                hyps = hyps + extra
             hp = np.array([p for p, _ in hyps], np.int64)
             hm = np.array([m for _, m in hyps], np.int64)
             kk, qq = _neighbourhoods(ij, hp, int(lv.radius_steps), int(lv.position_stride))
@@ -206,7 +214,9 @@ def _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg,
 
     # exact re-ranking of the top-K fast candidates
     t0, f0 = time.perf_counter(), S_.panorama_s
-    top = _top_unique(lp, lr, rank(lp, lr, ll), NR, int(top_k))
+    top = _top_unique(lp, lr, ll, NR, int(top_k))
+    if rank_prior is not None:  # and the posterior's best, which the pick compares with the likelihood's
+        top = np.concatenate([top, np.setdiff1d(_top_unique(lp, lr, rank(lp, lr, ll), NR, max(1, int(top_k) // 2)), top)])
     ex_scores, ex_lik = _exact_rerank(S_, top, NR, H_e, W_e, bf_threshold_px, params)
     n_top = len(top)
     if coarse_to_fine and sch.polish_radius_steps > 0 and sch.polish_rounds > 0:
