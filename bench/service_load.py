@@ -10,6 +10,12 @@ for throughput), so the HTTP + queueing overhead shows as ratios.
   one around the query covering the region: slow, once).
 * ``--sessions N``: N clients, each a tracking session walking a street of the synthetic
   city (``POST /v1/sessions``, then a frame a second of walk time), instead of single requests.
+* ``--s3`` (with ``--db``): the same DB copied object by object to a local S3 server (moto,
+  a subprocess on 127.0.0.1 that the bench starts and stops) and served from
+  ``s3://semvps-bench/NAME`` with an empty ``--cache-dir``, the same load in the same run; then
+  restarted on the cache folder that run filled.  It prints the p50 of S3 over disk (the
+  memory cache warm after the warm-up) and the cold start of each (the first answer after the
+  server process started), and writes them under ``s3`` in the JSON.
 
 Besides the latencies it prints the median of the server's own ``timing_s`` keys (where a
 request's time goes: queue, decode, the search levels, refinement), how many answers
@@ -22,7 +28,7 @@ port; traffic never leaves loopback; the run is bounded in count and time and st
 server at the end.
 
 Run: ``.venv/bin/python bench/service_load.py [--clients 2] [--duration-s 60] [--preset auto]
-[--db DB] [--sessions N]`` (writes bench/results/service_load.json).
+[--db DB [--s3]] [--sessions N]`` (writes bench/results/service_load.json).
 """
 
 from __future__ import annotations
@@ -135,6 +141,60 @@ def request_body(labels, k, latlon, heading, preset, accuracy_m):
     }
 
 
+def s3_runs(db: Path, env: dict, run_load) -> dict:
+    """The same DB copied object by object to a local S3 server (moto, a subprocess on
+    127.0.0.1, started and stopped here): served from it with an empty ``--cache-dir`` (the
+    load run: warm memory cache after the warm-up), then restarted on the folder that run filled
+    (the cold start only)."""
+    import tempfile
+
+    import httpx
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    endpoint = f"http://127.0.0.1:{port}"
+    moto = subprocess.Popen([sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(port)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.monotonic()
+        while True:
+            try:
+                httpx.get(endpoint, timeout=1)
+                break
+            except httpx.TransportError:
+                if moto.poll() is not None or time.monotonic() - t0 > 60:
+                    raise SystemExit("the local S3 server (python -m moto.server) did not start")
+                time.sleep(0.2)
+        s3env = {"AWS_ENDPOINT_URL": endpoint, "AWS_ACCESS_KEY_ID": "testing", "AWS_SECRET_ACCESS_KEY": "testing",
+                 "AWS_DEFAULT_REGION": "us-east-1"}
+        os.environ.update(s3env)  # this process uploads through the same store layer
+        os.environ.pop("AWS_ENDPOINT_URL_S3", None)
+        for k_ in ("AWS_ENDPOINT_URL_S3", "AWS_PROFILE"):
+            env.pop(k_, None)
+        from semvps.db import store as S
+
+        bucket, name = "semvps-bench", Path(db).name
+        url = f"s3://{bucket}/{name}"
+        fs = S.filesystem(S.location(url))
+        fs.mkdir(bucket)
+        t0 = time.perf_counter()
+        files = [f for f in sorted(Path(db).rglob("*")) if f.is_file()]
+        for f in files:
+            fs.pipe_file(f"{bucket}/{name}/{f.relative_to(db).as_posix()}", f.read_bytes())
+        upload_s = time.perf_counter() - t0
+        n_bytes = sum(f.stat().st_size for f in files)
+        print(f"copied {db} to {url} on {endpoint}: {len(files)} objects, {n_bytes / 2**20:.1f} MiB in {upload_s:.1f} s")
+        with tempfile.TemporaryDirectory(prefix="semvps-bench-cache-") as cache:
+            warm = run_load(url, {**env, **s3env}, "s3", ["--cache-dir", cache])
+            restart = run_load(url, {**env, **s3env}, "s3 restarted", ["--cache-dir", cache], load=False)
+        return {"url": url, "endpoint": endpoint, "objects": len(files), "bytes": n_bytes, "upload_s": upload_s,
+                "warm": warm, "restart": restart}
+    finally:
+        moto.terminate()
+        moto.wait(30)
+
+
 def main() -> None:
     import httpx
     import numpy as np
@@ -152,6 +212,8 @@ def main() -> None:
     ap.add_argument("--pano-res-deg", type=float, default=1.0)
     ap.add_argument("--db", type=Path, default=None, help="panorama DB built from the model")
     ap.add_argument("--make-db", type=Path, default=None, help="build a DB around the query first (then serve it)")
+    ap.add_argument("--s3", action="store_true", help="also serve the same DB from a local S3 server (moto on 127.0.0.1, "
+                    "started here) with --cache-dir, then restart it on the filled cache: p50 and cold start against the disk")
     ap.add_argument("--sessions", type=int, default=0, help="N session clients walking a street (replaces --clients)")
     ap.add_argument("--warmup", type=int, default=3, help="requests before the RSS 'before' figure")
     ap.add_argument("--rss-every-s", type=float, default=1.0, help="RSS sampling period of the server")
@@ -203,189 +265,221 @@ def main() -> None:
     print(f"baseline: Localizer.localize direct {t_direct * 1e3:.0f} ms (median of 5), {direct_rps:.2f} req/s "
           f"with {a.workers} threads")
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    qsize = n_clients if a.queue_size is None else a.queue_size
-    cmd = [sys.executable, "-m", "semvps.service", "--model", SCENE, "--host", "127.0.0.1", "--port", str(port),
-           "--workers", str(a.workers), "--queue-size", str(qsize), "--allow-preset", a.preset, "--default-preset", a.preset,
-           "--pano-res-deg", str(a.pano_res_deg), "--log-level", "warning", "--max-sessions", str(max(64, n_clients))]
-    # one API key per client: the server allows 16 sessions per key (each phone its own key)
-    keys = [f"bench-client-{i}" for i in range(n_clients)]
-    cmd += ["--api-key", ",".join(keys)]
-    if db is not None:
-        cmd += ["--db", str(db)]
-    env = server_env(a.server_env, ap.error)
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
-    url = f"http://127.0.0.1:{port}"
-    errors_seen: list[str] = []
-    try:
-        startup_s = wait_healthy(url, proc)
-        with httpx.Client(base_url=url, timeout=120, headers={"X-API-Key": keys[0]}) as c:
-            for _ in range(max(0, a.warmup)):  # warm-up
-                r = c.post("/v1/localize", json=body)
-                r.raise_for_status()
-        before = rss_mb(proc.pid)
-        print(f"server up in {startup_s:.1f} s; RSS {before['rss_mb']:.0f} MB after warm-up")
+    def c_info(url: str, key: str) -> dict | None:
+        """The server's DB cache counters (``/v1/info`` scene.db_cache)."""
+        with httpx.Client(base_url=url, timeout=10, headers={"X-API-Key": key}) as c:
+            return (c.get("/v1/info").json().get("scene") or {}).get("db_cache")
 
-        lat: list[float] = []
-        codes: dict[int, int] = {}
-        server_t: dict[str, list[float]] = collections.defaultdict(list)
-        escalated = [0]
-        rss_samples: list[tuple[int, float]] = []  # (requests answered, RSS MB)
-        transport_errors = [0]
-        pos_err: list[float] = []
-        lock = threading.Lock()
-        issued = [0]
-        stop_at = time.monotonic() + a.duration_s
-        walk_bodies = [request_body(w[0], k, w[1], w[2], a.preset, a.accuracy_m) for w in walk]
+    def run_load(db, env: dict, label: str, extra_args: list[str], load: bool = True) -> dict:
+        """Start a server on ``db``, warm it up and (``load``) run the clients; its figures."""
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        qsize = n_clients if a.queue_size is None else a.queue_size
+        cmd = [sys.executable, "-m", "semvps.service", "--model", SCENE, "--host", "127.0.0.1", "--port", str(port),
+               "--workers", str(a.workers), "--queue-size", str(qsize), "--allow-preset", a.preset, "--default-preset", a.preset,
+               "--pano-res-deg", str(a.pano_res_deg), "--log-level", "warning", "--max-sessions", str(max(64, n_clients))]
+        # one API key per client: the server allows 16 sessions per key (each phone its own key)
+        keys = [f"bench-client-{i}" for i in range(n_clients)]
+        cmd += ["--api-key", ",".join(keys)]
+        if db is not None:
+            cmd += ["--db", str(db)]
+        cmd += extra_args
+        t_popen = time.monotonic()
+        proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
+        url = f"http://127.0.0.1:{port}"
+        errors_seen: list[str] = []
+        try:
+            startup_s = wait_healthy(url, proc)
+            with httpx.Client(base_url=url, timeout=120, headers={"X-API-Key": keys[0]}) as c:
+                for i in range(max(1, a.warmup)):  # warm-up; the first answer after the start is the cold start
+                    r = c.post("/v1/localize", json=body)
+                    r.raise_for_status()
+                    if i == 0:
+                        first_answer_s = time.monotonic() - t_popen
+                        cold_latency_s = r.elapsed.total_seconds()
+            before = rss_mb(proc.pid)
+            print(f"{label}: server up in {startup_s:.1f} s, first answer {first_answer_s:.1f} s after the start "
+                  f"({cold_latency_s * 1e3:.0f} ms); RSS {before['rss_mb']:.0f} MB after warm-up")
+            if not load:
+                return {"startup_s": startup_s, "first_answer_s": first_answer_s, "first_request_s": cold_latency_s,
+                        "db_cache": c_info(url, keys[0])}
 
-        def take() -> bool:
-            with lock:
-                if issued[0] >= a.max_requests or time.monotonic() >= stop_at:
-                    return False
-                issued[0] += 1
-                return True
+            lat: list[float] = []
+            codes: dict[int, int] = {}
+            server_t: dict[str, list[float]] = collections.defaultdict(list)
+            escalated = [0]
+            rss_samples: list[tuple[int, float]] = []  # (requests answered, RSS MB)
+            transport_errors = [0]
+            pos_err: list[float] = []
+            lock = threading.Lock()
+            issued = [0]
+            stop_at = time.monotonic() + a.duration_s
+            walk_bodies = [request_body(w[0], k, w[1], w[2], a.preset, a.accuracy_m) for w in walk]
 
-        def record(code, dt, err=None, text="", js=None):
-            with lock:
-                codes[code] = codes.get(code, 0) + 1
-                if code == 200:
-                    lat.append(dt)
-                    if js is not None:
-                        for key, v in (js["semvps"].get("timing_s") or {}).items():
-                            if isinstance(v, (int, float)):
-                                server_t[key].append(float(v))
-                        if (js["semvps"].get("search") or {}).get("escalations"):
-                            escalated[0] += 1
-                    if err is not None:
-                        pos_err.append(err)
-                elif len(errors_seen) < 5:
-                    errors_seen.append(f"{code}: {text[:200]}")
-
-        def client(ci: int) -> None:
-            with httpx.Client(base_url=url, timeout=120, headers={"X-API-Key": keys[ci]}) as c:
-                while take():
-                    t = time.perf_counter()
-                    try:
-                        r = c.post("/v1/localize", json=body)
-                    except httpx.TransportError:
-                        with lock:
-                            transport_errors[0] += 1
-                        continue
-                    dt = time.perf_counter() - t
-                    record(r.status_code, dt, text=r.text, js=r.json() if r.status_code == 200 else None)
-
-        def session_client(ci: int) -> None:
-            with httpx.Client(base_url=url, timeout=120, headers={"X-API-Key": keys[ci]}) as c:
-                r = c.post("/v1/sessions", json={"preset": a.preset})
-                if r.status_code != 201:
-                    record(r.status_code, 0.0, text=f"POST /v1/sessions: {r.text}")
-                    return
-                sid = r.json()["id"]
-                i, step, t_s = ci % len(walk), 1, 0.0
-                while take():
-                    b = dict(walk_bodies[i], t_s=t_s)
-                    t = time.perf_counter()
-                    try:
-                        r = c.post(f"/v1/sessions/{sid}/frames", json=b)
-                    except httpx.TransportError:
-                        with lock:
-                            transport_errors[0] += 1
-                        continue
-                    dt = time.perf_counter() - t
-                    err = None
-                    js = r.json() if r.status_code == 200 else None
-                    if js is not None and js["semvps"].get("filtered"):
-                        f = np.asarray(js["semvps"]["filtered"]["position_local"][:2])
-                        err = float(np.hypot(*(f - np.asarray(walk[i][3].position_m[:2]))))
-                    record(r.status_code, dt, err, r.text, js)
-                    if not 0 <= i + step < len(walk):
-                        step = -step
-                    i += step
-                    t_s += 1.0
-                c.get(f"/v1/sessions/{sid}")
-                c.delete(f"/v1/sessions/{sid}")
-
-        done = threading.Event()
-
-        def sample_rss() -> None:
-            while not done.wait(a.rss_every_s):
+            def take() -> bool:
                 with lock:
-                    n_ok = codes.get(200, 0)
-                rss_samples.append((n_ok, rss_mb(proc.pid)["rss_mb"]))
+                    if issued[0] >= a.max_requests or time.monotonic() >= stop_at:
+                        return False
+                    issued[0] += 1
+                    return True
 
-        target = session_client if a.sessions else client
-        threads = [threading.Thread(target=target, args=(i,), name=f"client-{i}") for i in range(n_clients)]
-        wall = run_threads(threads, threading.Thread(target=sample_rss, name="rss", daemon=True), done)
-        after = rss_mb(proc.pid)
-        rss_samples.append((codes.get(200, 0), after["rss_mb"]))
-        with httpx.Client(base_url=url, timeout=10, headers={"X-API-Key": keys[0]}) as c:
-            health = c.get("/healthz").json()
-    finally:
-        stop_server(proc)
+            def record(code, dt, err=None, text="", js=None):
+                with lock:
+                    codes[code] = codes.get(code, 0) + 1
+                    if code == 200:
+                        lat.append(dt)
+                        if js is not None:
+                            for key, v in (js["semvps"].get("timing_s") or {}).items():
+                                if isinstance(v, (int, float)):
+                                    server_t[key].append(float(v))
+                            if (js["semvps"].get("search") or {}).get("escalations"):
+                                escalated[0] += 1
+                        if err is not None:
+                            pos_err.append(err)
+                    elif len(errors_seen) < 5:
+                        errors_seen.append(f"{code}: {text[:200]}")
 
-    n = sum(codes.values())
-    ok = codes.get(200, 0)
-    load_end = load_avg()
-    # RSS growth over the second half of the run (past the caches' filling), per 1000 requests
-    half = [(k_, v) for k_, v in rss_samples if k_ >= ok / 2]
-    slope = None
-    if len(half) >= 2 and half[-1][0] > half[0][0]:
-        ks, vs = np.array(half, float).T
-        slope = float(np.polyfit(ks, vs, 1)[0]) * 1000.0 if len(set(ks)) > 1 else None
-    breakdown = {key: statistics.median(v) for key, v in sorted(server_t.items()) if v}
-    res = {
-        "config": {"scene": SCENE, "clients": a.clients, "sessions": a.sessions, "workers": a.workers, "queue_size": qsize,
-                   "preset": a.preset, "accuracy_m": a.accuracy_m, "pano_res_deg": a.pano_res_deg,
-                   "db": None if db is None else str(db), "db_build_s": build_s,
-                   "query_px": [int(labels.shape[1]), int(labels.shape[0])], "duration_limit_s": a.duration_s,
-                   "max_requests": a.max_requests, "cpu_count": os.cpu_count()},
-        "baseline_localize_direct_s": t_direct,
-        "baseline_direct_requests_per_s": direct_rps,
-        "startup_s": startup_s,
-        "requests": n, "ok": ok, "wall_s": wall,
-        "requests_per_s": n / wall if wall > 0 else 0.0,
-        "ok_per_s": ok / wall if wall > 0 else 0.0,
-        "throughput_ratio_direct_over_service": direct_rps / (ok / wall) if ok else float("nan"),
-        "latency_s": {"p50": percentile(lat, 50), "p95": percentile(lat, 95), "p99": percentile(lat, 99),
-                      "mean": statistics.fmean(lat) if lat else float("nan"), "max": max(lat) if lat else float("nan")},
-        "ratio_p50_over_direct": percentile(lat, 50) / t_direct if lat else float("nan"),
-        "session_filtered_error_m": {"p50": percentile(pos_err, 50), "p95": percentile(pos_err, 95)} if pos_err else None,
-        "status_codes": {str(k_): v for k_, v in sorted(codes.items())},
-        "errors": n - ok + transport_errors[0],
-        "error_samples": errors_seen,
-        "transport_errors": transport_errors[0],
-        "server_rss_before_mb": before["rss_mb"], "server_rss_after_mb": after["rss_mb"],
-        "server_rss_growth_mb": after["rss_mb"] - before["rss_mb"], "server_peak_rss_mb": after["peak_rss_mb"],
-        "server_in_flight_after": health["in_flight"],
-        "server_rss_growth_second_half_mb_per_1000": slope,
-        "server_rss_samples": rss_samples,
-        "server_timing_median_s": breakdown,
-        "escalated": escalated[0],
-        "load_average_start": load_start, "load_average_end": load_end,
-    }
+            def client(ci: int) -> None:
+                with httpx.Client(base_url=url, timeout=120, headers={"X-API-Key": keys[ci]}) as c:
+                    while take():
+                        t = time.perf_counter()
+                        try:
+                            r = c.post("/v1/localize", json=body)
+                        except httpx.TransportError:
+                            with lock:
+                                transport_errors[0] += 1
+                            continue
+                        dt = time.perf_counter() - t
+                        record(r.status_code, dt, text=r.text, js=r.json() if r.status_code == 200 else None)
+
+            def session_client(ci: int) -> None:
+                with httpx.Client(base_url=url, timeout=120, headers={"X-API-Key": keys[ci]}) as c:
+                    r = c.post("/v1/sessions", json={"preset": a.preset})
+                    if r.status_code != 201:
+                        record(r.status_code, 0.0, text=f"POST /v1/sessions: {r.text}")
+                        return
+                    sid = r.json()["id"]
+                    i, step, t_s = ci % len(walk), 1, 0.0
+                    while take():
+                        b = dict(walk_bodies[i], t_s=t_s)
+                        t = time.perf_counter()
+                        try:
+                            r = c.post(f"/v1/sessions/{sid}/frames", json=b)
+                        except httpx.TransportError:
+                            with lock:
+                                transport_errors[0] += 1
+                            continue
+                        dt = time.perf_counter() - t
+                        err = None
+                        js = r.json() if r.status_code == 200 else None
+                        if js is not None and js["semvps"].get("filtered"):
+                            f = np.asarray(js["semvps"]["filtered"]["position_local"][:2])
+                            err = float(np.hypot(*(f - np.asarray(walk[i][3].position_m[:2]))))
+                        record(r.status_code, dt, err, r.text, js)
+                        if not 0 <= i + step < len(walk):
+                            step = -step
+                        i += step
+                        t_s += 1.0
+                    c.get(f"/v1/sessions/{sid}")
+                    c.delete(f"/v1/sessions/{sid}")
+
+            done = threading.Event()
+
+            def sample_rss() -> None:
+                while not done.wait(a.rss_every_s):
+                    with lock:
+                        n_ok = codes.get(200, 0)
+                    rss_samples.append((n_ok, rss_mb(proc.pid)["rss_mb"]))
+
+            target = session_client if a.sessions else client
+            threads = [threading.Thread(target=target, args=(i,), name=f"client-{i}") for i in range(n_clients)]
+            wall = run_threads(threads, threading.Thread(target=sample_rss, name="rss", daemon=True), done)
+            after = rss_mb(proc.pid)
+            rss_samples.append((codes.get(200, 0), after["rss_mb"]))
+            with httpx.Client(base_url=url, timeout=10, headers={"X-API-Key": keys[0]}) as c:
+                health = c.get("/healthz").json()
+            db_cache = c_info(url, keys[0])
+        finally:
+            stop_server(proc)
+
+        n = sum(codes.values())
+        ok = codes.get(200, 0)
+        load_end = load_avg()
+        # RSS growth over the second half of the run (past the caches' filling), per 1000 requests
+        half = [(k_, v) for k_, v in rss_samples if k_ >= ok / 2]
+        slope = None
+        if len(half) >= 2 and half[-1][0] > half[0][0]:
+            ks, vs = np.array(half, float).T
+            slope = float(np.polyfit(ks, vs, 1)[0]) * 1000.0 if len(set(ks)) > 1 else None
+        breakdown = {key: statistics.median(v) for key, v in sorted(server_t.items()) if v}
+        res = {
+            "config": {"scene": SCENE, "clients": a.clients, "sessions": a.sessions, "workers": a.workers, "queue_size": qsize,
+                       "preset": a.preset, "accuracy_m": a.accuracy_m, "pano_res_deg": a.pano_res_deg,
+                       "db": None if db is None else str(db), "db_build_s": build_s,
+                       "server_args": extra_args,
+                       "query_px": [int(labels.shape[1]), int(labels.shape[0])], "duration_limit_s": a.duration_s,
+                       "max_requests": a.max_requests, "cpu_count": os.cpu_count()},
+            "baseline_localize_direct_s": t_direct,
+            "baseline_direct_requests_per_s": direct_rps,
+            "startup_s": startup_s, "first_answer_s": first_answer_s, "first_request_s": cold_latency_s,
+            "db_cache": db_cache,
+            "requests": n, "ok": ok, "wall_s": wall,
+            "requests_per_s": n / wall if wall > 0 else 0.0,
+            "ok_per_s": ok / wall if wall > 0 else 0.0,
+            "throughput_ratio_direct_over_service": direct_rps / (ok / wall) if ok else float("nan"),
+            "latency_s": {"p50": percentile(lat, 50), "p95": percentile(lat, 95), "p99": percentile(lat, 99),
+                          "mean": statistics.fmean(lat) if lat else float("nan"), "max": max(lat) if lat else float("nan")},
+            "ratio_p50_over_direct": percentile(lat, 50) / t_direct if lat else float("nan"),
+            "session_filtered_error_m": {"p50": percentile(pos_err, 50), "p95": percentile(pos_err, 95)} if pos_err else None,
+            "status_codes": {str(k_): v for k_, v in sorted(codes.items())},
+            "errors": n - ok + transport_errors[0],
+            "error_samples": errors_seen,
+            "transport_errors": transport_errors[0],
+            "server_rss_before_mb": before["rss_mb"], "server_rss_after_mb": after["rss_mb"],
+            "server_rss_growth_mb": after["rss_mb"] - before["rss_mb"], "server_peak_rss_mb": after["peak_rss_mb"],
+            "server_in_flight_after": health["in_flight"],
+            "server_rss_growth_second_half_mb_per_1000": slope,
+            "server_rss_samples": rss_samples,
+            "server_timing_median_s": breakdown,
+            "escalated": escalated[0],
+            "load_average_start": load_start, "load_average_end": load_end,
+        }
+        L = res["latency_s"]
+        what = f"{a.sessions} sessions" if a.sessions else f"{a.clients} clients"
+        print(f"{label}: {n} requests in {wall:.1f} s with {what} / {a.workers} workers, preset {a.preset}"
+              f"{' + DB' if db else ''}: {res['requests_per_s']:.2f} req/s (direct {direct_rps:.2f}, ratio "
+              f"{res['throughput_ratio_direct_over_service']:.2f}); latency p50 {L['p50'] * 1e3:.0f} ms, p95 {L['p95'] * 1e3:.0f} ms, "
+              f"p99 {L['p99'] * 1e3:.0f} ms (p50 / direct = {res['ratio_p50_over_direct']:.2f}); errors {res['errors']} "
+              f"{res['status_codes']}")
+        if res["session_filtered_error_m"]:
+            print(f"filtered position error p50 {res['session_filtered_error_m']['p50']:.2f} m, "
+                  f"p95 {res['session_filtered_error_m']['p95']:.2f} m")
+        print(f"server RSS {before['rss_mb']:.0f} -> {after['rss_mb']:.0f} MB ({res['server_rss_growth_mb']:+.1f} MB over {ok} "
+              f"answers), peak {after['peak_rss_mb']:.0f} MB; second half: "
+              + (f"{slope:+.1f} MB per 1000 answers" + (" (extrapolated)" if ok < 1000 else "") if slope is not None else "n/a"))
+        keys = ["queue_s", "decode_s", "localize_s", "candidates_s", "query_s", "level0_s", "level1_s", "level2_s", "level3_s",
+                "exact_s", "panoramas_s", "refine_s", "total_s"]
+        print("server timing medians (ms): " + ", ".join(f"{key[:-2]} {breakdown[key] * 1e3:.0f}" for key in keys if key in breakdown)
+              + f"; escalated {escalated[0]} of {ok}")
+        print(f"load average (1/5/15 min): start {load_start}, end {load_end}")
+        for e in errors_seen:
+            print("  error:", e)
+        return res
+
+    env = server_env(a.server_env, ap.error)
+    res = run_load(db, env, "disk" if db is not None else "no DB", [])
+    if a.s3:
+        if db is None:
+            ap.error("--s3 needs --db DB (or --make-db DB): the DB on disk that is copied to the local S3 server")
+        res["s3"] = s3_runs(db, env, run_load)
+        r = res["s3"]["warm"]
+        res["ratio_p50_s3_over_disk"] = r["latency_s"]["p50"] / res["latency_s"]["p50"]
+        print(f"s3 / disk: p50 {r['latency_s']['p50'] * 1e3:.0f} / {res['latency_s']['p50'] * 1e3:.0f} ms = "
+              f"{res['ratio_p50_s3_over_disk']:.2f}x (goal <= 1.2x); cold start (first answer after the start): disk "
+              f"{res['first_answer_s']:.1f} s, s3 {r['first_answer_s']:.1f} s (empty --cache-dir), s3 restarted "
+              f"{res['s3']['restart']['first_answer_s']:.1f} s (filled --cache-dir)")
     path = write_json("service_load", res)
-    L = res["latency_s"]
-    what = f"{a.sessions} sessions" if a.sessions else f"{a.clients} clients"
-    print(f"{n} requests in {wall:.1f} s with {what} / {a.workers} workers, preset {a.preset}"
-          f"{' + DB' if db else ''}: {res['requests_per_s']:.2f} req/s (direct {direct_rps:.2f}, ratio "
-          f"{res['throughput_ratio_direct_over_service']:.2f}); latency p50 {L['p50'] * 1e3:.0f} ms, p95 {L['p95'] * 1e3:.0f} ms, "
-          f"p99 {L['p99'] * 1e3:.0f} ms (p50 / direct = {res['ratio_p50_over_direct']:.2f}); errors {res['errors']} "
-          f"{res['status_codes']}")
-    if res["session_filtered_error_m"]:
-        print(f"filtered position error p50 {res['session_filtered_error_m']['p50']:.2f} m, "
-              f"p95 {res['session_filtered_error_m']['p95']:.2f} m")
-    print(f"server RSS {before['rss_mb']:.0f} -> {after['rss_mb']:.0f} MB ({res['server_rss_growth_mb']:+.1f} MB over {ok} "
-          f"answers), peak {after['peak_rss_mb']:.0f} MB; second half: "
-          + (f"{slope:+.1f} MB per 1000 answers" + (" (extrapolated)" if ok < 1000 else "") if slope is not None else "n/a"))
-    keys = ["queue_s", "decode_s", "localize_s", "candidates_s", "query_s", "level0_s", "level1_s", "level2_s", "level3_s",
-            "exact_s", "panoramas_s", "refine_s", "total_s"]
-    print("server timing medians (ms): " + ", ".join(f"{key[:-2]} {breakdown[key] * 1e3:.0f}" for key in keys if key in breakdown)
-          + f"; escalated {escalated[0]} of {ok}")
-    print(f"load average (1/5/15 min): start {load_start}, end {load_end}")
-    for e in errors_seen:
-        print("  error:", e)
     print(f"wrote {path}")
 
 
