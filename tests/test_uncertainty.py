@@ -262,3 +262,157 @@ def test_68_radius_threshold_through_estimate_uncertainty(sigma_m, status):
     assert u.status == status, u.reason
     assert unc.estimate_uncertainty(_gaussian_posterior(sigma_m, spacing_m=0.5), [0.0, 0.0], disagreement=0.0,
                                     ok_max_accuracy_m=None).status == "ok"
+
+
+# ----------------------------------------------------------------------------- pieces the mutation run found loose
+
+
+def test_small_accuracies_and_temperatures_are_valid():
+    assert unc.sigma_from_accuracy(0.5) == pytest.approx(0.5 / unc.R68_PER_SIGMA)
+
+
+def test_covariance_of_two_cells_is_exact():
+    """Half the mass at (0, 0) and half at (2, 0) on a 2 m grid: variance 1 m² in x plus each cell's own
+    spread 2² / 12 on both axes."""
+    pos = np.array([[0.0, 0.0], [2.0, 0.0]])
+    post = unc.posterior([1.0, 1.0], pos, [0.0], temperature=1.0, spacing_m=2.0)
+    np.testing.assert_allclose(post.covariance_m2(), [[1.0 + 4 / 12, 0.0], [0.0, 4 / 12]], atol=1e-12)
+    assert post.map_index() == (0, 0)
+    two = unc.posterior(np.array([[0.1, 0.2], [0.9, 0.3]]), pos, [10.0, 20.0], temperature=1.0)
+    assert two.map_index() == (1, 0) and two.yaw_deg.dtype == np.float64 and two.yaw_step_deg == 10.0
+
+
+def test_extra_log_priors_weight_positions_and_yaws():
+    """log_prior_position / log_prior_rotation multiply the posterior by exp(prior): a Gaussian log prior on
+    position gives the same posterior as prior_xy_m / prior_sigma_m; one on yaw shifts the yaw marginal."""
+    ij, pos = _grid(6)
+    lik = np.exp(-((pos - [2.0, 0.0]) ** 2).sum(axis=1) / 8.0)[:, None].repeat(3, axis=1)
+    yaws = [-10.0, 0.0, 10.0]
+    a = unc.posterior(lik, pos, yaws, temperature=1.0, prior_xy_m=[-2.0, 1.0], prior_sigma_m=3.0)
+    logp = (-0.5 * ((pos - [-2.0, 1.0]) ** 2).sum(axis=1) / 9.0)[:, None]  # (P, 1): any shape with P values
+    b = unc.posterior(lik, pos, yaws, temperature=1.0, log_prior_position=logp)
+    np.testing.assert_allclose(b.weights, a.weights, rtol=1e-12)
+    c = unc.posterior(lik, pos, yaws, temperature=1.0, log_prior_rotation=np.log([[1.0, 2.0, 5.0]]))
+    np.testing.assert_allclose(c.yaw_weights[1], [1 / 8, 2 / 8, 5 / 8], rtol=1e-12)
+
+
+def test_radius_quantile_edges():
+    """One cell's mass spread over 4 x 4 sub-samples (1/16 each): the radius holding exactly 4/16 is the inner
+    ring's (0.125 sqrt 2 m), not the next; mass 1 is the farthest sub-sample; mass > 1 is an error."""
+    ij, pos = _grid(0)
+    one = unc.posterior([1.0], pos, [0.0], temperature=1.0, grid_ij=ij, spacing_m=1.0)
+    assert unc.radius_containing(one, [0.0, 0.0], mass=0.25) == pytest.approx(0.125 * math.sqrt(2))
+    assert unc.radius_containing(one, [0.0, 0.1], mass=1.0) == pytest.approx(math.hypot(0.375, 0.475))
+    with pytest.raises(ValueError, match="mass"):
+        unc.radius_containing(one, [0.0, 0.0], mass=1.5)
+    with pytest.raises(ValueError, match="mass"):
+        unc.radius_containing(one, [0.0, 0.0], mass=0.0)
+
+
+def test_circular_std_edges():
+    assert math.isnan(unc.circular_std_deg([1.0, 2.0], [0.0, 0.0]))  # no mass: undefined, not 0
+    assert unc.circular_std_deg([5.0, 5.0], [0.5, 0.5]) == pytest.approx(0.0, abs=1e-6)
+    # two yaws 20° apart, equal weights: R = cos(10°), sqrt(-2 ln R) = 10.05°
+    assert unc.circular_std_deg([10, 30], [1, 1]) == pytest.approx(math.degrees(math.sqrt(-2 * math.log(math.cos(math.radians(10))))))
+
+
+def test_yaw_accuracy_of_a_single_yaw_is_the_grid_quantisation():
+    ij, pos = _grid(1)
+    lik = np.full((len(pos), 3), 1e-300)
+    lik[len(pos) // 2, 1] = 1.0
+    post = unc.posterior(lik, pos, [0.0, 2.0, 4.0], temperature=1.0, grid_ij=ij)
+    u = unc.estimate_uncertainty(post, [0.0, 0.0], disagreement=0.0)
+    assert u.yaw_accuracy_deg == pytest.approx(2.0 / math.sqrt(12.0), rel=1e-6)
+
+
+def _peaks(cells: dict, n: int = 8):
+    """Position weights on a (2n+1)² grid: ``{(i, j): mass}``, the rest underflowing to exactly 0."""
+    ij, pos = _grid(n)
+    loglik = np.full(len(pos), -1e4)
+    for (i, j), m in cells.items():
+        loglik[np.flatnonzero((ij == [i, j]).all(axis=1))[0]] = math.log(m)
+    return ij, pos, unc.posterior(loglik[:, None], pos, [0.0], temperature=1.0, grid_ij=ij, log_likelihood=True)
+
+
+def test_second_mode_off_the_diagonal_and_its_keys():
+    """First mode at (2, -3), second at (-3, 4) (7 steps away): indices, offset and shares exactly."""
+    ij, pos, post = _peaks({(2, -3): 0.7, (-3, 4): 0.3})
+    sm = unc.second_mode(post)
+    i1 = int(np.flatnonzero((ij == [2, -3]).all(axis=1))[0])
+    i2 = int(np.flatnonzero((ij == [-3, 4]).all(axis=1))[0])
+    assert sm["first"] == {"index": i1, "share": pytest.approx(0.7)}
+    assert sm["index"] == i2 and sm["share"] == pytest.approx(0.3) and sm["offset_m"] == pytest.approx([-5.0, 7.0])
+    u = unc.estimate_uncertainty(post, pos[i1], disagreement=0.0)
+    assert u.map_share == pytest.approx(0.7) and u.second_mode_share == pytest.approx(0.3)
+    # the same without grid indices: the grid is recovered from the positions and the spacing
+    nogrid = unc.posterior(np.log(post.weights), pos, [0.0], temperature=1.0, spacing_m=1.0, log_likelihood=True)
+    assert unc.second_mode(nogrid) == sm
+
+
+def test_a_single_mode_has_no_second_one():
+    """One broad Gaussian (sigma 2.5): its shoulder beyond 3 steps is not a local maximum, and the far cells
+    whose weight underflows to 0 are not modes either."""
+    ij, pos = _grid(10)
+    lik = np.exp(-(pos**2).sum(axis=1) / (2 * 2.5**2))[:, None]
+    sm = unc.second_mode(unc.posterior(lik, pos, [0.0], temperature=4.0, grid_ij=ij))
+    assert sm["share"] == 0.0 and sm["index"] is None and sm["offset_m"] is None
+    u = unc.estimate_uncertainty(unc.posterior(lik, pos, [0.0], temperature=4.0, grid_ij=ij), [0, 0], disagreement=0.0)
+    assert u.second_mode_share == 0.0 and u.second_mode_offset_m is None
+
+
+def test_a_second_mode_at_the_edge_of_the_grid_counts_its_neighbours():
+    """The second mode on the grid's last row: 0.15 there and 0.1 next to it make a share of 0.25 (its 3 x 3
+    neighbourhood, nothing reflected or wrapped around from the other edge) -> low_confidence."""
+    ij, pos, post = _peaks({(0, 0): 0.75, (8, 0): 0.15, (7, 0): 0.10})
+    u = unc.estimate_uncertainty(post, [0.0, 0.0], disagreement=0.0)
+    assert u.second_mode_share == pytest.approx(0.25) and u.second_mode_offset_m == pytest.approx([8.0, 0.0])
+    assert u.status == "low_confidence"
+
+
+def test_estimate_uncertainty_passes_its_thresholds_and_fills_every_field():
+    ij, pos, post = _peaks({(0, 0): 0.6, (5, 0): 0.4})
+    u = unc.estimate_uncertainty(post, [0.0, 0.0], disagreement=0.3, disagreement_threshold=0.35, multimodal_share=0.5,
+                                 ok_max_accuracy_m=None)
+    assert u.status == "ok", u.reason
+    np.testing.assert_allclose(u.mean_position_m, post.mean_m(), atol=1e-12)
+    np.testing.assert_allclose(u.covariance_m2, post.covariance_m2(), atol=1e-12)
+    assert u.temperature == post.temperature == 1.0
+    g = _gaussian_posterior(1.0)
+    half = unc.estimate_uncertainty(g, [0.0, 0.0], mass=0.5)
+    assert half.horizontal_accuracy_m == pytest.approx(math.sqrt(-2 * math.log(0.5)), rel=0.02)
+
+
+def test_reasons_and_json_exactly():
+    assert _status(has_candidates=False) == ("failed", "no candidate positions (inside buildings or off the model)")
+    s, reason = _status(disagreement=0.3, second_mode_share=0.3)
+    assert reason == ("best candidate disagrees with the query on 30% of pixels (> 25%); "
+                      "multi-modal posterior: a second mode holds 30% of the mass (> 20%)")
+    ij, pos, post = _peaks({(0, 0): 0.7, (5, 0): 0.3})
+    u = unc.estimate_uncertainty(post, [0.0, 0.0], disagreement=0.1)
+    js = u.to_json()
+    assert js == {"horizontal_accuracy_m": u.horizontal_accuracy_m, "yaw_accuracy_deg": u.yaw_accuracy_deg,
+                  "posterior": {"mean_position_local_m": u.mean_position_m, "covariance_m2": u.covariance_m2,
+                                "map_share": u.map_share, "second_mode_share": u.second_mode_share,
+                                "second_mode_offset_m": u.second_mode_offset_m, "temperature": u.temperature},
+                  "status": u.status, "reason": u.reason, "disagreement": 0.1}
+
+
+def test_failed_uncertainty():
+    f = unc.failed_uncertainty("no pose", temperature=7.0)
+    assert f.status == "failed" and f.reason == "no pose" and f.temperature == 7.0
+    assert math.isnan(f.horizontal_accuracy_m) and math.isnan(f.yaw_accuracy_deg)
+    assert f.map_share == 0.0 and f.second_mode_share == 0.0 and f.second_mode_offset_m is None
+    assert all(math.isnan(v) for v in f.mean_position_m) and len(f.mean_position_m) == 3
+    assert np.isnan(f.covariance_m2).all() and np.shape(f.covariance_m2) == (2, 2)
+    assert unc.failed_uncertainty("x").temperature == unc.DEFAULT_TEMPERATURE
+
+
+@pytest.mark.parametrize("t,ok", [(0.5, True), (0.0, False), (float("inf"), False)])
+def test_load_temperature_bounds(tmp_path, t, ok):
+    p = tmp_path / "params.json"
+    p.write_text(json.dumps({"posterior_temperature": t}))
+    if ok:
+        assert unc.load_temperature(p) == t
+    else:
+        with pytest.raises(ValueError, match="posterior_temperature must be > 0"):
+            unc.load_temperature(p)
