@@ -102,3 +102,31 @@ def test_candidates_scored_counts_what_was_scored(scene, loc):
         fast.search.stats["exact"]
     assert 0 < doc["candidates_scored"] <= 3 * doc["candidates_evaluated"]
     assert exact.to_json()["candidates_scored"] == exact.candidates_evaluated
+
+
+def test_the_service_flags_a_request_without_camera_intrinsics():
+    """The same label image without camera parameters: the 120° guess is said, and not ``ok``."""
+    from test_service_common import SCENE, geopose_request, query_case
+
+    from semvps.service import schemas as S
+    from semvps.service.engine import Engine
+
+    labels, k, _, latlon, heading = query_case()
+    eng = Engine(SCENE, warm_up=False)
+    eng.start()
+    try:
+        with_cam = S.GeoPoseRequest.model_validate(geopose_request(labels, k, latlon, heading))
+        body = geopose_request(labels, k, latlon, heading)
+        del body["sensorReadings"]["cameraReadings"][0]["params"]
+        without = S.GeoPoseRequest.model_validate(body)
+        pa, pb = eng.prepare(with_cam), eng.prepare(without)
+        try:
+            assert not pa.camera_guessed and pb.camera_guessed
+            ra, rb = eng.localize(pa), eng.localize(pb)
+        finally:
+            eng.release(pa)
+            eng.release(pb)
+        assert ra.status == "ok", ra.reason  # the 120° camera the query was rendered with, stated: trusted
+        assert rb.status == "low_confidence" and "camera guessed" in rb.reason
+    finally:
+        eng.close()

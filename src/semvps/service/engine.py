@@ -125,6 +125,7 @@ class Prepared:
     mem_bytes: int = 0
     producible_classes: tuple[int, ...] | None = None  # the classes the label image's palette can produce
     motion: object | None = None  # the priorPoses' motion.PriorChoice (None without timed priorPoses)
+    camera_guessed: bool = False  # no intrinsics in the request: the paper's 120° assumed (at best low_confidence)
 
 
 def _accuracy(v: float | None) -> float | None:
@@ -342,7 +343,7 @@ class Engine:
             "class_set": cs.name,
             "classes": [{"id": i, "name": n, "color": list(c)} for i, (n, c) in enumerate(zip(cs.names, cs.colors_rgb))],
             "void": VOID,
-            "palettes": ["auto", "ids", "materials", "cityscapes", "ade20k"],
+            "palettes": ["auto", "ids", "materials", "paper", "coarse", "fine", "cityscapes", "ade20k"],
             "presets": self.preset_info(),
             "default_preset": str(self.default_preset),
             "scorers": self.scorers,
@@ -654,7 +655,9 @@ class Engine:
         if min(w, h) < _MIN_SIDE_PX or max(w / h, h / w) > _MAX_ASPECT:
             raise _unprocessable(f"image is {w}x{h}: needs at least {_MIN_SIDE_PX} px a side and an aspect ratio within 1:{_MAX_ASPECT:g}",
                                  "unsupported_size")
+        n_warn = len(warnings)
         k, dist = camera_from_request(cam, w, h, warnings)
+        camera_guessed = any(x.startswith("no camera intrinsics given") for x in warnings[n_warn:])
         photo = req.image_kind == "photo"
         if photo and self.segmenter is None:
             raise _unprocessable("image_kind 'photo' needs a server started with --segmenter MODEL.onnx", "no_segmenter")
@@ -678,7 +681,7 @@ class Engine:
             request_id=rid, labels=np.ascontiguousarray(labels, dtype=np.uint8), intrinsics=k, prior=prior,
             prior_pose=prior_pose, prior_latlon=latlon[:2], prior_source=osrc, config=cfg,
             visualize=bool(req.visualize), warnings=warnings, decode_s=time.perf_counter() - t0, mem_bytes=need,
-            producible_classes=producible, motion=motion,
+            producible_classes=producible, motion=motion, camera_guessed=camera_guessed,
         )
 
     def release(self, prep: Prepared | None) -> None:
@@ -758,7 +761,8 @@ class Engine:
 
         progress(0, 0)
         try:
-            query = Query(prep.labels, prep.intrinsics, producible_classes=prep.producible_classes)
+            query = Query(prep.labels, prep.intrinsics, producible_classes=prep.producible_classes,
+                          camera_guessed=prep.camera_guessed)
             return self.localizer.localize(query, prep.prior, prep.config, progress=progress)
         except (LocalizeError, QueryError, RegionError) as e:
             raise _unprocessable(str(e), "cannot_localize") from None

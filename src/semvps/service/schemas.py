@@ -250,7 +250,7 @@ class GeoPoseRequest(_In):
     preset: Optional[str] = Field(None, max_length=32, description="configuration (auto, tiny, small, ...); see GET /v1/info "
                                                                     "for the allowed ones and the default (auto)")
     scorer: Optional[str] = Field(None, max_length=32, pattern=r"^[a-z][a-z0-9_-]*$", description="matcher, passed through (exact | fast)")
-    palette: Literal["auto", "ids", "materials", "cityscapes", "ade20k"] = "auto"
+    palette: Literal["auto", "ids", "materials", "paper", "coarse", "fine", "cityscapes", "ade20k"] = "auto"
     unknown: Literal["error", "void"] = "error"
     working_width_px: Optional[int] = Field(None, ge=16, le=1000)
     image_kind: Literal["labels", "photo"] = "labels"
