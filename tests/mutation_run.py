@@ -31,8 +31,8 @@ MODULES: dict[str, tuple[str, list[str]]] = {
     "uncertainty": ("src/semvps/uncertainty.py", ["tests/test_uncertainty.py"]),
     "region": ("src/semvps/search/region.py",
                ["tests/test_region.py", "-k", "not compass_free_finds and not inside_a_building"]),
-    "metrics": ("src/semvps/metrics.py", ["tests/test_metrics.py"]),
     "likelihood": ("src/semvps/likelihood.py", ["tests/test_candidates_likelihood.py", "-k", "likelihood"]),
+    "metrics": ("src/semvps/metrics.py", ["tests/test_metrics.py"]),
 }
 
 
@@ -57,7 +57,7 @@ def prepare(name: str) -> Path:
         f"only_mutate = {_toml_list([path])}\n"
         f"pytest_add_cli_args_test_selection = {_toml_list(tests)}\n"
         'pytest_add_cli_args = ["-p", "no:cacheprovider", "-p", "no:randomly", "-q"]\n'
-        "timeout_multiplier = 5.0\n")
+        "timeout_multiplier = 15.0\n")
     return work
 
 
@@ -77,8 +77,9 @@ def run(name: str, max_children: int) -> dict:
     counts: dict[str, int] = {}
     for v in verdicts.values():
         counts[v] = counts.get(v, 0) + 1
+    # "no tests" (no selected test runs the function) counts as a survivor: the ratio is killed / all
     killed = counts.get("killed", 0) + counts.get("timeout", 0)
-    tested = len(verdicts) - counts.get("skipped", 0) - counts.get("no tests", 0)
+    tested = len(verdicts) - counts.get("skipped", 0)
     survivors = sorted(k for k, v in verdicts.items() if v not in ("killed", "timeout"))
     diffs = {}
     for k in survivors:
