@@ -1,0 +1,169 @@
+"""The trust report: accuracy, status and 68 % coverage per scenario and method, on several
+seeds' evaluation runs (``semvps evaluate --seed S --out RUN``), against the goals of the
+"answers you can trust" issue.
+
+    python -m semvps.evaluate.trust_report out/eval-seed0 out/eval-seed1 --out docs/evaluation-trust.md
+
+Every figure is computed from the runs' records (what ``Localizer.localize``, the path of
+``semvps localize``, returned for each query); nothing is typed by hand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..io import atomic_write_text
+from .methods import METHODS
+
+__all__ = ["load_run", "summarize_trust", "trust_markdown", "main"]
+
+SCENARIOS = ("street", "foliage", "alley")
+#: The goals (mean horizontal error, m) per scenario, and the others.
+GOAL_MEAN_M = {"street": 1.0, "foliage": 3.0, "alley": 6.0}
+GOAL_YAW_MEAN_DEG = 1.5
+GOAL_OK_WITHIN_5M = 0.95
+GOAL_OK_MAX_M = 15.0
+GOAL_OK_SHARE = {"street": 0.70, "foliage": 0.70, "alley": 0.50}
+GOAL_COVERAGE = (0.60, 0.76)
+
+
+def load_run(run_dir: str | Path) -> tuple[dict, list[dict]]:
+    """(config.json, records) of one evaluation run folder."""
+    d = Path(run_dir)
+    cfg = json.loads((d / "config.json").read_text())
+    recs = [json.loads(p.read_text()) for p in sorted((d / "records").glob("*.json"))]
+    return cfg, recs
+
+
+def _stats(x) -> dict:
+    x = np.asarray(x, float)
+    if not len(x):
+        return {"n": 0, "mean": None, "median": None, "p95": None, "max": None, "within_5m": None}
+    return {"n": int(len(x)), "mean": float(x.mean()), "median": float(np.median(x)), "p95": float(np.percentile(x, 95)),
+            "max": float(x.max()), "within_5m": float((x <= 5.0).mean())}
+
+
+def _method(recs: list[dict], m: str) -> dict:
+    rs = [r["methods"][m] for r in recs if m in r["methods"]]
+    err = np.array([x["horizontal_error_m"] for x in rs], float)
+    yaw = np.array([abs(x["yaw_error_deg"]) for x in rs], float)
+    out = {"error": _stats(err), "yaw_mean_deg": float(yaw.mean()) if len(yaw) else None,
+           "mean_time_s": float(np.mean([x.get("time_s", 0.0) for x in rs])) if rs else None}
+    if METHODS[m].metrics is None:
+        return out
+    st = [x.get("status", "failed") for x in rs]
+    ok = np.array([s == "ok" for s in st])
+    r68 = np.array([(x.get("uncertainty") or {}).get("horizontal_accuracy_m", np.nan) for x in rs], float)
+    out.update({
+        "ok_share": float(ok.mean()) if len(ok) else None,
+        "ok_error": _stats(err[ok]),
+        "status": {s: int(sum(v == s for v in st)) for s in ("ok", "low_confidence", "failed")},
+        "coverage_68": float(np.mean([bool(x.get("inside_68")) for x in rs])) if rs else None,
+        "median_radius_68_m": float(np.nanmedian(r68)) if np.isfinite(r68).any() else None,
+    })
+    return out
+
+
+def summarize_trust(runs: list[tuple[dict, list[dict]]]) -> dict:
+    """Per seed, per scenario, per method."""
+    out = {}
+    for cfg, recs in runs:
+        seed = int(cfg.get("seed", 0))
+        methods = [m for m in METHODS if any(m in r["methods"] for r in recs)]
+        per = {}
+        for sc in SCENARIOS:
+            rs = [r for r in recs if r["scenario"] == sc]
+            if rs:
+                per[sc] = {"n": len(rs), "methods": {m: _method(rs, m) for m in methods}}
+        out[seed] = {"config": {k: cfg.get(k) for k in ("preset", "noise", "n_queries", "temperature", "search")},
+                     "methods": methods, "scenarios": per}
+    return out
+
+
+def _f(v, nd=2, pct=False) -> str:
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return "–"
+    return f"{100 * v:.0f} %" if pct else f"{v:.{nd}f}"
+
+
+def _goal_lines(seed: int, s: dict) -> list[str]:
+    out = []
+    sc = s["scenarios"]
+    yaws = []
+    for name, g in sc.items():
+        c = g["methods"].get("combined")
+        if not c:
+            continue
+        prior = g["methods"].get("gnss", {}).get("error", {}).get("mean")
+        mean = c["error"]["mean"]
+        yaws.append((c["yaw_mean_deg"], g["n"]))
+        met = "met" if mean is not None and mean <= GOAL_MEAN_M[name] else "**missed**"
+        two_x = prior is not None and mean is not None and mean * 2 <= prior
+        out.append(f"- seed {seed}, {name}: mean {_f(mean)} m (goal ≤ {GOAL_MEAN_M[name]:g} m: {met}); GNSS prior {_f(prior)} m "
+                   f"({'at least 2x better: met' if two_x else '**not 2x better than the prior**'}).")
+        oe = c["ok_error"]
+        w5, mx, share = oe["within_5m"], oe["max"], c["ok_share"]
+        trust = (w5 is None or w5 >= GOAL_OK_WITHIN_5M) and (mx is None or mx <= GOAL_OK_MAX_M)
+        cov = c["coverage_68"]
+        cov_met = cov is not None and GOAL_COVERAGE[0] <= cov <= GOAL_COVERAGE[1]
+        out.append(f"  - `ok` {_f(share, pct=True)} of the queries (goal ≥ {GOAL_OK_SHARE[name]:.0%}: "
+                   f"{'met' if share is not None and share >= GOAL_OK_SHARE[name] else '**missed**'}); of the `ok` answers "
+                   f"{_f(w5, pct=True)} within 5 m, the largest {_f(mx)} m (goal ≥ 95 % and none beyond 15 m: "
+                   f"{'met' if trust else '**missed**'}); 68 % radius coverage {_f(cov, pct=True)} "
+                   f"(goal 60-76 %: {'met' if cov_met else '**missed**'}).")
+    if yaws:
+        ym = sum(y * n for y, n in yaws) / sum(n for _, n in yaws)
+        out.append(f"- seed {seed}, yaw: mean |error| {_f(ym, 1)}° over all queries (goal ≤ {GOAL_YAW_MEAN_DEG:g}°: "
+                   f"{'met' if ym <= GOAL_YAW_MEAN_DEG else '**missed**'}).")
+    return out
+
+
+def trust_markdown(summary: dict, command: str = "") -> str:
+    lines = ["# Evaluation: answers you can trust (two seeds)", "",
+             "Generated by `python -m semvps.evaluate.trust_report` from `semvps evaluate` runs; do not edit by hand.", ""]
+    if command:
+        lines += [f"Runs: {command}", ""]
+    lines += ["Every method is `semvps.Localizer.localize` (the path of `semvps localize`) on the same queries of "
+              "`docs/evaluation.md`'s set-up (the synthetic scenes' *reality* matched against their *model*, GNSS and "
+              "compass errors not clipped to the search, honest stated accuracies). `combined` is the default `auto` "
+              "configuration (the posterior's maximum over refined basins); `paper-likelihood` the same with the paper's "
+              "pick (the likelihood's argmax, eq. 21); `paper-imu` the paper's fixed 40 m / ±30° space; `optimistic` "
+              "`auto` with a prior that states half its true errors; `gnss` the prior itself.", "", "## Goals", ""]
+    for seed, s in summary.items():
+        lines += _goal_lines(seed, s)
+    lines += [""]
+    for seed, s in summary.items():
+        lines += [f"## Seed {seed}", "", "| scenario | method | n | mean (m) | median (m) | p95 (m) | ≤ 5 m | yaw mean (°) | `ok` | "
+                  "`ok`: mean (m) | `ok`: p95 (m) | `ok`: max (m) | `ok` within 5 m | 68 % coverage | median 68 % radius (m) | "
+                  "time (s) |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for sc, g in s["scenarios"].items():
+            for m in s["methods"]:
+                c = g["methods"][m]
+                e = c["error"]
+                oe = c.get("ok_error") or {}
+                lines.append(f"| {sc} | {METHODS[m].label} | {e['n']} | {_f(e['mean'])} | {_f(e['median'])} | {_f(e['p95'])} | "
+                             f"{_f(e['within_5m'], pct=True)} | {_f(c['yaw_mean_deg'], 1)} | {_f(c.get('ok_share'), pct=True)} | "
+                             f"{_f(oe.get('mean'))} | {_f(oe.get('p95'))} | {_f(oe.get('max'))} | {_f(oe.get('within_5m'), pct=True)} | "
+                             f"{_f(c.get('coverage_68'), pct=True)} | {_f(c.get('median_radius_68_m'), 1)} | {_f(c['mean_time_s'], 1)} |")
+        lines.append("")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m semvps.evaluate.trust_report", description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", help="evaluation run folders (semvps evaluate --out)")
+    ap.add_argument("--out", required=True, help="Markdown file to write")
+    a = ap.parse_args(argv)
+    runs = [load_run(r) for r in a.runs]
+    text = trust_markdown(summarize_trust(runs), command=", ".join(f"`{Path(r).name}`" for r in a.runs))
+    atomic_write_text(Path(a.out), text)
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
