@@ -31,7 +31,8 @@ MODULES: dict[str, tuple[str, list[str]]] = {
     "uncertainty": ("src/semvps/uncertainty.py", ["tests/test_uncertainty.py"]),
     "region": ("src/semvps/search/region.py",
                ["tests/test_region.py", "-k", "not compass_free_finds and not inside_a_building"]),
-    "likelihood": ("src/semvps/likelihood.py", ["tests/test_candidates_likelihood.py", "-k", "likelihood"]),
+    "likelihood": ("src/semvps/likelihood.py",
+                   ["tests/test_likelihood_params.py", "tests/test_candidates_likelihood.py", "-k", "likelihood"]),
     "metrics": ("src/semvps/metrics.py", ["tests/test_metrics.py"]),
 }
 
