@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean chromium serve bench-service mutation
+.PHONY: demo test lint bench clean chromium redis serve bench-service mutation
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "error: $(PYTHON) not found (set PYTHON=...)"; exit 2; }
@@ -30,6 +30,9 @@ clean:
 
 chromium:  ## Debian's Chromium for tests/test_service_browser.py (never a browser download)
 	@command -v chromium >/dev/null 2>&1 || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; }
+
+redis:  ## Debian's redis-server for tests/test_service_redis_sessions.py (serve --session-store redis://)
+	@command -v redis-server >/dev/null 2>&1 || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq redis-server; }
 
 serve: $(STAMP)
 	$(BIN)/semvps serve --model synthetic:street:2

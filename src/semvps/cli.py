@@ -729,6 +729,8 @@ def serve(
     server_memory_mb: Optional[float] = typer.Option(None, help="server-wide memory budget (default 768)"),
     max_sessions: int = typer.Option(64, help="tracking sessions open at once"),
     session_ttl_s: float = typer.Option(300.0, help="a session expires this long after its last frame"),
+    session_store: Optional[str] = typer.Option(
+        None, help="redis://HOST:PORT/DB: keep the sessions in Redis, shared by every replica started on it (default: in this process)"),
     crs: Optional[str] = typer.Option(None, help="CRS where the model file has none, e.g. EPSG:2326"),
     terrain: Optional[Path] = typer.Option(None, help=_TERRAIN_HELP),
     api_key: Optional[str] = typer.Option(
@@ -793,6 +795,7 @@ def serve(
                           request_memory_bytes=None if request_memory_mb is None else int(request_memory_mb * mb),
                           server_memory_bytes=None if server_memory_mb is None else int(server_memory_mb * mb),
                           working_width_px=working_width_px, max_sessions=max_sessions, session_ttl_s=session_ttl_s,
+                          session_store=session_store,
                           learn_out=learn_out if learn else None, warm_up=warm_up, learn_keep=learn_keep,
                           learn_admin_keys=learn_admin_keys, learn_write_interval_s=learn_write_interval_s,
                           max_client_connections=max_client_connections, max_client_requests=max_client_requests)

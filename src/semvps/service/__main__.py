@@ -38,6 +38,7 @@ def main(argv=None) -> int:
     ap.add_argument("--working-width-px", type=int, default=250)
     ap.add_argument("--max-sessions", type=int, default=64)
     ap.add_argument("--session-ttl-s", type=float, default=300.0)
+    ap.add_argument("--session-store", default=None, help="redis://HOST:PORT/DB: sessions in Redis, shared by replicas")
     ap.add_argument("--api-key", default=os.environ.get("SEMVPS_API_KEY"))
     ap.add_argument("--log-level", default="info")
     ap.add_argument("--learn", action="store_true", help="learn surface changes from the traffic (needs --learn-out)")
@@ -66,6 +67,7 @@ def main(argv=None) -> int:
                      request_memory_bytes=None if a.request_memory_mb is None else int(a.request_memory_mb * 2**20),
                      server_memory_bytes=None if a.server_memory_mb is None else int(a.server_memory_mb * 2**20),
                      working_width_px=a.working_width_px, max_sessions=a.max_sessions, session_ttl_s=a.session_ttl_s,
+                     session_store=a.session_store,
                      learn_out=a.learn_out if a.learn else None, warm_up=not a.no_warm_up, learn_keep=a.learn_keep,
                      learn_admin_keys=a.learn_admin_keys, learn_write_interval_s=a.learn_write_interval_s,
                      max_client_connections=a.max_client_connections, max_client_requests=a.max_client_requests)

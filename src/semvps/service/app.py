@@ -62,7 +62,8 @@ from . import schemas as S
 from .engine import Cancelled, Engine, ServiceError
 from .pool import Pool as _Pool
 from .pool import HEAVY_ACCURACY_M, heavy_reason
-from .sessions import SessionError, SessionStore, client_id
+from .session_store import make_session_store
+from .sessions import SessionError, client_id
 
 log = logging.getLogger("semvps.service")
 
@@ -305,6 +306,7 @@ def create_app(
     max_sessions: int = 64,
     max_sessions_per_key: int = 16,
     session_ttl_s: float = 300.0,
+    session_store: str | None = None,
     server_limits: dict | None = None,
     learn_out: str | Path | None = None,
     learn_queue_size: int = learning.DEFAULT_QUEUE_SIZE,
@@ -319,6 +321,8 @@ def create_app(
 
     ``host`` is where the server will listen: anything but loopback needs ``api_key``.
     ``terrain``: a GeoTIFF DTM as the model's ground (:func:`semvps.api.load_scene`).
+    ``session_store``: None (sessions in this process) or ``redis://HOST:PORT/DB``: sessions in Redis,
+    shared by every replica started on it (:mod:`semvps.service.session_store`).
     ``db_cache_dir``: with ``db``, a bounded disk copy of the objects the DB reader fetched
     (``PanoramaDB.open(cache_dir=)``; a restarted server reads them from disk, not from the store).
     ``queue_size`` (default ``2 * workers``) bounds the requests waiting for a worker.
@@ -352,7 +356,7 @@ def create_app(
         default_preset=default_preset, results_capacity=results_capacity, request_budget=request_memory_bytes,
         server_budget=server_memory_bytes, warm_up=warm_up, terrain=terrain,
     )
-    sessions = SessionStore(max_sessions=max_sessions, max_per_key=max_sessions_per_key, ttl_s=session_ttl_s)
+    sessions = make_session_store(session_store, max_sessions=max_sessions, max_per_key=max_sessions_per_key, ttl_s=session_ttl_s)
     admin = api_keys(learn_admin_keys)
     if set(admin) - set(keys):
         raise ValueError("--learn-admin-keys must be among the server's API keys (--api-key)")
