@@ -80,3 +80,19 @@ def test_single_metric_params_give_that_metrics_cdf(metric, col):
         pytest.approx([1.0, 1.0, 1.0], abs=0.0)
     with pytest.raises(ValueError, match="unknown metric"):
         lk.single_metric_params(lk.PAPER_TABLE_I, "iou")
+
+
+def test_a_shipped_file_is_loaded_once_and_a_missing_one_falls_back(tmp_path, monkeypatch):
+    """The per-set rule on a data folder of our own (the cache emptied: a warm one would hide the loading)."""
+    f = tmp_path / "likelihood_mine.json"
+    d = {"dice": {"mean": 0.7, "std": 0.1}, "jaccard": {"mean": 0.6, "std": 0.2}, "bf": {"mean": 0.5, "std": 0.3},
+         "source": "semvps calibrate"}
+    f.write_text(json.dumps(d))
+    monkeypatch.setattr(lk, "_DATA", tmp_path)
+    monkeypatch.setattr(lk, "_PER_SET", {})
+    p = lk.params_for_class_set("mine")
+    assert p == lk.LikelihoodParams.from_dict(d) and p.source == "semvps calibrate"
+    f.unlink()
+    assert lk.params_for_class_set("mine") is p  # loaded once
+    assert lk.params_for_class_set("other") is lk.PAPER_TABLE_I
+    assert lk.LikelihoodParams.from_dict({k: v for k, v in d.items() if k != "source"}).source == "file"
