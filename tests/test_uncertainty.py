@@ -416,3 +416,33 @@ def test_load_temperature_bounds(tmp_path, t, ok):
     else:
         with pytest.raises(ValueError, match="posterior_temperature must be > 0"):
             unc.load_temperature(p)
+
+
+def test_posterior_from_search_is_the_posterior_of_its_candidates():
+    """A search result over a 9 x 9 grid (2 m) and 3 yaws holding an analytic likelihood: its posterior is the
+    one built from the same arrays, with the GNSS prior's sigma from the stated 68 % accuracy."""
+    from semvps.frames import Pose
+    from semvps.search.candidates import CandidateSet
+    from semvps.search.exact import SearchResult
+
+    ij, _ = _grid(4)
+    pos = np.column_stack([ij * 2.0 + [10.0, -4.0], np.full(len(ij), 1.5)])
+    yaws = np.array([-20.0, -10.0, 0.0])
+    c = CandidateSet(pos, ij, yaws, np.array([0.0]), np.array([0.0]), 2.0, 0)
+    lik = np.exp(-((pos[:, :2] - [12.0, -4.0]) ** 2).sum(axis=1) / 8.0)[:, None] * np.array([0.2, 1.0, 0.5])
+    res = SearchResult(c, np.zeros((*lik.shape, 3)), lik, int(np.argmax(lik.max(axis=1))), 1)
+    prior = Pose((8.0, -2.0, 1.5), -10.0)
+    got = unc.posterior_from_search(res, temperature=3.0, prior=prior, prior_accuracy_m=4.0)
+    ref = unc.posterior(lik, pos, yaws, temperature=3.0, prior_xy_m=[8.0, -2.0], prior_sigma_m=4.0 / unc.R68_PER_SIGMA,
+                        grid_ij=ij, spacing_m=2.0, yaw_step_deg=10.0)
+    np.testing.assert_allclose(got.weights, ref.weights, rtol=1e-12)
+    assert (got.spacing_m, got.yaw_step_deg, got.temperature) == (2.0, 10.0, 3.0)
+    np.testing.assert_array_equal(got.grid_ij, ij)
+    flat = unc.posterior_from_search(res, temperature=3.0)  # no prior: the likelihood alone
+    np.testing.assert_allclose(flat.weights, unc.posterior(lik, pos, yaws, temperature=3.0).weights, rtol=1e-12)
+    assert unc.posterior_from_search(res, prior=prior).temperature == unc.DEFAULT_TEMPERATURE
+    np.testing.assert_allclose(unc.posterior_from_search(res, prior=prior).weights,  # an accuracy is needed for the prior
+                               unc.posterior(lik, pos, yaws).weights, rtol=1e-12)
+    one_yaw = SearchResult(CandidateSet(pos, ij, yaws[:1], np.array([0.0]), np.array([0.0]), 2.0, 0), np.zeros((len(pos), 1, 3)),
+                           lik[:, :1], 0, 0)
+    assert unc.posterior_from_search(one_yaw).yaw_step_deg == 0.0
