@@ -36,6 +36,11 @@ def update_model_command(
     terrain: Optional[Path] = typer.Option(
         None, "--terrain", help="GeoTIFF DTM (any CRS) as the model's ground, instead of the TIN guessed from the building bases",
     ),
+    cell_edge_m: Optional[float] = typer.Option(
+        None, "--cell-edge-m", help="decide per cell: split the walls into cells of at most this edge (1.5 is a good value) "
+        "and repaint connected regions of cells (partial facade changes; OBJ output)",
+    ),
+    min_change_m2: float = typer.Option(1.0, "--min-change-m2", help="with --cell-edge-m: smallest region of cells that changes (m²)"),
 ) -> None:
     """Update a city model's surface labels from localized, segmented photos (issue 15)."""
     from ..api import Localizer, load_scene
@@ -52,10 +57,17 @@ def update_model_command(
         src = Path(model) if not model.startswith("synthetic:") else None
         if kind == ".json" and (src is None or not is_cityjson(src)):
             raise SemvpsError(f"--out {str(out)!r}: CityJSON output needs a CityJSON --model; write .obj instead")
+        if cell_edge_m is not None:
+            if not (cell_edge_m > 0):
+                raise SemvpsError(f"--cell-edge-m {cell_edge_m}: must be > 0 (metres)")
+            if kind == ".json":
+                raise SemvpsError("--cell-edge-m splits faces into cells: write .obj (CityJSON output keeps the input's surfaces)")
+        if not (min_change_m2 >= 0):
+            raise SemvpsError(f"--min-change-m2 {min_change_m2}: must be >= 0")
         table = read_frames(frames)
         scene = load_scene(model, crs, terrain=terrain)
         with Localizer(scene) as loc:
-            res = update_model(loc, table, camera, palette=palette,
+            res = update_model(loc, table, camera, palette=palette, cell_edge_m=cell_edge_m, min_change_m2=min_change_m2,
                                progress=lambda i, n: typer.echo(f"frame {i}/{n}", err=True) if i < n else None)
         outputs = {}
         if res.n_used:

@@ -150,16 +150,21 @@ def posterior(ev: Evidence, rule: DecisionRule = DecisionRule(), ids: np.ndarray
     return alpha + votes, votes, agree
 
 
-def decide(ev: Evidence, rule: DecisionRule = DecisionRule()) -> list[Change]:
+def decide(ev: Evidence, rule: DecisionRule = DecisionRule(), ids: np.ndarray | None = None) -> list[Change]:
     """The faces whose label changes under ``rule``, each with its evidence.
 
     With ``rule.pool_surfaces`` the rule runs per surface (:func:`surface_groups`: the votes
     of all its faces pooled per view) and a face of a changed surface keeps its label when
-    its own votes favour the old class over the new one (partial changes stay partial)."""
+    its own votes favour the old class over the new one (partial changes stay partial).
+    ``ids`` ((F,) group per face, one current class within a group) replaces the grouping
+    (the regions of :func:`semvps.update.split.decide_regions`)."""
     sc = ev.scene
     names = sc.class_set.names
     C, F = ev.n_classes, sc.n_faces
-    ids = surface_groups(sc) if rule.pool_surfaces else np.arange(F)
+    if ids is not None:
+        ids = np.asarray(ids, dtype=np.int64).reshape(F)
+    else:
+        ids = surface_groups(sc) if rule.pool_surfaces else np.arange(F)
     G = int(ids.max()) + 1 if F else 0
     alpha, votes, agree = posterior(ev, rule, ids)
     total = alpha.sum(1)

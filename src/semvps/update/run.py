@@ -26,6 +26,7 @@ from .accumulate import EvidenceAccumulator
 from .decide import Change, DecisionRule
 from .evidence import Evidence, EvidenceParams
 from .frames import Frame
+from .split import CELL_EVIDENCE_WIDTH_PX, DEFAULT_MIN_CHANGE_M2, decide_regions, refined_scene, split_faces, wall_faces
 from .write import annotate_triangles, updated_scene
 
 __all__ = ["UpdateResult", "update_model"]
@@ -43,6 +44,8 @@ class UpdateResult:
     config: str
     timing_s: dict = field(default_factory=dict)
     outputs: dict = field(default_factory=dict)
+    cells: Scene | None = None  # with cell_edge_m: the split scene the evidence and the changes' face ids refer to
+    parent: np.ndarray | None = None  # (cells,) the original face of each cell
 
     @property
     def n_used(self) -> int:
@@ -64,7 +67,11 @@ class UpdateResult:
             "localization_config": self.config,
             "summary": {"frames": len(self.frames), "frames_used": self.n_used, "frames_skipped": len(self.frames) - self.n_used,
                         "faces": self.original.n_faces, "faces_seen": int(len(seen)), "faces_changed": len(self.changes),
-                        "objects_changed": len({c.object for c in self.changes}), "changes_by_class": by_pair},
+                        "objects_changed": len({c.object for c in self.changes}), "changes_by_class": by_pair,
+                        **({} if self.cells is None else {
+                            "cells": int(self.cells.n_faces), "cells_changed": len(self.changes),
+                            "faces_with_changed_cells": int(len({int(self.parent[c.face]) for c in self.changes})),
+                            "area_changed_m2": round(float(self.cells.face_areas_m2()[[c.face for c in self.changes]].sum()), 3)})},
             "changes": [c.to_json() for c in self.changes],
             "frames": self.frames,
             "outputs": self.outputs,
@@ -94,8 +101,16 @@ def _query(frame: Frame, camera, palette: str, class_set):
 
 def update_model(localizer, frames: Iterable[Frame], camera: str | Intrinsics | None = None, *, palette: str = "auto",
                  config=None, params: EvidenceParams = EvidenceParams(), rule: DecisionRule = DecisionRule(),
-                 progress: Callable[[int, int], None] | None = None) -> UpdateResult:
+                 progress: Callable[[int, int], None] | None = None, cell_edge_m: float | None = None,
+                 min_change_m2: float = DEFAULT_MIN_CHANGE_M2) -> UpdateResult:
     """Localize each frame on ``localizer``'s scene, accumulate its evidence, decide the changes.
+
+    ``cell_edge_m`` (None: per face or surface, ``rule``'s pooling): split every wall into cells
+    of at most that edge (:mod:`.split`), cast the evidence onto the cells and decide per
+    cell; connected regions of changed cells under ``min_change_m2`` are dropped; the updated
+    scene keeps every face without a changed cell and replaces the others by their cells, and
+    the changes' ``face`` ids are cells of ``result.cells`` (``result.parent`` maps them).
+    The evidence image is then at least ``CELL_EVIDENCE_WIDTH_PX`` (640) wide: a cell needs pixels.
 
     ``config``: the localization configuration (a :class:`semvps.api.Config` or its name;
     None = the default ``auto``).  Raises :class:`SemvpsError` for an empty frame list.
@@ -107,7 +122,17 @@ def update_model(localizer, frames: Iterable[Frame], camera: str | Intrinsics | 
         raise SemvpsError("no frames to update the model from (the frame table is empty)")
     cfg = get_config(config)
     scene = localizer.scene
-    acc = EvidenceAccumulator(localizer, params, rule, max_records=None, max_view_ids=None, keep_views=True)
+    cells = parent = cell_caster = None
+    if cell_edge_m is not None:
+        from dataclasses import replace
+
+        from ..render import RayCaster
+
+        cells, parent = split_faces(scene, float(cell_edge_m), wall_faces(scene))
+        cell_caster = RayCaster(cells)
+        rule = replace(rule, pool_surfaces=False)
+        params = replace(params, width_px=max(params.width_px, CELL_EVIDENCE_WIDTH_PX))
+    acc = EvidenceAccumulator(cell_caster or localizer, params, rule, max_records=None, max_view_ids=None, keep_views=True)
     t0 = time.perf_counter()
     t_loc = 0.0
     for i, fr in enumerate(frames):
@@ -134,9 +159,15 @@ def update_model(localizer, frames: Iterable[Frame], camera: str | Intrinsics | 
     if progress:
         progress(len(frames), len(frames))
     tc = time.perf_counter()
-    changes = annotate_triangles(scene, acc.changes())
+    if cells is None:
+        changes = annotate_triangles(scene, acc.changes())
+        updated = updated_scene(scene, changes)
+    else:
+        cell_caster.close()
+        changes = annotate_triangles(cells, decide_regions(acc.evidence, rule, min_change_m2))
+        updated, _ = refined_scene(scene, cells, parent, changes)
     t_dec = time.perf_counter() - tc
     t_ev = acc.evidence_s
-    return UpdateResult(updated_scene(scene, changes), scene, changes, acc.records(), acc.evidence, rule, params, cfg.name,
+    return UpdateResult(updated, scene, changes, acc.records(), acc.evidence, rule, params, cfg.name,
                         {"localize_s": round(t_loc, 3), "evidence_s": round(t_ev, 3), "decide_s": round(t_dec, 3),
-                         "total_s": round(time.perf_counter() - t0, 3)})
+                         "total_s": round(time.perf_counter() - t0, 3)}, cells=cells, parent=parent)
