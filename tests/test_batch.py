@@ -167,3 +167,10 @@ def test_cli_bad_rows_are_reported_in_their_place_and_the_rest_runs(site, cluste
     r = CliRunner().invoke(app, ["localize-batch", "--model", str(site["obj"]), "--crs", CRS, "--frames", str(csv), "--camera",
                                  "fov_deg=500", "--out", str(tmp_path / "x.jsonl")])
     assert r.exit_code == 2 and "error:" in r.output and "Traceback" not in r.output
+    # a model the workers cannot open stops the batch with one line (before any row runs)
+    junk = tmp_path / "junk.obj"
+    junk.write_text("this is not a mesh\n")
+    r = CliRunner().invoke(app, ["localize-batch", "--model", str(junk), "--crs", CRS, "--frames", str(csv), "--camera", CAM_SPEC,
+                                 "--scheduler", cluster.scheduler_address, "--out", str(tmp_path / "y.jsonl")])
+    assert r.exit_code == 2 and f"model {junk}" in r.output and "Traceback" not in r.output, r.output
+    assert (tmp_path / "y.jsonl").read_text().count("\n") == 1  # the unreadable row only: nothing was localized
