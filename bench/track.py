@@ -1,6 +1,6 @@
 """Sequences benchmark (issue 14): single-frame vs online vs smoothed on synthetic walks.
 
-    .venv/bin/python bench/track.py --cases street,alley,burst --frames 15 --json out/bench_track.json
+    .venv/bin/python bench/track.py --cases street,alley,burst,street_drive,alley_drive --seed 0 --json out/bench_track.json
 
 Rules: fixed seeds; per-frame cost is the median over the sequence, single-frame and
 sequence measured in the same run on the same machine; versions and machine in the JSON.
@@ -22,21 +22,17 @@ import semvps
 from semvps.citymodel import synthetic
 from semvps.demo import dynamic_as_void
 from semvps.render import RayCaster
-from semvps.track.sequences import NARROW_CAMERA, SequenceSpec, evaluate_sequence, make_sequence
+from semvps.evaluate.sequences import SEQUENCE_CASES
+from semvps.track.sequences import NARROW_CAMERA, evaluate_sequence, make_sequence
 
-CASES = {
-    # a narrow forward camera in a straight street, frames ~5 m apart (the issue's along-track goal)
-    "street": ("street", SequenceSpec(scenario="street", n_frames=15, spacing_m=5.0, dt_s=3.0)),
-    "alley": ("alley", SequenceSpec(scenario="alley", n_frames=15, spacing_m=3.0, dt_s=2.0, street_index=8,
-                                    lateral_offset_m=0.0, start_m=-40.0, gnss_bias_sigma_m=15.0)),
-    # a burst at one spot: the user turns around, 30° per photo
-    "burst": ("street", SequenceSpec(scenario="street", n_frames=12, burst=True, dt_s=1.0, burst_yaw_step_deg=30.0)),
-}
+#: the sequence study's cases (semvps.evaluate.sequences.SEQUENCE_CASES): street, alley, burst and the
+#: forward-camera vehicle drives street_drive, alley_drive (issue 23)
+CASES = {name: (scen, spec) for name, (scen, spec, _) in SEQUENCE_CASES.items()}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--cases", default="street,alley,burst")
+    ap.add_argument("--cases", default=",".join(CASES))
     ap.add_argument("--frames", type=int, default=0, help="override the number of frames (0: the case's)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default="out/bench_track.json")

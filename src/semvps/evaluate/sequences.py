@@ -27,6 +27,15 @@ SEQUENCE_CASES: dict[str, tuple[str, SequenceSpec, str]] = {
               "narrow camera, repetitive alley facades, frames 3 m apart, GNSS bias σ 15 m"),
     "burst": ("street", SequenceSpec(scenario="street", n_frames=12, burst=True, dt_s=1.0, burst_yaw_step_deg=30.0),
               "a photo burst at one spot: the user turns around, 30° per photo"),
+    # issue 23: a forward-facing vehicle camera on a straight street gives little along-street
+    # information per frame; the odometry must carry it
+    "street_drive": ("street", SequenceSpec(scenario="street", n_frames=12, spacing_m=10.0, dt_s=1.0, lateral_offset_m=-3.0,
+                                            heading_jitter_deg=1.0, motion_mode="vehicle"),
+                     "vehicle drive, narrow forward camera, straight street, frames 10 m apart (1 s), odometry"),
+    "alley_drive": ("alley", SequenceSpec(scenario="alley", n_frames=10, spacing_m=10.0, dt_s=1.5, street_index=8,
+                                          lateral_offset_m=0.0, start_m=-50.0, heading_jitter_deg=1.0,
+                                          gnss_bias_sigma_m=15.0, motion_mode="vehicle"),
+                    "vehicle drive, narrow forward camera, alley, frames 10 m apart, odometry, GNSS bias σ 15 m"),
 }
 
 

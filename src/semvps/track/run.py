@@ -24,12 +24,14 @@ from ..frames import Pose, wrap_deg
 from ..localize import LocalizeError
 from ..query import Query
 from ..search.candidates import SearchPreset
-from ..uncertainty import sigma_from_accuracy
+from ..uncertainty import sigma_from_accuracy, status_rule
 from .filter import FrameObservation, estimate_from, forward_backward, forward_step, predict_moments
 from .frames import Frame, FramesError, read_frames
+from .fuse import COVARIANCE_SCALE, FUSE_TEMPERATURE, GATE_CHI2, WINDOW_M, Measurement, fit_odometry, kalman_chain, \
+    motion_noise, radius68_m, vision_measurement
 from .motion import MotionParams, Step, step_between, velocity_from, velocity_point, yaw_offset_from_pairs
 
-__all__ = ["TrackOptions", "FrameOutput", "TrackResult", "track"]
+__all__ = ["TrackOptions", "FrameOutput", "TrackResult", "track", "observe", "finish"]
 
 #: Positions whose best observation log-weight is more than this below the frame's best are
 #: dropped from the filter's state (e^-30: no motion model brings them back), at most
@@ -68,6 +70,11 @@ class TrackOptions:
     #: stated 68 % vertical accuracy of the frames' altitudes (their U / h cells; m): the cameras
     #: of a frame with an altitude stand at it (None: at the ground + the config's camera height)
     altitude_accuracy_m: float | None = None
+    #: the continuous fusion of the frames' sub-grid answers on top of the grid filter (track.fuse)
+    fuse: bool = True
+    fused_scale_sigma: float = 0.01  # residual odometry scale error per step after the fit (along the step)
+    fused_heading_sigma_deg: float = 1.0  # per-step heading noise of the odometry (across the step)
+    covariance_scale: float = COVARIANCE_SCALE  # the fused covariance's calibration (fuse.COVARIANCE_SCALE)
 
 
 @dataclass
@@ -141,12 +148,14 @@ def _observation(f: Frame, res, gnss_xy, gnss_sigma_m: float | None, temperature
     keep = best >= best.max() - PRUNE_LOG
     if keep.sum() > PRUNE_MAX_POSITIONS:
         keep = best >= np.sort(best)[-PRUNE_MAX_POSITIONS]
+    lv = np.where(np.isfinite(ll), np.log(np.clip(lik, 1e-300, None)), -700.0 / max(temperature, 1e-9))
     return FrameObservation(f.index, pos[keep], rots[:, 0].astype(float), ll[keep], float(c.spacing_m), step,
-                            None if gij is None else np.asarray(gij)[keep])
+                            None if gij is None else np.asarray(gij)[keep], {"loglik_vision": lv[keep]})
 
 
-def _est_dict(w, o: FrameObservation, temperature: float, refined=None) -> dict:
-    xyz, yaw, unc = estimate_from(w, o, temperature=temperature)
+def _est_dict(w, o: FrameObservation, temperature: float, refined=None, ok_max_accuracy_m: float = 5.0) -> dict:
+    dis = o.extras.get("disagreement")
+    xyz, yaw, unc = estimate_from(w, o, temperature=temperature, disagreement=dis, ok_max_accuracy_m=ok_max_accuracy_m)
     snapped = False
     if refined is not None and refined.grid_pose is not None and refined.grid_pose != refined.pose:
         rp = np.asarray(refined.pose.position_m, float)
@@ -154,7 +163,7 @@ def _est_dict(w, o: FrameObservation, temperature: float, refined=None) -> dict:
             xyz, yaw, snapped = rp, float(refined.pose.yaw_deg), True
     return {"position_local_m": [float(v) for v in xyz], "yaw_deg": float(yaw), "refined": snapped,
             "horizontal_accuracy_m": float(unc.horizontal_accuracy_m), "yaw_accuracy_deg": float(unc.yaw_accuracy_deg),
-            "status": unc.status, "reason": unc.reason}
+            "status": unc.status, "reason": unc.reason, "second_mode_share": float(unc.second_mode_share)}
 
 
 def track(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: str | Intrinsics | None = None, *,
@@ -164,6 +173,16 @@ def track(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: st
     """Localize a sequence.  ``frames``: rows of :func:`~semvps.track.frames.read_frames` (or
     the CSV's path); ``queries`` (optional, tests/evaluation): per frame a ``(labels,
     intrinsics)`` pair, a Query, or None (= unreadable) instead of reading ``image``."""
+    state = observe(localizer, frames, camera, palette=palette, config=config, options=options, queries=queries,
+                    progress=progress)
+    return finish(state, options, online=online)
+
+
+def observe(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: str | Intrinsics | None = None, *,
+            palette: str = "auto", config: Config | str | None = None, options: TrackOptions = TrackOptions(),
+            queries: Sequence | None = None, progress: Callable[[int, int], None] | None = None) -> "_TrackState":
+    """The per-frame loop of :func:`track`: each frame searched (its predicted region once the
+    track has started) and the grid filter's online step; :func:`finish` smooths and fuses."""
     t_all = time.perf_counter()
     if not isinstance(frames, (list, tuple)):
         frames = read_frames(frames, bad_rows="report")
@@ -252,7 +271,7 @@ def track(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: st
         gxy = np.asarray(prior_pose.position_m[:2], float)
         gs = None if f.accuracy_m is None else sigma_from_accuracy(f.accuracy_m) * math.sqrt(inflation)
         o = _observation(f, res, gxy, gs, opt.temperature)
-        o.extras["where"] = where
+        o.extras.update(where=where, gnss_xy=gxy, gnss_sigma_m=gs, disagreement=float(res.disagreement))
         if step is None and obs:
             step = step_between(obs_frames[-1], f, mp, None, velocity_m_s=vel)
         alpha, _, _ = forward_step(alpha, obs[-1] if obs else None, o, step, mp.kidnap)
@@ -260,7 +279,8 @@ def track(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: st
         obs_frames.append(f)
         steps.append(step)
         vels.append(vel)
-        out.online = _est_dict(alpha, o, opt.temperature, res if opt.snap_refined else None)
+        out.online = _est_dict(alpha, o, opt.temperature, res if opt.snap_refined else None, float(cfg.ok_max_accuracy_m))
+        o.extras["grid_online"] = out.online
         history.append((f.t_s, velocity_point(out.online["position_local_m"], res.pose.position_m, res.status)))
         out.status, out.reason = out.online["status"], out.online["reason"]
         if f.odom is not None:
@@ -269,12 +289,45 @@ def track(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: st
         per_frame_s.append(time.perf_counter() - t0)
         if progress:
             progress(fi + 1, len(frames))
+    state = _TrackState(outs, obs, obs_frames, steps, vels, pairs_world, pairs_odom, theta, inflation, per_frame_s,
+                        t_all, scene, localizer.geo, float(cfg.ok_max_accuracy_m))
+    return state
+
+
+@dataclass
+class _TrackState:
+    """What the per-frame loop of :func:`track` leaves for the smoother and the fusion."""
+
+    outs: list
+    obs: list
+    obs_frames: list
+    steps: list
+    vels: list
+    pairs_world: list
+    pairs_odom: list
+    theta: float | None
+    inflation: float
+    per_frame_s: list
+    t_all: float
+    scene: object
+    geo: object
+    ok_max_accuracy_m: float = 5.0
+
+
+def finish(state: _TrackState, opt: TrackOptions, *, online: bool = False) -> TrackResult:
+    """The grid smoother (odometry fit by its evidence), then the continuous fusion
+    (:mod:`semvps.track.fuse`) of every observed frame: online and smoothed."""
+    outs, obs, obs_frames, vels = state.outs, state.obs, state.obs_frames, state.vels
+    pairs_world, pairs_odom, theta, mp = state.pairs_world, state.pairs_odom, state.theta, opt.motion
     t_filter = time.perf_counter()
+    for o in obs:  # finish() may run again on the same state (the grid's online estimate is the run's)
+        outs[o.frame_index].online = o.extras.get("grid_online", outs[o.frame_index].online)
     fit = {"used": bool(pairs_odom), "yaw_offset_deg": None, "scale": None}
     if pairs_odom:
         theta0 = yaw_offset_from_pairs(pairs_world, pairs_odom)
         fit["yaw_offset_deg_online"] = theta
         fit["yaw_offset_deg"], fit["scale"] = theta0, 1.0
+    st = list(state.steps)
     if obs and not online:
         best_theta, best_scale = fit["yaw_offset_deg"], 1.0
         if pairs_odom and opt.fit_odometry and len(obs) > 1:
@@ -287,21 +340,131 @@ def track(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: st
                     if ev > best:
                         best, best_theta, best_scale = ev, float(wrap_deg(theta0 + dth)), sc
             fit["yaw_offset_deg"], fit["scale"], fit["log_evidence"] = best_theta, best_scale, float(best)
+            fit["grid"] = {"yaw_offset_deg": best_theta, "scale": best_scale}
         st = [None] + [step_between(obs_frames[i - 1], obs_frames[i], mp, best_theta, best_scale, vels[i])
                        for i in range(1, len(obs))]
         fb = forward_backward(obs, st, kidnap=mp.kidnap, smooth=True)
         for o, g in zip(obs, fb.smoothed):
             fo = outs[o.frame_index]
-            fo.smoothed = _est_dict(g, o, opt.temperature, fo.single if opt.snap_refined else None)
+            fo.smoothed = _est_dict(g, o, opt.temperature, fo.single if opt.snap_refined else None,
+                                    state.ok_max_accuracy_m)
             fo.status, fo.reason = fo.smoothed["status"], fo.smoothed["reason"]
-    filt = {"representation": "HMM over each frame's candidate grid (positions x yaws), separable Gaussian motion",
-            "smoother": None if online else "forward-backward", "odometry": fit,
+    fusion = None
+    if obs and opt.fuse:
+        fusion = _fuse_track(state, opt, st, fit, online=online)
+    filt = {"representation": "HMM over each frame's candidate grid (positions x yaws), separable Gaussian motion"
+                              + ("; continuous Kalman fusion of the frames' sub-grid answers (track.fuse)" if fusion else ""),
+            "smoother": None if online else "forward-backward" + (" + RTS" if fusion else ""), "odometry": fit,
             "motion_model": "odometry" if pairs_odom else mp.mode + (" constant velocity" if opt.constant_velocity else " random walk"),
-            "gnss": {"model": "inflated variance", "correlation_s": opt.gnss_correlation_s, "variance_inflation": inflation},
-            "temperature": opt.temperature, "kidnap": mp.kidnap,
+            "gnss": {"model": "inflated variance", "correlation_s": opt.gnss_correlation_s, "variance_inflation": state.inflation},
+            "temperature": opt.temperature, "kidnap": mp.kidnap, "fusion": fusion,
             "frames_predicted_region": int(sum(1 for o in obs if o.extras.get("where") == "predicted")),
             "frames_failed": int(sum(1 for fo in outs if fo.online is None))}
-    pf = np.asarray(per_frame_s) if per_frame_s else np.zeros(1)
-    timing = {"total_s": time.perf_counter() - t_all, "per_frame_median_s": float(np.median(pf)),
+    pf = np.asarray(state.per_frame_s) if state.per_frame_s else np.zeros(1)
+    timing = {"total_s": time.perf_counter() - state.t_all, "per_frame_median_s": float(np.median(pf)),
               "per_frame_max_s": float(pf.max()), "smoother_s": time.perf_counter() - t_filter}
-    return TrackResult(outs, "online" if online else "smoothed", filt, timing, scene, localizer.geo)
+    return TrackResult(outs, "online" if online else "smoothed", filt, timing, state.scene, state.geo)
+
+
+def _grid_estimate(state: _TrackState, o: FrameObservation, which: str) -> dict:
+    """The grid filter's estimate of a frame (``online``: as the run made it; ``smoothed``)."""
+    return o.extras["grid_online"] if which == "online" else state.outs[o.frame_index].smoothed
+
+
+def _measurements(state: _TrackState, which: str) -> list[Measurement]:
+    """Each observed frame's vision measurement (around its grid estimate ``which``) and GNSS fix."""
+    out = []
+    for o in state.obs:
+        fo = state.outs[o.frame_index]
+        est = _grid_estimate(state, o, which)
+        res = fo.single
+        ok = res is not None and res.status == "ok"
+        vm = vision_measurement(o, est["position_local_m"], refined_xy=None if res is None else res.pose.position_m,
+                                refined_ok=ok)
+        g, gs = o.extras.get("gnss_xy"), o.extras.get("gnss_sigma_m")
+        m = Measurement(None if vm is None else vm[0], None if vm is None else vm[1],
+                        None if gs is None else np.asarray(g, float), None if gs is None else float(gs) ** 2,
+                        "none" if vm is None else vm[2])
+        out.append(m)
+    return out
+
+
+def _chain_motion(state: _TrackState, steps: list, opt: TrackOptions) -> tuple[np.ndarray, np.ndarray]:
+    T = len(state.obs)
+    disp, Q = np.zeros((T, 2)), np.zeros((T, 2, 2))
+    for t in range(1, T):
+        s = steps[t]
+        disp[t] = np.asarray(s.displacement_m, float)
+        Q[t] = motion_noise(s, opt.motion, opt.fused_scale_sigma, opt.fused_heading_sigma_deg)
+    return disp, Q
+
+
+def _fuse_track(state: _TrackState, opt: TrackOptions, steps: list, fit: dict, *, online: bool) -> dict:
+    """The continuous fusion (:mod:`semvps.track.fuse`): the online estimates from the forward
+    filter on the steps the run predicted with, the smoothed ones from the RTS smoother on the
+    odometry refitted in continuous space."""
+    obs, outs = state.obs, state.outs
+    info: dict = {"temperature": FUSE_TEMPERATURE, "window_m": WINDOW_M, "gate_chi2": GATE_CHI2,
+                  "covariance_scale": opt.covariance_scale}
+    run_steps = [None] + list(state.steps[1:])
+    m_on = _measurements(state, "online")
+    disp, Q = _chain_motion(state, run_steps, opt)
+    ch = kalman_chain(m_on, disp, Q, smooth=False)
+    for t, o in enumerate(obs):
+        fo = outs[o.frame_index]
+        fo.online = _fused_dict(o.extras["grid_online"], fo.single, m_on[t], ch.filtered_xy[t], ch.filtered_cov[t], bool(ch.used[t]),
+                                opt, state.ok_max_accuracy_m)
+        if online:
+            fo.status, fo.reason = fo.online["status"], fo.online["reason"]
+    info["online_dropped"] = int(sum(1 for m, u in zip(m_on, ch.used) if m.xy is not None and not u))
+    if online:
+        return info
+    m_sm = _measurements(state, "smoothed")
+    disp, Q = _chain_motion(state, steps, opt)
+    has_odom = np.array([f.odom is not None for f in state.obs_frames])
+    if fit.get("used") and opt.fit_odometry and len(obs) > 1 and fit.get("yaw_offset_deg") is not None:
+        first = kalman_chain(m_sm, disp, Q, smooth=True)
+        keep = [m if u else Measurement(None, None, m.gnss_xy, m.gnss_var_m2) for m, u in zip(m_sm, first.used)]
+        od = np.array([[f.odom[0], f.odom[1]] if f.odom is not None else [0.0, 0.0] for f in state.obs_frames])
+        th, sc, ev = fit_odometry(keep, od, has_odom, float(fit["yaw_offset_deg"]), disp, Q, opt.motion,
+                                  scale_sigma=opt.fused_scale_sigma, heading_sigma_deg=opt.fused_heading_sigma_deg)
+        fit["yaw_offset_deg"], fit["scale"], fit["log_evidence_continuous"] = float(wrap_deg(th)), sc, ev
+        steps = [None] + [step_between(state.obs_frames[i - 1], state.obs_frames[i], opt.motion, th, sc, state.vels[i])
+                          for i in range(1, len(obs))]
+        disp, Q = _chain_motion(state, steps, opt)
+    ch = kalman_chain(m_sm, disp, Q, smooth=True)
+    for t, o in enumerate(obs):
+        fo = outs[o.frame_index]
+        fo.smoothed = _fused_dict(fo.smoothed, fo.single, m_sm[t], ch.smoothed_xy[t], ch.smoothed_cov[t],
+                                  bool(ch.used[t]), opt, state.ok_max_accuracy_m)
+        fo.status, fo.reason = fo.smoothed["status"], fo.smoothed["reason"]
+    info["smoothed_dropped"] = int(sum(1 for m, u in zip(m_sm, ch.used) if m.xy is not None and not u))
+    info["sources"] = {k: sum(1 for m in m_sm if m.source == k) for k in ("refined", "grid", "none")}
+    return info
+
+
+def _fused_dict(grid: dict, single, m: Measurement, xy, cov, used: bool, opt: TrackOptions,
+                ok_max_accuracy_m: float) -> dict:
+    """A frame's reported estimate: the fused Gaussian's mean and 68 % radius, its status by
+    :func:`semvps.uncertainty.status_rule`; the frame's own answer where the track disagreed with
+    it (its vision measurement gated out) and that answer is ``ok``."""
+    out = dict(grid)
+    out["grid"] = {"position_local_m": grid["position_local_m"], "horizontal_accuracy_m": grid["horizontal_accuracy_m"]}
+    if m.xy is not None and not used and single is not None and single.status == "ok":
+        p = single.pose
+        out.update(position_local_m=[float(v) for v in p.position_m], yaw_deg=float(p.yaw_deg), fused="single",
+                   horizontal_accuracy_m=float(single.uncertainty.horizontal_accuracy_m), status=single.status,
+                   reason="the track disagrees with this frame beyond their accuracies: the frame's own answer",
+                   covariance_m2=None)
+        return out
+    z = float(single.pose.position_m[2]) if (single is not None and m.source == "refined") else float(grid["position_local_m"][2])
+    c = np.asarray(cov, float) * opt.covariance_scale
+    r = radius68_m(c)
+    status, reason = status_rule(has_candidates=True, valid_pixels=1,
+                                 disagreement=None if single is None else float(single.disagreement),
+                                 second_mode_share=grid.get("second_mode_share"), horizontal_accuracy_m=r,
+                                 ok_max_accuracy_m=ok_max_accuracy_m)
+    out.update(position_local_m=[float(xy[0]), float(xy[1]), z], fused="kalman" if used else "kalman-without-frame",
+               horizontal_accuracy_m=float(r), status=status, reason=reason,
+               covariance_m2=[[float(v) for v in row] for row in c])
+    return out

@@ -56,6 +56,7 @@ class SequenceSpec:
     vio_scale: float = 1.03
     vio_drift_deg: float = 0.3
     with_odometry: bool = True
+    motion_mode: str = "pedestrian"  # the track's motion model without odometry (MotionParams.mode)
 
 
 @dataclass
@@ -164,22 +165,36 @@ def evaluate_sequence(localizer, seq: SyntheticSequence, config=None, options=No
     single = []
     for f, q in zip(seq.frames, seq.queries):
         t0 = time.perf_counter()
-        single.append(localizer.localize(q, _prior(f), cfg))
+        try:
+            single.append(localizer.localize(q, _prior(f), cfg))
+        except ValueError:  # e.g. a frame that sees nothing the model has: failed, the app keeps its GNSS
+            single.append(None)
         t_single.append(time.perf_counter() - t0)
-    res = track(localizer, seq.frames, queries=seq.queries, config=cfg, options=options or TrackOptions())
+    if options is None:
+        from .motion import MotionParams
+
+        options = TrackOptions(motion=MotionParams(mode=seq.spec.motion_mode))
+    res = track(localizer, seq.frames, queries=seq.queries, config=cfg, options=options)
     T = np.array([p.position_m[:2] for p in seq.truths])
     yt = np.array([p.yaw_deg for p in seq.truths])
     o = localizer.scene.origin_m
-    est = {"gnss": (np.array([[f.position_model[0] - o[0], f.position_model[1] - o[1]] for f in seq.frames]),
-                    np.array([f.yaw_deg for f in seq.frames]), None),
-           "single": (np.array([s.pose.position_m[:2] for s in single]), np.array([s.pose.yaw_deg for s in single]),
-                      np.array([s.uncertainty.horizontal_accuracy_m for s in single]))}
+    gxy = np.array([[f.position_model[0] - o[0], f.position_model[1] - o[1]] for f in seq.frames])
+    gyaw = np.array([f.yaw_deg for f in seq.frames])
+    gacc = np.array([f.accuracy_m for f in seq.frames], float)
+    # a failed frame (no answer) counts with its GNSS fix and the fix's stated accuracy
+    est = {"gnss": (gxy, gyaw, None, None),
+           "single": (np.array([gxy[i] if s is None else s.pose.position_m[:2] for i, s in enumerate(single)]),
+                      np.array([gyaw[i] if s is None else s.pose.yaw_deg for i, s in enumerate(single)]),
+                      np.array([gacc[i] if s is None else s.uncertainty.horizontal_accuracy_m for i, s in enumerate(single)]),
+                      [("failed" if s is None else s.status) for s in single])}
     for w in ("online", "smoothed"):
-        est[w] = (np.array([getattr(f, w)["position_local_m"][:2] for f in res.frames]),
-                  np.array([getattr(f, w)["yaw_deg"] for f in res.frames]),
-                  np.array([getattr(f, w)["horizontal_accuracy_m"] for f in res.frames]))
+        rows = [getattr(f, w) for f in res.frames]
+        est[w] = (np.array([gxy[i] if r is None else r["position_local_m"][:2] for i, r in enumerate(rows)]),
+                  np.array([gyaw[i] if r is None else r["yaw_deg"] for i, r in enumerate(rows)]),
+                  np.array([gacc[i] if r is None else r["horizontal_accuracy_m"] for i, r in enumerate(rows)]),
+                  [("failed" if r is None else r["status"]) for r in rows])
     out = {"spec": {k: getattr(seq.spec, k) for k in seq.spec.__dataclass_fields__}, "methods": {}}
-    for name, (xy, yaw, acc) in est.items():
+    for name, (xy, yaw, acc, status) in est.items():
         e = np.linalg.norm(xy - T, axis=1)
         a, c = along_cross_errors(xy, T, seq.direction)
         ye = np.abs(np.asarray(wrap_deg(yaw - yt), float))
@@ -188,6 +203,9 @@ def evaluate_sequence(localizer, seq: SyntheticSequence, config=None, options=No
                                 "along_mean_m": float(a.mean()), "cross_mean_m": float(c.mean()),
                                 "yaw_mean_deg": float(ye.mean()), "yaw_median_deg": float(np.median(ye)),
                                 "coverage68": None if acc is None else float((e <= acc).mean()),
+                                "ok": None if status is None else int(sum(x == "ok" for x in status)),
+                                "ok_over_5m": None if status is None else int(sum(x == "ok" and v > 5.0 for x, v in zip(status, e))),
+                                "failed": None if status is None else int(sum(x == "failed" for x in status)),
                                 "errors_m": [round(float(v), 2) for v in e]}
     out["cost_s"] = {"single_median": float(np.median(t_single)), "sequence_median": res.timing_s["per_frame_median_s"],
                      "ratio": res.timing_s["per_frame_median_s"] / float(np.median(t_single)),

@@ -1,0 +1,132 @@
+"""semvps.track.fuse: the continuous fusion of a track's frames, against known truth.
+
+Synthetic tracks whose frames' answers are drawn from their stated Gaussians and whose odometry
+is drawn from its stated noise: the fused track must not be worse than its frames, its 68 %
+radius must hold the truth ~68 % of the time, and a frame the motion model contradicts must be
+dropped (and so keep its own answer) instead of pulling its neighbours."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from semvps.track.filter import FrameObservation
+from semvps.track.fuse import (GATE_CHI2, UNINFORMATIVE_VAR_M2, Measurement, fit_odometry, kalman_chain, motion_noise,
+                               radius68_m, vision_measurement)
+from semvps.track.motion import MotionParams, Step, rotate_cw
+
+
+def test_radius68_is_the_gaussian_circle():
+    assert abs(radius68_m(np.eye(2) * 4.0) - 2.0 * math.sqrt(-2.0 * math.log(0.32))) < 1e-6
+    rng = np.random.default_rng(1)
+    c = np.array([[9.0, 1.0], [1.0, 0.3]])
+    x = rng.multivariate_normal([0, 0], c, 100_000)
+    r = radius68_m(c)
+    assert abs(float((np.linalg.norm(x, axis=1) <= r).mean()) - 0.68) < 0.01
+    # a very elongated Gaussian: the radius tends to the long axis' 1-D 68 % (0.994 sigma)
+    assert abs(radius68_m(np.diag([100.0, 1e-6])) - 10.0 * 0.9945) < 0.05
+
+
+def _walk(rng, T=12, step_m=4.0, sigma_frame=(0.5, 0.5), odom_sigma=0.1, gnss_sigma=8.0):
+    truth = np.cumsum(np.tile([step_m, 0.0], (T, 1)), axis=0) + rng.normal(0, 0.2, (T, 2))
+    cov = np.diag(np.square(sigma_frame))
+    meas = [Measurement(truth[t] + rng.multivariate_normal([0, 0], cov), cov, truth[t] + rng.normal(0, gnss_sigma, 2),
+                        gnss_sigma**2, "refined") for t in range(T)]
+    disp = np.zeros((T, 2))
+    disp[1:] = np.diff(truth, axis=0) + rng.normal(0, odom_sigma, (T - 1, 2))
+    Q = np.tile(np.eye(2) * odom_sigma**2, (T, 1, 1))
+    return truth, meas, disp, Q
+
+
+def test_a_track_of_good_frames_is_better_than_its_frames_and_honest():
+    rng = np.random.default_rng(0)
+    e_single, e_on, e_sm, inside = [], [], [], []
+    for _ in range(150):
+        truth, meas, disp, Q = _walk(rng)
+        ch = kalman_chain(meas, disp, Q)
+        z = np.array([m.xy for m in meas])
+        e_single.append(np.linalg.norm(z - truth, axis=1))
+        e_on.append(np.linalg.norm(ch.filtered_xy - truth, axis=1))
+        e = np.linalg.norm(ch.smoothed_xy - truth, axis=1)
+        e_sm.append(e)
+        inside.append([e[t] <= radius68_m(ch.smoothed_cov[t]) for t in range(len(e))])
+    s, on, sm = np.concatenate(e_single), np.concatenate(e_on), np.concatenate(e_sm)
+    # every frame position (first, middle, last) is better on average, not just the mean over the track
+    per_frame = np.array(e_sm).mean(axis=0) / np.array(e_single).mean(axis=0)
+    assert per_frame.max() < 0.95, per_frame
+    assert on.mean() < s.mean() and sm.mean() < 0.6 * s.mean()  # 0.1 m odometry vs 0.5 m frames: strong fusion
+    cov = float(np.mean(inside))
+    assert 0.64 <= cov <= 0.72, cov  # 1800 frames: the binomial sd is 1.1 %
+
+
+def test_a_frame_the_motion_model_contradicts_keeps_its_own_answer():
+    rng = np.random.default_rng(3)
+    truth, meas, disp, Q = _walk(rng, T=10)
+    bad = 5
+    meas[bad] = Measurement(meas[bad].xy + np.array([0.0, 12.0]), meas[bad].cov, meas[bad].gnss_xy, meas[bad].gnss_var_m2)
+    ch = kalman_chain(meas, disp, Q)
+    assert not ch.used[bad] and ch.used.sum() == 9
+    # the neighbours are not pulled by it
+    e = np.linalg.norm(ch.smoothed_xy - truth, axis=1)
+    assert e[bad - 1] < 1.0 and e[bad + 1] < 1.0 and e[bad] < 1.0
+    assert ch.gate_d2[bad] > GATE_CHI2
+    # without the gate the bad frame drags the track (the 0.1 m odometry holds it to ~2 m of its 12)
+    ng = kalman_chain(meas, disp, Q, gate=False)
+    assert np.linalg.norm(ng.smoothed_xy[bad] - truth[bad]) > 1.5 > 1.0 > e[bad]
+    # online: the forward filter drops it against its prediction too
+    on = kalman_chain(meas, disp, Q, smooth=False)
+    assert not on.used[bad]
+
+
+def test_the_odometry_carries_along_street_information():
+    """Frames know only their cross-street position, except the first and the last: the fused
+    track's along-street error stays near those two frames' accuracy, the single frames' is GNSS's."""
+    rng = np.random.default_rng(5)
+    errs = []
+    for _ in range(40):
+        truth, meas, disp, Q = _walk(rng, T=12, step_m=10.0, sigma_frame=(1.0, 0.3), odom_sigma=0.2)
+        for t in range(1, 11):
+            c = np.diag([UNINFORMATIVE_VAR_M2, 0.09])
+            meas[t] = Measurement(np.array([truth[t, 0] + rng.normal(0, 100.0), meas[t].xy[1]]), c, meas[t].gnss_xy,
+                                  meas[t].gnss_var_m2)
+        ch = kalman_chain(meas, disp, Q)
+        errs.append(np.abs(ch.smoothed_xy[:, 0] - truth[:, 0]))
+    assert float(np.median(errs)) < 1.0  # GNSS alone: 8 m sigma
+
+
+def test_vision_measurement_flat_direction_and_refined_centre():
+    xs, ys = np.meshgrid(np.arange(-10, 11, 1.0), np.arange(-5, 6, 1.0), indexing="ij")
+    pos = np.column_stack([xs.ravel(), ys.ravel(), np.full(xs.size, 1.5)])
+    # sharp across (y), flat along (x): the likelihood of a forward camera in a canyon
+    lv = (-0.5 * (pos[:, 1] - 0.4) ** 2 / 0.5**2 / 16.0)[:, None]
+    o = FrameObservation(0, pos, np.array([0.0]), lv * 4.0, 1.0, 1.0, None, {"loglik_vision": lv})
+    xy, cov, src = vision_measurement(o, [0.0, 0.0], refined_xy=[0.3, 0.35, 1.5], refined_ok=True)
+    ev, evec = np.linalg.eigh(cov)
+    assert ev[1] == UNINFORMATIVE_VAR_M2 and abs(abs(evec[0, 1]) - 1.0) < 1e-9  # along x: none
+    assert 0.2 < ev[0] < 0.5 and src == "refined" and np.allclose(xy, [0.3, 0.35])
+    # not ok, or outside the window: the likelihood's own mean, on the grid
+    xy2, _, src2 = vision_measurement(o, [0.0, 0.0], refined_xy=[0.3, 0.35, 1.5], refined_ok=False)
+    assert src2 == "grid" and abs(xy2[1] - 0.4) < 0.1
+    assert vision_measurement(FrameObservation(0, pos, np.array([0.0]), lv, 1.0, 1.0), [0, 0]) is None
+
+
+def test_fit_odometry_recovers_scale_and_yaw_offset():
+    rng = np.random.default_rng(7)
+    T = 15
+    truth = np.column_stack([np.arange(T) * 6.0, 0.3 * np.sin(np.arange(T))])
+    theta, scale = 37.0, 1.0 / 1.03  # world = scale * R(theta) @ odom
+    odom = rotate_cw(truth / scale, -theta) + rng.normal(0, 0.02, (T, 2))
+    cov = np.eye(2) * 0.25
+    meas = [Measurement(truth[t] + rng.normal(0, 0.5, 2), cov, None, None, "refined") for t in range(T)]
+    mp = MotionParams()
+    th, sc, _ = fit_odometry(meas, odom, np.ones(T, bool), 35.0, np.zeros((T, 2)), np.zeros((T, 2, 2)), mp)
+    assert abs(th - theta) <= 0.5 and abs(sc - scale) <= 0.01, (th, sc)
+
+
+def test_motion_noise_along_and_across_the_step():
+    mp = MotionParams()
+    q = motion_noise(Step(np.array([10.0, 0.0]), 1.0, 0.0, 1.0, "odometry"), mp, 0.02, 2.0)
+    assert abs(q[0, 0] - (mp.odom_sigma_m**2 + 0.2**2)) < 1e-12
+    assert abs(q[1, 1] - (mp.odom_sigma_m**2 + (math.radians(2.0) * 10) ** 2)) < 1e-12 and abs(q[0, 1]) < 1e-12
+    assert np.allclose(motion_noise(Step(np.zeros(2), 3.0, 0.0, 1.0, "imu"), mp, 0.02, 2.0), np.eye(2) * 9.0)
