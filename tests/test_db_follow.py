@@ -209,3 +209,36 @@ def test_cli_db_update_from_update_model_changes(tmp_path, old, changed):
     assert r.exit_code == 0 and "nothing to do" in r.output, r.output
     r = runner.invoke(app, ["db", "update", str(tmp_path / "db.zarr"), "--model", str(upd), "--changes", str(upd), "--crs", crs])
     assert r.exit_code == 2 and "--changes" in r.output
+
+
+def test_a_model_with_faces_split_into_cells_is_followed_too(tmp_path, old, built, changed):
+    """update-model --cell-edge-m writes the changed faces as cells: the DB follows that refinement
+    (the grid planned again is the same) and equals a build from scratch on the refined model."""
+    from semvps.update.split import refined_scene, split_faces
+
+    old_db, _, _ = built
+    which = np.zeros(old.n_faces, bool)
+    which[changed] = True
+    cells, parent = split_faces(old, 1.5, which)
+    sub = np.flatnonzero(np.isin(parent, changed))
+    ch = [Change(int(f), 0, "stone", "glass", 1.0, 0.0, [0, 1], [], {}, 0, 0.0) for f in sub[: len(sub) // 2]]
+    new, _ = refined_scene(old, cells, parent, ch)
+    assert new.n_faces > old.n_faces
+    d = face_changes(old, new)
+    assert d.refined and d.removed.tolist() == sorted({int(parent[c.face]) for c in ch})  # the faces with a changed cell
+    db = tmp_path / "db.zarr"
+    shutil.copytree(old_db, db)
+    rep = update_database(db, new, old_scene=old)
+    build_database(new, Area.disc(CENTER, RADIUS_M), out=tmp_path / "scratch.zarr", **KW)
+    assert 0 < rep.n_affected < rep.n_positions
+    a, b = _arrays(db), _arrays(tmp_path / "scratch.zarr")
+    for k in a:
+        assert np.array_equal(a[k], b[k], equal_nan=a[k].dtype.kind == "f"), k
+    assert verify_database(db).ok
+    shutil.copytree(old_db, tmp_path / "db2.zarr")
+    with pytest.raises(DatabaseError, match="give the old model"):
+        update_database(tmp_path / "db2.zarr", new, changed_faces=[0])
+    moved = Scene(new.vertices_m + [0.0, 0.0, 0.0], new.faces, new.face_class, new.origin_m, new.crs, new.class_set)
+    moved.vertices_m[new.faces[-1, 0]] += [0.5, 0.0, 0.0]
+    with pytest.raises(DatabaseError, match="geometry changed"):
+        face_changes(old, moved)

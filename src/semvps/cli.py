@@ -1017,15 +1017,17 @@ def db_update_cmd(
         if meta is None:
             raise UserError(f"{db}: not a semvps panorama DB (or not found)")
         cs = meta["class_set"]["name"]
-        new = load_scene(model, crs, class_set=cs)
-        faces = old = None
+        faces = old = tris = None
         if changes is not None:
             try:
                 doc = json.loads(changes.read_text(encoding="utf-8"))
             except (OSError, ValueError) as e:
                 raise UserError(f"--changes {changes}: cannot read it as JSON ({e})") from None
             tris = changed_triangles(doc, f"--changes {changes}")
-            faces = None if tris is None else faces_matching(new, tris)
+        new = load_scene(model, crs, class_set=cs)
+        if tris is not None:
+            same_count = new.n_faces == int(meta["scene"]["n_faces"])  # else faces were split: compare with the old model
+            faces = None if tris is None or not same_count else faces_matching(new, tris)
         if faces is None and meta.get("status") != "updating":
             files = [m["path"] for m in meta.get("model_files") or [] if not m["path"].lower().endswith(".mtl")]
             spec = old_model or (",".join(files) if files else None)

@@ -27,7 +27,10 @@ panorama a build from scratch on the new model gives.
 :func:`face_changes` compares two scenes triangle by triangle (matched on their corners in
 the model CRS to 0.1 mm, in any face order: a model written back by ``update-model`` is
 grouped by class): a different class, or a different label-texture content, makes a face
-changed; a triangle in one scene only is a geometry change, which this update refuses (the
+changed.  Faces replaced by cells that tile them (``update-model --cell-edge-m``) are a
+refinement: the cells count as changed, and the positions are affected when their rays
+meet a cell in the new model or a replaced face in the old one; the grid is planned again on
+the new model and must keep the DB's positions.  Any other geometry change is refused (the
 grid of camera positions depends on the geometry: rebuild).
 
 :func:`update_database` writes the update into the same DB, resumably: it first records
@@ -68,14 +71,21 @@ _BIN_M = 5.0  # changed faces are grouped into cells of this size for the visibi
 
 @dataclass
 class FaceDiff:
-    """Which faces of ``new`` differ from ``old``: ``changed`` (indices into ``new``)."""
+    """Which faces of ``new`` differ from ``old``: ``changed`` (indices into ``new``: another label,
+    or added by a refinement), ``removed`` (indices into ``old``: faces a refinement replaced)."""
 
     changed: np.ndarray
     n_faces: int
     classes: dict  # "old->new": count
+    removed: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+    @property
+    def refined(self) -> bool:
+        return bool(len(self.removed))
 
     def to_json(self) -> dict:
-        return {"faces_changed": int(len(self.changed)), "faces": self.n_faces, "changes_by_class": dict(self.classes)}
+        return {"faces_changed": int(len(self.changed)), "faces": self.n_faces, "changes_by_class": dict(self.classes),
+                "faces_replaced": int(len(self.removed))}
 
 
 def _triangle_keys(scene: Scene) -> np.ndarray:
@@ -99,37 +109,65 @@ def _texture_keys(scene: Scene) -> np.ndarray:
     return out
 
 
+def _refinement(old: Scene, new: Scene, removed: np.ndarray, added: np.ndarray) -> None:
+    """Raise unless the ``added`` faces of ``new`` tile the ``removed`` faces of ``old`` (same area,
+    every added face lying on a removed one): a face split into cells, nothing moved."""
+    a_r, a_a = float(old.face_areas_m2()[removed].sum()), float(new.face_areas_m2()[added].sum())
+    if not len(removed) or not len(added) or abs(a_r - a_a) > 1e-6 * max(1.0, a_r):
+        raise DatabaseError(f"the geometry changed ({len(removed)} triangles of {a_r:.1f} m² removed, {len(added)} of {a_a:.1f} m² "
+                            "added): the DB follows label updates and faces split into cells only; rebuild it (semvps build --overwrite)")
+    sub = Scene(old.vertices_m, old.faces[removed], old.face_class[removed], old.origin_m, old.crs, old.class_set)
+    t = new.triangles_m()[added]
+    c = t.mean(1)
+    nrm = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    with RayCaster(sub) as rc:
+        h = rc.cast(c + 0.01 * nrm, -nrm)
+    off = int((~(h.t < 0.02)).sum())
+    if off:
+        raise DatabaseError(f"the geometry changed ({off} of {len(added)} new triangles lie on no removed face): the DB follows "
+                            "label updates and faces split into cells only; rebuild it (semvps build --overwrite)")
+
+
 def face_changes(old: Scene, new: Scene) -> FaceDiff:
     """The faces of ``new`` whose label differs from the same triangle's in ``old`` (module docstring).
 
-    Raises :class:`DatabaseError` when the geometry differs (a triangle in one scene only)."""
+    A refinement (faces of ``old`` replaced by cells that tile them, as ``update-model
+    --cell-edge-m`` writes) is allowed: the cells count as changed, the replaced faces as
+    ``removed``.  Any other geometry change raises :class:`DatabaseError`."""
     if old.class_set.names != new.class_set.names:
         raise DatabaseError(f"the old and new models are in different class sets ({old.class_set.name}, {new.class_set.name})")
     ko, kn = _triangle_keys(old), _triangle_keys(new)
-    if len(ko) != len(kn):
-        raise DatabaseError(f"the geometry changed ({old.n_faces} triangles before, {new.n_faces} now): the DB can follow a "
-                            "label update only; rebuild it (semvps build --overwrite)")
-    uo, inv_o = np.unique(ko, axis=0, return_inverse=True)
-    un, inv_n = np.unique(kn, axis=0, return_inverse=True)
-    if len(uo) != len(un) or not np.array_equal(uo, un):
-        raise DatabaseError("the geometry changed (triangles moved, added or removed): the DB can follow a label update "
-                            "only; rebuild it (semvps build --overwrite)")
-    inv_o, inv_n = np.asarray(inv_o).reshape(-1), np.asarray(inv_n).reshape(-1)
+    allk = np.concatenate([ko, kn])
+    _, inv = np.unique(allk, axis=0, return_inverse=True)
+    inv = np.asarray(inv).reshape(-1)
+    io, inn = inv[:len(ko)], inv[len(ko):]
     # pair the i-th occurrence of a key in old with its i-th occurrence in new
-    so, sn = np.argsort(inv_o, kind="stable"), np.argsort(inv_n, kind="stable")
-    if not np.array_equal(inv_o[so], inv_n[sn]):
-        raise DatabaseError("the geometry changed (a triangle repeated a different number of times): rebuild the DB")
-    old_of_new = np.empty(new.n_faces, np.int64)
-    old_of_new[sn] = so
-    cls_o = old.face_class[old_of_new]
-    tex_o = _texture_keys(old)[old_of_new]
-    changed = np.flatnonzero((cls_o != new.face_class) | (tex_o != _texture_keys(new)))
+    so, sn = np.argsort(io, kind="stable"), np.argsort(inn, kind="stable")
+    rank_o = np.empty(len(io), np.int64)
+    rank_n = np.empty(len(inn), np.int64)
+    for arr, srt, rank in ((io, so, rank_o), (inn, sn, rank_n)):
+        k = arr[srt]
+        first = np.r_[0, np.flatnonzero(np.diff(k)) + 1]
+        rank[srt] = np.arange(len(k)) - np.repeat(first, np.diff(np.r_[first, len(k)]))
+    key_o = io * (len(allk) + 1) + rank_o
+    key_n = inn * (len(allk) + 1) + rank_n
+    common, ia, ib = np.intersect1d(key_o, key_n, return_indices=True)
+    removed = np.setdiff1d(np.arange(old.n_faces), ia)
+    added = np.setdiff1d(np.arange(new.n_faces), ib)
+    if len(removed) or len(added):
+        _refinement(old, new, removed, added)
+    cls_o, tex_o = old.face_class[ia], _texture_keys(old)[ia]
+    diff = (cls_o != new.face_class[ib]) | (tex_o != _texture_keys(new)[ib])
+    changed = np.union1d(ib[diff], added)
     names = list(new.class_set.names) + ["void"]
     counts: dict[str, int] = {}
-    for a, b in zip(cls_o[changed].tolist(), new.face_class[changed].tolist()):
+    for a, b in zip(cls_o[diff].tolist(), new.face_class[ib[diff]].tolist()):
         k = f"{names[min(a, len(names) - 1)]}->{names[min(b, len(names) - 1)]}"
         counts[k] = counts.get(k, 0) + 1
-    return FaceDiff(changed, new.n_faces, counts)
+    if len(added):
+        counts["cells"] = int(len(added))
+    return FaceDiff(changed, new.n_faces, counts, removed)
 
 
 def faces_matching(scene: Scene, triangles_model_m) -> np.ndarray:
@@ -268,6 +306,18 @@ class DBUpdateReport:
         return asdict(self)
 
 
+def _same_grid(out: S.Location, meta: dict, caster: RayCaster, positions: np.ndarray) -> None:
+    """Raise unless planning the DB's grid on the new (refined) model keeps exactly its positions."""
+    from .area import Area
+    from .build import plan_grid
+
+    g = meta["grid"]
+    plan = plan_grid(caster, Area.from_json(g["area"]), g["spacing_m"], g["height_m"], g["wall_clearance_m"], g["backface_test"])
+    if plan.positions_local.shape != positions.shape or not np.array_equal(plan.positions_local, positions):
+        raise DatabaseError(f"on the new model the grid of {out} keeps {len(plan.positions_local)} positions, not the DB's "
+                            f"{len(positions)} (or others): rebuild it (semvps build --overwrite)")
+
+
 def _put_meta(out: S.Location, meta: dict) -> None:
     import zarr
 
@@ -332,13 +382,22 @@ def update_database(db, new_scene: Scene, *, old_scene: Scene | None = None, cha
                                         f"{out} was rendered from ({old_sha[:12]}…)")
                 diff = face_changes(old_scene, new_scene)
             else:
+                if new_scene.n_faces != int(meta["scene"]["n_faces"]):
+                    raise DatabaseError(f"the new model has {new_scene.n_faces} triangles, the DB's {meta['scene']['n_faces']} "
+                                        "(faces split into cells?): give the old model to compare the geometry with")
                 ch = np.unique(np.asarray(changed_faces, dtype=np.int64).reshape(-1))
                 if len(ch) and (ch.min() < 0 or ch.max() >= new_scene.n_faces):
                     raise DatabaseError(f"changed faces outside 0..{new_scene.n_faces - 1}")
                 diff = FaceDiff(ch, new_scene.n_faces, {})
             ts = time.perf_counter()
             positions = _positions(out)
+            if diff.refined:
+                _same_grid(out, meta, caster, positions)
             hit, rays = affected_positions(caster, positions, diff.changed, spec.height_px, spec.width_px)
+            if diff.refined:  # rays that met a replaced face in the old model (its cells tile it: belt and braces)
+                with RayCaster(old_scene) as oc:
+                    hit_o, rays_o = affected_positions(oc, positions, diff.removed, spec.height_px, spec.width_px)
+                hit, rays = hit | hit_o, rays + rays_o
             t_search = time.perf_counter() - ts
             units = np.unique(np.flatnonzero(hit) // spec.chunk).astype(np.int64)
             pending = {"scene_sha256": new_sha, "from_scene_sha256": old_sha, "build_id": uuid.uuid4().hex,
