@@ -106,7 +106,8 @@ def test_a_clearly_better_match_beats_a_nearer_one():
 
     def basin(x, lik):
         p = Pose((x, 0.0, 1.5), 0.0)
-        return Basin(p, p, np.zeros(3), lik, 16.0 * math.log(lik) + dens.log_pose(p.position_m, 0.0), True)
+        beta = semvps.DEFAULT_CONFIG.pick_temperature
+        return Basin(p, p, np.zeros(3), lik, beta * math.log(lik) + dens.log_pose(p.position_m, 0.0), True)
 
     b_far, b_near = basin(x_far, 0.95), basin(x_near, 0.70)
     assert pick([b_near, b_far], "posterior").best is b_far

@@ -133,10 +133,13 @@ class Config:
     #: optimistically must not pull the answer away from a clear match)
     prior_floor: float = 0.1
     #: the temperature of the likelihood in the pick and the cascade's ranking (the posterior
-    #: of the accuracies keeps ``temperature``): refined exact likelihoods of distinct basins
-    #: differ by a few per cent where the match is clear, and beta = 4 (fitted for the 68 %
-    #: radius on grid values) let a 3 m nearer prior outweigh a 10 % better match
-    pick_temperature: float = 16.0
+    #: of the accuracies keeps ``temperature``, semvps.uncertainty.DEFAULT_TEMPERATURE = 16).
+    #: Refined likelihoods of distinct basins differ by a few per cent where the match is clear:
+    #: at 4, a 3 m nearer prior outweighed a 10 % better match (the demo); at 16, a prior 38 m
+    #: nearer (GNSS 51 m off, stated 43 m) and 40° of compass outweighed 0.92 against 0.80
+    #: (foliage). At 40 the prior decides between basins whose likelihoods differ by less than
+    #: ~10 %, as between look-alike places (e^(3.6/40) = 1.09 for a 3.6-nat prior gap).
+    pick_temperature: float = 40.0
     #: a prior or an answer farther than this from every building surface is ``failed``
     #: (nothing to match: the ground added around a model reaches ~1 km beyond it)
     max_building_distance_m: float = 50.0
