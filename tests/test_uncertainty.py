@@ -275,11 +275,11 @@ def test_covariance_of_two_cells_is_exact():
     """Half the mass at (0, 0) and half at (2, 0) on a 2 m grid: variance 1 m² in x plus each cell's own
     spread 2² / 12 on both axes."""
     pos = np.array([[0.0, 0.0], [2.0, 0.0]])
-    post = unc.posterior([1.0, 1.0], pos, [0.0], temperature=1.0, spacing_m=2.0)
-    np.testing.assert_allclose(post.covariance_m2(), [[1.0 + 4 / 12, 0.0], [0.0, 4 / 12]], atol=1e-12)
+    post = unc.posterior([1.0, 1.0], pos, [0.0], temperature=1.0, spacing_m=3.0)
+    np.testing.assert_allclose(post.covariance_m2(), [[1.0 + 9 / 12, 0.0], [0.0, 9 / 12]], atol=1e-12)
     assert post.map_index() == (0, 0)
-    two = unc.posterior(np.array([[0.1, 0.2], [0.9, 0.3]]), pos, [10.0, 20.0], temperature=1.0)
-    assert two.map_index() == (1, 0) and two.yaw_deg.dtype == np.float64 and two.yaw_step_deg == 10.0
+    two = unc.posterior(np.array([[0.1, 0.2], [0.3, 0.9]]), pos, [10.0, 20.0], temperature=1.0)
+    assert two.map_index() == (1, 1) and two.yaw_deg.dtype == np.float64 and two.yaw_step_deg == 10.0
 
 
 def test_extra_log_priors_weight_positions_and_yaws():
@@ -302,7 +302,8 @@ def test_radius_quantile_edges():
     ij, pos = _grid(0)
     one = unc.posterior([1.0], pos, [0.0], temperature=1.0, grid_ij=ij, spacing_m=1.0)
     assert unc.radius_containing(one, [0.0, 0.0], mass=0.25) == pytest.approx(0.125 * math.sqrt(2))
-    assert unc.radius_containing(one, [0.0, 0.1], mass=1.0) == pytest.approx(math.hypot(0.375, 0.475))
+    assert unc.radius_containing(one, [0.05, 0.1], mass=1.0) == pytest.approx(math.hypot(0.425, 0.475))  # unique
+    assert unc.radius_containing(one, [0.0, 0.0, 7.0], mass=0.25) == pytest.approx(0.125 * math.sqrt(2))  # x, y, z
     with pytest.raises(ValueError, match="mass"):
         unc.radius_containing(one, [0.0, 0.0], mass=1.5)
     with pytest.raises(ValueError, match="mass"):
@@ -345,8 +346,9 @@ def test_second_mode_off_the_diagonal_and_its_keys():
     u = unc.estimate_uncertainty(post, pos[i1], disagreement=0.0)
     assert u.map_share == pytest.approx(0.7) and u.second_mode_share == pytest.approx(0.3)
     # the same without grid indices: the grid is recovered from the positions and the spacing
-    nogrid = unc.posterior(np.log(post.weights), pos, [0.0], temperature=1.0, spacing_m=1.0, log_likelihood=True)
-    assert unc.second_mode(nogrid) == sm
+    nogrid = unc.posterior(np.log(post.weights), pos * 2.0, [0.0], temperature=1.0, spacing_m=2.0, log_likelihood=True)
+    sm2 = unc.second_mode(nogrid)
+    assert (sm2["index"], sm2["first"]["index"]) == (i2, i1) and sm2["offset_m"] == pytest.approx([-10.0, 14.0])
 
 
 def test_a_single_mode_has_no_second_one():
@@ -358,6 +360,8 @@ def test_a_single_mode_has_no_second_one():
     assert sm["share"] == 0.0 and sm["index"] is None and sm["offset_m"] is None
     u = unc.estimate_uncertainty(unc.posterior(lik, pos, [0.0], temperature=4.0, grid_ij=ij), [0, 0], disagreement=0.0)
     assert u.second_mode_share == 0.0 and u.second_mode_offset_m is None
+    _, _, lone = _peaks({(0, 0): 1.0})  # every other weight exactly 0: no mode there
+    assert unc.second_mode(lone)["index"] is None
 
 
 def test_a_second_mode_at_the_edge_of_the_grid_counts_its_neighbours():
@@ -446,3 +450,43 @@ def test_posterior_from_search_is_the_posterior_of_its_candidates():
     one_yaw = SearchResult(CandidateSet(pos, ij, yaws[:1], np.array([0.0]), np.array([0.0]), 2.0, 0), np.zeros((len(pos), 1, 3)),
                            lik[:, :1], 0, 0)
     assert unc.posterior_from_search(one_yaw).yaw_step_deg == 0.0
+
+
+def test_posterior_arguments_and_errors():
+    ij, pos = _grid(2)
+    lik = np.linspace(0.1, 1.0, len(pos))
+    p = unc.posterior(lik, pos, [0.0])
+    assert p.spacing_m == 1.0 and p.grid_ij is None and p.yaw_step_deg == 0.0 and p.positions_m.shape == (len(pos), 3)
+    assert np.array_equal(unc.posterior(lik, pos, [0.0], grid_ij=ij).grid_ij, ij)
+    p3 = unc.posterior(lik, np.column_stack([pos, np.full(len(pos), 1.5)]), [0.0])
+    assert p3.positions_m.shape == (len(pos), 3) and p3.mean_m()[2] == pytest.approx(1.5)
+    three = unc.posterior(np.ones((len(pos), 3)), pos, [0.0, 0.5, 1.0])
+    assert three.yaw_step_deg == 0.5
+    # a prior position without its sigma (or the reverse) is no prior
+    flat = unc.posterior(lik, pos, [0.0], temperature=1.0)
+    for kw in ({"prior_xy_m": [1.0, 1.0]}, {"prior_sigma_m": 2.0}):
+        np.testing.assert_allclose(unc.posterior(lik, pos, [0.0], temperature=1.0, **kw).weights, flat.weights)
+    a = unc.posterior(lik, pos, [0.0], temperature=1.0, prior_xy_m=[1.0, 1.0, 9.0], prior_sigma_m=0.5)  # xyz: z ignored
+    b = unc.posterior(lik, pos, [0.0], temperature=1.0, prior_xy_m=[1.0, 1.0], prior_sigma_m=0.5)
+    np.testing.assert_allclose(a.weights, b.weights)
+    for bad in (0.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="prior_sigma_m must be > 0"):
+            unc.posterior(lik, pos, [0.0], prior_xy_m=[0.0, 0.0], prior_sigma_m=bad)
+    with pytest.raises(ValueError, match=r"likelihood must be \(P, NR\) = \(25, 1\), got \(26, 1\)"):
+        unc.posterior(np.ones((26, 1)), pos, [0.0])
+    with pytest.raises(ValueError, match="no candidates: the posterior is undefined"):
+        unc.posterior(np.ones((0, 1)), np.zeros((0, 2)), [0.0])
+    with pytest.raises(ValueError, match="temperature must be > 0"):
+        unc.posterior(lik, pos, [0.0], temperature=-1.0)
+    with pytest.raises(ValueError, match="horizontal accuracy must be a positive number of metres"):
+        unc.sigma_from_accuracy(-1.0)
+    # log-likelihoods all -inf: no information, a uniform posterior
+    u = unc.posterior(np.full((len(pos), 2), -np.inf), pos, [0.0, 1.0], log_likelihood=True)
+    np.testing.assert_allclose(u.weights, 1.0 / (2 * len(pos)))
+
+
+def test_load_temperature_unreadable(tmp_path):
+    p = tmp_path / "params.json"
+    p.write_text("{broken")
+    with pytest.raises(ValueError, match="cannot read"):
+        unc.load_temperature(p)
