@@ -62,6 +62,27 @@ def prepare(name: str) -> Path:
     return work
 
 
+def _diffs(mutated: Path, names: list[str]) -> dict[str, str]:
+    """Each mutant's changed lines, from mutmut's mutated copy (one ``x_<function>__mutmut_<n>`` per mutant
+    beside ``..._orig``); ``mutmut show`` does the same, one process per mutant."""
+    import ast
+    import difflib
+
+    src = mutated.read_text()
+    funcs = {n.name: ast.get_source_segment(src, n) for n in ast.walk(ast.parse(src))
+             if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef))}
+    out = {}
+    for k in names:
+        fn = k.rsplit(".", 1)[-1]
+        orig, mut = funcs.get(fn.rsplit("__mutmut_", 1)[0] + "__mutmut_orig"), funcs.get(fn)
+        if orig is None or mut is None:
+            out[k] = "?"
+            continue
+        d = difflib.unified_diff(orig.splitlines()[1:], mut.splitlines()[1:], lineterm="", n=0)
+        out[k] = "\n".join(ln for ln in d if ln[:1] in "+-" and not ln.startswith(("+++", "---")))
+    return out
+
+
 def run(name: str, max_children: int) -> dict:
     work = prepare(name)
     mutmut = Path(sys.executable).with_name("mutmut")
@@ -82,10 +103,7 @@ def run(name: str, max_children: int) -> dict:
     killed = counts.get("killed", 0) + counts.get("timeout", 0)
     tested = len(verdicts) - counts.get("skipped", 0)
     survivors = sorted(k for k, v in verdicts.items() if v not in ("killed", "timeout"))
-    diffs = {}
-    for k in survivors:
-        d = subprocess.run([str(mutmut), "show", k], cwd=work, env=env, capture_output=True, text=True).stdout
-        diffs[k] = "\n".join(ln for ln in d.splitlines() if ln.startswith(("+", "-")) and not ln.startswith(("+++", "---")))
+    diffs = _diffs(work / "mutants" / MODULES[name][0], survivors)
     return {"module": MODULES[name][0], "tests": MODULES[name][1], "seconds": round(seconds, 1), "counts": counts,
             "mutants": len(verdicts), "killed": killed, "kill_ratio": round(killed / tested, 4) if tested else None,
             "survivors": {k: {"status": verdicts[k], "diff": diffs[k]} for k in survivors}}
