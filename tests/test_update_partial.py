@@ -133,7 +133,7 @@ def test_update_model_with_cells_repaints_a_run_across_quads_and_writes_it(tmp_p
     assert area >= 0.7 * 7.5 * 7.5
     js = res.to_json()["summary"]
     assert js["cells_changed"] == len(f) and js["faces_with_changed_cells"] >= 3 and js["area_changed_m2"] == pytest.approx(area, abs=1e-3)
-    assert all(len(ch.triangle_model_m) == 3 for ch in res.changes)
+    assert all(len(ch["triangle_model_m"]) == 3 for ch in res.to_json()["changes"])
     out = write_obj(res.scene, tmp_path / "updated.obj")
     back = semvps.load_scene(str(out), model.crs)
     ga = back.face_areas_m2()

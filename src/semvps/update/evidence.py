@@ -103,6 +103,7 @@ class ViewEvidence:
     agreement_before: float = float("nan")  # label agreement at the localized pose
     agreement_after: float = float("nan")  # ... after alignment
     reason: str = ""
+    raw: np.ndarray | None = None  # (n, C) float32 unweighted pixel votes (no boundary, range, incidence weights)
 
     def to_json(self) -> dict:
         return {"weight": self.weight, "faces_seen": int(len(self.faces)), "agreement_localized": self.agreement_before,
@@ -299,6 +300,7 @@ def view_evidence(ev: Evidence, labels: np.ndarray, intrinsics: Intrinsics, pose
     lc = np.where(lp < C, lp, C)
     votes = allowed[inv, lc]
     counts = np.bincount(inv[votes] * C + lc[votes], weights=wp[votes], minlength=n * C).reshape(n, C).astype(np.float32)
+    raw = np.bincount(inv[votes] * C + lc[votes], minlength=n * C).reshape(n, C).astype(np.float32)
     occl = np.bincount(inv[~votes], weights=wp[~votes], minlength=n).astype(np.float32)
     pix = np.bincount(inv, minlength=n).astype(np.int32)
-    return ViewEvidence(index, name, float(weight), pose, faces, counts, pix, occl, a0, a1, reason)
+    return ViewEvidence(index, name, float(weight), pose, faces, counts, pix, occl, a0, a1, reason, raw)

@@ -14,7 +14,7 @@ the same for the same inputs (no randomness).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Iterable
 
 import numpy as np
@@ -51,6 +51,12 @@ class UpdateResult:
     def n_used(self) -> int:
         return sum(1 for f in self.frames if f["used"])
 
+    def _changes_json(self) -> list[dict]:
+        """The changes' JSON, each with its face's corners (``triangle_model_m``, what ``semvps db update
+        --changes`` finds the face by in the written model, whose face order is not the input's)."""
+        src = self.original if self.cells is None else self.cells
+        return [c.to_json() for c in annotate_triangles(src, [replace(c) for c in self.changes])]
+
     def to_json(self) -> dict:
         names = self.original.class_set.names
         seen = self.evidence.seen_faces()
@@ -72,7 +78,7 @@ class UpdateResult:
                             "cells": int(self.cells.n_faces), "cells_changed": len(self.changes),
                             "faces_with_changed_cells": int(len({int(self.parent[c.face]) for c in self.changes})),
                             "area_changed_m2": round(float(self.cells.face_areas_m2()[[c.face for c in self.changes]].sum()), 3)})},
-            "changes": [c.to_json() for c in self.changes],
+            "changes": self._changes_json(),
             "frames": self.frames,
             "outputs": self.outputs,
             "timing_s": self.timing_s,
@@ -124,8 +130,6 @@ def update_model(localizer, frames: Iterable[Frame], camera: str | Intrinsics | 
     scene = localizer.scene
     cells = parent = cell_caster = None
     if cell_edge_m is not None:
-        from dataclasses import replace
-
         from ..render import RayCaster
 
         cells, parent = split_faces(scene, float(cell_edge_m), wall_faces(scene))
@@ -160,11 +164,11 @@ def update_model(localizer, frames: Iterable[Frame], camera: str | Intrinsics | 
         progress(len(frames), len(frames))
     tc = time.perf_counter()
     if cells is None:
-        changes = annotate_triangles(scene, acc.changes())
+        changes = acc.changes()
         updated = updated_scene(scene, changes)
     else:
         cell_caster.close()
-        changes = annotate_triangles(cells, decide_regions(acc.evidence, rule, min_change_m2))
+        changes = decide_regions(acc.evidence, rule, min_change_m2)
         updated, _ = refined_scene(scene, cells, parent, changes)
     t_dec = time.perf_counter() - tc
     t_ev = acc.evidence_s

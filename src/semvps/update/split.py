@@ -12,10 +12,12 @@ evidence is cast, and the decision runs per cell:
   does; each cell keeps its parent's class, object and (linearly interpolated) label-texture
   UVs; ``parent`` maps cells to the input's faces.  The geometry is the input's (the cells
   tile each face exactly).
-* :func:`decide_regions` (what ``update_model(cell_edge_m=...)`` runs): the candidate cells
-  are those whose own votes, pooled over the views, give another class more than half of
-  their votes; connected candidates (sharing a corner, same old and new class) form regions,
-  and a region under ``min_change_m2`` (default 1 m²) is dropped; each region is then decided
+* :func:`decide_regions` (what ``update_model(cell_edge_m=...)`` runs): the seed cells are
+  those whose own (weighted) votes, pooled over the views, give another class more than half
+  of their votes; a region is a connected set (cells sharing a corner, same old class) of
+  seeds and of cells whose *unweighted* pixels give that class at least ``GROW_SHARE`` (0.75:
+  cells along the change's edges, where the boundary weights leave few votes), and one with
+  less than ``min_change_m2`` (default 1 m²) of seeds is dropped; each region is then decided
   as one surface by :func:`~.decide.decide`'s rule (each view's votes pooled over the region:
   posterior share of the new class >= ``min_share`` with the current label as the prior, and
   at least ``min_views`` views from positions ``min_separation_m`` apart agreeing).  A cell
@@ -38,6 +40,8 @@ __all__ = ["DEFAULT_CELL_EDGE_M", "CELL_EVIDENCE_WIDTH_PX", "DEFAULT_MIN_CHANGE_
            "candidate_regions", "decide_regions", "keep_regions", "refined_scene"]
 
 DEFAULT_CELL_EDGE_M = 1.5
+#: a region extends over the connected cells whose unweighted pixels give its class at least this share
+GROW_SHARE = 0.75
 #: the evidence image width per cell decision (a 1.5 m cell at 20 m is ~10 px wide there)
 CELL_EVIDENCE_WIDTH_PX = 640
 DEFAULT_MIN_CHANGE_M2 = 1.0
@@ -135,11 +139,12 @@ def keep_regions(cells: Scene, changes: list[Change], min_change_m2: float = DEF
     return sorted(out, key=lambda c: c.face)
 
 
-def candidate_regions(ev: Evidence, rule: DecisionRule, min_change_m2: float = DEFAULT_MIN_CHANGE_M2
+def candidate_regions(ev: Evidence, rule: DecisionRule, min_change_m2: float = DEFAULT_MIN_CHANGE_M2, grow: bool = True
                       ) -> tuple[np.ndarray, int]:
-    """(F,) region id per cell (-1: none) and the number of regions: connected cells (sharing a
-    corner) whose own votes, pooled over the views, give one other class the majority (more
-    than half of the cell's votes), of at least ``min_change_m2`` together."""
+    """(F,) region id per cell (-1: none) and the number of regions (module docstring): seeds
+    (cells whose weighted votes give another class the majority) grown, with ``grow``, over
+    the connected cells whose unweighted pixels give that class at least ``GROW_SHARE``; a
+    region needs ``min_change_m2`` of seeds."""
     sc = ev.scene
     F, C = sc.n_faces, ev.n_classes
     allowed = ev.allowed()
@@ -152,27 +157,35 @@ def candidate_regions(ev: Evidence, rule: DecisionRule, min_change_m2: float = D
     best = votes.argmax(1)
     cur = sc.face_class.astype(np.int64)
     cand = (tot > 0) & (best != cur) & (votes[np.arange(F), best] > 0.5 * tot) & (cur < C)
+    # the extent: cells whose unweighted pixels (boundary weights aside) give that class the majority
+    raw = np.zeros((F, C))
+    for v in ev.views:
+        if v.weight > 0 and len(v.faces) and v.raw is not None:
+            raw[v.faces] += np.where(allowed[v.faces], v.raw, 0.0)
+    rtot = raw.sum(1)
     region = np.full(F, -1, np.int64)
     area = sc.face_areas_m2()
     n = 0
     for k in np.unique(best[cand]).tolist():
         for o in np.unique(cur[cand & (best == k)]).tolist():
-            for comp in _corner_adjacency(sc, np.flatnonzero(cand & (best == k) & (cur == o))):
-                if area[comp].sum() + 1e-9 >= min_change_m2:
+            seed = cand & (best == k) & (cur == o)
+            extent = seed | ((cur == o) & (rtot > 0) & (raw[:, k] > GROW_SHARE * rtot)) if grow else seed
+            for comp in _corner_adjacency(sc, np.flatnonzero(extent)):
+                if area[comp[seed[comp]]].sum() + 1e-9 >= min_change_m2:
                     region[comp] = n
                     n += 1
     return region, n
 
 
-def decide_regions(ev: Evidence, rule: DecisionRule = DecisionRule(), min_change_m2: float = DEFAULT_MIN_CHANGE_M2
-                   ) -> list[Change]:
+def decide_regions(ev: Evidence, rule: DecisionRule = DecisionRule(), min_change_m2: float = DEFAULT_MIN_CHANGE_M2,
+                   grow: bool = True) -> list[Change]:
     """The changed cells of ``ev`` (evidence on a split scene, the views kept): the decision rule
     (``rule``'s posterior share, ``min_views`` independent agreeing views) run on each candidate
     region of :func:`candidate_regions` as one surface (a view's votes pooled over the region),
     so that a region of small cells is decided on all its pixels; cells outside a region never change."""
     from dataclasses import replace
 
-    region, n = candidate_regions(ev, rule, min_change_m2)
+    region, n = candidate_regions(ev, rule, min_change_m2, grow)
     if not n:
         return []
     ids = region.copy()
