@@ -3,14 +3,17 @@ each a tracking session walking a street of the synthetic city, ``--frames`` fra
 to one server with in-process sessions, then alternating frame by frame between two replicas
 on one Redis (``serve --session-store redis://``), in the same run.
 
-    nice .venv/bin/python bench/redis_sessions.py [--sessions 2] [--frames 100] [--preset tiny]
+    nice .venv/bin/python bench/redis_sessions.py [--sessions 2] [--frames 100] [--preset tiny] [--baseline-twice]
 
 Everything on 127.0.0.1: a redis-server (Debian's, ``make redis``) and the servers
 (``python -m semvps.service``) are subprocesses started and stopped here.  It prints the errors,
 whether every filtered pose of the replicas equals the single server's (bit for bit, and to float precision:
 1e-6 m / 1e-6 deg, the same status: concurrent requests may sum in another order), and the
 p50 latency of a frame with each store and their ratio (goal: within 1.2x); the JSON (with
-versions and machine) goes to bench/results/redis_sessions.json.
+versions and machine) goes to bench/results/redis_sessions.json.  ``--baseline-twice`` runs the
+in-process server a second time: with 2 concurrent sessions one server's own filtered poses
+move ~1e-8 m between runs (measured; 1 session: bit-identical), and over 100 frames such a
+difference can tip the filter into another mode, so compare the replicas' difference with that.
 """
 
 from __future__ import annotations
@@ -104,12 +107,28 @@ def run_sessions(a, urls: list[str], keys: list[str], bodies: list[dict]) -> dic
             "p95_s": sorted(lat)[int(0.95 * (len(lat) - 1))] if lat else float("nan"), "poses": poses}
 
 
+def differences(p: dict, q: dict) -> tuple[float, float, bool]:
+    """(max position difference m, max yaw difference deg, every status the same) of two runs' filtered poses."""
+    dpos, dyaw, status_same = 0.0, 0.0, True
+    for ci in p:
+        for x, y in zip(p[ci], q.get(ci, [])):
+            if x is None or y is None:
+                status_same &= x is y
+                continue
+            dpos = max(dpos, max(abs(u - v) for u, v in zip(x["position_local"], y["position_local"])))
+            dyaw = max(dyaw, abs(x["yaw_deg"] - y["yaw_deg"]))
+            status_same &= x["status"] == y["status"]
+    return dpos, dyaw, status_same
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sessions", type=int, default=2)
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--walk", type=int, default=20, help="distinct frames along the street (walked back and forth)")
+    ap.add_argument("--baseline-twice", action="store_true",
+                    help="run the in-process server twice too: how far one server's own answers move between runs")
     a = ap.parse_args()
     if shutil.which("redis-server") is None:
         raise SystemExit("redis-server is missing: make redis")
@@ -130,6 +149,12 @@ def main() -> None:
         procs.append(p)
         single = run_sessions(a, [u], keys, bodies)
         stop_server(p)
+        again = None
+        if a.baseline_twice:
+            p, u = start_server(a, keys, None)
+            procs.append(p)
+            again = run_sessions(a, [u], keys, bodies)
+            stop_server(p)
         store = f"redis://127.0.0.1:{rport}/0"
         pa, ua = start_server(a, keys, store)
         procs.append(pa)
@@ -143,16 +168,14 @@ def main() -> None:
         rproc.terminate()
         rproc.wait(10)
     same = single["poses"] == pair["poses"]
-    dpos, dyaw, status_same = 0.0, 0.0, True
-    for ci in single["poses"]:
-        for x, y in zip(single["poses"][ci], pair["poses"].get(ci, [])):
-            if x is None or y is None:
-                status_same &= x is y
-                continue
-            dpos = max(dpos, max(abs(u - v) for u, v in zip(x["position_local"], y["position_local"])))
-            dyaw = max(dyaw, abs(x["yaw_deg"] - y["yaw_deg"]))
-            status_same &= x["status"] == y["status"]
+    dpos, dyaw, status_same = differences(single["poses"], pair["poses"])
     close = status_same and dpos < 1e-6 and dyaw < 1e-6
+    own = None
+    if again is not None:
+        d = differences(single["poses"], again["poses"])
+        own = {"bit_identical": single["poses"] == again["poses"], "max_position_difference_m": d[0],
+               "max_yaw_difference_deg": d[1], "same_status": d[2], "p50_s": again["p50_s"]}
+        print(f"in-process server run twice: bit-identical {own['bit_identical']}, max difference {d[0]:.1e} m, {d[1]:.1e} deg")
     first_diff = None
     for ci in sorted(single["poses"]):
         for n, (x, y) in enumerate(zip(single["poses"][ci], pair["poses"].get(ci, []))):
@@ -177,7 +200,7 @@ def main() -> None:
     res = {"sessions": a.sessions, "frames_per_session": a.frames, "preset": a.preset, "scene": SCENE,
            "in_process": {k_: v for k_, v in single.items() if k_ != "poses"},
            "redis_two_replicas": {k_: v for k_, v in pair.items() if k_ != "poses"},
-           "poses_identical": same, "poses_equal_to_float_precision": close,
+           "poses_identical": same, "poses_equal_to_float_precision": close, "in_process_twice": own,
            "max_position_difference_m": dpos, "max_yaw_difference_deg": dyaw, "first_difference": first_diff, "ratio_p50": ratio,
            "loadavg_start": list(load0), "loadavg_end": list(load1)}
     print(f"wrote {write_json('redis_sessions', res)}")
