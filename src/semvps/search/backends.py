@@ -21,6 +21,7 @@ A torch backend is not provided: torch's array API differs from numpy's enough (
 from __future__ import annotations
 
 import contextlib
+import threading
 import ctypes
 from dataclasses import dataclass
 from types import ModuleType
@@ -117,6 +118,33 @@ def _openblas_controls() -> list[tuple]:
     return out
 
 
+#: Blocks inside :func:`limit_blas_threads` now, process-wide: the BLAS limit is process-wide,
+#: so the first block sets it and the last one restores it (two concurrent searches restoring
+#: each other's limit changed one's BLAS thread count mid-search, and with it the GEMM
+#: summation order: answers ~1e-8 m apart that a 100-frame session filter amplified).
+_BLAS_LOCK = threading.Lock()
+_BLAS_STATE = {"depth": 0, "n": None, "restore": None}
+
+
+def _set_blas_threads(n: int):
+    """Limit the host BLAS to ``n`` threads; returns a function that restores the previous limits."""
+    try:
+        from threadpoolctl import threadpool_limits  # noqa: PLC0415 - optional
+    except ImportError:
+        controls = _openblas_controls()
+        before = [g() for g, _ in controls]
+        for _, s in controls:
+            s(int(n))
+
+        def restore() -> None:
+            for (_, s), b in zip(controls, before):
+                s(int(b))
+
+        return restore
+    lim = threadpool_limits(limits=int(n), user_api="blas")
+    return lim.restore_original_limits
+
+
 @contextlib.contextmanager
 def limit_blas_threads(n: int = 1):
     """Run the block with the host BLAS limited to ``n`` threads (threadpoolctl if installed,
@@ -125,20 +153,19 @@ def limit_blas_threads(n: int = 1):
     The fast scorer's matrix products are skinny (a few dozen columns); under CPU
     contention OpenBLAS's own threading of them measured 5-10x *slower* than one thread,
     so the scorer parallelises over batches of positions itself and keeps BLAS at one
-    thread per batch.
+    thread per batch.  Concurrent blocks (the service's worker threads) share one limit:
+    the first sets it, the last restores it; a block asking for another ``n`` than the
+    blocks running runs under theirs.
     """
+    with _BLAS_LOCK:
+        if _BLAS_STATE["depth"] == 0:
+            _BLAS_STATE["restore"], _BLAS_STATE["n"] = _set_blas_threads(int(n)), int(n)
+        _BLAS_STATE["depth"] += 1
     try:
-        from threadpoolctl import threadpool_limits  # noqa: PLC0415 - optional
-    except ImportError:
-        controls = _openblas_controls()
-        before = [g() for g, _ in controls]
-        try:
-            for _, s in controls:
-                s(int(n))
-            yield
-        finally:
-            for (_, s), b in zip(controls, before):
-                s(int(b))
-    else:
-        with threadpool_limits(limits=int(n), user_api="blas"):
-            yield
+        yield
+    finally:
+        with _BLAS_LOCK:
+            _BLAS_STATE["depth"] -= 1
+            if _BLAS_STATE["depth"] == 0:
+                restore, _BLAS_STATE["restore"] = _BLAS_STATE["restore"], None
+                restore()
