@@ -440,7 +440,11 @@ def test_posterior_from_search_is_the_posterior_of_its_candidates():
     ref = unc.posterior(lik, pos, yaws, temperature=3.0, prior_xy_m=[8.0, -2.0], prior_sigma_m=4.0 / unc.R68_PER_SIGMA,
                         grid_ij=ij, spacing_m=2.0, yaw_step_deg=10.0)
     np.testing.assert_allclose(got.weights, ref.weights, rtol=1e-12)
+    np.testing.assert_array_equal(got.yaw_deg, yaws)  # the rotations' yaws, not their pitch
     assert (got.spacing_m, got.yaw_step_deg, got.temperature) == (2.0, 10.0, 3.0)
+    two = SearchResult(CandidateSet(pos, ij, yaws[:2], np.array([0.0]), np.array([0.0]), 2.0, 0), np.zeros((len(pos), 2, 3)),
+                       lik[:, :2], 0, 0)
+    assert unc.posterior_from_search(two).yaw_step_deg == 10.0
     np.testing.assert_array_equal(got.grid_ij, ij)
     flat = unc.posterior_from_search(res, temperature=3.0)  # no prior: the likelihood alone
     np.testing.assert_allclose(flat.weights, unc.posterior(lik, pos, yaws, temperature=3.0).weights, rtol=1e-12)
