@@ -3,7 +3,8 @@
 On the synthetic ``street`` city (seed 0) around a street crossing: a DB over a disc
 (0.25° panoramas, levels 1°, 2°, 4°, as ``semvps build``'s defaults); a label change of
 ``--share`` (default 5 %) of the facade area within ``--change-radius-m`` of the centre (whole
-wall faces chosen at random, stone <-> glass); then, in the same run, the update
+wall faces, stone <-> glass: the faces nearest ``--clusters`` random seed faces, as re-clads
+come in blocks; ``--clusters 0``: faces at random); then, in the same run, the update
 (:func:`semvps.db.follow.update_database`) of a copy of the DB and a full build from scratch
 on the changed model.  Reports the positions affected (share), the update's and the
 rebuild's seconds and their ratio, and whether the updated DB equals the rebuilt one
@@ -50,6 +51,7 @@ def main() -> None:
     ap.add_argument("--pano-res-deg", type=float, default=0.25)
     ap.add_argument("--share", type=float, default=0.05, help="share of the facade area within --change-radius-m relabelled")
     ap.add_argument("--change-radius-m", type=float, default=80.0)
+    ap.add_argument("--clusters", type=int, default=4, help="the changed faces: those nearest this many seed faces (0: at random)")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
     old = make_city("street", 0).model
@@ -60,7 +62,12 @@ def main() -> None:
     near = wall & (np.hypot(c[:, 0] - CENTER[0], c[:, 1] - CENTER[1]) < a.change_radius_m) & np.isin(old.face_class, [STONE, GLASS])
     area = old.face_areas_m2()
     rng = np.random.default_rng(a.seed)
-    order = rng.permutation(np.flatnonzero(near))
+    cand = np.flatnonzero(near)
+    if a.clusters > 0:  # re-clads come in blocks: the faces nearest a few seed faces
+        seeds = c[rng.choice(cand, a.clusters, replace=False)]
+        order = cand[np.argsort(np.min(np.linalg.norm(c[cand][:, None] - seeds[None], axis=2), axis=1), kind="stable")]
+    else:
+        order = rng.permutation(cand)
     pick = order[: int(np.searchsorted(np.cumsum(area[order]), a.share * area[near].sum())) + 1]
     cls = old.face_class.copy()
     cls[pick] = np.where(cls[pick] == STONE, GLASS, STONE)

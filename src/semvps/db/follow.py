@@ -8,15 +8,15 @@ a position none of whose pixels does so is bit-identical under the new model (it
 its coarse levels: they follow from level 0).  :func:`affected_positions` finds them
 exactly and cheaply:
 
-1. the changed faces are binned into 5 m cells; each bin's corners get a bounding sphere
-   (centre ``c``, radius ``r``);
+1. the changed faces (cut, for the bounds only, to edges of at most 5 m) are binned into
+   5 m cells; each bin's corners get a bounding sphere (centre ``c``, radius ``r``);
 2. from a position ``p`` a ray can meet a bin only inside the cone of half-angle
    ``asin(r / |c - p|)`` about ``c - p`` (the whole sphere of directions when ``p`` is
    inside the ball); the panorama pixels whose centres lie in that cone's elevation band
    and azimuth range (``asin(sin a / cos el)``; all azimuths where the band reaches a pole)
    are the only candidates;
-3. those pixels' rays are cast into the (new) model: the position is affected when one of
-   them first hits a changed face.
+3. those pixels' rays are cast into the (new) model, the widest cone first: the position is
+   affected (and the search stops) as soon as one of them first hits a changed face.
 
 This costs the rays of the windows, not the panorama's (a few % of a render for changes
 of ~5 % of the facades), never misses a changed pixel (the cone holds every ray that meets
@@ -213,18 +213,30 @@ def changed_triangles(doc: dict, where: str = "CHANGES.json") -> np.ndarray | No
 
 
 def _bins(scene: Scene, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Bounding spheres (centres (B, 3), radii (B,)) of the changed faces binned into _BIN_M cells."""
+    """Bounding spheres (centres (B, 3), radii (B,)) of the changed faces, cut (longest-edge
+    bisection, for the bounds only) to edges of at most _BIN_M and binned into _BIN_M cells."""
     tri = scene.triangles_m()[faces]  # (k, 3, 3)
+    for _ in range(64):
+        el = np.linalg.norm(tri[:, [1, 2, 0]] - tri, axis=2)
+        big = el.max(1) > _BIN_M
+        if not big.any():
+            break
+        t, j = tri[big], el[big].argmax(1)
+        r = np.arange(len(t))
+        a, b, c = t[r, j], t[r, (j + 1) % 3], t[r, (j + 2) % 3]
+        m = 0.5 * (a + b)
+        tri = np.concatenate([tri[~big], np.stack([a, m, c], 1), np.stack([m, b, c], 1)])
     cell = np.floor(tri.mean(axis=1) / _BIN_M).astype(np.int64)
     _, b = np.unique(cell, axis=0, return_inverse=True)
     b = np.asarray(b).reshape(-1)
-    centres, radii = [], []
-    for i in range(int(b.max()) + 1 if len(b) else 0):
-        pts = tri[b == i].reshape(-1, 3)
-        c = 0.5 * (pts.min(0) + pts.max(0))
-        centres.append(c)
-        radii.append(float(np.linalg.norm(pts - c, axis=1).max()))
-    return np.array(centres).reshape(-1, 3), np.array(radii)
+    order = np.argsort(b, kind="stable")
+    pts = tri[order].reshape(len(tri), 9)
+    starts = np.r_[0, np.flatnonzero(np.diff(b[order])) + 1]
+    lo = np.minimum.reduceat(np.minimum(np.minimum(pts[:, 0:3], pts[:, 3:6]), pts[:, 6:9]), starts)
+    hi = np.maximum.reduceat(np.maximum(np.maximum(pts[:, 0:3], pts[:, 3:6]), pts[:, 6:9]), starts)
+    centres = 0.5 * (lo + hi)
+    radii = 0.5 * np.linalg.norm(hi - lo, axis=1)  # the box's half-diagonal: the ball holds every corner
+    return centres, radii
 
 
 def affected_positions(caster: RayCaster, positions_m: np.ndarray, faces: np.ndarray, height_px: int, width_px: int,
@@ -245,38 +257,43 @@ def affected_positions(caster: RayCaster, positions_m: np.ndarray, faces: np.nda
     dirs = _pano_dirs(height_px, width_px)  # (H, W, 3), the build's own rays
     margin = 1e-6
     n_rays = 0
+    flat = dirs.reshape(-1, 3)
     for i, p in enumerate(pos):
         d = centres - p
         dist = np.linalg.norm(d, axis=1)
-        mask = np.zeros((height_px, width_px), bool)
         inside = dist <= radii * (1 + 1e-9) + 1e-6
-        if inside.any():
-            mask[:] = True
-        else:
-            a = np.arcsin(np.clip(radii / dist, 0.0, 1.0))
-            el_c = np.arcsin(np.clip(d[:, 2] / dist, -1.0, 1.0))
-            az_c = np.degrees(np.arctan2(d[:, 0], d[:, 1]))
-            for k in range(len(d)):
+        a = np.arcsin(np.clip(radii / np.maximum(dist, 1e-12), 0.0, 1.0))
+        el_c = np.arcsin(np.clip(d[:, 2] / np.maximum(dist, 1e-12), -1.0, 1.0))
+        az_c = np.degrees(np.arctan2(d[:, 0], d[:, 1]))
+        done = np.zeros((height_px, width_px), bool)  # pixels already cast for this position
+        # the widest cones first (the nearest, largest changes): an affected position stops early
+        for k in np.argsort(-np.where(inside, np.inf, a), kind="stable").tolist():
+            mask = np.zeros((height_px, width_px), bool)
+            if inside[k]:
+                mask[:] = True
+            else:
                 lo, hi = np.degrees(el_c[k] - a[k]) - margin, np.degrees(el_c[k] + a[k]) + margin
                 rows = np.flatnonzero((el_deg >= lo) & (el_deg <= hi))
                 if not len(rows):
                     continue
                 if hi >= 90.0 or lo <= -90.0:
                     mask[rows] = True
-                    continue
-                half = np.degrees(np.arcsin(min(1.0, np.sin(a[k]) / np.cos(el_c[k])))) + margin
-                if half >= 180.0:
-                    mask[rows] = True
-                    continue
-                dz = np.abs((az_deg - az_c[k] + 180.0) % 360.0 - 180.0)
-                cols = dz <= half
-                mask[rows[:, None], np.flatnonzero(cols)[None, :]] = True
-        m = mask.reshape(-1)
-        if m.any():
-            r = dirs.reshape(-1, 3)[m]
+                else:
+                    half = np.degrees(np.arcsin(min(1.0, np.sin(a[k]) / np.cos(el_c[k])))) + margin
+                    cols = np.flatnonzero(np.abs((az_deg - az_c[k] + 180.0) % 360.0 - 180.0) <= half) if half < 180.0 \
+                        else np.arange(width_px)
+                    mask[rows[:, None], cols[None, :]] = True
+            mask &= ~done
+            m = mask.reshape(-1)
+            if not m.any():
+                continue
+            done |= mask
+            r = flat[m]
             n_rays += len(r)
             prim = caster.cast(p, r).prim
-            out[i] = bool(is_changed[prim[prim >= 0]].any())
+            if is_changed[prim[prim >= 0]].any():
+                out[i] = True
+                break
         if progress:
             progress(i + 1, len(pos))
     return out, n_rays
