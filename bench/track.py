@@ -56,6 +56,10 @@ def main() -> None:
             cov = "" if v["coverage68"] is None else f" cov68 {v['coverage68']:.2f}"
             print(f"  {m:9s} mean {v['mean_m']:6.2f} median {v['median_m']:6.2f} along-med {v['along_median_m']:5.2f} "
                   f"cross-med {v['cross_median_m']:5.2f} yaw-mean {v['yaw_mean_deg']:5.2f}{cov}")
+        ms = r["methods"]
+        print(f"  track / single mean: online {ms['online']['mean_m'] / max(ms['single']['mean_m'], 1e-9):.2f}, "
+              f"smoothed {ms['smoothed']['mean_m'] / max(ms['single']['mean_m'], 1e-9):.2f}; ok (of them > 5 m): "
+              + ", ".join(f"{m} {ms[m]['ok']} ({ms[m]['ok_over_5m']})" for m in ("single", "online", "smoothed")))
         c = r["cost_s"]
         print(f"  cost/frame: single {c['single_median']:.2f} s, sequence {c['sequence_median']:.2f} s (x{c['ratio']:.2f}); "
               f"odometry fit {r['filter']['odometry']} (true yaw offset {r['vio_yaw_offset_true_deg']:.1f})")

@@ -17,6 +17,7 @@ from semvps.track.filter import FrameObservation, forward_backward
 from semvps.track.motion import MotionParams, Step, rotate_cw, step_between, yaw_offset_from_pairs
 from semvps.track.sequences import SequenceSpec, make_sequence, write_frames_csv
 
+MotionParamsDefault = MotionParams()
 SMALL_CAM = Intrinsics(155.0, 155.0, 80.0, 67.0, 160, 134)  # the narrow ~55° camera at 160 px
 FAST = semvps.Config(name="test", region="auto", working_width_px=96, pano_res_deg=0.5, escalate=False, top_k=8)
 
@@ -123,12 +124,14 @@ def test_track_smoothing_beats_gnss_and_runs_with_unknown_yaw_offset(walk, tmp_p
     single = np.array([np.hypot(*(np.asarray(f.single.pose.position_m[:2]) - t[i])) for i, f in enumerate(res.frames)])
     # GNSS is only ~1.5 m off in this short walk (bias sigma 3 m): the track must still beat it clearly
     assert e_sm.mean() < 0.75 * e_gnss.mean()
-    assert e_sm.mean() <= single.mean() + 0.5  # smoothing never makes the track much worse than its frames
+    assert e_sm.mean() <= single.mean()  # the track is not worse than its frames
     odo = res.filter["odometry"]
-    # the fitted scale maps odometry metres to world metres: the walk's VIO over-reads by vio_scale (1.03), so the
-    # truth is 1 / 1.03 = 0.971; the fit picks from a 0.02-step grid (0.96 .. 1.04) and must land within one step of
-    # it (0.96 or 0.98): 1.0, the unfitted input, is 0.029 off and fails, and so do 1.02 and 1.04
-    assert abs(odo["scale"] - 1.0 / SequenceSpec().vio_scale) <= 0.02 + 1e-9, odo
+    # the scale maps odometry metres to world metres: the walk's VIO over-reads by vio_scale (1.03), so the truth is
+    # 1 / 1.03 = 0.971.  The fusion's chain carries the scale as a state (prior sd: the motion model's 3 %): over a
+    # 16 m walk the frames barely narrow it, and the estimate must hold the truth within 2 of its stated sds
+    truth_scale = 1.0 / SequenceSpec().vio_scale
+    assert 0 < odo["scale_sd"] <= MotionParamsDefault.odom_scale_sigma + 1e-9, odo
+    assert abs(odo["scale"] - truth_scale) <= 2.0 * odo["scale_sd"], odo
     assert odo["used"] and abs(((odo["yaw_offset_deg"] - seq.vio_yaw_offset_deg) + 180) % 360 - 180) < 6.0
     assert res.filter["frames_predicted_region"] >= 2
     js = res.to_json()

@@ -12,8 +12,8 @@ import math
 import numpy as np
 
 from semvps.track.filter import FrameObservation
-from semvps.track.fuse import (GATE_CHI2, UNINFORMATIVE_VAR_M2, Measurement, fit_odometry, kalman_chain, motion_noise,
-                               radius68_m, vision_measurement)
+from semvps.track.fuse import (GATE_CHI2, UNINFORMATIVE_VAR_M2, Measurement, kalman_chain, motion_noise,
+                               odometry_jacobians, radius68_m, vision_measurement)
 from semvps.track.motion import MotionParams, Step, rotate_cw
 
 
@@ -111,17 +111,28 @@ def test_vision_measurement_flat_direction_and_refined_centre():
     assert vision_measurement(FrameObservation(0, pos, np.array([0.0]), lv, 1.0, 1.0), [0, 0]) is None
 
 
-def test_fit_odometry_recovers_scale_and_yaw_offset():
+def test_the_odometry_scale_and_yaw_offset_are_estimated_by_the_chain():
+    """The odometry over-reads by 3 % and is turned by 2°; the chain starts from scale 1 and the
+    wrong offset: its scale / yaw-offset states recover them, and the straight drive's along
+    error does not ramp up with the distance as it does with the input's scale frozen."""
     rng = np.random.default_rng(7)
     T = 15
-    truth = np.column_stack([np.arange(T) * 6.0, 0.3 * np.sin(np.arange(T))])
-    theta, scale = 37.0, 1.0 / 1.03  # world = scale * R(theta) @ odom
-    odom = rotate_cw(truth / scale, -theta) + rng.normal(0, 0.02, (T, 2))
-    cov = np.eye(2) * 0.25
-    meas = [Measurement(truth[t] + rng.normal(0, 0.5, 2), cov, None, None, "refined") for t in range(T)]
-    mp = MotionParams()
-    th, sc, _ = fit_odometry(meas, odom, np.ones(T, bool), 35.0, np.zeros((T, 2)), np.zeros((T, 2, 2)), mp)
-    assert abs(th - theta) <= 0.5 and abs(sc - scale) <= 0.01, (th, sc)
+    truth = np.column_stack([np.arange(T) * 10.0, 0.3 * np.sin(np.arange(T))])
+    scale, dtheta = 1.0 / 1.03, 2.0  # world = scale * R(dtheta) @ input displacement
+    odom = rotate_cw(truth / scale, -dtheta) + rng.normal(0, 0.02, (T, 2))
+    cov = np.diag([1.5, 0.5]) ** 2
+    meas = [Measurement(truth[t] + rng.multivariate_normal([0, 0], cov), cov, None, None, "refined") for t in range(T)]
+    disp = np.zeros((T, 2))
+    disp[1:] = np.diff(odom, axis=0)
+    Q = np.tile(np.eye(2) * 0.05**2, (T, 1, 1))
+    js, jy = odometry_jacobians(disp, np.arange(T) > 0)
+    ch = kalman_chain(meas, disp, Q, scale_jacobian=js, yaw_jacobian=jy, scale_sd=0.03, yaw_offset_sd_deg=3.0)
+    assert abs((1 + ch.scale_correction) - scale) < 2.5 * ch.scale_sd and ch.scale_sd < 0.01, (ch.scale_correction, ch.scale_sd)
+    assert abs(ch.yaw_offset_correction_deg - dtheta) < 2.5 * ch.yaw_offset_sd_deg < 1.0
+    frozen = kalman_chain(meas, disp, Q)
+    e_states = np.abs(ch.smoothed_xy - truth).max()
+    e_frozen = np.abs(frozen.smoothed_xy - truth).max()
+    assert e_states < 0.5 * e_frozen, (e_states, e_frozen)
 
 
 def test_motion_noise_along_and_across_the_step():

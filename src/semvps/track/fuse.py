@@ -15,10 +15,11 @@ within :data:`WINDOW_M` of the grid filter's estimate) and does the rest in cont
   region itself (a forward camera in a straight canyon: along the street) carries no
   information and gets :data:`UNINFORMATIVE_VAR_M2`, so the search region's rim never
   pretends to be a measurement;
-* the **motion** between frames is the odometry's displacement with the fitted scale and yaw
-  offset (:func:`fit_odometry`: the linear-Gaussian evidence over a fine grid), with a noise
-  along the step (residual scale) and across it (heading drift); without odometry the
-  grid filter's random walk / constant velocity;
+* the **motion** between frames is the odometry's displacement (the grid filter's fitted scale
+  and yaw offset), whose scale and yaw offset are *states* of the chain (a prior of the motion
+  model's scale and heading sigmas around the fit; the yaw offset drifts as a random walk), so
+  their uncertainty is carried, not frozen; without odometry the grid filter's random walk /
+  constant velocity;
 * **gating**: a frame whose vision measurement disagrees with the rest of the track (its
   leave-one-out prediction) by more than :data:`GATE_CHI2` (chi², 2 dof) is dropped from the
   chain; its estimate falls back to its own answer when that answer is ``ok``: a track is never
@@ -39,7 +40,7 @@ from .filter import FrameObservation
 from .motion import MotionParams, Step
 
 __all__ = ["FUSE_TEMPERATURE", "WINDOW_M", "GATE_CHI2", "COVARIANCE_SCALE", "Measurement", "ChainOutput",
-           "vision_measurement", "motion_noise", "kalman_chain", "fit_odometry", "radius68_m"]
+           "vision_measurement", "motion_noise", "kalman_chain", "odometry_jacobians", "radius68_m"]
 
 #: Temperature of a frame's own likelihood in its vision measurement (the single-photo
 #: posterior's, semvps.uncertainty.DEFAULT_TEMPERATURE).
@@ -133,32 +134,50 @@ class ChainOutput:
     log_evidence: float
     used: np.ndarray  # (T,) bool: the frame's vision measurement was used
     gate_d2: np.ndarray  # (T,) the vision measurement's chi² against the rest (nan: none)
+    #: the odometry's scale and yaw-offset corrections (relative, rad) and their sds, from the
+    #: smoother (all frames; the yaw offset's at the first frame) or the filter's last frame
+    scale_correction: float = 0.0
+    scale_sd: float = 0.0
+    yaw_offset_correction_deg: float = 0.0
+    yaw_offset_sd_deg: float = 0.0
+
+
+_H = np.hstack([np.eye(2), np.zeros((2, 2))])
 
 
 def _update(x, P, z, R):
-    S = P + R
+    """Kalman update of the 4-D state by a position measurement ``(z, R)``."""
+    S = P[:2, :2] + R
     Si = np.linalg.inv(S)
-    r = z - x
-    K = P @ Si
-    ll = -0.5 * (float(r @ Si @ r) + math.log(max(np.linalg.det(S), 1e-300)) + 2.0 * math.log(2.0 * math.pi))
-    return x + K @ r, (np.eye(2) - K) @ P, ll, float(r @ Si @ r)
+    r = z - x[:2]
+    K = P[:, :2] @ Si
+    d2 = float(r @ Si @ r)
+    ll = -0.5 * (d2 + math.log(max(np.linalg.det(S), 1e-300)) + 2.0 * math.log(2.0 * math.pi))
+    return x + K @ r, P - K @ P[:2, :], ll, d2
 
 
-def _run(meas: list[Measurement], disp: np.ndarray, Q: np.ndarray, use: np.ndarray, smooth: bool,
-         online_gate: bool = False):
+def _transition(J: np.ndarray) -> np.ndarray:
+    F = np.eye(4)
+    F[:2, 2:] = J
+    return F
+
+
+def _run(meas: list[Measurement], disp: np.ndarray, Q: np.ndarray, use: np.ndarray, smooth: bool, J: np.ndarray,
+         P0: np.ndarray, online_gate: bool = False):
+    """Forward filter (and RTS smoother) of the state ``(x, y, d_scale, d_yaw_offset_rad)``."""
     T = len(meas)
-    xf, Pf, xp, Pp = np.zeros((T, 2)), np.zeros((T, 2, 2)), np.zeros((T, 2)), np.zeros((T, 2, 2))
+    xf, Pf = np.zeros((T, 4)), np.zeros((T, 4, 4))
     d2 = np.full(T, np.nan)
     used = use.copy()
     ev = 0.0
-    x, P = np.zeros(2), np.eye(2) * 1e8
+    x, P = np.zeros(4), P0.copy()
     for t, m in enumerate(meas):
         if t:
-            x, P = x + disp[t], P + Q[t]
+            F = _transition(J[t])
+            x, P = F @ x + np.concatenate([disp[t], [0.0, 0.0]]), F @ P @ F.T + Q[t]
         if m.gnss_xy is not None:
             x, P, ll, _ = _update(x, P, m.gnss_xy, np.eye(2) * m.gnss_var_m2)
-            ev += ll if t or m.xy is None else 0.0
-        xp[t], Pp[t] = x, P
+            ev += ll if t else 0.0  # the first fix against the diffuse start: the same for every motion
         if m.xy is not None and used[t]:
             xn, Pn, ll, dd = _update(x, P, m.xy, m.cov)
             if online_gate:
@@ -168,20 +187,23 @@ def _run(meas: list[Measurement], disp: np.ndarray, Q: np.ndarray, use: np.ndarr
             else:
                 x, P = xn, Pn
                 ev += ll
-        xf[t], Pf[t] = x, P
+        xf[t], Pf[t] = x, 0.5 * (P + P.T)
     xs = Ps = None
     if smooth:
         xs, Ps = xf.copy(), Pf.copy()
         for t in range(T - 2, -1, -1):
-            Pn = Pf[t] + Q[t + 1]
-            C = Pf[t] @ np.linalg.inv(Pn)
-            xs[t] = xf[t] + C @ (xs[t + 1] - (xf[t] + disp[t + 1]))
+            F = _transition(J[t + 1])
+            Pn = F @ Pf[t] @ F.T + Q[t + 1]
+            C = Pf[t] @ F.T @ np.linalg.inv(Pn)
+            xs[t] = xf[t] + C @ (xs[t + 1] - (F @ xf[t] + np.concatenate([disp[t + 1], [0.0, 0.0]])))
             Ps[t] = Pf[t] + C @ (Ps[t + 1] - Pn) @ C.T
+            Ps[t] = 0.5 * (Ps[t] + Ps[t].T)
     return xf, Pf, xs, Ps, ev, used, d2
 
 
 def _leave_one_out_d2(x, P, z, R) -> float:
-    """chi² of a used measurement ``(z, R)`` against the posterior without it (``x, P`` include it)."""
+    """chi² of a used measurement ``(z, R)`` against the posterior without it (``x, P``: the
+    position marginal, which includes it)."""
     Pi = np.linalg.inv(P) - np.linalg.inv(R)
     ev = np.linalg.eigvalsh(Pi)
     if ev.min() <= 1e-12:  # the measurement is (nearly) all the frame has: no rest to disagree with
@@ -193,67 +215,61 @@ def _leave_one_out_d2(x, P, z, R) -> float:
 
 
 def kalman_chain(meas: list[Measurement], disp: np.ndarray, Q: np.ndarray, *, smooth: bool = True,
-                 gate: bool = True, max_drops: int | None = None) -> ChainOutput:
+                 gate: bool = True, max_drops: int | None = None, scale_jacobian: np.ndarray | None = None,
+                 yaw_jacobian: np.ndarray | None = None, scale_sd: float = 0.0, yaw_offset_sd_deg: float = 0.0,
+                 yaw_drift_deg: float = 0.0) -> ChainOutput:
     """Forward Kalman filter (online, gated causally against its prediction) and RTS smoother
     (gated by each frame's leave-one-out chi², dropping the worst until none is beyond
-    :data:`GATE_CHI2`).  ``disp[t]``, ``Q[t]``: the motion into frame t (row 0 ignored)."""
+    :data:`GATE_CHI2`).  ``disp[t]``, ``Q[t]`` (2x2): the motion into frame t (row 0 ignored).
+
+    The odometry's scale and yaw offset are states too (constant; the yaw offset a random walk
+    of ``yaw_drift_deg`` per step): the step into frame t is ``disp[t] + scale_jacobian[t] * ds
+    + yaw_jacobian[t] * dtheta_rad`` (:func:`odometry_jacobians`) with priors of ``scale_sd``
+    and ``yaw_offset_sd_deg`` -- so the smoother's covariance carries their uncertainty, and a
+    straight drive's along-street position is not bent by a scale fitted on noisy frames."""
     T = len(meas)
+    J = np.zeros((T, 2, 2))
+    if scale_jacobian is not None:
+        J[:, :, 0] = scale_jacobian
+    if yaw_jacobian is not None:
+        J[:, :, 1] = yaw_jacobian
+    Q4 = np.zeros((T, 4, 4))
+    Q4[:, :2, :2] = Q
+    Q4[1:, 3, 3] = math.radians(yaw_drift_deg) ** 2
+    P0 = np.diag([1e8, 1e8, max(scale_sd, 1e-9) ** 2, max(math.radians(yaw_offset_sd_deg), 1e-9) ** 2])
     use = np.array([m.xy is not None for m in meas])
-    xf, Pf, _, _, ev_f, used_f, d2_f = _run(meas, disp, Q, use, smooth=False, online_gate=gate)
+    xf, Pf, _, _, ev_f, used_f, d2_f = _run(meas, disp, Q4, use, False, J, P0, online_gate=gate)
     if not smooth:
-        return ChainOutput(xf, Pf, None, None, ev_f, used_f, d2_f)
+        return ChainOutput(xf[:, :2], Pf[:, :2, :2], None, None, ev_f, used_f, d2_f, float(xf[-1, 2]),
+                           math.sqrt(Pf[-1, 2, 2]), math.degrees(xf[-1, 3]), math.degrees(math.sqrt(Pf[-1, 3, 3])))
     drops = 0
     limit = T if max_drops is None else max_drops
     while True:
-        _, _, xs, Ps, ev, _, _ = _run(meas, disp, Q, use, smooth=True)
+        _, _, xs, Ps, ev, _, _ = _run(meas, disp, Q4, use, True, J, P0)
         d2 = np.full(T, np.nan)
         for t, m in enumerate(meas):
             if m.xy is None:
                 continue
             if use[t]:
-                d2[t] = _leave_one_out_d2(xs[t], Ps[t], m.xy, m.cov)
+                d2[t] = _leave_one_out_d2(xs[t, :2], Ps[t, :2, :2], m.xy, m.cov)
             else:  # dropped: the smoothed estimate is already the rest of the track's
-                r = m.xy - xs[t]
-                d2[t] = float(r @ np.linalg.inv(Ps[t] + m.cov) @ r)
+                r = m.xy - xs[t, :2]
+                d2[t] = float(r @ np.linalg.inv(Ps[t, :2, :2] + m.cov) @ r)
         if not gate or drops >= limit or not np.any(d2[use] > GATE_CHI2):
             break
         worst = int(np.nanargmax(np.where(use, d2, -np.inf)))
         use[worst] = False
         drops += 1
-    return ChainOutput(xf, Pf, xs, Ps, ev, use, d2)
+    return ChainOutput(xf[:, :2], Pf[:, :2, :2], xs[:, :2], Ps[:, :2, :2], ev, use, d2, float(xs[0, 2]),
+                       math.sqrt(Ps[0, 2, 2]), math.degrees(xs[0, 3]), math.degrees(math.sqrt(Ps[0, 3, 3])))
 
 
-def fit_odometry(meas: list[Measurement], odom_xy: np.ndarray, has_odom: np.ndarray, theta0_deg: float,
-                 base_disp: np.ndarray, base_Q: np.ndarray, params: MotionParams, *, theta_range_deg: float = 4.0,
-                 theta_step_deg: float = 0.25, scales: np.ndarray | None = None, scale_sigma: float = 0.01,
-                 heading_sigma_deg: float = 1.0) -> tuple[float, float, float]:
-    """``(theta_deg, scale, log evidence)``: the odometry's yaw offset and scale maximising the
-    chain's evidence (the forward filter, no gating) over a fine grid around ``theta0_deg``.
-    Steps without odometry on both ends keep ``base_disp``/``base_Q``."""
-    from .motion import rotate_cw
-
-    if scales is None:
-        scales = np.round(np.arange(0.94, 1.0601, 0.005), 4)
-    best = (theta0_deg, 1.0, -math.inf)
-    T = len(meas)
-    use = np.array([m.xy is not None for m in meas])
-    dod = np.zeros((T, 2))
-    both = np.zeros(T, bool)
-    for t in range(1, T):
-        if has_odom[t] and has_odom[t - 1]:
-            dod[t], both[t] = odom_xy[t] - odom_xy[t - 1], True
-    for dth in np.arange(-theta_range_deg, theta_range_deg + 1e-9, theta_step_deg):
-        rot = rotate_cw(dod, theta0_deg + dth)
-        for sc in scales:
-            disp, Q = base_disp.copy(), base_Q.copy()
-            for t in np.flatnonzero(both):
-                disp[t] = sc * rot[t]
-                st = Step(disp[t], 0.0, 0.0, 0.0, "odometry")
-                Q[t] = motion_noise(st, params, scale_sigma, heading_sigma_deg)
-            ev = _run(meas, disp, Q, use, smooth=False)[4]
-            if ev > best[2]:
-                best = (float(theta0_deg + dth), float(sc), float(ev))
-    return best
+def odometry_jacobians(disp: np.ndarray, is_odometry: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(d disp / d scale_rel, d disp / d theta_rad)`` per step: the step ``s R(theta) o`` grows by
+    ``disp * ds`` (a relative scale change) and turns clockwise by ``(disp_y, -disp_x) * dtheta``;
+    zero where the step is not the odometry's."""
+    d = np.asarray(disp, float) * np.asarray(is_odometry, bool)[:, None]
+    return d.copy(), np.column_stack([d[:, 1], -d[:, 0]])
 
 
 def radius68_m(cov, mass: float = 0.68) -> float:
