@@ -137,13 +137,11 @@ def test_position_rim_escalates_and_the_better_second_search_is_kept(street):
     _check_keep_the_better(res, rep)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "bug (issue 20's posterior pick): the answer is pulled 5.5 m towards the prior, off the rim, so nothing "
-    "escalates; it is 8.5 m off the truth yet 'ok' with a 68 % radius of 2.2 m, although the truth (found by the "
-    "escalated search of the paper's pick) has the higher log posterior (-9.55 against -10.54)"))
 def test_a_truth_beyond_the_first_disc_is_found_or_not_trusted(street):
     """The default configuration must not answer 'ok' far from a truth that lies outside its first disc: it either
-    escalates and finds it, or says it is not to be trusted."""
+    escalates and finds it, or says it is not to be trusted.  (It did answer 'ok' 8.5 m off, a 68 % radius of
+    2.2 m: the posterior's pick was pulled 5.5 m towards the prior, off the rim, while the likelihood's own best
+    lay on it; the likelihood's best on the rim now escalates too.)"""
     loc, truth, q = street
     res = _beyond_the_first_disc(loc, truth, q, AUTO)
     err = _err_m(res, truth)

@@ -288,7 +288,8 @@ class Localizer:
                                 floor=cfg.prior_floor)
         res = self._run(q, kw, plan, cfg, density, progress, caster, panoramas)
         report = SearchReport(plan.region.to_json(), levels=_level_stats(res.search))
-        why = stage_plan.escalation_reason(res.grid_pose or res.pose, res.status, res.reason, plan) if plan.escalate else ""
+        lik_best = res.search.best_pose if cfg.pick == "posterior" else None
+        why = stage_plan.escalation_reason(res.grid_pose or res.pose, res.status, res.reason, plan, lik_best) if plan.escalate else ""
         bigger = stage_plan.escalated_plan(plan, cfg) if why else None
         if bigger is not None:
             try:

@@ -104,19 +104,26 @@ def plan_candidates_with_coverage(caster: RayCaster, db, plan: Plan) -> tuple[Ca
     return c, coverage
 
 
-def escalation_reason(grid_pose: Pose, status: str, reason: str, plan: Plan) -> str:
+def escalation_reason(grid_pose: Pose, status: str, reason: str, plan: Plan, likelihood_best: Pose | None = None) -> str:
     """Why an answer is not to be trusted as it stands ('' when it is): the best grid pose on
     the rim of the disc or of the yaw range, or a low-confidence match (a wide 68 % radius
-    alone does not escalate: a bigger region cannot narrow it)."""
+    alone does not escalate: a bigger region cannot narrow it).  ``likelihood_best``: the
+    likelihood's own best grid pose, when the answer is the posterior's: on the rim, it
+    escalates too (a prior stated too optimistically holds the pick inside the disc while
+    the match points beyond it)."""
     prior_pose, preset = plan.prior_pose, plan.preset
-    d = math.hypot(grid_pose.position_m[0] - prior_pose.position_m[0], grid_pose.position_m[1] - prior_pose.position_m[1])
     reasons = []
-    if d >= preset.radius_m - 1.5 * preset.spacing_m:
-        reasons.append(f"best position on the rim ({d:.1f} m of {preset.radius_m:g} m)")
-    if preset.yaw_range_deg < 180.0:
-        dy = abs(float(wrap_deg(grid_pose.yaw_deg - prior_pose.yaw_deg)))
-        if dy >= preset.yaw_range_deg - 1.5 * preset.yaw_step_deg:
-            reasons.append(f"best yaw at the edge of the range ({dy:.0f}° of ±{preset.yaw_range_deg:g}°)")
+    poses = [("best", grid_pose)] + ([("the likelihood's best", likelihood_best)] if likelihood_best is not None else [])
+    for what, g in poses:
+        d = math.hypot(g.position_m[0] - prior_pose.position_m[0], g.position_m[1] - prior_pose.position_m[1])
+        if d >= preset.radius_m - 1.5 * preset.spacing_m:
+            reasons.append(f"{what} position on the rim ({d:.1f} m of {preset.radius_m:g} m)")
+        if preset.yaw_range_deg < 180.0:
+            dy = abs(float(wrap_deg(g.yaw_deg - prior_pose.yaw_deg)))
+            if dy >= preset.yaw_range_deg - 1.5 * preset.yaw_step_deg:
+                reasons.append(f"{what} yaw at the edge of the range ({dy:.0f}° of ±{preset.yaw_range_deg:g}°)")
+        if reasons:
+            break
     if status == "low_confidence":
         match_reasons = [r for r in reason.split("; ") if r and "68 % radius" not in r]
         reasons.extend(match_reasons)
