@@ -159,19 +159,18 @@ def plain_server():
 
 
 def test_request_head_cap_is_32_kib(plain_server):
-    """h11's limit (max_incomplete_event_size = 32768) counts the head bytes buffered while the head is
-    incomplete: a head held back 4 bytes short of its end is refused when those bytes exceed 32 KiB and
-    served when they do not (100 bytes either side)."""
+    """The cap (32768 bytes: h11's max_incomplete_event_size, and the server's own count of the head up to
+    its blank line): a head held back 4 bytes short of its end is refused when it exceeds 32 KiB and served
+    when it does not (100 bytes either side)."""
     from semvps.service.server import DEFAULT_MAX_HEADER_BYTES
 
     assert DEFAULT_MAX_HEADER_BYTES == 32 * 1024
     port = plain_server.port
     assert _raw(port, _head(32 * 1024 - 96), cuts=(-4,)) == b"HTTP/1.1 200 OK"
-    assert _raw(port, _head(32 * 1024 + 104), cuts=(-4,)) == b"HTTP/1.1 400 Bad Request"
+    assert _raw(port, _head(32 * 1024 + 104), cuts=(-4,)) in (b"HTTP/1.1 400 Bad Request",
+                                                              b"HTTP/1.1 431 Request Header Fields Too Large")
 
 
-@pytest.mark.xfail(strict=True, reason="bug (semvps.service.server): the 32 KiB cap is h11's limit on an *incomplete* "
-                   "head, so a larger head that arrives complete in one or two reads is served (a 40 KiB head: 200)")
 @pytest.mark.parametrize("cuts", [(), (20_000,)], ids=["one-read", "two-reads"])
 def test_request_head_over_32_kib_is_refused_however_it_arrives(plain_server, cuts):
     status = _raw(plain_server.port, _head(40_000), cuts=cuts)

@@ -46,12 +46,10 @@ def test_prefetch_fills_nearest_first_and_never_evicts(small_db):
 
 @pytest.mark.parametrize("preset", [
     "small",
-    pytest.param("tiny", marks=pytest.mark.xfail(strict=True, reason=(
-        "bug (service/engine.py Engine._warm): the warm-up prior's yaw is 8° off the truth, outside the tiny "
-        "preset's ±4°, so with --default-preset tiny the self-localization lands 1.8 m off, worse than its prior"))),
+    "tiny",  # the warm-up prior's yaw was 8° off, outside tiny's ±4°: the answer landed 1.8 m off
 ])
 def test_server_warms_up_with_its_db(small_db, preset):
-    """The warm-up localizes a query rendered at a DB position (yaw 0) from a prior 1.41 m and 8° off.  The truth
+    """The warm-up localizes a query rendered at a DB position (yaw 0) from a prior 1.41 m and 2° off.  The truth
     is a DB position and so a candidate: the answer is the truth (0.0 m measured), and 0.5 m fails both the prior
     (1.41 m) and the nearest other candidate (1 m away on the DB's 1 m grid)."""
     with LiveServer(SCENE, db=str(small_db), **(FAST | {"default_preset": preset})) as s, s.client() as c:

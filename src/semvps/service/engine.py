@@ -250,7 +250,7 @@ class Engine:
             truth = Pose(tuple(float(v) for v in pos[i]), 0.0)
             labels = self.caster.perspective(truth, k).labels
             prior = Prior(position_model=tuple(self.scene.to_model(np.asarray(pos[i]) + np.array([1.0, -1.0, 0.0]))),
-                          yaw_deg=8.0, accuracy_m=10.0, yaw_accuracy_deg=15.0)
+                          yaw_deg=2.0, accuracy_m=10.0, yaw_accuracy_deg=15.0)  # 2°: inside every preset's yaw range
             res = self.localizer.localize((labels, k), prior, self.config_for(None))
             levels = self.db.cached_levels()
             cached = self.db.prefetch(c, levels)

@@ -32,9 +32,11 @@ DEFAULT_MAX_HEADER_BYTES = 32 * 1024
 DEFAULT_MAX_CLIENT_CONNECTIONS = 16
 
 
-def guarded_protocol(header_timeout_s: float, max_client_connections: int = DEFAULT_MAX_CLIENT_CONNECTIONS):
-    """uvicorn's h11 protocol with a deadline for each request head and a cap on each client
-    address's open connections (see the module docstring)."""
+def guarded_protocol(header_timeout_s: float, max_client_connections: int = DEFAULT_MAX_CLIENT_CONNECTIONS,
+                     max_header_bytes: int = DEFAULT_MAX_HEADER_BYTES):
+    """uvicorn's h11 protocol with a deadline for each request head, a cap on each client
+    address's open connections and on the size of a request head, complete or not (431; see
+    the module docstring)."""
     from uvicorn.protocols.http.h11_impl import H11Protocol
 
     if int(max_client_connections) < 1:
@@ -46,6 +48,23 @@ def guarded_protocol(header_timeout_s: float, max_client_connections: int = DEFA
         _head_timer: asyncio.TimerHandle | None = None
         _armed_for = None
         _address: str | None = None
+        _head_buf: bytes | None = b""  # the current request head so far (None: the head is complete)
+
+        def data_received(self, data: bytes) -> None:  # type: ignore[override]
+            # h11 caps only an *incomplete* head; a complete one larger than the cap, arriving in
+            # one read, would be served: measure the head itself and refuse it with 431
+            if self._head_buf is not None:
+                buf = self._head_buf + data
+                end = buf.find(b"\r\n\r\n")
+                if (end + 4 if end >= 0 else len(buf)) > max_header_bytes:
+                    self._head_buf = None
+                    if not self.transport.is_closing():
+                        self.transport.write(b"HTTP/1.1 431 Request Header Fields Too Large\r\ncontent-length: 0\r\n"
+                                             b"connection: close\r\n\r\n")
+                        self.transport.close()
+                    return
+                self._head_buf = None if end >= 0 else buf
+            super().data_received(data)
 
         def _arm_head_timer(self) -> None:
             self._disarm_head_timer()
@@ -86,6 +105,7 @@ def guarded_protocol(header_timeout_s: float, max_client_connections: int = DEFA
 
         def on_response_complete(self) -> None:
             super().on_response_complete()
+            self._head_buf = b""  # the next request's head starts
             if not self.transport.is_closing():
                 self._arm_head_timer()
 
@@ -113,7 +133,7 @@ def uvicorn_config(app, *, host: str = "127.0.0.1", port: int = 8000, log_level:
 
     return uvicorn.Config(app, host=host, port=int(port), log_level=log_level, lifespan="on", access_log=access_log,
                           timeout_graceful_shutdown=int(timeout_s) + 5, limit_concurrency=limit_concurrency,
-                          http=guarded_protocol(header_timeout_s, max_client_connections),
+                          http=guarded_protocol(header_timeout_s, max_client_connections, int(max_header_bytes)),
                           timeout_keep_alive=int(max(1, round(keep_alive_s))),
                           h11_max_incomplete_event_size=int(max_header_bytes))
 
