@@ -34,6 +34,8 @@ MODULES: dict[str, tuple[str, list[str]]] = {
     "likelihood": ("src/semvps/likelihood.py",
                    ["tests/test_likelihood_params.py", "tests/test_candidates_likelihood.py", "-k", "likelihood"]),
     "metrics": ("src/semvps/metrics.py", ["tests/test_metrics.py"]),
+    "prior_density": ("src/semvps/pipeline/prior_density.py", ["tests/test_pipeline.py"]),
+    "basins": ("src/semvps/pipeline/basins.py", ["tests/test_pipeline.py"]),
 }
 
 
