@@ -141,3 +141,21 @@ def test_motion_noise_along_and_across_the_step():
     assert abs(q[0, 0] - (mp.odom_sigma_m**2 + 0.2**2)) < 1e-12
     assert abs(q[1, 1] - (mp.odom_sigma_m**2 + (math.radians(2.0) * 10) ** 2)) < 1e-12 and abs(q[0, 1]) < 1e-12
     assert np.allclose(motion_noise(Step(np.zeros(2), 3.0, 0.0, 1.0, "imu"), mp, 0.02, 2.0), np.eye(2) * 9.0)
+
+
+def test_heavy_tailed_frames_are_down_weighted_below_the_gate():
+    """One frame in four is 3.5 sigma off (near the gate, as a model's errors against reality
+    are, not all beyond it): the robust smoother (ROBUST_D2) is closer to the truth than the plain one."""
+    from semvps.track.fuse import ROBUST_D2
+
+    rng = np.random.default_rng(11)
+    plain, robust = [], []
+    for _ in range(60):
+        truth, meas, disp, Q = _walk(rng, T=12, odom_sigma=0.3)
+        for t in range(0, 12, 4):
+            m = meas[t]
+            off = rng.normal(0, 1, 2)
+            meas[t] = Measurement(truth[t] + 3.5 * 0.5 * off / np.linalg.norm(off), m.cov, m.gnss_xy, m.gnss_var_m2)
+        plain.append(np.linalg.norm(kalman_chain(meas, disp, Q).smoothed_xy - truth, axis=1).mean())
+        robust.append(np.linalg.norm(kalman_chain(meas, disp, Q, robust_d2=ROBUST_D2).smoothed_xy - truth, axis=1).mean())
+    assert np.mean(robust) < 0.95 * np.mean(plain), (np.mean(robust), np.mean(plain))

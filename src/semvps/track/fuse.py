@@ -23,7 +23,8 @@ within :data:`WINDOW_M` of the grid filter's estimate) and does the rest in cont
 * **gating**: a frame whose vision measurement disagrees with the rest of the track (its
   leave-one-out prediction) by more than :data:`GATE_CHI2` (chi², 2 dof) is dropped from the
   chain; its estimate falls back to its own answer when that answer is ``ok``: a track is never
-  pulled off a good frame by a motion model that disagrees with it beyond their accuracies.
+  pulled off a good frame by a motion model that disagrees with it beyond their accuracies;
+  below the gate the smoother down-weights a frame by its chi² (:data:`ROBUST_D2`).
 
 The 68 % radius is that of the fused Gaussian (:func:`radius68_m`), its covariance scaled by
 :data:`COVARIANCE_SCALE` (the sequence study's calibration, see ``docs/evaluation.md``).
@@ -39,7 +40,7 @@ import numpy as np
 from .filter import FrameObservation
 from .motion import MotionParams, Step
 
-__all__ = ["FUSE_TEMPERATURE", "WINDOW_M", "GATE_CHI2", "COVARIANCE_SCALE", "Measurement", "ChainOutput",
+__all__ = ["FUSE_TEMPERATURE", "WINDOW_M", "GATE_CHI2", "ROBUST_D2", "COVARIANCE_SCALE", "Measurement", "ChainOutput",
            "vision_measurement", "motion_noise", "kalman_chain", "odometry_jacobians", "radius68_m"]
 
 #: Temperature of a frame's own likelihood in its vision measurement (the single-photo
@@ -53,8 +54,13 @@ FLAT_SHARE = 0.5
 UNINFORMATIVE_VAR_M2 = 1.0e4
 #: chi² (2 dof) beyond which a frame and the rest of its track disagree (99.7 %).
 GATE_CHI2 = 11.6
-#: The fused covariance is scaled by this before its 68 % radius is reported (calibration).
-COVARIANCE_SCALE = 1.0
+#: The smoother down-weights a frame whose chi² against the rest of the track is above this by
+#: ``chi² / ROBUST_D2`` (its errors have heavier tails than a Gaussian: a model is not the reality).
+ROBUST_D2 = 2.0
+#: The fused covariance is scaled by this before its 68 % radius is reported: fitted on the
+#: sequence study (seeds 0, 1; pooled over its frames) so that the radius holds the truth 68 %
+#: of the time (the robust reweighting inflates the covariance of the frames it down-weights).
+COVARIANCE_SCALE = 0.6
 
 
 @dataclass
@@ -163,7 +169,7 @@ def _transition(J: np.ndarray) -> np.ndarray:
 
 
 def _run(meas: list[Measurement], disp: np.ndarray, Q: np.ndarray, use: np.ndarray, smooth: bool, J: np.ndarray,
-         P0: np.ndarray, online_gate: bool = False):
+         P0: np.ndarray, online_gate: bool = False, robust_d2: float | None = None):
     """Forward filter (and RTS smoother) of the state ``(x, y, d_scale, d_yaw_offset_rad)``."""
     T = len(meas)
     xf, Pf = np.zeros((T, 4)), np.zeros((T, 4, 4))
@@ -185,6 +191,8 @@ def _run(meas: list[Measurement], disp: np.ndarray, Q: np.ndarray, use: np.ndarr
             if online_gate and t and dd > GATE_CHI2:
                 used[t] = False
             else:
+                if online_gate and robust_d2 is not None and t and dd > robust_d2:  # down-weighted (ROBUST_D2)
+                    xn, Pn, ll, _ = _update(x, P, m.xy, m.cov * (dd / robust_d2))
                 x, P = xn, Pn
                 ev += ll
         xf[t], Pf[t] = x, 0.5 * (P + P.T)
@@ -217,7 +225,7 @@ def _leave_one_out_d2(x, P, z, R) -> float:
 def kalman_chain(meas: list[Measurement], disp: np.ndarray, Q: np.ndarray, *, smooth: bool = True,
                  gate: bool = True, max_drops: int | None = None, scale_jacobian: np.ndarray | None = None,
                  yaw_jacobian: np.ndarray | None = None, scale_sd: float = 0.0, yaw_offset_sd_deg: float = 0.0,
-                 yaw_drift_deg: float = 0.0) -> ChainOutput:
+                 yaw_drift_deg: float = 0.0, robust_d2: float | None = None) -> ChainOutput:
     """Forward Kalman filter (online, gated causally against its prediction) and RTS smoother
     (gated by each frame's leave-one-out chi², dropping the worst until none is beyond
     :data:`GATE_CHI2`).  ``disp[t]``, ``Q[t]`` (2x2): the motion into frame t (row 0 ignored).
@@ -238,7 +246,7 @@ def kalman_chain(meas: list[Measurement], disp: np.ndarray, Q: np.ndarray, *, sm
     Q4[1:, 3, 3] = math.radians(yaw_drift_deg) ** 2
     P0 = np.diag([1e8, 1e8, max(scale_sd, 1e-9) ** 2, max(math.radians(yaw_offset_sd_deg), 1e-9) ** 2])
     use = np.array([m.xy is not None for m in meas])
-    xf, Pf, _, _, ev_f, used_f, d2_f = _run(meas, disp, Q4, use, False, J, P0, online_gate=gate)
+    xf, Pf, _, _, ev_f, used_f, d2_f = _run(meas, disp, Q4, use, False, J, P0, online_gate=gate, robust_d2=robust_d2)
     if not smooth:
         return ChainOutput(xf[:, :2], Pf[:, :2, :2], None, None, ev_f, used_f, d2_f, float(xf[-1, 2]),
                            math.sqrt(Pf[-1, 2, 2]), math.degrees(xf[-1, 3]), math.degrees(math.sqrt(Pf[-1, 3, 3])))
@@ -260,6 +268,19 @@ def kalman_chain(meas: list[Measurement], disp: np.ndarray, Q: np.ndarray, *, sm
         worst = int(np.nanargmax(np.where(use, d2, -np.inf)))
         use[worst] = False
         drops += 1
+    if robust_d2 is not None and gate:
+        # heavy tails (a model is not the reality): a frame beyond robust_d2 of the rest is
+        # down-weighted by d2 / robust_d2 (Huber-like reweighting, a few passes)
+        meas = list(meas)
+        for _ in range(3):
+            w = np.where(use & (d2 > robust_d2), d2 / robust_d2, 1.0)
+            if not np.any(w > 1.0):
+                break
+            meas = [Measurement(m.xy, None if m.cov is None else m.cov * w[t], m.gnss_xy, m.gnss_var_m2, m.source)
+                    for t, m in enumerate(meas)]
+            _, _, xs, Ps, ev, _, _ = _run(meas, disp, Q4, use, True, J, P0)
+            for t in np.flatnonzero(use):
+                d2[t] = _leave_one_out_d2(xs[t, :2], Ps[t, :2, :2], meas[t].xy, meas[t].cov)
     return ChainOutput(xf[:, :2], Pf[:, :2, :2], xs[:, :2], Ps[:, :2, :2], ev, use, d2, float(xs[0, 2]),
                        math.sqrt(Ps[0, 2, 2]), math.degrees(xs[0, 3]), math.degrees(math.sqrt(Ps[0, 3, 3])))
 

@@ -27,7 +27,7 @@ from ..search.candidates import SearchPreset
 from ..uncertainty import sigma_from_accuracy, status_rule
 from .filter import FrameObservation, estimate_from, forward_backward, forward_step, predict_moments
 from .frames import Frame, FramesError, read_frames
-from .fuse import COVARIANCE_SCALE, FUSE_TEMPERATURE, GATE_CHI2, WINDOW_M, Measurement, kalman_chain, motion_noise, \
+from .fuse import COVARIANCE_SCALE, FUSE_TEMPERATURE, GATE_CHI2, ROBUST_D2, WINDOW_M, Measurement, kalman_chain, motion_noise, \
     odometry_jacobians, radius68_m, vision_measurement
 from .motion import MotionParams, Step, step_between, velocity_from, velocity_point, yaw_offset_from_pairs
 
@@ -76,6 +76,7 @@ class TrackOptions:
     fused_heading_sigma_deg: float = 1.0  # per-step drift of the odometry's yaw offset (a random-walk state of the chain)
     covariance_scale: float = COVARIANCE_SCALE  # the fused covariance's calibration (fuse.COVARIANCE_SCALE)
     fuse_temperature: float = FUSE_TEMPERATURE  # a frame's likelihood tempering in its vision measurement
+    robust_d2: float | None = ROBUST_D2  # the smoother down-weights a frame beyond this chi² of the rest (None: off)
 
 
 @dataclass
@@ -447,13 +448,13 @@ def _fuse_track(state: _TrackState, opt: TrackOptions, steps: list, fit: dict, *
     filter on the steps the run predicted with, the smoothed ones from the RTS smoother on the
     grid smoother's odometry fit, the odometry's scale and yaw offset states of the chain."""
     obs, outs = state.obs, state.outs
-    info: dict = {"temperature": opt.fuse_temperature, "window_m": WINDOW_M, "gate_chi2": GATE_CHI2,
+    info: dict = {"temperature": opt.fuse_temperature, "window_m": WINDOW_M, "gate_chi2": GATE_CHI2, "robust_d2": opt.robust_d2,
                   "covariance_scale": opt.covariance_scale, "unobserved_frames": len(state.unobserved)}
     run_steps = [None] + list(state.steps[1:])
     ents, ch_steps = _chain(state, run_steps, state.theta, 1.0, opt)
     m_on = _chain_measurements(state, ents, "online", opt.fuse_temperature)
     disp, Q = _chain_motion(ch_steps, opt)
-    ch = kalman_chain(m_on, disp, Q, smooth=False, **_odometry_states(ch_steps, opt))
+    ch = kalman_chain(m_on, disp, Q, smooth=False, robust_d2=opt.robust_d2, **_odometry_states(ch_steps, opt))
     for t, (fi, e) in enumerate(ents):
         fo = outs[fi]
         grid = obs[e].extras["grid_online"] if isinstance(e, int) else None
@@ -467,7 +468,7 @@ def _fuse_track(state: _TrackState, opt: TrackOptions, steps: list, fit: dict, *
     ents, ch_steps = _chain(state, steps, fit.get("yaw_offset_deg"), float(fit.get("scale") or 1.0), opt)
     m_sm = _chain_measurements(state, ents, "smoothed", opt.fuse_temperature)
     disp, Q = _chain_motion(ch_steps, opt)
-    ch = kalman_chain(m_sm, disp, Q, smooth=True, **_odometry_states(ch_steps, opt))
+    ch = kalman_chain(m_sm, disp, Q, smooth=True, robust_d2=opt.robust_d2, **_odometry_states(ch_steps, opt))
     if fit.get("used") and fit.get("scale") is not None:
         fit["grid"] = {"yaw_offset_deg": fit["yaw_offset_deg"], "scale": fit["scale"]}
         fit["scale"] = float(fit["scale"] * (1.0 + ch.scale_correction))
