@@ -159,3 +159,24 @@ def test_heavy_tailed_frames_are_down_weighted_below_the_gate():
         plain.append(np.linalg.norm(kalman_chain(meas, disp, Q).smoothed_xy - truth, axis=1).mean())
         robust.append(np.linalg.norm(kalman_chain(meas, disp, Q, robust_d2=ROBUST_D2).smoothed_xy - truth, axis=1).mean())
     assert np.mean(robust) < 0.95 * np.mean(plain), (np.mean(robust), np.mean(plain))
+
+
+def test_study_markdown_pools_the_coverage_over_frames():
+    from semvps.evaluate.sequences import sequences_markdown
+
+    def method(errors, cov):
+        e = np.asarray(errors, float)
+        return {"mean_m": float(e.mean()), "median_m": float(np.median(e)), "along_median_m": 0.0, "cross_median_m": 0.0,
+                "yaw_mean_deg": 0.0, "coverage68": cov, "errors_m": list(e)}
+
+    def case(n, cov_sm, single_mean, sm_mean):
+        return {"what": "w", "vio_yaw_offset_true_deg": 0.0, "filter": {"odometry": {}},
+                "cost_s": {"single_median": 1.0, "sequence_median": 1.0, "ratio": 1.0},
+                "methods": {"gnss": method([5.0] * n, None), "single": method([single_mean] * n, 0.5),
+                            "online": method([sm_mean] * n, cov_sm), "smoothed": method([sm_mean] * n, cov_sm)}}
+
+    md = sequences_markdown({"a": case(10, 0.5, 1.0, 0.5), "b": case(30, 0.9, 1.0, 0.5)})
+    # (0.5 * 10 + 0.9 * 30) / 40 = 80 %, not the mean of the two cases (70 %)
+    assert "smoothed 80 % of 40 frames" in md and "<= the single frames' on every case" in md
+    md = sequences_markdown({"a": case(10, 0.5, 1.0, 2.0)})
+    assert "above the single frames' on: a" in md

@@ -102,4 +102,15 @@ def sequences_markdown(res: dict) -> str:
                  f"sequence / single-frame = {r['cost_s']['ratio']:.2f}; odometry yaw offset estimated "
                  f"{float('nan') if th is None else th:.1f}° (true {r['vio_yaw_offset_true_deg']:.1f}°), scale "
                  f"{float('nan') if sc is None else sc:.3f}.")
+    # the 68 % radius' coverage pooled over every frame of the study (one track's frames are
+    # correlated: a case alone says little), and what the sequences are for, per case
+    pooled = []
+    for m in ("online", "smoothed"):
+        n = sum(len(r["methods"][m]["errors_m"]) for r in res.values())
+        k = sum((r["methods"][m]["coverage68"] or 0.0) * len(r["methods"][m]["errors_m"]) for r in res.values())
+        pooled.append(f"{m} {100 * k / max(n, 1):.0f} % of {n} frames")
+    L.append(f"- 68 % radius holds the truth, pooled over the cases: {'; '.join(pooled)}.")
+    worse = [name for name, r in res.items() if r["methods"]["smoothed"]["mean_m"] > r["methods"]["single"]["mean_m"]]
+    L.append("- smoothed mean error <= the single frames' on every case" if not worse else
+             f"- smoothed mean error above the single frames' on: {', '.join(worse)}")
     return "\n".join(L)
