@@ -134,6 +134,16 @@ def test_track_smoothing_beats_gnss_and_runs_with_unknown_yaw_offset(walk, tmp_p
     assert abs(odo["scale"] - truth_scale) <= 2.0 * odo["scale_sd"], odo
     assert odo["used"] and abs(((odo["yaw_offset_deg"] - seq.vio_yaw_offset_deg) + 180) % 360 - 180) < 6.0
     assert res.filter["frames_predicted_region"] >= 2
+    # each fused pose's status is the single-photo rule on its own numbers (radius, modes, agreement)
+    from semvps.uncertainty import status_rule
+
+    for f in res.frames:
+        sm = f.smoothed
+        assert sm["fused"] in ("kalman", "kalman-without-frame", "single"), sm
+        if sm["fused"] != "single":
+            want = status_rule(has_candidates=True, valid_pixels=1, disagreement=f.single.disagreement,
+                               second_mode_share=sm["second_mode_share"], horizontal_accuracy_m=sm["horizontal_accuracy_m"])
+            assert (f.status, sm["status"]) == (want[0], want[0]), (sm, want)
     js = res.to_json()
     assert js["mode"] == "smoothed" and len(js["frames"]) == 5 and json.dumps(js)
     fr = js["frames"][0]
