@@ -6,6 +6,9 @@ searched in the ``auto`` region of their GNSS/IMU prior; later frames only in th
 of the predicted yaw, clamped), so a sequence costs less per frame than single photos.
 The forward filter runs as frames arrive (``online``); the smoother then re-fits the
 odometry's yaw offset and scale by the evidence and gives every frame the whole sequence.
+Both then hand each frame's basin to the continuous fusion (:mod:`semvps.track.fuse`): the
+reported pose is the Kalman filter's (online) / RTS smoother's fusion of the frames' own
+sub-grid answers, the odometry and the GNSS, not the grid's quantised estimate.
 """
 
 from __future__ import annotations
