@@ -60,7 +60,7 @@ ROBUST_D2 = 2.0
 #: The fused covariance is scaled by this before its 68 % radius is reported: fitted on the
 #: sequence study (seeds 0, 1; pooled over its frames) so that the radius holds the truth 68 %
 #: of the time (the robust reweighting inflates the covariance of the frames it down-weights).
-COVARIANCE_SCALE = 0.6
+COVARIANCE_SCALE = 0.5
 
 
 @dataclass
