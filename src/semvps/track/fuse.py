@@ -59,7 +59,9 @@ GATE_CHI2 = 11.6
 ROBUST_D2 = 2.0
 #: The fused covariance is scaled by this before its 68 % radius is reported: fitted on the
 #: sequence study (seeds 0, 1; pooled over its frames) so that the radius holds the truth 68 %
-#: of the time (the robust reweighting inflates the covariance of the frames it down-weights).
+#: of the time (the robust reweighting inflates the covariance of the frames it down-weights):
+#: street, alley and their drives on seeds 0 and 1, burst on seed 0, 106 frames: 0.5 gave 72 %
+#: online / 70 % smoothed, 0.6 76 / 78 %, 1.0 (with the reweighting) ~80-90 %.
 COVARIANCE_SCALE = 0.5
 
 
