@@ -61,7 +61,7 @@ ROBUST_D2 = 2.0
 #: sequence study (seeds 0, 1; pooled over its frames) so that the radius holds the truth 68 %
 #: of the time (the robust reweighting inflates the covariance of the frames it down-weights):
 #: street, alley and their drives on seeds 0 and 1, burst on seed 0, 106 frames: 0.5 gave 72 %
-#: online / 70 % smoothed, 0.6 76 / 78 %, 1.0 (with the reweighting) ~80-90 %.
+#: online / 70 % smoothed, 0.55 73 / 75 %, 0.6 76 / 78 %.
 COVARIANCE_SCALE = 0.5
 
 
