@@ -1,42 +1,63 @@
 """limit_blas_threads shares one process-wide limit between concurrent blocks (the service's
-worker threads): while any block runs, BLAS stays at its limit; the last one restores it."""
+worker threads): the first block sets it, the last one restores it."""
 
 from __future__ import annotations
 
 import threading
 
-import pytest
-
-from semvps.search.backends import limit_blas_threads
+from semvps.search import backends
 
 
-def _blas_threads() -> list[int]:
-    threadpoolctl = pytest.importorskip("threadpoolctl")
-    return [i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"]
+def test_overlapping_blocks_keep_the_limit_until_the_last_leaves(monkeypatch):
+    """A enters, B enters, A leaves while B still runs: the limit must hold until B leaves.  (With
+    a limit set and restored per block, A's exit restored the old limit under B's feet.)"""
+    calls: list[str] = []
+    limit = {"n": 8}
 
+    def fake_set(n: int):
+        calls.append(f"set {n}")
+        before = limit["n"]
+        limit["n"] = n
 
-def test_overlapping_blocks_keep_the_limit_until_the_last_leaves():
-    before = _blas_threads()
-    if not before:
-        pytest.skip("no BLAS found by threadpoolctl")
+        def restore() -> None:
+            calls.append("restore")
+            limit["n"] = before
+
+        return restore
+
+    monkeypatch.setattr(backends, "_set_blas_threads", fake_set)
+    monkeypatch.setattr(backends, "_BLAS_STATE", {"depth": 0, "n": None, "restore": None})  # no other search counts
     a_in, b_in, a_out = threading.Event(), threading.Event(), threading.Event()
     seen = {}
 
     def a():
-        with limit_blas_threads(1):
+        with backends.limit_blas_threads(1):
             a_in.set()
             b_in.wait(10)
         a_out.set()
 
     def b():
         a_in.wait(10)
-        with limit_blas_threads(1):
+        with backends.limit_blas_threads(1):
             b_in.set()
             a_out.wait(10)  # A has left its block: B's must still run at one thread
-            seen["b_after_a"] = _blas_threads()
+            seen["b_after_a"] = limit["n"]
 
     ta, tb = threading.Thread(target=a), threading.Thread(target=b)
     ta.start(), tb.start()
     ta.join(20), tb.join(20)
-    assert seen["b_after_a"] == [1] * len(before)
-    assert _blas_threads() == before
+    assert seen["b_after_a"] == 1
+    assert limit["n"] == 8 and calls == ["set 1", "restore"]
+    assert backends._BLAS_STATE["depth"] == 0
+
+
+def test_a_block_that_raises_still_restores(monkeypatch):
+    restored = []
+    monkeypatch.setattr(backends, "_set_blas_threads", lambda n: (lambda: restored.append(n)))
+    monkeypatch.setattr(backends, "_BLAS_STATE", {"depth": 0, "n": None, "restore": None})
+    try:
+        with backends.limit_blas_threads(1):
+            raise RuntimeError("search failed")
+    except RuntimeError:
+        pass
+    assert restored == [1] and backends._BLAS_STATE["depth"] == 0

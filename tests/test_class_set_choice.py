@@ -172,17 +172,20 @@ def test_query_in_another_class_set_is_converted_by_the_localizer(zurich, zurich
     assert res.to_json()["class_set"] == "materials"
 
 
-def test_nothing_in_common_but_sky_in_coarse_is_an_error_before_any_search(rotterdam, monkeypatch):
+def test_nothing_in_common_but_sky_in_coarse_is_an_error_before_any_search(rotterdam):
     rc = semvps.api.scene_in_class_set(rotterdam, COARSE)
     labels = np.full((60, 80), COARSE.id("vegetation"), np.uint8)
     labels[:25] = COARSE.id("sky")
     loc = semvps.Localizer(rc)
-    monkeypatch.setattr(loc, "_search", lambda *a, **k: pytest.fail("searched although nothing can be matched"))
+
+    def no_search(done, total):  # every search reports its progress (the cascade after each level)
+        pytest.fail("searched although nothing can be matched")
+
     c = (rc.bounds_m()[0] + rc.bounds_m()[1]) / 2
     prior = semvps.Prior(position_model=tuple(rc.to_model(c)[:2]), yaw_deg=0.0, accuracy_m=3.0, yaw_accuracy_deg=8.0)
     q = semvps.query.Query(labels, Intrinsics.from_fov(100.0, 80, 60), class_set=COARSE)
     with pytest.raises(LocalizeError, match="no class in common except sky") as e:
-        loc.localize(q, prior, semvps.CONFIGS["tiny"])
+        loc.localize(q, prior, semvps.CONFIGS["tiny"], progress=no_search)
     assert "'coarse'" in str(e.value) and "vegetation" in str(e.value)
     assert issubclass(ClassCompatibilityError, ValueError)
     loc.close()

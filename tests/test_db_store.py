@@ -5,6 +5,9 @@ safely; the reader's caches count what they read."""
 
 from __future__ import annotations
 
+import re
+import uuid
+
 import socket
 
 import numpy as np
@@ -36,8 +39,10 @@ def s3(tmp_path_factory):
         mp.setenv(k, v)
     mp.delenv("AWS_ENDPOINT_URL_S3", raising=False)
     mp.delenv("AWS_PROFILE", raising=False)
-    S.filesystem(S.location("s3://city")).mkdir("city")
-    yield "s3://city"
+    # moto's in-process backend outlives a server (another test's moto made its own buckets): a bucket of our own
+    bucket = f"city-{uuid.uuid4().hex[:8]}"
+    S.filesystem(S.location(f"s3://{bucket}")).mkdir(bucket)
+    yield f"s3://{bucket}"
     mp.undo()
     srv.stop()
 
@@ -158,10 +163,10 @@ def test_resume_and_overwrite_on_s3(s3, caster):
 
 
 def test_remote_errors_name_the_location(s3):
-    with pytest.raises(DatabaseError, match="s3://city/nothing.zarr not found"):
+    with pytest.raises(DatabaseError, match=re.escape(f"{s3}/nothing.zarr not found")):
         PanoramaDB.open(f"{s3}/nothing.zarr")
     fs = S.filesystem(S.location(s3))
-    fs.pipe_file("city/junk/readme.txt", b"hello")
+    fs.pipe_file(f"{s3[len('s3://'):]}/junk/readme.txt", b"hello")
     with pytest.raises(DatabaseError, match="is not a semvps panorama DB"):
         PanoramaDB.open(f"{s3}/junk")
 

@@ -166,7 +166,8 @@ def test_report_has_table_iii_and_vi_layout(tiny_run, tmp_path):
     d, r = tiny_run
     s = summarize(r.records, r.config)
     t3 = table_iii_markdown(s).splitlines()
-    assert t3[0].startswith("| scenario | VPS combined (eq. 20) | combined, paper's fixed space (40 m, ±30°) | "
+    assert t3[0].startswith("| scenario | VPS combined (eq. 20) | combined, the paper's pick (likelihood argmax) | "
+                            "combined, paper's fixed space (40 m, ±30°) | "
                             "combined, stated accuracy 2x too optimistic | Dice only | Jaccard only | BF only | "
                             "Skyline matching [21] | GNSS/IMU prior")
     assert "paper: combined" in t3[0]

@@ -260,7 +260,7 @@ def test_render_writes_the_palette_a_segmenter_would(tmp_path, palette):
     truth = np.asarray(Image.open(ids))
     out = tmp_path / f"{palette}.png"
     r = cli("render", str(ROTTERDAM), "--crs", "EPSG:7415", *pos, "--class-set", "coarse", "--palette", palette, "--out", str(out))
-    assert r.exit_code == 0 and f"palette {palette}" in r.output
+    assert r.exit_code == 0 and f"palette {palette}" in " ".join(r.output.split())  # wrapped at 80 columns
     li = read_label_image(out, class_set=COARSE)
     assert np.array_equal(li.labels, truth)
     if palette == "cityscapes":
