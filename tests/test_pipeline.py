@@ -134,5 +134,6 @@ def test_configs_and_the_readme_agree_on_the_pick_and_the_ok_rule():
     assert f"more than {unc.MULTIMODAL_SHARE * 100:g} % of the mass" in sec and f"{unc.MODE_SEPARATION_STEPS} grid steps" in sec
     assert f"at most {unc.DISAGREEMENT_THRESHOLD * 100:g} % of the pixels" in sec
     assert unc.OK_MAX_ACCURACY_M == cfg.ok_max_accuracy_m
+    assert f"at temperature {unc.DEFAULT_TEMPERATURE:g}" in sec
     with pytest.raises(semvps.LocalizeError, match="pick must be one of"):
         semvps.Config(pick="argmax")
