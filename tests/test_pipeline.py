@@ -137,3 +137,21 @@ def test_configs_and_the_readme_agree_on_the_pick_and_the_ok_rule():
     assert f"at temperature {unc.DEFAULT_TEMPERATURE:g}" in sec
     with pytest.raises(semvps.LocalizeError, match="pick must be one of"):
         semvps.Config(pick="argmax")
+
+
+def test_densities_are_centred_on_the_prior_with_the_stated_widths():
+    """Off the origin (a prior at E 10, N -20): the peak is at the prior, one sigma costs 1/2 nat in
+    position (the narrow part) and, for a 5° compass, 1/2 nat one sigma off in yaw (von Mises with
+    kappa = 1 / sigma², ~Gaussian at this width); the joint is the sum; the floor is the one asked for."""
+    d = prior_density(Pose((10.0, -20.0, 1.5), 40.0), 6.0, 5.0, has_compass=True, floor=0.01)
+    assert d.floor == 0.01 and d.xy_m == (10.0, -20.0) and d.yaw_deg == 40.0
+    s = d.sigma_m
+    pts = np.array([[10.0, -20.0], [10.0 + s, -20.0], [10.0, -20.0 - s], [-10.0, 20.0]])
+    lp = d.log_position(pts)
+    assert int(np.argmax(lp)) == 0 and lp[1] == pytest.approx(lp[2])
+    assert lp[0] - lp[1] == pytest.approx(0.5, abs=0.02)  # the 1 % floor, 3x wider, barely counts here
+    ly = d.log_yaw(np.array([40.0, 45.0, 35.0]))
+    assert ly[0] - ly[1] == pytest.approx(0.5, abs=0.01) and ly[1] == pytest.approx(ly[2])
+    assert d.log_pose((10.0 + s, -20.0, 1.5), 45.0) == pytest.approx(lp[1] + ly[1])
+    assert d.to_json() == {"sigma_m": s, "yaw_sigma_deg": 5.0, "floor": 0.01, "broad": 3.0}
+    assert prior_density(Pose((1.0, 2.0, 0.0), 0.0), 6.0, 5.0, has_compass=True).floor == 0.1  # the default floor
