@@ -115,11 +115,11 @@ def test_openapi_has_a_request_example_that_validates():
 
 def test_readme_names_its_coordinates_and_north_and_links_nothing_outside():
     text = README.read_text()
-    assert "../shared" not in text
     py = _section("Python API")
     assert "position_m)  # local frame" in py and "position_model (model CRS)" in py
     conv = text.split("\n## Conventions\n", 1)[1]
     assert "grid north" in conv and "true north" in conv and "grid_convergence_deg" in conv
-    for link in re.findall(r"\]\(([^)#]+)\)", text):  # every relative link resolves in the clone
+    for link in re.findall(r"\]\(([^)#]+)\)", text):  # every relative link resolves inside the clone
         if not link.startswith(("http://", "https://")):
-            assert (ROOT / link).exists(), link
+            target = (ROOT / link).resolve()
+            assert target.is_relative_to(ROOT.resolve()) and target.exists(), link
