@@ -16,11 +16,13 @@ import math
 import numpy as np
 import pytest
 
+from test_region import _free_offset, _prior  # the same prior helpers as the region tests
+
 import semvps
 from semvps.camera import Intrinsics
 from semvps.frames import Pose
 from semvps.search import region as rg
-from semvps.search.candidates import SearchPreset, free_space, ground_below
+from semvps.search.candidates import SearchPreset, ground_below
 
 K = Intrinsics.from_fov(120.0, 320, 240)
 #: The default configuration on 0.5° candidate panoramas (4x fewer rays than 0.25°) and a 160 px working
@@ -41,21 +43,6 @@ def street():
     q = loc.caster.perspective(truth, K).labels
     yield loc, truth, q
     loc.close()
-
-
-def _prior(loc, xy, yaw, **kw):
-    pm = loc.scene.to_model(np.array([xy[0], xy[1], 0.0]))
-    return semvps.Prior(position_model=(float(pm[0]), float(pm[1])), yaw_deg=yaw, **kw)
-
-
-def _free_offset(loc, truth, dist_m):
-    """A prior position ``dist_m`` from the truth (the first direction with a free street point)."""
-    for a in np.linspace(0, 2 * np.pi, 72, endpoint=False):
-        xy = np.array(truth.position_m[:2]) + dist_m * np.array([np.sin(a), np.cos(a)])
-        zg, ok = ground_below(loc.caster, xy[None])
-        if ok[0] and free_space(loc.caster, np.array([[xy[0], xy[1], zg[0] + 1.5]]))[0]:
-            return xy
-    raise AssertionError("no free prior position")
 
 
 def _corrupt(q: np.ndarray, share: float, seed: int = 0) -> np.ndarray:

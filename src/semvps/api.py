@@ -196,17 +196,6 @@ def _level_stats(res) -> list[dict]:
     return out
 
 
-class _PositionsOf:
-    """A panorama provider (the DB, or its class-mapped view) with the DB's stored positions."""
-
-    def __init__(self, db, provider):
-        self.positions_local, self._p = db.positions_local, provider
-        self.levels = getattr(provider, "levels", None)
-
-    def panoramas(self, positions_m, height_px: int):
-        return self._p.panoramas(positions_m, height_px)
-
-
 class Localizer:
     """One scene (its ray caster, geo frame and optional panorama DB), loaded once; localizes
     queries against it.  Thread-safe for concurrent :meth:`localize` calls."""
@@ -401,7 +390,7 @@ class Localizer:
             from .db.coverage import DBOrRenderedPanoramas
             from .search.panoramas import RenderedPanoramas
 
-            panoramas = DBOrRenderedPanoramas(_PositionsOf(self.db, panoramas), RenderedPanoramas(caster))
+            panoramas = DBOrRenderedPanoramas(self.db, RenderedPanoramas(caster), stored=panoramas)
         t_cand = time.perf_counter() - t0
         preset = plan.preset
         schedule = cfg.schedule

@@ -268,9 +268,11 @@ class DBOrRenderedPanoramas:
     """A PanoramaProvider: the DB's stored panoramas where a position is one of its own, the
     ``rendered`` provider's elsewhere (the part of a region outside the DB's area)."""
 
-    def __init__(self, db, rendered, tol_m: float = 1e-3):
+    def __init__(self, db, rendered, tol_m: float = 1e-3, stored=None):
+        # ``stored``: the provider of the DB's panoramas (default the DB; its class-mapped view, say)
         self.db, self.rendered, self.tol_m = db, rendered, float(tol_m)
-        self.levels = getattr(db, "levels", None)
+        self.stored = db if stored is None else stored
+        self.levels = getattr(self.stored, "levels", None)
         self._heights = {int(lv["height_px"]) for lv in self.levels} if self.levels else None
 
     def panoramas(self, positions_m: np.ndarray, height_px: int) -> np.ndarray:
@@ -285,9 +287,9 @@ class DBOrRenderedPanoramas:
         d = cKDTree(stored).query(p, k=1)[0] if len(stored) else np.full(len(p), np.inf)
         in_db = d <= self.tol_m
         if in_db.all():
-            return self.db.panoramas(p, height_px)
+            return self.stored.panoramas(p, height_px)
         out = None
-        for sel, src in ((in_db, self.db), (~in_db, self.rendered)):
+        for sel, src in ((in_db, self.stored), (~in_db, self.rendered)):
             if not sel.any():
                 continue
             part = src.panoramas(p[sel], height_px)

@@ -10,8 +10,9 @@ look-alike elsewhere.  So several basins are refined, not only the winner:
    basin is more than ``sep_steps`` grid steps (Chebyshev) or ``sep_deg`` of yaw from every
    better one.
 2. :func:`refine_basins`: each basin's start refined continuously (a pattern search on the
-   exact likelihood of ray-cast images, :func:`semvps.search.refine.refine_pose`) in x, y,
-   yaw and, with ``tilt``, pitch and roll, inside one grid cell.
+   exact likelihood of ray-cast images, :func:`semvps.search.refine.refine_pose`) in x, y
+   and yaw inside one grid cell; :func:`polish_tilt` then polishes the winner in pitch and
+   roll too.
 3. :func:`pick`: the refined basin with the highest log posterior (``rule="posterior"``) or
    likelihood (``rule="likelihood"``).
 """
@@ -124,7 +125,7 @@ def find_basins(result: SearchResult, n: int, *, density: PriorDensity | None = 
 
 
 def refine_basins(caster: RayCaster, stage: SearchStage, starts: list[tuple[int, int]], *,
-                  density: PriorDensity | None, beta: float, refine: bool = True, tilt: bool = True,
+                  density: PriorDensity | None, beta: float, refine: bool = True,
                   bf_threshold_px: float | None = None, max_evaluations: int = 120) -> list[Basin]:
     """Each start refined (``refine``) or as it is, with its log posterior."""
     res = stage.result
@@ -138,7 +139,7 @@ def refine_basins(caster: RayCaster, stage: SearchStage, starts: list[tuple[int,
         if refine:
             rr = refine_pose(caster, stage.query, stage.intrinsics, g, n_classes=stage.n_classes,
                              bf_threshold_px=bf_threshold_px, params=stage.params, box_m=float(c.spacing_m),
-                             box_deg=yaw_step, tilt=tilt, scorer=scorer, max_evaluations=max_evaluations)
+                             box_deg=yaw_step, scorer=scorer, max_evaluations=max_evaluations)
             pose, sc, lk, n_ev = rr.pose, np.asarray(rr.scores), float(rr.likelihood), rr.n_evaluations
             is_best = p == res.best_position_index and r == res.best_rotation_index
             if is_best and lk < float(lik[p, r]):  # the search's answer scored better on its panorama: keep it
@@ -167,9 +168,16 @@ def polish_tilt(caster: RayCaster, stage: SearchStage, basin: Basin, *, density:
 
 
 def _grid_scores(res: SearchResult, p: int, r: int) -> np.ndarray:
-    """A candidate's scores (the search's best without building a fast search's full score array)."""
+    """A candidate's scores: the search's best, or a fast search's re-ranked ones, without
+    building its full (P, NR, 3) score array (hundreds of MB for a 150 m compass-free region)."""
     if p == res.best_position_index and r == res.best_rotation_index:
         return np.asarray(res.best_scores)
+    st = getattr(res, "stats", None) or {}
+    if "reranked_scores" in st:
+        ids = st["reranked_ids"]
+        flat = p * res.candidates.n_rotations + r
+        if flat in ids:
+            return np.asarray(st["reranked_scores"][ids.index(flat)])
     return np.asarray(res.scores[p, r])
 
 
@@ -189,7 +197,7 @@ def refine_and_pick(caster: RayCaster, stage: SearchStage, *, rule: str, n_basin
     refine = bool(refine and stage.refine_allowed)
     if rule == "posterior":
         starts = find_basins(stage.result, max(1, int(n_basins)), density=density, beta=beta)
-        basins = refine_basins(caster, stage, starts, density=density, beta=beta, refine=refine, tilt=False,
+        basins = refine_basins(caster, stage, starts, density=density, beta=beta, refine=refine,
                                bf_threshold_px=bf_threshold_px)
         if refine:  # the last polish, of the winner only: pitch and roll too (the IMU's are off by ~1°)
             win = max(basins, key=lambda b: b.log_posterior)
@@ -197,6 +205,6 @@ def refine_and_pick(caster: RayCaster, stage: SearchStage, *, rule: str, n_basin
             basins = [polished if b is win else b for b in basins]
     else:  # the paper's rule: the likelihood's argmax, the winner alone refined in x, y, yaw
         starts = find_basins(stage.result, 1, density=None)
-        basins = refine_basins(caster, stage, starts, density=density, beta=beta, refine=refine, tilt=False,
+        basins = refine_basins(caster, stage, starts, density=density, beta=beta, refine=refine,
                                bf_threshold_px=bf_threshold_px)
     return pick(basins, rule, time.perf_counter() - t0)

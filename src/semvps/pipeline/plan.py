@@ -12,6 +12,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from ..frames import Pose, wrap_deg
 from ..localize import LocalizeError, check_prior
 from ..render import RayCaster
@@ -87,10 +89,13 @@ def plan_candidates_with_coverage(caster: RayCaster, db, plan: Plan) -> tuple[Ca
         from ..db.coverage import db_lattice_pose, describe_db_extent, split_by_db
 
         c = candidates_from_db(db, prior_pose, preset)
-        cov = split_by_db(db, make_candidates(caster, db_lattice_pose(db, prior_pose), preset))
-        coverage = cov.to_json()
-        if cov.n_uncovered:
-            c = cov.merged()
+        if _region_inside_db(db, db_lattice_pose(db, prior_pose), preset):  # the usual case: nothing to render
+            coverage = {"db_positions": int(len(c.positions_m)), "rendered_positions": 0, "note": ""}
+        else:
+            cov = split_by_db(db, make_candidates(caster, db_lattice_pose(db, prior_pose), preset))
+            coverage = cov.to_json()
+            if cov.n_uncovered:
+                c = cov.merged()
         if len(c.positions_m) == 0:
             raise LocalizeError(
                 f"no free camera position within {preset.radius_m:g} m of the prior in the panorama DB nor in the model "
@@ -102,6 +107,23 @@ def plan_candidates_with_coverage(caster: RayCaster, db, plan: Plan) -> tuple[Ca
             f"no free camera position within {preset.radius_m:g} m of the prior ({int(c.n_dropped)} grid nodes at "
             f"{preset.spacing_m:g} m tried in the model: all inside buildings, under roofs, at walls or off the model)")
     return c, coverage
+
+
+def _region_inside_db(db, centre: Pose, preset: SearchPreset) -> bool:
+    """Whether every grid node of the region's disc lies in the DB's recorded area (then no
+    node needs rendering, and the model's free nodes need not be made to find out)."""
+    from ..db.coverage import db_area
+
+    area = db_area(db)
+    if area is None:
+        return False
+    s, r = float(preset.spacing_m), float(preset.radius_m)
+    n = int(math.ceil(r / s))
+    g = np.arange(-n, n + 1) * s
+    gx, gy = np.meshgrid(g, g, indexing="ij")
+    inside = gx**2 + gy**2 <= r * r + 1e-9
+    xy = np.column_stack([gx[inside], gy[inside]]) + np.asarray(centre.position_m[:2], float)
+    return bool(np.all(area.contains(xy)))
 
 
 def escalation_reason(grid_pose: Pose, status: str, reason: str, plan: Plan, likelihood_best: Pose | None = None) -> str:

@@ -281,6 +281,7 @@ def _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg,
     timing["search_s"] = timing["total_s"] - S_.panorama_s
     stats["scored_fast"] = int((stage >= 1).sum())
     stats["reranked_ids"] = top.tolist()
+    stats["reranked_scores"] = np.asarray(ex_scores)  # (len(top), 3) exact [dice, jaccard, bf], aligned with the ids
     return FastSearchResult(candidates, None, lik, int(tp_[b_]), int(tr_[b_]), timing, stage=stage, stats=stats,
                             scores_builder=build_scores, best_exact_scores=np.array(ex_scores[b_]))
 
