@@ -211,16 +211,21 @@ def posterior(
 
 
 def posterior_from_search(search, *, temperature: float = DEFAULT_TEMPERATURE, prior=None,
-                          prior_accuracy_m: float | None = None) -> Posterior:
-    """Posterior of a :class:`~semvps.search.exact.SearchResult`; ``prior`` a Pose (its xy is the GNSS fix)."""
+                          prior_accuracy_m: float | None = None, log_prior=None) -> Posterior:
+    """Posterior of a :class:`~semvps.search.exact.SearchResult`; ``prior`` a Pose (its xy is the
+    GNSS fix, a Gaussian of ``prior_accuracy_m``), or ``log_prior`` any density with
+    ``log_position(positions)`` and ``log_yaw(yaws)`` (the engine's, semvps.pipeline.prior_density)."""
     c = search.candidates
     rots = c.rotations()
     dy = np.unique(np.round(c.yaw_deg, 9))
     step = float(np.min(np.abs(np.diff(dy)))) if len(dy) > 1 else 0.0
     prior_xy = None if prior is None else np.asarray(prior.position_m[:2], dtype=float)
     sigma = None if (prior is None or prior_accuracy_m is None) else sigma_from_accuracy(prior_accuracy_m)
+    lp_pos = None if log_prior is None else log_prior.log_position(c.positions_m)
+    lp_rot = None if log_prior is None else log_prior.log_yaw(rots[:, 0])
     return posterior(search.likelihood, c.positions_m, rots[:, 0], temperature=temperature, prior_xy_m=prior_xy,
-                     prior_sigma_m=sigma, grid_ij=c.grid_ij, spacing_m=c.spacing_m, yaw_step_deg=step)
+                     prior_sigma_m=sigma, grid_ij=c.grid_ij, spacing_m=c.spacing_m, yaw_step_deg=step,
+                     log_prior_position=lp_pos, log_prior_rotation=lp_rot)
 
 
 def radius_containing(post: Posterior, center_xy_m, mass: float = 0.68) -> float:

@@ -17,7 +17,7 @@ from ..classes import VOID, to_skyline
 from ..geo import GeoFrame
 from ..localize import LOW_CONFIDENCE_DISAGREEMENT, LocalizationResult
 from ..render import RayCaster
-from ..uncertainty import Posterior, Uncertainty, estimate_uncertainty, posterior
+from ..uncertainty import Posterior, Uncertainty, estimate_uncertainty, posterior_from_search
 from .basins import Pick
 from .prior_density import PriorDensity
 from .search import SearchStage
@@ -27,14 +27,7 @@ __all__ = ["search_posterior", "judge"]
 
 def search_posterior(stage: SearchStage, density: PriorDensity, temperature: float) -> Posterior:
     """The posterior over a search's candidates: ``L ** beta x GNSS x compass``."""
-    res = stage.result
-    c = res.candidates
-    rots = c.rotations()
-    dy = np.unique(np.round(c.yaw_deg, 9))
-    step = float(np.min(np.abs(np.diff(dy)))) if len(dy) > 1 else 0.0
-    return posterior(res.likelihood, c.positions_m, rots[:, 0], temperature=temperature, grid_ij=c.grid_ij,
-                     spacing_m=c.spacing_m, yaw_step_deg=step, log_prior_position=density.log_position(c.positions_m),
-                     log_prior_rotation=density.log_yaw(rots[:, 0]))
+    return posterior_from_search(stage.result, temperature=temperature, log_prior=density)
 
 
 def judge(caster: RayCaster, stage: SearchStage, chosen: Pick, density: PriorDensity, *, temperature: float,
