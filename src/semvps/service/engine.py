@@ -126,6 +126,20 @@ class Prepared:
     producible_classes: tuple[int, ...] | None = None  # the classes the label image's palette can produce
     motion: object | None = None  # the priorPoses' motion.PriorChoice (None without timed priorPoses)
     camera_guessed: bool = False  # no intrinsics in the request: the paper's 120° assumed (at best low_confidence)
+    served: "ServedVersion | None" = None  # the version this request runs on (held until :meth:`Engine.release`)
+
+
+@dataclass
+class ServedVersion:
+    """One version of what the engine serves: a :class:`Localizer` (scene, ray caster, geo frame,
+    DB) and where its DB is.  The engine swaps the whole version at once (:meth:`Engine.swap`);
+    a request holds the version it started on (``users``) until it is released."""
+
+    localizer: Localizer
+    db_path: str | Path | None
+    version: int = 0
+    info: dict = field(default_factory=dict)  # what /v1/info says of it (model hash, DB build, positions re-rendered)
+    users: int = 0  # requests running on it (under the engine's version lock)
 
 
 def _accuracy(v: float | None) -> float | None:
@@ -162,7 +176,7 @@ class Engine:
         self.scene_spec = scene
         self.crs = crs
         self.terrain = terrain  # a GeoTIFF DTM as the model's ground (``serve --terrain``)
-        self.db_path = db
+        self._db_path = db  # the DB configured at start-up; ``db_path`` is the served version's
         self.db_cache_dir = db_cache_dir  # a disk copy of the DB's objects (``serve --cache-dir``)
         self.segmenter_spec = segmenter
         self.pano_res_deg = float(pano_res_deg)
@@ -189,11 +203,9 @@ class Engine:
         self.results = ResultStore(results_capacity)
         self.warm_up = bool(warm_up)
         self.warm_up_report: dict = {}
-        self.localizer: Localizer | None = None
-        self.scene = None
-        self.caster = None
-        self.geo = None
-        self.db = None
+        self._served: ServedVersion | None = None  # swapped whole, under _version_lock
+        self._retired: list[ServedVersion] = []  # swapped out, possibly still used by requests in flight
+        self._version_lock = threading.Lock()
         self.segmenter = None
         self.notes: list[str] = []
         self._map_cache: dict | None = None
@@ -214,8 +226,11 @@ class Engine:
             from ..db import PanoramaDB
 
             db = PanoramaDB.open(db, cache_dir=self.db_cache_dir)
-        self.localizer = Localizer(scene, db=db, strict_db=True)
-        self.scene, self.caster, self.geo, self.db = scene, self.localizer.caster, self.localizer.geo, self.localizer.db
+        loc = Localizer(scene, db=db, strict_db=True)
+        meta = getattr(loc.db, "meta", None) or {}
+        self._served = ServedVersion(loc, self._db_path, 0, {
+            "version": 0, "model_sha256": (meta.get("scene") or {}).get("sha256"), "db_build_id": meta.get("build_id"),
+            "positions_rerendered": None})
         if self.segmenter_spec is not None:
             if isinstance(self.segmenter_spec, (str, Path)):
                 from ..segment.onnx import OnnxSegmenter
@@ -262,8 +277,69 @@ class Engine:
             self.notes.append(f"cache warm-up skipped: {e}")
 
     def close(self) -> None:
-        if self.localizer is not None:
-            self.localizer.close()
+        with self._version_lock:
+            versions = ([self._served] if self._served is not None else []) + self._retired
+            self._retired = []
+        for v in versions:
+            v.localizer.close()
+
+    # -- the served version (swapped whole by the learning's DB update, :mod:`.learning`) ---------
+    @property
+    def served(self) -> ServedVersion | None:
+        return self._served
+
+    @property
+    def localizer(self) -> Localizer | None:
+        v = self._served
+        return None if v is None else v.localizer
+
+    @property
+    def scene(self):
+        v = self._served
+        return None if v is None else v.localizer.scene
+
+    @property
+    def caster(self):
+        v = self._served
+        return None if v is None else v.localizer.caster
+
+    @property
+    def geo(self):
+        v = self._served
+        return None if v is None else v.localizer.geo
+
+    @property
+    def db(self):
+        v = self._served
+        return None if v is None else v.localizer.db
+
+    @property
+    def db_path(self):
+        v = self._served
+        return self._db_path if v is None else v.db_path
+
+    def _acquire(self) -> ServedVersion | None:
+        with self._version_lock:
+            v = self._served
+            if v is not None:
+                v.users += 1
+            return v
+
+    def swap(self, new: ServedVersion) -> ServedVersion:
+        """Serve ``new`` from the next request on (one reference swap under the version lock);
+        the old version is retired: requests in flight finish on it.  Returns the old version."""
+        with self._version_lock:
+            old, self._served = self._served, new
+            if old is not None:
+                self._retired.append(old)
+        return old
+
+    def idle_retired(self) -> list[ServedVersion]:
+        """The retired versions no request uses any more, handed over (the caller closes them)."""
+        with self._version_lock:
+            idle = [v for v in self._retired if v.users == 0]
+            self._retired = [v for v in self._retired if v.users > 0]
+        return idle
 
     @property
     def scene_name(self) -> str:
@@ -333,6 +409,7 @@ class Engine:
                 "bounds_local": [[float(v) for v in lo], [float(v) for v in hi]],
                 "bounds_model": [[float(v) for v in sc.to_model(lo)], [float(v) for v in sc.to_model(hi)]],
                 "panorama_db": Path(self.db_path).name if self.db_path is not None else None,  # no server path
+                "version": dict(self._served.info) if self._served is not None else None,  # the learnt DB's version (--learn-db)
                 "db_cache": self.db.cache_stats() if hasattr(self.db, "cache_stats") else None,
                 "notes": list(self.notes),
                 "warm_up": dict(self.warm_up_report),
@@ -681,13 +758,17 @@ class Engine:
             request_id=rid, labels=np.ascontiguousarray(labels, dtype=np.uint8), intrinsics=k, prior=prior,
             prior_pose=prior_pose, prior_latlon=latlon[:2], prior_source=osrc, config=cfg,
             visualize=bool(req.visualize), warnings=warnings, decode_s=time.perf_counter() - t0, mem_bytes=need,
-            producible_classes=producible, motion=motion, camera_guessed=camera_guessed,
+            producible_classes=producible, motion=motion, camera_guessed=camera_guessed, served=self._acquire(),
         )
 
     def release(self, prep: Prepared | None) -> None:
         if prep is not None and prep.mem_bytes:
             self.budget.release(prep.mem_bytes)
             prep.mem_bytes = 0
+        if prep is not None and prep.served is not None:
+            with self._version_lock:
+                prep.served.users -= 1
+            prep.served = None
 
     def _decode(self, req, fmt, data, w, h, k, dist, cfg, warnings, tilt=(0.0, 0.0)):
         from ..query import labels_from_array, load_query, to_working_resolution, undistort_labels
@@ -763,7 +844,8 @@ class Engine:
         try:
             query = Query(prep.labels, prep.intrinsics, producible_classes=prep.producible_classes,
                           camera_guessed=prep.camera_guessed)
-            return self.localizer.localize(query, prep.prior, prep.config, progress=progress)
+            loc = prep.served.localizer if prep.served is not None else self.localizer  # the version it started on
+            return loc.localize(query, prep.prior, prep.config, progress=progress)
         except (LocalizeError, QueryError, RegionError) as e:
             raise _unprocessable(str(e), "cannot_localize") from None
 
@@ -800,4 +882,4 @@ class Engine:
         return d["png"].get(name)
 
 
-__all__ = ["Engine", "ServiceError", "Cancelled", "Prepared", "MemoryBudget", "request_budget_bytes", "MAX_ACCURACY_M"]
+__all__ = ["Engine", "ServedVersion", "ServiceError", "Cancelled", "Prepared", "MemoryBudget", "request_budget_bytes", "MAX_ACCURACY_M"]
