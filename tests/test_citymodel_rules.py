@@ -68,7 +68,8 @@ def test_label_texture_twin_lookup(tmp_path):
     assert r.label_texture_for(tmp_path / "a.jpg") == tmp_path / "labels" / "a.png"
     Image.new("RGB", (2, 2)).save(tmp_path / "a.labels.png")
     assert r.label_texture_for(tmp_path / "a.jpg") == tmp_path / "a.labels.png"  # next to it wins
-    assert r.label_texture_for(tmp_path / "a.labels.png") is None
+    assert r.label_texture_for(tmp_path / "a.labels.png") == tmp_path / "a.labels.png"  # a label image textured: its own twin
+    assert r.label_texture_for(tmp_path / "b.labels.png") is None  # ... when it exists
 
 
 def test_user_rules_file_merges_sections(tmp_path):

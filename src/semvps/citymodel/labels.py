@@ -144,10 +144,11 @@ class MaterialRules:
 
     # -- (a) -------------------------------------------------------------------------------
     def label_texture_for(self, texture_path: str | Path) -> Path | None:
-        """The labelled twin of a texture image, or None when there is none."""
+        """The labelled twin of a texture image, or None when there is none; a texture that is
+        itself a label image (``X.labels.png``, as ``update-model`` writes) is its own twin."""
         p = Path(texture_path)
         if p.name.lower().endswith(tuple(s.lower() for s in self.label_suffixes)):
-            return None  # a label image is not its own texture
+            return p if p.is_file() else None
         stem = p.stem
         for suf in self.label_suffixes:
             c = p.with_name(stem + suf)

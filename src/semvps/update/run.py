@@ -26,7 +26,8 @@ from .accumulate import EvidenceAccumulator
 from .decide import Change, DecisionRule
 from .evidence import Evidence, EvidenceParams
 from .frames import Frame
-from .split import CELL_EVIDENCE_WIDTH_PX, DEFAULT_MIN_CHANGE_M2, decide_regions, refined_scene, split_faces, wall_faces
+from .split import CELL_EVIDENCE_WIDTH_PX, DEFAULT_MIN_CHANGE_M2, decide_regions, split_faces, wall_faces
+from .textures import TexturedUpdate, textured_scene
 from .write import annotate_triangles, updated_scene
 
 __all__ = ["UpdateResult", "update_model"]
@@ -46,6 +47,7 @@ class UpdateResult:
     outputs: dict = field(default_factory=dict)
     cells: Scene | None = None  # with cell_edge_m: the split scene the evidence and the changes' face ids refer to
     parent: np.ndarray | None = None  # (cells,) the original face of each cell
+    textures: TexturedUpdate | None = None  # with cell_edge_m: how the cells' changes were written on the input's faces
 
     @property
     def n_used(self) -> int:
@@ -54,8 +56,13 @@ class UpdateResult:
     def _changes_json(self) -> list[dict]:
         """The changes' JSON, each with its face's corners (``triangle_model_m``, what ``semvps db update
         --changes`` finds the face by in the written model, whose face order is not the input's)."""
-        src = self.original if self.cells is None else self.cells
-        return [c.to_json() for c in annotate_triangles(src, [replace(c) for c in self.changes])]
+        if self.cells is None:
+            return [c.to_json() for c in annotate_triangles(self.original, [replace(c) for c in self.changes])]
+        # a cell's change names the written model's face (its parent: the geometry is the input's) and the cell
+        faces = annotate_triangles(self.original, [replace(c, face=int(self.parent[c.face])) for c in self.changes])
+        cells = annotate_triangles(self.cells, [replace(c) for c in self.changes])
+        return [{**c.to_json(), "triangle_model_m": f.triangle_model_m, "cell_triangle_model_m": c.triangle_model_m}
+                for f, c in zip(faces, cells)]
 
     def to_json(self) -> dict:
         names = self.original.class_set.names
@@ -77,7 +84,8 @@ class UpdateResult:
                         **({} if self.cells is None else {
                             "cells": int(self.cells.n_faces), "cells_changed": len(self.changes),
                             "faces_with_changed_cells": int(len({int(self.parent[c.face]) for c in self.changes})),
-                            "area_changed_m2": round(float(self.cells.face_areas_m2()[[c.face for c in self.changes]].sum()), 3)})},
+                            "area_changed_m2": round(float(self.cells.face_areas_m2()[[c.face for c in self.changes]].sum()), 3),
+                            **({} if self.textures is None else self.textures.to_json())})},
             "changes": self._changes_json(),
             "frames": self.frames,
             "outputs": self.outputs,
@@ -113,9 +121,11 @@ def update_model(localizer, frames: Iterable[Frame], camera: str | Intrinsics | 
 
     ``cell_edge_m`` (None: per face or surface, ``rule``'s pooling): split every wall into cells
     of at most that edge (:mod:`.split`), cast the evidence onto the cells and decide per
-    cell; connected regions of changed cells under ``min_change_m2`` are dropped; the updated
-    scene keeps every face without a changed cell and replaces the others by their cells, and
-    the changes' ``face`` ids are cells of ``result.cells`` (``result.parent`` maps them).
+    cell; connected regions of changed cells under ``min_change_m2`` (as decided, and as
+    written) are dropped; the updated scene has the input's vertices and faces: a face whose
+    cells all changed to one class is re-assigned, one with some changed cells gets a label
+    texture (:mod:`.textures`, ``result.textures``); the changes' ``face`` ids are cells of
+    ``result.cells`` (``result.parent`` maps them to the written model's faces).
     The evidence image is then at least ``CELL_EVIDENCE_WIDTH_PX`` (640) wide: a cell needs pixels.
 
     ``config``: the localization configuration (a :class:`semvps.api.Config` or its name;
@@ -166,12 +176,15 @@ def update_model(localizer, frames: Iterable[Frame], camera: str | Intrinsics | 
     if cells is None:
         changes = acc.changes()
         updated = updated_scene(scene, changes)
+        written = None
     else:
         cell_caster.close()
-        changes = decide_regions(acc.evidence, rule, min_change_m2)
-        updated, _ = refined_scene(scene, cells, parent, changes)
+        written = textured_scene(scene, cells, parent, decide_regions(acc.evidence, rule, min_change_m2),
+                                 min_change_m2=min_change_m2)
+        updated, changes = written.scene, written.changes
     t_dec = time.perf_counter() - tc
     t_ev = acc.evidence_s
     return UpdateResult(updated, scene, changes, acc.records(), acc.evidence, rule, params, cfg.name,
                         {"localize_s": round(t_loc, 3), "evidence_s": round(t_ev, 3), "decide_s": round(t_dec, 3),
-                         "total_s": round(time.perf_counter() - t0, 3)}, cells=cells, parent=parent)
+                         "total_s": round(time.perf_counter() - t0, 3)}, cells=cells, parent=parent,
+                        textures=written)

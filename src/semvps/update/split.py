@@ -23,9 +23,11 @@ evidence is cast, and the decision runs per cell:
   at least ``min_views`` views from positions ``min_separation_m`` apart agreeing).  A cell
   outside a region never changes, so a mixed surface keeps its label wherever its votes do
   not contradict it; :func:`keep_regions` is the area filter alone, on any list of changes;
-* :func:`refined_scene`: the written model: a face none of whose cells changed is kept as it
-  was (same triangle); a face with a changed cell is replaced by its cells (the surface
-  still covers exactly the same area).
+* :func:`refined_scene`: the changes on the split geometry (a face none of whose cells
+  changed kept as it was, a face with a changed cell replaced by its cells: the same area),
+  the reference the written model is checked against.  ``update_model`` writes the changes
+  on the input's own faces instead (:func:`.textures.textured_scene`: whole faces
+  re-assigned, partly changed surfaces given label textures; the geometry untouched).
 """
 
 from __future__ import annotations
@@ -196,8 +198,9 @@ def decide_regions(ev: Evidence, rule: DecisionRule = DecisionRule(), min_change
 
 
 def refined_scene(scene: Scene, cells: Scene, parent: np.ndarray, changes: list[Change]) -> tuple[Scene, np.ndarray]:
-    """(the updated model: ``scene`` with each face that has a changed cell replaced by its
-    relabelled cells, (F_out,) the output face of each change in ``changes``' order)."""
+    """(``scene`` with each face that has a changed cell replaced by its relabelled cells, (F_out,)
+    the output face of each change in ``changes``' order): the split-geometry reference of
+    what :func:`.textures.textured_scene` writes on the input's faces."""
     cls = cells.face_class.copy()
     for c in changes:
         cls[c.face] = scene.class_set.id(c.new_class)

@@ -1,8 +1,14 @@
 """Writing the updated model: OBJ + MTL (any input) and CityJSON (when the input is CityJSON).
 
-OBJ + MTL: :func:`semvps.citymodel.export.save_obj` (material names = class names, model-CRS
-coordinates, each file written atomically), so ``semvps`` reads the classes back from
-``usemtl`` (an OBJ has no CRS: pass it when reading).
+OBJ + MTL (:func:`write_obj`): the scene's vertices and faces in its own order (model-CRS
+coordinates, 1 µm; a ``g object_<id>`` line where the object changes), material names =
+class names, so ``semvps`` reads the classes back from ``usemtl`` (an OBJ has no CRS: pass
+it when reading).  Each label texture the faces use (:mod:`.textures`: sub-face changes) is
+a PNG beside the OBJ, ``<stem>.<class>_tex_<k>.labels.png``, in the class set's palette
+(white: void), referenced by ``map_Kd`` of a material ``<class>_tex_<k>`` (``<class>``: the
+class of most of its faces' area) and by ``vt`` lines of its faces: an ordinary RGB texture
+for other tools, sampled nearest; semvps' reader takes such a ``.labels.png`` as its own
+label texture.  Every file is written atomically (PNGs, then the MTL, then the OBJ).
 
 CityJSON: the input document with its geometry, vertices, transform and object ids
 untouched.  Each scene face is matched back to the CityJSON surface it was triangulated
@@ -30,10 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..citymodel.export import save_obj
 from ..citymodel.scene import Scene
 from ..errors import ModelError
-from ..io import atomic_write_text
+from ..io import atomic_write, atomic_write_text
 from .decide import Change
 
 __all__ = ["updated_scene", "annotate_triangles", "write_obj", "write_cityjson", "THEME"]
@@ -67,9 +72,65 @@ def annotate_triangles(scene: Scene, changes: list[Change]) -> list[Change]:
     return changes
 
 
+def _write_png(path: Path, rgb: np.ndarray) -> None:
+    from PIL import Image
+
+    atomic_write(path, lambda tmp: Image.fromarray(rgb, "RGB").save(tmp, format="PNG"))
+
+
 def write_obj(scene: Scene, path: str | Path) -> Path:
-    """``path`` (.obj) + sibling .mtl, class names as materials."""
-    return save_obj(scene, path)
+    """``path`` (.obj) + sibling .mtl (+ a PNG per label texture in use; module docstring)."""
+    path = Path(path)
+    if path.suffix.lower() != ".obj":
+        raise ValueError(f"write_obj writes .obj files, got {path}")
+    mtl = path.with_suffix(".mtl")
+    cs = scene.class_set
+    names = list(cs.names) + ["void"]
+    fmat = [names[min(int(c), cs.n)] for c in scene.face_class]
+    tex = scene.face_texture if scene.face_uv is not None else np.full(scene.n_faces, -1)
+    area = scene.face_areas_m2()
+    lut = cs.palette()
+    tex_mtl = []
+    for j, k in enumerate(np.unique(tex[tex >= 0]).tolist()):
+        on = tex == k
+        cls = np.bincount(scene.face_class[on], area[on], minlength=256).argmax()
+        name = f"{names[min(int(cls), cs.n)]}_tex_{j}"
+        png = path.with_name(f"{path.stem}.{name}.labels.png")
+        _write_png(png, lut[scene.label_textures[k]])
+        tex_mtl.append((name, png.name))
+        for f in np.flatnonzero(on).tolist():
+            fmat[f] = name
+    lines = [f"# semvps scene {scene.name}; CRS {scene.crs or 'none'}; x east, y north, z up (m)", f"mtllib {mtl.name}"]
+    lines.extend(f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in scene.to_model(scene.vertices_m))
+    textured = np.flatnonzero(tex >= 0)
+    vt_of = np.full(scene.n_faces, -1, np.int64)
+    vt_of[textured] = 3 * np.arange(len(textured)) + 1
+    if len(textured):
+        lines.extend(f"vt {u:.7f} {v:.7f}" for u, v in scene.face_uv[textured].reshape(-1, 2).astype(np.float64))
+    obj, mat = None, None
+    for f, (a, b, c) in enumerate((scene.faces + 1).tolist()):
+        o = int(scene.face_object[f])
+        if o != obj:
+            lines.append(f"g object_{o}" if o >= 0 else "g none")
+            obj = o
+        if fmat[f] != mat:
+            lines.append(f"usemtl {fmat[f]}")
+            mat = fmat[f]
+        t = vt_of[f]
+        lines.append(f"f {a} {b} {c}" if t < 0 else f"f {a}/{t} {b}/{t + 1} {c}/{t + 2}")
+    mlines = []
+    for i, name in enumerate(cs.names):
+        r, g, b = (x / 255.0 for x in cs.colors_rgb[i])
+        mlines += [f"newmtl {name}", f"Kd {r:.4f} {g:.4f} {b:.4f}", ""]
+    mlines += ["newmtl void", "Kd 1 1 1", ""]
+    if tex_mtl:
+        mlines += [f"# label textures: texel colours are classes of the class set {cs.name!r} (white: void, the face's own",
+                   "# class); sample them nearest (no filtering, no mipmaps); u right, v up", ""]
+    for name, png in tex_mtl:
+        mlines += [f"newmtl {name}", "Kd 1 1 1", f"map_Kd {png}", ""]
+    atomic_write_text(mtl, "\n".join(mlines))
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    return path
 
 
 def _flatten(b, depth: int) -> list:
