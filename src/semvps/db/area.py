@@ -69,7 +69,8 @@ class Area:
 
     kind "disc": ``center_xy`` + ``radius_m``; "bbox": ``bbox`` = (xmin, ymin, xmax, ymax);
     "polygon": ``polygons`` = tuple of polygons, each a tuple of rings (outer first, holes
-    after), each ring a tuple of (x, y). ``source`` says where it came from (for metadata).
+    after), each ring a tuple of (x, y); "clip": ``base`` (another Area) within ``bbox``, both
+    boundaries included (one tile of a tiled build). ``source`` says where it came from (for metadata).
     """
 
     kind: str
@@ -78,6 +79,7 @@ class Area:
     bbox: tuple[float, float, float, float] | None = None
     polygons: tuple | None = None
     source: str | None = None
+    base: "Area | None" = None
 
     # -- constructors ---------------------------------------------------------------
     @staticmethod
@@ -121,6 +123,14 @@ class Area:
         if not polys:
             raise DatabaseError("area: no polygon given")
         return Area("polygon", polygons=tuple(polys), source=source)
+
+    @staticmethod
+    def clipped(base: "Area", xmin: float, ymin: float, xmax: float, ymax: float) -> "Area":
+        """``base`` within the box (xmin, ymin, xmax, ymax), edges included (min may equal max)."""
+        b = _finite([xmin, ymin, xmax, ymax], "clip bbox")
+        if not (b[0] <= b[2] and b[1] <= b[3]):
+            raise DatabaseError(f"clip bbox (xmin, ymin, xmax, ymax) = {tuple(b)}: min must not exceed max")
+        return Area("clip", bbox=tuple(b), base=Area.coerce(base))
 
     @staticmethod
     def disc_latlon(lat_deg: float, lon_deg: float, radius_m: float, frame: GeoFrame | None) -> "Area":
@@ -193,6 +203,9 @@ class Area:
             return (cx - r, cy - r, cx + r, cy + r)
         if self.kind == "bbox":
             return self.bbox
+        if self.kind == "clip":
+            a, c = self.base.bounds(), self.bbox
+            return (max(a[0], c[0]), max(a[1], c[1]), min(a[2], c[2]), min(a[3], c[3]))
         pts = np.array([p for poly in self.polygons for p in poly[0]])
         return (float(pts[:, 0].min()), float(pts[:, 1].min()), float(pts[:, 0].max()), float(pts[:, 1].max()))
 
@@ -204,6 +217,8 @@ class Area:
         if self.kind == "bbox":
             b = self.bbox
             return (xy[:, 0] >= b[0] - _TOL) & (xy[:, 0] <= b[2] + _TOL) & (xy[:, 1] >= b[1] - _TOL) & (xy[:, 1] <= b[3] + _TOL)
+        if self.kind == "clip":
+            return Area("bbox", bbox=self.bbox).contains(xy) & self.base.contains(xy)
         out = np.zeros(len(xy), bool)
         for poly in self.polygons:
             inside = np.zeros(len(xy), bool)
@@ -216,6 +231,9 @@ class Area:
         if self.kind == "disc":
             return f"disc of radius {self.radius_m:g} m around local ({self.center_xy[0]:.2f}, {self.center_xy[1]:.2f})"
         b = self.bounds()
+        if self.kind == "clip":
+            c = self.bbox
+            return f"{self.base.describe()}, within local x [{c[0]:.2f}, {c[2]:.2f}], y [{c[1]:.2f}, {c[3]:.2f}]"
         what = "box" if self.kind == "bbox" else f"{len(self.polygons)} polygon(s)" + (f" from {self.source}" if self.source else "")
         return f"{what} over local x [{b[0]:.2f}, {b[2]:.2f}], y [{b[1]:.2f}, {b[3]:.2f}]"
 
@@ -225,6 +243,8 @@ class Area:
             d.update(center_xy=list(self.center_xy), radius_m=self.radius_m)
         elif self.kind == "bbox":
             d.update(bbox=list(self.bbox))
+        elif self.kind == "clip":
+            d.update(bbox=list(self.bbox), base=self.base.to_json())
         else:
             d.update(polygons=[[[list(p) for p in ring] for ring in poly] for poly in self.polygons])
         if self.source:
@@ -240,6 +260,8 @@ class Area:
             return Area.box(*d["bbox"])
         if k == "polygon":
             return Area.polygons_local(d["polygons"], d.get("source"))
+        if k == "clip":
+            return Area.clipped(Area.from_json(d["base"]), *d["bbox"])
         raise DatabaseError(f"unknown area kind {k!r}")
 
 

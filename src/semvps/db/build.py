@@ -492,7 +492,7 @@ def build_database(
                 ("tcp://host:8786"; workers must see ``out`` at the same path).
     progress:   ``progress(done_positions, total_positions)`` after each finished chunk.
     model_files: the files the scene was loaded from; their SHA-256 go into the metadata
-                (``verify_database`` checks them later).
+                (``verify_database`` checks them later); or their records (``layout.model_file_records``).
 
     Killed at any point and run again with the same arguments, it finishes only what is
     missing; on a complete DB it does nothing; with different arguments or model it stops
@@ -518,7 +518,9 @@ def build_database(
         if out is None:
             raise DatabaseError("out: give the DB folder (e.g. city.zarr)")
         out = S.location(out)
-        models = L.model_file_records(model_files)
+        # records already made (a tiled build hashes the model files once for all its tiles), or the files
+        models = (list(model_files) if model_files and all(isinstance(m, dict) for m in model_files)
+                  else L.model_file_records(model_files))
         sha = L.scene_sha256(scene)
         fp = {
             "scene_sha256": sha, "class_set": L.class_set_json(scene.class_set), "crs": scene.crs,
