@@ -210,12 +210,13 @@ class Localizer:
         self._mapped_casters: dict[bytes, RayCaster] = {}
         self.db = None
         if db is not None:
-            from .db import PanoramaDB
+            from .db import open_db
 
             from .db.mapped import db_for_class_set
 
-            # a DB in another class set serves this one when its classes merge into it (materials -> coarse)
-            self.db = db_for_class_set(PanoramaDB.open(db) if isinstance(db, (str, Path)) else db, self.scene.class_set)
+            # a DB in another class set serves this one when its classes merge into it (materials -> coarse);
+            # a path or URL: one DB or a catalog of tiles (open_db)
+            self.db = db_for_class_set(open_db(db) if isinstance(db, (str, Path)) else db, self.scene.class_set)
             # the one DB check rule: rendered from this very model (class set, CRS, origin and content)
             self.db.check_scene(self.scene, strict=strict_db)
 

@@ -126,10 +126,10 @@ def worker_engine(spec: BatchSpec, scene) -> Localizer:
             db = None
             try:
                 if spec.db is not None:
-                    from .db import PanoramaDB
+                    from .db import open_db
                     from .db.mapped import db_for_class_set
 
-                    db = db_for_class_set(PanoramaDB.open(spec.db, cache_dir=spec.cache_dir), scene.class_set)
+                    db = db_for_class_set(open_db(spec.db, cache_dir=spec.cache_dir), scene.class_set)
                 loc = Localizer(scene, db=db, strict_db=False)  # as `semvps localize --db`
             except (ValueError, OSError) as e:
                 raise BatchSetupError(f"panorama DB {spec.db}: {_line(e)}" if spec.db else _line(e)) from None
@@ -296,9 +296,9 @@ def check_spec(spec: BatchSpec) -> None:
             if not Path(m).exists():
                 raise BatchSetupError(f"model {m!r} not found")
     if spec.db is not None:
-        from .db import PanoramaDB
+        from .db import open_db
 
-        PanoramaDB.open(spec.db).close()  # metadata only: a missing or unfinished DB fails here, not in every worker
+        open_db(spec.db).close()  # metadata only: a missing or unfinished DB (or catalog) fails here, not in every worker
 
 
 def run_batch(spec: BatchSpec, frames: str | Path, out: str | Path, *, scheduler: str = "local", n_workers: int = 2,

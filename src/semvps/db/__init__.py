@@ -21,6 +21,10 @@ Read::
 
 Check: ``db_info(path)``, ``verify_database(path, model_files)``.
 
+A city as tiles (``build_tiled(..., tile_m=T)``: one DB per tile and ``catalog.json``)::
+
+    db = open_db("city-tiles")                 # TiledPanoramaDB for a catalog, PanoramaDB for one DB
+
 The parts:
 
 * :mod:`.area`    where to build: a disc, a box or (GeoJSON) polygons, in the scene's local frame
@@ -28,13 +32,17 @@ The parts:
 * :mod:`.build`   grid planning and the (parallel, resumable, Dask-capable) build
 * :mod:`.reader`  :class:`PanoramaDB` (read-only, a ``PanoramaProvider``) and ``candidates_from_db``
 * :mod:`.verify`  ``db_info`` and ``verify_database``
+* :mod:`.catalog` the tiled layout's catalog, :class:`TiledPanoramaDB` and ``open_db``
+* :mod:`.tiles`   ``build_tiled``, ``tiled_info`` and ``verify_tiled``
 """
 from __future__ import annotations
 
 from .area import Area
 from .build import DBBuildReport, GridPlan, build_database, enclosed_by_backfaces, plan_grid
+from .catalog import TiledPanoramaDB, is_catalog, open_db
 from .layout import DatabaseError, downsample_labels, pano_shape, pyramid
 from .reader import PanoramaDB, candidates_from_db, check_db_matches_scene
+from .tiles import TiledBuildReport, build_tiled, tiled_info, verify_tiled
 from .verify import VerifyReport, db_info, verify_database
 
 __all__ = [
@@ -43,15 +51,22 @@ __all__ = [
     "DatabaseError",
     "GridPlan",
     "PanoramaDB",
+    "TiledBuildReport",
+    "TiledPanoramaDB",
     "VerifyReport",
     "build_database",
+    "build_tiled",
     "candidates_from_db",
     "check_db_matches_scene",
     "db_info",
     "downsample_labels",
     "enclosed_by_backfaces",
+    "is_catalog",
+    "open_db",
     "pano_shape",
     "plan_grid",
     "pyramid",
+    "tiled_info",
     "verify_database",
+    "verify_tiled",
 ]

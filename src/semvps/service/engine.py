@@ -223,9 +223,9 @@ class Engine:
             scene = spec
         db = self.db_path
         if db is not None and self.db_cache_dir is not None:
-            from ..db import PanoramaDB
+            from ..db import open_db
 
-            db = PanoramaDB.open(db, cache_dir=self.db_cache_dir)
+            db = open_db(db, cache_dir=self.db_cache_dir)
         loc = Localizer(scene, db=db, strict_db=True)
         meta = getattr(loc.db, "meta", None) or {}
         self._served = ServedVersion(loc, self._db_path, 0, {
@@ -254,7 +254,8 @@ class Engine:
         if self.db is None:
             return
         t0 = time.perf_counter()
-        pos = self.db.positions_local
+        # a tiled DB: the positions of the tile at the city's centre, not the whole city's
+        pos = self.db.warm_up_positions() if hasattr(self.db, "warm_up_positions") else self.db.positions_local
         c = pos[:, :2].mean(axis=0) if len(pos) else 0.5 * (np.array(self.bounds_xy[:2]) + np.array(self.bounds_xy[2:]))
         self.db.within(c, 1.0)
         if not self.warm_up or not len(pos):
