@@ -240,7 +240,7 @@ def split_by_db(db, rendered, tol_m: float | None = None) -> DBCoverage:
     if tol_m is None:
         tol_m = 0.25 * float(db.spacing_m)
     pos = np.asarray(rendered.positions_m, float).reshape(-1, 3)
-    stored = np.asarray(db.positions_local, float)
+    stored = stored_near(db, pos, tol_m)
     if len(pos) and len(stored):
         d, idx = cKDTree(stored[:, :2]).query(pos[:, :2], k=1)
         hit = d <= tol_m
@@ -252,6 +252,18 @@ def split_by_db(db, rendered, tol_m: float | None = None) -> DBCoverage:
     cov = _subset(rendered, hit, stored[idx[hit]])
     unc = _subset(rendered, unc_sel, None)
     return DBCoverage(cov, unc, int(hit.sum()), int(unc_sel.sum()))
+
+
+def stored_near(db, points_m: np.ndarray, tol_m: float) -> np.ndarray:
+    """(K, 3) the DB's stored positions that may lie within ``tol_m`` (x, y) of one of
+    ``points_m``: one ``within`` query around the points' bounding disc (a tiled DB reads only
+    the tiles it touches; a single DB's KD-tree answers it)."""
+    p = np.asarray(points_m, float).reshape(len(points_m), -1)[:, :2]
+    if not len(p):
+        return np.zeros((0, 3))
+    c = 0.5 * (p.min(axis=0) + p.max(axis=0))
+    r = float(np.hypot(*(p - c).T).max()) + float(tol_m)
+    return np.asarray(db.positions_local[db.within(c, r)], float).reshape(-1, 3)
 
 
 def _subset(c, sel: np.ndarray, positions: np.ndarray | None):
@@ -283,7 +295,7 @@ class DBOrRenderedPanoramas:
             return self.rendered.panoramas(p, height_px)
         if self._heights is not None and int(height_px) not in self._heights:
             return self.rendered.panoramas(p, height_px)
-        stored = np.asarray(self.db.positions_local, float)
+        stored = stored_near(self.db, p, self.tol_m)
         d = cKDTree(stored).query(p, k=1)[0] if len(stored) else np.full(len(p), np.inf)
         in_db = d <= self.tol_m
         if in_db.all():
