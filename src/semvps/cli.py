@@ -420,10 +420,10 @@ def localize(
                           roll_deg=roll, accuracy_m=acc, yaw_accuracy_deg=yacc, altitude_accuracy_m=vacc if has_z else None)
         db_obj = None
         if db is not None:
-            from .db import PanoramaDB
+            from .db import open_db
             from .db.mapped import db_for_class_set
 
-            db_obj = db_for_class_set(PanoramaDB.open(db, cache_dir=cache_dir), sc.class_set)
+            db_obj = db_for_class_set(open_db(db, cache_dir=cache_dir), sc.class_set)
             if db_obj.class_set.name != getattr(db_obj, "stored_class_set", db_obj.class_set).name:
                 console.print(f"panorama DB {db}: stored in class set {db_obj.stored_class_set.name}, served in "
                               f"{sc.class_set.name} by merging its classes", highlight=False)
@@ -827,6 +827,23 @@ def db_progress_bar(label: str):
         yield update
 
 
+@contextmanager
+def tiles_progress_bar():
+    """(positions update, tiles update) of a tiled build: a bar over the tiles, one over the tile rendering."""
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=console, transient=False) as prog:
+        tiles = prog.add_task("tiles", total=None)
+        tile = prog.add_task("rendering", total=None)
+
+        def on_tile(done: int, total: int, tid: str) -> None:
+            prog.update(tiles, completed=done, total=total, description=f"tiles (last {tid})" if tid else "tiles")
+
+        def on_positions(done: int, total: int) -> None:
+            prog.update(tile, completed=done, total=total)
+
+        yield on_positions, on_tile
+
+
 def _class_set_option(name: str, flag: str = "--class-set"):
     """None for auto, else the named class set (one-line error naming the flag)."""
     from .classes import get_class_set
@@ -887,9 +904,12 @@ def build(
         "segmenter: coarse for LoD2) | materials | coarse | fine",
     ),
     terrain: Optional[Path] = typer.Option(None, help=_TERRAIN_HELP),
+    tile_m: Optional[float] = typer.Option(
+        None, "--tile-m", help="build the area as square tiles of this edge (m, a whole multiple of --spacing-m): one DB per "
+        "tile under OUT/tiles/ and OUT/catalog.json, which every --db accepts"),
 ):
     """Build (or resume) a panorama DB: label panoramas of a grid of street positions over an area."""
-    from .db import Area, build_database
+    from .db import Area, build_database, build_tiled
     from .api import scene_geo
     from .io import atomic_write_json
 
@@ -909,10 +929,17 @@ def build(
             area = Area.from_geojson(polygon, scene_geo(sc))
         console.print(f"[bold]semvps build[/]: {sc.name} ({sc.n_faces} triangles), {area.describe()}, "
                       f"{spacing_m:g} m grid, {pano_res_deg:g}° panoramas, levels {levels or 'none'} -> {out}")
-        with db_progress_bar("rendering") as upd:
-            rep = build_database(sc, area, out=out, spacing_m=spacing_m, height_m=height_m, pano_res_deg=pano_res_deg,
-                                 levels_deg=levels, depth=depth, overwrite=overwrite, scheduler=scheduler,
-                                 n_workers=workers, progress=upd, model_files=_model_files(models))
+        if tile_m is not None:
+            with tiles_progress_bar() as (upd, tiles_upd):
+                rep = build_tiled(sc, area, out=out, tile_m=tile_m, spacing_m=spacing_m, height_m=height_m,
+                                  pano_res_deg=pano_res_deg, levels_deg=levels, depth=depth, overwrite=overwrite,
+                                  scheduler=scheduler, n_workers=workers, progress=upd, tile_progress=tiles_upd,
+                                  model_files=_model_files(models))
+        else:
+            with db_progress_bar("rendering") as upd:
+                rep = build_database(sc, area, out=out, spacing_m=spacing_m, height_m=height_m, pano_res_deg=pano_res_deg,
+                                     levels_deg=levels, depth=depth, overwrite=overwrite, scheduler=scheduler,
+                                     n_workers=workers, progress=upd, model_files=_model_files(models))
         if json_out:
             atomic_write_json(json_out, rep.to_json())
     for w in rep.warnings:
@@ -921,6 +948,13 @@ def build(
         out_console.print(f"{out}: already complete ({rep.n_positions} positions); nothing to do")
         return
     ex = ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in rep.excluded.items() if v)
+    if tile_m is not None:
+        out_console.print(f"wrote {out}: {rep.n_tiles} tiles of {rep.tile_m:g} m ({rep.n_empty_tiles} without positions), "
+                          f"{rep.n_positions} positions of {rep.n_grid_nodes} grid nodes ({ex or 'none excluded'}); rendered "
+                          f"{rep.n_rendered} in {rep.n_tiles_rendered} tiles{' (resumed)' if rep.resumed else ''} in "
+                          f"{rep.seconds:.1f} s ({rep.scheduler}); {rep.bytes_on_disk / 1e6:.1f} MB on disk; catalog "
+                          f"{out.rstrip('/')}/catalog.json")
+        return
     out_console.print(f"wrote {out}: {rep.n_positions} positions of {rep.n_grid_nodes} grid nodes ({ex or 'none excluded'}); "
                       f"rendered {rep.n_rendered}{f' (resumed, {rep.n_already_done} were done)' if rep.resumed else ''} "
                       f"in {rep.seconds:.1f} s ({rep.positions_per_s:.1f} positions/s, {rep.scheduler}); "
@@ -936,13 +970,17 @@ def db_info_cmd(
     db: str = typer.Argument(..., help="the DB: a folder (DB.zarr) or URL (s3://, gs://, az://, file://)"),
     as_json: bool = typer.Option(False, "--json", help="print the full info as JSON"),
 ):
-    """What a DB holds: positions, levels, grid, CRS, bounds, size, provenance."""
-    from .db import db_info
+    """What a DB holds: positions, levels, grid, CRS, bounds, size, provenance; a tiled DB's tiles."""
+    from .db import db_info, is_catalog, tiled_info
 
     with user_errors():
-        info = db_info(db)
+        tiled = is_catalog(db)
+        info = tiled_info(db) if tiled else db_info(db)
     if as_json:
         out_console.print_json(json.dumps(info))
+        return
+    if tiled:
+        _print_tiled_info(db, info)
         return
     tab = Table(title=f"panorama DB {db}", show_header=False)
     tab.add_column("field", style="bold")
@@ -969,6 +1007,31 @@ def db_info_cmd(
     out_console.print(tab)
 
 
+def _print_tiled_info(db: str, info: dict) -> None:
+    g = info["grid"]
+    tab = Table(title=f"tiled panorama DB {db}", show_header=False)
+    tab.add_column("field", style="bold")
+    tab.add_column("value")
+    tab.add_row("status", str(info["status"]))
+    tab.add_row("tiles", f"{info['n_tiles']} of {info['tile_m']:g} m ({info['n_empty_tiles']} more without positions)")
+    tab.add_row("positions", f"{info['n_positions']} of {info['n_grid_nodes']} grid nodes, {g['spacing_m']:g} m apart, "
+                             f"camera {g['height_m']:g} m above ground")
+    tab.add_row("levels", "; ".join(f"{lv['level']}: {lv['res_deg']:g}° {lv['width_px']}x{lv['height_px']}" for lv in info["levels"]))
+    tab.add_row("classes", f"{info['class_set']}: {', '.join(info['class_names'])}")
+    tab.add_row("CRS / origin", f"{info['crs']} / {info['origin_m']}")
+    tab.add_row("size", f"{info['bytes_on_disk'] / 1e6:.1f} MB")
+    sc = info.get("scene") or {}
+    tab.add_row("model", f"{sc.get('name')} ({sc.get('n_faces')} triangles, sha256 {str(sc.get('sha256'))[:12]}…)")
+    tab.add_row("created", f"{info.get('created_utc')} by semvps {info.get('semvps_version')}")
+    out_console.print(tab)
+    tiles = Table(title="tiles (extent: local frame, m)")
+    for col in ("id", "extent xmin, ymin, xmax, ymax", "positions", "complete"):
+        tiles.add_column(col)
+    for t in info["tiles"]:
+        tiles.add_row(t["id"], ", ".join(f"{v:g}" for v in t["extent_m"]), str(t["n_positions"]), "yes" if t["complete"] else "no")
+    out_console.print(tiles)
+
+
 @db_app.command("verify")
 def db_verify_cmd(
     db: str = typer.Argument(..., help="the DB: a folder (DB.zarr) or URL (s3://, gs://, az://, file://)"),
@@ -977,12 +1040,12 @@ def db_verify_cmd(
     ),
     json_out: Optional[Path] = typer.Option(None, "--json", help="also write the report as JSON"),
 ):
-    """Check a DB: every chunk present, checksums, metadata, model files unchanged. Exit code 1 on problems."""
-    from .db import verify_database
+    """Check a DB (of a tiled DB, every tile): every chunk present, checksums, metadata, model files unchanged. Exit code 1 on problems."""
+    from .db import is_catalog, verify_database, verify_tiled
     from .io import atomic_write_json
 
     with user_errors():
-        rep = verify_database(db, model_files=model or None)
+        rep = (verify_tiled if is_catalog(db) else verify_database)(db, model_files=model or None)
         if json_out:
             atomic_write_json(json_out, rep.to_json())
     for w in rep.warnings:
