@@ -747,6 +747,8 @@ def serve(
         "evidence and write (none by default)",
     ),
     learn_write_interval_s: float = typer.Option(10.0, "--learn-write-interval-s", help="with --learn: a write at most this often"),
+    learn_db: bool = typer.Option(False, "--learn-db", help="with --learn and a local --db: build each written model's DB "
+                                  "version beside it (only what sees a change re-rendered), verify it and swap it in while serving"),
     max_client_connections: int = typer.Option(16, help="open connections per client address (more are closed at once)"),
     max_client_requests: Optional[int] = typer.Option(
         None, help="requests one client (key, else address) may have admitted at once (default (workers + queue) / 2)"),
@@ -785,6 +787,8 @@ def serve(
             raise UserError("--learn needs --learn-out DIR: the folder where POST /v1/model/updates writes the updated models")
         if learn_out is not None and not learn:
             raise UserError("--learn-out is used only with --learn (learning is off by default)")
+        if learn_db and not (learn and db is not None):
+            raise UserError("--learn-db needs --learn (with --learn-out DIR) and --db DB: the served DB follows the learnt models")
         mb = 2**20
         code = run_server(model, host=host, port=port, api_key=api_key, workers=workers, queue_size=queue_size,
                           timeout_s=timeout_s, max_body_bytes=max_body_bytes, crs=crs, terrain=terrain, db=db,
@@ -798,7 +802,7 @@ def serve(
                           session_store=session_store,
                           learn_out=learn_out if learn else None, warm_up=warm_up, learn_keep=learn_keep,
                           learn_admin_keys=learn_admin_keys, learn_write_interval_s=learn_write_interval_s,
-                          max_client_connections=max_client_connections, max_client_requests=max_client_requests)
+                          learn_db=learn_db, max_client_connections=max_client_connections, max_client_requests=max_client_requests)
     if code:
         fail("the service did not start (the log above says why)")
 

@@ -45,6 +45,8 @@ def main(argv=None) -> int:
     ap.add_argument("--learn-out", default=None, help="with --learn: folder where POST /v1/model/updates writes updated models")
     ap.add_argument("--learn-keep", type=int, default=5, help="with --learn: updated model versions kept")
     ap.add_argument("--learn-admin-keys", default=None, help="with --learn on a keyed server: keys that may read and write")
+    ap.add_argument("--learn-db", action="store_true",
+                    help="with --learn and a local --db: each written model's DB version is built beside it and swapped in")
     ap.add_argument("--learn-write-interval-s", type=float, default=10.0, help="with --learn: a write at most this often")
     ap.add_argument("--max-client-connections", type=int, default=16, help="open connections per client address")
     ap.add_argument("--max-client-requests", type=int, default=None, help="admitted requests per client (default half)")
@@ -55,6 +57,8 @@ def main(argv=None) -> int:
         ap.error("--model is required (a --db is read beside its model)")
     if a.learn != (a.learn_out is not None):
         ap.error("--learn needs --learn-out DIR (where updated models are written), and --learn-out is used only with --learn")
+    if a.learn_db and not (a.learn and a.db):
+        ap.error("--learn-db needs --learn (with --learn-out DIR) and --db DB: the served DB follows the learnt models")
     from .server import serve
 
     try:
@@ -70,7 +74,7 @@ def main(argv=None) -> int:
                      session_store=a.session_store,
                      learn_out=a.learn_out if a.learn else None, warm_up=not a.no_warm_up, learn_keep=a.learn_keep,
                      learn_admin_keys=a.learn_admin_keys, learn_write_interval_s=a.learn_write_interval_s,
-                     max_client_connections=a.max_client_connections, max_client_requests=a.max_client_requests)
+                     learn_db=a.learn_db, max_client_connections=a.max_client_connections, max_client_requests=a.max_client_requests)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

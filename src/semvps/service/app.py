@@ -58,6 +58,7 @@ from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from . import learning, session_routes
+from .learn_db import check_learn_db as learn_db_folder
 from . import schemas as S
 from .engine import Cancelled, Engine, ServiceError
 from .pool import Pool as _Pool
@@ -314,6 +315,7 @@ def create_app(
     learn_write_interval_s: float = learning.DEFAULT_MIN_INTERVAL_S,
     learn_admin_keys=None,
     learn_min_keys: int | None = None,
+    learn_db: bool = False,
     max_client_requests: int | None = None,
     warm_up: bool = True,
 ) -> FastAPI:
@@ -334,7 +336,8 @@ def create_app(
     ``learn_out``: learn from the traffic and write updated models there (None = off;
     :mod:`semvps.service.learning`); ``learn_keep`` versions kept, a write at most every
     ``learn_write_interval_s``, only by ``learn_admin_keys`` on a keyed server, a change from
-    ``learn_min_keys`` clients (default 2 with keys, else 1).
+    ``learn_min_keys`` clients (default 2 with keys, else 1); ``learn_db``: the served (local)
+    ``db`` follows each written model, swapped in while serving (:mod:`semvps.service.learn_db`).
     """
     from .engine import DEFAULT_ALLOWED_PRESETS, DEFAULT_SERVICE_MAX_PIXELS
 
@@ -361,7 +364,8 @@ def create_app(
     if set(admin) - set(keys):
         raise ValueError("--learn-admin-keys must be among the server's API keys (--api-key)")
     learner = learning.Learner(learn_out, queue_size=learn_queue_size, keep=learn_keep, min_interval_s=learn_write_interval_s,
-                               admin_keys=admin, keyed=bool(keys), min_keys=learn_min_keys)
+                               admin_keys=admin, keyed=bool(keys), min_keys=learn_min_keys,
+                               learn_db=learn_db_folder(db) if learn_db else None)
     limits = {"max_body_bytes": int(max_body_bytes), "timeout_s": float(timeout_s), "workers": int(workers), "queue_size": qsize,
               "body_timeout_s": float(body_timeout_s), "server": dict(server_limits or {}),
               "sessions": {"max_sessions": sessions.max_sessions, "max_per_key": sessions.max_per_key,

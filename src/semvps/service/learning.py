@@ -34,6 +34,15 @@ Errors: 409 ``learning_off`` (the server was started without ``--learn``), 409
 ``no_evidence`` (no view has been used yet: nothing is written), 500 ``write_failed`` (the
 files could not be written; nothing partial is left, writes are atomic).
 
+The served DB follows (``--learn-db``, :mod:`.learn_db`): with a local ``--db``, each write is
+answered 202 with ``db_update`` (queued) instead of 201, and a background thread builds the
+DB's next version for the written model beside the served one (only the positions that see a
+change re-rendered), verifies it and swaps the service's scene and DB to it atomically
+(requests in flight finish on the old version).  ``GET /v1/model/updates/latest`` answers the
+update's state (``serving`` when done, with the new model hash and the positions
+re-rendered; ``failed`` with the error, the old version still serving); ``/v1/info`` says the
+served version (``scene.version``).  A write while an update runs: 409 ``db_update_running``.
+
 Memory: the accumulator's (per-face and per-surface vote arrays, O(faces x classes); the
 last ``max_records`` view records) plus at most ``queue_size`` label images in the queue.
 """
@@ -68,8 +77,10 @@ class Learner:
 
     def __init__(self, out_dir: str | Path | None = None, *, queue_size: int = DEFAULT_QUEUE_SIZE, max_records: int = 1000,
                  keep: int = DEFAULT_KEEP, min_interval_s: float = DEFAULT_MIN_INTERVAL_S, admin_keys=(),
-                 keyed: bool = False, min_keys: int | None = None):
+                 keyed: bool = False, min_keys: int | None = None, learn_db: str | Path | None = None):
         self.enabled = out_dir is not None
+        if learn_db is not None and not self.enabled:
+            raise ValueError("--learn-db needs --learn (and --learn-out DIR): the DB follows the models learning writes")
         if int(keep) < 1:
             raise ValueError(f"--learn-keep must be >= 1, got {keep}")
         if not min_interval_s >= 0:
@@ -101,6 +112,11 @@ class Learner:
         self.received = self.dropped = self.processed = self.failed = 0
         self.acc = None
         self.model_format = "obj"
+        self.follower = None
+        if learn_db is not None:
+            from .learn_db import DBFollower
+
+            self.follower = DBFollower(learn_db, self.keep)
 
     # -- life cycle (the app's lifespan) -------------------------------------------------------
     def start(self, engine) -> None:
@@ -117,12 +133,16 @@ class Learner:
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="semvps-learn", daemon=True)
         self._thread.start()
+        if self.follower is not None:
+            self.follower.start(engine)
 
     def stop(self, timeout_s: float = 10.0) -> None:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout_s)
             self._thread = None
+        if self.follower is not None:
+            self.follower.stop()
 
     # -- the hook: after an answer -----------------------------------------------------------
     def submit(self, prep, res, client: str | None = None) -> None:
@@ -195,6 +215,10 @@ class Learner:
 
         acc = self._require()
         with self._write_lock:
+            busy = self.follower.busy() if self.follower is not None else None
+            if busy:
+                raise ServiceError(409, "db_update_running", f"the DB's update to the last written model is still running "
+                                   f"(state {busy}): poll GET /v1/model/updates/latest and write again when it is done")
             summary, changes = acc.snapshot()
             if not summary["views_used"]:
                 raise ServiceError(409, "no_evidence", f"no view has been used yet ({summary['views']} received, all "
@@ -222,11 +246,17 @@ class Learner:
                 raise ServiceError(500, "write_failed", f"the updated model could not be written ({e.strerror or e})") from None
             self._last_write, self._last_signature = time.monotonic(), sig
             removed = self._prune()
-        mtl = doc["outputs"].get("mtl")
-        return 201, {"written": True, "written_at": now.isoformat().replace("+00:00", "Z"), "format": self.model_format,
-                     "model": Path(doc["outputs"]["model"]).name, "mtl": None if mtl is None else Path(mtl).name,
-                     "changes": report.name, "removed": removed, "summary": doc["summary"],
-                     "top_changes": acc.top_changes(doc["changes"], TOP_CHANGES), "write_s": time.perf_counter() - t0}
+            mtl = doc["outputs"].get("mtl")
+            db_update = None
+            if self.follower is not None:
+                files = [out] + ([Path(mtl)] if mtl is not None and Path(mtl).is_file() else [])
+                db_update = self.follower.submit(out, files)
+        return 201 if db_update is None else 202, {
+            "written": True, "written_at": now.isoformat().replace("+00:00", "Z"), "format": self.model_format,
+            "model": Path(doc["outputs"]["model"]).name, "mtl": None if mtl is None else Path(mtl).name,
+            "changes": report.name, "removed": removed, "summary": doc["summary"],
+            "top_changes": acc.top_changes(doc["changes"], TOP_CHANGES), "write_s": time.perf_counter() - t0,
+            "db_update": db_update}
 
     def _prune(self) -> list[str]:
         """Delete the versions beyond the newest ``keep`` (their model, MTL and CHANGES.json); the names removed."""
@@ -248,7 +278,22 @@ class Learner:
                 "queue_size": self.queue_size if self.enabled else None, "keep": self.keep if self.enabled else None,
                 "min_write_interval_s": self.min_interval_s if self.enabled else None,
                 "admin_only": self.keyed, "min_keys": self.min_keys if self.enabled else None,
-                "routes": ["GET /v1/model/evidence", "POST /v1/model/updates"]}
+                "learn_db": self.follower is not None,
+                "db_update": None if self.follower is None else self.follower.latest(),
+                "db_versions": None if self.follower is None else self.follower.versions(),
+                "routes": ["GET /v1/model/evidence", "POST /v1/model/updates"]
+                + (["GET /v1/model/updates/latest"] if self.follower is not None else [])}
+
+    def latest_update(self) -> dict:
+        """The latest DB update's status (``--learn-db``), or ServiceError (409 learning / learn-db off, 404 none yet)."""
+        self._require()
+        if self.follower is None:
+            raise ServiceError(409, "learn_db_off", "the served DB does not follow the learnt models: start the server with "
+                               "--learn-db (and a local --db)")
+        j = self.follower.latest()
+        if j is None:
+            raise ServiceError(404, "no_update", "no model has been written since the server started: nothing to follow yet")
+        return j
 
 
 def register(app, learner: Learner, auth: list, errors: dict) -> None:
@@ -272,11 +317,20 @@ def register(app, learner: Learner, auth: list, errors: dict) -> None:
         return await asyncio.get_running_loop().run_in_executor(None, learner.evidence)
 
     @app.post("/v1/model/updates", response_model=S.LearnWrite, status_code=201,
-              responses={**errors, 200: {"model": S.LearnWrite}, 403: errors[422], 409: errors[422], 429: errors[422]},
+              responses={**errors, 200: {"model": S.LearnWrite}, 202: {"model": S.LearnWrite}, 403: errors[422],
+                         409: errors[422], 429: errors[422]},
               dependencies=auth, tags=["learning"])
     async def model_updates(request: Request):
         """Decide now and write the updated model and its CHANGES.json into the server's --learn-out folder
-        (201); 200 and nothing written when no face would change, or the same faces as the last write."""
+        (201; with --learn-db 202: the served DB's update to it is queued, poll GET /v1/model/updates/latest);
+        200 and nothing written when no face would change, or the same faces as the last write."""
         _admin(request)
         status, out = await asyncio.get_running_loop().run_in_executor(None, learner.write)
         return JSONResponse(S.LearnWrite.model_validate(out).model_dump(mode="json"), status_code=status)
+
+    @app.get("/v1/model/updates/latest", response_model=S.LearnDBUpdate,
+             responses={**errors, 403: errors[422], 404: errors[422], 409: errors[422]}, dependencies=auth, tags=["learning"])
+    async def model_updates_latest(request: Request):
+        """With --learn-db: the state of the served DB's update to the latest written model (serving = done)."""
+        _admin(request)
+        return learner.latest_update()

@@ -562,6 +562,32 @@ class LearnEvidence(LearnSummary):
     top_changes: list[LearnChange]
 
 
+class LearnDBUpdate(_Out):
+    """The served DB's update to a written model (``--learn-db``: :mod:`semvps.service.learn_db`)."""
+
+    id: str
+    state: str = Field(description="queued | copying | rendering | verifying | swapping | serving (done: the new version "
+                       "answers) | failed (the old version still serves; see error)")
+    model: str = Field(description="the written model's file name")
+    db_version: int = Field(description="the learnt version's number (the DB the server started with is 0)")
+    db: str = Field(description="the new version's folder name (beside the served DB)")
+    requested_utc: str
+    poll: str = Field(description="where to poll this status")
+    faces_changed: Optional[int] = None
+    positions: Optional[int] = None
+    positions_affected: Optional[int] = Field(None, description="positions whose panoramas see a changed face")
+    positions_rerendered: Optional[int] = None
+    seconds_search: Optional[float] = None
+    seconds_render: Optional[float] = None
+    seconds_verify: Optional[float] = None
+    model_sha256: Optional[str] = Field(None, description="the new version's model hash (the DB's metadata)")
+    previous_model_sha256: Optional[str] = None
+    db_build_id: Optional[str] = None
+    finished_utc: Optional[str] = None
+    seconds: Optional[float] = None
+    error: Optional[str] = None
+
+
 class LearnWrite(_Out):
     written: bool = Field(description="false: nothing changed (no face, or the same faces as the last write), no file written")
     reason: Optional[str] = Field(None, description="why nothing was written")
@@ -575,3 +601,5 @@ class LearnWrite(_Out):
     summary: LearnSummary
     top_changes: list[LearnChange]
     write_s: Optional[float] = None
+    db_update: Optional[LearnDBUpdate] = Field(None, description="with --learn-db: the served DB's update to this model "
+                                               "(202: queued; poll GET /v1/model/updates/latest)")
