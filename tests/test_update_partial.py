@@ -136,6 +136,8 @@ def test_update_model_with_cells_repaints_a_run_across_quads_and_writes_it(tmp_p
     assert all(len(ch["triangle_model_m"]) == 3 for ch in res.to_json()["changes"])
     out = write_obj(res.scene, tmp_path / "updated.obj")
     back = semvps.load_scene(str(out), model.crs)
-    ga = back.face_areas_m2()
-    assert ga[back.face_class == GLASS].sum() == pytest.approx(area, rel=1e-3)
-    assert ga[back.face_class == STONE].sum() == pytest.approx(model.face_areas_m2()[model.face_class == STONE].sum() - area, rel=1e-3)
+    from semvps.update.textures import class_areas_m2
+
+    ga = class_areas_m2(back)  # the faces are the input's: the partly changed ones carry label textures
+    assert back.n_faces == model.n_faces and ga["glass"] == pytest.approx(area, rel=0.02)
+    assert ga["stone"] == pytest.approx(model.face_areas_m2()[model.face_class == STONE].sum() - area, rel=0.02)

@@ -16,7 +16,7 @@ updated Scene on the input's vertices and faces, in the input's order:
     inside the copy (a change would then show twice), in which case they are treated as
   - a coplanar, corner-connected group of faces ("planar"): a planar parameterisation of
     the group's plane (u along the horizontal, v up the wall; ``texel_m`` a texel, default
-    0.25 m, a texel of margin), each texel coloured by the cell under its centre: the
+    0.1 m, finer where an input texture baked into it is finer; a texel of margin), each texel coloured by the cell under its centre: the
     new class where the cell changed, else the cell's old label (its face class, or its
     input label texture sampled at the cell's interpolated UV).
 
@@ -44,7 +44,10 @@ from .split import DEFAULT_MIN_CHANGE_M2, _corner_adjacency
 
 __all__ = ["DEFAULT_TEXEL_M", "SurfaceTexture", "TexturedUpdate", "textured_scene", "class_areas_m2", "planar_frame"]
 
-DEFAULT_TEXEL_M = 0.25
+#: a planar texture's texel edge: the staircase a texel grid draws along the cells' diagonal edges
+#: costs ~te/4 of area per metre of boundary (0.25 m: ~2.5 % of the wall's pixels on the tests'
+#: two-patch wall; 0.1 m: ~1 %)
+DEFAULT_TEXEL_M = 0.1
 #: a planar texture's longest side (the texel grows beyond it for very large surfaces)
 MAX_TEXTURE_PX = 4096
 _COPLANAR_COS = float(np.cos(np.radians(1.0)))
@@ -164,6 +167,10 @@ def _sample(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 # -- surfaces -----------------------------------------------------------------------------------
 
+def _cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
 def _normals(tri: np.ndarray) -> np.ndarray:
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
@@ -256,7 +263,14 @@ def _planar(st: _State, scene: Scene, cells: Scene, parent: np.ndarray, group: n
     eu, ev = planar_frame(nsum if np.linalg.norm(nsum) > 0 else _normals(tri)[0])
     s, t = tri @ eu, tri @ ev
     ext = np.array([s.max() - s.min(), t.max() - t.min()])
-    te = max(float(texel_m), float(ext.max()) / (MAX_TEXTURE_PX - 1))
+    te = float(texel_m)
+    if scene.face_uv is not None and (scene.face_texture[group] >= 0).any():  # baked: no coarser than the input's texels
+        g = group[scene.face_texture[group] >= 0]
+        hw = np.array([scene.label_textures[k].size for k in scene.face_texture[g]], np.float64)
+        fuv = scene.face_uv[g].astype(np.float64)
+        a_uv = 0.5 * np.abs(_cross2(fuv[:, 1] - fuv[:, 0], fuv[:, 2] - fuv[:, 0])) * hw
+        te = min(te, float(np.sqrt(scene.face_areas_m2()[g].sum() / max(a_uv.sum(), 1e-12))))
+    te = max(te, float(ext.max()) / (MAX_TEXTURE_PX - 2))
     # a texel of margin on each side (no hit near an edge wraps to the far side), so that the texel
     # centres lie half a texel off the surface's corners and its round-number cell edges
     w, h = (np.ceil(ext / te - 1e-9).astype(np.int64) + 2).tolist()
@@ -300,7 +314,7 @@ def _copy(st: _State, scene: Scene, cells: Scene, parent: np.ndarray, group: np.
     img, n_ch = _paint(st, scene, cells, cids, tri_px, (h, w), True, src, new_cls, changed, bake=False)
     # a texel's area on each face: the face's area over its UV triangle's area in texels
     fuv = scene.face_uv[group].astype(np.float64) * [w, h]
-    a_px = 0.5 * np.abs(np.cross(fuv[:, 1] - fuv[:, 0], fuv[:, 2] - fuv[:, 0]))
+    a_px = 0.5 * np.abs(_cross2(fuv[:, 1] - fuv[:, 0], fuv[:, 2] - fuv[:, 0]))
     a_m2 = scene.face_areas_m2()[group]
     per = np.where(a_px > 0, a_m2 / np.maximum(a_px, 1e-12), 0.0)
     lut = dict(zip(group.tolist(), per.tolist()))
