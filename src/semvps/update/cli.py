@@ -38,9 +38,15 @@ def update_model_command(
     ),
     cell_edge_m: Optional[float] = typer.Option(
         None, "--cell-edge-m", help="decide per cell: split the walls into cells of at most this edge (1.5 is a good value) "
-        "and repaint connected regions of cells (partial facade changes; OBJ output)",
+        "and repaint connected regions of cells (partial facade changes; OBJ output: the input's faces, "
+        "partly changed surfaces as label textures)",
     ),
-    min_change_m2: float = typer.Option(1.0, "--min-change-m2", help="with --cell-edge-m: smallest region of cells that changes (m²)"),
+    min_change_m2: float = typer.Option(
+        1.0, "--min-change-m2", help="with --cell-edge-m: smallest region of cells that changes (m², as decided and as written)",
+    ),
+    texel_m: float = typer.Option(
+        0.1, "--texel-m", help="with --cell-edge-m: texel edge of the label textures written for partly changed surfaces (m)",
+    ),
 ) -> None:
     """Update a city model's surface labels from localized, segmented photos (issue 15)."""
     from ..api import Localizer, load_scene
@@ -64,11 +70,13 @@ def update_model_command(
                 raise SemvpsError("--cell-edge-m splits faces into cells: write .obj (CityJSON output keeps the input's surfaces)")
         if not (min_change_m2 >= 0):
             raise SemvpsError(f"--min-change-m2 {min_change_m2}: must be >= 0")
+        if not (texel_m > 0):
+            raise SemvpsError(f"--texel-m {texel_m}: must be > 0 (metres)")
         table = read_frames(frames)
         scene = load_scene(model, crs, terrain=terrain)
         with Localizer(scene) as loc:
             res = update_model(loc, table, camera, palette=palette, cell_edge_m=cell_edge_m, min_change_m2=min_change_m2,
-                               progress=lambda i, n: typer.echo(f"frame {i}/{n}", err=True) if i < n else None)
+                               texel_m=texel_m, progress=lambda i, n: typer.echo(f"frame {i}/{n}", err=True) if i < n else None)
         outputs = {}
         if res.n_used:
             if kind == ".obj":

@@ -27,7 +27,7 @@ from .decide import Change, DecisionRule
 from .evidence import Evidence, EvidenceParams
 from .frames import Frame
 from .split import CELL_EVIDENCE_WIDTH_PX, DEFAULT_MIN_CHANGE_M2, decide_regions, split_faces, wall_faces
-from .textures import TexturedUpdate, textured_scene
+from .textures import DEFAULT_TEXEL_M, TexturedUpdate, textured_scene
 from .write import annotate_triangles, updated_scene
 
 __all__ = ["UpdateResult", "update_model"]
@@ -116,7 +116,7 @@ def _query(frame: Frame, camera, palette: str, class_set):
 def update_model(localizer, frames: Iterable[Frame], camera: str | Intrinsics | None = None, *, palette: str = "auto",
                  config=None, params: EvidenceParams = EvidenceParams(), rule: DecisionRule = DecisionRule(),
                  progress: Callable[[int, int], None] | None = None, cell_edge_m: float | None = None,
-                 min_change_m2: float = DEFAULT_MIN_CHANGE_M2) -> UpdateResult:
+                 min_change_m2: float = DEFAULT_MIN_CHANGE_M2, texel_m: float = DEFAULT_TEXEL_M) -> UpdateResult:
     """Localize each frame on ``localizer``'s scene, accumulate its evidence, decide the changes.
 
     ``cell_edge_m`` (None: per face or surface, ``rule``'s pooling): split every wall into cells
@@ -124,7 +124,7 @@ def update_model(localizer, frames: Iterable[Frame], camera: str | Intrinsics | 
     cell; connected regions of changed cells under ``min_change_m2`` (as decided, and as
     written) are dropped; the updated scene has the input's vertices and faces: a face whose
     cells all changed to one class is re-assigned, one with some changed cells gets a label
-    texture (:mod:`.textures`, ``result.textures``); the changes' ``face`` ids are cells of
+    texture (:mod:`.textures`: ``texel_m`` a texel, ``result.textures``); the changes' ``face`` ids are cells of
     ``result.cells`` (``result.parent`` maps them to the written model's faces).
     The evidence image is then at least ``CELL_EVIDENCE_WIDTH_PX`` (640) wide: a cell needs pixels.
 
@@ -180,7 +180,7 @@ def update_model(localizer, frames: Iterable[Frame], camera: str | Intrinsics | 
     else:
         cell_caster.close()
         written = textured_scene(scene, cells, parent, decide_regions(acc.evidence, rule, min_change_m2),
-                                 min_change_m2=min_change_m2)
+                                 texel_m=texel_m, min_change_m2=min_change_m2)
         updated, changes = written.scene, written.changes
     t_dec = time.perf_counter() - tc
     t_ev = acc.evidence_s
