@@ -257,3 +257,46 @@ def test_a_service_on_the_catalog_answers(built, caster):
     np.testing.assert_allclose(got["pose"]["position_model"], ref.position_model_m, atol=1e-9)
     assert got["pose"]["yaw_deg"] == pytest.approx(ref.pose.yaw_deg, abs=1e-9) and got["status"] == ref.status
     assert np.hypot(*(np.asarray(got["pose"]["position_local"][:2]) - truth.position_m[:2])) < 1.0
+
+
+@pytest.fixture
+def s3_bucket():
+    """A moto S3 server on 127.0.0.1 and a bucket of this test's own (as tests/test_db_store.py's)."""
+    import socket
+    import uuid
+
+    moto_server = pytest.importorskip("moto.server", reason="pip install -e '.[test]' (moto[server])")
+    from semvps.db import store as S
+
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        port = sk.getsockname()[1]
+    mp = pytest.MonkeyPatch()
+    srv = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    srv.start()
+    mp.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{port}")
+    for k, v in (("AWS_ACCESS_KEY_ID", "testing"), ("AWS_SECRET_ACCESS_KEY", "testing"), ("AWS_DEFAULT_REGION", "us-east-1")):
+        mp.setenv(k, v)
+    mp.delenv("AWS_ENDPOINT_URL_S3", raising=False)
+    mp.delenv("AWS_PROFILE", raising=False)
+    bucket = f"tiles-{uuid.uuid4().hex[:8]}"
+    S.filesystem(S.location(f"s3://{bucket}")).mkdir(bucket)
+    yield f"s3://{bucket}"
+    mp.undo()
+    srv.stop()
+
+
+def test_a_tiled_db_on_s3_reads_as_on_disk(s3_bucket, caster, tmp_path):
+    area = Area.box(-46.0, -96.0, -43.0, -94.0)  # 4 x 3 nodes over the border x = -44: 2 tiles
+    url = f"{s3_bucket}/city-tiles"
+    local = build_tiled(caster, area, out=tmp_path / "t", tile_m=TILE_M, **KW)
+    remote = build_tiled(caster, area, out=url, tile_m=TILE_M, **KW)
+    assert remote.n_tiles == local.n_tiles == 2 and remote.n_positions == local.n_positions
+    a, b = open_db(tmp_path / "t"), open_db(url)
+    assert isinstance(b, TiledPanoramaDB) and str(b.location) == url
+    ia, ib = a.within(BORDER_PRIOR_XY, 2.0), b.within(BORDER_PRIOR_XY, 2.0)
+    assert set(b.tiles_opened) == {"x-12_y-24", "x-11_y-24"}
+    assert np.array_equal(np.asarray(a.positions_local[ia]), np.asarray(b.positions_local[ib]))
+    assert np.array_equal(a.read(ia, 0), b.read(ib, 0)) and b.cache_stats()["store"]["objects_read"] > 0
+    assert verify_tiled(url).ok
+    assert build_tiled(caster, area, out=url, tile_m=TILE_M, **KW).noop
