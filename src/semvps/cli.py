@@ -1075,12 +1075,16 @@ def db_update_cmd(
     json_out: Optional[Path] = typer.Option(None, "--json", help="also write the update report as JSON"),
 ):
     """Follow a label update of the model: re-render only the positions whose panoramas see a changed face (resumable)."""
+    from .db import is_catalog
     from .db import store as S
     from .db.follow import changed_triangles, faces_matching, update_database
     from .io import atomic_write_json
 
     with user_errors():
         meta = S.read_root_attrs(S.location(db))
+        if meta is None and is_catalog(db):
+            raise UserError(f"{db} is a tiled DB (catalog.json): db update follows one DB, not a catalog's tiles yet; "
+                            "rebuild the tiled DB from the updated model (semvps build ... --tile-m T --overwrite)")
         if meta is None:
             raise UserError(f"{db}: not a semvps panorama DB (or not found)")
         cs = meta["class_set"]["name"]
