@@ -109,7 +109,7 @@ def _corner_adjacency(scene: Scene, faces: np.ndarray) -> list[np.ndarray]:
 
     if not len(faces):
         return []
-    c = np.round(scene.triangles_m()[faces] / _KEY_M).astype(np.int64).reshape(-1, 3)
+    c = np.round(scene.vertices_m[scene.faces[faces]] / _KEY_M).astype(np.int64).reshape(-1, 3)
     _, vid = np.unique(c, axis=0, return_inverse=True)
     vid = np.asarray(vid).reshape(-1)
     k = len(faces)

@@ -167,6 +167,12 @@ def _sample(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
 
 # -- surfaces -----------------------------------------------------------------------------------
 
+def _areas(scene: Scene, faces: np.ndarray) -> np.ndarray:
+    """The areas (m²) of some faces (``Scene.face_areas_m2`` of the whole scene is not needed)."""
+    t = scene.vertices_m[scene.faces[faces]]
+    return 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+
+
 def _cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
@@ -184,7 +190,7 @@ def _coplanar_groups(scene: Scene, faces: np.ndarray) -> list[np.ndarray]:
     faces = np.asarray(faces, np.int64)
     if len(faces) < 2:
         return [faces] if len(faces) else []
-    tri = scene.triangles_m()[faces]
+    tri = scene.vertices_m[scene.faces[faces]]
     n = _normals(tri)
     cen = tri.mean(1)
     key = np.round(tri / _KEY_M).astype(np.int64).reshape(-1, 3)
@@ -258,7 +264,7 @@ def _paint(st: _State, scene: Scene, cells: Scene, cell_ids: np.ndarray, tri_px:
 
 def _planar(st: _State, scene: Scene, cells: Scene, parent: np.ndarray, group: np.ndarray, new_cls, changed,
             texel_m: float) -> None:
-    tri = scene.triangles_m()[group]
+    tri = scene.vertices_m[scene.faces[group]]
     nsum = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).sum(0)
     eu, ev = planar_frame(nsum if np.linalg.norm(nsum) > 0 else _normals(tri)[0])
     s, t = tri @ eu, tri @ ev
@@ -269,7 +275,7 @@ def _planar(st: _State, scene: Scene, cells: Scene, parent: np.ndarray, group: n
         hw = np.array([scene.label_textures[k].size for k in scene.face_texture[g]], np.float64)
         fuv = scene.face_uv[g].astype(np.float64)
         a_uv = 0.5 * np.abs(_cross2(fuv[:, 1] - fuv[:, 0], fuv[:, 2] - fuv[:, 0])) * hw
-        te = min(te, float(np.sqrt(scene.face_areas_m2()[g].sum() / max(a_uv.sum(), 1e-12))))
+        te = min(te, float(np.sqrt(_areas(scene, g).sum() / max(a_uv.sum(), 1e-12))))
     te = max(te, float(ext.max()) / (MAX_TEXTURE_PX - 2))
     # a texel of margin on each side (no hit near an edge wraps to the far side), so that the texel
     # centres lie half a texel off the surface's corners and its round-number cell edges
@@ -281,7 +287,7 @@ def _planar(st: _State, scene: Scene, cells: Scene, parent: np.ndarray, group: n
         return np.stack([(p @ eu - s0) / te, h - (p @ ev - t0) / te], -1)
 
     cids = np.flatnonzero(np.isin(parent, group))
-    img, n_ch = _paint(st, scene, cells, cids, to_px(cells.triangles_m()[cids]), (h, w), False,
+    img, n_ch = _paint(st, scene, cells, cids, to_px(cells.vertices_m[cells.faces[cids]]), (h, w), False,
                        np.zeros((h, w), np.uint8), new_cls, changed, bake=True)
     fpx = to_px(tri)
     st.uv[group] = np.stack([fpx[..., 0] / w, 1.0 - fpx[..., 1] / h], -1)
@@ -290,7 +296,7 @@ def _planar(st: _State, scene: Scene, cells: Scene, parent: np.ndarray, group: n
     st.tex[group] = k
     st.cell_texel_m2[cids] = te * te
     # the face class: its cells' written classes, by area
-    ca = cells.face_areas_m2()[cids]
+    ca = _areas(cells, cids)
     wc = np.where(changed[cids], new_cls[cids], cells.face_class[cids])
     for f in group.tolist():
         m = parent[cids] == f
@@ -315,7 +321,7 @@ def _copy(st: _State, scene: Scene, cells: Scene, parent: np.ndarray, group: np.
     # a texel's area on each face: the face's area over its UV triangle's area in texels
     fuv = scene.face_uv[group].astype(np.float64) * [w, h]
     a_px = 0.5 * np.abs(_cross2(fuv[:, 1] - fuv[:, 0], fuv[:, 2] - fuv[:, 0]))
-    a_m2 = scene.face_areas_m2()[group]
+    a_m2 = _areas(scene, group)
     per = np.where(a_px > 0, a_m2 / np.maximum(a_px, 1e-12), 0.0)
     lut = dict(zip(group.tolist(), per.tolist()))
     st.cell_texel_m2[cids] = [lut[int(p)] for p in parent[cids]]
@@ -359,8 +365,9 @@ def _build(scene: Scene, cells: Scene, parent: np.ndarray, changes: list[Change]
                 planar = np.setdiff1d(planar, g)
     for g in _coplanar_groups(scene, planar):
         _planar(st, scene, cells, parent, g, new_cls, changed, texel_m)
-    area = cells.face_areas_m2()
-    written = np.where(full[parent], area, st.cell_texels * st.cell_texel_m2)
+    written = st.cell_texels * st.cell_texel_m2
+    whole = np.flatnonzero(changed & full[parent])
+    written[whole] = _areas(cells, whole)
     any_tex = bool(st.textures) and bool((st.tex >= 0).any())
     out = Scene(scene.vertices_m, scene.faces, st.cls, scene.origin_m, scene.crs, cs, scene.face_object,
                 st.uv if any_tex else None, st.tex if any_tex else None, st.textures if any_tex else [],
