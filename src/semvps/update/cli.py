@@ -47,6 +47,11 @@ def update_model_command(
     texel_m: float = typer.Option(
         0.1, "--texel-m", help="with --cell-edge-m: texel edge of the label textures written for partly changed surfaces (m)",
     ),
+    scheduler: Optional[str] = typer.Option(
+        None, "--scheduler", help="localize the frames on Dask: 'local' (a LocalCluster of --workers processes) or a scheduler "
+        "address (its workers must reach the model and the images by the same paths); the result is the serial run's",
+    ),
+    workers: int = typer.Option(2, "--workers", help="with --scheduler local: worker processes"),
 ) -> None:
     """Update a city model's surface labels from localized, segmented photos (issue 15)."""
     from ..api import Localizer, load_scene
@@ -72,11 +77,22 @@ def update_model_command(
             raise SemvpsError(f"--min-change-m2 {min_change_m2}: must be >= 0")
         if not (texel_m > 0):
             raise SemvpsError(f"--texel-m {texel_m}: must be > 0 (metres)")
+        if scheduler is not None and not scheduler.strip():
+            raise SemvpsError("--scheduler: give 'local' or a Dask scheduler address")
+        if scheduler is None and workers != 2:
+            raise SemvpsError("--workers is used only with --scheduler")
         table = read_frames(frames)
         scene = load_scene(model, crs, terrain=terrain)
+        remote = None
+        if scheduler is not None:
+            from .distributed import UpdateSpec, dask_frames
+
+            spec = UpdateSpec(model=model, camera=camera, palette=palette, crs=crs, terrain=None if terrain is None else str(terrain))
+            remote = dask_frames(spec, scheduler.strip(), workers)
         with Localizer(scene) as loc:
             res = update_model(loc, table, camera, palette=palette, cell_edge_m=cell_edge_m, min_change_m2=min_change_m2,
-                               texel_m=texel_m, progress=lambda i, n: typer.echo(f"frame {i}/{n}", err=True) if i < n else None)
+                               texel_m=texel_m, progress=lambda i, n: typer.echo(f"frame {i}/{n}", err=True) if i < n else None,
+                               localize_frames=remote)
         outputs = {}
         if res.n_used:
             if kind == ".obj":

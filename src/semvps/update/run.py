@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
@@ -30,7 +30,7 @@ from .split import CELL_EVIDENCE_WIDTH_PX, DEFAULT_MIN_CHANGE_M2, decide_regions
 from .textures import DEFAULT_TEXEL_M, TexturedUpdate, textured_scene
 from .write import annotate_triangles, updated_scene
 
-__all__ = ["UpdateResult", "update_model"]
+__all__ = ["UpdateResult", "LocalizedFrame", "localize_frame", "update_model"]
 
 
 @dataclass
@@ -113,10 +113,42 @@ def _query(frame: Frame, camera, palette: str, class_set):
     return load_query(frame.image, palette=palette, camera=camera, class_set=class_set)  # keeps what its palette can produce
 
 
+@dataclass
+class LocalizedFrame:
+    """One frame's localization, what the evidence needs: its labels and camera (as read for the
+    search) and the result (``pose``, ``status``, ``reason``, ``uncertainty``), or why it was skipped."""
+
+    labels: np.ndarray | None
+    intrinsics: Intrinsics | None
+    result: object | None
+    skip: str | None = None
+    localize_s: float = 0.0
+
+
+def localize_frame(localizer, fr: Frame, camera, palette: str, cfg, class_set) -> LocalizedFrame:
+    """Read one frame's query and localize it on ``localizer`` (the serial step of :func:`update_model`,
+    and what each Dask worker runs for ``semvps update-model --scheduler``: :mod:`.distributed`)."""
+    if fr.error:
+        return LocalizedFrame(None, None, None, f"unreadable row: {fr.error}")
+    try:
+        query = _query(fr, camera, palette, class_set)
+    except (SemvpsError, ValueError, OSError) as e:
+        return LocalizedFrame(None, None, None, f"unreadable image: {e}")
+    try:
+        prior = _prior(fr)
+        ta = time.perf_counter()
+        res = localizer.localize(query, prior, cfg)
+        dt = time.perf_counter() - ta
+    except (SemvpsError, ValueError) as e:
+        return LocalizedFrame(None, None, None, f"failed to localize: {e}")
+    return LocalizedFrame(query.labels, query.intrinsics, res, None, dt)
+
+
 def update_model(localizer, frames: Iterable[Frame], camera: str | Intrinsics | None = None, *, palette: str = "auto",
                  config=None, params: EvidenceParams = EvidenceParams(), rule: DecisionRule = DecisionRule(),
                  progress: Callable[[int, int], None] | None = None, cell_edge_m: float | None = None,
-                 min_change_m2: float = DEFAULT_MIN_CHANGE_M2, texel_m: float = DEFAULT_TEXEL_M) -> UpdateResult:
+                 min_change_m2: float = DEFAULT_MIN_CHANGE_M2, texel_m: float = DEFAULT_TEXEL_M,
+                 localize_frames: Callable[..., Iterator[LocalizedFrame]] | None = None) -> UpdateResult:
     """Localize each frame on ``localizer``'s scene, accumulate its evidence, decide the changes.
 
     ``cell_edge_m`` (None: per face or surface, ``rule``'s pooling): split every wall into cells
@@ -130,6 +162,11 @@ def update_model(localizer, frames: Iterable[Frame], camera: str | Intrinsics | 
 
     ``config``: the localization configuration (a :class:`semvps.api.Config` or its name;
     None = the default ``auto``).  Raises :class:`SemvpsError` for an empty frame list.
+
+    ``localize_frames(frames, cfg, class_set)``: where the frames are localized (None: here, one
+    after the other); it yields one :class:`LocalizedFrame` a frame, in frame order
+    (:func:`.distributed.dask_frames`: on Dask workers), so that the evidence is accumulated
+    here in the same order and the result is the serial run's.
     """
     from ..api import get_config
 
@@ -149,27 +186,22 @@ def update_model(localizer, frames: Iterable[Frame], camera: str | Intrinsics | 
     acc = EvidenceAccumulator(cell_caster or localizer, params, rule, max_records=None, max_view_ids=None, keep_views=True)
     t0 = time.perf_counter()
     t_loc = 0.0
+    if localize_frames is None:
+        views = (localize_frame(localizer, fr, camera, palette, cfg, scene.class_set) for fr in frames)
+    else:
+        views = iter(localize_frames(frames, cfg, scene.class_set))
     for i, fr in enumerate(frames):
         if progress:
             progress(i, len(frames))
-        if fr.error:
-            acc.record_skip(f"unreadable row: {fr.error}", name=fr.name, index=fr.index)
+        lf = next(views)
+        t_loc += lf.localize_s
+        if lf.skip is not None:
+            acc.record_skip(lf.skip, name=fr.name, index=fr.index)
             continue
-        try:
-            query = _query(fr, camera, palette, scene.class_set)
-            labels, k = query.labels, query.intrinsics
-        except (SemvpsError, ValueError, OSError) as e:
-            acc.record_skip(f"unreadable image: {e}", name=fr.name, index=fr.index)
-            continue
-        try:
-            prior = _prior(fr)
-            ta = time.perf_counter()
-            res = localizer.localize(query, prior, cfg)
-            t_loc += time.perf_counter() - ta
-        except (SemvpsError, ValueError) as e:
-            acc.record_skip(f"failed to localize: {e}", name=fr.name, index=fr.index)
-            continue
-        acc.add(labels, k, res, name=fr.name, index=fr.index)
+        acc.add(lf.labels, lf.intrinsics, lf.result, name=fr.name, index=fr.index)
+    close = getattr(views, "close", None)
+    if close is not None:
+        close()  # a Dask generator's cluster
     if progress:
         progress(len(frames), len(frames))
     tc = time.perf_counter()
