@@ -168,10 +168,12 @@ class SearchReport:
     region: dict
     escalations: list[dict] = field(default_factory=list)
     levels: list[dict] = field(default_factory=list)
+    #: the grid searched: spacing and why it is finer than the configuration's (the canyon grid)
+    grid: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
         return {"region": self.region, "escalations": self.escalations, "final_radius_m": self.region["radius_m"],
-                "final_yaw_range_deg": self.region["yaw_range_deg"], "levels": self.levels}
+                "final_yaw_range_deg": self.region["yaw_range_deg"], "levels": self.levels, "grid": self.grid}
 
 
 def _plain(v):
@@ -183,6 +185,10 @@ def _plain(v):
     if isinstance(v, (float, np.floating)):
         return float(v)
     return v
+
+
+def _grid(res) -> dict:
+    return {"spacing_m": float(res.search.candidates.spacing_m), "reason": getattr(res, "grid_reason", "")}
 
 
 def _level_stats(res) -> list[dict]:
@@ -277,7 +283,7 @@ class Localizer:
         density = prior_density(plan.prior_pose, prior.accuracy_m, prior.yaw_accuracy_deg, has_compass=prior.yaw_deg is not None,
                                 floor=cfg.prior_floor)
         res = self._run(q, kw, plan, cfg, density, progress, caster, panoramas)
-        report = SearchReport(plan.region.to_json(), levels=_level_stats(res.search))
+        report = SearchReport(plan.region.to_json(), levels=_level_stats(res.search), grid=_grid(res))
         lik_best = res.search.best_pose if cfg.pick == "posterior" else None
         why = stage_plan.escalation_reason(res.grid_pose or res.pose, res.status, res.reason, plan, lik_best) if plan.escalate else ""
         bigger = stage_plan.escalated_plan(plan, cfg) if why else None
@@ -299,6 +305,7 @@ class Localizer:
                 res, plan = res2, bigger
                 report.region = bigger.region.to_json()
                 report.levels = _level_stats(res.search)
+                report.grid = _grid(res)
         res.search_report = report
         if resolution is not None:
             res.classes_used = list(resolution.classes_used)
@@ -386,7 +393,12 @@ class Localizer:
              caster: RayCaster, panoramas) -> LocalizationResult:
         """One search of a plan: candidates, search, refine and pick, judge."""
         t0 = time.perf_counter()
-        cands, coverage = stage_plan.plan_candidates_with_coverage(caster, self.db if panoramas is not None else None, plan)
+        db = self.db if panoramas is not None else None
+        cands, coverage = stage_plan.plan_candidates_with_coverage(caster, db, plan)
+        canyon = stage_plan.canyon_plan(caster, plan, cands, cfg)
+        if canyon is not None:  # between close walls: the finer grid (nodes off the DB's lattice are rendered)
+            plan = canyon
+            cands, coverage = stage_plan.plan_candidates_with_coverage(caster, db, plan)
         if coverage is not None and coverage["rendered_positions"]:  # the region reaches beyond the DB's area
             from .db.coverage import DBOrRenderedPanoramas
             from .search.panoramas import RenderedPanoramas
@@ -414,4 +426,5 @@ class Localizer:
                                 ok_max_accuracy_m=cfg.ok_max_accuracy_m,
                                 geo=self.geo, preset_name=str(preset.name), scorer=cfg.scorer)
         res.db_coverage = coverage
+        res.grid_reason = plan.grid_reason
         return res

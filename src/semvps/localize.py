@@ -56,6 +56,7 @@ class LocalizationResult:
     pick: str = "likelihood"  # how the answer was picked: "posterior" or "likelihood" (Config.pick)
     basins: list[dict] = field(default_factory=list)  # the refined modes the pick chose from
     db_coverage: dict | None = None  # with a DB: its positions and the rendered ones outside its area
+    grid_reason: str = ""  # why the grid searched is finer than the configuration's ('' when it is not)
 
     @property
     def candidates_scored(self) -> int:

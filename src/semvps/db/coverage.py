@@ -229,12 +229,14 @@ def db_lattice_pose(db, pose):
     return replace(pose, position_m=(float(np.round(p[0] / s) * s), float(np.round(p[1] / s) * s), float(p[2])))
 
 
-def split_by_db(db, rendered, tol_m: float | None = None) -> DBCoverage:
+def split_by_db(db, rendered, tol_m: float | None = None, *, render_unstored: bool = False) -> DBCoverage:
     """Split the candidates a region would have without a DB (``rendered``: a CandidateSet of
     :func:`semvps.search.candidates.make_candidates` around :func:`db_lattice_pose`) into those
     the DB holds (a stored position at the same x, y within ``tol_m``; the DB's position and
     camera height are used) and those outside the DB's area (kept, to be rendered). Nodes inside
-    the DB's area that the DB left out (a building, a wall) are dropped: the DB decided them."""
+    the DB's area that the DB left out (a building, a wall) are dropped: the DB decided them;
+    with ``render_unstored`` (a grid finer than the DB's, whose nodes ``make_candidates`` has
+    already checked) they are kept and rendered too."""
     from scipy.spatial import cKDTree
 
     if tol_m is None:
@@ -248,7 +250,7 @@ def split_by_db(db, rendered, tol_m: float | None = None) -> DBCoverage:
         idx, hit = np.zeros(len(pos), np.int64), np.zeros(len(pos), bool)
     area = db_area(db)
     inside = area.contains(pos[:, :2]) if (area is not None and len(pos)) else hit.copy()
-    unc_sel = ~hit & ~inside
+    unc_sel = ~hit if render_unstored else ~hit & ~inside
     cov = _subset(rendered, hit, stored[idx[hit]])
     unc = _subset(rendered, unc_sel, None)
     return DBCoverage(cov, unc, int(hit.sum()), int(unc_sel.sum()))

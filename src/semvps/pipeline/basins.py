@@ -81,6 +81,9 @@ def basin_scores(result: SearchResult, ids: np.ndarray, density: PriorDensity | 
     return beta * np.log(np.clip(lik, 1e-300, None)) + density.log_position(c.positions_m[p]) + density.log_yaw(c.rotations()[r, 0])
 
 
+#: Basins closer than this (Chebyshev, in metres) are one (2 steps of the 1 m grid).
+BASIN_SEPARATION_M = 2.0
+
 #: A basin whose grid value is more than beta x log(this) below the best one's is not refined:
 #: refinement raised the likelihood of a basin by at most ~20 % in the measured queries.
 MAX_REFINE_GAIN = 1.25
@@ -196,7 +199,9 @@ def refine_and_pick(caster: RayCaster, stage: SearchStage, *, rule: str, n_basin
     t0 = time.perf_counter()
     refine = bool(refine and stage.refine_allowed)
     if rule == "posterior":
-        starts = find_basins(stage.result, max(1, int(n_basins)), density=density, beta=beta)
+        # distinct basins lie BASIN_SEPARATION_M apart whatever the grid (the canyon grid's steps are 0.25 m)
+        sep = max(2, int(math.ceil(BASIN_SEPARATION_M / float(stage.result.candidates.spacing_m) - 1e-9)))
+        starts = find_basins(stage.result, max(1, int(n_basins)), density=density, beta=beta, sep_steps=sep)
         basins = refine_basins(caster, stage, starts, density=density, beta=beta, refine=refine,
                                bf_threshold_px=bf_threshold_px)
         if refine:  # the last polish, of the winner only: pitch and roll too (the IMU's are off by ~1°)

@@ -147,6 +147,14 @@ class Config:
     ok_max_accuracy_m: float = 5.0
     #: camera height above the ground (m) where the prior states no altitude with an accuracy
     camera_height_m: float = 1.5
+    #: the canyon grid (``auto`` regions): where at least ``canyon_share`` of the region's grid
+    #: nodes have a wall within ``canyon_wall_m``, the region is searched at ``canyon_spacing_m``
+    #: (None: never).  Between close walls the likelihood's peak is narrower than the grid: in
+    #: the alley, 0.25 m across the street takes the exact likelihood from 0.96 to 0.001 (the
+    #: boundary term), so no node of a 1 m grid sees the true basin and a look-alike wins.
+    canyon_spacing_m: float | None = 0.25
+    canyon_wall_m: float = 3.0
+    canyon_share: float = 0.25
 
     def __post_init__(self) -> None:
         if not isinstance(self.region, SearchPreset) and self.region != "auto" and self.region not in PRESETS:
@@ -157,6 +165,10 @@ class Config:
             raise LocalizeError(f"config {self.name!r}: method must be one of {', '.join(METHOD_NAMES)}, got {self.method!r}")
         if not (self.spacing_m > 0 and self.yaw_step_deg > 0 and self.pano_res_deg > 0):
             raise LocalizeError(f"config {self.name!r}: spacing_m, yaw_step_deg and pano_res_deg must be > 0")
+        if self.canyon_spacing_m is not None and not (0 < float(self.canyon_spacing_m) <= self.spacing_m):
+            raise LocalizeError(f"config {self.name!r}: canyon_spacing_m must be in (0, spacing_m] or None, got {self.canyon_spacing_m!r}")
+        if not (self.canyon_wall_m > 0 and 0 < self.canyon_share <= 1):
+            raise LocalizeError(f"config {self.name!r}: canyon_wall_m must be > 0 and canyon_share in (0, 1]")
         if int(self.top_k) < 1:
             raise LocalizeError(f"config {self.name!r}: top_k must be >= 1, got {self.top_k}")
         if self.pick not in PICKS:

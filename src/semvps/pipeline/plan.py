@@ -18,11 +18,11 @@ from ..frames import Pose, wrap_deg
 from ..localize import LocalizeError, check_prior
 from ..render import RayCaster
 from ..search import region as rg
-from ..search.candidates import CandidateSet, SearchPreset, get_preset, make_candidates
+from ..search.candidates import CandidateSet, SearchPreset, get_preset, make_candidates, wall_distance_m
 from .config import Config, Prior
 
 __all__ = ["Plan", "auto_preset", "region_and_preset", "make_plan", "plan_candidates", "plan_candidates_with_coverage",
-           "escalation_reason", "escalated_plan"]
+           "canyon_plan", "escalation_reason", "escalated_plan"]
 
 
 @dataclass(frozen=True)
@@ -36,6 +36,8 @@ class Plan:
     #: the cameras' local height when the prior states its altitude with a vertical accuracy
     #: (None: the ground below each candidate + the preset's camera height)
     altitude_m: float | None = None
+    #: why the grid is finer than the configuration's (the canyon grid; '' when it is not)
+    grid_reason: str = ""
 
 
 def auto_preset(region: rg.Region, config: Config) -> SearchPreset:
@@ -88,14 +90,15 @@ def plan_candidates_with_coverage(caster: RayCaster, db, plan: Plan) -> tuple[Ca
         from ..db import candidates_from_db
         from ..db.coverage import db_lattice_pose, describe_db_extent, split_by_db
 
-        c = candidates_from_db(db, prior_pose, preset)
-        if _region_inside_db(db, db_lattice_pose(db, prior_pose), preset):  # the usual case: nothing to render
+        finer = float(preset.spacing_m) < float(db.spacing_m) - 1e-9  # the canyon grid: nodes between the DB's
+        if not finer and _region_inside_db(db, db_lattice_pose(db, prior_pose), preset):  # the usual case: nothing to render
+            c = candidates_from_db(db, prior_pose, preset)
             coverage = {"db_positions": int(len(c.positions_m)), "rendered_positions": 0, "note": ""}
         else:
-            cov = split_by_db(db, make_candidates(caster, db_lattice_pose(db, prior_pose), preset))
+            cov = split_by_db(db, make_candidates(caster, db_lattice_pose(db, prior_pose), preset),
+                              tol_m=0.25 * float(preset.spacing_m) if finer else None, render_unstored=finer)
             coverage = cov.to_json()
-            if cov.n_uncovered:
-                c = cov.merged()
+            c = cov.merged() if (cov.n_uncovered or finer) else candidates_from_db(db, prior_pose, preset)
         if len(c.positions_m) == 0:
             raise LocalizeError(
                 f"no free camera position within {preset.radius_m:g} m of the prior in the panorama DB nor in the model "
@@ -107,6 +110,25 @@ def plan_candidates_with_coverage(caster: RayCaster, db, plan: Plan) -> tuple[Ca
             f"no free camera position within {preset.radius_m:g} m of the prior ({int(c.n_dropped)} grid nodes at "
             f"{preset.spacing_m:g} m tried in the model: all inside buildings, under roofs, at walls or off the model)")
     return c, coverage
+
+
+def canyon_plan(caster: RayCaster, plan: Plan, candidates: CandidateSet, config: Config) -> Plan | None:
+    """The plan at ``config.canyon_spacing_m`` when the region is a canyon: at least
+    ``config.canyon_share`` of its grid nodes (``candidates``) have a wall within
+    ``config.canyon_wall_m`` (16 horizontal rays).  None when it is not one, when the
+    canyon grid is off or no finer, or for a fixed preset (its grid is the user's)."""
+    fine = config.canyon_spacing_m
+    if config.region != "auto" or fine is None or plan.grid_reason or float(fine) >= float(plan.preset.spacing_m) - 1e-12:
+        return None
+    if not len(candidates.positions_m):
+        return None
+    near = wall_distance_m(caster, candidates.positions_m, max_m=config.canyon_wall_m + 1.0) <= config.canyon_wall_m
+    share = float(near.mean())
+    if share < config.canyon_share:
+        return None
+    why = (f"canyon grid {float(fine):g} m: {100 * share:.0f} % of the {plan.preset.spacing_m:g} m grid's nodes have a wall "
+           f"within {config.canyon_wall_m:g} m")
+    return Plan(plan.prior_pose, plan.region, plan.preset.with_(spacing_m=float(fine)), plan.escalate, plan.altitude_m, why)
 
 
 def _region_inside_db(db, centre: Pose, preset: SearchPreset) -> bool:

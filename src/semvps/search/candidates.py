@@ -166,6 +166,19 @@ def free_space(caster: RayCaster, points_m: np.ndarray, wall_clearance_m: float 
     return ok
 
 
+def wall_distance_m(caster: RayCaster, points_m: np.ndarray, n_dirs: int = 16, max_m: float = 1e3) -> np.ndarray:
+    """(N,) horizontal distance from each point to the nearest surface along ``n_dirs``
+    evenly spaced horizontal rays (``max_m`` where none is hit)."""
+    pts = np.asarray(points_m, dtype=float).reshape(-1, 3)
+    if not len(pts):
+        return np.zeros(0)
+    ang = np.arange(n_dirs) * (2.0 * np.pi / n_dirs)
+    dirs = np.column_stack([np.cos(ang), np.sin(ang), np.zeros(n_dirs)])
+    h = caster.cast(np.repeat(pts, n_dirs, axis=0), np.tile(dirs, (len(pts), 1)))
+    t = np.where(np.isfinite(h.t), h.t, max_m).reshape(len(pts), n_dirs)
+    return np.minimum(t.min(axis=1), max_m)
+
+
 def ground_height_m(caster: RayCaster, position_m) -> float | None:
     """Height of the ground (the lowest surface) below one local-frame point (x, y[, z]),
     or None where nothing is below it (off the model)."""

@@ -1,0 +1,93 @@
+"""The canyon grid (issue 20): between close walls the likelihood's peak is narrower than the
+1 m grid, so an ``auto`` region whose nodes mostly have a wall within ``Config.canyon_wall_m``
+is searched at ``Config.canyon_spacing_m``.  Analytic wall distances in a box room; the rule on
+the synthetic alley (a canyon) and street (not one); the paper's fixed presets untouched; with
+a panorama DB the finer nodes between the DB's positions are rendered, the DB's are read."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import box_scene
+from semvps.api import Localizer, Prior, get_config
+from semvps.citymodel import synthetic
+from semvps.evaluate.noise import parse_noise
+from semvps.evaluate.run import _draw, eval_prior
+from semvps.pipeline import plan as P
+from semvps.render import RayCaster
+from semvps.search.candidates import wall_distance_m
+
+
+def test_wall_distance_is_the_nearest_wall_along_horizontal_rays():
+    sc = box_scene(half_x=5.0, half_y=4.0, height=6.0)  # walls at x = ±5, y = ±4
+    with RayCaster(sc) as rc:
+        d = wall_distance_m(rc, np.array([[0.0, 0.0, 1.5], [3.0, 0.0, 1.5], [0.0, -3.5, 1.5], [4.0, 3.0, 1.5]]))
+    # 16 rays, one every 22.5°: the axis directions are among them, so the distances are exact
+    np.testing.assert_allclose(d, [4.0, 2.0, 0.5, 1.0], atol=1e-4)
+    with RayCaster(sc) as rc:  # nothing hit: the cap
+        assert wall_distance_m(rc, np.array([[100.0, 100.0, 1.5]]), max_m=7.0)[0] == pytest.approx(7.0)
+
+
+def _plan_and_candidates(city, scenario, index, cfg):
+    with Localizer(city.model) as loc:
+        q = _draw(city, scenario, index, 0, loc.caster, None, 250, "model", parse_noise("ideal"))
+        prior = eval_prior(loc, q)
+        plan = P.make_plan(prior, loc.prior_pose(prior), cfg)
+        cands = P.plan_candidates(loc.caster, None, plan)
+        return plan, cands, P.canyon_plan(loc.caster, plan, cands, cfg), loc.caster
+
+
+@pytest.fixture(scope="module")
+def alley():
+    return synthetic.make_city("alley", 0)
+
+
+def test_an_alley_region_is_searched_on_the_canyon_grid_and_a_street_is_not(alley):
+    cfg = get_config("auto")
+    plan, cands, fine, _ = _plan_and_candidates(alley, "alley", 0, cfg)
+    assert fine is not None and fine.preset.spacing_m == pytest.approx(0.25)
+    assert "canyon grid 0.25 m" in fine.grid_reason and fine.region == plan.region
+    # the fine grid holds the coarse one's nodes (the same lattice, 16x denser)
+    with Localizer(alley.model) as loc:
+        fc = P.plan_candidates(loc.caster, None, fine)
+    assert len(fc.positions_m) > 8 * len(cands.positions_m)
+    d = np.min(np.hypot(*(fc.positions_m[:, None, :2] - cands.positions_m[None, :50, :2]).transpose(2, 0, 1)), axis=0)
+    assert d.max() < 1e-6
+    # a fine plan is not refined again; the canyon grid off, or a fixed preset: the grid is the user's
+    assert P.canyon_plan(None, fine, fc, cfg) is None
+    assert P.canyon_plan(None, plan, cands, cfg.with_(canyon_spacing_m=None)) is None
+    assert P.canyon_plan(None, plan, cands, cfg.with_(region="small")) is None
+    street = synthetic.make_city("street", 0)
+    _, _, fine_street, _ = _plan_and_candidates(street, "street", 3, cfg)
+    assert fine_street is None
+
+
+def test_canyon_config_is_checked():
+    from semvps.localize import LocalizeError
+
+    with pytest.raises(LocalizeError, match="canyon_spacing_m"):
+        get_config("auto").with_(canyon_spacing_m=2.0)
+    with pytest.raises(LocalizeError, match="canyon_share"):
+        get_config("auto").with_(canyon_share=0.0)
+
+
+def test_with_a_db_the_canyon_grid_reads_the_db_nodes_and_renders_the_ones_between(alley, tmp_path):
+    from semvps.db import Area, PanoramaDB, build_database
+    from semvps.db.coverage import db_lattice_pose
+
+    cfg = get_config("auto")
+    with Localizer(alley.model) as loc:
+        q = _draw(alley, "alley", 0, 0, loc.caster, None, 250, "model", parse_noise("ideal"))
+        prior = eval_prior(loc, q)
+        pp = loc.prior_pose(prior)
+    centre = np.asarray(q.truth.position_m[:2], float)  # a free place in the alley
+    build_database(alley.model, Area.disc(centre, 6.0), out=tmp_path / "a.zarr", spacing_m=1.0, pano_res_deg=1.0, levels_deg=(4.0,))
+    db = PanoramaDB.open(tmp_path / "a.zarr")
+    plan = P.make_plan(prior, pp, cfg.with_(canyon_spacing_m=None))
+    fine = P.Plan(plan.prior_pose, plan.region, plan.preset.with_(spacing_m=0.25), plan.escalate, None, "canyon grid 0.25 m")
+    with RayCaster(alley.model) as rc:
+        c, cov = P.plan_candidates_with_coverage(rc, db, fine)
+        plain = P.plan_candidates(rc, None, P.Plan(db_lattice_pose(db, pp), fine.region, fine.preset, False))
+    assert cov["db_positions"] > 0 and cov["rendered_positions"] > 0
+    assert cov["db_positions"] + cov["rendered_positions"] == len(c.positions_m) == len(plain.positions_m)
