@@ -254,3 +254,48 @@ def test_a_repeating_input_texture_is_written_on_a_plane_of_its_own():
     wall = np.isin(a, [STONE, GLASS, METAL])
     assert {STONE, GLASS, METAL} <= set(np.unique(a[wall]).tolist())
     assert (a[wall] == b[wall]).mean() >= 0.98
+
+
+def test_update_model_writes_the_cells_changes_on_the_inputs_faces(tmp_path):
+    """The box world's south wall re-clad in part: update_model with cells writes the input's faces
+    (the changes' triangle_model_m are faces of the written model, as ``db update --changes`` needs),
+    partly changed faces textured, and the OBJ reads back with the glass area of the changed cells."""
+    from test_update import K as BOX_K
+    from test_update import StubLocalizer, box_world, frames_at, views_of
+
+    from semvps.db.follow import faces_matching
+    from semvps.update import update_model
+
+    model, _, W = box_world(None)
+    fine, fpar = split_faces(model, 0.5, wall_faces(model))
+    c = fine.triangles_m().mean(1)
+    real = fine.face_class.copy()
+    real[np.isin(fpar, np.flatnonzero(W == "south")) & (c[:, 0] < -2.5) & (c[:, 2] < 7.5)] = GLASS
+    reality = Scene(fine.vertices_m, fine.faces, real, fine.origin_m, fine.crs, fine.class_set, fine.face_object)
+    res = update_model(StubLocalizer(model), frames_at(model, reality, views_of("south")), BOX_K, cell_edge_m=1.5, texel_m=0.2)
+    assert res.changes and np.array_equal(res.scene.faces, model.faces) and np.array_equal(res.scene.vertices_m, model.vertices_m)
+    js = res.to_json()
+    tex = js["summary"]["label_textures"]
+    assert tex and all(t["kind"] == "planar" and t["texel_m"] == pytest.approx(0.2) for t in tex)
+    out = write_obj(res.scene, tmp_path / "u.obj")
+    back = semvps.load_scene(str(out), model.crs)
+    hit = faces_matching(back, [ch["triangle_model_m"] for ch in js["changes"]])
+    assert set(back.face_texture[hit].tolist()) - {-1} and len(hit) == len({int(res.parent[ch.face]) for ch in res.changes})
+    area = res.cells.face_areas_m2()[[ch.face for ch in res.changes]].sum()
+    assert class_areas_m2(back)["glass"] == pytest.approx(area, rel=0.03)
+
+
+def test_cli_texel_m_must_be_positive(tmp_path):
+    import typer
+    from typer.testing import CliRunner
+
+    from semvps.update.cli import update_model_command
+
+    app = typer.Typer()
+    app.command("update-model")(update_model_command)
+    app.command("noop")(lambda: None)
+    (tmp_path / "f.csv").write_text("image,t_s,E,N\n")
+    r = CliRunner().invoke(app, ["update-model", "--model", "synthetic:street:0", "--frames", str(tmp_path / "f.csv"),
+                                 "--camera", "fov_deg=90", "--out", str(tmp_path / "u.obj"), "--cell-edge-m", "1.5",
+                                 "--texel-m", "0"])
+    assert r.exit_code == 2 and "--texel-m 0.0: must be > 0" in r.output and not (tmp_path / "u.obj").exists()
