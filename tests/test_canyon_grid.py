@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import box_scene
-from semvps.api import Localizer, Prior, get_config
+from semvps.api import Localizer, get_config
 from semvps.citymodel import synthetic
 from semvps.evaluate.noise import parse_noise
 from semvps.evaluate.run import _draw, eval_prior
