@@ -271,18 +271,22 @@ def _grid(post: Posterior) -> tuple[np.ndarray, np.ndarray]:
 
 def second_mode(post: Posterior, separation_steps: int = MODE_SEPARATION_STEPS) -> dict:
     """The largest local maximum of the position marginal farther than ``separation_steps``
-    (Chebyshev, grid steps) from the global one: its mass within one grid step, and offset."""
+    (Chebyshev, grid steps) from the global one: its mass within one grid step, and offset.
+    On a grid finer than 1 m (the canyon grid) the steps are metres' worth of its steps (a
+    mode, its mass and the separation keep their size on the ground)."""
     from scipy.ndimage import maximum_filter, uniform_filter
 
+    k = max(1, int(round(1.0 / float(post.spacing_m))))  # grid steps a metre
+    size = 2 * k + 1
     w = post.position_weights
     ij, shape = _grid(post)
     img = np.zeros(tuple(int(s) for s in shape))
     img[ij[:, 0], ij[:, 1]] = w
-    local = (img == maximum_filter(img, size=3, mode="constant", cval=0.0)) & (img > 0)
-    nb_mass = uniform_filter(img, size=3, mode="constant", cval=0.0) * 9.0
+    local = (img == maximum_filter(img, size=size, mode="constant", cval=0.0)) & (img > 0)
+    nb_mass = uniform_filter(img, size=size, mode="constant", cval=0.0) * float(size * size)
     p1 = int(np.argmax(w))
     first = {"index": p1, "share": float(nb_mass[ij[p1, 0], ij[p1, 1]])}
-    far = np.abs(ij - ij[p1]).max(axis=1) > int(separation_steps)
+    far = np.abs(ij - ij[p1]).max(axis=1) > int(separation_steps) * k
     cand = far & local[ij[:, 0], ij[:, 1]]
     if not cand.any():
         return {"first": first, "share": 0.0, "index": None, "offset_m": None}

@@ -11,8 +11,8 @@ look-alike elsewhere.  So several basins are refined, not only the winner:
    better one.
 2. :func:`refine_basins`: each basin's start refined continuously (a pattern search on the
    exact likelihood of ray-cast images, :func:`semvps.search.refine.refine_pose`) in x, y
-   and yaw inside one grid cell; :func:`polish_tilt` then polishes the winner in pitch and
-   roll too.
+   and yaw inside one grid cell; :func:`polish_tilt` then polishes in pitch and roll too
+   every basin within ``beta log MAX_POLISH_GAIN`` of the best.
 3. :func:`pick`: the refined basin with the highest log posterior (``rule="posterior"``) or
    likelihood (``rule="likelihood"``).
 """
@@ -80,6 +80,10 @@ def basin_scores(result: SearchResult, ids: np.ndarray, density: PriorDensity | 
     p, r = ids // nr, ids % nr
     return beta * np.log(np.clip(lik, 1e-300, None)) + density.log_position(c.positions_m[p]) + density.log_yaw(c.rotations()[r, 0])
 
+
+#: A refined basin whose log posterior is more than beta x log(this) below the best one's is not
+#: polished in tilt (polishing raised a basin's likelihood by at most ~3 % in the measured queries).
+MAX_POLISH_GAIN = 1.05
 
 #: Basins closer than this (Chebyshev, in metres) are one (2 steps of the 1 m grid).
 BASIN_SEPARATION_M = 2.0
@@ -204,10 +208,13 @@ def refine_and_pick(caster: RayCaster, stage: SearchStage, *, rule: str, n_basin
         starts = find_basins(stage.result, max(1, int(n_basins)), density=density, beta=beta, sep_steps=sep)
         basins = refine_basins(caster, stage, starts, density=density, beta=beta, refine=refine,
                                bf_threshold_px=bf_threshold_px)
-        if refine:  # the last polish, of the winner only: pitch and roll too (the IMU's are off by ~1°)
-            win = max(basins, key=lambda b: b.log_posterior)
-            polished = polish_tilt(caster, stage, win, density=density, beta=beta, bf_threshold_px=bf_threshold_px)
-            basins = [polished if b is win else b for b in basins]
+        if refine:  # the last polish, pitch and roll too (the IMU's are off by ~1°), of every basin that
+            # could still win: between close walls 1° of roll costs the true basin ~2 % of its likelihood,
+            # as much as separates it from a look-alike
+            top = max(b.log_posterior for b in basins)
+            floor = top - beta * math.log(MAX_POLISH_GAIN)
+            basins = [polish_tilt(caster, stage, b, density=density, beta=beta, bf_threshold_px=bf_threshold_px)
+                      if b.log_posterior >= floor else b for b in basins]
     else:  # the paper's rule: the likelihood's argmax, the winner alone refined in x, y, yaw
         starts = find_basins(stage.result, 1, density=None)
         basins = refine_basins(caster, stage, starts, density=density, beta=beta, refine=refine,
