@@ -886,8 +886,8 @@ def _model_files(models: list[str]) -> list[Path]:
 
 @app.command()
 def build(
-    models: list[str] = typer.Argument(..., help="model file(s) or folder, or synthetic:PRESET[:SEED]"),
-    out: str = typer.Option(..., "--out", help="the DB to write: a folder (DB.zarr) or URL (s3://bucket/prefix/DB.zarr, ...)"),
+    models: Optional[list[str]] = typer.Argument(None, help="model file(s) or folder, or synthetic:PRESET[:SEED]"),
+    out: Optional[str] = typer.Option(None, "--out", help="the DB to write: a folder (DB.zarr) or URL (s3://bucket/prefix/DB.zarr, ...)"),
     center: Optional[str] = typer.Option(None, help="LAT,LON (WGS84) centre of a disc; with --radius-m"),
     radius_m: Optional[float] = typer.Option(None, help="radius of the disc around --center (m)"),
     bbox: Optional[str] = typer.Option(None, help="XMIN,YMIN,XMAX,YMAX in the model CRS (m)"),
@@ -911,8 +911,28 @@ def build(
     tile_m: Optional[float] = typer.Option(
         None, "--tile-m", help="build the area as square tiles of this edge (m, a whole multiple of --spacing-m): one DB per "
         "tile under OUT/tiles/ and OUT/catalog.json, which every --db accepts"),
+    update: Optional[str] = typer.Option(
+        None, "--update", help="follow the existing DB to --model UPDATED instead of building: only the positions whose "
+        "panoramas see a changed face are re-rendered (as semvps db update; resumable)"),
+    model: Optional[str] = typer.Option(None, "--model", help="with --update: the updated model (same geometry as the DB's)"),
+    changes: Optional[Path] = typer.Option(None, "--changes", help="with --update: its CHANGES.json (the changed faces)"),
+    old_model: Optional[str] = typer.Option(None, "--old-model", help="with --update: the model the DB was rendered from "
+                                            "(default: the DB's recorded model files)"),
 ):
     """Build (or resume) a panorama DB: label panoramas of a grid of street positions over an area."""
+    if update is not None or model is not None:  # `semvps build --update DB --model UPDATED`: semvps db update
+        with user_errors():
+            if update is None or model is None:
+                raise UserError("--update DB and --model UPDATED go together (follow the DB to the updated model)")
+            if models or out is not None:
+                raise UserError("--update DB updates that DB in place: give no model arguments and no --out (the model is --model)")
+        return db_update_cmd(update, model=model, changes=changes, old_model=old_model, crs=crs, workers=workers,
+                             json_out=json_out)
+    with user_errors():
+        if not models or out is None:
+            raise UserError("give the model(s) to build from and --out DB (or --update DB --model UPDATED to follow a DB)")
+        if changes is not None or old_model is not None:
+            raise UserError("--changes and --old-model are used only with --update")
     from .db import Area, build_database, build_tiled
     from .api import scene_geo
     from .io import atomic_write_json
