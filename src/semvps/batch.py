@@ -8,7 +8,8 @@ chosen per frame as ``--class-set auto`` does, and the same JSON document
 ``row`` (the row's line in the CSV, header = 1, as the frame table's errors number them).
 
 * **The cluster.** ``scheduler="local"``: a :class:`dask.distributed.LocalCluster` of
-  ``n_workers`` processes on 127.0.0.1, one thread each; else the address of a running
+  ``n_workers`` processes on 127.0.0.1, one thread each, whose ray casting and scoring use
+  their share of the cores (``$SEMVPS_THREADS`` = cores // workers); else the address of a running
   scheduler, whose workers must reach the model, the frames' images and the DB by the same
   paths or URLs.  Each worker opens the scene (its ray caster) and the DB once and keeps
   them (:func:`worker_engine`, keyed by model, CRS, class set, DB and cache folder).
@@ -40,6 +41,7 @@ from typing import Callable, Iterator
 
 from .api import Config, Localizer, Prior, choose_class_set, load_query, load_scene
 from .errors import SemvpsError
+from .render import THREADS_ENV
 from .track.frames import Frame, read_frames
 
 __all__ = ["BatchSpec", "BatchSummary", "BatchSetupError", "localize_frame", "run_batch", "done_rows", "frame_prior",
@@ -259,8 +261,10 @@ def dask_client(scheduler: str, n_workers: int) -> Iterator[tuple[object, str]]:
     if scheduler == "local":
         if n_workers < 1:
             raise BatchSetupError(f"--workers {n_workers}: must be at least 1")
+        # each worker's ray casting and scoring on its share of the cores (else n workers run n x cores threads)
+        share = max(1, (os.cpu_count() or 1) // n_workers)
         cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address=None, silence_logs=logging.ERROR)
+                               dashboard_address=None, silence_logs=logging.ERROR, env={THREADS_ENV: str(share)})
         client, where = Client(cluster), f"dask LocalCluster ({n_workers} worker processes)"
     else:
         try:

@@ -57,8 +57,23 @@ def _pano_dirs(height_px: int, width_px: int) -> np.ndarray:
     return d
 
 
-def _n_threads() -> int:
+#: Environment variable capping the threads a process's ray casting and fast search use
+#: (``localize-batch`` sets it in each worker: its share of the machine's cores).
+THREADS_ENV = "SEMVPS_THREADS"
+
+
+def default_threads() -> int:
+    """Threads for ray casting and scoring: ``$SEMVPS_THREADS`` if set, else the CPU count (at most 8)."""
+    v = os.environ.get(THREADS_ENV, "").strip()
+    if v:
+        try:
+            return max(1, int(v))
+        except ValueError:
+            raise ValueError(f"{THREADS_ENV}={v!r}: expected a whole number of threads") from None
     return max(1, min(8, os.cpu_count() or 1))
+
+
+_n_threads = default_threads
 
 
 def _build_bvh(scene: Scene):

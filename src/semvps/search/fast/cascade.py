@@ -7,7 +7,6 @@ See :mod:`semvps.search.fast` for the method.
 from __future__ import annotations
 
 import math
-import os
 import time
 from dataclasses import replace
 
@@ -16,6 +15,7 @@ import numpy as np
 from ...camera import Intrinsics
 from ...frames import wrap_deg
 from ...likelihood import PAPER_TABLE_I, LikelihoodParams, likelihood
+from ...render import default_threads
 from ..backends import Backend, get_backend, limit_blas_threads
 from ..candidates import CandidateSet
 from ..exact import Progress, pano_shape
@@ -79,7 +79,7 @@ def fast_search(
     """
     be = get_backend(backend)
     if n_threads is None:
-        n_threads = min(8, os.cpu_count() or 1)
+        n_threads = default_threads()
     if be.name != "numpy":
         return _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg, roll_deg, bf_threshold_px,
                             params, top_k, coarse_to_fine, pano_res_deg, schedule, be, 1, caster, progress, rank_prior)
