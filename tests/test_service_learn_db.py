@@ -115,7 +115,7 @@ def test_learnt_db_version_equals_a_rebuild_and_is_swapped_in_while_serving(worl
 
     out = tmp_path / "learnt"
     before = db_info(world.db)
-    with LiveServer(str(world.model), crs=world.crs, db=str(world.db), learn_out=out, learn_db=True,
+    with LiveServer(str(world.model), crs=world.crs, db=str(world.db), learn_out=out, learn_db=True, learn_keep=1,
                     learn_write_interval_s=0.0, **FAST) as s, s.client() as c:
         info0 = c.get("/v1/info").json()
         v0 = info0["scene"]["version"]
@@ -163,6 +163,27 @@ def test_learnt_db_version_equals_a_rebuild_and_is_swapped_in_while_serving(worl
         n = len(served)
         new_levels = {lv: served.read(np.arange(n), lv) for lv in (0, 1, 2)}
         new_name = info1["scene"]["panorama_db"]
+        # versions beyond --learn-keep (1) are deleted, but only once no request uses them: a request
+        # prepared on version 1 (held, as a worker holds it) while version 2 is swapped in
+        from semvps.service import schemas as S
+
+        held = eng.prepare(S.GeoPoseRequest.model_validate(world.queries[0]))
+        assert held.served.version == 1
+        s.app.state.learner.follower.submit(out / w["model"], [out / w["model"]])  # the same model again: version 2
+        st2 = _wait(c, "/v1/model/updates/latest", lambda j: j["state"] in ("serving", "failed"))
+        assert st2["state"] == "serving" and st2["positions_rerendered"] == 0, st2  # nothing changed: nothing re-rendered
+        assert c.get("/v1/info").json()["scene"]["version"]["version"] == 2
+        assert eng.localize(held).status in ("ok", "low_confidence", "failed")  # still answers on version 1
+        time.sleep(1.0)  # the janitor ran a few times
+        v1_dir = world.db.parent / new_name
+        assert v1_dir.is_dir()  # in use: kept
+        eng.release(held)
+        t0 = time.monotonic()
+        while v1_dir.exists():
+            assert time.monotonic() - t0 < 10.0, "version 1 was not deleted once unused"
+            time.sleep(0.1)
+        assert (world.db.parent / st2["db"]).is_dir() and world.db.is_dir()  # the served one and the operator's stay
+        assert c.get("/v1/info").json()["learning"]["db_versions"] == [st2["db"]]
     during = sum(t_post <= t <= t_done for t in stamps)
     print(f"learn-db: {st['positions_rerendered']} of {st['positions']} positions re-rendered, update {st['seconds']:.2f} s "
           f"(render {st['seconds_render']:.2f} s, verify {st['seconds_verify']:.2f} s); {len(codes)} requests, {during} during it")
@@ -173,10 +194,10 @@ def test_learnt_db_version_equals_a_rebuild_and_is_swapped_in_while_serving(worl
     v1 = info1["scene"]["version"]
     assert st["model_sha256"] != st["previous_model_sha256"] == before["scene"]["sha256"]
     assert v1["version"] == 1 and v1["model_sha256"] == st["model_sha256"] and v1["model"] == w["model"]
-    assert new_name == st["db"] == "city.learn-0001.zarr" and (world.db.parent / new_name).is_dir()
+    assert new_name == st["db"] == "city.learn-0001.zarr" and st2["db"] == "city.learn-0002.zarr"
     assert 0 < st["positions_affected"] <= st["positions_rerendered"] <= st["positions"] == n and st["faces_changed"] > 0
     # the new version beside the served one: complete, verified, the written model's hash; the original untouched
-    new_db = world.db.parent / new_name
+    new_db = world.db.parent / st2["db"]  # version 2: version 1's panoramas (the same model)
     assert verify_database(new_db).ok
     assert db_info(world.db)["build_id"] == before["build_id"] and verify_database(world.db).ok
     assert db_info(new_db)["scene"]["sha256"] == st["model_sha256"]
