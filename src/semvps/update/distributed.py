@@ -2,7 +2,8 @@
 
 The way ``semvps localize-batch`` (:mod:`semvps.batch`) runs its rows, here for the update's
 localization step: ``"local"`` starts a :class:`dask.distributed.LocalCluster` of
-``n_workers`` processes on 127.0.0.1 (one thread each), anything else is the address of a
+``n_workers`` processes on 127.0.0.1 (one thread each, ray casting and scoring on cores //
+workers threads: ``$SEMVPS_THREADS``), anything else is the address of a
 running scheduler whose workers reach the model and the frames' images by the same paths.
 Each worker opens the scene and its Localizer once (:func:`worker_localizer`, before any
 frame) and runs :func:`.run.localize_frame` on the frames sent to it, at most
@@ -18,6 +19,7 @@ repeated here rather than imported.)
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import uuid
 from contextlib import contextmanager
@@ -106,8 +108,11 @@ def _client(scheduler: str, n_workers: int):
     if scheduler == "local":
         if n_workers < 1:
             raise SemvpsError(f"--workers {n_workers}: must be at least 1")
+        from ..render import THREADS_ENV
+
+        share = max(1, (os.cpu_count() or 1) // n_workers)  # each worker's ray casting and scoring on its share of the cores
         cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address=None, silence_logs=logging.ERROR)
+                               dashboard_address=None, silence_logs=logging.ERROR, env={THREADS_ENV: str(share)})
         client = Client(cluster)
     else:
         try:
