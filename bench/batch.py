@@ -7,7 +7,8 @@ The site: a 200 m synthetic city (``street``, seed 0) saved as OBJ (EPSG:2326), 
 label PNGs rendered from it at known poses along its streets (320x240, 60° horizontal), each
 prior 2.5 m and 6° off with stated accuracies 4 m / 5°; the configuration is ``semvps
 localize``'s default (``auto``, working width 250).  Each run is :func:`semvps.batch.run_batch`
-on a fresh LocalCluster (worker processes, one thread each): ``setup_s`` is until every worker
+on a fresh LocalCluster (worker processes, one Dask thread each, the engine on the worker's share
+of the cores, and a third run of one worker on that share alone: the per-core scale-out): ``setup_s`` is until every worker
 had the scene open (cluster start included), the throughput is the frames over the rest of the
 wall time (``steady``) and over all of it (``end_to_end``).  The two runs' answers must be the
 same (timings aside).  The machine's load average at the start and the end is in the JSON
@@ -89,25 +90,33 @@ def main() -> None:
     spec = BatchSpec(model=str(obj), camera=CAM_SPEC, config=semvps.CONFIGS["auto"].with_(working_width_px=a.working_width_px),
                      crs=CRS, palette="ids")
     runs = {}
-    for n_w in (1, a.workers):
-        out = a.folder / f"results_{n_w}w.jsonl"
-        s = run_batch(spec, csv, out, scheduler="local", n_workers=n_w, overwrite=True)
+    # (workers, engine threads a worker): one worker on every core, the workers on their share,
+    # and one worker on one thread (the per-core scale-out's baseline)
+    share = max(1, (os.cpu_count() or 1) // a.workers)
+    for key, n_w, th in (("1w", 1, None), (f"{a.workers}w", a.workers, None), ("1w1t", 1, share)):
+        out = a.folder / f"results_{key}.jsonl"
+        s = run_batch(spec, csv, out, scheduler="local", n_workers=n_w, overwrite=True, engine_threads=th)
         n = s.localized + s.failed
-        runs[n_w] = {"workers": n_w, "frames": n, "failed": s.failed, "wall_s": s.wall_s, "setup_s": s.setup_s,
+        runs[key] = {"workers": n_w, "engine_threads": th or max(1, (os.cpu_count() or 1) // n_w), "frames": n,
+                     "failed": s.failed, "wall_s": s.wall_s, "setup_s": s.setup_s,
                      "steady_frames_per_s": n / (s.wall_s - s.setup_s), "end_to_end_frames_per_s": n / s.wall_s}
-        r = runs[n_w]
-        print(f"{n_w} worker(s): {n} frames ({s.failed} failed) in {s.wall_s:.1f} s (setup {s.setup_s:.1f} s): "
-              f"{r['steady_frames_per_s']:.3f} frames/s steady, {r['end_to_end_frames_per_s']:.3f} end to end", flush=True)
-    one, many = runs[1], runs[a.workers]
-    same = answers(a.folder / "results_1w.jsonl") == answers(a.folder / f"results_{a.workers}w.jsonl")
+        r = runs[key]
+        print(f"{n_w} worker(s) x {r['engine_threads']} engine thread(s): {n} frames ({s.failed} failed) in {s.wall_s:.1f} s "
+              f"(setup {s.setup_s:.1f} s): {r['steady_frames_per_s']:.3f} frames/s steady, "
+              f"{r['end_to_end_frames_per_s']:.3f} end to end", flush=True)
+    one, many, one_t = runs["1w"], runs[f"{a.workers}w"], runs["1w1t"]
+    same = all(answers(a.folder / "results_1w.jsonl") == answers(a.folder / f"results_{k}.jsonl") for k in runs)
     ratio = many["steady_frames_per_s"] / one["steady_frames_per_s"]
     ratio_e2e = many["end_to_end_frames_per_s"] / one["end_to_end_frames_per_s"]
+    ratio_core = many["steady_frames_per_s"] / one_t["steady_frames_per_s"]
     load1 = os.getloadavg()
-    print(f"throughput {a.workers} workers / 1: {ratio:.2f}x steady, {ratio_e2e:.2f}x end to end (goal >= 1.7x); "
+    print(f"throughput {a.workers} workers / 1 (each on its share of the cores): {ratio:.2f}x steady, {ratio_e2e:.2f}x end "
+          f"to end (goal >= 1.7x); {a.workers} workers / 1 worker on {share} thread(s): {ratio_core:.2f}x steady; "
           f"answers identical: {same}; load average {load0[0]:.1f} at the start, {load1[0]:.1f} at the end "
           f"({os.cpu_count()} CPUs)")
     p = write_json("batch", {"frames": a.frames, "workers": a.workers, "working_width_px": a.working_width_px, "runs": list(runs.values()),
-                             "ratio_steady": ratio, "ratio_end_to_end": ratio_e2e, "answers_identical": same,
+                             "ratio_steady": ratio, "ratio_end_to_end": ratio_e2e, "ratio_per_core_steady": ratio_core,
+                             "answers_identical": same,
                              "loadavg_start": list(load0), "loadavg_end": list(load1), "camera": CAM_SPEC})
     print(f"wrote {p}")
 

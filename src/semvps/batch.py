@@ -251,8 +251,9 @@ class _Lines:
 
 
 @contextmanager
-def dask_client(scheduler: str, n_workers: int) -> Iterator[tuple[object, str]]:
-    """(client, where): a LocalCluster of ``n_workers`` processes on 127.0.0.1, or a running scheduler."""
+def dask_client(scheduler: str, n_workers: int, engine_threads: int | None = None) -> Iterator[tuple[object, str]]:
+    """(client, where): a LocalCluster of ``n_workers`` processes on 127.0.0.1 (each engine on
+    ``engine_threads`` threads, default its share of the cores), or a running scheduler."""
     try:
         from dask.distributed import Client, LocalCluster
     except ImportError as e:
@@ -262,7 +263,7 @@ def dask_client(scheduler: str, n_workers: int) -> Iterator[tuple[object, str]]:
         if n_workers < 1:
             raise BatchSetupError(f"--workers {n_workers}: must be at least 1")
         # each worker's ray casting and scoring on its share of the cores (else n workers run n x cores threads)
-        share = max(1, (os.cpu_count() or 1) // n_workers)
+        share = int(engine_threads) if engine_threads else max(1, (os.cpu_count() or 1) // n_workers)
         cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
                                dashboard_address=None, silence_logs=logging.ERROR, env={THREADS_ENV: str(share)})
         client, where = Client(cluster), f"dask LocalCluster ({n_workers} worker processes)"
@@ -306,9 +307,12 @@ def check_spec(spec: BatchSpec) -> None:
 
 
 def run_batch(spec: BatchSpec, frames: str | Path, out: str | Path, *, scheduler: str = "local", n_workers: int = 2,
-              overwrite: bool = False, progress: Callable[[int, int, int], None] | None = None) -> BatchSummary:
+              overwrite: bool = False, progress: Callable[[int, int, int], None] | None = None,
+              engine_threads: int | None = None) -> BatchSummary:
     """Localize every row of ``frames`` not yet in ``out`` on a Dask cluster, appending a line
-    a frame to ``out`` as the answers arrive; ``progress(done, total, failed)`` after each."""
+    a frame to ``out`` as the answers arrive; ``progress(done, total, failed)`` after each.
+    ``engine_threads``: each LocalCluster worker's ray-casting and scoring threads (default:
+    cores // workers)."""
     t0 = time.perf_counter()
     out = Path(out)
     rows = read_frames(frames, bad_rows="report", odometry=False)
@@ -339,7 +343,7 @@ def run_batch(spec: BatchSpec, frames: str | Path, out: str | Path, *, scheduler
                 wrote(failed_line(f, f.error))
         work = [f for f in todo if not f.error]
         if work:
-            with dask_client(scheduler, n_workers) as (client, where):
+            with dask_client(scheduler, n_workers, engine_threads) as (client, where):
                 n_w = _warm(client, spec)
                 setup_s = time.perf_counter() - t0
                 _run_on(client, spec, work, wrote, n_w)
