@@ -25,7 +25,10 @@ instead of the stored views, so memory is bounded whatever the traffic:
 * per surface the ids of at most ``max_view_ids`` voting views (the ``views`` /
   ``views_against`` lists of a change; their counts stay exact), None = all;
 * the last ``max_records`` per-view records (None = all) and, with ``keep_views``, every
-  :class:`.evidence.ViewEvidence` (the batch call keeps them for its plots and tests).
+  :class:`.evidence.ViewEvidence` (the batch call keeps them for its plots and tests), or the
+  last ``max_views`` of them (the service's cell learning: a region of cells is decided on
+  each view's votes pooled over the region, which running sums cannot give;
+  :meth:`kept` is a consistent copy of them and their clients' keys).
 
 Copies count once (traffic a client can repeat at will): a view may carry the (hashed) key of
 its client and a content hash of its labels; a view whose content hash was seen (the last
@@ -104,14 +107,15 @@ class EvidenceAccumulator:
 
     def __init__(self, source, params: EvidenceParams = EvidenceParams(), rule: DecisionRule = DecisionRule(), *,
                  model_path: str | Path | None = None, max_records: int | None = DEFAULT_MAX_RECORDS,
-                 max_view_ids: int | None = DEFAULT_MAX_VIEW_IDS, keep_views: bool = False, min_keys: int = 1,
+                 max_view_ids: int | None = DEFAULT_MAX_VIEW_IDS, keep_views: bool = False,
+                 max_views: int | None = None, min_keys: int = 1,
                  dup_distance_m: float = DUP_DISTANCE_M, dup_angle_deg: float = DUP_ANGLE_DEG,
                  max_hashes: int = DEFAULT_MAX_HASHES, max_poses_per_key: int = DEFAULT_MAX_POSES_PER_KEY,
                  max_keys: int = DEFAULT_MAX_KEYS):
         caster = getattr(source, "caster", source)
         if not hasattr(caster, "cast") or not hasattr(caster, "scene"):
             raise TypeError(f"EvidenceAccumulator needs a Localizer or a RayCaster, got {type(source).__name__}")
-        for name, v in (("max_records", max_records), ("max_view_ids", max_view_ids)):
+        for name, v in (("max_records", max_records), ("max_view_ids", max_view_ids), ("max_views", max_views)):
             if v is not None and int(v) < 1:
                 raise ValueError(f"EvidenceAccumulator: {name} must be >= 1 or None, got {v}")
         self.params, self.rule = params, rule
@@ -119,6 +123,7 @@ class EvidenceAccumulator:
         self.max_records = None if max_records is None else int(max_records)
         self.max_view_ids = None if max_view_ids is None else int(max_view_ids)
         self.keep_views = bool(keep_views)
+        self.max_views = None if max_views is None else int(max_views)
         if int(min_keys) < 1 or min(int(max_hashes), int(max_poses_per_key), int(max_keys)) < 1:
             raise ValueError("EvidenceAccumulator: min_keys, max_hashes, max_poses_per_key and max_keys must be >= 1")
         if not (dup_distance_m >= 0 and dup_angle_deg >= 0):
@@ -163,6 +168,8 @@ class EvidenceAccumulator:
             self._records: deque = deque(maxlen=self.max_records)
             self._skips: Counter = Counter()
             self.evidence.views = []
+            self._view_keys: dict[int, str | None] = {}  # kept view index -> its client's key
+            self.views_forgotten = 0  # kept views dropped beyond max_views (oldest first)
             self.n_views = self.n_used = 0
             self._next_index = 0
             self.evidence_s = 0.0
@@ -260,9 +267,20 @@ class EvidenceAccumulator:
             if fold is not None:
                 self._fold(v, *fold, key=key)
             if rec["used"] and self.keep_views:
-                self.evidence.views.append(v)
+                self._keep_view(v, key)
             self._keep(rec)
         return rec
+
+    def _keep_view(self, v: ViewEvidence, key: str | None) -> None:  # under the lock
+        views = self.evidence.views
+        views.append(v)
+        self._view_keys[v.index] = key
+        extra = 0 if self.max_views is None else len(views) - self.max_views
+        if extra > 0:
+            for old in views[:extra]:
+                self._view_keys.pop(old.index, None)
+            del views[:extra]
+            self.views_forgotten += extra
 
     def _shares(self, v: ViewEvidence):
         u, s, w, pix, occ = _view_shares(v, self._allowed, self._ids, self._G, self.rule)
@@ -304,6 +322,30 @@ class EvidenceAccumulator:
         """The kept per-view records, oldest first (the last ``max_records``)."""
         with self._lock:
             return list(self._records)
+
+    def kept(self) -> tuple[Evidence, dict[int, str | None]]:
+        """(a copy of :attr:`evidence` holding the views kept now (``keep_views``), safe to decide on
+        while views arrive; their clients' keys: view index -> the key given to :meth:`add`), one state."""
+        import copy
+
+        with self._lock:
+            ev = copy.copy(self.evidence)
+            ev.views = list(self.evidence.views)
+            return ev, dict(self._view_keys)
+
+    def memory_bytes(self) -> dict:
+        """Bytes of the running sums (O(surfaces x classes)) and of the kept views' arrays."""
+        with self._lock:
+            sums = [self._votes, self._agree, self._pixels, self._occluded, self._face_views, self._face_votes]
+            views = list(self.evidence.views)
+        return {"running_sums": int(sum(a.nbytes for a in sums if a is not None)),
+                "kept_views": int(sum(a.nbytes for v in views for a in (v.faces, v.counts, v.pixels, v.occluded, v.raw)
+                                      if a is not None))}
+
+    def summary_for(self, changes: list[Change]) -> dict:
+        """:meth:`summary` with ``changes`` (decided elsewhere, e.g. per region of cells) as its changes."""
+        with self._lock:
+            return self._summary(changes)
 
     def _changes(self) -> list[Change]:  # under the lock: decide.decide on the running sums
         sc, r = self.scene, self.rule

@@ -14,7 +14,7 @@ the same for the same inputs (no randomness).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Callable, Iterable, Iterator
 
 import numpy as np
@@ -26,9 +26,10 @@ from .accumulate import EvidenceAccumulator
 from .decide import Change, DecisionRule
 from .evidence import Evidence, EvidenceParams
 from .frames import Frame
-from .split import CELL_EVIDENCE_WIDTH_PX, DEFAULT_MIN_CHANGE_M2, decide_regions, split_faces, wall_faces
-from .textures import DEFAULT_TEXEL_M, TexturedUpdate, textured_scene
-from .write import annotate_triangles, updated_scene
+from .cells import CellSplit, cell_params, cell_rule, cell_split, cells_summary, changes_json, decide_cells
+from .split import DEFAULT_MIN_CHANGE_M2
+from .textures import DEFAULT_TEXEL_M, TexturedUpdate
+from .write import updated_scene
 
 __all__ = ["UpdateResult", "LocalizedFrame", "localize_frame", "update_model"]
 
@@ -48,21 +49,21 @@ class UpdateResult:
     cells: Scene | None = None  # with cell_edge_m: the split scene the evidence and the changes' face ids refer to
     parent: np.ndarray | None = None  # (cells,) the original face of each cell
     textures: TexturedUpdate | None = None  # with cell_edge_m: how the cells' changes were written on the input's faces
+    cell_edge_m: float | None = None
 
     @property
     def n_used(self) -> int:
         return sum(1 for f in self.frames if f["used"])
 
+    @property
+    def split(self) -> CellSplit | None:
+        """With cell_edge_m: the split (:class:`.cells.CellSplit`) the changes' face ids refer to."""
+        return None if self.cells is None else CellSplit(self.original, self.cells, self.parent, self.cell_edge_m)
+
     def _changes_json(self) -> list[dict]:
         """The changes' JSON, each with its face's corners (``triangle_model_m``, what ``semvps db update
         --changes`` finds the face by in the written model, whose face order is not the input's)."""
-        if self.cells is None:
-            return [c.to_json() for c in annotate_triangles(self.original, [replace(c) for c in self.changes])]
-        # a cell's change names the written model's face (its parent: the geometry is the input's) and the cell
-        faces = annotate_triangles(self.original, [replace(c, face=int(self.parent[c.face])) for c in self.changes])
-        cells = annotate_triangles(self.cells, [replace(c) for c in self.changes])
-        return [{**c.to_json(), "triangle_model_m": f.triangle_model_m, "cell_triangle_model_m": c.triangle_model_m}
-                for f, c in zip(faces, cells)]
+        return changes_json(self.original, self.changes, self.split)
 
     def to_json(self) -> dict:
         names = self.original.class_set.names
@@ -81,11 +82,7 @@ class UpdateResult:
             "summary": {"frames": len(self.frames), "frames_used": self.n_used, "frames_skipped": len(self.frames) - self.n_used,
                         "faces": self.original.n_faces, "faces_seen": int(len(seen)), "faces_changed": len(self.changes),
                         "objects_changed": len({c.object for c in self.changes}), "changes_by_class": by_pair,
-                        **({} if self.cells is None else {
-                            "cells": int(self.cells.n_faces), "cells_changed": len(self.changes),
-                            "faces_with_changed_cells": int(len({int(self.parent[c.face]) for c in self.changes})),
-                            "area_changed_m2": round(float(self.cells.face_areas_m2()[[c.face for c in self.changes]].sum()), 3),
-                            **({} if self.textures is None else self.textures.to_json())})},
+                        **({} if self.cells is None else cells_summary(self.split, self.changes, self.textures))},
             "changes": self._changes_json(),
             "frames": self.frames,
             "outputs": self.outputs,
@@ -175,14 +172,13 @@ def update_model(localizer, frames: Iterable[Frame], camera: str | Intrinsics | 
         raise SemvpsError("no frames to update the model from (the frame table is empty)")
     cfg = get_config(config)
     scene = localizer.scene
-    cells = parent = cell_caster = None
+    split = cell_caster = None
     if cell_edge_m is not None:
         from ..render import RayCaster
 
-        cells, parent = split_faces(scene, float(cell_edge_m), wall_faces(scene))
-        cell_caster = RayCaster(cells)
-        rule = replace(rule, pool_surfaces=False)
-        params = replace(params, width_px=max(params.width_px, CELL_EVIDENCE_WIDTH_PX))
+        split = cell_split(scene, float(cell_edge_m))
+        cell_caster = RayCaster(split.cells)
+        rule, params = cell_rule(rule), cell_params(params)
     acc = EvidenceAccumulator(cell_caster or localizer, params, rule, max_records=None, max_view_ids=None, keep_views=True)
     t0 = time.perf_counter()
     t_loc = 0.0
@@ -205,18 +201,18 @@ def update_model(localizer, frames: Iterable[Frame], camera: str | Intrinsics | 
     if progress:
         progress(len(frames), len(frames))
     tc = time.perf_counter()
-    if cells is None:
+    if split is None:
         changes = acc.changes()
         updated = updated_scene(scene, changes)
         written = None
     else:
         cell_caster.close()
-        written = textured_scene(scene, cells, parent, decide_regions(acc.evidence, rule, min_change_m2),
-                                 texel_m=texel_m, min_change_m2=min_change_m2)
+        written = decide_cells(split, acc.evidence, rule, min_change_m2, texel_m)
         updated, changes = written.scene, written.changes
     t_dec = time.perf_counter() - tc
     t_ev = acc.evidence_s
     return UpdateResult(updated, scene, changes, acc.records(), acc.evidence, rule, params, cfg.name,
                         {"localize_s": round(t_loc, 3), "evidence_s": round(t_ev, 3), "decide_s": round(t_dec, 3),
-                         "total_s": round(time.perf_counter() - t0, 3)}, cells=cells, parent=parent,
-                        textures=written)
+                         "total_s": round(time.perf_counter() - t0, 3)},
+                        cells=None if split is None else split.cells, parent=None if split is None else split.parent,
+                        textures=written, cell_edge_m=None if split is None else split.edge_m)
