@@ -124,8 +124,8 @@ class PanoramaDB:
                 if self._zstore is None:
                     self._zstore = S.open_store(self.location, read_only=True, stats=self.store_stats, cache_dir=self.cache_dir,
                                                 cache_dir_bytes=self.cache_dir_bytes, build_id=self.meta.get("build_id"))
-                try:
-                    a = zarr.open_array(store=self._zstore, path=key, mode="r")
+                try:  # zarr_format=3: the array's zarr.json in one GET (unset, zarr probes the v2 keys first)
+                    a = zarr.open_array(store=self._zstore, path=key, mode="r", zarr_format=3)
                 except (FileNotFoundError, KeyError) as e:
                     raise DatabaseError(f"panorama DB {self.path}: array {key!r} is missing ({e})") from None
                 self._arrays[key] = a

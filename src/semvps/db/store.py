@@ -32,6 +32,7 @@ import json
 import os
 import shutil
 import threading
+import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -110,10 +111,16 @@ def location(where: "str | os.PathLike | Location") -> Location:
     return Location({"s3a": "s3", "gcs": "gs", "abfs": "az", "abfss": "az"}.get(scheme, scheme), path)
 
 
-def _storage_options(protocol: str) -> dict[str, Any]:
+def _storage_options(protocol: str, *, reading: bool = False) -> dict[str, Any]:
+    """fsspec options of a remote protocol. ``reading``: the reader's options — for S3
+    ``max_concurrency=1``: s3fs otherwise sends a HEAD (the object's size) before every whole-object
+    GET, to split objects over its block size (50 MiB, far above a chunk) into parallel ranges."""
     if protocol == "s3":
         ep = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
-        return {"client_kwargs": {"endpoint_url": ep}} if ep else {}
+        opts: dict[str, Any] = {"client_kwargs": {"endpoint_url": ep}} if ep else {}
+        if reading:
+            opts["max_concurrency"] = 1
+        return opts
     return {}
 
 
@@ -126,12 +133,13 @@ def _need_package(protocol: str) -> None:
                             + (" (or pip install 'semvps[cloud]')" if pkg == "s3fs" else ""))
 
 
-def filesystem(loc: Location, *, asynchronous: bool = False):
-    """The fsspec filesystem of a remote location (one per process and option set: fsspec caches it)."""
+def filesystem(loc: Location, *, asynchronous: bool = False, reading: bool = False):
+    """The fsspec filesystem of a remote location (one per process and option set: fsspec caches it);
+    ``reading``: one request per whole-object read (see :func:`_storage_options`)."""
     import fsspec
 
     _need_package(loc.protocol)
-    return fsspec.filesystem(loc.protocol, asynchronous=asynchronous, **_storage_options(loc.protocol))
+    return fsspec.filesystem(loc.protocol, asynchronous=asynchronous, **_storage_options(loc.protocol, reading=reading))
 
 
 # -- small operations the build, the reader and verify need ---------------------------------------
@@ -146,7 +154,7 @@ def read_bytes(loc: Location, key: str) -> bytes | None:
         except OSError as e:
             raise DatabaseError(f"cannot read {loc.local_path / key}: {e.strerror or e}") from None
     try:
-        return filesystem(loc).cat_file(loc.key_path(key))
+        return filesystem(loc, reading=True).cat_file(loc.key_path(key))
     except FileNotFoundError:
         return None
     except Exception as e:  # the client's own errors (credentials, endpoint, permissions)
@@ -280,33 +288,59 @@ def object_exists(loc: Location, key: str) -> bool:
 
 @dataclass
 class StoreStats:
-    """What a reader took from its store (thread-safe counters)."""
+    """What a reader asked of its store and took from it (thread-safe counters).
+
+    Requests are the calls that reach the store behind the caches, by kind: ``get_requests``
+    (whole objects, one GET each on an object store; ``metadata_requests`` of them are
+    ``zarr.json`` keys), ``range_requests`` (byte ranges), ``head_requests`` (``exists`` /
+    ``getsize`` probes: a HEAD), ``list_requests`` (listings). ``store_s`` is the time spent
+    inside those calls (summed over concurrent calls); ``disk_cache_s`` the time reading the
+    ``cache_dir`` copy. ``objects_read`` / ``bytes_read``: what came back from the store."""
 
     objects_read: int = 0
     bytes_read: int = 0
+    get_requests: int = 0
+    metadata_requests: int = 0
+    range_requests: int = 0
+    head_requests: int = 0
+    list_requests: int = 0
+    store_s: float = 0.0
     disk_cache_hits: int = 0
     disk_cache_bytes_read: int = 0
     disk_cache_bytes: int = 0
+    disk_cache_s: float = 0.0
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
-    def add(self, **kw: int) -> None:
+    #: the counters, in ``to_json`` order
+    FIELDS = ("objects_read", "bytes_read", "get_requests", "metadata_requests", "range_requests", "head_requests",
+              "list_requests", "store_s", "disk_cache_hits", "disk_cache_bytes_read", "disk_cache_bytes", "disk_cache_s")
+
+    def add(self, **kw: float) -> None:
         with self._lock:
             for k, v in kw.items():
-                setattr(self, k, getattr(self, k) + int(v))
+                if k not in self.FIELDS:
+                    raise ValueError(f"StoreStats has no counter {k!r} (counters: {', '.join(self.FIELDS)})")
+                cur = getattr(self, k)
+                setattr(self, k, cur + type(cur)(v))
+
+    @property
+    def requests(self) -> int:
+        """All requests that reached the store."""
+        with self._lock:
+            return self.get_requests + self.range_requests + self.head_requests + self.list_requests
 
     def to_json(self) -> dict:
         with self._lock:
-            return {"objects_read": self.objects_read, "bytes_read": self.bytes_read,
-                    "disk_cache_hits": self.disk_cache_hits, "disk_cache_bytes_read": self.disk_cache_bytes_read,
-                    "disk_cache_bytes": self.disk_cache_bytes}
+            return {k: (round(getattr(self, k), 6) if k.endswith("_s") else getattr(self, k)) for k in self.FIELDS}
 
 
 def _caching_store_class():
     from zarr.storage import WrapperStore
 
     class _CachingStore(WrapperStore):
-        """A read-only store in front of another: counts objects and bytes read; with
-        ``cache_dir`` keeps a bounded disk copy of each whole object it read (write-once chunks)."""
+        """A read-only store in front of another: counts the requests that reach it, the objects
+        and bytes read and the time inside it; with ``cache_dir`` keeps a bounded disk copy of
+        each whole object it read (write-once chunks)."""
 
         def __init__(self, store, stats: StoreStats | None = None, cache_dir: Path | None = None,
                      cache_dir_bytes: int = DEFAULT_CACHE_DIR_BYTES):
@@ -342,19 +376,25 @@ def _caching_store_class():
 
         async def get(self, key, prototype, byte_range=None):
             if self.cache_dir is not None and byte_range is None and key != "zarr.json":
+                t0 = time.perf_counter()
                 f = self._cache_file(key)
                 try:
                     data = await asyncio.to_thread(f.read_bytes)
                 except FileNotFoundError:
                     data = None
+                self.stats.add(disk_cache_s=time.perf_counter() - t0)
                 if data is not None:
                     self.stats.add(disk_cache_hits=1, disk_cache_bytes_read=len(data))
                     return prototype.buffer.from_bytes(data)
+            t0 = time.perf_counter()
             buf = await self._store.get(key, prototype, byte_range)
+            whole = byte_range is None
+            self.stats.add(store_s=time.perf_counter() - t0, get_requests=int(whole), range_requests=int(not whole),
+                           metadata_requests=int(key.rsplit("/", 1)[-1] == "zarr.json"))
             if buf is not None:
                 n = len(buf)
                 self.stats.add(objects_read=1, bytes_read=n)
-                if self.cache_dir is not None and byte_range is None and key != "zarr.json":
+                if self.cache_dir is not None and whole and key != "zarr.json":
                     await asyncio.to_thread(self._put_file, key, buf.to_bytes())
             return buf
 
@@ -368,9 +408,49 @@ def _caching_store_class():
             self._evict()
 
         async def get_partial_values(self, prototype, key_ranges):
+            key_ranges = list(key_ranges)
+            t0 = time.perf_counter()
             out = await self._store.get_partial_values(prototype, key_ranges)
-            self.stats.add(objects_read=sum(b is not None for b in out), bytes_read=sum(len(b) for b in out if b is not None))
+            self.stats.add(store_s=time.perf_counter() - t0, range_requests=len(key_ranges),
+                           objects_read=sum(b is not None for b in out), bytes_read=sum(len(b) for b in out if b is not None))
             return out
+
+        async def _probe(self, what, *args):
+            t0 = time.perf_counter()
+            try:
+                return await what(*args)
+            finally:
+                self.stats.add(store_s=time.perf_counter() - t0, head_requests=1)
+
+        async def exists(self, key):
+            return await self._probe(self._store.exists, key)
+
+        async def getsize(self, key):
+            return await self._probe(self._store.getsize, key)
+
+        async def _listing(self, it):
+            t0 = time.perf_counter()
+            try:
+                async for k in it:
+                    yield k
+            finally:
+                self.stats.add(store_s=time.perf_counter() - t0, list_requests=1)
+
+        def list(self):
+            return self._listing(self._store.list())
+
+        def list_prefix(self, prefix):
+            return self._listing(self._store.list_prefix(prefix))
+
+        def list_dir(self, prefix):
+            return self._listing(self._store.list_dir(prefix))
+
+        async def is_empty(self, prefix):
+            t0 = time.perf_counter()
+            try:
+                return await self._store.is_empty(prefix)
+            finally:
+                self.stats.add(store_s=time.perf_counter() - t0, list_requests=1)
 
     return _CachingStore
 
@@ -390,7 +470,7 @@ def open_store(loc: Location, *, read_only: bool, stats: StoreStats | None = Non
         inner = LocalStore(loc.local_path, read_only=read_only)
     else:
         _need_package(loc.protocol)
-        inner = FsspecStore.from_url(loc.url, storage_options=_storage_options(loc.protocol), read_only=read_only)
+        inner = FsspecStore.from_url(loc.url, storage_options=_storage_options(loc.protocol, reading=read_only), read_only=read_only)
     if not read_only:
         return inner
     cd = None if cache_dir is None else Path(cache_dir) / (build_id or "unknown-build")
