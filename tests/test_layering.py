@@ -4,7 +4,7 @@ import cycle between modules at import time.
 Layers, lowest first (a module may import its own layer or a lower one):
 
 * core: classes, frames, camera, geo, errors, io, metrics, likelihood, projection
-* L1:   citymodel, render, search, db, query, priors,
+* L1:   citymodel, cluster, render, search, db, query, priors,
         rectify, segment, uncertainty, viz
 * L2:   api, localize, pipeline, track, update (the engine; ``api`` holds the public ``Localizer``)
 * L3:   cli, service, evaluate, demo, batch, __main__ (front ends)
@@ -31,7 +31,7 @@ PACKAGE = "semvps"
 
 LAYERS: dict[str, set[str]] = {
     "core": {"classes", "frames", "camera", "geo", "errors", "io", "metrics", "likelihood", "projection"},
-    "L1": {"citymodel", "classcompat", "render", "search", "db", "query", "priors", "rectify", "segment", "uncertainty", "viz"},
+    "L1": {"citymodel", "classcompat", "cluster", "render", "search", "db", "query", "priors", "rectify", "segment", "uncertainty", "viz"},
     "L2": {"api", "localize", "pipeline", "track", "update"},
     "L3": {"cli", "service", "evaluate", "demo", "batch", "__main__"},
 }

@@ -28,20 +28,18 @@ chosen per frame as ``--class-set auto`` does, and the same JSON document
 from __future__ import annotations
 
 import json
-import logging
 import math
 import os
 import threading
 import time
 import uuid
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Callable
 
 from .api import Config, Localizer, Prior, choose_class_set, load_query, load_scene
+from .cluster import dask_client as _dask_client
 from .errors import SemvpsError
-from .render import THREADS_ENV
 from .track.frames import Frame, read_frames
 
 __all__ = ["BatchSpec", "BatchSummary", "BatchSetupError", "localize_frame", "run_batch", "done_rows", "frame_prior",
@@ -250,35 +248,9 @@ class _Lines:
 # ----------------------------------------------------------------------------- the client
 
 
-@contextmanager
-def dask_client(scheduler: str, n_workers: int, engine_threads: int | None = None) -> Iterator[tuple[object, str]]:
-    """(client, where): a LocalCluster of ``n_workers`` processes on 127.0.0.1 (each engine on
-    ``engine_threads`` threads, default its share of the cores), or a running scheduler."""
-    try:
-        from dask.distributed import Client, LocalCluster
-    except ImportError as e:
-        raise BatchSetupError("localize-batch needs dask.distributed: pip install 'semvps[dask]'") from e
-    cluster = None
-    if scheduler == "local":
-        if n_workers < 1:
-            raise BatchSetupError(f"--workers {n_workers}: must be at least 1")
-        # each worker's ray casting and scoring on its share of the cores (else n workers run n x cores threads)
-        share = int(engine_threads) if engine_threads else max(1, (os.cpu_count() or 1) // n_workers)
-        cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address=None, silence_logs=logging.ERROR, env={THREADS_ENV: str(share)})
-        client, where = Client(cluster), f"dask LocalCluster ({n_workers} worker processes)"
-    else:
-        try:
-            client = Client(scheduler, timeout="20s")
-        except (OSError, TimeoutError, ValueError) as e:
-            raise BatchSetupError(f"--scheduler {scheduler}: cannot connect to the Dask scheduler ({_line(e)})") from None
-        where = f"dask {scheduler}"
-    try:
-        yield client, where
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
+def dask_client(scheduler: str, n_workers: int, engine_threads: int | None = None):
+    """(client, where): :func:`semvps.cluster.dask_client` for ``localize-batch``."""
+    return _dask_client(scheduler, n_workers, engine_threads, what="localize-batch", error=BatchSetupError)
 
 
 def check_spec(spec: BatchSpec) -> None:

@@ -18,15 +18,13 @@ repeated here rather than imported.)
 
 from __future__ import annotations
 
-import logging
-import os
 import threading
 import uuid
-from contextlib import contextmanager
 from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Iterator
 
+from ..cluster import dask_client
 from ..errors import SemvpsError
 from .frames import Frame
 from .run import LocalizedFrame, localize_frame
@@ -98,42 +96,13 @@ def _localize(spec: UpdateSpec, fr: Frame, cfg) -> LocalizedFrame:
 
 # ----------------------------------------------------------------------------- the client
 
-@contextmanager
-def _client(scheduler: str, n_workers: int):
-    try:
-        from dask.distributed import Client, LocalCluster
-    except ImportError as e:
-        raise SemvpsError("update-model --scheduler needs dask.distributed: pip install 'semvps[dask]'") from e
-    cluster = None
-    if scheduler == "local":
-        if n_workers < 1:
-            raise SemvpsError(f"--workers {n_workers}: must be at least 1")
-        from ..render import THREADS_ENV
-
-        share = max(1, (os.cpu_count() or 1) // n_workers)  # each worker's ray casting and scoring on its share of the cores
-        cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address=None, silence_logs=logging.ERROR, env={THREADS_ENV: str(share)})
-        client = Client(cluster)
-    else:
-        try:
-            client = Client(scheduler, timeout="20s")
-        except (OSError, TimeoutError, ValueError) as e:
-            raise SemvpsError(f"--scheduler {scheduler}: cannot connect to the Dask scheduler ({e})") from None
-    try:
-        yield client
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
-
-
 def dask_frames(spec: UpdateSpec, scheduler: str = "local", n_workers: int = 2):
     """A ``localize_frames`` for :func:`.run.update_model`: the frames localized on Dask, yielded in frame order."""
 
     def run(frames: list[Frame], cfg, class_set) -> Iterator[LocalizedFrame]:
         from dask.distributed import as_completed
 
-        with _client(scheduler, n_workers) as client:
+        with dask_client(scheduler, n_workers, what="update-model --scheduler") as (client, _where):
             workers = list(client.scheduler_info().get("workers", {}))
             if not workers:
                 raise SemvpsError("the Dask cluster has no workers")
