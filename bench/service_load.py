@@ -90,6 +90,31 @@ def _render(city, rc, geo, xy, yaw_grid, k, offset=(0.6, -0.7)):
     return labels, (lat, lon), float(yaw_grid - conv), truth
 
 
+STORE_REQUESTS = ("get_requests", "range_requests", "head_requests", "list_requests")
+
+
+def store_per_answer(before: dict | None, after: dict | None, n: int) -> dict | None:
+    """The DB store counters (``/v1/info`` db_cache.store) gained between two readings, per answer."""
+    if not before or not after or n <= 0:
+        return None
+    b, a = before.get("store") or {}, after.get("store") or {}
+    return {"store": {k: (a[k] - b.get(k, 0)) / n for k in a if isinstance(a[k], (int, float)) and k != "disk_cache_bytes"},
+            "answers": n}
+
+
+def store_line(cache: dict | None) -> str:
+    """Requests by kind, bytes and time in the store of a db_cache reading (or a per-answer one)."""
+    st = (cache or {}).get("store")
+    if not st:
+        return "n/a"
+    n = sum(st.get(k, 0) for k in STORE_REQUESTS)
+    return (f"{n:.4g} requests (GET {st.get('get_requests', 0):.4g}, of them metadata {st.get('metadata_requests', 0):.4g}; "
+            f"range {st.get('range_requests', 0):.4g}, HEAD {st.get('head_requests', 0):.4g}, LIST {st.get('list_requests', 0):.4g}), "
+            f"{st.get('bytes_read', 0) / 1024:.4g} KiB, {st.get('store_s', 0) * 1e3:.4g} ms in the store; disk-cache hits "
+            f"{st.get('disk_cache_hits', 0):.4g} ({st.get('disk_cache_bytes_read', 0) / 1024:.4g} KiB, "
+            f"{st.get('disk_cache_s', 0) * 1e3:.4g} ms)")
+
+
 def make_queries(n_walk: int = 0, seed: int = 1):
     """The service tests' query (a street point of the model, 200x150 camera) and, for
     sessions, ``n_walk`` frames along the first street (1.5 m apart)."""
@@ -299,11 +324,13 @@ def main() -> None:
                         first_answer_s = time.monotonic() - t_popen
                         cold_latency_s = r.elapsed.total_seconds()
             before = rss_mb(proc.pid)
+            cache_warm = c_info(url, keys[0])  # the store's counters after the start and the warm-up requests
             print(f"{label}: server up in {startup_s:.1f} s, first answer {first_answer_s:.1f} s after the start "
                   f"({cold_latency_s * 1e3:.0f} ms); RSS {before['rss_mb']:.0f} MB after warm-up")
             if not load:
+                print(f"{label}: store through the warm-up: {store_line(cache_warm)}")
                 return {"startup_s": startup_s, "first_answer_s": first_answer_s, "first_request_s": cold_latency_s,
-                        "db_cache": c_info(url, keys[0])}
+                        "db_cache": cache_warm}
 
             lat: list[float] = []
             codes: dict[int, int] = {}
@@ -424,6 +451,8 @@ def main() -> None:
             "baseline_direct_requests_per_s": direct_rps,
             "startup_s": startup_s, "first_answer_s": first_answer_s, "first_request_s": cold_latency_s,
             "db_cache": db_cache,
+            "db_cache_after_warm_up": cache_warm,
+            "db_store_per_answer": store_per_answer(cache_warm, db_cache, ok),
             "requests": n, "ok": ok, "wall_s": wall,
             "requests_per_s": n / wall if wall > 0 else 0.0,
             "ok_per_s": ok / wall if wall > 0 else 0.0,
@@ -462,6 +491,9 @@ def main() -> None:
                 "exact_s", "panoramas_s", "refine_s", "total_s"]
         print("server timing medians (ms): " + ", ".join(f"{key[:-2]} {breakdown[key] * 1e3:.0f}" for key in keys if key in breakdown)
               + f"; escalated {escalated[0]} of {ok}")
+        if db_cache:
+            print(f"{label}: store through the warm-up: {store_line(cache_warm)}; per answer under load: "
+                  f"{store_line(res['db_store_per_answer'])}")
         print(f"load average (1/5/15 min): start {load_start}, end {load_end}")
         for e in errors_seen:
             print("  error:", e)

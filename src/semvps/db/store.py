@@ -12,14 +12,15 @@ Every DB argument (``build --out``, ``--db``, ``db info|verify``) is a :func:`lo
 
 fsspec or obstore (measured, 2 cores, moto S3 on 127.0.0.1, a 113-position DB at 0.5°, chunks
 of 4 positions, ``zarr.open_array(...)[:]`` of labels/0, second pass): zarr's ``FsspecStore``
-(s3fs) 0.57 s (197 panoramas/s; it sends a HEAD before each GET), zarr's ``ObjectStore``
-(obstore) 0.16 s (690 panoramas/s), 3.5x faster. This module uses fsspec today because it
+(s3fs) 0.57 s (197 panoramas/s; it then sent a HEAD before each GET: the reader's s3fs now has
+``max_concurrency=1``, one GET per object), zarr's ``ObjectStore`` (obstore) 0.16 s (690 panoramas/s),
+3.5x faster. This module uses fsspec today because it
 also gives the listing, ``du`` and ``rm`` the build and verify need, with one API for s3, gs
 and az; the measurement says the reader's store should move to ``ObjectStore`` (open_store's
 remote branch, read-only), which is the next step.
 
-A reader's store is wrapped in a :class:`CachingStore`: it counts the objects and bytes
-read from the store and, with ``cache_dir``, keeps a bounded disk copy of every chunk it
+A reader's store is wrapped in a :class:`CachingStore`: it counts the requests that reach the
+store (by kind), the time inside it, the objects and bytes read and, with ``cache_dir``, keeps a bounded disk copy of every chunk it
 read (keyed by the DB's ``build_id``, so a rebuilt DB never serves stale chunks). The
 decoded-chunk LRU in memory is :class:`semvps.db.reader.PanoramaDB`'s.
 """
