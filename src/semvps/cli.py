@@ -749,6 +749,12 @@ def serve(
     learn_write_interval_s: float = typer.Option(10.0, "--learn-write-interval-s", help="with --learn: a write at most this often"),
     learn_db: bool = typer.Option(False, "--learn-db", help="with --learn and a local --db: build each written model's DB "
                                   "version beside it (only what sees a change re-rendered), verify it and swap it in while serving"),
+    learn_cell_edge_m: Optional[float] = typer.Option(
+        None, "--learn-cell-edge-m", help="with --learn: learn partial facade changes on wall cells of at most this edge "
+        "(1.5 is a good value), written as update-model --cell-edge-m writes them (OBJ, label textures)"),
+    learn_texel_m: Optional[float] = typer.Option(
+        None, "--learn-texel-m", help="with --learn-cell-edge-m: texel edge of the label textures of partly changed faces "
+        "(default 0.1 m)"),
     max_client_connections: int = typer.Option(16, help="open connections per client address (more are closed at once)"),
     max_client_requests: Optional[int] = typer.Option(
         None, help="requests one client (key, else address) may have admitted at once (default (workers + queue) / 2)"),
@@ -789,6 +795,14 @@ def serve(
             raise UserError("--learn-out is used only with --learn (learning is off by default)")
         if learn_db and not (learn and db is not None):
             raise UserError("--learn-db needs --learn (with --learn-out DIR) and --db DB: the served DB follows the learnt models")
+        if learn_cell_edge_m is not None and not learn:
+            raise UserError("--learn-cell-edge-m needs --learn (with --learn-out DIR)")
+        if learn_cell_edge_m is not None and not learn_cell_edge_m > 0:
+            raise UserError(f"--learn-cell-edge-m {learn_cell_edge_m}: must be > 0 (metres)")
+        if learn_texel_m is not None and learn_cell_edge_m is None:
+            raise UserError("--learn-texel-m is used only with --learn-cell-edge-m (label textures of partly changed faces)")
+        if learn_texel_m is not None and not learn_texel_m > 0:
+            raise UserError(f"--learn-texel-m {learn_texel_m}: must be > 0 (metres)")
         mb = 2**20
         code = run_server(model, host=host, port=port, api_key=api_key, workers=workers, queue_size=queue_size,
                           timeout_s=timeout_s, max_body_bytes=max_body_bytes, crs=crs, terrain=terrain, db=db,
@@ -802,7 +816,8 @@ def serve(
                           session_store=session_store,
                           learn_out=learn_out if learn else None, warm_up=warm_up, learn_keep=learn_keep,
                           learn_admin_keys=learn_admin_keys, learn_write_interval_s=learn_write_interval_s,
-                          learn_db=learn_db, max_client_connections=max_client_connections, max_client_requests=max_client_requests)
+                          learn_db=learn_db, learn_cell_edge_m=learn_cell_edge_m, learn_texel_m=learn_texel_m,
+                          max_client_connections=max_client_connections, max_client_requests=max_client_requests)
     if code:
         fail("the service did not start (the log above says why)")
 

@@ -48,6 +48,11 @@ def main(argv=None) -> int:
     ap.add_argument("--learn-db", action="store_true",
                     help="with --learn and a local --db: each written model's DB version is built beside it and swapped in")
     ap.add_argument("--learn-write-interval-s", type=float, default=10.0, help="with --learn: a write at most this often")
+    ap.add_argument("--learn-cell-edge-m", type=float, default=None,
+                    help="with --learn: learn partial facade changes on wall cells of at most this edge (1.5 is a good value), "
+                    "written as update-model --cell-edge-m writes them (OBJ, label textures)")
+    ap.add_argument("--learn-texel-m", type=float, default=None,
+                    help="with --learn-cell-edge-m: texel edge of the label textures of partly changed faces (default 0.1 m)")
     ap.add_argument("--max-client-connections", type=int, default=16, help="open connections per client address")
     ap.add_argument("--max-client-requests", type=int, default=None, help="admitted requests per client (default half)")
     ap.add_argument("--no-warm-up", action="store_true", help="skip the start-up self-localization and DB cache fill")
@@ -59,6 +64,10 @@ def main(argv=None) -> int:
         ap.error("--learn needs --learn-out DIR (where updated models are written), and --learn-out is used only with --learn")
     if a.learn_db and not (a.learn and a.db):
         ap.error("--learn-db needs --learn (with --learn-out DIR) and --db DB: the served DB follows the learnt models")
+    if a.learn_cell_edge_m is not None and not a.learn:
+        ap.error("--learn-cell-edge-m needs --learn (with --learn-out DIR)")
+    if a.learn_texel_m is not None and a.learn_cell_edge_m is None:
+        ap.error("--learn-texel-m is used only with --learn-cell-edge-m")
     from .server import serve
 
     try:
@@ -74,7 +83,8 @@ def main(argv=None) -> int:
                      session_store=a.session_store,
                      learn_out=a.learn_out if a.learn else None, warm_up=not a.no_warm_up, learn_keep=a.learn_keep,
                      learn_admin_keys=a.learn_admin_keys, learn_write_interval_s=a.learn_write_interval_s,
-                     learn_db=a.learn_db, max_client_connections=a.max_client_connections, max_client_requests=a.max_client_requests)
+                     learn_db=a.learn_db, learn_cell_edge_m=a.learn_cell_edge_m, learn_texel_m=a.learn_texel_m,
+                     max_client_connections=a.max_client_connections, max_client_requests=a.max_client_requests)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

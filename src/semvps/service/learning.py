@@ -43,8 +43,25 @@ update's state (``serving`` when done, with the new model hash and the positions
 re-rendered; ``failed`` with the error, the old version still serving); ``/v1/info`` says the
 served version (``scene.version``).  A write while an update runs: 409 ``db_update_running``.
 
+Partial changes (``--learn-cell-edge-m E``, ``create_app(learn_cell_edge_m=E)``; off by
+default): the model's walls are split into cells and the evidence cast onto them, decided per
+connected region of cells and written on the input's own faces exactly as ``semvps
+update-model --cell-edge-m E`` does (:mod:`semvps.update.cells`: the same split, caster,
+decision and label textures, ``--learn-texel-m`` a texel; the output is OBJ + MTL + label PNGs,
+also for a CityJSON model): a re-clad shop front on a one-mesh model is learnt.  Its
+CHANGES.json is update-model's document (per change the cell, the written model's face
+``model_face`` and its ``triangle_model_m``, the evidence), with the view records; the same
+views at the same poses give the same changes.  On a keyed server a region changes only when
+its agreeing views come from ``min_keys`` clients.  With ``--learn-db`` the written model's
+faces are the input's, so the DB follows as for per-face changes (a label texture's content
+makes a face changed).
+
 Memory: the accumulator's (per-face and per-surface vote arrays, O(faces x classes); the
 last ``max_records`` view records) plus at most ``queue_size`` label images in the queue.
+With cells, the vote arrays are O(cells x classes), and a region being decided on each view's
+votes pooled over it (which running sums cannot give), the views' cell evidence (cells seen x
+classes each) is kept: the last ``max_cell_views`` (default 2000) views, older ones forgotten;
+``GET /v1/model/evidence`` reports ``cells`` (cells, views kept / forgotten, bytes).
 """
 
 from __future__ import annotations
@@ -58,6 +75,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
 from fastapi import Request
 
 from .engine import ServiceError
@@ -70,6 +88,8 @@ DEFAULT_QUEUE_SIZE = 64
 TOP_CHANGES = 5
 DEFAULT_KEEP = 5
 DEFAULT_MIN_INTERVAL_S = 10.0
+#: with cells: the views whose cell evidence is kept (the newest; ~50-150 kB each at the service's working width)
+DEFAULT_MAX_CELL_VIEWS = 2000
 
 
 class Learner:
@@ -77,10 +97,35 @@ class Learner:
 
     def __init__(self, out_dir: str | Path | None = None, *, queue_size: int = DEFAULT_QUEUE_SIZE, max_records: int = 1000,
                  keep: int = DEFAULT_KEEP, min_interval_s: float = DEFAULT_MIN_INTERVAL_S, admin_keys=(),
-                 keyed: bool = False, min_keys: int | None = None, learn_db: str | Path | None = None):
+                 keyed: bool = False, min_keys: int | None = None, learn_db: str | Path | None = None,
+                 cell_edge_m: float | None = None, texel_m: float | None = None, min_change_m2: float | None = None,
+                 max_cell_views: int = DEFAULT_MAX_CELL_VIEWS):
+        from ..update.split import DEFAULT_MIN_CHANGE_M2
+        from ..update.textures import DEFAULT_TEXEL_M
+
         self.enabled = out_dir is not None
         if learn_db is not None and not self.enabled:
             raise ValueError("--learn-db needs --learn (and --learn-out DIR): the DB follows the models learning writes")
+        if cell_edge_m is not None and not self.enabled:
+            raise ValueError("--learn-cell-edge-m needs --learn (and --learn-out DIR)")
+        if cell_edge_m is not None and not (cell_edge_m > 0):
+            raise ValueError(f"--learn-cell-edge-m must be > 0 (metres), got {cell_edge_m}")
+        if cell_edge_m is None and (texel_m is not None or min_change_m2 is not None):
+            raise ValueError("--learn-texel-m is used only with --learn-cell-edge-m (label textures of partly changed faces)")
+        if texel_m is not None and not (texel_m > 0):
+            raise ValueError(f"--learn-texel-m must be > 0 (metres), got {texel_m}")
+        if min_change_m2 is not None and not (min_change_m2 >= 0):
+            raise ValueError(f"the smallest learnt change must be >= 0 m², got {min_change_m2}")
+        if int(max_cell_views) < 1:
+            raise ValueError(f"the cell evidence's kept views must be >= 1, got {max_cell_views}")
+        self.cell_edge_m = None if cell_edge_m is None else float(cell_edge_m)
+        self.texel_m = DEFAULT_TEXEL_M if texel_m is None else float(texel_m)
+        self.min_change_m2 = DEFAULT_MIN_CHANGE_M2 if min_change_m2 is None else float(min_change_m2)
+        self.max_cell_views = int(max_cell_views)
+        self.split = None  # with cells: the CellSplit of the served model
+        self._cell_caster = None
+        self._cell_lock = threading.Lock()
+        self._cell_cache: tuple | None = None  # (kept views' state, the region decision on them)
         if int(keep) < 1:
             raise ValueError(f"--learn-keep must be >= 1, got {keep}")
         if not min_interval_s >= 0:
@@ -127,9 +172,21 @@ class Learner:
 
         spec = engine.scene_spec
         path = Path(spec) if isinstance(spec, (str, Path)) and not str(spec).startswith("synthetic:") else None
-        self.model_format = "cityjson" if is_cityjson(path) else "obj"
-        self.acc = EvidenceAccumulator(engine.localizer, model_path=path if self.model_format == "cityjson" else None,
-                                       max_records=self.max_records, min_keys=self.min_keys)
+        self.model_format = "cityjson" if is_cityjson(path) and self.cell_edge_m is None else "obj"
+        if self.cell_edge_m is None:
+            self.acc = EvidenceAccumulator(engine.localizer, model_path=path if self.model_format == "cityjson" else None,
+                                           max_records=self.max_records, min_keys=self.min_keys)
+        else:  # update-model --cell-edge-m's split, caster and rules (semvps.update.cells)
+            from ..render import RayCaster
+            from ..update.cells import cell_accumulator, cell_split
+
+            self.split = cell_split(engine.localizer.scene, self.cell_edge_m)
+            self._cell_caster = RayCaster(self.split.cells)
+            self.acc = cell_accumulator(self._cell_caster, max_records=self.max_records, min_keys=self.min_keys,
+                                        max_views=self.max_cell_views)
+            n_split = int((np.bincount(self.split.parent, minlength=self.split.scene.n_faces) > 1).sum())
+            log.info("learning on cells: %d wall faces split, %d cells of at most %g m", n_split, self.split.n_cells,
+                     self.cell_edge_m)
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="semvps-learn", daemon=True)
         self._thread.start()
@@ -138,11 +195,16 @@ class Learner:
 
     def stop(self, timeout_s: float = 10.0) -> None:
         self._stop.set()
+        alive = False
         if self._thread is not None:
             self._thread.join(timeout_s)
+            alive = self._thread.is_alive()
             self._thread = None
         if self.follower is not None:
             self.follower.stop()
+        if self._cell_caster is not None and not alive:  # never under a view still being cast
+            self._cell_caster.close()
+            self._cell_caster = None
 
     # -- the hook: after an answer -----------------------------------------------------------
     def submit(self, prep, res, client: str | None = None) -> None:
@@ -201,10 +263,77 @@ class Learner:
             return {"views_received": self.received, "views_dropped": self.dropped, "views_failed": self.failed,
                     "views_queued": self.received - self.processed}
 
+    def _decide(self, acc) -> tuple[dict, list]:
+        """(the summary, the changes a write would make now): per face / surface, or with cells per
+        region of cells (:func:`semvps.update.split.decide_regions` on the kept views, a region needing
+        ``min_keys`` clients; the decision is cached until a view is kept or forgotten)."""
+        if self.split is None:
+            return acc.snapshot()
+        from ..update.cells import regions_with_keys
+        from ..update.split import decide_regions
+
+        ev, keys, summary = acc.kept()
+        state = (len(ev.views), ev.views[0].index if ev.views else -1, ev.views[-1].index if ev.views else -1)
+        with self._cell_lock:
+            hit = self._cell_cache is not None and self._cell_cache[0] == state
+            changes = self._cell_cache[1] if hit else None
+        if changes is None:
+            changes = regions_with_keys(decide_regions(ev, acc.rule, self.min_change_m2), keys, self.min_keys)
+            with self._cell_lock:
+                self._cell_cache = (state, changes)
+        return self._cell_summary(acc, summary, changes, len(ev.views)), changes
+
+    def _cell_summary(self, acc, base: dict, changes: list, views_kept: int, written=None) -> dict:
+        """``base`` (the accumulator's summary) with ``changes`` (cells) and the ``cells`` block (schemas.LearnCells)."""
+        from ..update.cells import cells_summary
+
+        sp = self.split
+        s = {**base, **acc.change_counts(changes)}
+        cs = cells_summary(sp, changes, written)
+        mem = acc.memory_bytes()
+        s["faces"] = sp.scene.n_faces
+        s["cells"] = {"cell_edge_m": sp.edge_m, "cells": sp.n_cells, "model_faces": sp.scene.n_faces, "cells_seen": s["faces_seen"],
+                      "cells_changed": cs["cells_changed"], "faces_with_changed_cells": cs["faces_with_changed_cells"],
+                      "area_changed_m2": cs["area_changed_m2"], "min_change_m2": self.min_change_m2, "texel_m": self.texel_m,
+                      "views_kept": int(views_kept), "views_forgotten": int(acc.views_forgotten), "max_views": self.max_cell_views,
+                      "running_sums_bytes": mem["running_sums"], "kept_views_bytes": mem["kept_views"]}
+        if written is not None:
+            s["cells"].update(faces_reassigned=cs["faces_reassigned"], label_textures=len(cs["label_textures"]),
+                              area_written_m2=cs["area_written_m2"])
+        return s
+
     def evidence(self) -> dict:
         acc = self._require()
-        summary, changes = acc.snapshot()
-        return {"learning": True, **self._counts(), **summary, "top_changes": acc.top_changes(changes, TOP_CHANGES)}
+        counts = self._counts()  # before the decision: a view counted as processed is in it
+        summary, changes = self._decide(acc)
+        return {"learning": True, **counts, **summary, "top_changes": acc.top_changes(changes, TOP_CHANGES)}
+
+    def _write_cells(self, acc, base: dict, views_kept: int, changes: list, out: Path, report: Path
+                     ) -> tuple[dict | None, dict | None]:
+        """Write ``changes`` (cells) on the model's faces as update-model does (label textures, OBJ) and
+        its CHANGES.json (update-model's document); (the document, the answer's summary), or (None, None)
+        when no change is left as written (regions under ``min_change_m2``)."""
+        from ..io import atomic_write_json
+        from ..update.cells import cells_summary, changes_json
+        from ..update.textures import textured_scene
+        from ..update.write import write_obj
+
+        sp = self.split
+        written = textured_scene(sp.scene, sp.cells, sp.parent, changes, texel_m=self.texel_m, min_change_m2=self.min_change_m2)
+        if not written.changes:
+            return None, None
+        write_obj(written.scene, out)
+        pngs = sorted(out.parent.glob(f"{out.stem}.*.labels.png"))
+        outputs = {"model": str(out), "mtl": str(out.with_suffix(".mtl")), "label_textures": [str(q) for q in pngs],
+                   "report": str(report)}
+        doc = acc.report(written.changes, outputs)
+        doc["model"] = sp.scene.name
+        doc["summary"] = {**base, **acc.change_counts(written.changes), "faces": sp.scene.n_faces,  # the decision's state
+                          **cells_summary(sp, written.changes, written)}
+        doc["changes"] = changes_json(sp.scene, written.changes, sp)
+        doc["min_change_m2"], doc["texel_m"] = self.min_change_m2, self.texel_m
+        atomic_write_json(report, doc)
+        return doc, self._cell_summary(acc, base, written.changes, views_kept, written)
 
     def write(self) -> tuple[int, dict]:
         """(HTTP status, answer): 201 and the files written, or 200 and the summary when nothing
@@ -219,7 +348,7 @@ class Learner:
             if busy:
                 raise ServiceError(409, "db_update_running", f"the DB's update to the last written model is still running "
                                    f"(state {busy}): poll GET /v1/model/updates/latest and write again when it is done")
-            summary, changes = acc.snapshot()
+            summary, changes = self._decide(acc)
             if not summary["views_used"]:
                 raise ServiceError(409, "no_evidence", f"no view has been used yet ({summary['views']} received, all "
                                    "skipped): nothing to write")
@@ -238,23 +367,33 @@ class Learner:
             report = self.out_dir / (stem + ".CHANGES.json")
             t0 = time.perf_counter()
             try:
-                doc = acc.write(out, report)
+                if self.split is None:
+                    doc = acc.write(out, report)
+                    written_summary = doc["summary"]
+                else:
+                    base = {k: v for k, v in summary.items() if k != "cells"}
+                    doc, written_summary = self._write_cells(acc, base, summary["cells"]["views_kept"], changes, out, report)
             except SemvpsError as e:
                 raise ServiceError(409, "no_evidence", str(e)) from None
             except OSError as e:
                 log.error("learning: writing %s failed: %s", out, e)
+                self._remove_version(stem)
                 raise ServiceError(500, "write_failed", f"the updated model could not be written ({e.strerror or e})") from None
+            if doc is None:  # every region of cells was under min_change_m2 as written (label texels)
+                return 200, {"written": False, "reason": f"no change of {self.min_change_m2:g} m² or more as written",
+                             "summary": summary, "top_changes": acc.top_changes(changes, TOP_CHANGES)}
             self._last_write, self._last_signature = time.monotonic(), sig
             removed = self._prune()
             mtl = doc["outputs"].get("mtl")
+            pngs = [Path(q) for q in doc["outputs"].get("label_textures", [])]
             db_update = None
             if self.follower is not None:
-                files = [out] + ([Path(mtl)] if mtl is not None and Path(mtl).is_file() else [])
+                files = [out] + ([Path(mtl)] if mtl is not None and Path(mtl).is_file() else []) + pngs
                 db_update = self.follower.submit(out, files)
         return 201 if db_update is None else 202, {
             "written": True, "written_at": now.isoformat().replace("+00:00", "Z"), "format": self.model_format,
             "model": Path(doc["outputs"]["model"]).name, "mtl": None if mtl is None else Path(mtl).name,
-            "changes": report.name, "removed": removed, "summary": doc["summary"],
+            "label_textures": [q.name for q in pngs], "changes": report.name, "removed": removed, "summary": written_summary,
             "top_changes": acc.top_changes(doc["changes"], TOP_CHANGES), "write_s": time.perf_counter() - t0,
             "db_update": db_update}
 
@@ -263,13 +402,19 @@ class Learner:
         stems = sorted({p.name.split(".")[0] + "." + p.name.split(".")[1] for p in self.out_dir.glob("updated-*.CHANGES.json")})
         removed = []
         for stem in stems[: max(0, len(stems) - self.keep)]:
-            for suffix in (".obj", ".mtl", ".json", ".CHANGES.json"):
-                p = self.out_dir / (stem + suffix)
-                try:
-                    p.unlink()
-                    removed.append(p.name)
-                except FileNotFoundError:
-                    pass
+            removed += self._remove_version(stem)
+        return removed
+
+    def _remove_version(self, stem: str) -> list[str]:
+        """Delete one version's files (model, MTL, label PNGs, CHANGES.json); the names removed."""
+        removed = []
+        for p in [self.out_dir / (stem + s) for s in (".obj", ".mtl", ".json", ".CHANGES.json")] + \
+                sorted(self.out_dir.glob(f"{stem}.*.labels.png")):
+            try:
+                p.unlink()
+                removed.append(p.name)
+            except FileNotFoundError:
+                pass
         return removed
 
     def info(self) -> dict:
@@ -279,6 +424,8 @@ class Learner:
                 "min_write_interval_s": self.min_interval_s if self.enabled else None,
                 "admin_only": self.keyed, "min_keys": self.min_keys if self.enabled else None,
                 "learn_db": self.follower is not None,
+                "cell_edge_m": self.cell_edge_m if self.enabled else None,
+                "texel_m": self.texel_m if self.enabled and self.cell_edge_m is not None else None,
                 "db_update": None if self.follower is None else self.follower.latest(),
                 "db_versions": None if self.follower is None else self.follower.versions(),
                 "routes": ["GET /v1/model/evidence", "POST /v1/model/updates"]

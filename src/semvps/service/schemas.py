@@ -528,15 +528,38 @@ class SessionTrack(_Out):
 # -- learning (semvps.service.learning: --learn --learn-out DIR) ------------------------------------
 
 class LearnChange(_Out):
-    surface_group: int = Field(description="the pooled surface (object, class, plane) the decision was made on")
+    surface_group: int = Field(description="the pooled surface (object, class, plane; with cells: the region of cells) the "
+                               "decision was made on")
     object: int
     old_class: str
     new_class: str
-    faces: int = Field(description="triangles of the surface that change")
+    faces: int = Field(description="triangles (with cells: cells) of the surface that change")
     share: float = Field(description="posterior mean share of the new class")
     views: int = Field(description="views that voted for the new class (at most the kept view ids)")
     views_against: int
     pixels: int
+
+
+class LearnCells(_Out):
+    """With --learn-cell-edge-m: the evidence on cells (the summary's faces_seen / faces_changed then count cells)."""
+
+    cell_edge_m: float
+    cells: int = Field(description="cells the model's walls are split into (the vote arrays are O(cells x classes))")
+    model_faces: int
+    cells_seen: int
+    cells_changed: int = Field(description="cells a write would repaint now (regions of min_change_m2 and more)")
+    faces_with_changed_cells: int
+    area_changed_m2: float
+    min_change_m2: float
+    texel_m: float = Field(description="label texture texel of partly changed faces (--learn-texel-m)")
+    views_kept: int = Field(description="views whose cell evidence is kept (a region is decided on each view's votes over it)")
+    views_forgotten: int = Field(description="the oldest views' cell evidence dropped beyond max_views")
+    max_views: int
+    running_sums_bytes: int
+    kept_views_bytes: int
+    faces_reassigned: Optional[int] = Field(None, description="written: model faces re-assigned whole")
+    label_textures: Optional[int] = Field(None, description="written: label textures of partly changed surfaces")
+    area_written_m2: Optional[float] = None
 
 
 class LearnSummary(_Out):
@@ -551,6 +574,7 @@ class LearnSummary(_Out):
     faces_changed: int = Field(description="faces a write would relabel now")
     objects_changed: int
     changes_by_class: dict[str, int] = Field(description="'old->new': faces")
+    cells: Optional[LearnCells] = Field(None, description="with --learn-cell-edge-m: the evidence on cells")
 
 
 class LearnEvidence(LearnSummary):
@@ -595,6 +619,7 @@ class LearnWrite(_Out):
     format: Optional[str] = Field(None, description="obj (OBJ + MTL) | cityjson (the model is a CityJSON file)")
     model: Optional[str] = Field(None, description="the updated model's file name in the server's --learn-out folder")
     mtl: Optional[str] = None
+    label_textures: list[str] = Field([], description="with --learn-cell-edge-m: the label texture PNGs of partly changed faces")
     changes: Optional[str] = Field(None, description="its CHANGES.json's file name: every change with its evidence, the "
                                    "kept view records")
     removed: list[str] = Field([], description="files of older versions deleted (beyond --learn-keep)")

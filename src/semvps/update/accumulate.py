@@ -24,6 +24,9 @@ instead of the stored views, so memory is bounded whatever the traffic:
   count of the rule stops mattering once it reaches ``min_views``);
 * per surface the ids of at most ``max_view_ids`` voting views (the ``views`` /
   ``views_against`` lists of a change; their counts stay exact), None = all;
+* with ``running_votes=False`` none of these sums but the views per face (the decision then
+  runs on the kept views: :func:`.split.decide_regions` for cells, whose regions are found at
+  decision time; :meth:`changes` is empty): O(F) for a split scene of millions of cells;
 * the last ``max_records`` per-view records (None = all) and, with ``keep_views``, every
   :class:`.evidence.ViewEvidence` (the batch call keeps them for its plots and tests), or the
   last ``max_views`` of them (the service's cell learning: a region of cells is decided on
@@ -108,7 +111,7 @@ class EvidenceAccumulator:
     def __init__(self, source, params: EvidenceParams = EvidenceParams(), rule: DecisionRule = DecisionRule(), *,
                  model_path: str | Path | None = None, max_records: int | None = DEFAULT_MAX_RECORDS,
                  max_view_ids: int | None = DEFAULT_MAX_VIEW_IDS, keep_views: bool = False,
-                 max_views: int | None = None, min_keys: int = 1,
+                 max_views: int | None = None, running_votes: bool = True, min_keys: int = 1,
                  dup_distance_m: float = DUP_DISTANCE_M, dup_angle_deg: float = DUP_ANGLE_DEG,
                  max_hashes: int = DEFAULT_MAX_HASHES, max_poses_per_key: int = DEFAULT_MAX_POSES_PER_KEY,
                  max_keys: int = DEFAULT_MAX_KEYS):
@@ -134,11 +137,15 @@ class EvidenceAccumulator:
         self.evidence = Evidence(caster, params)
         self.scene = sc = caster.scene
         F, C = sc.n_faces, self.evidence.n_classes
-        self._ids = surface_groups(sc) if rule.pool_surfaces else np.arange(F)
-        self._G = G = int(self._ids.max()) + 1 if F else 0
-        self._allowed = self.evidence.allowed()
+        self.running_votes = bool(running_votes)
+        if not self.running_votes and not self.keep_views:
+            raise ValueError("EvidenceAccumulator: running_votes=False decides on the kept views: needs keep_views")
+        self._ids = (surface_groups(sc) if rule.pool_surfaces else np.arange(F)) if self.running_votes else np.zeros(0, np.int64)
+        self._G = G = int(self._ids.max()) + 1 if len(self._ids) else 0
+        self._allowed = self.evidence.allowed() if self.running_votes else np.zeros((0, C), bool)
         first = np.zeros(G, np.int64)
-        first[self._ids[::-1]] = np.arange(F)[::-1]  # a face of each surface (one class and allowed set within it)
+        if G:
+            first[self._ids[::-1]] = np.arange(F)[::-1]  # a face of each surface (one class and allowed set within it)
         self._group_class = sc.face_class.astype(np.int64)[first]
         alpha = np.where(self._allowed[first], rule.pseudo_count, 0.0)
         own = self._group_class < C
@@ -158,7 +165,7 @@ class EvidenceAccumulator:
             self._agree = np.zeros((G, C), np.int64)
             self._pixels = np.zeros(G)
             self._occluded = np.zeros(G)
-            self._face_votes = np.zeros((F, C)) if self.rule.pool_surfaces else None
+            self._face_votes = np.zeros((F, C)) if self.rule.pool_surfaces and self.running_votes else None
             self._face_views = np.zeros(F, np.int32)  # views with a weighted vote on the face
             self._voters: dict[int, list[tuple[int, int]]] = {}  # surface -> [(view index, class bitmask of its majority)]
             self._positions: dict[tuple[int, int], list[np.ndarray]] = {}  # (surface, class) -> independent positions
@@ -254,7 +261,7 @@ class EvidenceAccumulator:
                 return rec
         t0 = time.perf_counter()
         v: ViewEvidence = view_evidence(self.evidence, labels, intrinsics, pose, w, index=rec["index"], name=name)
-        fold = self._shares(v) if v.weight > 0 and len(v.faces) else None
+        fold = self._shares(v) if self.running_votes and v.weight > 0 and len(v.faces) else None
         dt = time.perf_counter() - t0
         rec["evidence"] = v.to_json()
         if v.weight <= 0:
@@ -266,6 +273,8 @@ class EvidenceAccumulator:
             self.evidence_s += dt
             if fold is not None:
                 self._fold(v, *fold, key=key)
+            if v.weight > 0 and len(v.faces):
+                self._face_views[v.faces] += (v.counts.sum(1) > 0)
             if rec["used"] and self.keep_views:
                 self._keep_view(v, key)
             self._keep(rec)
@@ -298,7 +307,6 @@ class EvidenceAccumulator:
         if face is not None:
             fu, fs, fw = face
             self._face_votes[fu] += fw[:, None] * fs
-        self._face_views[v.faces] += (v.counts.sum(1) > 0)
         xy = np.asarray(v.pose.position_m[:2], dtype=float)
         cap = self.max_view_ids
         for i in np.flatnonzero(w > 0).tolist():
@@ -323,15 +331,16 @@ class EvidenceAccumulator:
         with self._lock:
             return list(self._records)
 
-    def kept(self) -> tuple[Evidence, dict[int, str | None]]:
+    def kept(self) -> tuple[Evidence, dict[int, str | None], dict]:
         """(a copy of :attr:`evidence` holding the views kept now (``keep_views``), safe to decide on
-        while views arrive; their clients' keys: view index -> the key given to :meth:`add`), one state."""
+        while views arrive; their clients' keys: view index -> the key given to :meth:`add`; the
+        :meth:`summary` of that state without changes), one consistent state."""
         import copy
 
         with self._lock:
             ev = copy.copy(self.evidence)
             ev.views = list(self.evidence.views)
-            return ev, dict(self._view_keys)
+            return ev, dict(self._view_keys), self._summary([])
 
     def memory_bytes(self) -> dict:
         """Bytes of the running sums (O(surfaces x classes)) and of the kept views' arrays."""
@@ -341,11 +350,6 @@ class EvidenceAccumulator:
         return {"running_sums": int(sum(a.nbytes for a in sums if a is not None)),
                 "kept_views": int(sum(a.nbytes for v in views for a in (v.faces, v.counts, v.pixels, v.occluded, v.raw)
                                       if a is not None))}
-
-    def summary_for(self, changes: list[Change]) -> dict:
-        """:meth:`summary` with ``changes`` (decided elsewhere, e.g. per region of cells) as its changes."""
-        with self._lock:
-            return self._summary(changes)
 
     def _changes(self) -> list[Change]:  # under the lock: decide.decide on the running sums
         sc, r = self.scene, self.rule

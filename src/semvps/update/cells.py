@@ -3,9 +3,9 @@ over a frame table and the service's learner (``semvps serve --learn-cell-edge-m
 traffic, so that both decide and write the same changes from the same views:
 
     split = cell_split(scene, 1.5)                      # the walls split into cells (split.split_faces)
-    acc = EvidenceAccumulator(RayCaster(split.cells), cell_params(params), cell_rule(rule), keep_views=True)
+    acc = cell_accumulator(RayCaster(split.cells), params, rule)   # the views kept, no per-cell running sums
     ...                                                 # acc.add(view) per localized view
-    written = decide_cells(split, acc.evidence, cell_rule(rule), min_change_m2, texel_m)
+    written = decide_cells(split, acc.evidence, acc.rule, min_change_m2, texel_m)
     written.scene                                       # the input's faces, partly changed ones label-textured
     changes_json(scene, written.changes, split)         # CHANGES.json's "changes"
     cells_summary(split, written.changes, written)      # its summary's cell fields
@@ -31,7 +31,7 @@ from .split import CELL_EVIDENCE_WIDTH_PX, DEFAULT_MIN_CHANGE_M2, decide_regions
 from .textures import DEFAULT_TEXEL_M, TexturedUpdate, textured_scene
 from .write import annotate_triangles
 
-__all__ = ["CellSplit", "cell_split", "cell_rule", "cell_params", "decide_cells", "changes_json", "cells_summary",
+__all__ = ["CellSplit", "cell_split", "cell_rule", "cell_params", "cell_accumulator", "decide_cells", "changes_json", "cells_summary",
            "regions_with_keys"]
 
 
@@ -66,6 +66,16 @@ def cell_rule(rule: DecisionRule = DecisionRule()) -> DecisionRule:
 def cell_params(params: EvidenceParams = EvidenceParams()) -> EvidenceParams:
     """The evidence image at least ``CELL_EVIDENCE_WIDTH_PX`` wide (a cell needs pixels)."""
     return replace(params, width_px=max(params.width_px, CELL_EVIDENCE_WIDTH_PX))
+
+
+def cell_accumulator(caster, params: EvidenceParams = EvidenceParams(), rule: DecisionRule = DecisionRule(), **kw):
+    """An :class:`.accumulate.EvidenceAccumulator` on ``caster`` (a RayCaster of ``split.cells``) under
+    :func:`cell_params` and :func:`cell_rule`, keeping the views (the regions are decided on them) and
+    no per-cell running sums (``running_votes=False``: they would be O(cells x classes) and unused);
+    ``kw``: the accumulator's other options (``max_records``, ``max_views``, ``min_keys``, ...)."""
+    from .accumulate import EvidenceAccumulator
+
+    return EvidenceAccumulator(caster, cell_params(params), cell_rule(rule), keep_views=True, running_votes=False, **kw)
 
 
 def decide_cells(split: CellSplit, evidence: Evidence, rule: DecisionRule, min_change_m2: float = DEFAULT_MIN_CHANGE_M2,

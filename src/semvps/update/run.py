@@ -26,7 +26,7 @@ from .accumulate import EvidenceAccumulator
 from .decide import Change, DecisionRule
 from .evidence import Evidence, EvidenceParams
 from .frames import Frame
-from .cells import CellSplit, cell_params, cell_rule, cell_split, cells_summary, changes_json, decide_cells
+from .cells import CellSplit, cell_accumulator, cell_params, cell_rule, cell_split, cells_summary, changes_json, decide_cells
 from .split import DEFAULT_MIN_CHANGE_M2
 from .textures import DEFAULT_TEXEL_M, TexturedUpdate
 from .write import updated_scene
@@ -179,7 +179,10 @@ def update_model(localizer, frames: Iterable[Frame], camera: str | Intrinsics | 
         split = cell_split(scene, float(cell_edge_m))
         cell_caster = RayCaster(split.cells)
         rule, params = cell_rule(rule), cell_params(params)
-    acc = EvidenceAccumulator(cell_caster or localizer, params, rule, max_records=None, max_view_ids=None, keep_views=True)
+    if split is None:
+        acc = EvidenceAccumulator(localizer, params, rule, max_records=None, max_view_ids=None, keep_views=True)
+    else:
+        acc = cell_accumulator(cell_caster, params, rule, max_records=None, max_view_ids=None)
     t0 = time.perf_counter()
     t_loc = 0.0
     if localize_frames is None:
