@@ -1,5 +1,5 @@
 """The service learns a partial facade change on cells (``semvps serve --learn --learn-cell-edge-m``):
-a one-mesh model (the street city made like a plain OBJ with materials: one object per material,
+a one-mesh model (a small street city made like a plain OBJ with materials: one object per material,
 facades as the city's large quads) whose "reality" re-clads a 4 m x 3 m shop front of one ground
 floor in glass; views rendered from the reality at known poses are localized by the service.  The truth:
 the reality's own rendering (the written label texture covers the patch, the rest of that facade
@@ -18,6 +18,7 @@ import pytest
 from test_service_common import FAST, LiveServer, geopose_request
 
 EDGE_M = 1.5
+CITY_M = 110.0  # the street city's side: ~4000 faces, ~450 000 wall cells
 PATCH_HALF_M, PATCH_Z_M = 2.0, (0.5, 3.5)  # the re-clad shop front: 4 m along the ground floor, 3 m high
 W_PX, H_PX = 320, 240
 OFFSETS_M = ((0.0, 0.0), (1.5, 0.0), (-1.5, 0.0), (0.0, 1.5), (0.0, -1.5), (1.1, 1.1))
@@ -120,7 +121,7 @@ def world(tmp_path_factory):
     from semvps.render import RayCaster
 
     d = tmp_path_factory.mktemp("learn_cells")
-    city = synthetic.make_city("street", 2)
+    city = synthetic.make_city("street", 2, size_m=CITY_M)
     m0 = city.model
     one = Scene(m0.vertices_m, m0.faces, m0.face_class, m0.origin_m, m0.crs, m0.class_set,
                 np.where(synthetic.is_building_id(m0.face_object), m0.face_class.astype(np.int32), -1), name="one-mesh")
@@ -138,18 +139,23 @@ def world(tmp_path_factory):
         b = geopose_request(lab, k, (lat, lon), heading, preset="tiny", id=f"cell-{i}")
         b["sensorReadings"]["orientationReadings"][0].update(pitch=p.pitch_deg, roll=p.roll_deg)
         bodies.append(b)
-    return SimpleNamespace(dir=d, crs=m0.crs, obj=d / "city.obj", base=base, k=k, labels=labels, bodies=bodies, **vars(w))
+    from semvps.db import Area, build_database
+
+    area = Area.disc(w.position[:2], DB_RADIUS_M)
+    build_database(base, area, out=d / "city.zarr", n_workers=2, **DB_KW)
+    return SimpleNamespace(dir=d, crs=m0.crs, obj=d / "city.obj", db=d / "city.zarr", area=area, base=base, k=k, labels=labels,
+                           bodies=bodies, **vars(w))
 
 
-def _drained(c, n: int, timeout_s: float = 120.0) -> dict:
+def _wait(c, path: str, done, timeout_s: float = 120.0) -> dict:
     t0 = time.monotonic()
     while True:
-        e = c.get("/v1/model/evidence")
-        assert e.status_code == 200, e.text
-        e = e.json()
-        if e["views_received"] >= n and e["views_queued"] == 0:
-            return e
-        assert time.monotonic() - t0 < timeout_s, e
+        r = c.get(path)
+        assert r.status_code == 200, r.text
+        j = r.json()
+        if done(j):
+            return j
+        assert time.monotonic() - t0 < timeout_s, j
         time.sleep(0.1)
 
 
@@ -177,30 +183,43 @@ def _facade_pixels(world, scene, poses):
     return [np.concatenate(a) for a in zip(*out)]
 
 
-def test_learns_a_partial_reclad_on_cells_as_update_model_does(world, tmp_path):
+def test_learns_a_partial_reclad_on_cells_as_update_model_does_and_the_db_follows(world, tmp_path):
     import semvps
     from semvps.frames import Pose
     from semvps.update import Frame, update_model
     from semvps.update.run import LocalizedFrame
     from semvps.update.textures import class_areas_m2
 
+    import zarr
+
+    from semvps.db import PanoramaDB, build_database
+    from semvps.db.follow import changed_triangles, faces_matching
+    from semvps.render import RayCaster
+
     out = tmp_path / "learnt"
     t0 = time.perf_counter()
-    with LiveServer(str(world.obj), crs=world.crs, learn_out=out, learn_cell_edge_m=EDGE_M, learn_write_interval_s=0.0,
-                    working_width_px=W_PX, **FAST) as s, s.client() as c:
+    with LiveServer(str(world.obj), crs=world.crs, db=str(world.db), learn_out=out, learn_db=True, learn_cell_edge_m=EDGE_M,
+                    learn_write_interval_s=0.0, working_width_px=W_PX, **FAST) as s, s.client() as c:
         info = c.get("/v1/info").json()["learning"]
         assert info["cell_edge_m"] == EDGE_M and info["texel_m"] == 0.1 and info["output_format"] == "obj"
+        scene = s.app.state.engine.localizer.scene  # the start-up model the evidence is relative to
         for b in world.bodies:
             r = c.post("/v1/localize", json=b)
             assert r.status_code == 200, r.text
-        ev = _drained(c, len(world.bodies))
+        ev = _wait(c, "/v1/model/evidence", lambda e: e["views_received"] >= len(world.bodies) and e["views_queued"] == 0)
         t_learn = time.perf_counter() - t0
         w = c.post("/v1/model/updates")
-        assert w.status_code == 201, w.text
+        assert w.status_code == 202, w.text  # written; the served DB's update to it queued (--learn-db)
         w = w.json()
+        st = _wait(c, "/v1/model/updates/latest", lambda j: j["state"] in ("serving", "failed"))
+        assert st["state"] == "serving", st
         again = c.post("/v1/model/updates")
         assert again.status_code == 200 and again.json()["written"] is False, again.text
-        scene = s.app.state.engine.localizer.scene
+        served = s.app.state.engine.db
+        n = len(served)
+        new_levels = {lv: served.read(np.arange(n), lv) for lv in (0, 1, 2)}
+        positions = np.array(served.positions_local)
+        assert c.get("/v1/info").json()["scene"]["version"]["version"] == 1
     t_total = time.perf_counter() - t0
     assert ev["views_used"] == len(world.bodies) and ev["cells"]["cells"] > 10 * ev["faces"], ev
     assert ev["changes_by_class"] == {"others->glass": ev["faces_changed"]} and ev["faces_changed"] > 0, ev
@@ -247,4 +266,25 @@ def test_learns_a_partial_reclad_on_cells_as_update_model_does(world, tmp_path):
               "area_written_m2", "cell_edge_m"):
         assert rep["summary"][k] == want["summary"][k], k
     assert rep["summary"]["faces_seen"] == want["summary"]["faces_seen"]
-    assert all(len(ch["triangle_model_m"]) == 3 and ch["model_face"] >= 0 for ch in rep["changes"])
+    # each change names the written model's face carrying it (by its corners: db update --changes finds it)
+    carriers = faces_matching(back, changed_triangles(rep))
+    assert len(carriers) == len({ch["model_face"] for ch in rep["changes"]}) and (back.face_texture[carriers] >= 0).all()
+    # per face (the service's default) the same views change nothing: most of the ground floor is still others
+    with RayCaster(scene) as rc:
+        per_face = update_model(rc, frames, world.k, localize_frames=lambda fr, cfg, cs: iter(done))
+    assert per_face.changes == [] and per_face.n_used == len(frames)
+    # --learn-db: the written model's faces are the input's, its label textures the change; the DB's new
+    # version equals a build from scratch on the written model, and it re-rendered only what sees the shop front
+    tex_faces = int((back.face_texture >= 0).sum())
+    assert w["summary"]["cells"]["faces_with_changed_cells"] <= st["faces_changed"] <= tex_faces, (st, tex_faces)
+    scratch = tmp_path / "scratch.zarr"
+    build_database(back, world.area, out=scratch, n_workers=2, **DB_KW)
+    with PanoramaDB.open(scratch) as sdb:
+        assert np.array_equal(sdb.positions_local, positions)
+        for lv, a in new_levels.items():
+            assert np.array_equal(a, sdb.read(np.arange(n), lv)), lv  # bit-identical, every position
+    old0 = np.asarray(zarr.open_group(store=str(world.db), mode="r")["labels/0"][:])
+    changed = (new_levels[0] != old0).reshape(n, -1).any(1)
+    print(f"learn-db: {st['positions_rerendered']} of {n} positions re-rendered, {int(changed.sum())} changed, "
+          f"{st['faces_changed']} faces changed (label textures on {tex_faces})")
+    assert 0 < changed.sum() <= st["positions_affected"] <= st["positions_rerendered"] <= n
