@@ -288,3 +288,61 @@ def test_learns_a_partial_reclad_on_cells_as_update_model_does_and_the_db_follow
     print(f"learn-db: {st['positions_rerendered']} of {n} positions re-rendered, {int(changed.sum())} changed, "
           f"{st['faces_changed']} faces changed (label textures on {tex_faces})")
     assert 0 < changed.sum() <= st["positions_affected"] <= st["positions_rerendered"] <= n
+
+
+def test_learn_cell_flags_are_checked(tmp_path, capsys):
+    from typer.testing import CliRunner
+
+    from semvps.cli import app
+    from semvps.service.__main__ import main
+    from semvps.service.learning import Learner
+
+    base = ["serve", "--model", "synthetic:street:2"]
+    cases = [(["--learn-cell-edge-m", "1.5"], "--learn-cell-edge-m needs --learn"),
+             (["--learn", "--learn-out", str(tmp_path), "--learn-texel-m", "0.1"], "only with --learn-cell-edge-m"),
+             (["--learn", "--learn-out", str(tmp_path), "--learn-cell-edge-m", "0"], "must be > 0"),
+             (["--learn", "--learn-out", str(tmp_path), "--learn-cell-edge-m", "1.5", "--learn-texel-m", "-1"], "must be > 0")]
+    for args, msg in cases:
+        r = CliRunner().invoke(app, base + args)
+        assert r.exit_code == 2 and msg in r.output, (args, r.output)
+    for args, msg in cases[:2]:
+        with pytest.raises(SystemExit) as e:
+            main(base[1:] + args)
+        assert e.value.code == 2 and msg in capsys.readouterr().err
+    with pytest.raises(ValueError, match="needs --learn"):
+        Learner(None, cell_edge_m=1.5)
+    with pytest.raises(ValueError, match="--learn-texel-m must be > 0"):
+        Learner(tmp_path, cell_edge_m=1.5, texel_m=0.0)
+    assert Learner(tmp_path, cell_edge_m=1.5).info()["cell_edge_m"] == 1.5 and Learner(tmp_path).info()["cell_edge_m"] is None
+
+
+def test_kept_views_are_the_last_max_views_and_a_region_needs_min_keys_clients():
+    """The cell accumulator keeps the newest ``max_views`` views (their keys with them) and no per-cell
+    sums; a region changes only when its agreeing views come from ``min_keys`` clients."""
+    from test_update_partial import K as WALL_K
+    from test_update_partial import _wall_scene
+
+    from semvps.frames import Pose
+    from semvps.render import RayCaster
+    from semvps.update.cells import cell_accumulator, cell_split, regions_with_keys
+    from semvps.update.decide import Change
+
+    sc = _wall_scene()
+    sp = cell_split(sc, EDGE_M)
+    poses = [Pose((x, -2.0, 1.5), 0.0, 15.0, 0.0) for x in (-3.0, 0.0, 3.0)]
+    ok = SimpleNamespace(status="ok", reason="", uncertainty=SimpleNamespace(horizontal_accuracy_m=0.5))
+    with RayCaster(sp.cells) as rc:
+        labs = [rc.perspective(p, WALL_K).labels for p in poses]
+        acc = cell_accumulator(rc, max_views=2)
+        for i, (p, lab) in enumerate(zip(poses, labs)):
+            acc.add(lab, WALL_K, SimpleNamespace(pose=p, **vars(ok)), key=f"client-{i}")
+    ev, keys, summary = acc.kept()
+    assert [v.index for v in ev.views] == [1, 2] and keys == {1: "client-1", 2: "client-2"} and acc.views_forgotten == 1
+    assert summary["views_used"] == 3 and summary["faces_seen"] > 0 and acc.changes() == []
+    mem = acc.memory_bytes()
+    assert mem["running_sums"] == 4 * sp.n_cells and mem["kept_views"] > 0  # views per cell only
+    ch = lambda face, group, views: Change(face, 0, "stone", "glass", 0.9, 0.1, views, [], {}, 10, 0.0, group)  # noqa: E731
+    changes = [ch(0, 0, [1, 2]), ch(1, 0, [1, 2]), ch(2, 1, [1, 3]), ch(3, 1, [1, 3])]
+    view_keys = {1: "a", 2: "b", 3: "a"}
+    assert regions_with_keys(changes, view_keys, 2) == changes[:2]  # region 1: one client's views only
+    assert regions_with_keys(changes, view_keys, 1) == changes
