@@ -314,6 +314,19 @@ def test_learn_cell_flags_are_checked(tmp_path, capsys):
     with pytest.raises(ValueError, match="--learn-texel-m must be > 0"):
         Learner(tmp_path, cell_edge_m=1.5, texel_m=0.0)
     assert Learner(tmp_path, cell_edge_m=1.5).info()["cell_edge_m"] == 1.5 and Learner(tmp_path).info()["cell_edge_m"] is None
+    # versions beyond --learn-keep go with their label textures
+    out = tmp_path / "versions"
+    lr = Learner(out, keep=1, cell_edge_m=1.5)
+    stems = ["updated-20250101T000000.000001Z", "updated-20250101T000001.000001Z"]
+    for stem in stems:
+        for suffix in (".obj", ".mtl", ".CHANGES.json", ".glass_tex_0.labels.png", ".metal_tex_1.labels.png"):
+            (out / (stem + suffix)).write_text("x")
+    removed = lr._prune()
+    assert sorted(removed) == sorted(stems[0] + x for x in (".obj", ".mtl", ".CHANGES.json", ".glass_tex_0.labels.png",
+                                                             ".metal_tex_1.labels.png"))
+    assert sorted(q.name for q in out.iterdir()) == sorted(stems[1] + x for x in (".obj", ".mtl", ".CHANGES.json",
+                                                                                   ".glass_tex_0.labels.png",
+                                                                                   ".metal_tex_1.labels.png"))
 
 
 def test_kept_views_are_the_last_max_views_and_a_region_needs_min_keys_clients():

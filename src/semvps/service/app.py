@@ -318,6 +318,7 @@ def create_app(
     learn_db: bool = False,
     learn_cell_edge_m: float | None = None,
     learn_texel_m: float | None = None,
+    learn_max_cell_views: int = learning.DEFAULT_MAX_CELL_VIEWS,
     max_client_requests: int | None = None,
     warm_up: bool = True,
 ) -> FastAPI:
@@ -341,7 +342,8 @@ def create_app(
     ``learn_min_keys`` clients (default 2 with keys, else 1); ``learn_db``: the served (local)
     ``db`` follows each written model, swapped in while serving (:mod:`semvps.service.learn_db`);
     ``learn_cell_edge_m``: learn partial changes on cells of at most that edge, written as
-    ``semvps update-model --cell-edge-m`` writes them (label textures of ``learn_texel_m``, default 0.1 m).
+    ``semvps update-model --cell-edge-m`` writes them (label textures of ``learn_texel_m``, default 0.1 m;
+    the newest ``learn_max_cell_views`` views' cell evidence kept).
     """
     from .engine import DEFAULT_ALLOWED_PRESETS, DEFAULT_SERVICE_MAX_PIXELS
 
@@ -370,7 +372,7 @@ def create_app(
     learner = learning.Learner(learn_out, queue_size=learn_queue_size, keep=learn_keep, min_interval_s=learn_write_interval_s,
                                admin_keys=admin, keyed=bool(keys), min_keys=learn_min_keys,
                                learn_db=learn_db_folder(db) if learn_db else None, cell_edge_m=learn_cell_edge_m,
-                               texel_m=learn_texel_m)
+                               texel_m=learn_texel_m, max_cell_views=learn_max_cell_views)
     limits = {"max_body_bytes": int(max_body_bytes), "timeout_s": float(timeout_s), "workers": int(workers), "queue_size": qsize,
               "body_timeout_s": float(body_timeout_s), "server": dict(server_limits or {}),
               "sessions": {"max_sessions": sessions.max_sessions, "max_per_key": sessions.max_per_key,

@@ -58,10 +58,13 @@ makes a face changed).
 
 Memory: the accumulator's (per-face and per-surface vote arrays, O(faces x classes); the
 last ``max_records`` view records) plus at most ``queue_size`` label images in the queue.
-With cells, the vote arrays are O(cells x classes), and a region being decided on each view's
-votes pooled over it (which running sums cannot give), the views' cell evidence (cells seen x
-classes each) is kept: the last ``max_cell_views`` (default 2000) views, older ones forgotten;
-``GET /v1/model/evidence`` reports ``cells`` (cells, views kept / forgotten, bytes).
+With cells, a region is decided on each view's votes pooled over it (which running sums
+cannot give), so the views' cell evidence (cells seen x classes each, ~0.5 MB a view at 320 px)
+is kept: the last ``max_cell_views`` (default 500) views, older ones forgotten; the running
+sums are the views per cell only (O(cells)); a decision (each ``GET /v1/model/evidence`` after
+new views, each write) allocates O(cells x classes) for its duration (~5 x 8 bytes a cell and
+class; the split scene and its ray caster stay, ~150 bytes a cell).  ``GET /v1/model/evidence``
+reports ``cells`` (cells, views kept / forgotten, bytes).
 """
 
 from __future__ import annotations
@@ -88,8 +91,9 @@ DEFAULT_QUEUE_SIZE = 64
 TOP_CHANGES = 5
 DEFAULT_KEEP = 5
 DEFAULT_MIN_INTERVAL_S = 10.0
-#: with cells: the views whose cell evidence is kept (the newest; ~50-150 kB each at the service's working width)
-DEFAULT_MAX_CELL_VIEWS = 2000
+#: with cells: the views whose cell evidence is kept (the newest; ~64 bytes a cell seen: ~0.3-0.5 MB a
+#: street view at 250-320 px, so ~150-250 MB in all)
+DEFAULT_MAX_CELL_VIEWS = 500
 
 
 class Learner:
