@@ -375,22 +375,45 @@ def arrays_path(run_dir: str | Path, scenario: str, index: int) -> Path:
     return Path(run_dir) / "arrays" / f"{record_name(scenario, index)}.npz"
 
 
-def posterior_from_arrays(arr: dict, temperature: float) -> unc.Posterior:
-    """The combined method's posterior of a stored query (see :func:`_save_arrays`)."""
+def posterior_from_arrays(arr: dict, temperature: float, density=None) -> unc.Posterior:
+    """The combined method's posterior of a stored query (see :func:`_save_arrays`): with the
+    engine's prior ``density`` (:func:`record_density`), the judge's own; without, a Gaussian
+    GNSS prior of the drawn sigma."""
+    if density is not None:
+        return unc.posterior(arr["log_likelihood"], arr["positions_m"], arr["yaw_deg"], temperature=temperature,
+                             grid_ij=arr["grid_ij"], spacing_m=float(arr["spacing_m"]), yaw_step_deg=float(arr["yaw_step_deg"]),
+                             log_likelihood=True, log_prior_position=density.log_position(arr["positions_m"]),
+                             log_prior_rotation=density.log_yaw(arr["yaw_deg"]))
     return unc.posterior(arr["log_likelihood"], arr["positions_m"], arr["yaw_deg"], temperature=temperature,
                          prior_xy_m=arr["prior_xy_m"], prior_sigma_m=float(arr["prior_sigma_m"]), grid_ij=arr["grid_ij"],
                          spacing_m=float(arr["spacing_m"]), yaw_step_deg=float(arr["yaw_step_deg"]), log_likelihood=True)
 
 
-def recompute_uncertainty(rec: dict, run_dir: str | Path, temperature: float) -> dict:
-    """A record's combined-method uncertainty and status at another temperature (from its arrays)."""
+def record_density(rec: dict, floor: float):
+    """The prior density the engine's judge used for a record's combined method (the prior as
+    :func:`eval_prior` states it: position, compass yaw, their 68 % accuracies)."""
+    from ..pipeline.prior_density import prior_density
+
+    p = rec["prior"]
+    pose = Pose(tuple(float(v) for v in p["position_local_m"]), float(p["yaw_deg"]), float(p["pitch_deg"]), float(p["roll_deg"]))
+    return prior_density(pose, float(rec["prior_accuracy_m"]), float(rec["prior_yaw_accuracy_deg"]), has_compass=True,
+                         floor=float(floor))
+
+
+def recompute_uncertainty(rec: dict, run_dir: str | Path, temperature: float, prior_floor: float | None = None) -> dict:
+    """A record's combined-method uncertainty and status at another temperature (from its
+    arrays), by the judge's rule: the engine's prior density (``prior_floor``: the run's
+    ``Config.prior_floor``, default the default configuration's)."""
+    from ..api import DEFAULT_CONFIG
+
     c = rec.get("methods", {}).get("combined")
     p = arrays_path(run_dir, rec["scenario"], rec["index"])
     if not c or c.get("failed") or not p.exists():
         return rec
     with np.load(p) as z:
         arr = {k: z[k] for k in z.files}
-    post = posterior_from_arrays(arr, temperature)
+    floor = DEFAULT_CONFIG.prior_floor if prior_floor is None else prior_floor
+    post = posterior_from_arrays(arr, temperature, record_density(rec, floor))
     u = unc.estimate_uncertainty(post, arr["estimate_xy_m"], disagreement=c.get("disagreement"))
     c = dict(c, uncertainty=u.to_json(), status=u.status, reason=u.reason,
              inside_68=bool(c["horizontal_error_m"] <= u.horizontal_accuracy_m),
