@@ -97,3 +97,34 @@ def rotterdam():
     from semvps.citymodel.load import load_model
 
     return load_model(data_path("citymodels", "rotterdam_subset.city.json"), crs="EPSG:7415").scene
+
+
+def moto_s3_bucket(prefix: str):
+    """A generator for fixtures: a moto S3 server on 127.0.0.1 (the ``moto[server]`` of the test
+    extra), the standard AWS variables pointing at it, and a bucket ``PREFIX-<random>`` of the
+    caller's own (moto's in-process backend outlives a server, so buckets are never shared);
+    yields ``s3://bucket`` and stops the server after."""
+    import socket
+    import uuid
+
+    moto_server = pytest.importorskip("moto.server", reason="pip install -e '.[test]' (moto[server])")
+    from semvps.db import store as S
+
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        port = sk.getsockname()[1]
+    mp = pytest.MonkeyPatch()
+    srv = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    srv.start()
+    mp.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{port}")
+    for k, v in (("AWS_ACCESS_KEY_ID", "testing"), ("AWS_SECRET_ACCESS_KEY", "testing"), ("AWS_DEFAULT_REGION", "us-east-1")):
+        mp.setenv(k, v)
+    mp.delenv("AWS_ENDPOINT_URL_S3", raising=False)
+    mp.delenv("AWS_PROFILE", raising=False)
+    bucket = f"{prefix}-{uuid.uuid4().hex[:8]}"
+    S.filesystem(S.location(f"s3://{bucket}")).mkdir(bucket)
+    try:
+        yield f"s3://{bucket}"
+    finally:
+        mp.undo()
+        srv.stop()

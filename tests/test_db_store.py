@@ -6,45 +6,24 @@ safely; the reader's caches count what they read."""
 from __future__ import annotations
 
 import re
-import uuid
 
-import socket
 
 import numpy as np
 import pytest
 
+from conftest import moto_s3_bucket
 from semvps.db import Area, DatabaseError, PanoramaDB, build_database, db_info, verify_database
 from semvps.db import store as S
 
-moto_server = pytest.importorskip("moto.server", reason="pip install -e '.[test]' (moto[server])")
+pytest.importorskip("moto.server", reason="pip install -e '.[test]' (moto[server])")
 CENTER = (-45.0, -96.0)  # a street of make_city("street", 0), on the 1 m grid
 KW = dict(pano_res_deg=1.0, levels_deg=(2.0, 4.0))
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def s3(tmp_path_factory):
-    """A moto S3 server on 127.0.0.1 with bucket ``city``; the standard AWS variables point at it."""
-    mp = pytest.MonkeyPatch()
-    port = _free_port()
-    srv = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
-    srv.start()
-    mp.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{port}")
-    for k, v in (("AWS_ACCESS_KEY_ID", "testing"), ("AWS_SECRET_ACCESS_KEY", "testing"), ("AWS_DEFAULT_REGION", "us-east-1")):
-        mp.setenv(k, v)
-    mp.delenv("AWS_ENDPOINT_URL_S3", raising=False)
-    mp.delenv("AWS_PROFILE", raising=False)
-    # moto's in-process backend outlives a server (another test's moto made its own buckets): a bucket of our own
-    bucket = f"city-{uuid.uuid4().hex[:8]}"
-    S.filesystem(S.location(f"s3://{bucket}")).mkdir(bucket)
-    yield f"s3://{bucket}"
-    mp.undo()
-    srv.stop()
+    """A moto S3 server on 127.0.0.1 with a bucket of its own; the standard AWS variables point at it."""
+    yield from moto_s3_bucket("city")
 
 
 @pytest.fixture(scope="module")

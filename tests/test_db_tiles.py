@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from conftest import moto_s3_bucket
 from semvps.citymodel.synthetic import make_city
 from semvps.db import Area, DatabaseError, PanoramaDB, TiledPanoramaDB, build_database, build_tiled, open_db, verify_tiled
 from semvps.db.catalog import CATALOG_KEY, read_catalog
@@ -261,29 +262,8 @@ def test_a_service_on_the_catalog_answers(built, caster):
 
 @pytest.fixture
 def s3_bucket():
-    """A moto S3 server on 127.0.0.1 and a bucket of this test's own (as tests/test_db_store.py's)."""
-    import socket
-    import uuid
-
-    moto_server = pytest.importorskip("moto.server", reason="pip install -e '.[test]' (moto[server])")
-    from semvps.db import store as S
-
-    with socket.socket() as sk:
-        sk.bind(("127.0.0.1", 0))
-        port = sk.getsockname()[1]
-    mp = pytest.MonkeyPatch()
-    srv = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
-    srv.start()
-    mp.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{port}")
-    for k, v in (("AWS_ACCESS_KEY_ID", "testing"), ("AWS_SECRET_ACCESS_KEY", "testing"), ("AWS_DEFAULT_REGION", "us-east-1")):
-        mp.setenv(k, v)
-    mp.delenv("AWS_ENDPOINT_URL_S3", raising=False)
-    mp.delenv("AWS_PROFILE", raising=False)
-    bucket = f"tiles-{uuid.uuid4().hex[:8]}"
-    S.filesystem(S.location(f"s3://{bucket}")).mkdir(bucket)
-    yield f"s3://{bucket}"
-    mp.undo()
-    srv.stop()
+    """A moto S3 server on 127.0.0.1 and a bucket of this test's own."""
+    yield from moto_s3_bucket("tiles")
 
 
 def test_a_tiled_db_on_s3_reads_as_on_disk(s3_bucket, caster, tmp_path):

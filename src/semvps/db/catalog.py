@@ -33,11 +33,10 @@ from pathlib import Path
 import numpy as np
 
 from ..classes import ClassSet
-from ..geo import GeoFrame
 from . import layout as L
 from . import store as S
 from .layout import DatabaseError
-from .reader import DEFAULT_CACHE_BYTES, MATCH_TOL_M, PanoramaDB
+from .reader import DEFAULT_CACHE_BYTES, MATCH_TOL_M, PanoramaDB, StoredLevels
 
 CATALOG_FORMAT = "semvps.panorama-db-catalog"
 CATALOG_VERSION = 1
@@ -268,7 +267,7 @@ class _TiledColumn:
         return f"<{self._key} of {self._db!r}: {self.shape[0]} x {self.shape[1]}, read per tile>"
 
 
-class TiledPanoramaDB:
+class TiledPanoramaDB(StoredLevels):
     """A read-only tiled panorama DB (a catalog and its tiles), a drop-in for :class:`PanoramaDB`.
 
     Global position indices run over the tiles in catalog order ((iy, ix)); ``within``
@@ -451,27 +450,6 @@ class TiledPanoramaDB:
     def grid_ij(self) -> _TiledColumn:
         return _TiledColumn(self, "grid_ij", 2, np.int64)
 
-    @property
-    def geo(self) -> GeoFrame | None:
-        return GeoFrame(self.crs, tuple(float(v) for v in self.origin_m)) if self.crs else None
-
-    def _level(self, level: int) -> dict:
-        if not isinstance(level, (int, np.integer)) or not 0 <= level < len(self.levels):
-            raise DatabaseError(f"level {level!r} not in the DB (levels 0..{len(self.levels) - 1}: "
-                                + ", ".join(f"{d['level']}={d['res_deg']:g}°" for d in self.levels) + ")")
-        return self.levels[int(level)]
-
-    def level_shape(self, level: int = 0) -> tuple[int, int]:
-        d = self._level(level)
-        return int(d["height_px"]), int(d["width_px"])
-
-    def level_for_height(self, height_px: int) -> int:
-        for d in self.levels:
-            if int(d["height_px"]) == int(height_px):
-                return int(d["level"])
-        raise DatabaseError(f"no level of {height_px} px height in the DB {self.path}; stored heights: "
-                            + ", ".join(f"{d['height_px']} px ({d['res_deg']:g}°, level {d['level']})" for d in self.levels))
-
     # -- spatial queries ----------------------------------------------------------------------
     def within(self, center_xy, radius_m: float) -> np.ndarray:
         """Global indices of the positions whose (x, y) lie within ``radius_m`` of ``center_xy``
@@ -524,14 +502,6 @@ class TiledPanoramaDB:
         if not self.has_depth:
             raise DatabaseError(f"panorama DB {self.path} was built without depth (build with depth=True / --depth)")
         return self._gather(indices, lambda db, i: db.read_depth(i), self.level_shape(0), np.float32)
-
-    def panoramas(self, positions_m: np.ndarray, height_px: int) -> np.ndarray:
-        """PanoramaProvider: the stored (N, H, 2H) panoramas of these local positions at height ``height_px``."""
-        level = self.level_for_height(height_px)
-        p = np.asarray(positions_m, dtype=float).reshape(-1, 3)
-        if not len(p):
-            return np.zeros((0,) + self.level_shape(level), np.uint8)
-        return self.read(self.index_of(p), level)
 
     # -- caches -------------------------------------------------------------------------------
     @property

@@ -24,7 +24,43 @@ RUN_CHUNKS = 8
 MATCH_TOL_M = 1e-3
 
 
-class PanoramaDB:
+class StoredLevels:
+    """What a single DB and a tiled one share: the geo frame and the stored levels
+    (``self.levels``, ``self.crs``, ``self.origin_m``, ``self.path``), and the
+    ``PanoramaProvider`` call on top of ``read`` and ``index_of``."""
+
+    @property
+    def geo(self) -> GeoFrame | None:
+        return GeoFrame(self.crs, tuple(float(v) for v in self.origin_m)) if self.crs else None
+
+    def _level(self, level: int) -> dict:
+        if not isinstance(level, (int, np.integer)) or not 0 <= level < len(self.levels):
+            raise DatabaseError(f"level {level!r} not in the DB (levels 0..{len(self.levels) - 1}: "
+                                + ", ".join(f"{d['level']}={d['res_deg']:g}°" for d in self.levels) + ")")
+        return self.levels[int(level)]
+
+    def level_shape(self, level: int = 0) -> tuple[int, int]:
+        d = self._level(level)
+        return int(d["height_px"]), int(d["width_px"])
+
+    def level_for_height(self, height_px: int) -> int:
+        for d in self.levels:
+            if int(d["height_px"]) == int(height_px):
+                return int(d["level"])
+        raise DatabaseError(f"no level of {height_px} px height in the DB {self.path}; stored heights: "
+                            + ", ".join(f"{d['height_px']} px ({d['res_deg']:g}°, level {d['level']})" for d in self.levels))
+
+    def panoramas(self, positions_m: np.ndarray, height_px: int) -> np.ndarray:
+        """PanoramaProvider: the stored (N, H, 2H) panoramas of these local positions at height ``height_px``."""
+        level = self.level_for_height(height_px)
+        p = np.asarray(positions_m, dtype=float).reshape(-1, 3)
+        if not len(p):
+            h, w = self.level_shape(level)
+            return np.zeros((0, h, w), np.uint8)
+        return self.read(self.index_of(p), level)
+
+
+class PanoramaDB(StoredLevels):
     """A read-only panorama DB. Open with :meth:`open` (reads the metadata only).
 
     Positions, grid indices and the KD-trees are loaded on first use; ``read`` fetches
@@ -156,27 +192,6 @@ class PanoramaDB:
     @property
     def grid_ij(self) -> np.ndarray:
         return self._load("grid_ij")
-
-    @property
-    def geo(self) -> GeoFrame | None:
-        return GeoFrame(self.crs, tuple(float(v) for v in self.origin_m)) if self.crs else None
-
-    def _level(self, level: int) -> dict:
-        if not isinstance(level, (int, np.integer)) or not 0 <= level < len(self.levels):
-            raise DatabaseError(f"level {level!r} not in the DB (levels 0..{len(self.levels) - 1}: "
-                                + ", ".join(f"{d['level']}={d['res_deg']:g}°" for d in self.levels) + ")")
-        return self.levels[int(level)]
-
-    def level_shape(self, level: int = 0) -> tuple[int, int]:
-        d = self._level(level)
-        return int(d["height_px"]), int(d["width_px"])
-
-    def level_for_height(self, height_px: int) -> int:
-        for d in self.levels:
-            if int(d["height_px"]) == int(height_px):
-                return int(d["level"])
-        raise DatabaseError(f"no level of {height_px} px height in the DB {self.path}; stored heights: "
-                            + ", ".join(f"{d['height_px']} px ({d['res_deg']:g}°, level {d['level']})" for d in self.levels))
 
     # -- spatial queries ------------------------------------------------------------------------
     def _tree(self, dim: int):
@@ -317,15 +332,6 @@ class PanoramaDB:
         if not self.has_depth:
             raise DatabaseError(f"panorama DB {self.path} was built without depth (build with depth=True / --depth)")
         return self._read_key("depth/0", ("depth", 0), indices).astype(np.float32)
-
-    def panoramas(self, positions_m: np.ndarray, height_px: int) -> np.ndarray:
-        """PanoramaProvider: the stored (N, H, 2H) panoramas of these local positions at height ``height_px``."""
-        level = self.level_for_height(height_px)
-        p = np.asarray(positions_m, dtype=float).reshape(-1, 3)
-        if not len(p):
-            h, w = self.level_shape(level)
-            return np.zeros((0, h, w), np.uint8)
-        return self.read(self.index_of(p), level)
 
     # -- compatibility --------------------------------------------------------------------------
     def check_scene(self, scene, strict: bool = False) -> None:
