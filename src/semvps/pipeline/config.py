@@ -133,7 +133,7 @@ class Config:
     #: optimistically must not pull the answer away from a clear match)
     prior_floor: float = 0.1
     #: the temperature of the likelihood in the pick and the cascade's ranking (the posterior
-    #: of the accuracies keeps ``temperature``, semvps.uncertainty.DEFAULT_TEMPERATURE = 16).
+    #: of the accuracies keeps ``temperature``, semvps.uncertainty.DEFAULT_TEMPERATURE = 24).
     #: Refined likelihoods of distinct basins differ by a few per cent where the match is clear:
     #: at 4, a 3 m nearer prior outweighed a 10 % better match (the demo); at 16, a prior 38 m
     #: nearer (GNSS 51 m off, stated 43 m) and 40° of compass outweighed 0.92 against 0.80
