@@ -569,14 +569,7 @@ class TiledPanoramaDB(StoredLevels):
     def check_scene(self, scene, strict: bool = False) -> None:
         """Raise naming the mismatch unless ``scene`` has the catalog's class set, CRS and origin
         (and, with ``strict``, the very content every tile was rendered from)."""
-        problems = []
-        if scene.class_set.name != self.class_set.name or tuple(scene.class_set.names) != tuple(self.class_set.names):
-            problems.append(f"class set: DB {self.class_set.name!r} {list(self.class_set.names)}, "
-                            f"scene {scene.class_set.name!r} {list(scene.class_set.names)}")
-        if (scene.crs or None) != (self.crs or None):
-            problems.append(f"CRS: DB {self.crs!r}, scene {scene.crs!r}")
-        if not np.allclose(np.asarray(scene.origin_m, float), self.origin_m, atol=1e-6, rtol=0):
-            problems.append(f"origin: DB {self.origin_m.tolist()}, scene {np.asarray(scene.origin_m).tolist()} (model CRS m)")
+        problems = self._frame_problems(scene)
         if strict and not problems:
             sha = L.scene_sha256(scene)
             other = [t.id for t in self.tiles if t.model_sha256 != sha]

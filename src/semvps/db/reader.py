@@ -26,8 +26,8 @@ MATCH_TOL_M = 1e-3
 
 class StoredLevels:
     """What a single DB and a tiled one share: the geo frame and the stored levels
-    (``self.levels``, ``self.crs``, ``self.origin_m``, ``self.path``), and the
-    ``PanoramaProvider`` call on top of ``read`` and ``index_of``."""
+    (``self.levels``, ``self.crs``, ``self.origin_m``, ``self.path``, ``self.class_set``), the
+    scene-frame check and the ``PanoramaProvider`` call on top of ``read`` and ``index_of``."""
 
     @property
     def geo(self) -> GeoFrame | None:
@@ -49,6 +49,18 @@ class StoredLevels:
                 return int(d["level"])
         raise DatabaseError(f"no level of {height_px} px height in the DB {self.path}; stored heights: "
                             + ", ".join(f"{d['height_px']} px ({d['res_deg']:g}°, level {d['level']})" for d in self.levels))
+
+    def _frame_problems(self, scene) -> list[str]:
+        """How ``scene``'s class set, CRS and origin differ from the DB's (empty: they agree)."""
+        problems = []
+        if scene.class_set.name != self.class_set.name or tuple(scene.class_set.names) != tuple(self.class_set.names):
+            problems.append(f"class set: DB {self.class_set.name!r} {list(self.class_set.names)}, "
+                            f"scene {scene.class_set.name!r} {list(scene.class_set.names)}")
+        if (scene.crs or None) != (self.crs or None):
+            problems.append(f"CRS: DB {self.crs!r}, scene {scene.crs!r}")
+        if not np.allclose(np.asarray(scene.origin_m, float), self.origin_m, atol=1e-6, rtol=0):
+            problems.append(f"origin: DB {self.origin_m.tolist()}, scene {np.asarray(scene.origin_m).tolist()} (model CRS m)")
+        return problems
 
     def panoramas(self, positions_m: np.ndarray, height_px: int) -> np.ndarray:
         """PanoramaProvider: the stored (N, H, 2H) panoramas of these local positions at height ``height_px``."""
@@ -337,14 +349,7 @@ class PanoramaDB(StoredLevels):
     def check_scene(self, scene, strict: bool = False) -> None:
         """Raise naming the mismatch unless ``scene`` has this DB's class set, CRS and origin
         (and, with ``strict``, the very content the DB was rendered from)."""
-        problems = []
-        if scene.class_set.name != self.class_set.name or tuple(scene.class_set.names) != tuple(self.class_set.names):
-            problems.append(f"class set: DB {self.class_set.name!r} {list(self.class_set.names)}, "
-                            f"scene {scene.class_set.name!r} {list(scene.class_set.names)}")
-        if (scene.crs or None) != (self.crs or None):
-            problems.append(f"CRS: DB {self.crs!r}, scene {scene.crs!r}")
-        if not np.allclose(np.asarray(scene.origin_m, float), self.origin_m, atol=1e-6, rtol=0):
-            problems.append(f"origin: DB {self.origin_m.tolist()}, scene {np.asarray(scene.origin_m).tolist()} (model CRS m)")
+        problems = self._frame_problems(scene)
         if strict and not problems:
             sha = L.scene_sha256(scene)
             if sha != self.meta["scene"]["sha256"]:
