@@ -58,11 +58,6 @@ def test_an_alley_region_is_searched_on_the_canyon_grid_and_a_street_is_not(alle
     assert P.canyon_plan(None, fine, fc, cfg) is None
     assert P.canyon_plan(None, plan, cands, cfg.with_(canyon_spacing_m=None)) is None
     assert P.canyon_plan(None, plan, cands, cfg.with_(region="small")) is None
-    from semvps.api import Prior
-
-    given = P.make_plan(Prior(position_model=(0.0, 0.0), accuracy_m=20.0), plan.prior_pose, cfg,
-                        search_region=(plan.prior_pose, plan.preset))  # a track filter's prediction
-    assert given.given and P.canyon_plan(None, given, cands, cfg) is None
     street = synthetic.make_city("street", 0)
     _, _, fine_street, _ = _plan_and_candidates(street, "street", 3, cfg)
     assert fine_street is None

@@ -38,8 +38,6 @@ class Plan:
     altitude_m: float | None = None
     #: why the grid is finer than the configuration's (the canyon grid; '' when it is not)
     grid_reason: str = ""
-    #: the region was given (a track filter's prediction), not made from the prior's accuracies
-    given: bool = False
 
 
 def auto_preset(region: rg.Region, config: Config) -> SearchPreset:
@@ -67,8 +65,7 @@ def make_plan(prior: Prior, prior_pose: Pose, config: Config,
     if search_region is not None:
         pose, preset = search_region
         alt = float(pose.position_m[2]) if altitude is not None else None
-        return Plan(pose, rg.Region(preset.radius_m, preset.yaw_range_deg, f"given region {preset.name}"), preset, False, alt,
-                    given=True)
+        return Plan(pose, rg.Region(preset.radius_m, preset.yaw_range_deg, f"given region {preset.name}"), preset, False, alt)
     region, preset = region_and_preset(prior, config)
     if preset.altitude == "prior" and not prior.has_height:
         raise LocalizeError(f"configuration {config.name!r} (preset {preset.name}) takes the camera height from the "
@@ -119,12 +116,9 @@ def canyon_plan(caster: RayCaster, plan: Plan, candidates: CandidateSet, config:
     """The plan at ``config.canyon_spacing_m`` when the region is a canyon: at least
     ``config.canyon_share`` of its grid nodes (``candidates``) have a wall within
     ``config.canyon_wall_m`` (16 horizontal rays).  None when it is not one, when the
-    canyon grid is off or no finer, for a fixed preset (its grid is the user's), or for a
-    given region (a track filter's prediction: on the seed-1 alley drive the filter fed by
-    canyon-grid frames locked onto a mode 29.5 m along the alley, against 1.1 m without)."""
+    canyon grid is off or no finer, or for a fixed preset (its grid is the user's)."""
     fine = config.canyon_spacing_m
-    if (config.region != "auto" or fine is None or plan.grid_reason or plan.given
-            or float(fine) >= float(plan.preset.spacing_m) - 1e-12):
+    if config.region != "auto" or fine is None or plan.grid_reason or float(fine) >= float(plan.preset.spacing_m) - 1e-12:
         return None
     if not len(candidates.positions_m):
         return None
