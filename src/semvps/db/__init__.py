@@ -32,14 +32,16 @@ The parts:
 * :mod:`.build`   grid planning and the (parallel, resumable, Dask-capable) build
 * :mod:`.reader`  :class:`PanoramaDB` (read-only, a ``PanoramaProvider``) and ``candidates_from_db``
 * :mod:`.verify`  ``db_info`` and ``verify_database``
-* :mod:`.catalog` the tiled layout's catalog, :class:`TiledPanoramaDB` and ``open_db``
+* :mod:`.catalog` the tiled layout's catalog
+* :mod:`.tiled`   :class:`TiledPanoramaDB` (a tiled DB's reader) and ``open_db`` (either kind)
 * :mod:`.tiles`   ``build_tiled``, ``tiled_info`` and ``verify_tiled``
 """
 from __future__ import annotations
 
 from .area import Area
 from .build import DBBuildReport, GridPlan, build_database, enclosed_by_backfaces, plan_grid
-from .catalog import TiledPanoramaDB, is_catalog, open_db
+from .catalog import is_catalog
+from .tiled import TiledPanoramaDB, open_db
 from .layout import DatabaseError, downsample_labels, pano_shape, pyramid
 from .reader import PanoramaDB, candidates_from_db, check_db_matches_scene
 from .tiles import TiledBuildReport, build_tiled, tiled_info, verify_tiled
