@@ -188,7 +188,7 @@ def _plain(v):
 
 
 def _grid(res) -> dict:
-    return {"spacing_m": float(res.search.candidates.spacing_m), "reason": getattr(res, "grid_reason", "")}
+    return {"spacing_m": float(res.search.candidates.spacing_m), "reason": res.grid_reason}
 
 
 def _level_stats(res) -> list[dict]:

@@ -343,25 +343,11 @@ def _dask_render_units(path: str, build_id: str, scene: Scene, scene_sha: str, u
 
 
 def _run_dask(scene, scene_sha, path, build_id, spec, todo, scheduler, n_workers, on_done) -> str:
-    try:
-        from dask.distributed import Client, LocalCluster, as_completed
-    except ImportError as e:
-        raise DatabaseError("a Dask build needs dask.distributed: pip install 'dask[distributed]'") from e
-    cluster = None
-    if scheduler == "local":
-        import logging
+    from ..cluster import dask_client
 
-        cluster = LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                               silence_logs=logging.WARNING)
-        client = Client(cluster)
-        where = f"dask LocalCluster ({n_workers} workers)"
-    else:
-        try:
-            client = Client(scheduler, timeout="20s")
-        except (OSError, TimeoutError, ValueError) as e:
-            raise DatabaseError(f"cannot connect to the Dask scheduler at {scheduler!r}: {e}") from None
-        where = f"dask {scheduler}"
-    try:
+    with dask_client(scheduler, n_workers, what="a Dask build", error=DatabaseError) as (client, where):
+        from dask.distributed import as_completed
+
         n_w = max(1, len(client.scheduler_info().get("workers", {})) or n_workers)
         batch = int(max(1, min(32, len(todo) // (8 * n_w))))
         scene_f = client.scatter(scene, broadcast=True)
@@ -374,10 +360,6 @@ def _run_dask(scene, scene_sha, path, build_id, spec, todo, scheduler, n_workers
         except BaseException:
             client.cancel(futs)
             raise
-    finally:
-        client.close()
-        if cluster is not None:
-            cluster.close()
     return where
 
 

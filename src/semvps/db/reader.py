@@ -50,6 +50,15 @@ class StoredLevels:
         raise DatabaseError(f"no level of {height_px} px height in the DB {self.path}; stored heights: "
                             + ", ".join(f"{d['height_px']} px ({d['res_deg']:g}°, level {d['level']})" for d in self.levels))
 
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __len__(self) -> int:
+        return self.n_positions
+
     def _frame_problems(self, scene) -> list[str]:
         """How ``scene``'s class set, CRS and origin differ from the DB's (empty: they agree)."""
         problems = []
@@ -149,15 +158,6 @@ class PanoramaDB(StoredLevels):
             if self._pool is not None:
                 self._pool.shutdown(wait=False)
                 self._pool = None
-
-    def __enter__(self) -> "PanoramaDB":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def __len__(self) -> int:
-        return self.n_positions
 
     def __repr__(self) -> str:
         lv = ", ".join(f"{d['res_deg']:g}°" for d in self.levels)

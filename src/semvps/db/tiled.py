@@ -203,15 +203,6 @@ class TiledPanoramaDB(StoredLevels):
                 _, db = self._open.popitem(last=False)
                 self._retire(db)
 
-    def __enter__(self) -> "TiledPanoramaDB":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def __len__(self) -> int:
-        return self.n_positions
-
     def __repr__(self) -> str:
         return (f"TiledPanoramaDB({str(self.path)!r}, {len(self.tiles)} tiles of {self.tile_grid.tile_m:g} m, "
                 f"{self.n_positions} positions at {self.spacing_m:g} m)")
