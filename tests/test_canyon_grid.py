@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from conftest import box_scene
+from conftest import block_scene, box_scene
 from semvps.api import Localizer, get_config
 from semvps.citymodel import synthetic
 from semvps.evaluate.noise import parse_noise
@@ -91,3 +91,48 @@ def test_with_a_db_the_canyon_grid_reads_the_db_nodes_and_renders_the_ones_betwe
         plain = P.plan_candidates(rc, None, P.Plan(db_lattice_pose(db, pp), fine.region, fine.preset, False))
     assert cov["db_positions"] > 0 and cov["rendered_positions"] > 0
     assert cov["db_positions"] + cov["rendered_positions"] == len(c.positions_m) == len(plain.positions_m)
+
+
+def _box_stages():
+    """Exact searches of one box-room query on a 1 m and a 0.5 m grid of the same lattice."""
+    from semvps.camera import Intrinsics
+    from semvps.frames import Pose
+    from semvps.pipeline.prior_density import prior_density
+    from semvps.pipeline.search import run_search
+    from semvps.search.candidates import SearchPreset, make_candidates
+
+    sc = block_scene()  # a 10 m building east of the camera
+    k = Intrinsics.from_fov(90.0, 64, 48)
+    truth = Pose((-4.2, 4.3, 1.5), 80.0, 0.0, 0.0)
+    prior = Pose((-5.0, 5.0, 1.5), 75.0, 0.0, 0.0)
+    rc = RayCaster(sc)
+    q = rc.perspective(truth, k).labels
+    coarse_p = SearchPreset("t", 2.5, 1.0, 20.0, 5.0)
+    stages = [run_search(rc, q, k, make_candidates(rc, prior, p), scorer="exact")
+              for p in (coarse_p.with_(spacing_m=0.5), coarse_p)]
+    return rc, stages, prior_density(prior, 5.0, 20.0, has_compass=True)
+
+
+def test_basins_of_both_grids_compete_and_the_posterior_holds_their_exact_values():
+    from semvps.pipeline.basins import refine_and_pick, with_basin_values
+
+    rc, (fine, coarse), density = _box_stages()
+    with rc:
+        kw = dict(rule="posterior", n_basins=3, density=density, beta=40.0, refine=False)
+        alone = [refine_and_pick(rc, st, **kw) for st in (fine, coarse)]
+        both = refine_and_pick(rc, fine, also=(coarse,), **kw)
+    # the union's pick is the better of the two searches' picks, and its basins are both lists
+    assert both.best.log_posterior == pytest.approx(max(a.best.log_posterior for a in alone))
+    assert len(both.basins) == len(alone[0].basins) + len(alone[1].basins)
+    # the coarse grid's nodes are fine-grid nodes: their exact values agree there (same renders)
+    lik = with_basin_values(fine.result, [], (coarse.result,))
+    cf, cc = fine.result.candidates, coarse.result.candidates
+    at = [int(np.argmin(np.hypot(*(cf.positions_m[:, :2] - p[:2]).T))) for p in cc.positions_m]
+    np.testing.assert_allclose(lik[at], np.maximum(np.asarray(fine.result.likelihood)[at], coarse.result.likelihood))
+    np.testing.assert_allclose(lik[at], coarse.result.likelihood, rtol=1e-9)
+    # a basin's value lands on its nearest node and rotation, never lowering a value
+    b = both.best
+    b2 = type(b)(b.grid_pose, b.pose, b.scores, 2.0, b.log_posterior, b.refined)  # a value no node has
+    lik2 = with_basin_values(fine.result, [b2])
+    assert lik2.max() == 2.0 and np.sum(lik2 != np.asarray(fine.result.likelihood)) == 1
+    assert np.all(lik2 >= np.asarray(fine.result.likelihood))

@@ -391,40 +391,55 @@ class Localizer:
 
     def _run(self, q: np.ndarray, k: Intrinsics, plan: stage_plan.Plan, cfg: Config, density, progress,
              caster: RayCaster, panoramas) -> LocalizationResult:
-        """One search of a plan: candidates, search, refine and pick, judge."""
+        """One search of a plan: candidates, search, refine and pick, judge.  Where the region is
+        a canyon (:func:`~semvps.pipeline.plan.canyon_plan`) it is searched on both grids, the
+        configuration's and the canyon's, and the basins of both compete: the fine grid finds the
+        needle-sharp peaks between close walls, but its cascade, spread over 16x the nodes, can
+        lose a basin the 1 m cascade keeps."""
         t0 = time.perf_counter()
         db = self.db if panoramas is not None else None
         cands, coverage = stage_plan.plan_candidates_with_coverage(caster, db, plan)
         canyon = stage_plan.canyon_plan(caster, plan, cands, cfg)
-        if canyon is not None:  # between close walls: the finer grid (nodes off the DB's lattice are rendered)
-            plan = canyon
-            cands, coverage = stage_plan.plan_candidates_with_coverage(caster, db, plan)
+        st = self._search(q, k, plan, cands, coverage, cfg, density, progress, caster, panoramas, time.perf_counter() - t0)
+        others: tuple = ()
+        if canyon is not None:  # between close walls: the finer grid too (nodes off the DB's lattice are rendered)
+            t1 = time.perf_counter()
+            fine, fine_cov = stage_plan.plan_candidates_with_coverage(caster, db, canyon)
+            st_fine = self._search(q, k, canyon, fine, fine_cov, cfg, density, progress, caster, panoramas,
+                                   time.perf_counter() - t1)
+            st_fine.timing_s["coarse_search_s"] = float(st.timing_s.get("search_wall_s", 0.0) + st.candidates_s)
+            st, others, plan, coverage = st_fine, (st,), canyon, fine_cov
+        beta = float(cfg.pick_temperature)
+        chosen = stage_refine.refine_and_pick(caster, st, rule=cfg.pick, n_basins=cfg.basins, density=density, beta=beta,
+                                              refine=cfg.refine, bf_threshold_px=cfg.bf_threshold_px,
+                                              also=others if cfg.pick == "posterior" else ())
+        res = stage_judge.judge(caster, st, chosen, density, temperature=cfg.temperature or DEFAULT_TEMPERATURE,
+                                ok_max_accuracy_m=cfg.ok_max_accuracy_m,
+                                geo=self.geo, preset_name=str(plan.preset.name), scorer=cfg.scorer, others=others)
+        res.db_coverage = coverage
+        res.grid_reason = plan.grid_reason
+        return res
+
+    def _search(self, q: np.ndarray, k: Intrinsics, plan: stage_plan.Plan, cands, coverage, cfg: Config, density,
+                progress, caster: RayCaster, panoramas, t_cand: float) -> stage_search.SearchStage:
+        """The cascade over a plan's candidates (DB panoramas, rendering the nodes it lacks)."""
         if coverage is not None and coverage["rendered_positions"]:  # the region reaches beyond the DB's area
             from .db.coverage import DBOrRenderedPanoramas
             from .search.panoramas import RenderedPanoramas
 
             panoramas = DBOrRenderedPanoramas(self.db, RenderedPanoramas(caster), stored=panoramas)
-        t_cand = time.perf_counter() - t0
         preset = plan.preset
         schedule = cfg.schedule
         if schedule is None and cfg.scorer == "fast":
             from .search.fast import schedule_for_region
 
             schedule = schedule_for_region(preset.radius_m, preset.spacing_m, preset.yaw_range_deg, preset.yaw_step_deg)
-        beta = float(cfg.pick_temperature)
         rank_prior = None
         if cfg.pick == "posterior":
-            rank_prior = (density.log_position(cands.positions_m), density.log_yaw(cands.rotations()[:, 0]), beta)
-        st = stage_search.run_search(
+            rank_prior = (density.log_position(cands.positions_m), density.log_yaw(cands.rotations()[:, 0]),
+                          float(cfg.pick_temperature))
+        return stage_search.run_search(
             caster, q, k, cands, scorer=cfg.scorer, method=cfg.method,
             params=cfg.params or params_for_class_set(self.scene.class_set), panoramas=panoramas,
             bf_threshold_px=cfg.bf_threshold_px, pano_res_deg=cfg.pano_res_deg, top_k=cfg.top_k, schedule=schedule,
             backend=cfg.backend, progress=progress, rank_prior=rank_prior, candidates_s=t_cand)
-        chosen = stage_refine.refine_and_pick(caster, st, rule=cfg.pick, n_basins=cfg.basins, density=density, beta=beta,
-                                              refine=cfg.refine, bf_threshold_px=cfg.bf_threshold_px)
-        res = stage_judge.judge(caster, st, chosen, density, temperature=cfg.temperature or DEFAULT_TEMPERATURE,
-                                ok_max_accuracy_m=cfg.ok_max_accuracy_m,
-                                geo=self.geo, preset_name=str(preset.name), scorer=cfg.scorer)
-        res.db_coverage = coverage
-        res.grid_reason = plan.grid_reason
-        return res

@@ -1112,7 +1112,7 @@ def db_update_cmd(
     """Follow a label update of the model: re-render only the positions whose panoramas see a changed face (resumable)."""
     from .db import is_catalog
     from .db import store as S
-    from .db.follow import changed_triangles, faces_matching, update_database
+    from .db.follow import GIVE_UP_SHARE, changed_triangles, faces_matching, update_database
     from .io import atomic_write_json
 
     with user_errors():
@@ -1148,8 +1148,9 @@ def db_update_cmd(
     if rep.noop:
         out_console.print(f"{db}: already rendered from this model; nothing to do")
         return
-    out_console.print(f"updated {db}: {rep.faces_changed} faces changed; {rep.n_affected} of {rep.n_positions} positions see "
-                      f"one, re-rendered {rep.n_rerendered}{f' (resumed, {rep.n_already_done} were done)' if rep.resumed else ''} "
+    seen = (f"most positions see one (over {int(100 * GIVE_UP_SHARE)} % of a sample), so all" if rep.rerender_all
+            else f"{rep.n_affected} of {rep.n_positions} positions see one")
+    out_console.print(f"updated {db}: {rep.faces_changed} faces changed; {seen}, re-rendered {rep.n_rerendered}{f' (resumed, {rep.n_already_done} were done)' if rep.resumed else ''} "
                       f"in {rep.seconds:.1f} s (search {rep.seconds_search:.1f} s, render {rep.seconds_render:.1f} s)")
 
 

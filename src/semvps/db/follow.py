@@ -21,6 +21,9 @@ exactly and cheaply:
 This costs the rays of the windows, not the panorama's (a few % of a render for changes
 of ~5 % of the facades), never misses a changed pixel (the cone holds every ray that meets
 the bin) and never re-renders a position whose change is hidden behind other geometry.
+Where changes are everywhere (a random sample of 64 positions has more than 70 % affected:
+:data:`GIVE_UP_SHARE`) the search stops and every position is re-rendered, which costs a
+full build and no more.
 Rendering the affected positions with the new model then gives, for every position, the
 panorama a build from scratch on the new model gives.
 
@@ -239,10 +242,23 @@ def _bins(scene: Scene, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return centres, radii
 
 
+#: The search for affected positions gives up once this share of a random sample of at least
+#: GIVE_UP_SAMPLE positions is affected: re-rendering every position then costs what a full
+#: build does, and the search (~a quarter of a build where changes are everywhere) is saved.
+GIVE_UP_SHARE = 0.7
+GIVE_UP_SAMPLE = 64
+
+
 def affected_positions(caster: RayCaster, positions_m: np.ndarray, faces: np.ndarray, height_px: int, width_px: int,
-                       progress: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, int]:
+                       progress: Callable[[int, int], None] | None = None,
+                       give_up_share: float | None = None) -> tuple[np.ndarray, int]:
     """(N,) bool: the positions (local frame) some of whose panorama pixels see one of
-    ``faces`` first in ``caster``'s scene, and the number of rays cast (module docstring)."""
+    ``faces`` first in ``caster``'s scene, and the number of rays cast (module docstring).
+
+    ``give_up_share``: the positions are searched in a fixed random order, and once at least
+    :data:`GIVE_UP_SAMPLE` are searched and more than this share of them is affected, every
+    position is returned as affected (re-rendering them all is then a full build's cost
+    anyway; what is re-rendered still equals a full build)."""
     pos = np.asarray(positions_m, dtype=np.float64).reshape(-1, 3)
     out = np.zeros(len(pos), bool)
     faces = np.unique(np.asarray(faces, dtype=np.int64))
@@ -258,7 +274,14 @@ def affected_positions(caster: RayCaster, positions_m: np.ndarray, faces: np.nda
     margin = 1e-6
     n_rays = 0
     flat = dirs.reshape(-1, 3)
-    for i, p in enumerate(pos):
+    order = np.random.default_rng(0).permutation(len(pos)) if give_up_share is not None else np.arange(len(pos))
+    for n_done, i in enumerate(order.tolist()):
+        if give_up_share is not None and n_done >= GIVE_UP_SAMPLE and out.sum() > give_up_share * n_done:
+            out[:] = True
+            if progress:
+                progress(len(pos), len(pos))
+            return out, n_rays
+        p = pos[i]
         d = centres - p
         dist = np.linalg.norm(d, axis=1)
         inside = dist <= radii * (1 + 1e-9) + 1e-6
@@ -295,7 +318,7 @@ def affected_positions(caster: RayCaster, positions_m: np.ndarray, faces: np.nda
                 out[i] = True
                 break
         if progress:
-            progress(i + 1, len(pos))
+            progress(n_done + 1, len(pos))
     return out, n_rays
 
 
@@ -318,6 +341,8 @@ class DBUpdateReport:
     resumed: bool
     noop: bool
     changes: dict = field(default_factory=dict)
+    #: the search gave up: most positions see a change, so all were re-rendered (GIVE_UP_SHARE)
+    rerender_all: bool = False
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -410,8 +435,10 @@ def update_database(db, new_scene: Scene, *, old_scene: Scene | None = None, cha
             positions = _positions(out)
             if diff.refined:
                 _same_grid(out, meta, caster, positions)
-            hit, rays = affected_positions(caster, positions, diff.changed, spec.height_px, spec.width_px)
-            if diff.refined:  # rays that met a replaced face in the old model (its cells tile it: belt and braces)
+            hit, rays = affected_positions(caster, positions, diff.changed, spec.height_px, spec.width_px,
+                                           give_up_share=GIVE_UP_SHARE)
+            all_of_them = bool(hit.all()) and len(hit) > GIVE_UP_SAMPLE
+            if diff.refined and not all_of_them:  # rays that met a replaced face in the old model (its cells tile it: belt and braces)
                 with RayCaster(old_scene) as oc:
                     hit_o, rays_o = affected_positions(oc, positions, diff.removed, spec.height_px, spec.width_px)
                 hit, rays = hit | hit_o, rays + rays_o
@@ -420,6 +447,7 @@ def update_database(db, new_scene: Scene, *, old_scene: Scene | None = None, cha
             pending = {"scene_sha256": new_sha, "from_scene_sha256": old_sha, "build_id": uuid.uuid4().hex,
                        "started_utc": L.utc_now(), "units": units.tolist(), "cleared": False,
                        "n_affected": int(hit.sum()), "rays_cast": int(rays), "seconds_search": round(t_search, 3),
+                       "rerender_all": all_of_them,
                        "changes": diff.to_json(), "model_files": L.model_file_records(model_files),
                        "scene": {"name": new_scene.name, "sha256": new_sha, "n_faces": int(new_scene.n_faces)}}
             meta = dict(meta, status=STATUS_UPDATING, pending_update=pending)
@@ -464,6 +492,7 @@ def update_database(db, new_scene: Scene, *, old_scene: Scene | None = None, cha
                   "started_utc": pending["started_utc"], "completed_utc": L.utc_now(), "positions": spec.n_positions,
                   "positions_affected": pending["n_affected"], "units_rerendered": len(units), "changes": pending["changes"],
                   "rays_cast": pending["rays_cast"], "seconds_search": pending["seconds_search"],
+                  "rerender_all": bool(pending.get("rerender_all", False)),
                   "previous_build_id": meta.get("build_id")}
         fp = dict(meta.get("fingerprint", {}), scene_sha256=new_sha)
         nbytes = S.total_bytes(out)
@@ -476,7 +505,8 @@ def update_database(db, new_scene: Scene, *, old_scene: Scene | None = None, cha
         return DBUpdateReport(str(out), L.STATUS_COMPLETE, spec.n_positions, int(pending["changes"]["faces_changed"]),
                               int(pending["n_affected"]), n_todo, n_units_pos - n_todo, int(pending["rays_cast"]),
                               time.perf_counter() - t0, float(pending["seconds_search"]), t_render,
-                              pending["from_scene_sha256"], new_sha, pending["build_id"], resumed, False, pending["changes"])
+                              pending["from_scene_sha256"], new_sha, pending["build_id"], resumed, False, pending["changes"],
+                              bool(pending.get("rerender_all", False)))
     finally:
         if own:
             caster.close()

@@ -33,7 +33,7 @@ from ..search.refine import refine_pose
 from .prior_density import PriorDensity
 from .search import SearchStage
 
-__all__ = ["Basin", "Pick", "find_basins", "refine_basins", "pick"]
+__all__ = ["Basin", "Pick", "find_basins", "refine_basins", "pick", "refine_and_pick", "with_basin_values"]
 
 
 @dataclass(frozen=True)
@@ -198,25 +198,66 @@ def pick(basins: list[Basin], rule: str, refine_s: float = 0.0) -> Pick:
 
 
 def refine_and_pick(caster: RayCaster, stage: SearchStage, *, rule: str, n_basins: int, density: PriorDensity,
-                    beta: float, refine: bool, bf_threshold_px: float | None = None) -> Pick:
-    """Stage 3 end to end: find basins, refine them, pick."""
+                    beta: float, refine: bool, bf_threshold_px: float | None = None,
+                    also: tuple[SearchStage, ...] = ()) -> Pick:
+    """Stage 3 end to end: find basins, refine them, pick.  ``also``: more searches of the same
+    query and prior (the 1 m grid's beside the canyon grid's) whose basins compete too: the
+    pick is then at least as good as each search's alone."""
     t0 = time.perf_counter()
     refine = bool(refine and stage.refine_allowed)
     if rule == "posterior":
-        # distinct basins lie BASIN_SEPARATION_M apart whatever the grid (the canyon grid's steps are 0.25 m)
-        sep = max(2, int(math.ceil(BASIN_SEPARATION_M / float(stage.result.candidates.spacing_m) - 1e-9)))
-        starts = find_basins(stage.result, max(1, int(n_basins)), density=density, beta=beta, sep_steps=sep)
-        basins = refine_basins(caster, stage, starts, density=density, beta=beta, refine=refine,
-                               bf_threshold_px=bf_threshold_px)
+        basins: list[Basin] = []
+        owner: list[SearchStage] = []
+        for st in (stage, *also):
+            # distinct basins lie BASIN_SEPARATION_M apart whatever the grid (the canyon grid's steps are 0.25 m)
+            sep = max(2, int(math.ceil(BASIN_SEPARATION_M / float(st.result.candidates.spacing_m) - 1e-9)))
+            starts = find_basins(st.result, max(1, int(n_basins)), density=density, beta=beta, sep_steps=sep)
+            got = refine_basins(caster, st, starts, density=density, beta=beta, refine=refine,
+                                bf_threshold_px=bf_threshold_px)
+            basins += got
+            owner += [st] * len(got)
         if refine:  # the last polish, pitch and roll too (the IMU's are off by ~1°), of every basin that
             # could still win: between close walls 1° of roll costs the true basin ~2 % of its likelihood,
             # as much as separates it from a look-alike
             top = max(b.log_posterior for b in basins)
             floor = top - beta * math.log(MAX_POLISH_GAIN)
-            basins = [polish_tilt(caster, stage, b, density=density, beta=beta, bf_threshold_px=bf_threshold_px)
-                      if b.log_posterior >= floor else b for b in basins]
+            basins = [polish_tilt(caster, st, b, density=density, beta=beta, bf_threshold_px=bf_threshold_px)
+                      if b.log_posterior >= floor else b for b, st in zip(basins, owner)]
     else:  # the paper's rule: the likelihood's argmax, the winner alone refined in x, y, yaw
         starts = find_basins(stage.result, 1, density=None)
         basins = refine_basins(caster, stage, starts, density=density, beta=beta, refine=refine,
                                bf_threshold_px=bf_threshold_px)
     return pick(basins, rule, time.perf_counter() - t0)
+
+
+def with_basin_values(result: SearchResult, basins: list[Basin], others: tuple[SearchResult, ...] = ()) -> np.ndarray:
+    """``result``'s likelihood (P, NR) with, at each grid node, the best exact value known of
+    its cell: an exactly scored candidate of another search on the same lattice (``others``,
+    the 1 m grid's beside the canyon grid's) and each basin's refined likelihood at its
+    nearest node and rotation.  So the posterior the judge reads holds the basins the pick
+    compared, not only the grid's values of them (between close walls a refined basin can
+    score 0.94 where its nearest node scores 0.7)."""
+    c = result.candidates
+    lik = np.array(result.likelihood, dtype=float, copy=True)
+    rots = c.rotations()
+    key = lambda xy: np.round(np.asarray(xy, float)[:, :2] / 1e-3).astype(np.int64)  # noqa: E731  (mm keys)
+    index = {tuple(k): i for i, k in enumerate(key(c.positions_m))}
+    for o in others:
+        oc = o.candidates
+        if oc.n_rotations != c.n_rotations or not np.allclose(oc.rotations(), rots):
+            continue
+        ids = _exact_ids(o)
+        if ids.size == 0:
+            continue
+        p, r = ids // oc.n_rotations, ids % oc.n_rotations
+        at = np.array([index.get(tuple(k), -1) for k in key(oc.positions_m[p])])
+        ok = at >= 0
+        vals = np.asarray(o.likelihood).ravel()[ids[ok]]
+        np.maximum.at(lik, (at[ok], r[ok]), vals)
+    for b in basins:
+        p = int(np.argmin(np.linalg.norm(c.positions_m[:, :2] - np.asarray(b.pose.position_m[:2], float), axis=1)))
+        dyaw = np.abs((rots[:, 0] - b.pose.yaw_deg + 180.0) % 360.0 - 180.0)
+        dtilt = np.abs(rots[:, 1] - b.pose.pitch_deg) + np.abs(rots[:, 2] - b.pose.roll_deg)
+        r = int(np.lexsort((dtilt, np.round(dyaw, 6)))[0])
+        lik[p, r] = max(lik[p, r], float(b.likelihood))
+    return lik

@@ -18,7 +18,7 @@ from ..geo import GeoFrame
 from ..localize import LOW_CONFIDENCE_DISAGREEMENT, LocalizationResult
 from ..render import RayCaster
 from ..uncertainty import Posterior, Uncertainty, estimate_uncertainty, posterior_from_search
-from .basins import Pick
+from .basins import Pick, with_basin_values
 from .prior_density import PriorDensity
 from .search import SearchStage
 
@@ -31,9 +31,14 @@ def search_posterior(stage: SearchStage, density: PriorDensity, temperature: flo
 
 
 def judge(caster: RayCaster, stage: SearchStage, chosen: Pick, density: PriorDensity, *, temperature: float,
-          ok_max_accuracy_m: float, geo: GeoFrame | None, preset_name: str, scorer: str) -> LocalizationResult:
-    """The :class:`~semvps.localize.LocalizationResult` of a picked pose."""
+          ok_max_accuracy_m: float, geo: GeoFrame | None, preset_name: str, scorer: str,
+          others: tuple[SearchStage, ...] = ()) -> LocalizationResult:
+    """The :class:`~semvps.localize.LocalizationResult` of a picked pose.  The search's
+    likelihood first takes the best exact value known at each node (the refined basins, the
+    ``others`` searches' exactly scored candidates: :func:`~semvps.pipeline.basins.with_basin_values`),
+    so the posterior holds what the pick compared."""
     scene = caster.scene
+    stage.result.likelihood = with_basin_values(stage.result, chosen.basins, tuple(o.result for o in others))
     best = chosen.best
     q, k = stage.query, stage.intrinsics
     img = caster.perspective(best.pose, k).labels
