@@ -1150,7 +1150,8 @@ def db_update_cmd(
         return
     seen = (f"most positions see one (over {int(100 * GIVE_UP_SHARE)} % of a sample), so all" if rep.rerender_all
             else f"{rep.n_affected} of {rep.n_positions} positions see one")
-    out_console.print(f"updated {db}: {rep.faces_changed} faces changed; {seen}, re-rendered {rep.n_rerendered}{f' (resumed, {rep.n_already_done} were done)' if rep.resumed else ''} "
+    resumed = f" (resumed, {rep.n_already_done} were done)" if rep.resumed else ""
+    out_console.print(f"updated {db}: {rep.faces_changed} faces changed; {seen}, re-rendered {rep.n_rerendered}{resumed} "
                       f"in {rep.seconds:.1f} s (search {rep.seconds_search:.1f} s, render {rep.seconds_render:.1f} s)")
 
 
