@@ -165,6 +165,29 @@ def test_affected_positions_on_an_analytic_scene():
         assert hit.tolist() == full.tolist()  # the cones find what casting every pixel finds
 
 
+def test_the_search_gives_up_when_most_positions_see_a_change():
+    """Cameras in the open around a 2 x 2 m glass quad: from 120 positions all but those behind a
+    wall see it; the search stops after a sample and returns every position, with fewer rays."""
+    quad = [[-1, 10, 0], [1, 10, 0], [1, 10, 2], [-1, 10, 2]]
+    wall = [[-3, 5, 0], [3, 5, 0], [3, 5, 4], [-3, 5, 4]]
+    ground = [[-50, -50, 0], [50, -50, 0], [50, 50, 0], [-50, 50, 0]]
+    v = np.array(quad + wall + ground, float)
+    f = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7], [8, 9, 10], [8, 10, 11]])
+    sc = Scene(v, f, np.array([GLASS, GLASS, STONE, STONE, STONE, STONE]))
+    rng = np.random.default_rng(3)
+    open_cams = np.column_stack([rng.uniform(-30, 30, 120), rng.uniform(15, 40, 120), np.full(120, 1.5)])
+    hidden = np.column_stack([rng.uniform(-1, 1, 120), rng.uniform(2, 4, 120), np.full(120, 1.5)])  # behind the wall
+    with RayCaster(sc) as rc:
+        exact, rays = affected_positions(rc, open_cams, np.array([0, 1]), 45, 90)
+        assert exact.mean() > follow.GIVE_UP_SHARE
+        hit, rays_up = affected_positions(rc, open_cams, np.array([0, 1]), 45, 90, give_up_share=follow.GIVE_UP_SHARE)
+        assert hit.all() and rays_up < 0.8 * rays
+        # few affected: the search runs to the end and finds the same positions
+        few, _ = affected_positions(rc, hidden, np.array([0, 1]), 45, 90, give_up_share=follow.GIVE_UP_SHARE)
+        ref, _ = affected_positions(rc, hidden, np.array([0, 1]), 45, 90)
+        assert few.tolist() == ref.tolist() and not few.all()
+
+
 def rc_dirs(h, w):
     from semvps.projection import equirect_dirs
 
