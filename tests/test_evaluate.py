@@ -235,3 +235,26 @@ def test_a_failed_localization_is_summarized_with_the_region_it_would_have_searc
     assert rec["truth_in_disc"] == (rec["gnss_error_m"] <= TINY.radius_m)
     g = r.summary()["groups"]["street"]
     assert g["n"] == 1 and g["truth_outside_disc"] == (0.0 if rec["truth_in_disc"] else 1.0)
+
+
+def test_stored_arrays_reproduce_the_judges_radius_and_the_calibration_reads_the_same_prior(tiny_run):
+    """The judge's 68 % radius and status come back exactly from a record's stored arrays and the
+    engine's prior density (evaluate.run.record_density), and `semvps calibrate`'s coverage at the
+    run's temperature is the records' own 68 % flags."""
+    from semvps.api import DEFAULT_CONFIG
+    from semvps.evaluate.calibrate import coverage_curve, load_arrays, load_records
+    from semvps.evaluate.run import record_density, recompute_uncertainty
+
+    d, r = tiny_run
+    temp = float(json.loads((d / "config.json").read_text())["temperature"])
+    recs = [x for x in load_records([d]) if not x["methods"]["combined"]["failed"]]
+    assert recs
+    for rec in recs:
+        again = recompute_uncertainty(rec, d, temp)["methods"]["combined"]
+        c = rec["methods"]["combined"]
+        assert again["uncertainty"]["horizontal_accuracy_m"] == pytest.approx(c["uncertainty"]["horizontal_accuracy_m"], abs=1e-9)
+        assert again["status"] == c["status"]
+    arrays = [load_arrays(x) for x in recs]
+    dens = [record_density(x, DEFAULT_CONFIG.prior_floor) for x in recs]
+    row = coverage_curve(arrays, [temp], dens)["rows"][0]
+    assert row["inside"] == [bool(x["methods"]["combined"]["inside_68"]) for x in recs]

@@ -90,11 +90,13 @@ def load_arrays(rec: dict) -> dict | None:
         return {k: z[k] for k in z.files}
 
 
-def _query_eval(arr: dict, temperature: float) -> tuple[bool, float, float]:
-    """(truth inside the 68 % radius, the radius, -log posterior density at the truth)."""
+def _query_eval(arr: dict, temperature: float, density=None) -> tuple[bool, float, float]:
+    """(truth inside the 68 % radius, the radius, -log posterior density at the truth);
+    ``density``: the prior density the judge used (:func:`semvps.evaluate.run.record_density`),
+    else a Gaussian GNSS prior of the drawn sigma."""
     from .run import posterior_from_arrays
 
-    post = posterior_from_arrays(arr, temperature)
+    post = posterior_from_arrays(arr, temperature, density)
     est, truth = arr["estimate_xy_m"], arr["truth_xy_m"]
     r = unc.radius_containing(post, est)
     inside = bool(math.hypot(*(truth - est)) <= r)
@@ -106,11 +108,13 @@ def _query_eval(arr: dict, temperature: float) -> tuple[bool, float, float]:
     return inside, r, -math.log(max(dens, 1e-8))
 
 
-def coverage_curve(arrays: list[dict], temperatures=TEMPERATURE_GRID) -> dict:
-    """Per temperature: coverage of the 68 % radius, median radius, mean NLL at the truth."""
+def coverage_curve(arrays: list[dict], temperatures=TEMPERATURE_GRID, densities: list | None = None) -> dict:
+    """Per temperature: coverage of the 68 % radius, median radius, mean NLL at the truth
+    (``densities``: each query's prior density, as the judge used it)."""
     rows = []
+    dens = densities if densities is not None else [None] * len(arrays)
     for t in temperatures:
-        ev = [_query_eval(a, float(t)) for a in arrays]
+        ev = [_query_eval(a, float(t), d) for a, d in zip(arrays, dens)]
         rows.append({"temperature": float(t), "coverage": float(np.mean([e[0] for e in ev])),
                      "median_radius_m": float(np.median([e[1] for e in ev])), "mean_nll": float(np.mean([e[2] for e in ev])),
                      "inside": [bool(e[0]) for e in ev]})
@@ -127,11 +131,14 @@ def _pick(rows: list[dict], idx: np.ndarray, target: float) -> dict:
     return {"temperature": best[1]["temperature"], "coverage": best[2]}
 
 
-def fit_temperature(arrays: list[dict], target: float = 0.68, temperatures=TEMPERATURE_GRID) -> dict:
-    """The temperature whose 68 % radius covers the truth closest to ``target`` (see the module docs)."""
+def fit_temperature(arrays: list[dict], target: float = 0.68, temperatures=TEMPERATURE_GRID,
+                    densities: list | None = None) -> dict:
+    """The temperature whose 68 % radius covers the truth closest to ``target`` (see the module
+    docs); ``densities``: each query's prior density as the judge used it (the engine's
+    heavy-tailed GNSS x compass, :func:`semvps.evaluate.run.record_density`)."""
     if not arrays:
         raise ValueError("no likelihood arrays to fit the temperature from")
-    curve = coverage_curve(arrays, temperatures)
+    curve = coverage_curve(arrays, temperatures, densities)
     rows = curve["rows"]
     n = len(arrays)
     allidx = np.arange(n)
@@ -262,9 +269,17 @@ def calibrate_runs(run_dirs, out_path: str | Path | None = None, *, fit_temp: bo
     tfit = None
     temp = None
     if fit_temp:
-        arrays = [a for a in (load_arrays(r) for r in recs) if a is not None]
-        if arrays:
-            tfit = fit_temperature(arrays, target_coverage, temperatures)
+        from ..api import DEFAULT_CONFIG
+        from .run import record_density
+
+        pairs = [(a, r) for a, r in ((load_arrays(r), r) for r in recs) if a is not None]
+        arrays = [a for a, _ in pairs]
+        if arrays:  # the judge's own prior: the engine's density of each record's stated prior
+            has = ("prior", "prior_accuracy_m", "prior_yaw_accuracy_deg")
+            densities = [record_density(r, DEFAULT_CONFIG.prior_floor) if all(r.get(k) is not None for k in has) else None
+                         for _, r in pairs]
+            tfit = fit_temperature(arrays, target_coverage, temperatures, densities)
+            tfit["prior"] = "the engine's heavy-tailed GNSS x compass density (evaluate.run.record_density)"
             temp = tfit["temperature"]
     runs = {}
     for d in names:
