@@ -113,8 +113,8 @@ def _box_stages():
     return rc, stages, prior_density(prior, 5.0, 20.0, has_compass=True)
 
 
-def test_basins_of_both_grids_compete_and_the_posterior_holds_their_exact_values():
-    from semvps.pipeline.basins import refine_and_pick, with_basin_values
+def test_basins_of_both_grids_compete_and_the_posterior_holds_the_other_grids_exact_values():
+    from semvps.pipeline.basins import refine_and_pick, with_exact_values
 
     rc, (fine, coarse), density = _box_stages()
     with rc:
@@ -125,14 +125,15 @@ def test_basins_of_both_grids_compete_and_the_posterior_holds_their_exact_values
     assert both.best.log_posterior == pytest.approx(max(a.best.log_posterior for a in alone))
     assert len(both.basins) == len(alone[0].basins) + len(alone[1].basins)
     # the coarse grid's nodes are fine-grid nodes: their exact values agree there (same renders)
-    lik = with_basin_values(fine.result, [], (coarse.result,))
-    cf, cc = fine.result.candidates, coarse.result.candidates
+    fr = fine.result
+    fr.likelihood = np.asarray(fr.likelihood).copy()
+    cf, cc = fr.candidates, coarse.result.candidates
     at = [int(np.argmin(np.hypot(*(cf.positions_m[:, :2] - p[:2]).T))) for p in cc.positions_m]
-    np.testing.assert_allclose(lik[at], np.maximum(np.asarray(fine.result.likelihood)[at], coarse.result.likelihood))
-    np.testing.assert_allclose(lik[at], coarse.result.likelihood, rtol=1e-9)
-    # a basin's value lands on its nearest node and rotation, never lowering a value
-    b = both.best
-    b2 = type(b)(b.grid_pose, b.pose, b.scores, 2.0, b.log_posterior, b.refined)  # a value no node has
-    lik2 = with_basin_values(fine.result, [b2])
-    assert lik2.max() == 2.0 and np.sum(lik2 != np.asarray(fine.result.likelihood)) == 1
-    assert np.all(lik2 >= np.asarray(fine.result.likelihood))
+    truth = np.asarray(coarse.result.likelihood)
+    np.testing.assert_allclose(fr.likelihood[at], truth, rtol=1e-9)  # same renders: the same exact values
+    fr.likelihood[at] *= 0.5  # as a fast level's estimate would differ
+    lik = with_exact_values(fr, (coarse.result,))
+    np.testing.assert_allclose(lik[at], truth, rtol=1e-12)  # the exact values replace them
+    rest = np.ones(len(cf.positions_m), bool)
+    rest[at] = False
+    assert np.array_equal(lik[rest], fr.likelihood[rest])  # the other nodes keep theirs

@@ -33,7 +33,7 @@ from ..search.refine import refine_pose
 from .prior_density import PriorDensity
 from .search import SearchStage
 
-__all__ = ["Basin", "Pick", "find_basins", "refine_basins", "pick", "refine_and_pick", "with_basin_values"]
+__all__ = ["Basin", "Pick", "find_basins", "refine_basins", "pick", "refine_and_pick", "with_exact_values"]
 
 
 @dataclass(frozen=True)
@@ -230,13 +230,13 @@ def refine_and_pick(caster: RayCaster, stage: SearchStage, *, rule: str, n_basin
     return pick(basins, rule, time.perf_counter() - t0)
 
 
-def with_basin_values(result: SearchResult, basins: list[Basin], others: tuple[SearchResult, ...] = ()) -> np.ndarray:
-    """``result``'s likelihood (P, NR) with, at each grid node, the best exact value known of
-    its cell: an exactly scored candidate of another search on the same lattice (``others``,
-    the 1 m grid's beside the canyon grid's) and each basin's refined likelihood at its
-    nearest node and rotation.  So the posterior the judge reads holds the basins the pick
-    compared, not only the grid's values of them (between close walls a refined basin can
-    score 0.94 where its nearest node scores 0.7)."""
+def with_exact_values(result: SearchResult, others: tuple[SearchResult, ...] = ()) -> np.ndarray:
+    """``result``'s likelihood (P, NR) where, at each grid node another search on the same
+    lattice scored exactly (``others``: the 1 m grid's beside the canyon grid's), that exact
+    value replaces the fast levels' estimate (same pose, same renders: the exact value is the
+    node's).  The refined basins' values are *not* put in: a refined value is a maximum over a
+    cell, the other nodes' are point values, and mixing them makes a refined look-alike's node
+    outweigh everything (foliage seed 0 #3: a 21 m error's radius fell from 7.9 m to 0.9 m)."""
     c = result.candidates
     lik = np.array(result.likelihood, dtype=float, copy=True)
     rots = c.rotations()
@@ -252,12 +252,5 @@ def with_basin_values(result: SearchResult, basins: list[Basin], others: tuple[S
         p, r = ids // oc.n_rotations, ids % oc.n_rotations
         at = np.array([index.get(tuple(k), -1) for k in key(oc.positions_m[p])])
         ok = at >= 0
-        vals = np.asarray(o.likelihood).ravel()[ids[ok]]
-        np.maximum.at(lik, (at[ok], r[ok]), vals)
-    for b in basins:
-        p = int(np.argmin(np.linalg.norm(c.positions_m[:, :2] - np.asarray(b.pose.position_m[:2], float), axis=1)))
-        dyaw = np.abs((rots[:, 0] - b.pose.yaw_deg + 180.0) % 360.0 - 180.0)
-        dtilt = np.abs(rots[:, 1] - b.pose.pitch_deg) + np.abs(rots[:, 2] - b.pose.roll_deg)
-        r = int(np.lexsort((dtilt, np.round(dyaw, 6)))[0])
-        lik[p, r] = max(lik[p, r], float(b.likelihood))
+        lik[at[ok], r[ok]] = np.asarray(o.likelihood).ravel()[ids[ok]]
     return lik

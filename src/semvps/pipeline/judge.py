@@ -18,7 +18,7 @@ from ..geo import GeoFrame
 from ..localize import LOW_CONFIDENCE_DISAGREEMENT, LocalizationResult
 from ..render import RayCaster
 from ..uncertainty import Posterior, Uncertainty, estimate_uncertainty, posterior_from_search
-from .basins import Pick, with_basin_values
+from .basins import Pick, with_exact_values
 from .prior_density import PriorDensity
 from .search import SearchStage
 
@@ -34,11 +34,11 @@ def judge(caster: RayCaster, stage: SearchStage, chosen: Pick, density: PriorDen
           ok_max_accuracy_m: float, geo: GeoFrame | None, preset_name: str, scorer: str,
           others: tuple[SearchStage, ...] = ()) -> LocalizationResult:
     """The :class:`~semvps.localize.LocalizationResult` of a picked pose.  The search's
-    likelihood first takes the best exact value known at each node (the refined basins, the
-    ``others`` searches' exactly scored candidates: :func:`~semvps.pipeline.basins.with_basin_values`),
-    so the posterior holds what the pick compared."""
+    likelihood first takes the exact values the ``others`` searches found at its nodes
+    (:func:`~semvps.pipeline.basins.with_exact_values`)."""
     scene = caster.scene
-    stage.result.likelihood = with_basin_values(stage.result, chosen.basins, tuple(o.result for o in others))
+    if others:
+        stage.result.likelihood = with_exact_values(stage.result, tuple(o.result for o in others))
     best = chosen.best
     q, k = stage.query, stage.intrinsics
     img = caster.perspective(best.pose, k).labels
