@@ -396,16 +396,20 @@ class Localizer:
         configuration's and the canyon's, and the basins of both compete: the fine grid finds the
         needle-sharp peaks between close walls, but its cascade, spread over 16x the nodes, can
         lose a basin the 1 m cascade keeps."""
+        from .search.panoramas import RenderedPanoramas
+
         t0 = time.perf_counter()
         db = self.db if panoramas is not None else None
+        rendered = RenderedPanoramas(caster)  # one cache for both grids: the canyon grid holds the 1 m grid's nodes
         cands, coverage = stage_plan.plan_candidates_with_coverage(caster, db, plan)
         canyon = stage_plan.canyon_plan(caster, plan, cands, cfg)
-        st = self._search(q, k, plan, cands, coverage, cfg, density, progress, caster, panoramas, time.perf_counter() - t0)
+        st = self._search(q, k, plan, cands, coverage, cfg, density, progress, caster, panoramas, rendered,
+                          time.perf_counter() - t0)
         others: tuple = ()
         if canyon is not None:  # between close walls: the finer grid too (nodes off the DB's lattice are rendered)
             t1 = time.perf_counter()
             fine, fine_cov = stage_plan.plan_candidates_with_coverage(caster, db, canyon)
-            st_fine = self._search(q, k, canyon, fine, fine_cov, cfg, density, progress, caster, panoramas,
+            st_fine = self._search(q, k, canyon, fine, fine_cov, cfg, density, progress, caster, panoramas, rendered,
                                    time.perf_counter() - t1)
             st_fine.timing_s["coarse_search_s"] = float(st.timing_s.get("search_wall_s", 0.0) + st.candidates_s)
             st, others, plan, coverage = st_fine, (st,), canyon, fine_cov
@@ -421,13 +425,16 @@ class Localizer:
         return res
 
     def _search(self, q: np.ndarray, k: Intrinsics, plan: stage_plan.Plan, cands, coverage, cfg: Config, density,
-                progress, caster: RayCaster, panoramas, t_cand: float) -> stage_search.SearchStage:
-        """The cascade over a plan's candidates (DB panoramas, rendering the nodes it lacks)."""
-        if coverage is not None and coverage["rendered_positions"]:  # the region reaches beyond the DB's area
+                progress, caster: RayCaster, panoramas, rendered, t_cand: float) -> stage_search.SearchStage:
+        """The cascade over a plan's candidates: DB panoramas (``panoramas``), ``rendered`` (a
+        :class:`~semvps.search.panoramas.RenderedPanoramas`) for the nodes the DB lacks or
+        without a DB."""
+        if panoramas is None:
+            panoramas = rendered
+        elif coverage is not None and coverage["rendered_positions"]:  # the region reaches beyond the DB's area
             from .db.coverage import DBOrRenderedPanoramas
-            from .search.panoramas import RenderedPanoramas
 
-            panoramas = DBOrRenderedPanoramas(self.db, RenderedPanoramas(caster), stored=panoramas)
+            panoramas = DBOrRenderedPanoramas(self.db, rendered, stored=panoramas)
         preset = plan.preset
         schedule = cfg.schedule
         if schedule is None and cfg.scorer == "fast":
