@@ -28,7 +28,9 @@ whose written area (whole re-assigned cells plus texel area) is under it is drop
 
 :func:`class_areas_m2` measures a Scene's area per class counting texels, the inverse
 check of what this module writes.  :func:`semvps.update.write.write_obj` writes the
-textures as PNGs in the class set's palette.
+textures as PNGs in the class set's palette.  :func:`planar_labels` (on :func:`planar_map`
+and :func:`cell_labels`) is the "planar" texture of any given faces alone: what
+:mod:`.cityjson_textures` gives a partly changed CityJSON surface (all its triangles).
 """
 
 from __future__ import annotations
@@ -42,7 +44,8 @@ from ..classes import VOID
 from .decide import Change
 from .split import DEFAULT_MIN_CHANGE_M2, _corner_adjacency
 
-__all__ = ["DEFAULT_TEXEL_M", "SurfaceTexture", "TexturedUpdate", "textured_scene", "class_areas_m2", "planar_frame"]
+__all__ = ["DEFAULT_TEXEL_M", "SurfaceTexture", "TexturedUpdate", "textured_scene", "class_areas_m2", "planar_frame", "PlanarMap",
+           "PlanarLabels", "planar_map", "planar_labels", "cell_labels"]
 
 #: a planar texture's texel edge: the staircase a texel grid draws along the cells' diagonal edges
 #: costs ~te/4 of area per metre of boundary (0.25 m: ~2.5 % of the wall's pixels on the tests'
@@ -230,11 +233,12 @@ class _State:
     surfaces: list[SurfaceTexture]
 
 
-def _paint(st: _State, scene: Scene, cells: Scene, cell_ids: np.ndarray, tri_px: np.ndarray, shape, wrap: bool,
+def _paint(cell_texels: np.ndarray, scene: Scene, cells: Scene, cell_ids: np.ndarray, tri_px: np.ndarray, shape, wrap: bool,
            img: np.ndarray, new_cls: np.ndarray, changed: np.ndarray, bake: bool) -> tuple[np.ndarray, int]:
     """Colour ``img`` by the cells (``tri_px`` their corners in texel units): changed cells their
     new class; with ``bake`` every other texel the cell's old label (and texels outside every
-    cell the nearest cell's).  Returns (the image, changed texels)."""
+    cell the nearest cell's).  Adds each changed cell's texels to ``cell_texels``.  Returns (the
+    image, changed texels)."""
     flat, ti, depth, bary = _texel_cover(tri_px, shape, wrap)
     flat, ti, bary = _winners(flat, ti, depth, bary)
     cid = cell_ids[ti]
@@ -258,12 +262,52 @@ def _paint(st: _State, scene: Scene, cells: Scene, cell_ids: np.ndarray, tri_px:
             out = out.reshape(shape)[idx[0], idx[1]].reshape(-1)
     ch = changed[cid]
     out[flat[ch]] = new_cls[cid[ch]]
-    np.add.at(st.cell_texels, cid[ch], 1)
+    np.add.at(cell_texels, cid[ch], 1)
     return out.reshape(shape), int(ch.sum())
 
 
-def _planar(st: _State, scene: Scene, cells: Scene, parent: np.ndarray, group: np.ndarray, new_cls, changed,
-            texel_m: float) -> None:
+@dataclass(frozen=True)
+class PlanarMap:
+    """The texel grid of a planar label texture: ``texel_m`` texels on the plane spanned by
+    ``e_u`` (u right) and ``e_v`` (v up) (:func:`planar_frame`), texel column 0 at plane
+    coordinate ``s0_m``, row ``shape_px[0]`` - 1 (the bottom row) at ``t0_m``.  Texel centres
+    lie at k + 0.5 texels; u, v in [0, 1] over the image (v up: row 0 at v = 1)."""
+
+    e_u: np.ndarray
+    e_v: np.ndarray
+    s0_m: float
+    t0_m: float
+    texel_m: float
+    shape_px: tuple[int, int]  # (height, width)
+
+    def to_px(self, p_m: np.ndarray) -> np.ndarray:
+        """(..., 3) points (the scene's local metres) -> (..., 2) texel units, x right, y down."""
+        h = self.shape_px[0]
+        return np.stack([(p_m @ self.e_u - self.s0_m) / self.texel_m, h - (p_m @ self.e_v - self.t0_m) / self.texel_m], -1)
+
+    def to_uv(self, p_m: np.ndarray) -> np.ndarray:
+        """(..., 3) points (the scene's local metres) -> (..., 2) texture coordinates, u right, v up."""
+        h, w = self.shape_px
+        px = self.to_px(p_m)
+        return np.stack([px[..., 0] / w, 1.0 - px[..., 1] / h], -1)
+
+
+@dataclass
+class PlanarLabels:
+    """A planar label texture painted from cells (:func:`planar_labels`)."""
+
+    image: np.ndarray  # (H, W) uint8 class ids
+    map: PlanarMap
+    cells: np.ndarray  # the cells (ids of ``cells``) it covers
+    changed_texels: int
+
+
+def planar_map(scene: Scene, faces: np.ndarray, texel_m: float = DEFAULT_TEXEL_M) -> PlanarMap:
+    """The texel grid of a planar texture over ``faces`` of ``scene`` (one surface): the plane
+    of their summed normal, ``texel_m`` a texel (finer where an input label texture on them is
+    finer; coarser where the surface would exceed ``MAX_TEXTURE_PX``), the surface's extent
+    on the plane plus a texel of margin on each side."""
+    group = np.asarray(faces, np.int64)
     tri = scene.vertices_m[scene.faces[group]]
     nsum = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).sum(0)
     eu, ev = planar_frame(nsum if np.linalg.norm(nsum) > 0 else _normals(tri)[0])
@@ -282,15 +326,42 @@ def _planar(st: _State, scene: Scene, cells: Scene, parent: np.ndarray, group: n
     w, h = (np.ceil(ext / te - 1e-9).astype(np.int64) + 2).tolist()
     s0 = s.min() - 0.5 * (w * te - ext[0])
     t0 = t.min() - 0.5 * (h * te - ext[1])
+    return PlanarMap(eu, ev, float(s0), float(t0), te, (int(h), int(w)))
 
-    def to_px(p):  # (..., 3) -> (..., 2) x right, y down (row 0 at the top: v = 1)
-        return np.stack([(p @ eu - s0) / te, h - (p @ ev - t0) / te], -1)
 
+def cell_labels(cells: Scene, changes: list[Change]) -> tuple[np.ndarray, np.ndarray]:
+    """((cells,) the class each cell is written with: its new class where it changed, else its
+    own; (cells,) bool: changed)."""
+    new_cls = cells.face_class.copy()
+    changed = np.zeros(cells.n_faces, bool)
+    for c in changes:
+        new_cls[c.face] = cells.class_set.id(c.new_class)
+        changed[c.face] = True
+    return new_cls, changed
+
+
+def planar_labels(scene: Scene, cells: Scene, parent: np.ndarray, faces: np.ndarray, new_cls: np.ndarray, changed: np.ndarray,
+                  texel_m: float = DEFAULT_TEXEL_M, cell_texels: np.ndarray | None = None) -> PlanarLabels:
+    """A planar label texture over ``faces`` of ``scene`` (:func:`planar_map`), each texel the
+    class of the cell (of ``cells``, ``parent`` their faces) under its centre: ``new_cls`` where
+    the cell ``changed``, else the cell's old label (its class, or its input label texture at
+    the cell's interpolated UV); texels outside every cell the nearest cell's.  ``new_cls``,
+    ``changed``: :func:`cell_labels`; ``cell_texels`` (optional, (cells,)) gets each changed
+    cell's texel count added."""
+    group = np.asarray(faces, np.int64)
+    pm = planar_map(scene, group, texel_m)
     cids = np.flatnonzero(np.isin(parent, group))
-    img, n_ch = _paint(st, scene, cells, cids, to_px(cells.vertices_m[cells.faces[cids]]), (h, w), False,
-                       np.zeros((h, w), np.uint8), new_cls, changed, bake=True)
-    fpx = to_px(tri)
-    st.uv[group] = np.stack([fpx[..., 0] / w, 1.0 - fpx[..., 1] / h], -1)
+    counts = np.zeros(cells.n_faces, np.int64) if cell_texels is None else cell_texels
+    img, n_ch = _paint(counts, scene, cells, cids, pm.to_px(cells.vertices_m[cells.faces[cids]]), pm.shape_px, False,
+                       np.zeros(pm.shape_px, np.uint8), new_cls, changed, bake=True)
+    return PlanarLabels(img, pm, cids, n_ch)
+
+
+def _planar(st: _State, scene: Scene, cells: Scene, parent: np.ndarray, group: np.ndarray, new_cls, changed,
+            texel_m: float) -> None:
+    pl = planar_labels(scene, cells, parent, group, new_cls, changed, texel_m, st.cell_texels)
+    img, n_ch, cids, te = pl.image, pl.changed_texels, pl.cells, pl.map.texel_m
+    st.uv[group] = pl.map.to_uv(scene.vertices_m[scene.faces[group]])
     k = len(st.textures)
     st.textures.append(img)
     st.tex[group] = k
@@ -302,7 +373,7 @@ def _planar(st: _State, scene: Scene, cells: Scene, parent: np.ndarray, group: n
         m = parent[cids] == f
         st.cls[f] = np.bincount(wc[m], ca[m], minlength=256).argmax()
     src = {int(x) for x in (scene.face_texture[group] if scene.face_uv is not None else [])} - {-1}
-    st.surfaces.append(SurfaceTexture(k, group.tolist(), "planar", min(src) if src else -1, te, (h, w), n_ch,
+    st.surfaces.append(SurfaceTexture(k, group.tolist(), "planar", min(src) if src else -1, te, pl.map.shape_px, n_ch,
                                       n_ch * te * te))
 
 
@@ -317,7 +388,7 @@ def _copy(st: _State, scene: Scene, cells: Scene, parent: np.ndarray, group: np.
     flat, _, depth, _ = _texel_cover(tri_px, (h, w), True)
     if _overlaps(flat, depth):
         return False
-    img, n_ch = _paint(st, scene, cells, cids, tri_px, (h, w), True, src, new_cls, changed, bake=False)
+    img, n_ch = _paint(st.cell_texels, scene, cells, cids, tri_px, (h, w), True, src, new_cls, changed, bake=False)
     # a texel's area on each face: the face's area over its UV triangle's area in texels
     fuv = scene.face_uv[group].astype(np.float64) * [w, h]
     a_px = 0.5 * np.abs(_cross2(fuv[:, 1] - fuv[:, 0], fuv[:, 2] - fuv[:, 0]))
@@ -337,11 +408,7 @@ def _copy(st: _State, scene: Scene, cells: Scene, parent: np.ndarray, group: np.
 def _build(scene: Scene, cells: Scene, parent: np.ndarray, changes: list[Change], texel_m: float):
     cs = scene.class_set
     F = scene.n_faces
-    new_cls = cells.face_class.copy()
-    changed = np.zeros(cells.n_faces, bool)
-    for c in changes:
-        new_cls[c.face] = cs.id(c.new_class)
-        changed[c.face] = True
+    new_cls, changed = cell_labels(cells, changes)
     n_cells = np.bincount(parent, minlength=F)
     n_ch = np.bincount(parent[changed], minlength=F)
     lo = np.full(F, 255, np.int64)

@@ -11,9 +11,12 @@ for other tools, sampled nearest; semvps' reader takes such a ``.labels.png`` as
 label texture.  Every file is written atomically (PNGs, then the MTL, then the OBJ).
 
 CityJSON: the input document with its geometry, vertices, transform and object ids
-untouched.  Each scene face is matched back to the CityJSON surface it was triangulated
-from (its three corners are vertices of that surface); a surface changes when at least
-half of its matched triangles changed, to their majority class.  A changed surface gets
+untouched (the relative image paths of its textures rewritten relative to the output's
+folder when that is another).  Each scene face is matched back to the CityJSON surface it
+was triangulated from (its three corners are vertices of that surface); the changes are on
+cells of those faces (the faces themselves, or the cells of :mod:`.split` with ``cells`` /
+``parent``).  A surface is relabelled when at least half of its cells (face changes: its
+triangles) changed, to their majority class.  A relabelled surface gets
 
 * an appearance material named by its class (``"glass"``, ...; appended to
   ``appearance.materials`` when absent) in a theme ``semvps-labels`` that is put first in
@@ -23,8 +26,13 @@ half of its matched triangles changed, to their majority class.  A changed surfa
 * when the geometry has semantics, a copy of its semantic surface object with the
   attributes ``semvps_class`` and ``semvps_previous_class`` (the type is kept).
 
-Faces that match no surface (the ground semvps adds to models without terrain) are
-reported as not written.  CityJSON Lines input is not rewritten (OBJ only).
+A surface only partly changed (some of its cells changed, or its cells changed to more than
+one class) gets a label texture as well (:mod:`.cityjson_textures`: a ``.labels.png`` beside
+the file, UVs in ``vertices-texture``, the surface's entry in a texture theme
+``semvps-labels``), so that the changed part reads back as changed and the rest as it was,
+whether or not the surface was relabelled.  Faces that match no surface (the ground semvps
+adds to models without terrain) are reported as not written.  CityJSON Lines input is not
+rewritten (OBJ only).
 """
 
 from __future__ import annotations
@@ -40,6 +48,7 @@ from ..citymodel.scene import Scene
 from ..errors import ModelError
 from ..io import atomic_write, atomic_write_text
 from .decide import Change
+from .textures import DEFAULT_TEXEL_M, cell_labels
 
 __all__ = ["updated_scene", "annotate_triangles", "write_obj", "write_cityjson", "THEME"]
 
@@ -207,26 +216,49 @@ def match_faces(doc: dict, scene: Scene) -> tuple[np.ndarray, list]:
     return out, surfaces
 
 
-def write_cityjson(source: str | Path, scene: Scene, changes: list[Change], path: str | Path) -> dict:
-    """Write ``source`` (CityJSON) with the changed surfaces relabelled to ``path`` (atomically).
+def write_cityjson(source: str | Path, scene: Scene, changes: list[Change], path: str | Path, *, cells: Scene | None = None,
+                   parent: np.ndarray | None = None, texel_m: float = DEFAULT_TEXEL_M) -> dict:
+    """Write ``source`` (CityJSON) with the changed surfaces relabelled to ``path`` (atomically;
+    label-texture PNGs beside it first).
 
     ``scene`` is the scene loaded from ``source`` (before the update; its faces are matched to
-    the file's surfaces).  Returns ``{"surfaces_changed": n, "faces_not_written": [...]}`` and
-    fills each change's ``surface`` with ``{"object": id, "geometry": i, "surface": j}``.
+    the file's surfaces).  The changes' ``face`` ids are faces of ``scene``, or with ``cells``
+    (the split scene, :func:`.split.split_faces`) and ``parent`` ((cells,) their faces of
+    ``scene``) cells; ``texel_m``: the label textures' texel edge.  Returns
+    ``{"surfaces_changed": n, "faces_not_written": [...]}`` (the changes' ids that match no
+    surface), plus ``"surfaces_textured": [...]`` (:class:`.cityjson_textures.SurfaceLabelTexture`
+    JSON) when some surface got a label texture, and fills each change's ``surface`` with
+    ``{"object": id, "geometry": i, "surface": j}``.
     """
-    source = Path(source)
+    from .cityjson_textures import add_label_textures, rebase_images
+
+    source, path = Path(source), Path(path)
+    if not (texel_m > 0):
+        raise ValueError(f"texel_m must be > 0 (metres), got {texel_m}")
+    if (cells is None) != (parent is None):
+        raise ValueError("write_cityjson: give cells and parent together (or neither, for face changes)")
+    if cells is None:
+        cells, parent = scene, np.arange(scene.n_faces)
+    parent = np.asarray(parent, np.int64).reshape(-1)
+    if len(parent) != cells.n_faces or (len(parent) and (parent.min() < 0 or parent.max() >= scene.n_faces)):
+        raise ValueError(f"parent: expected {cells.n_faces} face ids of 0..{scene.n_faces - 1}")
+    bad = [c.face for c in changes if not 0 <= c.face < cells.n_faces]
+    if bad:
+        raise ValueError(f"changes: face {bad[0]} is not one of the {cells.n_faces} " + ("faces" if cells is scene else "cells"))
     try:
         doc = json.loads(source.read_text(encoding="utf-8-sig"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ModelError(f"{source}: cannot re-read the CityJSON input to write the update ({e})") from None
     if not isinstance(doc, dict) or doc.get("type") != "CityJSON" or not isinstance(doc.get("CityObjects"), dict):
         raise ModelError(f"{source}: not a CityJSON document (CityJSON Lines are written as OBJ only)")
+    rebase_images(doc, source, path)
     face_surf, surfaces = match_faces(doc, scene)
-    n_tri = Counter(face_surf[face_surf >= 0].tolist())
+    cell_surf = face_surf[parent]
+    n_cells = Counter(cell_surf[cell_surf >= 0].tolist())
     per_surface: dict[int, list[Change]] = defaultdict(list)
     not_written = []
     for c in changes:
-        s = int(face_surf[c.face])
+        s = int(cell_surf[c.face])
         if s < 0:
             not_written.append(c.face)
             continue
@@ -246,8 +278,12 @@ def write_cityjson(source: str | Path, scene: Scene, changes: list[Change], path
         return mat_index[name]
 
     by_geom: dict[tuple[str, int], dict[int, tuple[str, str]]] = defaultdict(dict)
+    textured, cleared = [], []
     for s, cl in per_surface.items():
-        if 2 * len(cl) < n_tri[s]:
+        n_changed = len({c.face for c in cl})
+        whole = n_changed == n_cells[s] and len({c.new_class for c in cl}) == 1
+        (cleared if whole else textured).append(s)
+        if 2 * n_changed < n_cells[s]:
             continue
         new = Counter(c.new_class for c in cl).most_common(1)[0][0]
         oid, gi, si = surfaces[s]
@@ -281,5 +317,11 @@ def write_cityjson(source: str | Path, scene: Scene, changes: list[Change], path
                     sem["surfaces"].append(so)
                     sv[si] = len(sem["surfaces"]) - 1
                 sem["values"] = _reshape(sv, g["boundaries"], depth)
+    new_cls, changed = cell_labels(cells, [c for cl in per_surface.values() for c in cl])
+    tex = add_label_textures(doc, source, path, scene, cells, parent, face_surf, surfaces, sorted(textured), sorted(cleared),
+                             new_cls, changed, texel_m)
     atomic_write_text(path, json.dumps(doc, separators=(",", ":")))
-    return {"surfaces_changed": sum(len(v) for v in by_geom.values()), "faces_not_written": sorted(not_written)}
+    info = {"surfaces_changed": sum(len(v) for v in by_geom.values()), "faces_not_written": sorted(not_written)}
+    if tex:
+        info["surfaces_textured"] = [t.to_json() for t in tex]
+    return info
