@@ -71,8 +71,6 @@ def update_model_command(
         if cell_edge_m is not None:
             if not (cell_edge_m > 0):
                 raise SemvpsError(f"--cell-edge-m {cell_edge_m}: must be > 0 (metres)")
-            if kind == ".json":
-                raise SemvpsError("--cell-edge-m splits faces into cells: write .obj (CityJSON output keeps the input's surfaces)")
         if not (min_change_m2 >= 0):
             raise SemvpsError(f"--min-change-m2 {min_change_m2}: must be >= 0")
         if not (texel_m > 0):
@@ -99,7 +97,9 @@ def update_model_command(
                 outputs["model"] = str(write_obj(res.scene, out))
                 outputs["mtl"] = str(out.with_suffix(".mtl"))
             else:
-                info = write_cityjson(src, scene, res.changes, out)
+                # with cells: partly changed surfaces get label textures (update/cityjson_textures.py)
+                info = write_cityjson(src, scene, res.changes, out, cells=res.cells,
+                                      parent=res.parent, texel_m=texel_m)
                 outputs["model"] = str(out)
                 outputs["cityjson"] = info
         if plots is not None:
