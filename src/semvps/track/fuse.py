@@ -43,8 +43,10 @@ from .motion import MotionParams, Step
 __all__ = ["FUSE_TEMPERATURE", "WINDOW_M", "GATE_CHI2", "ROBUST_D2", "COVARIANCE_SCALE", "Measurement", "ChainOutput",
            "vision_measurement", "motion_noise", "kalman_chain", "odometry_jacobians", "radius68_m"]
 
-#: Temperature of a frame's own likelihood in its vision measurement (the single-photo
-#: posterior's, semvps.uncertainty.DEFAULT_TEMPERATURE).
+#: Temperature of a frame's own likelihood in its vision measurement.  It was the single-photo
+#: posterior's (semvps.uncertainty.DEFAULT_TEMPERATURE, 16 then 24 since 2026-12-23); kept at 16:
+#: on the street walk, seed 0, 24 gave a smoothed mean of 0.78 m against 0.53 m at 16
+#: (seed 1: 0.49 against 0.50), see the issue 23 note.
 FUSE_TEMPERATURE = 16.0
 #: A frame's measurement is taken from its candidates within this of the grid filter's estimate.
 WINDOW_M = 6.0
