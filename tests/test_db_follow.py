@@ -145,14 +145,19 @@ def test_face_changes_matches_triangles_in_any_order_and_refuses_geometry_change
         faces_matching(old, tris + 1.0)
 
 
-def test_affected_positions_on_an_analytic_scene():
-    """A 2 x 2 m glass quad on the y = 10 wall plane, an opaque wall between it and one camera."""
+def _glass_quad_scene() -> Scene:
+    """A 2 x 2 m glass quad (faces 0, 1) on the y = 10 plane, a 6 x 4 m stone wall at y = 5, ground."""
     quad = [[-1, 10, 0], [1, 10, 0], [1, 10, 2], [-1, 10, 2]]
     wall = [[-3, 5, 0], [3, 5, 0], [3, 5, 4], [-3, 5, 4]]
     ground = [[-50, -50, 0], [50, -50, 0], [50, 50, 0], [-50, 50, 0]]
     v = np.array(quad + wall + ground, float)
     f = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7], [8, 9, 10], [8, 10, 11]])
-    sc = Scene(v, f, np.array([GLASS, GLASS, STONE, STONE, STONE, STONE]))
+    return Scene(v, f, np.array([GLASS, GLASS, STONE, STONE, STONE, STONE]))
+
+
+def test_affected_positions_on_an_analytic_scene():
+    """A 2 x 2 m glass quad on the y = 10 wall plane, an opaque wall between it and one camera."""
+    sc = _glass_quad_scene()
     cams = np.array([[0.0, 0.0, 1.5],  # behind the wall: cannot see the quad
                      [8.0, 8.0, 1.5],  # beside the wall: sees it obliquely
                      [0.0, 20.0, 1.5],  # behind the quad's plane: sees its back
@@ -168,12 +173,7 @@ def test_affected_positions_on_an_analytic_scene():
 def test_the_search_gives_up_when_most_positions_see_a_change():
     """Cameras in the open around a 2 x 2 m glass quad: from 120 positions all but those behind a
     wall see it; the search stops after a sample and returns every position, with fewer rays."""
-    quad = [[-1, 10, 0], [1, 10, 0], [1, 10, 2], [-1, 10, 2]]
-    wall = [[-3, 5, 0], [3, 5, 0], [3, 5, 4], [-3, 5, 4]]
-    ground = [[-50, -50, 0], [50, -50, 0], [50, 50, 0], [-50, 50, 0]]
-    v = np.array(quad + wall + ground, float)
-    f = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7], [8, 9, 10], [8, 10, 11]])
-    sc = Scene(v, f, np.array([GLASS, GLASS, STONE, STONE, STONE, STONE]))
+    sc = _glass_quad_scene()
     rng = np.random.default_rng(3)
     open_cams = np.column_stack([rng.uniform(-30, 30, 120), rng.uniform(15, 40, 120), np.full(120, 1.5)])
     hidden = np.column_stack([rng.uniform(-1, 1, 120), rng.uniform(2, 4, 120), np.full(120, 1.5)])  # behind the wall
