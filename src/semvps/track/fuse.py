@@ -61,10 +61,11 @@ GATE_CHI2 = 11.6
 ROBUST_D2 = 2.0
 #: The fused covariance is scaled by this before its 68 % radius is reported: fitted on the
 #: sequence study (seeds 0, 1; pooled over its frames) so that the radius holds the truth 68 %
-#: of the time (the robust reweighting inflates the covariance of the frames it down-weights):
-#: street, alley and their drives on seeds 0 and 1, burst on seed 0, 106 frames: 0.5 gave 72 %
-#: online / 70 % smoothed, 0.55 73 / 75 %, 0.6 76 / 78 %.
-COVARIANCE_SCALE = 0.5
+#: of the time.  Refit 2026-12-23 (both grids in canyons; street, alley, burst and both drives on
+#: seeds 0 and 1, 128 frames; the radius scales exactly with the square root): 0.5 gave 86 %
+#: online / 87 % smoothed, 0.3 74 / 77 %, 0.25 73 / 72 % (seed 0: 67 / 70 %, seed 1: 80 / 73 %),
+#: 0.2 70 / 70 %.  Per case it still spreads: street walk 53 %, alley walk 90 % at 0.25.
+COVARIANCE_SCALE = 0.25
 
 
 @dataclass
