@@ -360,20 +360,21 @@ def _caching_store_class():
         def _cache_file(self, key: str) -> Path:
             return self.cache_dir / hashlib.sha1(key.encode()).hexdigest()[:2] / key.replace("/", "~")
 
-        def _evict(self) -> None:
-            with self._evict_lock:
-                if self.stats.disk_cache_bytes <= self.cache_dir_bytes:
-                    return
-                files = sorted((f for f in self.cache_dir.rglob("*") if f.is_file() and not f.name.endswith(".partial")),
-                               key=lambda f: f.stat().st_atime)
-                total = sum(f.stat().st_size for f in files)
-                for f in files:
-                    if total <= 0.9 * self.cache_dir_bytes:
-                        break
-                    n = f.stat().st_size
-                    f.unlink(missing_ok=True)
-                    total -= n
-                self.stats.disk_cache_bytes = total
+        def _evict_locked(self) -> None:
+            """Drop the least recently read files down to 90 % of the bound (the caller holds
+            ``_evict_lock``, under which every cache file is also put: the count is the folder's)."""
+            if self.stats.disk_cache_bytes <= self.cache_dir_bytes:
+                return
+            files = sorted((f for f in self.cache_dir.rglob("*") if f.is_file() and not f.name.endswith(".partial")),
+                           key=lambda f: f.stat().st_atime)
+            total = sum(f.stat().st_size for f in files)
+            for f in files:
+                if total <= 0.9 * self.cache_dir_bytes:
+                    break
+                n = f.stat().st_size
+                f.unlink(missing_ok=True)
+                total -= n
+            self.stats.disk_cache_bytes = total
 
         async def get(self, key, prototype, byte_range=None):
             if self.cache_dir is not None and byte_range is None and key != "zarr.json":
@@ -404,9 +405,13 @@ def _caching_store_class():
             f.parent.mkdir(parents=True, exist_ok=True)
             tmp = f.with_name(f"{f.name}.{uuid.uuid4().hex[:6]}.partial")
             tmp.write_bytes(data)
-            os.replace(tmp, f)
-            self.stats.add(disk_cache_bytes=len(data))
-            self._evict()
+            # the rename, its count and the eviction under one lock: a file put by another thread
+            # between an eviction's listing and its count would otherwise go uncounted (the folder
+            # then outgrew its bound by a chunk)
+            with self._evict_lock:
+                os.replace(tmp, f)
+                self.stats.add(disk_cache_bytes=len(data))
+                self._evict_locked()
 
         async def get_partial_values(self, prototype, key_ranges):
             key_ranges = list(key_ranges)
