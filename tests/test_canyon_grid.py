@@ -137,3 +137,20 @@ def test_basins_of_both_grids_compete_and_the_posterior_holds_the_other_grids_ex
     rest = np.ones(len(cf.positions_m), bool)
     rest[at] = False
     assert np.array_equal(lik[rest], fr.likelihood[rest])  # the other nodes keep theirs
+
+
+def test_the_two_searches_of_a_canyon_report_one_progress():
+    """The canyon search's steps are counted after the 1 m search's: done never runs back and the
+    last call is complete."""
+    from semvps.api import _after, _counting
+
+    calls: list[tuple[int, int]] = []
+    first = {"total": 0}
+    one = _counting(lambda d, n: calls.append((d, n)), first)
+    for d in range(1, 5):
+        one(d, 4)
+    two = _after(lambda d, n: calls.append((d, n)), first)
+    for d in range(1, 6):
+        two(d, 5)
+    assert calls == [(1, 4), (2, 4), (3, 4), (4, 4), (5, 9), (6, 9), (7, 9), (8, 9), (9, 9)]
+    assert _counting(None, first) is None and _after(None, first) is None

@@ -191,6 +191,26 @@ def _grid(res) -> dict:
     return {"spacing_m": float(res.search.candidates.spacing_m), "reason": res.grid_reason}
 
 
+def _after(progress: Progress | None, first: dict) -> Progress | None:
+    """``progress`` of the second of two searches in a row (the canyon's 0.25 m grid after its 1 m
+    grid): its steps counted after the first's (``first["total"]``, which :func:`_counting` keeps)."""
+    if progress is None:
+        return None
+    return lambda done, total: progress(first["total"] + int(done), first["total"] + int(total))
+
+
+def _counting(progress: Progress | None, first: dict) -> Progress | None:
+    """``progress`` that also keeps its last total in ``first["total"]``."""
+    if progress is None:
+        return None
+
+    def on(done: int, total: int) -> None:
+        first["total"] = int(total)
+        progress(done, total)
+
+    return on
+
+
 def _level_stats(res) -> list[dict]:
     st = getattr(res, "stats", None) or {}
     out = []
@@ -403,14 +423,15 @@ class Localizer:
         rendered = RenderedPanoramas(caster)  # one cache for both grids: the canyon grid holds the 1 m grid's nodes
         cands, coverage = stage_plan.plan_candidates_with_coverage(caster, db, plan)
         canyon = stage_plan.canyon_plan(caster, plan, cands, cfg)
-        st = self._search(q, k, plan, cands, coverage, cfg, density, progress, caster, panoramas, rendered,
-                          time.perf_counter() - t0)
+        first = {"total": 0}  # the 1 m search's steps, that the canyon search's progress counts after
+        st = self._search(q, k, plan, cands, coverage, cfg, density, _counting(progress, first), caster, panoramas,
+                          rendered, time.perf_counter() - t0)
         others: tuple = ()
         if canyon is not None:  # between close walls: the finer grid too (nodes off the DB's lattice are rendered)
             t1 = time.perf_counter()
             fine, fine_cov = stage_plan.plan_candidates_with_coverage(caster, db, canyon)
-            st_fine = self._search(q, k, canyon, fine, fine_cov, cfg, density, progress, caster, panoramas, rendered,
-                                   time.perf_counter() - t1)
+            st_fine = self._search(q, k, canyon, fine, fine_cov, cfg, density, _after(progress, first), caster,
+                                   panoramas, rendered, time.perf_counter() - t1)
             st_fine.timing_s["coarse_search_s"] = float(st.timing_s.get("search_wall_s", 0.0) + st.candidates_s)
             st, others, plan, coverage = st_fine, (st,), canyon, fine_cov
         beta = float(cfg.pick_temperature)
