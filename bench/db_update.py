@@ -6,9 +6,11 @@ On the synthetic ``street`` city (seed 0) around a street crossing: a DB over a 
 wall faces, stone <-> glass: the faces nearest ``--clusters`` random seed faces, as re-clads
 come in blocks; ``--clusters 0``: faces at random); then, in the same run, the update
 (:func:`semvps.db.follow.update_database`) of a copy of the DB and a full build from scratch
-on the changed model.  Reports the positions affected (share), the update's and the
-rebuild's seconds and their ratio, and whether the updated DB equals the rebuilt one
-(every array, bit for bit).  One run each (a rebuild is the expensive baseline); the
+on the changed model.  Reports the positions affected (share), those patched (only their
+windows' pixels re-cast: :mod:`semvps.db.patch`) and rendered whole, the rays the search and
+the patch cast as shares of a full render, the update's and the rebuild's seconds and their
+ratio (``update_over_rebuild``), and whether the updated DB equals the rebuilt one (every
+array, bit for bit).  One run each (a rebuild is the expensive baseline); the
 machine is in the JSON.  Results: bench/results/db_update.json.
 
     python bench/db_update.py [--radius-m 12] [--spacing-m 1] [--share 0.05]
@@ -97,13 +99,17 @@ def main() -> None:
            "positions_affected": up.n_affected, "positions_affected_share": up.n_affected / rep0.n_positions,
            "positions_whose_panorama_differs": differ, "rays_cast": up.rays_cast,
            "rays_cast_share_of_a_full_render": up.rays_cast / (rep0.n_positions * (180 / a.pano_res_deg) * (360 / a.pano_res_deg)),
+           "positions_patched": up.n_patched, "positions_rendered_whole": up.n_rendered_whole, "pixels_cast": up.pixels_cast,
+           "pixels_cast_share": up.pixels_cast_share,
            "seconds": {"build_old": t_build_old, "update": t_update, "update_search": up.seconds_search,
                        "update_render": up.seconds_render, "rebuild": t_rebuild},
            "update_over_rebuild": t_update / t_rebuild, "bit_identical_to_rebuild": bool(same), "verify_ok": bool(ok)}
     p = write_json("db_update", res)
     print(f"{rep0.n_positions} positions; {len(pick)} faces ({area[pick].sum():.0f} m², {a.share:.0%} of the facades near) "
-          f"changed; {up.n_affected} positions affected ({up.n_affected / rep0.n_positions:.0%}; {differ} differ); update "
-          f"{t_update:.1f} s (search {up.seconds_search:.1f} s) vs rebuild {t_rebuild:.1f} s: {t_update / t_rebuild:.2f}x; "
+          f"changed; {up.n_affected} positions affected ({up.n_affected / rep0.n_positions:.0%}; {differ} differ), "
+          f"{up.n_patched} patched, {up.n_rendered_whole} rendered whole; pixels cast {up.pixels_cast_share:.1%} of a render "
+          f"(search {res['rays_cast_share_of_a_full_render']:.1%}); update {t_update:.1f} s (search {up.seconds_search:.1f} s, "
+          f"patch {up.seconds_render:.1f} s) vs rebuild {t_rebuild:.1f} s: update_over_rebuild {t_update / t_rebuild:.2f}x; "
           f"bit-identical {same}, verify {ok} -> {p}")
 
 

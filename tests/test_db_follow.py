@@ -102,16 +102,16 @@ def test_an_interrupted_update_resumes_to_the_same_db(tmp_path, old, built, monk
     old_db, scratch, new = built
     db = tmp_path / "db.zarr"
     shutil.copytree(old_db, db)
-    real = follow._run_local
+    real = follow.patch_units
 
-    def die_half_way(caster, arrs, spec, positions, todo, n_workers, on_done):
-        real(caster, arrs, spec, positions, todo[: len(todo) // 2], n_workers, on_done)
+    def die_half_way(caster, arrs, spec, positions, todo, centres, radii, n_workers, on_done):
+        real(caster, arrs, spec, positions, todo[: len(todo) // 2], centres, radii, n_workers, on_done)
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(follow, "_run_local", die_half_way)
+    monkeypatch.setattr(follow, "patch_units", die_half_way)
     with pytest.raises(KeyboardInterrupt):
         update_database(db, new, old_scene=old)
-    monkeypatch.setattr(follow, "_run_local", real)
+    monkeypatch.setattr(follow, "patch_units", real)
     assert db_info(db)["status"] == "updating"
     v = verify_database(db)
     assert not v.ok and "status is 'updating'" in v.problems[0]

@@ -1,48 +1,49 @@
-"""The DB follows the model: after a label update, re-render only the positions that see a change.
+"""The DB follows the model: after a label update, patch only the panorama pixels that may change.
 
 A model update (``semvps update-model``, the service's ``POST /v1/model/updates``) keeps the
 geometry and changes the class of some faces.  A stored panorama pixel is the class of the
 first face its ray hits; with the geometry unchanged that face is the same in the old and
-the new model, so a pixel can change only where its ray's first hit is a changed face, and
-a position none of whose pixels does so is bit-identical under the new model (its depth,
-its coarse levels: they follow from level 0).  :func:`affected_positions` finds them
-exactly and cheaply:
+the new model, so a pixel can change only where its ray's first hit is a changed face.  Every
+such ray lies in a *window* of the panorama: the pixels inside the visibility cone, from the
+position, of the bounding ball of a 5 m bin of changed faces (:mod:`semvps.db.patch`).  So:
 
-1. the changed faces (cut, for the bounds only, to edges of at most 5 m) are binned into
-   5 m cells; each bin's corners get a bounding sphere (centre ``c``, radius ``r``);
-2. from a position ``p`` a ray can meet a bin only inside the cone of half-angle
-   ``asin(r / |c - p|)`` about ``c - p`` (the whole sphere of directions when ``p`` is
-   inside the ball); the panorama pixels whose centres lie in that cone's elevation band
-   and azimuth range (``asin(sin a / cos el)``; all azimuths where the band reaches a pole)
-   are the only candidates;
-3. those pixels' rays are cast into the (new) model, the widest cone first: the position is
-   affected (and the search stops) as soon as one of them first hits a changed face.
+1. :func:`affected_positions` (the search) casts, per position, the pixels of its windows into
+   the new model (a sparse probe first) and stops at the first ray that hits a changed face:
+   a position none of whose window rays does is bit-identical under the new model (depth and
+   coarse levels included: they follow from level 0) and is left as it is;
+2. each affected position is *patched* (:func:`semvps.db.patch.patch_unit`): the pixels of
+   all its windows are cast with the new model and overwrite the stored level 0 (labels, and
+   ``depth/0`` when stored); every other pixel is kept; the coarse levels are recomputed from
+   the patched level 0 (the build's ``downsample_pyramid``).  A position whose windows cover
+   more than half of its panorama (:data:`semvps.db.patch.WHOLE_SHARE`) is rendered whole.
 
-This costs the rays of the windows, not the panorama's (a few % of a render for changes
-of ~5 % of the facades), never misses a changed pixel (the cone holds every ray that meets
-the bin) and never re-renders a position whose change is hidden behind other geometry.
-Where changes are everywhere (a random sample of 64 positions has more than 70 % affected:
-:data:`GIVE_UP_SHARE`) the search stops and every position is re-rendered, which costs a
-full build and no more.
-Rendering the affected positions with the new model then gives, for every position, the
-panorama a build from scratch on the new model gives.
+A ray gives the same bits cast alone as in a full panorama's batch (same float32 origin and
+direction), so the patched DB equals a build from scratch on the new model, bit for bit, at a
+cost of the windows' rays (~11 % of a render where ~5 % of the facades of a district change,
+``bench/db_update.py``), not of whole panoramas.  The search no longer gives up when most
+positions see a change (:data:`GIVE_UP_SHARE`, what the former whole re-render did): it costs
+a few % of a build, and patching an unaffected position would cost its windows' rays, its
+read and its rewrite for nothing.
 
 :func:`face_changes` compares two scenes triangle by triangle (matched on their corners in
 the model CRS to 0.1 mm, in any face order: a model written back by ``update-model`` is
 grouped by class): a different class, or a different label-texture content, makes a face
 changed.  Faces replaced by cells that tile them (``update-model --cell-edge-m``) are a
-refinement: the cells count as changed, and the positions are affected when their rays
-meet a cell in the new model or a replaced face in the old one; the grid is planned again on
-the new model and must keep the DB's positions.  Any other geometry change is refused (the
-grid of camera positions depends on the geometry: rebuild).
+refinement: the cells count as changed, the positions are affected when their rays meet a
+cell in the new model or a replaced face in the old one, and the windows patched are those
+of the cells and of the replaced faces, cast with the new model; the grid is planned again
+on the new model and must keep the DB's positions.  Any other geometry change is refused
+(the grid of camera positions depends on the geometry: rebuild).
 
 :func:`update_database` writes the update into the same DB, resumably: it first records
-the update (``status: updating``, the target model's hash, the units to re-render) in the
-metadata, then clears those units' checksums (verify and readers see them as unfinished),
-re-renders them through the build's own unit writer (data first, checksum last), and last
-writes the completion marker with the new model's hash and files, a new ``build_id``
+the update (``status: updating``, the target model's hash, the units to patch and the
+windows' balls) in the metadata, then clears those units' checksums (verify and readers see
+them as unfinished), patches them (data first, checksum last, as the build writes a unit),
+and last writes the completion marker with the new model's hash and files, a new ``build_id``
 (disk caches keyed by it do not serve old chunks) and the update appended to ``updates``.
-Killed at any point and run again with the same model, it finishes what is missing.
+Patching a unit again gives the same unit (the window pixels are cast from the new model
+whatever is stored there, the others are untouched), so an update killed at any point and
+run again with the same model finishes what is missing and gives the same DB.
 """
 
 from __future__ import annotations
@@ -57,19 +58,18 @@ from typing import Callable
 import numpy as np
 
 from ..citymodel.scene import Scene
-from ..projection import equirect_angles
 from ..render import RayCaster
 from . import layout as L
 from . import store as S
 from .build import _open_arrays, _positions, _run_local, _Spec, _unit_size, incomplete_units
 from .layout import DatabaseError
+from .patch import GIVE_UP_SAMPLE, GIVE_UP_SHARE, UnitPatch, affected_positions, bins, patch_units
 
-__all__ = ["FaceDiff", "DBUpdateReport", "STATUS_UPDATING", "face_changes", "faces_matching", "changed_triangles",
-           "affected_positions", "update_database"]
+__all__ = ["FaceDiff", "DBUpdateReport", "STATUS_UPDATING", "GIVE_UP_SHARE", "GIVE_UP_SAMPLE", "face_changes", "faces_matching",
+           "changed_triangles", "affected_positions", "update_database"]
 
 STATUS_UPDATING = "updating"
 _KEY_M = 1e-4  # corners matched on a 0.1 mm grid of the model CRS (what an OBJ written by semvps keeps)
-_BIN_M = 5.0  # changed faces are grouped into cells of this size for the visibility cones
 
 
 @dataclass
@@ -215,113 +215,6 @@ def changed_triangles(doc: dict, where: str = "CHANGES.json") -> np.ndarray | No
     return t
 
 
-def _bins(scene: Scene, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Bounding spheres (centres (B, 3), radii (B,)) of the changed faces, cut (longest-edge
-    bisection, for the bounds only) to edges of at most _BIN_M and binned into _BIN_M cells."""
-    tri = scene.triangles_m()[faces]  # (k, 3, 3)
-    for _ in range(64):
-        el = np.linalg.norm(tri[:, [1, 2, 0]] - tri, axis=2)
-        big = el.max(1) > _BIN_M
-        if not big.any():
-            break
-        t, j = tri[big], el[big].argmax(1)
-        r = np.arange(len(t))
-        a, b, c = t[r, j], t[r, (j + 1) % 3], t[r, (j + 2) % 3]
-        m = 0.5 * (a + b)
-        tri = np.concatenate([tri[~big], np.stack([a, m, c], 1), np.stack([m, b, c], 1)])
-    cell = np.floor(tri.mean(axis=1) / _BIN_M).astype(np.int64)
-    _, b = np.unique(cell, axis=0, return_inverse=True)
-    b = np.asarray(b).reshape(-1)
-    order = np.argsort(b, kind="stable")
-    pts = tri[order].reshape(len(tri), 9)
-    starts = np.r_[0, np.flatnonzero(np.diff(b[order])) + 1]
-    lo = np.minimum.reduceat(np.minimum(np.minimum(pts[:, 0:3], pts[:, 3:6]), pts[:, 6:9]), starts)
-    hi = np.maximum.reduceat(np.maximum(np.maximum(pts[:, 0:3], pts[:, 3:6]), pts[:, 6:9]), starts)
-    centres = 0.5 * (lo + hi)
-    radii = 0.5 * np.linalg.norm(hi - lo, axis=1)  # the box's half-diagonal: the ball holds every corner
-    return centres, radii
-
-
-#: The search for affected positions gives up once this share of a random sample of at least
-#: GIVE_UP_SAMPLE positions is affected: re-rendering every position then costs what a full
-#: build does, and the search (~a quarter of a build where changes are everywhere) is saved.
-GIVE_UP_SHARE = 0.7
-GIVE_UP_SAMPLE = 64
-
-
-def affected_positions(caster: RayCaster, positions_m: np.ndarray, faces: np.ndarray, height_px: int, width_px: int,
-                       progress: Callable[[int, int], None] | None = None,
-                       give_up_share: float | None = None) -> tuple[np.ndarray, int]:
-    """(N,) bool: the positions (local frame) some of whose panorama pixels see one of
-    ``faces`` first in ``caster``'s scene, and the number of rays cast (module docstring).
-
-    ``give_up_share``: the positions are searched in a fixed random order, and once at least
-    :data:`GIVE_UP_SAMPLE` are searched and more than this share of them is affected, every
-    position is returned as affected (re-rendering them all is then a full build's cost
-    anyway; what is re-rendered still equals a full build)."""
-    pos = np.asarray(positions_m, dtype=np.float64).reshape(-1, 3)
-    out = np.zeros(len(pos), bool)
-    faces = np.unique(np.asarray(faces, dtype=np.int64))
-    if not len(faces) or not len(pos):
-        return out, 0
-    is_changed = np.zeros(caster.scene.n_faces, bool)
-    is_changed[faces] = True
-    centres, radii = _bins(caster.scene, faces)
-    az_deg, el_deg = equirect_angles(height_px, width_px)
-    from ..render import _pano_dirs
-
-    dirs = _pano_dirs(height_px, width_px)  # (H, W, 3), the build's own rays
-    margin = 1e-6
-    n_rays = 0
-    flat = dirs.reshape(-1, 3)
-    order = np.random.default_rng(0).permutation(len(pos)) if give_up_share is not None else np.arange(len(pos))
-    for n_done, i in enumerate(order.tolist()):
-        if give_up_share is not None and n_done >= GIVE_UP_SAMPLE and out.sum() > give_up_share * n_done:
-            out[:] = True
-            if progress:
-                progress(len(pos), len(pos))
-            return out, n_rays
-        p = pos[i]
-        d = centres - p
-        dist = np.linalg.norm(d, axis=1)
-        inside = dist <= radii * (1 + 1e-9) + 1e-6
-        a = np.arcsin(np.clip(radii / np.maximum(dist, 1e-12), 0.0, 1.0))
-        el_c = np.arcsin(np.clip(d[:, 2] / np.maximum(dist, 1e-12), -1.0, 1.0))
-        az_c = np.degrees(np.arctan2(d[:, 0], d[:, 1]))
-        done = np.zeros((height_px, width_px), bool)  # pixels already cast for this position
-        # the widest cones first (the nearest, largest changes): an affected position stops early
-        for k in np.argsort(-np.where(inside, np.inf, a), kind="stable").tolist():
-            mask = np.zeros((height_px, width_px), bool)
-            if inside[k]:
-                mask[:] = True
-            else:
-                lo, hi = np.degrees(el_c[k] - a[k]) - margin, np.degrees(el_c[k] + a[k]) + margin
-                rows = np.flatnonzero((el_deg >= lo) & (el_deg <= hi))
-                if not len(rows):
-                    continue
-                if hi >= 90.0 or lo <= -90.0:
-                    mask[rows] = True
-                else:
-                    half = np.degrees(np.arcsin(min(1.0, np.sin(a[k]) / np.cos(el_c[k])))) + margin
-                    cols = np.flatnonzero(np.abs((az_deg - az_c[k] + 180.0) % 360.0 - 180.0) <= half) if half < 180.0 \
-                        else np.arange(width_px)
-                    mask[rows[:, None], cols[None, :]] = True
-            mask &= ~done
-            m = mask.reshape(-1)
-            if not m.any():
-                continue
-            done |= mask
-            r = flat[m]
-            n_rays += len(r)
-            prim = caster.cast(p, r).prim
-            if is_changed[prim[prim >= 0]].any():
-                out[i] = True
-                break
-        if progress:
-            progress(n_done + 1, len(pos))
-    return out, n_rays
-
-
 @dataclass
 class DBUpdateReport:
     path: str
@@ -329,20 +222,25 @@ class DBUpdateReport:
     n_positions: int
     faces_changed: int
     n_affected: int  # positions that see a changed face
-    n_rerendered: int  # positions rendered this run (whole units)
-    n_already_done: int  # affected units finished by an earlier, interrupted run
+    n_rerendered: int  # positions written this run (their whole units: window pixels patched, or rendered whole)
+    n_already_done: int  # positions of affected units finished by an earlier, interrupted run
     rays_cast: int  # visibility rays of the search (a panorama is height x width)
     seconds: float
     seconds_search: float
-    seconds_render: float
+    seconds_render: float  # the patch (and whole renders) of this run
     old_scene_sha256: str
     new_scene_sha256: str
     build_id: str
     resumed: bool
     noop: bool
     changes: dict = field(default_factory=dict)
-    #: the search gave up: most positions see a change, so all were re-rendered (GIVE_UP_SHARE)
+    #: the search gave up and every position was re-rendered (an update begun by an older semvps);
+    #: update_database no longer gives up (module docstring)
     rerender_all: bool = False
+    n_patched: int = 0  # positions of this run whose window pixels were re-cast into the stored panorama
+    n_rendered_whole: int = 0  # positions of this run rendered whole (windows over WHOLE_SHARE of the panorama)
+    pixels_cast: int = 0  # rays cast by this run's patch (window pixels, whole panoramas)
+    pixels_cast_share: float = 0.0  # pixels_cast over a full build's rays (n_positions x height x width)
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -369,8 +267,8 @@ def _put_meta(out: S.Location, meta: dict) -> None:
 def update_database(db, new_scene: Scene, *, old_scene: Scene | None = None, changed_faces=None, model_files=None,
                     n_workers: int = 2, progress: Callable[[int, int], None] | None = None,
                     caster: RayCaster | None = None) -> DBUpdateReport:
-    """Make the DB at ``db`` (path or URL) the one a build on ``new_scene`` gives, re-rendering only
-    the positions that see a changed face (module docstring).
+    """Make the DB at ``db`` (path or URL) the one a build on ``new_scene`` gives, patching only the
+    pixels of the positions that see a changed face (module docstring).
 
     The changed faces (indices into ``new_scene``) are ``changed_faces`` when given, else
     :func:`face_changes` of ``old_scene`` (the model the DB was rendered from; its hash is
@@ -435,19 +333,23 @@ def update_database(db, new_scene: Scene, *, old_scene: Scene | None = None, cha
             positions = _positions(out)
             if diff.refined:
                 _same_grid(out, meta, caster, positions)
-            hit, rays = affected_positions(caster, positions, diff.changed, spec.height_px, spec.width_px,
-                                           give_up_share=GIVE_UP_SHARE)
-            all_of_them = bool(hit.all()) and len(hit) > GIVE_UP_SAMPLE
-            if diff.refined and not all_of_them:  # rays that met a replaced face in the old model (its cells tile it: belt and braces)
+            hit, rays = affected_positions(caster, positions, diff.changed, spec.height_px, spec.width_px, n_workers=n_workers)
+            centres, radii = bins(new_scene, diff.changed)
+            if diff.refined:  # rays that met a replaced face in the old model (its cells tile it: belt and braces)
+                rest = np.flatnonzero(~hit)
                 with RayCaster(old_scene) as oc:
-                    hit_o, rays_o = affected_positions(oc, positions, diff.removed, spec.height_px, spec.width_px)
-                hit, rays = hit | hit_o, rays + rays_o
+                    hit_o, rays_o = affected_positions(oc, positions[rest], diff.removed, spec.height_px, spec.width_px,
+                                                       n_workers=n_workers)
+                hit[rest[hit_o]] = True
+                rays += rays_o
+                co, ro = bins(old_scene, diff.removed)  # the replaced faces' windows are patched too
+                centres, radii = np.concatenate([centres, co]), np.concatenate([radii, ro])
             t_search = time.perf_counter() - ts
             units = np.unique(np.flatnonzero(hit) // spec.chunk).astype(np.int64)
             pending = {"scene_sha256": new_sha, "from_scene_sha256": old_sha, "build_id": uuid.uuid4().hex,
                        "started_utc": L.utc_now(), "units": units.tolist(), "cleared": False,
                        "n_affected": int(hit.sum()), "rays_cast": int(rays), "seconds_search": round(t_search, 3),
-                       "rerender_all": all_of_them,
+                       "patch_balls": np.column_stack([centres, radii]).tolist(),  # the windows' balls (m, local frame)
                        "changes": diff.to_json(), "model_files": L.model_file_records(model_files),
                        "scene": {"name": new_scene.name, "sha256": new_sha, "n_faces": int(new_scene.n_faces)}}
             meta = dict(meta, status=STATUS_UPDATING, pending_update=pending)
@@ -482,18 +384,26 @@ def update_database(db, new_scene: Scene, *, old_scene: Scene | None = None, cha
         if progress:
             progress(state["done"], n_units_pos)
         tr = time.perf_counter()
-        if len(todo):
+        done = UnitPatch()
+        balls = pending.get("patch_balls")
+        if len(todo) and balls is None:  # an update begun by an older semvps: whole units, as it would have
             _run_local(caster, arrs, spec, _positions(out), todo, int(n_workers), on_done)
+            done = UnitPatch(n_todo, 0, n_todo, n_todo * spec.height_px * spec.width_px)
+        elif len(todo):
+            b = np.asarray(balls, dtype=np.float64).reshape(-1, 4)
+            done = patch_units(caster, arrs, spec, _positions(out), todo, b[:, :3], b[:, 3], int(n_workers), on_done)
         t_render = time.perf_counter() - tr
         left = incomplete_units(arrs["checksums"], spec)
         if len(left):
             raise DatabaseError(f"the update of {out} ended with {len(left)} chunks unfinished; run it again to resume")
+        share = done.pixels_cast / max(1, spec.n_positions * spec.height_px * spec.width_px)
         record = {"from_scene_sha256": pending["from_scene_sha256"], "to_scene_sha256": new_sha,
                   "started_utc": pending["started_utc"], "completed_utc": L.utc_now(), "positions": spec.n_positions,
                   "positions_affected": pending["n_affected"], "units_rerendered": len(units), "changes": pending["changes"],
                   "rays_cast": pending["rays_cast"], "seconds_search": pending["seconds_search"],
                   "rerender_all": bool(pending.get("rerender_all", False)),
-                  "previous_build_id": meta.get("build_id")}
+                  "positions_patched": done.n_patched, "positions_rendered_whole": done.n_whole, "pixels_cast": done.pixels_cast,
+                  "pixels_cast_share": share, "previous_build_id": meta.get("build_id")}
         fp = dict(meta.get("fingerprint", {}), scene_sha256=new_sha)
         nbytes = S.total_bytes(out)
         final = {k: v for k, v in meta.items() if k != "pending_update"}
@@ -506,7 +416,7 @@ def update_database(db, new_scene: Scene, *, old_scene: Scene | None = None, cha
                               int(pending["n_affected"]), n_todo, n_units_pos - n_todo, int(pending["rays_cast"]),
                               time.perf_counter() - t0, float(pending["seconds_search"]), t_render,
                               pending["from_scene_sha256"], new_sha, pending["build_id"], resumed, False, pending["changes"],
-                              bool(pending.get("rerender_all", False)))
+                              bool(pending.get("rerender_all", False)), done.n_patched, done.n_whole, done.pixels_cast, share)
     finally:
         if own:
             caster.close()
