@@ -110,8 +110,8 @@ def build(
         None, "--tile-m", help="build the area as square tiles of this edge (m, a whole multiple of --spacing-m): one DB per "
         "tile under OUT/tiles/ and OUT/catalog.json, which every --db accepts"),
     update: Optional[str] = typer.Option(
-        None, "--update", help="follow the existing DB to --model UPDATED instead of building: only the positions whose "
-        "panoramas see a changed face are re-rendered (as semvps db update; resumable)"),
+        None, "--update", help="follow the existing DB to --model UPDATED instead of building: only the panorama pixels that "
+        "may see a changed face are re-cast (as semvps db update; resumable)"),
     model: Optional[str] = typer.Option(None, "--model", help="with --update: the updated model (same geometry as the DB's)"),
     changes: Optional[Path] = typer.Option(None, "--changes", help="with --update: its CHANGES.json (the changed faces)"),
     old_model: Optional[str] = typer.Option(None, "--old-model", help="with --update: the model the DB was rendered from "
@@ -292,10 +292,10 @@ def db_update_cmd(
     workers: int = typer.Option(2, help="render threads"),
     json_out: Optional[Path] = typer.Option(None, "--json", help="also write the update report as JSON"),
 ):
-    """Follow a label update of the model: re-render only the positions whose panoramas see a changed face (resumable)."""
+    """Follow a label update of the model: patch only the panorama pixels that may see a changed face (resumable)."""
     from ..db import is_catalog
     from ..db import store as S
-    from ..db.follow import GIVE_UP_SHARE, changed_triangles, faces_matching, update_database
+    from ..db.follow import changed_triangles, faces_matching, update_database
     from ..io import atomic_write_json
 
     with user_errors():
@@ -323,7 +323,7 @@ def db_update_cmd(
             if spec is None:
                 raise UserError("the DB records no model files: give --old-model (the model it was built from) or --changes")
             old = load_scene(spec, crs, class_set=cs)
-        with db_progress_bar("re-rendering") as upd:
+        with db_progress_bar("patching") as upd:
             rep = update_database(db, new, old_scene=old, changed_faces=faces, model_files=_model_files([model]),
                                   n_workers=workers, progress=upd)
         if json_out:
@@ -331,8 +331,7 @@ def db_update_cmd(
     if rep.noop:
         out_console.print(f"{db}: already rendered from this model; nothing to do")
         return
-    seen = (f"most positions see one (over {int(100 * GIVE_UP_SHARE)} % of a sample), so all" if rep.rerender_all
-            else f"{rep.n_affected} of {rep.n_positions} positions see one")
     resumed = f" (resumed, {rep.n_already_done} were done)" if rep.resumed else ""
-    out_console.print(f"updated {db}: {rep.faces_changed} faces changed; {seen}, re-rendered {rep.n_rerendered}{resumed} "
-                      f"in {rep.seconds:.1f} s (search {rep.seconds_search:.1f} s, render {rep.seconds_render:.1f} s)")
+    out_console.print(f"updated {db}: {rep.faces_changed} faces changed; {rep.n_affected} of {rep.n_positions} positions see one, "
+                      f"patched {rep.n_patched}, rendered {rep.n_rendered_whole} whole{resumed} ({rep.pixels_cast_share:.1%} of a "
+                      f"build's rays) in {rep.seconds:.1f} s (search {rep.seconds_search:.1f} s, patch {rep.seconds_render:.1f} s)")
