@@ -141,3 +141,38 @@ def test_update_model_with_cells_repaints_a_run_across_quads_and_writes_it(tmp_p
     ga = class_areas_m2(back)  # the faces are the input's: the partly changed ones carry label textures
     assert back.n_faces == model.n_faces and ga["glass"] == pytest.approx(area, rel=0.02)
     assert ga["stone"] == pytest.approx(model.face_areas_m2()[model.face_class == STONE].sum() - area, rel=0.02)
+
+
+def test_a_small_reclad_keeps_its_votes_and_sky_and_model_edges_keep_their_margin():
+    """The boundary margin (evidence.py): at 10 m with K's focal length of 200 px ``e_px = 1.5 + 200 (0.3 / 10
+    + rad(0.3°)) = 8.5 px``.  A 0.75 m glass patch on the uniform stone quad is 15 px wide, so no pixel lies
+    ``e_px`` from its outline: with the full margin at the query's stone/glass edges (``surface_edge_margin=1``)
+    it casts no weighted glass vote; with half of it (the default) its interior votes.  A view without the patch
+    has only sky, ground (a model class and object edge) and wall edges: both settings weigh it the same."""
+    from semvps.update.evidence import Evidence, view_evidence
+
+    model = _wall_scene()
+    fine, _ = split_faces(model, 0.1)
+    c = fine.triangles_m().mean(1)
+    patch = (np.abs(c[:, 1] - 10) < 1e-6) & (np.abs(c[:, 0]) < 0.36) & (np.abs(c[:, 2] - 2.0) < 0.36)
+    area_m2 = fine.face_areas_m2()[patch].sum()
+    assert 0.5 < area_m2 < 0.6  # ~0.75 m a side
+    real = fine.face_class.copy()
+    real[patch] = GLASS
+    pose = Pose((0.0, 0.0, 2.0), 0.0, 0.0, 0.0)  # facing the wall (y = 10), the patch at the image centre
+    with RayCaster(Scene(fine.vertices_m, fine.faces, real, face_object=fine.face_object)) as rr, RayCaster(model) as mc:
+        with_patch = rr.perspective(pose, K).labels
+        without = mc.perspective(pose, K).labels
+        assert K.fx == pytest.approx(200.0)
+        assert (with_patch == GLASS).sum() == pytest.approx(area_m2 * (K.fx / 10) ** 2, rel=0.1)  # 20 px a metre at 10 m
+
+        def votes(labels, share):
+            ev = Evidence(mc, EvidenceParams(align=False, surface_edge_margin=share))
+            v = view_evidence(ev, labels, K, pose, 1.0)
+            return v.counts.sum(0)
+
+        assert votes(with_patch, 1.0)[GLASS] == 0.0
+        assert votes(with_patch, 0.5)[GLASS] > 1.0  # its interior pixels vote (weights up to ~0.5: 6.5 px of 4.3-8.5)
+        assert np.array_equal(votes(without, 0.5), votes(without, 1.0))
+    with pytest.raises(ValueError, match="surface_edge_margin"):
+        EvidenceParams(surface_edge_margin=1.5)

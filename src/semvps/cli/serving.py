@@ -59,7 +59,7 @@ def serve(
                                   "version beside it (only what sees a change re-rendered), verify it and swap it in while serving"),
     learn_cell_edge_m: Optional[float] = typer.Option(
         None, "--learn-cell-edge-m", help="with --learn: learn partial facade changes on wall cells of at most this edge "
-        "(1.5 is a good value), written as update-model --cell-edge-m writes them (OBJ, label textures)"),
+        "(1.0 is a good value), written as update-model --cell-edge-m writes them (OBJ, label textures)"),
     learn_texel_m: Optional[float] = typer.Option(
         None, "--learn-texel-m", help="with --learn-cell-edge-m: texel edge of the label textures of partly changed faces "
         "(default 0.1 m)"),

@@ -81,7 +81,7 @@ def _cell_of(caster, points, normals) -> np.ndarray:
 
 
 def partial_study(scenario: str = "street", city_seed: int = 5, n_views: int = 40, n_heldout: int = 20, share: float = 0.05,
-                  seed: int = 0, cell_edge_m: float = 1.5, min_change_m2: float = 1.0, pose_noise_m: float = 0.3,
+                  seed: int = 0, cell_edge_m: float = 1.0, min_change_m2: float = 1.0, pose_noise_m: float = 0.3,
                   pose_noise_deg: float = 0.5, width_px: int = 640, fov_deg: float = 120.0, params=None,
                   methods: tuple[str, ...] = ("pooled", "faces", "cells")) -> dict:
     from ..camera import Intrinsics
@@ -91,6 +91,7 @@ def partial_study(scenario: str = "street", city_seed: int = 5, n_views: int = 4
     from ..frames import Pose
     from ..render import RayCaster
     from ..update.accumulate import EvidenceAccumulator
+    from ..update.cells import cell_params
     from ..update.decide import DecisionRule
     from ..update.split import decide_regions, split_faces
     from .updates import _pick_street, street_poses
@@ -148,7 +149,10 @@ def partial_study(scenario: str = "street", city_seed: int = 5, n_views: int = 4
         # the truth's own 'seen by 2+ views': reality cells hit by the pixels of 2+ views at the evidence's width
         from ..update.evidence import EvidenceParams, resample_labels
 
-        _, ke = resample_labels(labs[0], k, (params or EvidenceParams()).width_px)
+        # the evidence images are the product's (semvps.update.cells.cell_params: at least 640 wide for
+        # cells; the study once ran the cells at the faces' 320 px and under-counted what the CLI learns)
+        base = params or EvidenceParams()
+        _, ke = resample_labels(labs[0], k, cell_params(base).width_px)
         n_seen = np.zeros(fine.n_faces, np.int64)
         for p in views:
             h = real.cast(np.asarray(p.position_m), (ke.rays_in_camera() @ p.world_from_camera.T).reshape(-1, 3))
@@ -164,7 +168,7 @@ def partial_study(scenario: str = "street", city_seed: int = 5, n_views: int = 4
                 "cells": (f"cells {cell_edge_m:g} m", cc, DecisionRule(pool_surfaces=False), True)}
         for name, caster, rule, regions in (runs[m] for m in methods):
             ts = time.perf_counter()
-            acc = EvidenceAccumulator(caster, params or EvidenceParams(), rule=rule, keep_views=True)
+            acc = EvidenceAccumulator(caster, cell_params(base) if regions else base, rule=rule, keep_views=True)
             r2 = np.random.default_rng(seed + 7)
             for i, (p, lab) in enumerate(zip(views, labs)):
                 q = Pose((p.position_m[0] + r2.normal(0, pose_noise_m), p.position_m[1] + r2.normal(0, pose_noise_m),

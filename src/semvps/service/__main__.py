@@ -49,7 +49,7 @@ def main(argv=None) -> int:
                     help="with --learn and a local --db: each written model's DB version is built beside it and swapped in")
     ap.add_argument("--learn-write-interval-s", type=float, default=10.0, help="with --learn: a write at most this often")
     ap.add_argument("--learn-cell-edge-m", type=float, default=None,
-                    help="with --learn: learn partial facade changes on wall cells of at most this edge (1.5 is a good value), "
+                    help="with --learn: learn partial facade changes on wall cells of at most this edge (1.0 is a good value), "
                     "written as update-model --cell-edge-m writes them (OBJ, label textures)")
     ap.add_argument("--learn-texel-m", type=float, default=None,
                     help="with --learn-cell-edge-m: texel edge of the label textures of partly changed faces (default 0.1 m)")

@@ -37,7 +37,7 @@ def update_model_command(
         None, "--terrain", help="GeoTIFF DTM (any CRS) as the model's ground, instead of the TIN guessed from the building bases",
     ),
     cell_edge_m: Optional[float] = typer.Option(
-        None, "--cell-edge-m", help="decide per cell: split the walls into cells of at most this edge (1.5 is a good value) "
+        None, "--cell-edge-m", help="decide per cell: split the walls into cells of at most this edge (1.0 is a good value) "
         "and repaint connected regions of cells (partial facade changes; OBJ output: the input's faces, "
         "partly changed surfaces as label textures)",
     ),

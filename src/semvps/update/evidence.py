@@ -11,7 +11,13 @@ hits receives a vote for the pixel's class, weighted by
   the remaining pose error does not vote.  ``e_px = margin_px + f * (pose_sigma_m / t +
   pose_sigma_rad)`` is that error in pixels at range ``t`` (``f`` the focal length);
   the weight ramps from 0 at ``e_px`` to 1 at ``2 e_px`` of the distance to the nearest
-  label change of the query (void included) or object / depth edge of the model render;
+  edge that can mislead a pixel: an object / depth edge of the model render, a label edge of
+  the query where a surface class meets one no surface takes (sky, foliage, void), or one
+  between two surface classes where the model has a class edge too (within ``e_px``).  The
+  query's other edges between two surface classes lie on one model surface: they are what a
+  partial re-clad looks like (a shop front, a new glass entrance), and with the full margin a
+  change of a metre at 20 m would keep no pixel; there the margin is ``surface_edge_margin``
+  (a share, 0.5) of ``e_px`` (1: every query edge alike, as before 2026-12-24);
 * the range (full to ``full_range_m``, zero from ``max_range_m``) and the incidence
   (zero below ``min_cos_incidence`` of the angle between ray and face normal).
 
@@ -62,6 +68,7 @@ class EvidenceParams:
     low_confidence_weight: float = 0.0
     max_disagreement: float = 0.5  # after alignment; a view above it contributes nothing
     depth_edge_rel: float = 0.05  # relative range jump that counts as a model edge
+    surface_edge_margin: float = 0.5  # share of the margin at the query's edges between two surface classes
     align: bool = True
     align_width_px: int = 160
     align_step_m: float = 0.5
@@ -79,6 +86,8 @@ class EvidenceParams:
             raise ValueError("EvidenceParams.max_range_m must exceed full_range_m")
         if not 0 <= self.min_cos_incidence < self.full_cos_incidence <= 1:
             raise ValueError("EvidenceParams: need 0 <= min_cos_incidence < full_cos_incidence <= 1")
+        if not 0 <= self.surface_edge_margin <= 1:
+            raise ValueError(f"EvidenceParams.surface_edge_margin must be in [0, 1], got {self.surface_edge_margin}")
         if not 0 <= self.low_confidence_weight <= 1:
             raise ValueError("EvidenceParams.low_confidence_weight must be in [0, 1]")
 
@@ -278,10 +287,22 @@ def view_evidence(ev: Evidence, labels: np.ndarray, intrinsics: Intrinsics, pose
     jump = np.abs(tt[1:] - tt[:-1]) > p.depth_edge_rel * np.minimum(tt[1:], tt[:-1])
     medges[1:] |= jump
     medges[:-1] |= jump
-    d = np.minimum(_distance_to(_edges(lab)), _distance_to(medges))
     f = 0.5 * (k.fx + k.fy)
     hit = prim >= 0
     e_px = p.margin_px + f * (p.pose_sigma_m / np.where(hit, tt, np.inf) + math.radians(p.pose_sigma_deg))
+    # the edges that can mislead a pixel under the pose error (module docstring): the model's object and
+    # depth edges, the query's edges where a surface class meets one no surface takes, and its edges between
+    # two surface classes where the model has a class edge too (within e_px); the query's other edges
+    # between two surface classes (a re-clad's outline on one model surface) get surface_edge_margin of it
+    surf = np.isin(lab, ev.surface_ids)
+    other = _edges(np.where(surf, -1, lab.astype(np.int64)))
+    between = _edges(np.where(surf, lab.astype(np.int64), -1)) & ~_edges(surf)
+    mclass = np.where(hit, scene.face_class[np.maximum(prim, 0)].astype(np.int64), -1)
+    explained = between & (_distance_to(_edges(mclass)) <= e_px)
+    d = np.minimum(np.minimum(_distance_to(other), _distance_to(medges)), _distance_to(explained))
+    sm = float(p.surface_edge_margin)
+    if sm > 0:  # ramp(d', sm e, 2 sm e) = ramp(d' / sm, e, 2 e); sm = 1: every query edge alike
+        d = np.minimum(d, _distance_to(between & ~explained) / sm)
     w = _ramp(d, e_px, 2.0 * e_px)
     cosi = np.abs(np.einsum("hwk,hwk->hw", dirs, ev.normals[np.maximum(prim, 0)]))
     w *= _ramp(cosi, p.min_cos_incidence, p.full_cos_incidence)

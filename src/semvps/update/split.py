@@ -41,10 +41,12 @@ from .evidence import Evidence
 __all__ = ["DEFAULT_CELL_EDGE_M", "CELL_EVIDENCE_WIDTH_PX", "DEFAULT_MIN_CHANGE_M2", "wall_faces", "split_faces",
            "candidate_regions", "decide_regions", "keep_regions", "refined_scene"]
 
-DEFAULT_CELL_EDGE_M = 1.5
+#: the cells' edge (m): on the partial study (evaluate.updates_partial, seeds 0 and 1) 1.0 m cells kept
+#: precision >= 0.9 where 1.5 m cells, straddling the re-clads' outlines, gave 0.898 (seed 0)
+DEFAULT_CELL_EDGE_M = 1.0
 #: a region extends over the connected cells whose unweighted pixels give its class at least this share
 GROW_SHARE = 0.75
-#: the evidence image width per cell decision (a 1.5 m cell at 20 m is ~10 px wide there)
+#: the evidence image width per cell decision (a 1 m cell at 20 m is ~9 px wide there)
 CELL_EVIDENCE_WIDTH_PX = 640
 DEFAULT_MIN_CHANGE_M2 = 1.0
 _KEY_M = 1e-4
