@@ -249,17 +249,21 @@ def _render_unit(caster: RayCaster, arrs: dict, spec: _Spec, positions: np.ndarr
         labs[k] = r.labels
         if dep is not None:
             dep[k] = r.range_m.astype(np.float16)
+    write_unit(arrs, spec, s, e, labs, dep)
+    return n
+
+
+def write_unit(arrs: dict, spec: _Spec, s: int, e: int, labs: np.ndarray, dep: np.ndarray | None) -> None:
+    """Positions ``s:e`` of a unit: its level-0 labels ``labs`` and every coarse level made from them,
+    its depth, and last the checksums (the completion marker: written only after every data chunk)."""
     crcs = {}
-    pyr = L.downsample_pyramid(labs, [f for _, f in spec.levels])
-    for (key, _), a in zip(spec.levels, pyr):
+    for (key, _), a in zip(spec.levels, L.downsample_pyramid(labs, [f for _, f in spec.levels])):
         arrs[key][s:e] = a
         crcs[key] = L.crc32_rows(a)
     if dep is not None:
         arrs["depth/0"][s:e] = dep
         crcs["depth/0"] = L.crc32_rows(dep)
-    # the completion marker: written only after every data chunk of the unit
     arrs["checksums"][s:e] = np.column_stack([crcs[c] for c in spec.columns])
-    return n
 
 
 def read_checksums(checksums_array, spec: _Spec) -> tuple[np.ndarray, list[int]]:

@@ -45,6 +45,7 @@ from ..citymodel.scene import Scene
 from ..projection import equirect_angles
 from ..render import RayCaster, _pano_dirs
 from . import layout as L
+from .build import write_unit
 
 __all__ = ["BIN_M", "PAD_M", "WHOLE_SHARE", "PROBE_STRIDE", "GIVE_UP_SHARE", "GIVE_UP_SAMPLE", "UnitPatch", "bins",
            "window_rects", "window_mask", "affected_positions", "patch_unit", "patch_units"]
@@ -281,15 +282,7 @@ def patch_unit(caster: RayCaster, arrs: dict, spec, positions: np.ndarray, u: in
                 dep_flat[k, idx] = r.range_m.astype(np.float16)
             rep.n_patched += 1
             rep.pixels_cast += n_px
-    # as build._render_unit: every level and depth first, the checksums (the completion marker) last
-    crcs = {}
-    for (key, _), a in zip(spec.levels, L.downsample_pyramid(labs, [f for _, f in spec.levels])):
-        arrs[key][s:e] = a
-        crcs[key] = L.crc32_rows(a)
-    if dep is not None:
-        arrs["depth/0"][s:e] = dep
-        crcs["depth/0"] = L.crc32_rows(dep)
-    arrs["checksums"][s:e] = np.column_stack([crcs[c] for c in spec.columns])
+    write_unit(arrs, spec, s, e, labs, dep)  # as a build writes it: data first, the checksums last
     return rep
 
 
