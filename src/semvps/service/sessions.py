@@ -47,6 +47,8 @@ DEFAULT_TTL_S = 300.0
 DEFAULT_MAX_FRAMES = 10_000
 #: The motion prior replaces the GNSS prior once the prediction's 68 % radius is below this.
 PREDICTION_MAX_ACCURACY_M = 12.0
+#: The odometry's yaw offset is fitted on the last this many (grid yaw, odometry yaw) pairs.
+PAIRS_KEPT = 50
 #: A frame more than this after the previous one restarts the filter from its own answer.
 DEFAULT_MAX_GAP_S = 30.0
 #: All sessions' measured memory together (a frame beyond it is a 503 ``sessions_memory_full``).
@@ -101,6 +103,8 @@ class _Kept:
     velocity: object | None = None  # the velocity the step into this frame was predicted with
     restart: str | None = None  # why the filter restarted at this frame (a time gap), else None
     nbytes: int = 0  # measured_bytes of this record (updated when it changes)
+    answer: dict | None = None  # the frame's own answer as the fusion reads it (track.fused.frame_answer)
+    refined: tuple | None = None  # its sub-grid refined (x, y, z, yaw_deg), the grid estimate's snap target, else None
 
 
 class OnlineTrack:
@@ -125,37 +129,65 @@ class OnlineTrack:
         self.smoother_bytes = 0  # the largest working memory a smoother run allocated (measured)
         self.frames: list[_Kept] = []
         self._alpha = None
+        self._last_obs_full = None  # the last observed frame's grid as the filter holds it (alpha's states)
+        #: the fused chain of the current stretch (its last ``window`` observed frames): per frame its measurement
+        #: (plain arrays), the step into it, whether the forward filter used its vision measurement, its number
+        self._chain: list[dict] = []
+        self._chain_trimmed = False  # the chain's first frame is not its stretch's first (older ones were dropped)
         self._pairs: list[tuple[float, float]] = []
+        self.state_bytes = 0  # measured_bytes of the filter's state (alpha, the last grid, the chain, the pairs)
+        self.ok_max_accuracy_m: float | None = None  # the status rule's bound (None: semvps.uncertainty's default)
         self.n_frames = 0
+
+    @property
+    def options(self):
+        """The :class:`~semvps.track.run.TrackOptions` of ``semvps track`` this session filters with
+        (a property, not state: the Redis store keeps plain values only)."""
+        from ..track.run import TrackOptions
+
+        return TrackOptions(temperature=self.temperature, gnss_correlation_s=self.gnss_correlation_s, motion=self.params)
 
     # -- the interface ---------------------------------------------------------------------------
     def prediction(self, t_s: float, odometry=None, yaw_deg: float | None = None):
         """(xy, 68 % radius m, yaw, yaw std deg) predicted for a frame at ``t_s``, or None."""
         last = self._last_obs()
-        if last is None or self._alpha is None or len(self.frames) < 2 or self._gap(t_s) is not None:
+        if last is None or self._alpha is None or self._last_obs_full is None or len(self.frames) < 2 \
+                or self._gap(t_s) is not None:
             return None
         f = self._frame(t_s, odometry, yaw_deg, len(self.frames))
         step = self._step(last.frame, f, self.params, self._theta_now(), velocity_m_s=self._velocity_now(t_s))
-        xy, cov, yaw, ystd = self._predict(self._alpha, last.obs, step)
+        xy, cov, yaw, ystd = self._predict(self._alpha, self._last_obs_full, step)
         sd = math.sqrt(max(float(np.linalg.eigvalsh(cov).max()), 0.0))
         return np.asarray(xy, float), 1.51 * sd, float(yaw), float(ystd)
 
     def update(self, result, t_s: float, *, odometry=None, yaw_deg: float | None = None,
-               gnss_xy=None, gnss_accuracy_m: float | None = None) -> dict:
-        """Add one frame's search result; returns its filtered estimate (local frame)."""
-        from ..uncertainty import sigma_from_accuracy
+               gnss_xy=None, gnss_accuracy_m: float | None = None, ok_max_accuracy_m: float | None = None) -> dict:
+        """Add one frame's search result; returns its filtered estimate (local frame), by the rule of
+        ``semvps track --online``: the grid filter's estimate snapped to the frame's refined answer
+        (:func:`semvps.track.run.grid_estimate`), then the continuous fusion's forward filter over the
+        session's window (:func:`semvps.track.fused.fuse_chain`, :func:`~semvps.track.fused.fused_estimate`).
+        ``ok_max_accuracy_m``: the status rule's bound (the search config's; None: the default)."""
+        from ..track.fused import frame_answer, frame_measurement, fuse_chain, fused_estimate
+        from ..track.run import grid_estimate, observation_from, refined_pose
+        from ..uncertainty import OK_MAX_ACCURACY_M, sigma_from_accuracy
 
         if self.frames and t_s < self.frames[-1].t_s:
             raise ValueError(f"t_s {t_s:g} goes back in time (the last frame was at {self.frames[-1].t_s:g} s)")
         if self.n_frames >= self.max_frames:
             raise OverflowError(f"the session holds its maximum of {self.max_frames} frames: start a new one")
+        if ok_max_accuracy_m is not None:
+            self.ok_max_accuracy_m = float(ok_max_accuracy_m)
+        ok_max = float(self.ok_max_accuracy_m if self.ok_max_accuracy_m is not None else OK_MAX_ACCURACY_M)
+        opt = self.options
         measured = {"position_local_m": [float(v) for v in result.pose.position_m], "yaw_deg": float(result.pose.yaw_deg),
                     "status": result.status}
         f = self._frame(t_s, odometry, yaw_deg, len(self.frames))
         restart = self._gap(t_s)
         if restart is not None:  # nothing spans the gap: the filter starts again from this frame
-            self._alpha = None
+            self._alpha = self._last_obs_full = None
             self._pairs.clear()
+            self._chain.clear()
+            self._chain_trimmed = False
         last = None if restart is not None else self._last_obs()
         vel = None if restart is not None else self._velocity_now(t_s)
         step = None if last is None else self._step(last.frame, f, self.params, self._theta_now(), velocity_m_s=vel)
@@ -163,29 +195,58 @@ class OnlineTrack:
         dts = [k.t_s for k in seg[-10:]] + [t_s]
         dt = float(np.median(np.diff(dts))) if len(dts) > 1 else 1.0
         infl = min(max(1.0, self.gnss_correlation_s / max(dt, 1e-3)), float(len(seg) + 1))
-        gs = None if gnss_accuracy_m is None else sigma_from_accuracy(gnss_accuracy_m) * math.sqrt(infl)
-        obs = self._observation(len(self.frames), result, gnss_xy, gs)
-        kept = _Kept(t_s, measured, None, obs=obs, frame=f, step=step, velocity=vel, restart=restart)
-        if result.status == "failed" or obs is None:
-            kept.obs = None
+        gs = None if gnss_accuracy_m is None or gnss_xy is None else sigma_from_accuracy(gnss_accuracy_m) * math.sqrt(infl)
+        full = self._observation_full(observation_from, len(self.frames), result, gnss_xy, gs)
+        rp = refined_pose(result)
+        kept = _Kept(t_s, measured, None, obs=None, frame=f, step=step, velocity=vel, restart=restart,
+                     answer=frame_answer(result),
+                     refined=None if rp is None else (*(float(v) for v in rp.position_m), float(rp.yaw_deg)))
+        if result.status == "failed" or full is None:
             self._append(kept)
             return {"status": "failed", "reason": result.reason or "the frame did not match", "from": "none",
                     "restart": restart}
-        self._alpha, _, _ = self._forward(self._alpha, last.obs if last is not None else None, obs, step, self.params.kidnap)
-        xyz, yaw, unc = self._estimate(self._alpha, obs, temperature=self.temperature)
-        est = {"position_local_m": [float(v) for v in xyz], "yaw_deg": float(yaw),
-               "horizontal_accuracy_m": float(unc.horizontal_accuracy_m), "yaw_accuracy_deg": float(unc.yaw_accuracy_deg),
-               "status": unc.status, "reason": unc.reason, "from": "filter"}
+        # the grid filter (semvps track's forward step on the same grid), its estimate snapped to the refined answer
+        self._alpha, _, _ = self._forward(self._alpha, self._last_obs_full, full, step, self.params.kidnap)
+        grid = grid_estimate(self._alpha, full, self.temperature, rp, ok_max)
+        # the continuous fusion: the forward Kalman filter over the window's measurements (track.fused)
+        m = frame_measurement(full, grid, kept.answer, opt.fuse_temperature)
+        self._chain.append({"xy": m.xy, "cov": m.cov, "gnss_xy": m.gnss_xy, "gnss_var_m2": m.gnss_var_m2,
+                            "source": m.source, "step": step if self._chain else None, "used": None, "n": self.n_frames,
+                            "post_xy": None, "post_cov": None})
+        if len(self._chain) > self.window:
+            del self._chain[:-self.window]
+            self._chain_trimmed = True
+        ch = fuse_chain(self._chain_measurements(), [e["step"] for e in self._chain], opt, smooth=False)
+        used = bool(ch.used[-1])
+        # the forward filter's decision, kept (a later window does not revisit it), and its posterior (a later
+        # window starts from it when this frame is the window's first)
+        self._chain[-1].update(used=used, post_xy=np.asarray(ch.filtered_xy[-1], float).copy(),
+                               post_cov=np.asarray(ch.filtered_cov[-1], float).copy())
+        est = fused_estimate(grid, kept.answer, m, ch.filtered_xy[-1], ch.filtered_cov[-1], used, opt, ok_max)
+        est["from"] = "filter"
         kept.filtered = est
-        if odometry is not None:
-            self._pairs.append((est["yaw_deg"], float(odometry[3])))
+        kept.obs = self._stored(full)
+        self._last_obs_full = self._positions_only(full)
+        if odometry is not None:  # the odometry's yaw offset is fitted on the grid estimates' yaws (as semvps track)
+            self._pairs.append((grid["yaw_deg"], float(odometry[3])))
+            del self._pairs[:-PAIRS_KEPT]
         self._append(kept)
         return {**est, "restart": restart}
 
     def track(self) -> list[dict]:
-        """Every frame so far: its measurement, its filtered and its smoothed estimate (the
-        smoother runs over the frames still in the window; older ones keep their last)."""
+        """Every frame so far: its measurement, its filtered and its smoothed estimate.  The grid
+        smoother runs over the frames still in the window (older ones keep their last), its
+        estimates snapped to the frames' refined answers; the current stretch's frames then get the
+        continuous fusion's RTS smoother over the window's measurements (as ``semvps track``; the
+        measurements are those of the online filter, the odometry is not re-fitted)."""
+        from ..frames import Pose
+        from ..track.fused import fuse_chain, fused_estimate
+        from ..track.run import grid_estimate
+
         theta = self._theta_now()
+        ok_max = self._ok_max()
+        grids: dict[int, dict] = {}
+        base = self.n_frames - len(self.frames)  # frame number of self.frames[0]
         for idx in self._chains():  # one smoother run per stretch without a restart
             if len(idx) == 1:
                 self.frames[idx[0]].smoothed = self.frames[idx[0]].filtered
@@ -202,12 +263,22 @@ class OnlineTrack:
             work = 3 * sum(a.nbytes for a in fb.filtered) + self._work_bytes(obs) - 3 * 8 * sum(o.loglik.size for o in obs)
             self.smoother_bytes = max(self.smoother_bytes, int(work))
             for i, g in zip(idx, fb.smoothed):
-                xyz, yaw, unc = self._estimate(g, self.frames[i].obs, temperature=self.temperature)
-                self.frames[i].smoothed = {"position_local_m": [float(v) for v in xyz], "yaw_deg": float(yaw),
-                                           "horizontal_accuracy_m": float(unc.horizontal_accuracy_m),
-                                           "yaw_accuracy_deg": float(unc.yaw_accuracy_deg), "status": unc.status,
-                                           "reason": unc.reason, "from": "smoother"}
-                self._measure(self.frames[i])
+                k = self.frames[i]
+                rp = None if k.refined is None else Pose(tuple(k.refined[:3]), float(k.refined[3]))
+                grids[base + i] = grid_estimate(g, k.obs, self.temperature, rp, ok_max)
+                k.smoothed = {**grids[base + i], "from": "smoother"}
+                self._measure(k)
+        live = [e for e in self._chain if e["n"] in grids]
+        if len(live) == len(self._chain) > 1:  # the fused chain's RTS smoother over the window
+            meas = self._chain_measurements(keep_drops=False)  # the smoother gates by the whole window itself
+            ch = fuse_chain(meas, [e["step"] for e in self._chain], self.options, smooth=True)
+            self.smoother_bytes = max(self.smoother_bytes, int(measured_bytes(ch)) + self._fuse_work_bytes(len(self._chain)))
+            for t, e in enumerate(self._chain):
+                k = self.frames[e["n"] - base]
+                est = fused_estimate(grids[e["n"]], k.answer, meas[t], ch.smoothed_xy[t], ch.smoothed_cov[t],
+                                     bool(ch.used[t]), self.options, ok_max)
+                k.smoothed = {**est, "from": "smoother"}
+                self._measure(k)
         return [{"t_s": k.t_s, "measured": k.measured, "filtered": k.filtered,
                  "smoothed": k.smoothed if k.smoothed is not None else k.filtered} for k in self.frames]
 
@@ -224,9 +295,16 @@ class OnlineTrack:
                     + 2 * obs[t - 1].yaw_deg.size * obs[t].yaw_deg.size * 8 for t in range(1, len(obs)))
         return int(marg + trans)
 
+    @staticmethod
+    def _fuse_work_bytes(n: int) -> int:
+        """The fused chain's RTS run over ``n`` frames: its filtered and smoothed 4-D states and
+        covariances (float64) and its transitions and Jacobians (kalman_chain's arrays)."""
+        return int(n * 8 * (2 * (4 + 16) + 2 * 16 + 4 + 16 + 2 + 8)) if n > 1 else 0
+
     def smoother_work_bytes(self) -> int:
         """What :meth:`track` will allocate (reserve it from the server's budget before calling it)."""
-        return int(sum(self._work_bytes([self.frames[i].obs for i in idx]) for idx in self._chains()))
+        return int(sum(self._work_bytes([self.frames[i].obs for i in idx]) for idx in self._chains())
+                   + self._fuse_work_bytes(len(self._chain)))
 
     def _gap(self, t_s: float) -> str | None:
         """Why a frame at ``t_s`` restarts the filter (a gap over ``max_gap_s``), else None."""
@@ -264,6 +342,30 @@ class OnlineTrack:
         self.n_frames += 1
         self._trim()
         self._measure(kept)
+        self.state_bytes = measured_bytes([self._alpha, self._last_obs_full, self._chain, self._pairs])
+
+    def _ok_max(self) -> float:
+        from ..uncertainty import OK_MAX_ACCURACY_M
+
+        return float(self.ok_max_accuracy_m if self.ok_max_accuracy_m is not None else OK_MAX_ACCURACY_M)
+
+    def _chain_measurements(self, keep_drops: bool = True) -> list:
+        """The fused chain's measurements; with ``keep_drops`` a frame the forward filter dropped (its
+        vision measurement gated out when it was the newest) stays dropped in a later window's run
+        (as in the whole track's run, whose filter never revisits it).  Once older frames have left
+        the window, its first frame's measurement is the forward filter's posterior there, so a
+        window continues the whole stretch's filter (exactly while the stretch fits the window)."""
+        from ..track.fuse import Measurement
+
+        drop = [keep_drops and e["used"] is False for e in self._chain]
+        out = [Measurement(None if d else e["xy"], None if d else e["cov"], e["gnss_xy"], e["gnss_var_m2"], e["source"])
+               for d, e in zip(drop, self._chain)]
+        first = self._chain[0] if self._chain else None
+        if self._chain_trimmed and first is not None and first["post_xy"] is not None:
+            # the window's first frame stands for the frames before it: the forward filter's posterior there
+            # (its position marginal; the odometry states restart from their prior)
+            out[0] = Measurement(first["post_xy"], first["post_cov"], None, None, first["source"])
+        return out
 
     @staticmethod
     def _measure(k: _Kept) -> None:
@@ -272,12 +374,14 @@ class OnlineTrack:
     def _theta_now(self):
         if not self._pairs:
             return None
-        w, o = zip(*self._pairs[-50:])
+        w, o = zip(*self._pairs[-PAIRS_KEPT:])
         return self._theta(list(w), list(o))
 
     def _velocity_now(self, t_s: float):
         """The constant-velocity model's velocity from the recent filtered estimates (or None)."""
-        hist = [(k.t_s, self._velocity_point(k.filtered["position_local_m"], k.measured["position_local_m"], k.measured["status"]))
+        # the grid estimates (snapped), as semvps track's velocity history: the fused one is reported, not fed back
+        hist = [(k.t_s, self._velocity_point(k.filtered.get("grid", k.filtered)["position_local_m"],
+                                             k.measured["position_local_m"], k.measured["status"]))
                 for k in self.frames[-8:] if k.filtered is not None]
         return self._velocity(hist, t_s, self.params.mode)
 
@@ -291,28 +395,32 @@ class OnlineTrack:
         odom = None if odometry is None else tuple(float(v) for v in odometry)
         return self._Frame(index, None, float(t_s), (0.0, 0.0), None, None, yaw_deg, 0.0, 0.0, None, odom)
 
-    def _observation(self, index: int, res, gnss_xy, gnss_sigma_m):
-        """The frame's tempered log-likelihood grid + GNSS term (as :mod:`semvps.track.run`), pruned."""
-        c = res.search.candidates
-        lik = np.asarray(res.search.likelihood, dtype=np.float64)
-        if lik.size == 0:
+    def _observation_full(self, observation_from, index: int, res, gnss_xy, gnss_sigma_m):
+        """The frame's observation as ``semvps track`` makes it (:func:`semvps.track.run.observation_from`:
+        the same grid, pruning and GNSS term), or None when its search scored nothing."""
+        if np.asarray(res.search.likelihood).size == 0:
             return None
-        rots = c.rotations()
-        ll = self.temperature * np.log(np.clip(lik, 1e-300, None))
-        ll = np.where(np.isfinite(ll), ll, -700.0)
-        pos = np.asarray(c.positions_m, float)
-        if gnss_sigma_m is not None and gnss_xy is not None:
-            d2 = ((pos[:, :2] - np.asarray(gnss_xy, float)) ** 2).sum(axis=1)
-            ll = ll - 0.5 * d2[:, None] / gnss_sigma_m**2
-        best = ll.max(axis=1)
-        keep = best >= best.max() - 30.0
+        o = observation_from(index, res, gnss_xy, gnss_sigma_m, self.temperature)
+        o.extras.update(gnss_xy=None if gnss_xy is None else np.asarray(gnss_xy, float), gnss_sigma_m=gnss_sigma_m,
+                        disagreement=float(res.disagreement))
+        return o
+
+    def _stored(self, o):
+        """The window's copy of a frame's grid for the smoother: its best :data:`SESSION_MAX_POSITIONS`
+        positions, float32 log-weights, no vision log-likelihood (bounded memory)."""
+        best = o.loglik.max(axis=1)
+        keep = np.ones(best.shape, bool)
         if keep.sum() > SESSION_MAX_POSITIONS:
             keep = best >= np.sort(best)[-SESSION_MAX_POSITIONS]
-        u = np.unique(np.round(rots[:, 0], 9))
-        ystep = float(np.min(np.diff(u))) if len(u) > 1 else 1.0
-        gij = None if c.grid_ij is None else np.asarray(c.grid_ij)[keep]
-        return self._FO(index, pos[keep], rots[:, 0].astype(float), ll[keep].astype(np.float32),
-                        float(c.spacing_m), ystep, gij)
+        return self._FO(o.frame_index, o.positions_m[keep], o.yaw_deg, o.loglik[keep].astype(np.float32), o.spacing_m,
+                        o.yaw_step_deg, None if o.grid_ij is None else o.grid_ij[keep],
+                        {"disagreement": o.extras.get("disagreement")})
+
+    def _positions_only(self, o):
+        """What the next forward step and prediction read of the last frame's grid (its positions and
+        yaws; alpha holds its weights): its log-weights are not kept."""
+        return self._FO(o.frame_index, o.positions_m, o.yaw_deg, np.zeros((0, o.yaw_deg.size), np.float32), o.spacing_m,
+                        o.yaw_step_deg, None)
 
     def _trim(self) -> None:
         """Keep likelihood grids for the last ``window`` observed frames only (bounded memory)."""
@@ -331,8 +439,9 @@ class OnlineTrack:
             self.frames.pop(0)
 
     def nbytes(self) -> int:
-        """Measured memory (see the module docstring): the frame records plus the smoother's peak."""
-        return int(sum(k.nbytes for k in self.frames)) + int(self.smoother_bytes)
+        """Measured memory (see the module docstring): the frame records, the filter's state (alpha,
+        the last grid, the fused chain) plus the smoothers' peak."""
+        return int(sum(k.nbytes for k in self.frames)) + int(self.smoother_bytes) + int(self.state_bytes)
 
 
 def key_id(api_key: str | None) -> str:

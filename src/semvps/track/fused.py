@@ -19,7 +19,7 @@ from .motion import step_between
 if TYPE_CHECKING:
     from .run import TrackOptions, _TrackState
 
-__all__ = ["fuse_track"]
+__all__ = ["fuse_track", "fuse_chain", "frame_answer", "frame_measurement", "fused_estimate"]
 
 
 def _grid_estimate(state: _TrackState, o: FrameObservation, which: str) -> dict:
@@ -27,22 +27,34 @@ def _grid_estimate(state: _TrackState, o: FrameObservation, which: str) -> dict:
     return o.extras["grid_online"] if which == "online" else state.outs[o.frame_index].smoothed
 
 
+def frame_answer(single) -> dict | None:
+    """What the fusion reads of a frame's own answer (its LocalizationResult), as plain values:
+    ``position_local_m``, ``yaw_deg``, ``status``, ``horizontal_accuracy_m``, ``disagreement``
+    (None: no answer).  Plain, so the service's sessions can keep it (and store it in Redis)."""
+    if single is None:
+        return None
+    unc = getattr(single, "uncertainty", None)
+    return {"position_local_m": [float(v) for v in single.pose.position_m], "yaw_deg": float(single.pose.yaw_deg),
+            "status": str(single.status), "disagreement": float(single.disagreement),
+            "horizontal_accuracy_m": float("nan") if unc is None else float(unc.horizontal_accuracy_m)}
+
+
+def frame_measurement(o: FrameObservation, grid: dict, answer: dict | None, temperature: float = FUSE_TEMPERATURE) -> Measurement:
+    """A frame's vision measurement (its own likelihood around its grid estimate ``grid``,
+    centred on its answer when that is ``ok``) and its GNSS fix (``o.extras``: gnss_xy, gnss_sigma_m)."""
+    ok = answer is not None and answer["status"] == "ok"
+    vm = vision_measurement(o, grid["position_local_m"], refined_xy=None if answer is None else answer["position_local_m"],
+                            refined_ok=ok, temperature=temperature)
+    g, gs = o.extras.get("gnss_xy"), o.extras.get("gnss_sigma_m")
+    return Measurement(None if vm is None else vm[0], None if vm is None else vm[1],
+                       None if gs is None else np.asarray(g, float), None if gs is None else float(gs) ** 2,
+                       "none" if vm is None else vm[2])
+
+
 def _measurements(state: _TrackState, which: str, temperature: float = FUSE_TEMPERATURE) -> list[Measurement]:
     """Each observed frame's vision measurement (around its grid estimate ``which``) and GNSS fix."""
-    out = []
-    for o in state.obs:
-        fo = state.outs[o.frame_index]
-        est = _grid_estimate(state, o, which)
-        res = fo.single
-        ok = res is not None and res.status == "ok"
-        vm = vision_measurement(o, est["position_local_m"], refined_xy=None if res is None else res.pose.position_m,
-                                refined_ok=ok, temperature=temperature)
-        g, gs = o.extras.get("gnss_xy"), o.extras.get("gnss_sigma_m")
-        m = Measurement(None if vm is None else vm[0], None if vm is None else vm[1],
-                        None if gs is None else np.asarray(g, float), None if gs is None else float(gs) ** 2,
-                        "none" if vm is None else vm[2])
-        out.append(m)
-    return out
+    return [frame_measurement(o, _grid_estimate(state, o, which), frame_answer(state.outs[o.frame_index].single), temperature)
+            for o in state.obs]
 
 
 def _chain_motion(steps: list, opt: TrackOptions) -> tuple[np.ndarray, np.ndarray]:
@@ -65,6 +77,15 @@ def _odometry_states(steps: list, opt: TrackOptions) -> dict:
     js, jy = odometry_jacobians(disp, is_odo)
     return {"scale_jacobian": js, "yaw_jacobian": jy, "scale_sd": opt.motion.odom_scale_sigma,
             "yaw_offset_sd_deg": opt.motion.odom_heading_sigma_deg, "yaw_drift_deg": opt.fused_heading_sigma_deg}
+
+
+def fuse_chain(meas: list[Measurement], steps: list, opt: TrackOptions, *, smooth: bool):
+    """:func:`~.fuse.kalman_chain` over a chain of frames' measurements and the motion steps into
+    them (``steps[0]`` ignored): the motion noise, the odometry's scale / yaw-offset states and
+    the robust weighting as ``opt`` says.  Shared by :func:`fuse_track` and the service's sessions."""
+    steps = [None] + list(steps[1:])
+    disp, Q = _chain_motion(steps, opt)
+    return kalman_chain(meas, disp, Q, smooth=smooth, robust_d2=opt.robust_d2, **_odometry_states(steps, opt))
 
 
 def _chain(state: _TrackState, obs_steps: list, theta: float | None, scale: float, opt: TrackOptions):
@@ -102,12 +123,11 @@ def fuse_track(state: _TrackState, opt: TrackOptions, steps: list, fit: dict, *,
     run_steps = [None] + list(state.steps[1:])
     ents, ch_steps = _chain(state, run_steps, state.theta, 1.0, opt)
     m_on = _chain_measurements(state, ents, "online", opt.fuse_temperature)
-    disp, Q = _chain_motion(ch_steps, opt)
-    ch = kalman_chain(m_on, disp, Q, smooth=False, robust_d2=opt.robust_d2, **_odometry_states(ch_steps, opt))
+    ch = fuse_chain(m_on, ch_steps, opt, smooth=False)
     for t, (fi, e) in enumerate(ents):
         fo = outs[fi]
         grid = obs[e].extras["grid_online"] if isinstance(e, int) else None
-        fo.online = _fused_dict(grid, fo.single, m_on[t], ch.filtered_xy[t], ch.filtered_cov[t], bool(ch.used[t]),
+        fo.online = fused_estimate(grid, frame_answer(fo.single), m_on[t], ch.filtered_xy[t], ch.filtered_cov[t], bool(ch.used[t]),
                                 opt, state.ok_max_accuracy_m, _unobserved_yaw(state, ents, t, "online"), e)
         if online or not isinstance(e, int):
             fo.status, fo.reason = fo.online["status"], fo.online["reason"]
@@ -116,8 +136,7 @@ def fuse_track(state: _TrackState, opt: TrackOptions, steps: list, fit: dict, *,
         return info
     ents, ch_steps = _chain(state, steps, fit.get("yaw_offset_deg"), float(fit.get("scale") or 1.0), opt)
     m_sm = _chain_measurements(state, ents, "smoothed", opt.fuse_temperature)
-    disp, Q = _chain_motion(ch_steps, opt)
-    ch = kalman_chain(m_sm, disp, Q, smooth=True, robust_d2=opt.robust_d2, **_odometry_states(ch_steps, opt))
+    ch = fuse_chain(m_sm, ch_steps, opt, smooth=True)
     if fit.get("used") and fit.get("scale") is not None:
         fit["grid"] = {"yaw_offset_deg": fit["yaw_offset_deg"], "scale": fit["scale"]}
         fit["scale"] = float(fit["scale"] * (1.0 + ch.scale_correction))
@@ -125,7 +144,7 @@ def fuse_track(state: _TrackState, opt: TrackOptions, steps: list, fit: dict, *,
         fit["scale_sd"], fit["yaw_offset_sd_deg"] = ch.scale_sd, ch.yaw_offset_sd_deg
     for t, (fi, e) in enumerate(ents):
         fo = outs[fi]
-        fo.smoothed = _fused_dict(fo.smoothed if isinstance(e, int) else None, fo.single, m_sm[t], ch.smoothed_xy[t],
+        fo.smoothed = fused_estimate(fo.smoothed if isinstance(e, int) else None, frame_answer(fo.single), m_sm[t], ch.smoothed_xy[t],
                                   ch.smoothed_cov[t], bool(ch.used[t]), opt, state.ok_max_accuracy_m,
                                   _unobserved_yaw(state, ents, t, "smoothed"), e)
         fo.status, fo.reason = fo.smoothed["status"], fo.smoothed["reason"]
@@ -151,9 +170,10 @@ def _unobserved_yaw(state: _TrackState, ents, t: int, which: str) -> float | Non
     return f.yaw_deg
 
 
-def _fused_dict(grid: dict | None, single, m: Measurement, xy, cov, used: bool, opt: TrackOptions,
-                ok_max_accuracy_m: float, yaw_deg: float | None = None, entry=None) -> dict | None:
-    """A frame's reported estimate: the fused Gaussian's mean and 68 % radius, its status by
+def fused_estimate(grid: dict | None, answer: dict | None, m: Measurement, xy, cov, used: bool, opt: TrackOptions,
+                   ok_max_accuracy_m: float, yaw_deg: float | None = None, entry=None) -> dict | None:
+    """A frame's reported estimate (``answer``: :func:`frame_answer` of its own result): the fused
+    Gaussian's mean and 68 % radius, its status by
     :func:`semvps.uncertainty.status_rule`; the frame's own answer where the track disagreed with
     it (its vision measurement gated out) and that answer is ``ok``.  An unobserved frame
     (``grid`` None: its search failed) gets the chain's estimate, at best ``low_confidence``."""
@@ -168,18 +188,17 @@ def _fused_dict(grid: dict | None, single, m: Measurement, xy, cov, used: bool, 
                 "covariance_m2": [[float(v) for v in row] for row in c]}
     out = dict(grid)
     out["grid"] = {"position_local_m": grid["position_local_m"], "horizontal_accuracy_m": grid["horizontal_accuracy_m"]}
-    if m.xy is not None and not used and single is not None and single.status == "ok":
-        p = single.pose
-        out.update(position_local_m=[float(v) for v in p.position_m], yaw_deg=float(p.yaw_deg), fused="single",
-                   horizontal_accuracy_m=float(single.uncertainty.horizontal_accuracy_m), status=single.status,
+    if m.xy is not None and not used and answer is not None and answer["status"] == "ok":
+        out.update(position_local_m=list(answer["position_local_m"]), yaw_deg=float(answer["yaw_deg"]), fused="single",
+                   horizontal_accuracy_m=float(answer["horizontal_accuracy_m"]), status=answer["status"],
                    reason="the track disagrees with this frame beyond their accuracies: the frame's own answer",
                    covariance_m2=None)
         return out
-    z = float(single.pose.position_m[2]) if (single is not None and m.source == "refined") else float(grid["position_local_m"][2])
+    z = float(answer["position_local_m"][2]) if (answer is not None and m.source == "refined") else float(grid["position_local_m"][2])
     c = np.asarray(cov, float) * opt.covariance_scale
     r = radius68_m(c)
     status, reason = status_rule(has_candidates=True, valid_pixels=1,
-                                 disagreement=None if single is None else float(single.disagreement),
+                                 disagreement=None if answer is None else float(answer["disagreement"]),
                                  second_mode_share=grid.get("second_mode_share"), horizontal_accuracy_m=r,
                                  ok_max_accuracy_m=ok_max_accuracy_m)
     out.update(position_local_m=[float(xy[0]), float(xy[1]), z], fused="kalman" if used else "kalman-without-frame",

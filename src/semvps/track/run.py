@@ -33,7 +33,8 @@ from .frames import Frame, FramesError, read_frames
 from .fuse import COVARIANCE_SCALE, FUSE_TEMPERATURE, ROBUST_D2
 from .motion import MotionParams, Step, step_between, velocity_from, velocity_point, yaw_offset_from_pairs
 
-__all__ = ["TrackOptions", "FrameOutput", "TrackResult", "track", "observe", "finish"]
+__all__ = ["TrackOptions", "FrameOutput", "TrackResult", "track", "observe", "finish", "observation_from", "refined_pose",
+           "grid_estimate"]
 
 #: Positions whose best observation log-weight is more than this below the frame's best are
 #: dropped from the filter's state (e^-30: no motion model brings them back), at most
@@ -136,14 +137,18 @@ def _prior(f: Frame, altitude_accuracy_m: float | None = None) -> Prior:
                  altitude_accuracy_m=altitude_accuracy_m if has_h else None)
 
 
-def _observation(f: Frame, res, gnss_xy, gnss_sigma_m: float | None, temperature: float) -> FrameObservation:
+def observation_from(index: int, res, gnss_xy, gnss_sigma_m: float | None, temperature: float) -> FrameObservation:
+    """A frame's observation for the grid filter: its search's tempered log-likelihood grid plus
+    the GNSS term (``gnss_sigma_m`` None: none), pruned (:data:`PRUNE_LOG`, :data:`PRUNE_MAX_POSITIONS`),
+    with its untempered vision log-likelihood in ``extras["loglik_vision"]`` (the fusion's).
+    Shared by :func:`observe` and the service's tracking sessions, so both filter the same grid."""
     c = res.search.candidates
     rots = c.rotations()
     lik = np.asarray(res.search.likelihood, dtype=np.float64)
     ll = temperature * np.log(np.clip(lik, 1e-300, None))
     ll = np.where(np.isfinite(ll), ll, -700.0)
     if gnss_sigma_m is not None:
-        d2 = ((c.positions_m[:, :2] - gnss_xy) ** 2).sum(axis=1)
+        d2 = ((c.positions_m[:, :2] - np.asarray(gnss_xy, float)) ** 2).sum(axis=1)
         ll = ll - 0.5 * d2[:, None] / gnss_sigma_m**2
     u = np.unique(np.round(rots[:, 0], 9))
     step = float(np.min(np.diff(u))) if len(u) > 1 else 1.0
@@ -153,18 +158,31 @@ def _observation(f: Frame, res, gnss_xy, gnss_sigma_m: float | None, temperature
     if keep.sum() > PRUNE_MAX_POSITIONS:
         keep = best >= np.sort(best)[-PRUNE_MAX_POSITIONS]
     lv = np.where(np.isfinite(ll), np.log(np.clip(lik, 1e-300, None)), -700.0 / max(temperature, 1e-9))
-    return FrameObservation(f.index, pos[keep], rots[:, 0].astype(float), ll[keep], float(c.spacing_m), step,
+    return FrameObservation(int(index), pos[keep], rots[:, 0].astype(float), ll[keep], float(c.spacing_m), step,
                             None if gij is None else np.asarray(gij)[keep], {"loglik_vision": lv[keep]})
 
 
-def _est_dict(w, o: FrameObservation, temperature: float, refined=None, ok_max_accuracy_m: float = 5.0) -> dict:
+def refined_pose(res) -> Pose | None:
+    """The frame's sub-grid refined pose, or None when its search did not refine (the grid's own
+    best candidate is its answer): what :func:`grid_estimate` may snap to."""
+    if res is None or res.grid_pose is None or res.grid_pose == res.pose:
+        return None
+    return res.pose
+
+
+def grid_estimate(w, o: FrameObservation, temperature: float, refined: Pose | None = None,
+                  ok_max_accuracy_m: float = 5.0) -> dict:
+    """A frame's estimate from the grid filter's marginal ``w`` (:func:`~.filter.estimate_from`),
+    snapped to the frame's own refined pose ``refined`` (:func:`refined_pose`) when that lies
+    within :data:`SNAP_M` / :data:`SNAP_DEG` of it (the filter picks the mode, refinement its
+    sub-grid optimum).  Shared by :func:`observe` / :func:`finish` and the service's sessions."""
     dis = o.extras.get("disagreement")
     xyz, yaw, unc = estimate_from(w, o, temperature=temperature, disagreement=dis, ok_max_accuracy_m=ok_max_accuracy_m)
     snapped = False
-    if refined is not None and refined.grid_pose is not None and refined.grid_pose != refined.pose:
-        rp = np.asarray(refined.pose.position_m, float)
-        if np.hypot(*(rp[:2] - xyz[:2])) <= SNAP_M and abs(float(wrap_deg(refined.pose.yaw_deg - yaw))) <= SNAP_DEG:
-            xyz, yaw, snapped = rp, float(refined.pose.yaw_deg), True
+    if refined is not None:
+        rp = np.asarray(refined.position_m, float)
+        if np.hypot(*(rp[:2] - xyz[:2])) <= SNAP_M and abs(float(wrap_deg(refined.yaw_deg - yaw))) <= SNAP_DEG:
+            xyz, yaw, snapped = rp, float(refined.yaw_deg), True
     return {"position_local_m": [float(v) for v in xyz], "yaw_deg": float(yaw), "refined": snapped,
             "horizontal_accuracy_m": float(unc.horizontal_accuracy_m), "yaw_accuracy_deg": float(unc.yaw_accuracy_deg),
             "status": unc.status, "reason": unc.reason, "second_mode_share": float(unc.second_mode_share)}
@@ -277,7 +295,7 @@ def observe(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: 
         # -- the observation and the filter update --------------------------------------------
         gxy = np.asarray(prior_pose.position_m[:2], float)
         gs = None if f.accuracy_m is None else sigma_from_accuracy(f.accuracy_m) * math.sqrt(inflation)
-        o = _observation(f, res, gxy, gs, opt.temperature)
+        o = observation_from(f.index, res, gxy, gs, opt.temperature)
         o.extras.update(where=where, gnss_xy=gxy, gnss_sigma_m=gs, disagreement=float(res.disagreement))
         if step is None and obs:
             step = step_between(obs_frames[-1], f, mp, None, velocity_m_s=vel)
@@ -286,7 +304,8 @@ def observe(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: 
         obs_frames.append(f)
         steps.append(step)
         vels.append(vel)
-        out.online = _est_dict(alpha, o, opt.temperature, res if opt.snap_refined else None, float(cfg.ok_max_accuracy_m))
+        out.online = grid_estimate(alpha, o, opt.temperature, refined_pose(res) if opt.snap_refined else None,
+                                   float(cfg.ok_max_accuracy_m))
         o.extras["grid_online"] = out.online
         history.append((f.t_s, velocity_point(out.online["position_local_m"], res.pose.position_m, res.status)))
         out.status, out.reason = out.online["status"], out.online["reason"]
@@ -355,8 +374,8 @@ def finish(state: _TrackState, opt: TrackOptions, *, online: bool = False) -> Tr
         fb = forward_backward(obs, st, kidnap=mp.kidnap, smooth=True)
         for o, g in zip(obs, fb.smoothed):
             fo = outs[o.frame_index]
-            fo.smoothed = _est_dict(g, o, opt.temperature, fo.single if opt.snap_refined else None,
-                                    state.ok_max_accuracy_m)
+            fo.smoothed = grid_estimate(g, o, opt.temperature, refined_pose(fo.single) if opt.snap_refined else None,
+                                        state.ok_max_accuracy_m)
             fo.status, fo.reason = fo.smoothed["status"], fo.smoothed["reason"]
     fusion = None
     if obs and opt.fuse:
