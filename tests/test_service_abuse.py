@@ -114,8 +114,9 @@ def test_memory_bytes_is_measured():
             return np.array([[y, 0.0, 0.0] for y in (0.0, 90.0, 180.0, 270.0)])
 
     lik = np.random.default_rng(0).uniform(0.1, 1.0, (5, 4))
+    # the fields of a LocalizationResult the session reads (grid_pose None: a grid answer, nothing to snap to)
     res = SimpleNamespace(pose=SimpleNamespace(position_m=(2.0, 0.0, 1.5), yaw_deg=0.0), status="ok", reason="",
-                          search=SimpleNamespace(candidates=Cand(), likelihood=lik))
+                          search=SimpleNamespace(candidates=Cand(), likelihood=lik), disagreement=0.1, grid_pose=None)
     sizes = []
     for t in range(6):
         tr.update(res, float(t))

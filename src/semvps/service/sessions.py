@@ -247,6 +247,7 @@ class OnlineTrack:
         ok_max = self._ok_max()
         grids: dict[int, dict] = {}
         base = self.n_frames - len(self.frames)  # frame number of self.frames[0]
+        grid_work = 0  # the grid smoothers' arrays, summed over the stretches (what smoother_work_bytes reserves)
         for idx in self._chains():  # one smoother run per stretch without a restart
             if len(idx) == 1:
                 self.frames[idx[0]].smoothed = self.frames[idx[0]].filtered
@@ -262,6 +263,7 @@ class OnlineTrack:
             # their shapes) and its largest transition (_work_bytes)
             work = 3 * sum(a.nbytes for a in fb.filtered) + self._work_bytes(obs) - 3 * 8 * sum(o.loglik.size for o in obs)
             self.smoother_bytes = max(self.smoother_bytes, int(work))
+            grid_work += int(work)
             for i, g in zip(idx, fb.smoothed):
                 k = self.frames[i]
                 rp = None if k.refined is None else Pose(tuple(k.refined[:3]), float(k.refined[3]))
@@ -272,7 +274,9 @@ class OnlineTrack:
         if len(live) == len(self._chain) > 1:  # the fused chain's RTS smoother over the window
             meas = self._chain_measurements(keep_drops=False)  # the smoother gates by the whole window itself
             ch = fuse_chain(meas, [e["step"] for e in self._chain], self.options, smooth=True)
-            self.smoother_bytes = max(self.smoother_bytes, int(measured_bytes(ch)) + self._fuse_work_bytes(len(self._chain)))
+            # the chain's arrays (its states, covariances, transitions: _fuse_work_bytes) while the last grid
+            # smoother's are still held: at most the grid runs' sum and the chain's, as reserved
+            self.smoother_bytes = max(self.smoother_bytes, grid_work + self._fuse_work_bytes(len(self._chain)))
             for t, e in enumerate(self._chain):
                 k = self.frames[e["n"] - base]
                 est = fused_estimate(grids[e["n"]], k.answer, meas[t], ch.smoothed_xy[t], ch.smoothed_cov[t],
@@ -401,8 +405,9 @@ class OnlineTrack:
         if np.asarray(res.search.likelihood).size == 0:
             return None
         o = observation_from(index, res, gnss_xy, gnss_sigma_m, self.temperature)
+        d = getattr(res, "disagreement", None)  # a result without one (a search alone): the status rule skips it
         o.extras.update(gnss_xy=None if gnss_xy is None else np.asarray(gnss_xy, float), gnss_sigma_m=gnss_sigma_m,
-                        disagreement=float(res.disagreement))
+                        disagreement=None if d is None else float(d))
         return o
 
     def _stored(self, o):
