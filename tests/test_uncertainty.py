@@ -494,3 +494,27 @@ def test_load_temperature_unreadable(tmp_path):
     p.write_text("{broken")
     with pytest.raises(ValueError, match="cannot read"):
         unc.load_temperature(p)
+
+
+@pytest.mark.parametrize("value,status", [(14.9, "ok"), (15.0, "ok"), (15.1, "low_confidence"), (60.0, "low_confidence")])
+def test_ok_needs_the_yaw_accuracy_within_15_deg(value, status):
+    s, reason = _status(yaw_accuracy_deg=value, ok_max_yaw_accuracy_deg=unc.OK_MAX_YAW_ACCURACY_DEG)
+    assert s == status, reason
+    assert ("yaw accuracy" in reason) == (status != "ok")
+    assert _status(yaw_accuracy_deg=value)[0] == "ok"  # without the bound (the track's grid estimates) it is not read
+    import semvps
+
+    assert semvps.Config().ok_max_yaw_accuracy_deg == unc.OK_MAX_YAW_ACCURACY_DEG == 15.0  # the default an app gets
+    with pytest.raises(semvps.LocalizeError, match="ok_max_yaw_accuracy_deg"):
+        semvps.Config().with_(ok_max_yaw_accuracy_deg=0.0)
+
+
+def test_two_headings_at_one_place_are_not_ok():
+    """One position, its two headings 180° apart holding 60 % and 40 % of the mass: the position is
+    unimodal and its 68 % radius half a cell, but the yaw's circular std is sqrt(-2 ln 0.2) = 102.8°
+    (the mean resultant length |0.6 - 0.4|): not ok where the bound is read."""
+    post = unc.posterior(np.array([[0.6, 0.4]]), np.zeros((1, 3)), np.array([0.0, 180.0]), temperature=1.0, yaw_step_deg=1.0)
+    u = unc.estimate_uncertainty(post, [0.0, 0.0], ok_max_yaw_accuracy_deg=15.0)
+    assert u.yaw_accuracy_deg == pytest.approx(math.hypot(math.degrees(math.sqrt(-2 * math.log(0.2))), 1 / math.sqrt(12)), rel=1e-9)
+    assert u.horizontal_accuracy_m < 1.0 and u.status == "low_confidence" and "yaw accuracy 102.8°" in u.reason, u.reason
+    assert unc.estimate_uncertainty(post, [0.0, 0.0]).status == "ok"

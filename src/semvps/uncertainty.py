@@ -42,7 +42,9 @@ Status rule (:func:`status_rule`):
   or the posterior is multi-modal: a second local maximum of the position marginal more
   than :data:`MODE_SEPARATION_STEPS` grid steps from the first holds more than
   :data:`MULTIMODAL_SHARE` of the mass (within one grid step around it), or the 68 % radius
-  is above :data:`OK_MAX_ACCURACY_M` (``Config.ok_max_accuracy_m``);
+  is above :data:`OK_MAX_ACCURACY_M` (``Config.ok_max_accuracy_m``), or (where the caller gives
+  the bound: the engine's single answers) the yaw accuracy is above
+  :data:`OK_MAX_YAW_ACCURACY_DEG` (``Config.ok_max_yaw_accuracy_deg``);
 * ``ok`` otherwise.
 """
 
@@ -60,6 +62,7 @@ __all__ = [
     "MODE_SEPARATION_STEPS",
     "MULTIMODAL_SHARE",
     "OK_MAX_ACCURACY_M",
+    "OK_MAX_YAW_ACCURACY_DEG",
     "R68_PER_SIGMA",
     "Posterior",
     "Uncertainty",
@@ -99,6 +102,13 @@ MULTIMODAL_SHARE = 0.2
 #: ``ok`` only when the 68 % radius is at most this (m): an app that trusts ``ok`` (as apps
 #: threshold ARCore's accuracy) must get an answer within a few metres.
 OK_MAX_ACCURACY_M = 5.0
+#: ``ok`` only when the yaw accuracy is at most this (degrees; the engine's ``Config.ok_max_yaw_accuracy_deg``):
+#: a heading no better than a compass's is no fix for an app, and a yaw posterior that wide holds
+#: another street's look-alike.  In the update study (street, seed 0) an answer 28 m and 82° off came
+#: back ``ok`` with a 1.4 m radius and a yaw accuracy of 60° (two refined basins 180° apart with equal
+#: posteriors, the grid's second mode at 19 % of the mass); every ``ok`` answer of the evaluation
+#: (163 of 240, ``auto`` and ``paper-likelihood``, seeds 0 and 1) had at most 7.4°.
+OK_MAX_YAW_ACCURACY_DEG = 15.0
 #: 68 % radius of a circular 2-D Gaussian in units of its per-axis sigma: sqrt(-2 ln 0.32).
 R68_PER_SIGMA = math.sqrt(-2.0 * math.log(1.0 - 0.68))
 #: Sub-samples per grid-cell side used to spread a candidate's mass over its cell.
@@ -304,7 +314,8 @@ def second_mode(post: Posterior, separation_steps: int = MODE_SEPARATION_STEPS) 
 def status_rule(*, has_candidates: bool, valid_pixels: int, disagreement: float | None,
                 second_mode_share: float | None, disagreement_threshold: float = DISAGREEMENT_THRESHOLD,
                 multimodal_share: float = MULTIMODAL_SHARE, horizontal_accuracy_m: float | None = None,
-                ok_max_accuracy_m: float | None = OK_MAX_ACCURACY_M) -> tuple[str, str]:
+                ok_max_accuracy_m: float | None = OK_MAX_ACCURACY_M, yaw_accuracy_deg: float | None = None,
+                ok_max_yaw_accuracy_deg: float | None = None) -> tuple[str, str]:
     """``(status, reason)``: ``failed`` / ``low_confidence`` / ``ok`` (see the module docs)."""
     if not has_candidates:
         return "failed", "no candidate positions (inside buildings or off the model)"
@@ -317,6 +328,8 @@ def status_rule(*, has_candidates: bool, valid_pixels: int, disagreement: float 
         reasons.append(f"multi-modal posterior: a second mode holds {second_mode_share:.0%} of the mass (> {multimodal_share:.0%})")
     if ok_max_accuracy_m is not None and horizontal_accuracy_m is not None and not horizontal_accuracy_m <= ok_max_accuracy_m:
         reasons.append(f"68 % radius {horizontal_accuracy_m:.1f} m is above {ok_max_accuracy_m:g} m")
+    if ok_max_yaw_accuracy_deg is not None and yaw_accuracy_deg is not None and not yaw_accuracy_deg <= ok_max_yaw_accuracy_deg:
+        reasons.append(f"yaw accuracy {yaw_accuracy_deg:.1f}° is above {ok_max_yaw_accuracy_deg:g}°")
     if reasons:
         return "low_confidence", "; ".join(reasons)
     return "ok", ""
@@ -361,7 +374,8 @@ def estimate_uncertainty(post: Posterior, estimate_xy_m, *, disagreement: float 
                          valid_pixels: int = 1, mass: float = 0.68,
                          disagreement_threshold: float = DISAGREEMENT_THRESHOLD,
                          multimodal_share: float = MULTIMODAL_SHARE,
-                         ok_max_accuracy_m: float | None = OK_MAX_ACCURACY_M) -> Uncertainty:
+                         ok_max_accuracy_m: float | None = OK_MAX_ACCURACY_M,
+                         ok_max_yaw_accuracy_deg: float | None = None) -> Uncertainty:
     """Accuracies, posterior moments and status of a reported position ``estimate_xy_m``."""
     r = radius_containing(post, estimate_xy_m, mass)
     yaws, yw = post.yaw_weights
@@ -370,7 +384,8 @@ def estimate_uncertainty(post: Posterior, estimate_xy_m, *, disagreement: float 
     sm = second_mode(post)
     status, reason = status_rule(has_candidates=True, valid_pixels=valid_pixels, disagreement=disagreement,
                                  second_mode_share=sm["share"], disagreement_threshold=disagreement_threshold,
-                                 multimodal_share=multimodal_share, horizontal_accuracy_m=r, ok_max_accuracy_m=ok_max_accuracy_m)
+                                 multimodal_share=multimodal_share, horizontal_accuracy_m=r, ok_max_accuracy_m=ok_max_accuracy_m,
+                                 yaw_accuracy_deg=yacc, ok_max_yaw_accuracy_deg=ok_max_yaw_accuracy_deg)
     return Uncertainty(
         horizontal_accuracy_m=r, yaw_accuracy_deg=yacc,
         mean_position_m=[float(v) for v in post.mean_m()],

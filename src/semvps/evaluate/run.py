@@ -414,7 +414,8 @@ def recompute_uncertainty(rec: dict, run_dir: str | Path, temperature: float, pr
         arr = {k: z[k] for k in z.files}
     floor = DEFAULT_CONFIG.prior_floor if prior_floor is None else prior_floor
     post = posterior_from_arrays(arr, temperature, record_density(rec, floor))
-    u = unc.estimate_uncertainty(post, arr["estimate_xy_m"], disagreement=c.get("disagreement"))
+    u = unc.estimate_uncertainty(post, arr["estimate_xy_m"], disagreement=c.get("disagreement"),
+                                 ok_max_yaw_accuracy_deg=unc.OK_MAX_YAW_ACCURACY_DEG)
     c = dict(c, uncertainty=u.to_json(), status=u.status, reason=u.reason,
              inside_68=bool(c["horizontal_error_m"] <= u.horizontal_accuracy_m),
              yaw_inside_accuracy=bool(abs(c["yaw_error_deg"]) <= u.yaw_accuracy_deg))

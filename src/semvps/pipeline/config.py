@@ -145,6 +145,8 @@ class Config:
     max_building_distance_m: float = 50.0
     #: ``ok`` only when the 68 % radius is at most this (m); above it the answer is ``low_confidence``
     ok_max_accuracy_m: float = 5.0
+    #: ... and the yaw accuracy at most this (°; semvps.uncertainty.OK_MAX_YAW_ACCURACY_DEG says why)
+    ok_max_yaw_accuracy_deg: float = 15.0
     #: camera height above the ground (m) where the prior states no altitude with an accuracy
     camera_height_m: float = 1.5
     #: the canyon grid (``auto`` regions): where at least ``canyon_share`` of the region's grid
@@ -181,6 +183,8 @@ class Config:
             raise LocalizeError(f"config {self.name!r}: prior_floor must be in (0, 1), got {self.prior_floor}")
         if not (float(self.ok_max_accuracy_m) > 0 and float(self.camera_height_m) >= 0):
             raise LocalizeError(f"config {self.name!r}: ok_max_accuracy_m must be > 0 and camera_height_m >= 0")
+        if not float(self.ok_max_yaw_accuracy_deg) > 0:
+            raise LocalizeError(f"config {self.name!r}: ok_max_yaw_accuracy_deg must be > 0, got {self.ok_max_yaw_accuracy_deg}")
         if self.working_width_px is not None and int(self.working_width_px) < 16:
             raise LocalizeError(f"config {self.name!r}: working_width_px must be >= 16 or None, got {self.working_width_px}")
 

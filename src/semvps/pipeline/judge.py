@@ -6,7 +6,7 @@ The posterior is the tempered likelihood times the prior's density
 (:func:`semvps.uncertainty.posterior`); the 68 % radius is taken around the picked
 (refined) pose, and the status follows :func:`semvps.uncertainty.status_rule`: ``ok`` only
 for a unimodal posterior, a match that agrees with the query and a 68 % radius of at most
-``Config.ok_max_accuracy_m``.
+``Config.ok_max_accuracy_m`` and a yaw accuracy of at most ``Config.ok_max_yaw_accuracy_deg``.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ def search_posterior(stage: SearchStage, density: PriorDensity, temperature: flo
 
 def judge(caster: RayCaster, stage: SearchStage, chosen: Pick, density: PriorDensity, *, temperature: float,
           ok_max_accuracy_m: float, geo: GeoFrame | None, preset_name: str, scorer: str,
+          ok_max_yaw_accuracy_deg: float | None = None,
           others: tuple[SearchStage, ...] = ()) -> LocalizationResult:
     """The :class:`~semvps.localize.LocalizationResult` of a picked pose.  The search's
     likelihood first takes the exact values the ``others`` searches found at its nodes
@@ -49,7 +50,7 @@ def judge(caster: RayCaster, stage: SearchStage, chosen: Pick, density: PriorDen
     post = search_posterior(stage, density, temperature)
     unc: Uncertainty = estimate_uncertainty(post, best.pose.position_m[:2], disagreement=disagreement,
                                             valid_pixels=int(valid.sum()), disagreement_threshold=LOW_CONFIDENCE_DISAGREEMENT,
-                                            ok_max_accuracy_m=ok_max_accuracy_m)
+                                            ok_max_accuracy_m=ok_max_accuracy_m, ok_max_yaw_accuracy_deg=ok_max_yaw_accuracy_deg)
     s = best.scores
     res = stage.result
     timing = {**stage.timing_s, "refine_s": chosen.refine_s}

@@ -169,7 +169,8 @@ def escalation_reason(grid_pose: Pose, status: str, reason: str, plan: Plan, lik
         if reasons:
             break
     if status == "low_confidence":
-        match_reasons = [r for r in reason.split("; ") if r and "68 % radius" not in r]
+        # a wide 68 % radius or yaw accuracy alone does not escalate: a bigger region cannot narrow it
+        match_reasons = [r for r in reason.split("; ") if r and "68 % radius" not in r and "yaw accuracy" not in r]
         reasons.extend(match_reasons)
     return "; ".join(reasons)
 
