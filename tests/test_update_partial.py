@@ -151,8 +151,8 @@ def test_a_small_reclad_keeps_its_votes_and_sky_and_model_edges_keep_their_margi
     has only sky, ground (a model class and object edge) and wall edges: both settings weigh it the same."""
     from semvps.update.evidence import Evidence, view_evidence
 
-    model = _wall_scene()
-    fine, _ = split_faces(model, 0.1)
+    model = _wall_scene(w=3.0, h=4.0)  # the patch 1.1 m (22 px) from the wall's sides, 1.6 m from its top
+    fine, _ = split_faces(model, 0.1, wall_faces(model))  # the wall only (not the 80 m ground)
     c = fine.triangles_m().mean(1)
     patch = (np.abs(c[:, 1] - 10) < 1e-6) & (np.abs(c[:, 0]) < 0.36) & (np.abs(c[:, 2] - 2.0) < 0.36)
     area_m2 = fine.face_areas_m2()[patch].sum()
