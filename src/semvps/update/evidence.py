@@ -297,12 +297,17 @@ def view_evidence(ev: Evidence, labels: np.ndarray, intrinsics: Intrinsics, pose
     surf = np.isin(lab, ev.surface_ids)
     other = _edges(np.where(surf, -1, lab.astype(np.int64)))
     between = _edges(np.where(surf, lab.astype(np.int64), -1)) & ~_edges(surf)
-    mclass = np.where(hit, scene.face_class[np.maximum(prim, 0)].astype(np.int64), -1)
-    explained = between & (_distance_to(_edges(mclass)) <= e_px)
-    d = np.minimum(np.minimum(_distance_to(other), _distance_to(medges)), _distance_to(explained))
     sm = float(p.surface_edge_margin)
-    if sm > 0:  # ramp(d', sm e, 2 sm e) = ramp(d' / sm, e, 2 e); sm = 1: every query edge alike
-        d = np.minimum(d, _distance_to(between & ~explained) / sm)
+    full, rest = other | medges, None  # the distance to a union of edges is the least of theirs: one transform
+    if sm < 1.0:
+        mclass = np.where(hit, scene.face_class[np.maximum(prim, 0)].astype(np.int64), -1)
+        explained = between & (_distance_to(_edges(mclass)) <= e_px)
+        full, rest = full | explained, between & ~explained
+    else:  # every query edge alike (the rule before 2026-12-24)
+        full = full | between
+    d = _distance_to(full)
+    if rest is not None and sm > 0:  # ramp(d', sm e, 2 sm e) = ramp(d' / sm, e, 2 e)
+        d = np.minimum(d, _distance_to(rest) / sm)
     w = _ramp(d, e_px, 2.0 * e_px)
     cosi = np.abs(np.einsum("hwk,hwk->hw", dirs, ev.normals[np.maximum(prim, 0)]))
     w *= _ramp(cosi, p.min_cos_incidence, p.full_cos_incidence)
