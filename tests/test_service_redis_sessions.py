@@ -5,9 +5,11 @@ ownership, bounds and the smoothed track hold across replicas."""
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import shutil
 import socket
 import subprocess
+import threading
 import time
 
 import numpy as np
@@ -96,6 +98,63 @@ def test_two_replicas_on_one_redis_give_one_replicas_poses(redis_url):
         assert r.status_code == 503 and r.json()["error"] == "sessions_full"
         for sid in ids:
             assert cb.delete(f"/v1/sessions/{sid}", headers=KA).status_code == 204
+
+
+def test_every_worker_thread_computes_the_same_bits():
+    """Why two replicas' answers were ~1e-8 m apart: OpenBLAS's float32 GEMM gives other bits at 2
+    threads than at 1, and the fast scorer's one-thread limit (threadpoolctl) held only in the first
+    thread that set it while that thread lives: a search on another worker ran at the default count.
+    The service pins BLAS to one thread process-wide (``semvps.service.blas``), so a product made
+    under the scorer's limit is the same in the first worker, in another, and on one thread."""
+    from semvps.search.backends import _openblas_controls, limit_blas_threads
+    from semvps.service.blas import pin_blas_threads
+
+    controls = _openblas_controls()
+    if not controls:
+        pytest.skip("no OpenBLAS in this process: nothing to pin")
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((13, 2976)).astype(np.float32)  # a fast-scorer product's shape
+    b = rng.standard_normal((2976, 15)).astype(np.float32)
+    before = [get() for get, _ in controls]
+
+    def scorer_product():
+        with limit_blas_threads(1):
+            return a @ b
+
+    searched, done = threading.Event(), threading.Event()
+
+    def first_worker():  # the first to search, alive while another worker searches
+        out = scorer_product()
+        searched.set()
+        done.wait(30)
+        return out
+
+    try:
+        try:  # threadpoolctl >= 3.8: the first thread to limit OpenBLAS controls it (another live test's may)
+            from threadpoolctl import OpenBLASController
+
+            OpenBLASController.clear_controlling_thread(force=True)
+        except (ImportError, AttributeError):
+            pass
+        for _, set_threads in controls:
+            set_threads(2)  # OpenBLAS's default on a machine with cores to spare
+        pin_blas_threads()  # as Engine.start does
+        assert [get() for get, _ in controls] == [1] * len(controls)
+        with cf.ThreadPoolExecutor(1) as w1, cf.ThreadPoolExecutor(1) as w2:
+            f = w1.submit(first_worker)
+            assert searched.wait(30)
+            other = w2.submit(scorer_product).result()
+            done.set()
+            first = f.result()
+        for _, set_threads in controls:
+            set_threads(1)
+        single = a @ b
+        assert np.array_equal(first, other) and np.array_equal(first, single)
+        assert [get() for get, _ in controls] == [1] * len(controls)  # the scorer's limit restored the pin
+    finally:
+        done.set()
+        for (_, set_threads), n in zip(controls, before):
+            set_threads(n)
 
 
 def test_state_round_trip_is_exact():

@@ -34,6 +34,7 @@ from .cameras import CAMERA_MODELS
 from .errors import Cancelled, ServiceError, unprocessable as _unprocessable
 from . import geopose as gp
 from .answers import HEIGHT_DATUM, ResultStore
+from .blas import pin_blas_threads
 from . import imaging as im
 from .request import IMAGE_FORMATS, MAX_DOWNSCALE, Prepared, RequestParser
 
@@ -177,6 +178,7 @@ class Engine(RequestParser):
     def start(self) -> None:
         """Load the scene, build the BVH, open and check the DB, load the segmenter (once, at start-up)."""
         limit_malloc_arenas()
+        pin_blas_threads()  # every worker the same BLAS thread count, so the same bits (.blas)
         spec = self.scene_spec
         if isinstance(spec, (str, Path)):
             scene = load_scene(str(spec), self.crs, terrain=self.terrain)
