@@ -440,7 +440,8 @@ class Localizer:
                                               also=others if cfg.pick == "posterior" else ())
         res = stage_judge.judge(caster, st, chosen, density, temperature=cfg.temperature or DEFAULT_TEMPERATURE,
                                 ok_max_accuracy_m=cfg.ok_max_accuracy_m, ok_max_yaw_accuracy_deg=cfg.ok_max_yaw_accuracy_deg,
-                                geo=self.geo, preset_name=str(plan.preset.name), scorer=cfg.scorer, others=others)
+                                geo=self.geo, preset_name=str(plan.preset.name), scorer=cfg.scorer, others=others,
+                                local_accuracy=cfg.local_accuracy, bf_threshold_px=cfg.bf_threshold_px)
         res.db_coverage = coverage
         res.grid_reason = plan.grid_reason
         return res

@@ -29,7 +29,12 @@ Accuracies (as ARCore Geospatial reports them):
   candidate of eq. 21) that holds 68 % of the posterior mass.  Each candidate's mass is
   spread uniformly over its grid cell (``spacing x spacing``, sampled 4 x 4), because the
   truth lies anywhere between grid points; a posterior on a single grid point gives
-  ``~0.47 spacing``, not 0.
+  ``~0.47 spacing``, not 0.  This is the posterior's *spread* (``spread_m``), what the
+  status reads.  Where the engine measured the refined answer's own precision (its single
+  answers, :mod:`semvps.pipeline.precision`), the reported ``horizontal_accuracy_m`` is
+  instead the 68 % radius of the basin's Laplace Gaussian mixed with the other candidates'
+  mass (:mod:`semvps.local_accuracy`): the spread is 5-20x the typical error and held the
+  truth in 85-100 % of the evaluation's queries; the mixture's radius holds it in 60-76 %.
 * ``yaw_accuracy_deg``: the circular standard deviation ``sqrt(-2 ln R)`` of the yaw
   marginal, combined in quadrature with the yaw grid's quantisation ``step / sqrt(12)``.
 
@@ -41,8 +46,8 @@ Status rule (:func:`status_rule`):
   breaks down beyond 20-25 % segmentation error and the method should then be disabled),
   or the posterior is multi-modal: a second local maximum of the position marginal more
   than :data:`MODE_SEPARATION_STEPS` grid steps from the first holds more than
-  :data:`MULTIMODAL_SHARE` of the mass (within one grid step around it), or the 68 % radius
-  is above :data:`OK_MAX_ACCURACY_M` (``Config.ok_max_accuracy_m``), or (where the caller gives
+  :data:`MULTIMODAL_SHARE` of the mass (within one grid step around it), or the spread
+  (the posterior's 68 % radius) is above :data:`OK_MAX_ACCURACY_M` (``Config.ok_max_accuracy_m``), or (where the caller gives
   the bound: the engine's single answers) the yaw accuracy is above
   :data:`OK_MAX_YAW_ACCURACY_DEG` (``Config.ok_max_yaw_accuracy_deg``);
 * ``ok`` otherwise.
@@ -99,8 +104,9 @@ MODE_SEPARATION_STEPS = 3
 #: ... and holds more than this share of the posterior mass (within one grid step of it; at
 #: beta = 4 a threshold of 0.2 flags about half the errors > 5 m and a third of the good matches).
 MULTIMODAL_SHARE = 0.2
-#: ``ok`` only when the 68 % radius is at most this (m): an app that trusts ``ok`` (as apps
-#: threshold ARCore's accuracy) must get an answer within a few metres.
+#: ``ok`` only when the posterior's spread (its 68 % radius at the status temperature) is at most
+#: this (m): an app that trusts ``ok`` (as apps threshold ARCore's accuracy) must get an answer
+#: within a few metres.
 OK_MAX_ACCURACY_M = 5.0
 #: ``ok`` only when the yaw accuracy is at most this (degrees; the engine's ``Config.ok_max_yaw_accuracy_deg``):
 #: a heading no better than a compass's is no fix for an app, and a yaw posterior that wide holds
@@ -327,7 +333,7 @@ def status_rule(*, has_candidates: bool, valid_pixels: int, disagreement: float 
     if second_mode_share is not None and second_mode_share > multimodal_share:
         reasons.append(f"multi-modal posterior: a second mode holds {second_mode_share:.0%} of the mass (> {multimodal_share:.0%})")
     if ok_max_accuracy_m is not None and horizontal_accuracy_m is not None and not horizontal_accuracy_m <= ok_max_accuracy_m:
-        reasons.append(f"68 % radius {horizontal_accuracy_m:.1f} m is above {ok_max_accuracy_m:g} m")
+        reasons.append(f"posterior spread (its 68 % radius) {horizontal_accuracy_m:.1f} m is above {ok_max_accuracy_m:g} m")
     if ok_max_yaw_accuracy_deg is not None and yaw_accuracy_deg is not None and not yaw_accuracy_deg <= ok_max_yaw_accuracy_deg:
         reasons.append(f"yaw accuracy {yaw_accuracy_deg:.1f}° is above {ok_max_yaw_accuracy_deg:g}°")
     if reasons:
@@ -339,7 +345,7 @@ def status_rule(*, has_candidates: bool, valid_pixels: int, disagreement: float 
 class Uncertainty:
     """What a client needs to trust (or not) a pose, as ARCore Geospatial reports it."""
 
-    horizontal_accuracy_m: float  # 68 % radius around the reported position
+    horizontal_accuracy_m: float  # 68 % radius around the reported position (semvps.local_accuracy where measured)
     yaw_accuracy_deg: float  # circular std of yaw (with grid quantisation)
     mean_position_m: list[float]  # posterior mean (local frame)
     covariance_m2: list[list[float]]  # 2x2 horizontal
@@ -351,10 +357,15 @@ class Uncertainty:
     reason: str
     disagreement: float | None = None
     extras: dict = field(default_factory=dict)
+    #: the status posterior's 68 % radius around the reported position (what ``status_rule`` reads;
+    #: equal to ``horizontal_accuracy_m`` where the basin's precision was not measured)
+    spread_m: float | None = None
+    basin: dict | None = None  # semvps.pipeline.precision.BasinPrecision.to_json() and the basin's share
 
     def to_json(self) -> dict:
         return {
             "horizontal_accuracy_m": self.horizontal_accuracy_m,
+            "spread_m": self.horizontal_accuracy_m if self.spread_m is None else self.spread_m,
             "yaw_accuracy_deg": self.yaw_accuracy_deg,
             "posterior": {
                 "mean_position_local_m": self.mean_position_m,
@@ -367,6 +378,7 @@ class Uncertainty:
             "status": self.status,
             "reason": self.reason,
             "disagreement": self.disagreement,
+            **({"basin": self.basin} if self.basin is not None else {}),
         }
 
 
@@ -375,23 +387,38 @@ def estimate_uncertainty(post: Posterior, estimate_xy_m, *, disagreement: float 
                          disagreement_threshold: float = DISAGREEMENT_THRESHOLD,
                          multimodal_share: float = MULTIMODAL_SHARE,
                          ok_max_accuracy_m: float | None = OK_MAX_ACCURACY_M,
-                         ok_max_yaw_accuracy_deg: float | None = None) -> Uncertainty:
-    """Accuracies, posterior moments and status of a reported position ``estimate_xy_m``."""
-    r = radius_containing(post, estimate_xy_m, mass)
+                         ok_max_yaw_accuracy_deg: float | None = None, basin_covariance_m2=None,
+                         accuracy_post: Posterior | None = None) -> Uncertainty:
+    """Accuracies, posterior moments and status of a reported position ``estimate_xy_m``.
+
+    The status reads the spread of ``post`` (its 68 % radius around the estimate).  With a
+    ``basin_covariance_m2`` (the refined answer's, :mod:`semvps.pipeline.precision`) and an
+    ``accuracy_post`` (the same candidates at :data:`semvps.local_accuracy.ACCURACY_TEMPERATURE`),
+    the reported 68 % radius is the mixture's of :func:`semvps.local_accuracy.mixture_radius`;
+    without, it is the spread itself."""
+    spread = radius_containing(post, estimate_xy_m, mass)
+    r, basin = spread, None
+    if basin_covariance_m2 is not None and accuracy_post is not None:
+        from .local_accuracy import BASIN_RADIUS_M, mixture_radius
+
+        r, share = mixture_radius(accuracy_post.positions_m, accuracy_post.position_weights, accuracy_post.spacing_m,
+                                  estimate_xy_m, np.asarray(basin_covariance_m2, dtype=float), basin_radius_m=BASIN_RADIUS_M,
+                                  mass=mass)
+        basin = {"share": share, "temperature": accuracy_post.temperature}
     yaws, yw = post.yaw_weights
     ystd = circular_std_deg(yaws, yw)
     yacc = float(math.hypot(ystd, post.yaw_step_deg / math.sqrt(12.0)))
     sm = second_mode(post)
     status, reason = status_rule(has_candidates=True, valid_pixels=valid_pixels, disagreement=disagreement,
                                  second_mode_share=sm["share"], disagreement_threshold=disagreement_threshold,
-                                 multimodal_share=multimodal_share, horizontal_accuracy_m=r, ok_max_accuracy_m=ok_max_accuracy_m,
+                                 multimodal_share=multimodal_share, horizontal_accuracy_m=spread, ok_max_accuracy_m=ok_max_accuracy_m,
                                  yaw_accuracy_deg=yacc, ok_max_yaw_accuracy_deg=ok_max_yaw_accuracy_deg)
     return Uncertainty(
         horizontal_accuracy_m=r, yaw_accuracy_deg=yacc,
         mean_position_m=[float(v) for v in post.mean_m()],
         covariance_m2=[[float(v) for v in row] for row in post.covariance_m2()],
         map_share=sm["first"]["share"], second_mode_share=sm["share"], second_mode_offset_m=sm["offset_m"],
-        temperature=post.temperature, status=status, reason=reason, disagreement=disagreement,
+        temperature=post.temperature, status=status, reason=reason, disagreement=disagreement, spread_m=spread, basin=basin,
     )
 
 

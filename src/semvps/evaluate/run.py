@@ -35,6 +35,7 @@ from ..classes import VOID
 from ..frames import Pose, wrap_deg
 from ..io import atomic_write, atomic_write_json, check_resume
 from ..likelihood import PAPER_TABLE_I, LikelihoodParams, likelihood
+from ..local_accuracy import ACCURACY_TEMPERATURE
 from ..metrics import QueryScorer
 from .. import uncertainty as unc
 from .methods import METHODS, check_methods
@@ -103,7 +104,7 @@ _RESUME_KEYS = ("seed", "noise", "preset", "methods", "search", "params", "worki
                 "query_source")
 
 
-def _save_arrays(path: Path, res, q: EvalQuery, est_xy) -> None:
+def _save_arrays(path: Path, res, q: EvalQuery, est_xy, basin: dict | None = None) -> None:
     c = res.candidates
     data = dict(
         log_likelihood=np.log(np.clip(res.likelihood, 1e-300, None)).astype(np.float32),
@@ -113,6 +114,8 @@ def _save_arrays(path: Path, res, q: EvalQuery, est_xy) -> None:
         prior_xy_m=np.asarray(q.prior.position_m[:2], float), prior_sigma_m=np.float64(q.gnss_sigma_m),
         truth_xy_m=np.asarray(q.truth.position_m[:2], float), estimate_xy_m=np.asarray(est_xy, float),
     )
+    if basin is not None and "covariance_m2" in basin:  # the refined answer's measured precision (the judge's)
+        data["basin_covariance_m2"] = np.asarray(basin["covariance_m2"], float)
 
     def write(tmp: str) -> None:
         with open(tmp, "wb") as f:
@@ -239,7 +242,8 @@ def _run_query(q: EvalQuery, *, loc, base, methods, params: LikelihoodParams, ru
             d = np.hypot(*(cands.positions_m[:, :2] - np.asarray(q.truth.position_m[:2])).T)
             rec["nearest_candidate_m"] = float(d.min()) if len(d) else None
             rec["near_truth"] = near_truth(q, cands, model_rc, params, n)
-            _save_arrays(run_dir / "arrays" / f"{name}.npz", res.search, q, best.position_m[:2])
+            _save_arrays(run_dir / "arrays" / f"{name}.npz", res.search, q, best.position_m[:2],
+                         basin=res.uncertainty.basin if res.uncertainty is not None else None)
             if heat:
                 viz.plot_match(run_dir / "img" / f"match-{name}.png", q.query, res.best_labels, city_model.class_set,
                                title=f"{q.scenario} #{q.index}: query (reality) vs best candidate (model), "
@@ -413,9 +417,14 @@ def recompute_uncertainty(rec: dict, run_dir: str | Path, temperature: float, pr
     with np.load(p) as z:
         arr = {k: z[k] for k in z.files}
     floor = DEFAULT_CONFIG.prior_floor if prior_floor is None else prior_floor
-    post = posterior_from_arrays(arr, temperature, record_density(rec, floor))
+    density = record_density(rec, floor)
+    post = posterior_from_arrays(arr, temperature, density)
+    cov = arr.get("basin_covariance_m2")
+    acc = posterior_from_arrays(arr, ACCURACY_TEMPERATURE, density) if cov is not None else None
     u = unc.estimate_uncertainty(post, arr["estimate_xy_m"], disagreement=c.get("disagreement"),
-                                 ok_max_yaw_accuracy_deg=unc.OK_MAX_YAW_ACCURACY_DEG)
+                                 ok_max_yaw_accuracy_deg=unc.OK_MAX_YAW_ACCURACY_DEG, basin_covariance_m2=cov, accuracy_post=acc)
+    if u.basin is not None and (c.get("uncertainty") or {}).get("basin"):
+        u.basin = {**c["uncertainty"]["basin"], **u.basin}
     c = dict(c, uncertainty=u.to_json(), status=u.status, reason=u.reason,
              inside_68=bool(c["horizontal_error_m"] <= u.horizontal_accuracy_m),
              yaw_inside_accuracy=bool(abs(c["yaw_error_deg"]) <= u.yaw_accuracy_deg))

@@ -143,10 +143,14 @@ class Config:
     #: a prior or an answer farther than this from every building surface is ``failed``
     #: (nothing to match: the ground added around a model reaches ~1 km beyond it)
     max_building_distance_m: float = 50.0
-    #: ``ok`` only when the 68 % radius is at most this (m); above it the answer is ``low_confidence``
+    #: ``ok`` only when the posterior's spread (its 68 % radius, ``uncertainty.spread_m``) is at most
+    #: this (m); above it the answer is ``low_confidence``
     ok_max_accuracy_m: float = 5.0
     #: ... and the yaw accuracy at most this (°; semvps.uncertainty.OK_MAX_YAW_ACCURACY_DEG says why)
     ok_max_yaw_accuracy_deg: float = 15.0
+    #: the reported 68 % radius of a refined answer from its basin's measured precision (19 renders
+    #: around it, semvps.local_accuracy); False: the posterior's spread, as the status reads it
+    local_accuracy: bool = True
     #: camera height above the ground (m) where the prior states no altitude with an accuracy
     camera_height_m: float = 1.5
     #: the canyon grid (``auto`` regions): where at least ``canyon_share`` of the region's grid

@@ -4,8 +4,10 @@ the status an app reads.
 The posterior is the tempered likelihood times the prior's density
 (:mod:`semvps.pipeline.prior_density`), normalised over the candidates
 (:func:`semvps.uncertainty.posterior`); the 68 % radius is taken around the picked
-(refined) pose, and the status follows :func:`semvps.uncertainty.status_rule`: ``ok`` only
-for a unimodal posterior, a match that agrees with the query and a 68 % radius of at most
+(refined) pose from the basin's measured precision (:mod:`.precision`,
+:mod:`semvps.local_accuracy`), and the status follows :func:`semvps.uncertainty.status_rule`:
+``ok`` only for a unimodal posterior, a match that agrees with the query and a spread (the
+posterior's own 68 % radius) of at most
 ``Config.ok_max_accuracy_m`` and a yaw accuracy of at most ``Config.ok_max_yaw_accuracy_deg``.
 """
 
@@ -15,10 +17,12 @@ import numpy as np
 
 from ..classes import VOID, to_skyline
 from ..geo import GeoFrame
+from ..local_accuracy import ACCURACY_TEMPERATURE
 from ..localize import LOW_CONFIDENCE_DISAGREEMENT, LocalizationResult
 from ..render import RayCaster
 from ..uncertainty import Posterior, Uncertainty, estimate_uncertainty, posterior_from_search
 from .basins import Pick, with_exact_values
+from .precision import basin_precision
 from .prior_density import PriorDensity
 from .search import SearchStage
 
@@ -32,28 +36,40 @@ def search_posterior(stage: SearchStage, density: PriorDensity, temperature: flo
 
 def judge(caster: RayCaster, stage: SearchStage, chosen: Pick, density: PriorDensity, *, temperature: float,
           ok_max_accuracy_m: float, geo: GeoFrame | None, preset_name: str, scorer: str,
-          ok_max_yaw_accuracy_deg: float | None = None,
-          others: tuple[SearchStage, ...] = ()) -> LocalizationResult:
+          ok_max_yaw_accuracy_deg: float | None = None, others: tuple[SearchStage, ...] = (),
+          local_accuracy: bool = True, bf_threshold_px: float | None = None) -> LocalizationResult:
     """The :class:`~semvps.localize.LocalizationResult` of a picked pose.  The search's
     likelihood first takes the exact values the ``others`` searches found at its nodes
-    (:func:`~semvps.pipeline.basins.with_exact_values`)."""
+    (:func:`~semvps.pipeline.basins.with_exact_values`).  ``local_accuracy``: the 68 % radius
+    of a refined answer from its basin's measured precision (:mod:`.precision`), else the
+    posterior's spread."""
     scene = caster.scene
     if others:
         stage.result.likelihood = with_exact_values(stage.result, tuple(o.result for o in others))
     best = chosen.best
     q, k = stage.query, stage.intrinsics
-    img = caster.perspective(best.pose, k).labels
+    rendering = caster.perspective(best.pose, k, with_range=True)
+    img = rendering.labels
     if stage.method == "skyline":
         img = to_skyline(img)
     valid = (q != VOID) & (img != VOID)
     disagreement = float((q[valid] != img[valid]).mean()) if valid.any() else 1.0
     post = search_posterior(stage, density, temperature)
-    unc: Uncertainty = estimate_uncertainty(post, best.pose.position_m[:2], disagreement=disagreement,
-                                            valid_pixels=int(valid.sum()), disagreement_threshold=LOW_CONFIDENCE_DISAGREEMENT,
-                                            ok_max_accuracy_m=ok_max_accuracy_m, ok_max_yaw_accuracy_deg=ok_max_yaw_accuracy_deg)
+    precision = None
+    if local_accuracy and best.refined and stage.method != "skyline":  # the refined basin's own precision
+        precision = basin_precision(caster, stage.query, k, best.pose, n_classes=stage.n_classes, params=stage.params,
+                                    bf_threshold_px=bf_threshold_px, range_m=rendering.range_m)
+    unc: Uncertainty = estimate_uncertainty(
+        post, best.pose.position_m[:2], disagreement=disagreement, valid_pixels=int(valid.sum()),
+        disagreement_threshold=LOW_CONFIDENCE_DISAGREEMENT, ok_max_accuracy_m=ok_max_accuracy_m,
+        ok_max_yaw_accuracy_deg=ok_max_yaw_accuracy_deg,
+        basin_covariance_m2=None if precision is None else precision.covariance_m2,
+        accuracy_post=None if precision is None else search_posterior(stage, density, ACCURACY_TEMPERATURE))
+    if precision is not None:
+        unc.basin = {**(unc.basin or {}), **precision.to_json()}
     s = best.scores
     res = stage.result
-    timing = {**stage.timing_s, "refine_s": chosen.refine_s}
+    timing = {**stage.timing_s, "refine_s": chosen.refine_s, **({"precision_s": precision.time_s} if precision else {})}
     return LocalizationResult(
         pose=best.pose, position_model_m=scene.to_model(np.asarray(best.pose.position_m)),
         latlon_h=geo.latlon_from_local(best.pose.position_m) if geo is not None else None, crs=scene.crs,
