@@ -8,7 +8,8 @@ alley cities, seeds 0 and 1; off-grid truth; the query from the city's reality);
 states the demo's honest accuracies.  Panoramas come from memory (a warm-up run renders
 them), so the timing is the search and the refinement (which ray-casts), not the
 rendering.  Medians of ``--repeat`` interleaved runs per query, then the median over
-queries, and the ratio auto / paper.  Writes bench/results/pick.json.
+queries, and the ratio auto / paper; and the refinement's share of the time (the basins'
+pattern searches, ray casting).  Writes bench/results/pick.json.
 
 Run: ``.venv/bin/python bench/pick.py [--queries 6] [--repeat 3]``
 """
@@ -40,7 +41,7 @@ def _run(case, cands, prov, rule: str, density, beta: float):
     t_search = time.perf_counter() - t
     pk = refine_and_pick(case["model_rc"], st, rule=rule, n_basins=4 if rule == "posterior" else 1, density=density,
                          beta=beta, refine=True)
-    return pk.best.pose, time.perf_counter() - t, t_search, len(pk.basins)
+    return pk.best.pose, time.perf_counter() - t, t_search, len(pk.basins), pk.refine_s
 
 
 def main(argv=None) -> dict:
@@ -78,29 +79,37 @@ def main(argv=None) -> dict:
         prov.freeze(True)
         ts = {"likelihood": [], "posterior": []}
         ss = {"likelihood": [], "posterior": []}
+        rs = {"likelihood": [], "posterior": []}
         last = {}
         for _ in range(a.repeat):
             for rule in ts:
-                pose, t, t_s, nb = _run(case, cands, prov, rule, density, beta)
+                pose, t, t_s, nb, t_r = _run(case, cands, prov, rule, density, beta)
                 ts[rule].append(t)
                 ss[rule].append(t_s)
+                rs[rule].append(t_r)
                 last[rule] = (pose, nb)
         row = {"i": i, "scenario": base["scenario"], "positions": int(len(cands.positions_m))}
         for rule in ts:
             e_m, e_yaw = _errors(last[rule][0], case["truth"])
             row[rule] = {"wall_s_median": statistics.median(ts[rule]), "search_s_median": statistics.median(ss[rule]),
-                         "runs_s": ts[rule], "error_m": e_m, "error_yaw_deg": e_yaw, "basins": last[rule][1]}
+                         "refine_s_median": statistics.median(rs[rule]), "runs_s": ts[rule], "error_m": e_m,
+                         "error_yaw_deg": e_yaw, "basins": last[rule][1]}
         rows.append(row)
         print(f"paper-imu {i} {base['scenario']:8s}: paper pick {row['likelihood']['wall_s_median'] * 1e3:.0f} ms "
               f"({row['likelihood']['error_m']:.2f} m), auto pick {row['posterior']['wall_s_median'] * 1e3:.0f} ms "
-              f"({row['posterior']['error_m']:.2f} m, {row['posterior']['basins']} basins)", flush=True)
+              f"({row['posterior']['error_m']:.2f} m, {row['posterior']['basins']} basins, refinement "
+              f"{row['posterior']['refine_s_median'] * 1e3:.0f} ms)", flush=True)
     med = {rule: statistics.median(r[rule]["wall_s_median"] for r in rows) for rule in ("likelihood", "posterior")}
     ratio = med["posterior"] / med["likelihood"]
+    # the refinement's share of each query's median time, then the median over queries
+    share = {rule: statistics.median(r[rule]["refine_s_median"] / r[rule]["wall_s_median"] for r in rows)
+             for rule in ("likelihood", "posterior")}
     print(f"median over {len(rows)} queries: paper pick {med['likelihood'] * 1e3:.0f} ms, auto pick {med['posterior'] * 1e3:.0f} ms, "
-          f"ratio {ratio:.2f} (search + refine, warm panoramas; load average {load0[0]:.1f} on {os.cpu_count()} cores)")
+          f"ratio {ratio:.2f} (search + refine, warm panoramas; load average {load0[0]:.1f} on {os.cpu_count()} cores); "
+          f"refinement's share: paper pick {share['likelihood']:.0%}, auto pick {share['posterior']:.0%}")
     out = {"machine": machine_info(), "loadavg_start": load0, "queries": rows, "median_s": med, "ratio_auto_over_paper": ratio,
-           "pick_temperature": beta}
-    write_json("pick.json", out)
+           "refine_share_median": share, "pick_temperature": beta}
+    write_json("pick", out)  # bench/results/pick.json
     return out
 
 
