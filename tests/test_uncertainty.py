@@ -394,7 +394,8 @@ def test_reasons_and_json_exactly():
     ij, pos, post = _peaks({(0, 0): 0.7, (5, 0): 0.3})
     u = unc.estimate_uncertainty(post, [0.0, 0.0], disagreement=0.1)
     js = u.to_json()
-    assert js == {"horizontal_accuracy_m": u.horizontal_accuracy_m, "yaw_accuracy_deg": u.yaw_accuracy_deg,
+    assert u.spread_m == u.horizontal_accuracy_m  # no basin measured: the radius is the spread
+    assert js == {"horizontal_accuracy_m": u.horizontal_accuracy_m, "spread_m": u.spread_m, "yaw_accuracy_deg": u.yaw_accuracy_deg,
                   "posterior": {"mean_position_local_m": u.mean_position_m, "covariance_m2": u.covariance_m2,
                                 "map_share": u.map_share, "second_mode_share": u.second_mode_share,
                                 "second_mode_offset_m": u.second_mode_offset_m, "temperature": u.temperature},
