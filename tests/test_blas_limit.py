@@ -61,3 +61,36 @@ def test_a_block_that_raises_still_restores(monkeypatch):
     except RuntimeError:
         pass
     assert restored == [1] and backends._BLAS_STATE["depth"] == 0
+
+
+
+def test_the_limit_holds_in_any_thread_not_only_the_first():
+    """threadpoolctl (3.8) lets only the first thread that set a limit change OpenBLAS's while it
+    lives; the scorer's limit sets OpenBLAS itself, so a search in a second thread runs at one
+    BLAS thread too, and the count comes back after it."""
+    import concurrent.futures as cf
+
+    import pytest
+
+    controls = backends._openblas_controls()
+    if not controls:
+        pytest.skip("no OpenBLAS in this process")
+    before = [get() for get, _ in controls]
+
+    def counts():
+        return [get() for get, _ in controls]
+
+    def limited_counts():
+        with backends.limit_blas_threads(1):
+            return counts()
+
+    try:
+        with cf.ThreadPoolExecutor(1) as w1, cf.ThreadPoolExecutor(1) as w2:
+            w1.submit(limited_counts).result()  # w1 limits first, and stays alive
+            for _, set_threads in controls:
+                set_threads(2)
+            assert w2.submit(limited_counts).result() == [1] * len(controls)
+            assert counts() == [2] * len(controls)  # restored after the block
+    finally:
+        for (_, set_threads), b in zip(controls, before):
+            set_threads(b)

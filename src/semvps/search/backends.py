@@ -127,22 +127,35 @@ _BLAS_STATE = {"depth": 0, "n": None, "restore": None}
 
 
 def _set_blas_threads(n: int):
-    """Limit the host BLAS to ``n`` threads; returns a function that restores the previous limits."""
+    """Limit the host BLAS to ``n`` threads; returns a function that restores the previous limits.
+
+    Each OpenBLAS through its own process-wide setter: threadpoolctl (3.8) lets only its
+    *controlling thread* (the first that set a limit) change a pthreads OpenBLAS and silently
+    ignores the others, so a search in any other thread ran at the default thread count, whose
+    float32 products give other bits (semvps.service.blas).  Other BLAS libraries (MKL, BLIS)
+    through threadpoolctl where it is installed."""
+    controls = _openblas_controls()
+    before = [g() for g, _ in controls]
+    for _, s in controls:
+        s(int(n))
+    other = None
     try:
-        from threadpoolctl import threadpool_limits  # noqa: PLC0415 - optional
+        from threadpoolctl import ThreadpoolController  # noqa: PLC0415 - optional
     except ImportError:
-        controls = _openblas_controls()
-        before = [g() for g, _ in controls]
-        for _, s in controls:
-            s(int(n))
+        pass
+    else:
+        blas = ThreadpoolController().select(user_api="blas")
+        apis = sorted({c.internal_api for c in blas.lib_controllers} - {"openblas"})
+        if apis:
+            other = blas.select(internal_api=apis).limit(limits=int(n))
 
-        def restore() -> None:
-            for (_, s), b in zip(controls, before):
-                s(int(b))
+    def restore() -> None:
+        for (_, s), b in zip(controls, before):
+            s(int(b))
+        if other is not None:
+            other.restore_original_limits()
 
-        return restore
-    lim = threadpool_limits(limits=int(n), user_api="blas")
-    return lim.restore_original_limits
+    return restore
 
 
 @contextlib.contextmanager
