@@ -12,11 +12,7 @@ look-alike elsewhere.  So several basins are refined, not only the winner:
 2. :func:`refine_basins`: each basin's start refined continuously (a pattern search on the
    exact likelihood of ray-cast images, :func:`semvps.search.refine.refine_pose`) in x, y
    and yaw inside one grid cell; :func:`polish_tilt` then polishes in pitch and roll too
-   every basin within ``beta log MAX_POLISH_GAIN`` of the best.  The basins' pattern searches
-   (of every search's basins, then of the polishes) run interleaved
-   (:func:`semvps.search.refine.refine_poses`), one :class:`~semvps.search.refine.RefineQuery`
-   a query: the same answers as one after the other, with the casting of one search's
-   trials overlapping the scoring of another's.
+   every basin within ``beta log MAX_POLISH_GAIN`` of the best.
 3. :func:`pick`: the refined basin with the highest log posterior (``rule="posterior"``) or
    likelihood (``rule="likelihood"``).
 """
@@ -30,9 +26,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..frames import Pose
+from ..metrics import QueryScorer
 from ..render import RayCaster
 from ..search.exact import SearchResult
-from ..search.refine import RefineQuery, RefineTask, refine_poses
+from ..search.refine import refine_pose
 from .prior_density import PriorDensity
 from .search import SearchStage
 
@@ -134,79 +131,30 @@ def find_basins(result: SearchResult, n: int, *, density: PriorDensity | None = 
     return [divmod(k, nr) for k in kept]
 
 
-def _yaw_step_deg(c) -> float:
-    return float(np.median(np.abs(np.diff(c.yaw_deg)))) if len(c.yaw_deg) > 1 else 1.0
-
-
-def _log_posterior(lk: float, pose: Pose, density: PriorDensity | None, beta: float) -> float:
-    return beta * math.log(max(lk, 1e-300)) + (density.log_pose(pose.position_m, pose.yaw_deg) if density else 0.0)
-
-
-def _refine_queries(stages: tuple[SearchStage, ...], bf_threshold_px: float | None) -> list[RefineQuery]:
-    """One :class:`RefineQuery` a stage, shared by stages that score the same query the same way
-    (their refinements then share the memo of poses already scored)."""
-    out: list[RefineQuery] = []
-    for st in stages:
-        same = [rq for rq, o in zip(out, stages) if o.intrinsics == st.intrinsics and o.params == st.params
-                and o.n_classes == st.n_classes and (o.query is st.query or np.array_equal(o.query, st.query))]
-        out.append(same[0] if same else RefineQuery(st.query, st.intrinsics, n_classes=st.n_classes,
-                                                    bf_threshold_px=bf_threshold_px, params=st.params))
-    return out
-
-
-def _refine_stages(caster: RayCaster, jobs: list[tuple[SearchStage, list[tuple[int, int]], RefineQuery | None]], *,
-                   density: PriorDensity | None, beta: float, max_evaluations: int = 120) -> list[list[Basin]]:
-    """:func:`refine_basins` of several stages (a ``None`` query: not refined), the pattern
-    searches of them all interleaved (:func:`refine_poses`: the ray casting of one search's
-    trials runs while another's are scored)."""
-    tasks = [RefineTask(rq, st.result.candidates.pose(p, r), box_m=float(st.result.candidates.spacing_m),
-                        box_deg=_yaw_step_deg(st.result.candidates), max_evaluations=max_evaluations)
-             for st, starts, rq in jobs if rq is not None for p, r in starts]
-    refined = iter(refine_poses(caster, tasks))
-    out = []
-    for st, starts, rq in jobs:
-        res = st.result
-        lik = np.asarray(res.likelihood)
-        basins = []
-        for p, r in starts:
-            g = res.candidates.pose(p, r)
-            if rq is not None:
-                rr = next(refined)
-                pose, sc, lk, n_ev = rr.pose, np.asarray(rr.scores), float(rr.likelihood), rr.n_evaluations
-                is_best = p == res.best_position_index and r == res.best_rotation_index
-                if is_best and lk < float(lik[p, r]):  # the search's answer scored better on its panorama: keep it
-                    pose, sc, lk = g, np.asarray(res.best_scores), float(lik[p, r])
-            else:
-                pose, sc, lk, n_ev = g, _grid_scores(res, p, r), float(lik[p, r]), 0
-            basins.append(Basin(g, pose, sc, lk, _log_posterior(lk, pose, density, beta), rq is not None, n_ev))
-        out.append(basins)
-    return out
-
-
 def refine_basins(caster: RayCaster, stage: SearchStage, starts: list[tuple[int, int]], *,
                   density: PriorDensity | None, beta: float, refine: bool = True,
                   bf_threshold_px: float | None = None, max_evaluations: int = 120) -> list[Basin]:
-    """Each start refined (``refine``: the starts' pattern searches interleaved) or as it is,
-    with its log posterior."""
-    rq = _refine_queries((stage,), bf_threshold_px)[0] if refine else None
-    return _refine_stages(caster, [(stage, starts, rq)], density=density, beta=beta, max_evaluations=max_evaluations)[0]
-
-
-def _polish_many(caster: RayCaster, jobs: list[tuple[SearchStage, Basin, RefineQuery]], *, density: PriorDensity | None,
-                 beta: float, max_evaluations: int = 60) -> list[Basin]:
-    """:func:`polish_tilt` of each (stage, basin, query), the polishes interleaved."""
-    tasks = []
-    for st, basin, rq in jobs:
-        c = st.result.candidates
-        tasks.append(RefineTask(rq, basin.pose, box_m=0.25 * float(c.spacing_m), box_deg=0.25 * _yaw_step_deg(c), tilt=True,
-                                max_evaluations=max_evaluations))
+    """Each start refined (``refine``) or as it is, with its log posterior."""
+    res = stage.result
+    c = res.candidates
+    yaw_step = float(np.median(np.abs(np.diff(c.yaw_deg)))) if len(c.yaw_deg) > 1 else 1.0
+    lik = np.asarray(res.likelihood)
+    scorer = QueryScorer(np.asarray(stage.query), n_classes=stage.n_classes, threshold_px=bf_threshold_px) if refine else None
     out = []
-    for (_, basin, _), rr in zip(jobs, refine_poses(caster, tasks)):
-        if rr.likelihood <= basin.likelihood:
-            out.append(basin)
-            continue
-        out.append(Basin(basin.grid_pose, rr.pose, np.asarray(rr.scores), float(rr.likelihood),
-                         _log_posterior(rr.likelihood, rr.pose, density, beta), True, basin.n_evaluations + rr.n_evaluations))
+    for p, r in starts:
+        g = c.pose(p, r)
+        if refine:
+            rr = refine_pose(caster, stage.query, stage.intrinsics, g, n_classes=stage.n_classes,
+                             bf_threshold_px=bf_threshold_px, params=stage.params, box_m=float(c.spacing_m),
+                             box_deg=yaw_step, scorer=scorer, max_evaluations=max_evaluations)
+            pose, sc, lk, n_ev = rr.pose, np.asarray(rr.scores), float(rr.likelihood), rr.n_evaluations
+            is_best = p == res.best_position_index and r == res.best_rotation_index
+            if is_best and lk < float(lik[p, r]):  # the search's answer scored better on its panorama: keep it
+                pose, sc, lk = g, np.asarray(res.best_scores), float(lik[p, r])
+        else:
+            pose, sc, lk, n_ev = g, _grid_scores(res, p, r), float(lik[p, r]), 0
+        lp = beta * math.log(max(lk, 1e-300)) + (density.log_pose(pose.position_m, pose.yaw_deg) if density else 0.0)
+        out.append(Basin(g, pose, sc, lk, lp, bool(refine), n_ev))
     return out
 
 
@@ -214,8 +162,16 @@ def polish_tilt(caster: RayCaster, stage: SearchStage, basin: Basin, *, density:
                 bf_threshold_px: float | None = None, max_evaluations: int = 60) -> Basin:
     """``basin`` refined once more in x, y, yaw, pitch and roll in a small box (a quarter grid
     step, ±3° of tilt) around its refined pose; kept only when the likelihood rises."""
-    rq = _refine_queries((stage,), bf_threshold_px)[0]
-    return _polish_many(caster, [(stage, basin, rq)], density=density, beta=beta, max_evaluations=max_evaluations)[0]
+    c = stage.result.candidates
+    yaw_step = float(np.median(np.abs(np.diff(c.yaw_deg)))) if len(c.yaw_deg) > 1 else 1.0
+    rr = refine_pose(caster, stage.query, stage.intrinsics, basin.pose, n_classes=stage.n_classes,
+                     bf_threshold_px=bf_threshold_px, params=stage.params, box_m=0.25 * float(c.spacing_m),
+                     box_deg=0.25 * yaw_step, tilt=True, max_evaluations=max_evaluations)
+    if rr.likelihood <= basin.likelihood:
+        return basin
+    lp = beta * math.log(max(rr.likelihood, 1e-300)) + (density.log_pose(rr.pose.position_m, rr.pose.yaw_deg) if density else 0.0)
+    return Basin(basin.grid_pose, rr.pose, np.asarray(rr.scores), float(rr.likelihood), lp, True,
+                 basin.n_evaluations + rr.n_evaluations)
 
 
 def _grid_scores(res: SearchResult, p: int, r: int) -> np.ndarray:
@@ -250,26 +206,23 @@ def refine_and_pick(caster: RayCaster, stage: SearchStage, *, rule: str, n_basin
     t0 = time.perf_counter()
     refine = bool(refine and stage.refine_allowed)
     if rule == "posterior":
-        stages = (stage, *also)
-        queries = _refine_queries(stages, bf_threshold_px) if refine else [None] * len(stages)
-        jobs = []
-        for st, rq in zip(stages, queries):
+        basins: list[Basin] = []
+        owner: list[SearchStage] = []
+        for st in (stage, *also):
             # distinct basins lie BASIN_SEPARATION_M apart whatever the grid (the canyon grid's steps are 0.25 m)
             sep = max(2, int(math.ceil(BASIN_SEPARATION_M / float(st.result.candidates.spacing_m) - 1e-9)))
-            jobs.append((st, find_basins(st.result, max(1, int(n_basins)), density=density, beta=beta, sep_steps=sep), rq))
-        # every basin of every search refined together (refine_poses interleaves them)
-        per_stage = _refine_stages(caster, jobs, density=density, beta=beta)
-        basins = [b for got in per_stage for b in got]
-        owner = [(st, rq) for (st, _, rq), got in zip(jobs, per_stage) for _ in got]
+            starts = find_basins(st.result, max(1, int(n_basins)), density=density, beta=beta, sep_steps=sep)
+            got = refine_basins(caster, st, starts, density=density, beta=beta, refine=refine,
+                                bf_threshold_px=bf_threshold_px)
+            basins += got
+            owner += [st] * len(got)
         if refine:  # the last polish, pitch and roll too (the IMU's are off by ~1°), of every basin that
             # could still win: between close walls 1° of roll costs the true basin ~2 % of its likelihood,
             # as much as separates it from a look-alike
             top = max(b.log_posterior for b in basins)
             floor = top - beta * math.log(MAX_POLISH_GAIN)
-            near = [k for k, b in enumerate(basins) if b.log_posterior >= floor]
-            polished = _polish_many(caster, [(owner[k][0], basins[k], owner[k][1]) for k in near], density=density, beta=beta)
-            for k, b in zip(near, polished):
-                basins[k] = b
+            basins = [polish_tilt(caster, st, b, density=density, beta=beta, bf_threshold_px=bf_threshold_px)
+                      if b.log_posterior >= floor else b for b, st in zip(basins, owner)]
     else:  # the paper's rule: the likelihood's argmax, the winner alone refined in x, y, yaw
         starts = find_basins(stage.result, 1, density=None)
         basins = refine_basins(caster, stage, starts, density=density, beta=beta, refine=refine,
