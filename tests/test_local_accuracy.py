@@ -42,11 +42,20 @@ def test_covariance_is_the_tempered_inverse_marginalised_over_yaw():
 
 def test_disc_probability_closed_form_and_elongated():
     r = np.array([0.5, 1.0, 1.5096, 3.0])
-    np.testing.assert_allclose(disc_probability(np.eye(2) * 0.25, r * 0.5), 1 - np.exp(-r ** 2 / 2), atol=1e-9)
+    np.testing.assert_allclose(disc_probability(np.eye(2) * 0.25, r * 0.5), 1 - np.exp(-r ** 2 / 2), atol=1e-6)
     C = np.array([[4.0, 0.9], [0.9, 0.5]])
     z = np.random.default_rng(7).multivariate_normal([0, 0], C, 400_000)
     mc = [(np.hypot(*z.T) <= v).mean() for v in (0.5, 1.0, 2.0, 4.0)]
     np.testing.assert_allclose(disc_probability(C, np.array([0.5, 1.0, 2.0, 4.0])), mc, atol=3e-3)
+    # 10^5 x longer than wide (a clipped along-street direction against a sharp across one): still a
+    # distribution (the polar quadrature this replaced reached only ~0.2 and the radius search never ended)
+    C = np.diag([2.6, 1e-5])
+    z = np.random.default_rng(1).multivariate_normal([0, 0], C, 400_000)
+    v = np.array([0.01, 0.5, 1.0, 2.0, 4.0])
+    np.testing.assert_allclose(disc_probability(C, v), [(np.hypot(*z.T) <= x).mean() for x in v], atol=3e-3)
+    assert disc_probability(C, np.array(1e3)) == pytest.approx(1.0, abs=1e-9)
+    r, share = mixture_radius(np.zeros((1, 2)), np.ones(1), 1.0, [0.0, 0.0], C)
+    assert share == 1.0 and float(disc_probability(C, np.array(r))) == pytest.approx(0.68, abs=1e-9)
 
 
 def test_mixture_radius_is_the_gaussians_quantile_or_reaches_the_far_mass():

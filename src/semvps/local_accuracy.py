@@ -52,8 +52,8 @@ STENCIL_STEP_DEG = 0.5
 #: The fitted curvature's eigenvalues are clipped to at least this (1/m², 1/deg²): a flat or
 #: noisy direction then reads as sigma ~ 30 m / sqrt(beta) instead of infinity.
 _MIN_CURVATURE = 1e-3
-#: Angles of the polar quadrature of a Gaussian's mass inside a disc.
-_N_ANGLES = 64
+#: Gauss-Legendre nodes of a Gaussian's mass inside a disc (:func:`disc_probability`).
+_N_NODES = 96
 #: Sub-samples a side of each grid cell (as :func:`semvps.uncertainty.radius_containing`).
 _CELL_SUBSAMPLES = 4
 
@@ -102,14 +102,27 @@ def local_covariance_m2(curvature: np.ndarray, *, temperature: float = LOCAL_TEM
 
 
 def disc_probability(cov_m2: np.ndarray, radius_m: np.ndarray) -> np.ndarray:
-    """Mass of a centred 2-D Gaussian inside discs of ``radius_m`` around its mean (polar
-    quadrature: exact for a circular one, to ~1e-6 for an elongated one)."""
-    lam = np.clip(np.linalg.eigvalsh(np.asarray(cov_m2, dtype=float)), 1e-12, None)
-    th = (np.arange(_N_ANGLES) + 0.5) * (2 * math.pi / _N_ANGLES)
-    q = np.cos(th) ** 2 / lam[0] + np.sin(th) ** 2 / lam[1]  # (A,)
-    r2 = np.asarray(radius_m, dtype=float)[..., None] ** 2
-    inner = (1.0 - np.exp(-0.5 * r2 * q)) / q
-    return inner.mean(axis=-1) / math.sqrt(lam[0] * lam[1])
+    """Mass of a centred 2-D Gaussian inside discs of ``radius_m`` around its mean.
+
+    With ``l1 >= l2`` its variances along its axes, ``P(l1 z1² + l2 z2² <= r²)`` is the mean over
+    ``z1`` of ``erf(sqrt((r² - l1 z1²) / (2 l2)))``: Gauss-Legendre over ``|z1| <= min(r / sqrt(l1),
+    8.5)``, smooth at any elongation (a polar quadrature misses the spike of a Gaussian 10^5 x
+    longer than wide: the basin of a street's along-street direction against its across one).
+    Exact to ~3e-7 for a circular Gaussian."""
+    from scipy.special import erf
+
+    lam = np.sort(np.clip(np.linalg.eigvalsh(np.asarray(cov_m2, dtype=float)), 1e-12, None))[::-1]
+    r = np.asarray(radius_m, dtype=float)
+    x, w = _legendre()
+    a = np.minimum(r / math.sqrt(lam[0]), 8.5)
+    z = a[..., None] * x
+    inner = np.clip(r[..., None] ** 2 - lam[0] * z ** 2, 0.0, None)
+    f = np.exp(-0.5 * z ** 2) / math.sqrt(2.0 * math.pi) * erf(np.sqrt(inner / (2.0 * lam[1])))
+    return np.clip(a * (f * w).sum(axis=-1), 0.0, 1.0)
+
+
+def _legendre() -> tuple[np.ndarray, np.ndarray]:
+    return np.polynomial.legendre.leggauss(_N_NODES)
 
 
 def mixture_radius(positions_m: np.ndarray, weights: np.ndarray, spacing_m: float, center_xy_m, cov_m2: np.ndarray, *,
@@ -144,7 +157,9 @@ def mixture_radius(positions_m: np.ndarray, weights: np.ndarray, spacing_m: floa
 
     target = mass * (wb + (float(cum_far[-1]) if len(cum_far) else 0.0)) - 1e-12
     lo, hi = 0.0, max(float(d[-1]) if len(d) else 0.0, 10.0 * math.sqrt(float(np.trace(cov_m2))) + 1e-9)
-    while F(hi) < target:
+    for _ in range(64):  # the CDF reaches 1 (the Gaussian's tail, the farthest node): hi doubles a few times at most
+        if F(hi) >= target:
+            break
         hi *= 2.0
     for _ in range(60):  # bisection to ~1e-18 of the span: the mixture's CDF is monotone
         mid = 0.5 * (lo + hi)
