@@ -147,8 +147,10 @@ def test_tiny_run_records(tiny_run):
         assert c["inside_68"] == (c["horizontal_error_m"] <= u["horizontal_accuracy_m"])
         status, _ = status_rule(has_candidates=True, valid_pixels=1, disagreement=c["disagreement"],
                                 second_mode_share=u["posterior"]["second_mode_share"],
-                                horizontal_accuracy_m=u["horizontal_accuracy_m"])
+                                horizontal_accuracy_m=u["spread_m"])  # the status reads the spread
         assert c["status"] == u["status"] == status, c
+        if u.get("basin"):  # a refined answer: the reported radius is the basin's, never the spread by accident
+            assert u["basin"]["n_renders"] == 19 and 0 <= u["basin"]["share"] <= 1
         assert (d / "arrays" / "street-000.npz").exists()
         assert (d / "img" / "heatmap-street-000-combined.png").exists()
     # resumable: a second call keeps the records, a different configuration is refused
@@ -239,8 +241,8 @@ def test_a_failed_localization_is_summarized_with_the_region_it_would_have_searc
 
 def test_stored_arrays_reproduce_the_judges_radius_and_the_calibration_reads_the_same_prior(tiny_run):
     """The judge's 68 % radius and status come back exactly from a record's stored arrays and the
-    engine's prior density (evaluate.run.record_density), and `semvps calibrate`'s coverage at the
-    run's temperature is the records' own 68 % flags."""
+    engine's prior density (evaluate.run.record_density) and the stored basin covariance, and
+    `semvps calibrate`'s coverage at the run's temperature is the records' spread's."""
     from semvps.api import DEFAULT_CONFIG
     from semvps.evaluate.calibrate import coverage_curve, load_arrays, load_records
     from semvps.evaluate.run import record_density, recompute_uncertainty
@@ -257,4 +259,6 @@ def test_stored_arrays_reproduce_the_judges_radius_and_the_calibration_reads_the
     arrays = [load_arrays(x) for x in recs]
     dens = [record_density(x, DEFAULT_CONFIG.prior_floor) for x in recs]
     row = coverage_curve(arrays, [temp], dens)["rows"][0]
-    assert row["inside"] == [bool(x["methods"]["combined"]["inside_68"]) for x in recs]
+    # the calibration fits the status posterior's temperature: its coverage is the spread's
+    assert row["inside"] == [bool(x["methods"]["combined"]["horizontal_error_m"] <= x["methods"]["combined"]["uncertainty"]["spread_m"])
+                             for x in recs]

@@ -8,7 +8,10 @@
   arrays, for each beta on a grid, the 68 % radius around each query's estimate and
   whether it holds the truth; the fitted beta is the one whose coverage is closest to
   68 % (ties: the lower negative log posterior density at the truth).  A two-fold split
-  (even / odd query indices) reports the held-out coverage too.
+  (even / odd query indices) reports the held-out coverage too.  This is the temperature of
+  the posterior's *spread* (what the status reads).  The 68 % radius the engine reports for
+  a refined answer is the basin's (:mod:`semvps.local_accuracy`), whose constants were fitted
+  apart (``docs/evaluation-trust.md``) and are not refitted here.
 
 * Table I of another class set (``class_set="coarse"``): the runs' ground truths (scenario,
   index, truth pose, camera, working width, noise) re-rendered in that set -- the query from

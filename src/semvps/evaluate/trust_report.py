@@ -65,6 +65,9 @@ def _method(recs: list[dict], m: str) -> dict:
         "coverage_68": float(np.mean([bool(x.get("inside_68")) for x in rs])) if rs else None,
         "median_radius_68_m": float(np.nanmedian(r68)) if np.isfinite(r68).any() else None,
     })
+    u = [x.get("uncertainty") or {} for x in rs]
+    spread = np.array([v.get("spread_m", v.get("horizontal_accuracy_m", np.nan)) for v in u], float)
+    out["median_spread_m"] = float(np.nanmedian(spread)) if np.isfinite(spread).any() else None
     return out
 
 
@@ -135,14 +138,17 @@ def trust_markdown(summary: dict, command: str = "") -> str:
               "compass errors not clipped to the search, honest stated accuracies). `combined` is the default `auto` "
               "configuration (the posterior's maximum over refined basins); `paper-likelihood` the same with the paper's "
               "pick (the likelihood's argmax, eq. 21); `paper-imu` the paper's fixed 40 m / ±30° space; `optimistic` "
-              "`auto` with a prior that states half its true errors; `gnss` the prior itself.", "", "## Goals", ""]
+              "`auto` with a prior that states half its true errors; `gnss` the prior itself.", "",
+              "The 68 % radius is what an answer reports (`horizontal_accuracy_m`: for a refined answer its basin's "
+              "measured precision mixed with the other candidates' mass, `semvps.local_accuracy`); the *spread* is the "
+              "status posterior's own 68 % radius (temperature 24), which `ok` reads (at most 5 m).", "", "## Goals", ""]
     for seed, s in summary.items():
         lines += _goal_lines(seed, s)
     lines += [""]
     for seed, s in summary.items():
         lines += [f"## Seed {seed}", "", "| scenario | method | n | mean (m) | median (m) | p95 (m) | ≤ 5 m | yaw mean (°) | `ok` | "
                   "`ok`: mean (m) | `ok`: p95 (m) | `ok`: max (m) | `ok` within 5 m | 68 % coverage | median 68 % radius (m) | "
-                  "time (s) |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+                  "median spread (m) | time (s) |", "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for sc, g in s["scenarios"].items():
             for m in s["methods"]:
                 c = g["methods"][m]
@@ -151,7 +157,8 @@ def trust_markdown(summary: dict, command: str = "") -> str:
                 lines.append(f"| {sc} | {METHODS[m].label} | {e['n']} | {_f(e['mean'])} | {_f(e['median'])} | {_f(e['p95'])} | "
                              f"{_f(e['within_5m'], pct=True)} | {_f(c['yaw_mean_deg'], 1)} | {_f(c.get('ok_share'), pct=True)} | "
                              f"{_f(oe.get('mean'))} | {_f(oe.get('p95'))} | {_f(oe.get('max'))} | {_f(oe.get('within_5m'), pct=True)} | "
-                             f"{_f(c.get('coverage_68'), pct=True)} | {_f(c.get('median_radius_68_m'), 1)} | {_f(c['mean_time_s'], 1)} |")
+                             f"{_f(c.get('coverage_68'), pct=True)} | {_f(c.get('median_radius_68_m'), 2)} | "
+                             f"{_f(c.get('median_spread_m'), 1)} | {_f(c['mean_time_s'], 1)} |")
         lines.append("")
     return "\n".join(lines) + "\n"
 
