@@ -81,8 +81,12 @@ def response(engine, prep, res, timing: dict[str, float]) -> dict:
     lat, lon, h = res.latlon_h if res.latlon_h else (None, None, float(res.position_model_m[2]))
     acc = gp.likelihood_spread(res.search)
     if getattr(res, "uncertainty", None) is not None:  # the posterior's (semvps.uncertainty), calibrated
-        acc.update(horizontal_m=res.uncertainty.horizontal_accuracy_m, yaw_deg=res.uncertainty.yaw_accuracy_deg,
-                   method="posterior (likelihood^beta x GNSS prior), semvps.uncertainty")
+        u = res.uncertainty
+        acc.update(horizontal_m=u.horizontal_accuracy_m, yaw_deg=u.yaw_accuracy_deg,
+                   spread_m=u.horizontal_accuracy_m if u.spread_m is None else u.spread_m,
+                   method=("the refined basin's measured precision mixed with the posterior (likelihood^beta x GNSS prior), "
+                           "semvps.local_accuracy; the status reads spread_m" if u.basin else
+                           "posterior (likelihood^beta x GNSS prior), semvps.uncertainty"))
     geopose = None
     if lat is not None and res.status != "failed":
         geopose = {"position": {"lat": lat, "lon": lon, "h": h},

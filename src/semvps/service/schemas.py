@@ -293,6 +293,8 @@ class AccuracyDetail(_Out):
     confidence: float
     bounded_by_search: bool
     method: str
+    spread_m: Optional[float] = Field(None, description="the posterior's own 68 % radius (temperature 24), which the status "
+                                                        "reads; horizontal_m is the refined answer's basin's")
 
 
 class Scores(_Out):
