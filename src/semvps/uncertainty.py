@@ -93,9 +93,10 @@ __all__ = [
 #: the 120 evaluation queries (street, foliage, alley x 20; seeds 0 and 1; recomputed from the
 #: runs' arrays by the judge's own rule) beta = 24 made the alley ``ok`` for 50 / 50 % of its
 #: queries (16: 40 / 40 %) and added no wrong ``ok`` answer; beta = 32 made a 60 m error ``ok``.
-#: The 68 % radius still holds the truth in 80-100 % of the queries (too wide: the grid cells'
-#: own spread).  Refit with ``semvps calibrate`` when the grid, the working resolution or the
-#: likelihood parameters change.
+#: This posterior's 68 % radius (the *spread*, what the status reads) holds the truth in 80-100 %
+#: of the queries: too wide for an accuracy, so a refined answer reports its basin's instead
+#: (:mod:`semvps.local_accuracy`).  Refit with ``semvps calibrate`` when the grid, the working
+#: resolution or the likelihood parameters change.
 DEFAULT_TEMPERATURE = 24.0
 #: Share of disagreeing pixels above which the best match is not trusted (paper §4.4: 20-25 %).
 DISAGREEMENT_THRESHOLD = 0.25
