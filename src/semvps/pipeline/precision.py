@@ -4,7 +4,9 @@ The exact likelihood is rendered at the 19 poses of :func:`semvps.local_accuracy
 around the answer (±0.5 m, ±0.5° in x, y and yaw; pitch, roll and height kept), and its
 curvature gives the basin's covariance (:func:`semvps.local_accuracy.local_covariance_m2`), with
 the footprint of :data:`~semvps.local_accuracy.FOOTPRINT_PX` pixels at the median range of the
-answer's rendering.  19 ray-cast images at the working resolution: ~5 % of a refined answer.
+answer's rendering.  19 ray-cast images at the working resolution: on 9 evaluation queries
+(street, foliage, alley; a loaded 2-core machine) 170-314 ms, a median 1.6 % of the answer
+(``timing_s["precision_s"]``).
 """
 
 from __future__ import annotations
