@@ -242,7 +242,11 @@ class EvidenceAccumulator:
         rec = {"index": self._index(index), "image": name, "key": key, "content_hash": content_hash, "used": False,
                "reason": ""}
         unc = getattr(result, "uncertainty", None)
-        acc = unc.horizontal_accuracy_m if unc is not None else None
+        # the view is weighed by the posterior's spread (what the status reads; what the studies
+        # were measured with): the basin's 68 % radius says how precise the pose is if its basin is
+        # the right one, the spread how sure the match is of that basin
+        spread = getattr(unc, "spread_m", None) if unc is not None else None
+        acc = (spread if spread is not None else unc.horizontal_accuracy_m) if unc is not None else None
         pose = result.pose
         rec["localization"] = {"status": result.status, "reason": result.reason, "horizontal_accuracy_m": acc,
                                "position_local_m": [float(v) for v in pose.position_m], "yaw_deg": pose.yaw_deg,

@@ -83,7 +83,8 @@ def _light(res) -> SimpleNamespace:
     """What the evidence reads of a result (the search's arrays stay on the worker)."""
     unc = getattr(res, "uncertainty", None)
     return SimpleNamespace(pose=res.pose, status=res.status, reason=res.reason,
-                           uncertainty=None if unc is None else SimpleNamespace(horizontal_accuracy_m=unc.horizontal_accuracy_m))
+                           uncertainty=None if unc is None else SimpleNamespace(horizontal_accuracy_m=unc.horizontal_accuracy_m,
+                                                                                spread_m=getattr(unc, "spread_m", None)))
 
 
 def _localize(spec: UpdateSpec, fr: Frame, cfg) -> LocalizedFrame:
