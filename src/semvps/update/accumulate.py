@@ -244,7 +244,8 @@ class EvidenceAccumulator:
         unc = getattr(result, "uncertainty", None)
         # the view is weighed by the posterior's spread (what the status reads; what the studies
         # were measured with): the basin's 68 % radius says how precise the pose is if its basin is
-        # the right one, the spread how sure the match is of that basin
+        # the right one, the spread how sure the match is of that basin; the record's
+        # ``horizontal_accuracy_m`` is the value weighed (a replay weighs it the same)
         spread = getattr(unc, "spread_m", None) if unc is not None else None
         acc = (spread if spread is not None else unc.horizontal_accuracy_m) if unc is not None else None
         pose = result.pose
