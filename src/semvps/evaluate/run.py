@@ -116,6 +116,9 @@ def _save_arrays(path: Path, res, q: EvalQuery, est_xy, basin: dict | None = Non
     )
     if basin is not None and "covariance_m2" in basin:  # the refined answer's measured precision (the judge's)
         data["basin_covariance_m2"] = np.asarray(basin["covariance_m2"], float)
+        # what it was made of, so its constants can be refitted from a run (semvps.local_accuracy)
+        data["basin_curvature"] = np.asarray(basin["curvature"], float)
+        data["basin_footprint_sigma_m"] = np.float64(basin["footprint_sigma_m"])
 
     def write(tmp: str) -> None:
         with open(tmp, "wb") as f:
