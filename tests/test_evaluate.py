@@ -256,6 +256,12 @@ def test_stored_arrays_reproduce_the_judges_radius_and_the_calibration_reads_the
         c = rec["methods"]["combined"]
         assert again["uncertainty"]["horizontal_accuracy_m"] == pytest.approx(c["uncertainty"]["horizontal_accuracy_m"], abs=1e-9)
         assert again["status"] == c["status"]
+        with np.load(d / "arrays" / f"{rec['scenario']}-{rec['index']:03d}.npz") as z:
+            if "basin_covariance_m2" in z.files:  # a refined answer: its curvature gives its covariance back
+                from semvps.local_accuracy import local_covariance_m2
+
+                np.testing.assert_allclose(local_covariance_m2(z["basin_curvature"], footprint_sigma_m=float(z["basin_footprint_sigma_m"])),
+                                           z["basin_covariance_m2"], rtol=1e-12)
     arrays = [load_arrays(x) for x in recs]
     dens = [record_density(x, DEFAULT_CONFIG.prior_floor) for x in recs]
     row = coverage_curve(arrays, [temp], dens)["rows"][0]

@@ -3,7 +3,7 @@ import cycle between modules at import time.
 
 Layers, lowest first (a module may import its own layer or a lower one):
 
-* core: classes, frames, camera, geo, errors, io, metrics, likelihood, projection
+* core: classes, frames, camera, geo, errors, io, metrics, likelihood, local_accuracy, projection
 * L1:   citymodel, cluster, render, search, db, query, priors,
         rectify, segment, uncertainty, viz
 * L2:   api, localize, pipeline, track, update (the engine; ``api`` holds the public ``Localizer``)
@@ -30,7 +30,7 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 PACKAGE = "semvps"
 
 LAYERS: dict[str, set[str]] = {
-    "core": {"classes", "frames", "camera", "geo", "errors", "io", "metrics", "likelihood", "projection"},
+    "core": {"classes", "frames", "camera", "geo", "errors", "io", "metrics", "likelihood", "local_accuracy", "projection"},
     "L1": {"citymodel", "classcompat", "cluster", "render", "search", "db", "query", "priors", "rectify", "segment", "uncertainty", "viz"},
     "L2": {"api", "localize", "pipeline", "track", "update"},
     "L3": {"cli", "service", "evaluate", "demo", "batch", "__main__"},
