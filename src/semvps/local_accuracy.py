@@ -19,9 +19,12 @@ How.  The 68 % radius is taken over a mixture:
 * the rest of the candidates keep their posterior mass, at :data:`ACCURACY_TEMPERATURE`, each
   spread over its grid cell.
 
-The three constants were fitted on the evaluation's seed 0 (``semvps evaluate --scenario all
---queries 20``: coverage 60-76 % in each scenario) and hold on seed 1 (see
-``docs/evaluation-trust.md``).  The status (:func:`semvps.uncertainty.status_rule`) does not
+The temperatures, the footprint and the basin's radius were chosen on the evaluation's seed 0
+(``semvps evaluate --scenario all --queries 20``; a sweep of 720 settings on the stored answers'
+stencils) for a coverage of 60-76 % in each scenario, and hold on seed 1: street 60 / 60 %,
+foliage 75 / 70 %, alley 75 / 70 % (seeds 0 / 1, ``docs/evaluation-trust.md``).  The curvature
+alone would need a temperature of 31-377 depending on the scene; the footprint floor is what
+makes one setting hold in all three.  The status (:func:`semvps.uncertainty.status_rule`) does not
 read this radius: it reads the spread of the status posterior (temperature 24), which keeps
 look-alikes visible.
 """
