@@ -46,7 +46,10 @@ Status rule (:func:`status_rule`):
   breaks down beyond 20-25 % segmentation error and the method should then be disabled),
   or the posterior is multi-modal: a second local maximum of the position marginal more
   than :data:`MODE_SEPARATION_STEPS` grid steps from the first holds more than
-  :data:`MULTIMODAL_SHARE` of the mass (within one grid step around it), or the spread
+  :data:`MULTIMODAL_SHARE` of the mass (within one grid step around it), or another refined
+  basin more than :data:`MODE_SEPARATION_STEPS` metres away holds more than that share of its
+  and the answer's mass (:func:`second_basin`: the refined peaks, which the grid under-samples
+  between close walls), or the spread
   (the posterior's 68 % radius) is above :data:`OK_MAX_ACCURACY_M` (``Config.ok_max_accuracy_m``), or (where the caller gives
   the bound: the engine's single answers) the yaw accuracy is above
   :data:`OK_MAX_YAW_ACCURACY_DEG` (``Config.ok_max_yaw_accuracy_deg``);
@@ -76,6 +79,8 @@ __all__ = [
     "radius_containing",
     "circular_std_deg",
     "second_mode",
+    "second_basin",
+    "SECOND_BASIN_REASON",
     "status_rule",
     "estimate_uncertainty",
     "failed_uncertainty",
@@ -318,12 +323,42 @@ def second_mode(post: Posterior, separation_steps: int = MODE_SEPARATION_STEPS) 
             "offset_m": [float(off[0]), float(off[1])]}
 
 
+#: The words of the status reason :func:`second_basin` gives (the search escalates on every other
+#: match reason; both basins lie inside the region, so a bigger one cannot tell them apart).
+SECOND_BASIN_REASON = "refined basin"
+
+
+def second_basin(xy_m, log_weight, estimate_xy_m, answer_index: int,
+                 separation_m: float = float(MODE_SEPARATION_STEPS)) -> dict | None:
+    """The best refined basin farther than ``separation_m`` from the answer: its share of the
+    two basins' posterior mass ``w2 / (w1 + w2)`` (``log_weight``: each basin's ``beta log L +
+    log prior`` at the status temperature; ``answer_index``: the answer's basin) and offset.
+
+    Between close walls the grid's values sit far below the sharp peaks they sample (a 0.25 m /
+    1° node at 0.53 where the peak is 0.70), so the grid's second mode can hold a few per cent
+    while a refined look-alike elsewhere scores within 5 % of the answer (alley, seed 0, #16:
+    an answer 41 m off labelled ``ok``); the refined basins are the peaks themselves."""
+    xy = np.asarray(xy_m, dtype=float).reshape(-1, 2)
+    lw = np.asarray(log_weight, dtype=float).reshape(-1)
+    d = np.hypot(*(xy - np.asarray(estimate_xy_m, dtype=float)[:2]).T)
+    far = np.flatnonzero(d > float(separation_m))
+    if far.size == 0:
+        return None
+    j = int(far[np.argmax(lw[far])])
+    a = float(lw[int(answer_index)])
+    share = float(1.0 / (1.0 + math.exp(min(700.0, a - float(lw[j])))))
+    off = xy[j] - np.asarray(estimate_xy_m, dtype=float)[:2]
+    return {"share": share, "offset_m": [float(off[0]), float(off[1])], "distance_m": float(d[j]), "index": j}
+
+
 def status_rule(*, has_candidates: bool, valid_pixels: int, disagreement: float | None,
                 second_mode_share: float | None, disagreement_threshold: float = DISAGREEMENT_THRESHOLD,
                 multimodal_share: float = MULTIMODAL_SHARE, horizontal_accuracy_m: float | None = None,
                 ok_max_accuracy_m: float | None = OK_MAX_ACCURACY_M, yaw_accuracy_deg: float | None = None,
-                ok_max_yaw_accuracy_deg: float | None = None) -> tuple[str, str]:
-    """``(status, reason)``: ``failed`` / ``low_confidence`` / ``ok`` (see the module docs)."""
+                ok_max_yaw_accuracy_deg: float | None = None, second_basin: dict | None = None) -> tuple[str, str]:
+    """``(status, reason)``: ``failed`` / ``low_confidence`` / ``ok`` (see the module docs).
+    ``second_basin``: :func:`second_basin` of the refined basins (a share above
+    ``multimodal_share`` is a second mode too)."""
     if not has_candidates:
         return "failed", "no candidate positions (inside buildings or off the model)"
     if valid_pixels <= 0:
@@ -333,6 +368,9 @@ def status_rule(*, has_candidates: bool, valid_pixels: int, disagreement: float 
         reasons.append(f"best candidate disagrees with the query on {disagreement:.0%} of pixels (> {disagreement_threshold:.0%})")
     if second_mode_share is not None and second_mode_share > multimodal_share:
         reasons.append(f"multi-modal posterior: a second mode holds {second_mode_share:.0%} of the mass (> {multimodal_share:.0%})")
+    if second_basin is not None and second_basin["share"] > multimodal_share:
+        reasons.append(f"a {SECOND_BASIN_REASON} {second_basin['distance_m']:.0f} m away holds {second_basin['share']:.0%} of its "
+                       f"and the answer's posterior mass (> {multimodal_share:.0%})")
     if ok_max_accuracy_m is not None and horizontal_accuracy_m is not None and not horizontal_accuracy_m <= ok_max_accuracy_m:
         reasons.append(f"posterior spread (its 68 % radius) {horizontal_accuracy_m:.1f} m is above {ok_max_accuracy_m:g} m")
     if ok_max_yaw_accuracy_deg is not None and yaw_accuracy_deg is not None and not yaw_accuracy_deg <= ok_max_yaw_accuracy_deg:
@@ -362,6 +400,7 @@ class Uncertainty:
     #: equal to ``horizontal_accuracy_m`` where the basin's precision was not measured)
     spread_m: float | None = None
     basin: dict | None = None  # semvps.pipeline.precision.BasinPrecision.to_json() and the basin's share
+    second_basin: dict | None = None  # second_basin(): the best other refined basin (share, offset_m, distance_m)
 
     def to_json(self) -> dict:
         return {
@@ -380,6 +419,7 @@ class Uncertainty:
             "reason": self.reason,
             "disagreement": self.disagreement,
             **({"basin": self.basin} if self.basin is not None else {}),
+            **({"second_basin": self.second_basin} if self.second_basin is not None else {}),
         }
 
 
@@ -389,14 +429,14 @@ def estimate_uncertainty(post: Posterior, estimate_xy_m, *, disagreement: float 
                          multimodal_share: float = MULTIMODAL_SHARE,
                          ok_max_accuracy_m: float | None = OK_MAX_ACCURACY_M,
                          ok_max_yaw_accuracy_deg: float | None = None, basin_covariance_m2=None,
-                         accuracy_post: Posterior | None = None) -> Uncertainty:
+                         accuracy_post: Posterior | None = None, second_basin: dict | None = None) -> Uncertainty:
     """Accuracies, posterior moments and status of a reported position ``estimate_xy_m``.
 
     The status reads the spread of ``post`` (its 68 % radius around the estimate).  With a
     ``basin_covariance_m2`` (the refined answer's, :mod:`semvps.pipeline.precision`) and an
     ``accuracy_post`` (the same candidates at :data:`semvps.local_accuracy.ACCURACY_TEMPERATURE`),
     the reported 68 % radius is the mixture's of :func:`semvps.local_accuracy.mixture_radius`;
-    without, it is the spread itself."""
+    without, it is the spread itself.  ``second_basin``: see :func:`status_rule`."""
     spread = radius_containing(post, estimate_xy_m, mass)
     r, basin = spread, None
     if basin_covariance_m2 is not None and accuracy_post is not None:
@@ -413,13 +453,15 @@ def estimate_uncertainty(post: Posterior, estimate_xy_m, *, disagreement: float 
     status, reason = status_rule(has_candidates=True, valid_pixels=valid_pixels, disagreement=disagreement,
                                  second_mode_share=sm["share"], disagreement_threshold=disagreement_threshold,
                                  multimodal_share=multimodal_share, horizontal_accuracy_m=spread, ok_max_accuracy_m=ok_max_accuracy_m,
-                                 yaw_accuracy_deg=yacc, ok_max_yaw_accuracy_deg=ok_max_yaw_accuracy_deg)
+                                 yaw_accuracy_deg=yacc, ok_max_yaw_accuracy_deg=ok_max_yaw_accuracy_deg,
+                                 second_basin=second_basin)
     return Uncertainty(
         horizontal_accuracy_m=r, yaw_accuracy_deg=yacc,
         mean_position_m=[float(v) for v in post.mean_m()],
         covariance_m2=[[float(v) for v in row] for row in post.covariance_m2()],
         map_share=sm["first"]["share"], second_mode_share=sm["share"], second_mode_offset_m=sm["offset_m"],
         temperature=post.temperature, status=status, reason=reason, disagreement=disagreement, spread_m=spread, basin=basin,
+        second_basin=second_basin,
     )
 
 

@@ -229,7 +229,7 @@ def _run_query(q: EvalQuery, *, loc, base, methods, params: LikelihoodParams, ru
                 "likelihood": float(res.scores["likelihood"]), "config": cfg.name,
                 "region": reg, "escalations": rep["escalations"],
                 "truth_in_search_space": bool(q.gnss_error_m <= reg["radius_m"] and abs(q.imu_yaw_error_deg) <= reg["yaw_range_deg"]),
-                "candidates_evaluated": int(res.candidates_evaluated)}
+                "candidates_evaluated": int(res.candidates_evaluated), "basins": list(res.basins)}
         if res.uncertainty is not None:
             u = res.uncertainty
             mrec.update(uncertainty=u.to_json(), status=res.status, reason=res.reason, disagreement=float(res.disagreement),
@@ -412,6 +412,7 @@ def recompute_uncertainty(rec: dict, run_dir: str | Path, temperature: float, pr
     arrays), by the judge's rule: the engine's prior density (``prior_floor``: the run's
     ``Config.prior_floor``, default the default configuration's)."""
     from ..api import DEFAULT_CONFIG
+    from ..pipeline.judge import basins_second
 
     c = rec.get("methods", {}).get("combined")
     p = arrays_path(run_dir, rec["scenario"], rec["index"])
@@ -424,8 +425,12 @@ def recompute_uncertainty(rec: dict, run_dir: str | Path, temperature: float, pr
     post = posterior_from_arrays(arr, temperature, density)
     cov = arr.get("basin_covariance_m2")
     acc = posterior_from_arrays(arr, ACCURACY_TEMPERATURE, density) if cov is not None else None
+    basins = c.get("basins") or []
+    answer = int(np.argmin([np.hypot(*(np.asarray(b["position_local_m"][:2]) - arr["estimate_xy_m"])) for b in basins])) if basins else 0
+    sb = basins_second(basins, answer, density, temperature)
     u = unc.estimate_uncertainty(post, arr["estimate_xy_m"], disagreement=c.get("disagreement"),
-                                 ok_max_yaw_accuracy_deg=unc.OK_MAX_YAW_ACCURACY_DEG, basin_covariance_m2=cov, accuracy_post=acc)
+                                 ok_max_yaw_accuracy_deg=unc.OK_MAX_YAW_ACCURACY_DEG, basin_covariance_m2=cov, accuracy_post=acc,
+                                 second_basin=sb)
     if u.basin is not None and (c.get("uncertainty") or {}).get("basin"):
         u.basin = {**c["uncertainty"]["basin"], **u.basin}
     c = dict(c, uncertainty=u.to_json(), status=u.status, reason=u.reason,

@@ -91,13 +91,21 @@ BASIN_SEPARATION_M = 2.0
 #: A basin whose grid value is more than beta x log(this) below the best one's is not refined:
 #: refinement raised the likelihood of a basin by at most ~20 % in the measured queries.
 MAX_REFINE_GAIN = 1.25
+#: ... and on a grid finer than 1 m (the canyon grid, 0.25 m), where the grid's tilt (the IMU's,
+#: off by ~1°) and a quarter-step offset cost more between close walls: alley seed 0 #16, the
+#: truth's node 0.53, 0.60 at the truth with the IMU's tilt, 0.70 with the true tilt (1.31x);
+#: there every basin within this is refined in pitch and roll too (MAX_POLISH_GAIN elsewhere)
+FINE_GRID_MAX_GAIN = 1.4
+#: ... and there twice ``Config.basins`` are refined: the same query's #16 had four basins 6 m
+#: apart along a look-alike street above the truth's (found 5th, 0.69 against the answer's 0.73)
+FINE_GRID_BASINS_FACTOR = 2
 
 
 def find_basins(result: SearchResult, n: int, *, density: PriorDensity | None = None, beta: float = 4.0,
-                sep_steps: int = 2, sep_deg: float = 5.0) -> list[tuple[int, int]]:
+                sep_steps: int = 2, sep_deg: float = 5.0, max_gain: float = MAX_REFINE_GAIN) -> list[tuple[int, int]]:
     """Up to ``n`` (position index, rotation index) starts of distinct modes, best first; with
     a ``density``, only those whose log posterior is within ``beta log MAX_REFINE_GAIN`` of the
-    best (a worse one cannot win after refinement)."""
+    best (a worse one cannot win after refinement; ``max_gain``: :data:`MAX_REFINE_GAIN`)."""
     c = result.candidates
     nr = c.n_rotations
     ids = _exact_ids(result)
@@ -109,7 +117,7 @@ def find_basins(result: SearchResult, n: int, *, density: PriorDensity | None = 
     ij = np.asarray(c.grid_ij)
     yaws = c.rotations()[:, 0]
     kept: list[int] = []
-    floor = float(val.max()) - beta * math.log(MAX_REFINE_GAIN) if density is not None else -np.inf
+    floor = float(val.max()) - beta * math.log(max_gain) if density is not None else -np.inf
     val_of = dict(zip(ids.tolist(), val.tolist()))
     for o in order:
         if val_of[int(o)] < floor:
@@ -210,8 +218,11 @@ def refine_and_pick(caster: RayCaster, stage: SearchStage, *, rule: str, n_basin
         owner: list[SearchStage] = []
         for st in (stage, *also):
             # distinct basins lie BASIN_SEPARATION_M apart whatever the grid (the canyon grid's steps are 0.25 m)
-            sep = max(2, int(math.ceil(BASIN_SEPARATION_M / float(st.result.candidates.spacing_m) - 1e-9)))
-            starts = find_basins(st.result, max(1, int(n_basins)), density=density, beta=beta, sep_steps=sep)
+            spacing = float(st.result.candidates.spacing_m)
+            sep = max(2, int(math.ceil(BASIN_SEPARATION_M / spacing - 1e-9)))
+            fine = spacing < 1.0 - 1e-9  # the canyon grid: look-alike modes along a street fill n_basins
+            starts = find_basins(st.result, max(1, int(n_basins)) * (FINE_GRID_BASINS_FACTOR if fine else 1), density=density,
+                                 beta=beta, sep_steps=sep, max_gain=FINE_GRID_MAX_GAIN if fine else MAX_REFINE_GAIN)
             got = refine_basins(caster, st, starts, density=density, beta=beta, refine=refine,
                                 bf_threshold_px=bf_threshold_px)
             basins += got
@@ -220,9 +231,13 @@ def refine_and_pick(caster: RayCaster, stage: SearchStage, *, rule: str, n_basin
             # could still win: between close walls 1° of roll costs the true basin ~2 % of its likelihood,
             # as much as separates it from a look-alike
             top = max(b.log_posterior for b in basins)
-            floor = top - beta * math.log(MAX_POLISH_GAIN)
+
+            def polish_floor(st: SearchStage) -> float:
+                fine = float(st.result.candidates.spacing_m) < 1.0 - 1e-9
+                return top - beta * math.log(FINE_GRID_MAX_GAIN if fine else MAX_POLISH_GAIN)
+
             basins = [polish_tilt(caster, st, b, density=density, beta=beta, bf_threshold_px=bf_threshold_px)
-                      if b.log_posterior >= floor else b for b, st in zip(basins, owner)]
+                      if b.log_posterior >= polish_floor(st) else b for b, st in zip(basins, owner)]
     else:  # the paper's rule: the likelihood's argmax, the winner alone refined in x, y, yaw
         starts = find_basins(stage.result, 1, density=None)
         basins = refine_basins(caster, stage, starts, density=density, beta=beta, refine=refine,

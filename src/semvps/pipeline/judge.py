@@ -8,10 +8,14 @@ The posterior is the tempered likelihood times the prior's density
 :mod:`semvps.local_accuracy`), and the status follows :func:`semvps.uncertainty.status_rule`:
 ``ok`` only for a unimodal posterior, a match that agrees with the query and a spread (the
 posterior's own 68 % radius) of at most
-``Config.ok_max_accuracy_m`` and a yaw accuracy of at most ``Config.ok_max_yaw_accuracy_deg``.
+``Config.ok_max_accuracy_m`` and a yaw accuracy of at most ``Config.ok_max_yaw_accuracy_deg``,
+and no other refined basin (:func:`basins_second`) holding more than a fifth of its and the
+answer's posterior mass.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -20,18 +24,30 @@ from ..geo import GeoFrame
 from ..local_accuracy import ACCURACY_TEMPERATURE
 from ..localize import LOW_CONFIDENCE_DISAGREEMENT, LocalizationResult
 from ..render import RayCaster
-from ..uncertainty import Posterior, Uncertainty, estimate_uncertainty, posterior_from_search
+from ..uncertainty import Posterior, Uncertainty, estimate_uncertainty, posterior_from_search, second_basin
 from .basins import Pick, with_exact_values
 from .precision import basin_precision
 from .prior_density import PriorDensity
 from .search import SearchStage
 
-__all__ = ["search_posterior", "judge"]
+__all__ = ["search_posterior", "basins_second", "judge"]
 
 
 def search_posterior(stage: SearchStage, density: PriorDensity, temperature: float) -> Posterior:
     """The posterior over a search's candidates: ``L ** beta x GNSS x compass``."""
     return posterior_from_search(stage.result, temperature=temperature, log_prior=density)
+
+
+def basins_second(basins: list[dict], answer_index: int, density: PriorDensity, temperature: float) -> dict | None:
+    """:func:`semvps.uncertainty.second_basin` of refined basins as a result lists them
+    (``LocalizationResult.basins``): each weighted by ``temperature log L + log prior`` (the
+    status posterior's weights, at the basin's refined pose)."""
+    if len(basins) < 2:
+        return None
+    xy = np.array([b["position_local_m"][:2] for b in basins], dtype=float)
+    lw = [float(temperature) * math.log(max(float(b["likelihood"]), 1e-300))
+          + density.log_pose(np.asarray(b["position_local_m"], float), float(b["yaw_deg"])) for b in basins]
+    return second_basin(xy, lw, xy[int(answer_index)], int(answer_index))
 
 
 def judge(caster: RayCaster, stage: SearchStage, chosen: Pick, density: PriorDensity, *, temperature: float,
@@ -59,12 +75,16 @@ def judge(caster: RayCaster, stage: SearchStage, chosen: Pick, density: PriorDen
     if local_accuracy and best.refined and stage.method != "skyline":  # the refined basin's own precision
         precision = basin_precision(caster, stage.query, k, best.pose, n_classes=stage.n_classes, params=stage.params,
                                     bf_threshold_px=bf_threshold_px, range_m=rendering.range_m)
+    # the refined basins are the sharp peaks the grid under-samples
+    sb = basins_second([b.to_json() for b in chosen.basins], next(i for i, b in enumerate(chosen.basins) if b is best),
+                       density, temperature)
     unc: Uncertainty = estimate_uncertainty(
         post, best.pose.position_m[:2], disagreement=disagreement, valid_pixels=int(valid.sum()),
         disagreement_threshold=LOW_CONFIDENCE_DISAGREEMENT, ok_max_accuracy_m=ok_max_accuracy_m,
         ok_max_yaw_accuracy_deg=ok_max_yaw_accuracy_deg,
         basin_covariance_m2=None if precision is None else precision.covariance_m2,
-        accuracy_post=None if precision is None else search_posterior(stage, density, ACCURACY_TEMPERATURE))
+        accuracy_post=None if precision is None else search_posterior(stage, density, ACCURACY_TEMPERATURE),
+        second_basin=sb)
     if precision is not None:
         unc.basin = {**(unc.basin or {}), **precision.to_json()}
     s = best.scores

@@ -19,6 +19,7 @@ from ..localize import LocalizeError, check_prior
 from ..render import RayCaster
 from ..search import region as rg
 from ..search.candidates import CandidateSet, SearchPreset, get_preset, make_candidates, wall_distance_m
+from ..uncertainty import SECOND_BASIN_REASON
 from .config import Config, Prior
 
 __all__ = ["Plan", "auto_preset", "region_and_preset", "make_plan", "plan_candidates", "plan_candidates_with_coverage",
@@ -169,8 +170,10 @@ def escalation_reason(grid_pose: Pose, status: str, reason: str, plan: Plan, lik
         if reasons:
             break
     if status == "low_confidence":
-        # a wide 68 % radius or yaw accuracy alone does not escalate: a bigger region cannot narrow it
-        match_reasons = [r for r in reason.split("; ") if r and "68 % radius" not in r and "yaw accuracy" not in r]
+        # a wide 68 % radius or yaw accuracy alone does not escalate: a bigger region cannot narrow it;
+        # nor does a second refined basin (both lie inside the region: a bigger one cannot tell them apart)
+        match_reasons = [r for r in reason.split("; ") if r and "68 % radius" not in r and "yaw accuracy" not in r
+                         and SECOND_BASIN_REASON not in r]
         reasons.extend(match_reasons)
     return "; ".join(reasons)
 

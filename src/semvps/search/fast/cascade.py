@@ -29,6 +29,19 @@ from .selection import (_coarse_positions, _grid_step, _merge_windows, _nearest_
 from .stages import _exact_rerank, _Search
 
 
+def _mode_bests(lp: np.ndarray, lr: np.ndarray, ll: np.ndarray, grid_ij: np.ndarray, S_: _Search, n: int,
+                radius_steps: int, yaw_deg: float = 4.0) -> np.ndarray:
+    """Flat ids of the best candidate (its best tilt) of each of up to ``n`` distinct (position,
+    yaw) modes of a level's values (non-maximum suppression within ``radius_steps`` and ``yaw_deg``)."""
+    yi = lr // S_.TP
+    best: dict[tuple[int, int], int] = {}
+    for i in np.argsort(-ll, kind="stable"):
+        best.setdefault((int(lp[i]), int(yi[i])), int(i))
+    NR = S_.c.n_rotations
+    out = [best[h] for h in _nms(lp, yi, ll, grid_ij, S_.offsets, n, radius_steps, yaw_deg)]
+    return np.array([int(lp[i]) * NR + int(lr[i]) for i in out], np.int64)
+
+
 def fast_search(
     query: np.ndarray,
     intrinsics: Intrinsics,
@@ -184,6 +197,10 @@ def _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg,
                 return [(int(p_), int(m_)) for p_, m_ in zip(pp[best], m_of[best])]
 
             hyps = keep_by(pl, lv.keep)
+            if lv.modes > 0:  # the best of each distinct mode too (a fine grid's best few modes fill ``keep``)
+                seen = set(hyps)
+                hyps = hyps + [h for h in _nms(pp[sel], m_of[sel], pl[sel], ij, S_.offsets, int(lv.modes),
+                                               int(lv.modes_radius_steps), float(lv.modes_yaw_deg)) if h not in seen]
             if rank_prior is not None:  # the likelihood's best (as without a prior) and the posterior's best
                 extra = [h for h in keep_by(rank(pp, pr, pl), max(1, int(lv.keep) // 2)) if h not in set(hyps)]
                 hyps = hyps + extra
@@ -217,6 +234,9 @@ def _fast_search(query, intrinsics, candidates, panoramas, n_classes, pitch_deg,
     top = _top_unique(lp, lr, ll, NR, int(top_k))
     if rank_prior is not None:  # and the posterior's best, which the pick compares with the likelihood's
         top = np.concatenate([top, np.setdiff1d(_top_unique(lp, lr, rank(lp, lr, ll), NR, max(1, int(top_k) // 2)), top)])
+    if sch.rerank_modes > 0:  # the best candidate of each distinct mode of the last level too
+        top = np.concatenate([top, np.setdiff1d(_mode_bests(lp, lr, ll, ij, S_, int(sch.rerank_modes),
+                                                            int(sch.rerank_modes_radius_steps)), top)])
     ex_scores, ex_lik = _exact_rerank(S_, top, NR, H_e, W_e, bf_threshold_px, params)
     n_top = len(top)
     if coarse_to_fine and sch.polish_radius_steps > 0 and sch.polish_rounds > 0:

@@ -30,7 +30,10 @@ class Level:
     of them; 2 with ``radius_steps=2``: the 3x3 lattice two steps apart), and every grid yaw
     within ``yaw_halfwidth_deg`` of its yaw (across ±180°), at the pitch/roll values
     selected by ``tilt_step_deg``.  ``bf=False`` skips the boundary maps and ranks by the
-    Dice and Jaccard terms of eq. 20 only.
+    Dice and Jaccard terms of eq. 20 only.  ``modes`` > 0: besides those ``keep``, the best
+    hypothesis of each of up to ``modes`` distinct modes (non-maximum suppression within
+    ``modes_radius_steps`` and ``modes_yaw_deg``): on a fine grid the ``keep`` best can all
+    lie in one or two modes.
     """
 
     res_deg: float
@@ -43,13 +46,17 @@ class Level:
     nms_yaw_deg: float = 0.0
     radius_steps: int = 0
     yaw_halfwidth_deg: float = 0.0
+    modes: int = 0
+    modes_radius_steps: int = 0
+    modes_yaw_deg: float = 4.0
 
     def __post_init__(self) -> None:
         if not (self.res_deg > 0 and 180.0 / self.res_deg >= 2):
             raise ValueError(f"Level.res_deg must be in (0, 90], got {self.res_deg}")
         if int(self.position_stride) < 1:
             raise ValueError(f"Level.position_stride must be >= 1, got {self.position_stride}")
-        for k in ("yaw_step_deg", "tilt_step_deg", "keep", "radius_steps", "yaw_halfwidth_deg", "nms_yaw_deg"):
+        for k in ("yaw_step_deg", "tilt_step_deg", "keep", "radius_steps", "yaw_halfwidth_deg", "nms_yaw_deg", "modes",
+                  "modes_radius_steps", "modes_yaw_deg"):
             if not getattr(self, k) >= 0:
                 raise ValueError(f"Level.{k} must be >= 0, got {getattr(self, k)}")
 
@@ -84,9 +91,15 @@ class FastSchedule:
     polish_yaw_halfwidth_deg: float = 0.0
     polish_rounds: int = 4
     polish_starts: int = 1
+    #: besides the ``top_k`` best of the last fast level, re-rank exactly the best candidate of
+    #: each of up to ``rerank_modes`` distinct modes of it (within ``rerank_modes_radius_steps``
+    #: grid steps and 4° of yaw): the basins the refinement stage starts from are exact values
+    rerank_modes: int = 0
+    rerank_modes_radius_steps: int = 0
 
     def __post_init__(self) -> None:
-        for k in ("polish_radius_steps", "polish_yaw_halfwidth_deg", "polish_rounds", "polish_starts"):
+        for k in ("polish_radius_steps", "polish_yaw_halfwidth_deg", "polish_rounds", "polish_starts", "rerank_modes",
+                  "rerank_modes_radius_steps"):
             if not getattr(self, k) >= 0:
                 raise ValueError(f"FastSchedule.{k} must be >= 0, got {getattr(self, k)}")
         if not self.levels:
@@ -145,6 +158,8 @@ class FastSearchResult(SearchResult):
 #: Grid nodes the first level of :func:`schedule_for_region` may score (its position stride
 #: grows with the disc so that the sub-grid stays below this; free positions are fewer).
 FIRST_LEVEL_NODES = 3000
+#: Distinct modes carried to the 1° level on a grid finer than 1 m (half of them re-ranked exactly).
+FINE_GRID_MODES = 16
 #: The region the default cascade was tuned on (paper-imu: 40 m at 1 m, ±30°).
 _PAPER_YAW_RANGE_DEG = 30.0
 _PAPER_NODES = math.pi * 40.0**2
@@ -204,8 +219,15 @@ def schedule_for_region(radius_m: float, spacing_m: float, yaw_range_deg: float,
     # gaps plus a step for the 4° -> 2° drift of the best position)
     levels.append(Level(2.0, keep=keep, nms_radius_steps=1, nms_yaw_deg=4.0, radius_steps=1 if k <= 2 else 2,
                         yaw_halfwidth_deg=4.0, yaw_step_deg=2.0, tilt_step_deg=2.0))
-    levels.append(Level(1.0, keep=48, yaw_halfwidth_deg=2.0))
+    # on a grid finer than 1 m (the canyon grid, 0.25 m) the 48 best of the 2° level cover one or
+    # two modes of ~1 m: the best of each of 16 modes 1 m apart go on to the 1° level too, and the
+    # best of 8 of its modes to the exact re-ranking (alley, seed 0, #16: the truth's mode ranked
+    # 77th at 2°, exact 0.53 at its node against a look-alike's 0.72, and never reached the basins)
+    fine = float(spacing_m) < 1.0 - 1e-9
+    m_steps = max(1, math.ceil(1.0 / float(spacing_m) - 1e-9)) if fine else 0
+    levels.append(Level(1.0, keep=48, yaw_halfwidth_deg=2.0, modes=FINE_GRID_MODES if fine else 0, modes_radius_steps=m_steps))
     # the exact hill climb from the 4 best re-ranked positions: on 100 m compass-free queries
     # the coarse levels reach the truth's neighbourhood but the 1° level's optimum can sit a
     # step or two from the exact one (foliage: trees the model lacks)
-    return FastSchedule(levels=tuple(levels), polish_radius_steps=1, polish_yaw_halfwidth_deg=2.0, polish_starts=4)
+    return FastSchedule(levels=tuple(levels), polish_radius_steps=1, polish_yaw_halfwidth_deg=2.0, polish_starts=4,
+                        rerank_modes=FINE_GRID_MODES // 2 if fine else 0, rerank_modes_radius_steps=m_steps)
