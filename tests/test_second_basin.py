@@ -25,7 +25,7 @@ from semvps import uncertainty as unc
 
 def test_second_basin_share_is_the_two_basins_normalised_weight():
     xy = [[0.0, 0.0], [1.0, 0.0], [30.0, 40.0]]
-    # equal weights: half each; the basin 1 m away is the answer's own (within the separation)
+    # equal weights: half each; the basin 1 m away is the answer's own (within the ok radius, 5 m)
     sb = unc.second_basin(xy, [0.0, 5.0, 0.0], [0.0, 0.0], 0)
     assert sb["index"] == 2 and sb["share"] == pytest.approx(0.5)
     assert sb["distance_m"] == pytest.approx(50.0) and sb["offset_m"] == pytest.approx([30.0, 40.0])
@@ -35,7 +35,8 @@ def test_second_basin_share_is_the_two_basins_normalised_weight():
     # a far basin far below the answer: a tiny share, no overflow
     assert unc.second_basin(xy, [2000.0, 0.0, 0.0], [0.0, 0.0], 0)["share"] == pytest.approx(0.0, abs=1e-300)
     # every other basin within the separation: none
-    assert unc.second_basin([[0.0, 0.0], [2.0, 2.0]], [0.0, 0.0], [0.0, 0.0], 0) is None
+    assert unc.second_basin([[0.0, 0.0], [3.0, 3.0]], [0.0, 0.0], [0.0, 0.0], 0) is None
+    assert unc.second_basin([[0.0, 0.0], [3.0, 3.0]], [0.0, 0.0], [0.0, 0.0], 0, separation_m=3.0)["share"] == pytest.approx(0.5)
 
 
 def test_basins_second_weights_by_the_tempered_likelihood_and_the_prior():

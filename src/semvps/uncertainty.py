@@ -47,7 +47,7 @@ Status rule (:func:`status_rule`):
   or the posterior is multi-modal: a second local maximum of the position marginal more
   than :data:`MODE_SEPARATION_STEPS` grid steps from the first holds more than
   :data:`MULTIMODAL_SHARE` of the mass (within one grid step around it), or another refined
-  basin more than :data:`MODE_SEPARATION_STEPS` metres away holds more than that share of its
+  basin more than :data:`OK_MAX_ACCURACY_M` away holds more than that share of its
   and the answer's mass (:func:`second_basin`: the refined peaks, which the grid under-samples
   between close walls), or the spread
   (the posterior's 68 % radius) is above :data:`OK_MAX_ACCURACY_M` (``Config.ok_max_accuracy_m``), or (where the caller gives
@@ -329,8 +329,9 @@ SECOND_BASIN_REASON = "refined basin"
 
 
 def second_basin(xy_m, log_weight, estimate_xy_m, answer_index: int,
-                 separation_m: float = float(MODE_SEPARATION_STEPS)) -> dict | None:
-    """The best refined basin farther than ``separation_m`` from the answer: its share of the
+                 separation_m: float = OK_MAX_ACCURACY_M) -> dict | None:
+    """The best refined basin farther than ``separation_m`` (the ``ok`` promise's radius: a
+    basin nearer than that keeps the promise whichever is the truth) from the answer: its share of the
     two basins' posterior mass ``w2 / (w1 + w2)`` (``log_weight``: each basin's ``beta log L +
     log prior`` at the status temperature; ``answer_index``: the answer's basin) and offset.
 

@@ -427,7 +427,7 @@ def recompute_uncertainty(rec: dict, run_dir: str | Path, temperature: float, pr
     acc = posterior_from_arrays(arr, ACCURACY_TEMPERATURE, density) if cov is not None else None
     basins = c.get("basins") or []
     answer = int(np.argmin([np.hypot(*(np.asarray(b["position_local_m"][:2]) - arr["estimate_xy_m"])) for b in basins])) if basins else 0
-    sb = basins_second(basins, answer, density, temperature)
+    sb = basins_second(basins, answer, density, temperature, DEFAULT_CONFIG.ok_max_accuracy_m)
     u = unc.estimate_uncertainty(post, arr["estimate_xy_m"], disagreement=c.get("disagreement"),
                                  ok_max_yaw_accuracy_deg=unc.OK_MAX_YAW_ACCURACY_DEG, basin_covariance_m2=cov, accuracy_post=acc,
                                  second_basin=sb)

@@ -9,8 +9,8 @@ The posterior is the tempered likelihood times the prior's density
 ``ok`` only for a unimodal posterior, a match that agrees with the query and a spread (the
 posterior's own 68 % radius) of at most
 ``Config.ok_max_accuracy_m`` and a yaw accuracy of at most ``Config.ok_max_yaw_accuracy_deg``,
-and no other refined basin (:func:`basins_second`) holding more than a fifth of its and the
-answer's posterior mass.
+and no other refined basin farther than that (:func:`basins_second`) holding more than a fifth
+of its and the answer's posterior mass.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from ..geo import GeoFrame
 from ..local_accuracy import ACCURACY_TEMPERATURE
 from ..localize import LOW_CONFIDENCE_DISAGREEMENT, LocalizationResult
 from ..render import RayCaster
-from ..uncertainty import Posterior, Uncertainty, estimate_uncertainty, posterior_from_search, second_basin
+from ..uncertainty import OK_MAX_ACCURACY_M, Posterior, Uncertainty, estimate_uncertainty, posterior_from_search, second_basin
 from .basins import Pick, with_exact_values
 from .precision import basin_precision
 from .prior_density import PriorDensity
@@ -38,16 +38,19 @@ def search_posterior(stage: SearchStage, density: PriorDensity, temperature: flo
     return posterior_from_search(stage.result, temperature=temperature, log_prior=density)
 
 
-def basins_second(basins: list[dict], answer_index: int, density: PriorDensity, temperature: float) -> dict | None:
+def basins_second(basins: list[dict], answer_index: int, density: PriorDensity, temperature: float,
+                  separation_m: float | None = OK_MAX_ACCURACY_M) -> dict | None:
     """:func:`semvps.uncertainty.second_basin` of refined basins as a result lists them
     (``LocalizationResult.basins``): each weighted by ``temperature log L + log prior`` (the
-    status posterior's weights, at the basin's refined pose)."""
+    status posterior's weights, at the basin's refined pose), farther than ``separation_m``
+    (``Config.ok_max_accuracy_m``; None: the default's) from the answer."""
     if len(basins) < 2:
         return None
     xy = np.array([b["position_local_m"][:2] for b in basins], dtype=float)
     lw = [float(temperature) * math.log(max(float(b["likelihood"]), 1e-300))
           + density.log_pose(np.asarray(b["position_local_m"], float), float(b["yaw_deg"])) for b in basins]
-    return second_basin(xy, lw, xy[int(answer_index)], int(answer_index))
+    sep = OK_MAX_ACCURACY_M if separation_m is None else float(separation_m)
+    return second_basin(xy, lw, xy[int(answer_index)], int(answer_index), separation_m=sep)
 
 
 def judge(caster: RayCaster, stage: SearchStage, chosen: Pick, density: PriorDensity, *, temperature: float,
@@ -77,7 +80,7 @@ def judge(caster: RayCaster, stage: SearchStage, chosen: Pick, density: PriorDen
                                     bf_threshold_px=bf_threshold_px, range_m=rendering.range_m)
     # the refined basins are the sharp peaks the grid under-samples
     sb = basins_second([b.to_json() for b in chosen.basins], next(i for i, b in enumerate(chosen.basins) if b is best),
-                       density, temperature)
+                       density, temperature, ok_max_accuracy_m)
     unc: Uncertainty = estimate_uncertainty(
         post, best.pose.position_m[:2], disagreement=disagreement, valid_pixels=int(valid.sum()),
         disagreement_threshold=LOW_CONFIDENCE_DISAGREEMENT, ok_max_accuracy_m=ok_max_accuracy_m,
