@@ -44,3 +44,38 @@ def test_figures_and_goal_words_follow_the_records(tmp_path):
     assert "of the `ok` answers 50 % within 5 m, the largest 12.00 m (goal ≥ 95 % and none beyond 15 m: **missed**)" in md
     out = tmp_path / "t.md"
     assert tr.main([str(d0), str(d1), "--out", str(out)]) == 0 and out.read_text() == tr.trust_markdown(s, "`s0`, `s1`")
+
+
+def test_runs_of_one_seed_merge_and_the_reasons_are_counted(tmp_path):
+    low = _rec("street", 1, 30.0, "low_confidence", False)
+    low["methods"]["combined"]["reason"] = ("a refined basin 31 m away holds 40% of its and the answer's posterior mass (> 20%); "
+                                            "posterior spread (its 68 % radius) 9.0 m is above 5 m")
+    a = [_rec("street", 0, 0.5, "ok", True), low]
+    for r in a:
+        r["truth"] = {"yaw_deg": float(r["index"])}
+    d0 = _run(tmp_path, "s0", 0, a)
+    opt = []
+    for r in a:  # the same queries, another method run later
+        o = json.loads(json.dumps(r))
+        o["methods"] = {"optimistic": dict(o["methods"]["combined"], horizontal_error_m=2.0 * o["methods"]["combined"]["horizontal_error_m"])}
+        opt.append(o)
+    d0o = _run(tmp_path, "s0-opt", 0, opt)
+    for d, ms in ((d0, ["combined", "gnss"]), (d0o, ["optimistic"])):
+        cfg = json.loads((d / "config.json").read_text())
+        (d / "config.json").write_text(json.dumps({**cfg, "methods": ms}))
+    s = tr.summarize_trust([tr.load_run(d0), tr.load_run(d0o)])
+    assert list(s) == [0] and s[0]["methods"] == ["combined", "optimistic", "gnss"]
+    g = s[0]["scenarios"]["street"]
+    assert g["n"] == 2 and g["methods"]["optimistic"]["error"]["mean"] == pytest.approx(30.5)
+    rz = g["methods"]["combined"]["reasons"]
+    assert rz["low_confidence"] == 1 and rz["second basin"] == 1 and rz["spread"] == 1 and rz["second mode"] == 0
+    md = tr.trust_markdown(s)
+    assert "--methods combined,gnss --out RUN_S" in md and "--methods optimistic --out RUN_S" in md
+    assert "| street | 1 | 0 | 0 | 1 | 1 | 0 |" in md
+    # another truth for the same query, or the same method twice: an error that says so
+    bad = json.loads(json.dumps(opt))
+    bad[0]["truth"] = {"yaw_deg": 99.0}
+    with pytest.raises(ValueError, match="different queries"):
+        tr.summarize_trust([tr.load_run(d0), tr.load_run(_run(tmp_path, "s0-bad", 0, bad))])
+    with pytest.raises(ValueError, match=r"method\(s\) \['combined'\] in two runs"):
+        tr.summarize_trust([tr.load_run(d0), tr.load_run(d0)])

@@ -4,6 +4,8 @@ seeds' evaluation runs (``semvps evaluate --seed S --out RUN``), against the goa
 
     python -m semvps.evaluate.trust_report out/eval-seed0 out/eval-seed1 --out docs/evaluation-trust.md
 
+Several folders of one seed (methods run separately on the same queries) are merged.
+
 Every figure is computed from the runs' records (what ``Localizer.localize``, the path of
 ``semvps localize``, returned for each query); nothing is typed by hand.
 """
@@ -19,7 +21,7 @@ import numpy as np
 from ..io import atomic_write_text
 from .methods import METHODS
 
-__all__ = ["load_run", "summarize_trust", "trust_markdown", "main"]
+__all__ = ["load_run", "merge_runs", "summarize_trust", "trust_markdown", "main"]
 
 SCENARIOS = ("street", "foliage", "alley")
 #: The goals (mean horizontal error, m) per scenario, and the others.
@@ -64,6 +66,7 @@ def _method(recs: list[dict], m: str) -> dict:
         "status": {s: int(sum(v == s for v in st)) for s in ("ok", "low_confidence", "failed")},
         "coverage_68": float(np.mean([bool(x.get("inside_68")) for x in rs])) if rs else None,
         "median_radius_68_m": float(np.nanmedian(r68)) if np.isfinite(r68).any() else None,
+        "reasons": _reasons(rs),
     })
     u = [x.get("uncertainty") or {} for x in rs]
     spread = np.array([v.get("spread_m", v.get("horizontal_accuracy_m", np.nan)) for v in u], float)
@@ -71,10 +74,53 @@ def _method(recs: list[dict], m: str) -> dict:
     return out
 
 
-def summarize_trust(runs: list[tuple[dict, list[dict]]]) -> dict:
-    """Per seed, per scenario, per method."""
-    out = {}
+def merge_runs(runs: list[tuple[dict, list[dict]]]) -> list[tuple[dict, list[dict]]]:
+    """Runs of one seed as one: the methods of several run folders on the same queries (a
+    method run later, e.g. ``--methods optimistic --out RUN_S_OPT``).  A query drawn differently
+    (another truth), other settings, or one method of one query in two runs is an error."""
+    by_seed: dict[int, tuple[dict, dict]] = {}
     for cfg, recs in runs:
+        seed = int(cfg.get("seed", 0))
+        if seed not in by_seed:
+            by_seed[seed] = ({**cfg, "methods": list(cfg.get("methods") or []), "runs": [cfg]},
+                             {(r["scenario"], r["index"]): json.loads(json.dumps(r)) for r in recs})
+            continue
+        mcfg, merged = by_seed[seed]
+        for k in ("noise", "preset", "search", "params", "working_width_px", "pano_res_deg", "query_source"):
+            if cfg.get(k) != mcfg.get(k):
+                raise ValueError(f"runs of seed {seed} differ in {k!r}: {mcfg.get(k)!r} and {cfg.get(k)!r}")
+        mcfg["methods"] += [m for m in cfg.get("methods") or [] if m not in mcfg["methods"]]
+        mcfg["runs"].append(cfg)
+        for r in recs:
+            key = (r["scenario"], r["index"])
+            if key not in merged:
+                merged[key] = json.loads(json.dumps(r))
+                continue
+            if r.get("truth") != merged[key].get("truth"):
+                raise ValueError(f"seed {seed}, {key[0]} #{key[1]}: the runs drew different queries (another truth)")
+            both = set(r["methods"]) & set(merged[key]["methods"]) - {"gnss"}
+            if both:
+                raise ValueError(f"seed {seed}, {key[0]} #{key[1]}: method(s) {sorted(both)} in two runs")
+            merged[key]["methods"].update(r["methods"])
+    return [(cfg, [recs[k] for k in sorted(recs, key=lambda k: (SCENARIOS.index(k[0]) if k[0] in SCENARIOS else 99, k[1]))])
+            for cfg, recs in by_seed.values()]
+
+
+#: Kinds of ``low_confidence`` reasons (words of :func:`semvps.uncertainty.status_rule`).
+REASON_KINDS = (("disagreement", "disagrees with the query"), ("second mode", "multi-modal posterior"),
+                ("second basin", "refined basin"), ("spread", "68 % radius"), ("yaw accuracy", "yaw accuracy"))
+
+
+def _reasons(rs: list[dict]) -> dict:
+    """How many ``low_confidence`` answers give each kind of reason (one answer may give several)."""
+    low = [x.get("reason") or "" for x in rs if x.get("status") == "low_confidence"]
+    return {"low_confidence": len(low), **{k: sum(w in r for r in low) for k, w in REASON_KINDS}}
+
+
+def summarize_trust(runs: list[tuple[dict, list[dict]]]) -> dict:
+    """Per seed, per scenario, per method (runs of one seed merged: :func:`merge_runs`)."""
+    out = {}
+    for cfg, recs in merge_runs(runs):
         seed = int(cfg.get("seed", 0))
         methods = [m for m in METHODS if any(m in r["methods"] for r in recs)]
         per = {}
@@ -83,7 +129,9 @@ def summarize_trust(runs: list[tuple[dict, list[dict]]]) -> dict:
             if rs:
                 per[sc] = {"n": len(rs), "methods": {m: _method(rs, m) for m in methods}}
         out[seed] = {"config": {k: cfg.get(k) for k in ("preset", "noise", "n_queries", "temperature", "search")},
-                     "methods": methods, "scenarios": per}
+                     "methods": methods, "scenarios": per,
+                     "runs": [{"methods": list(c.get("methods") or []), "n_queries": c.get("n_queries"),
+                               "scenarios": c.get("scenarios")} for c in cfg.get("runs", [cfg])]}
     return out
 
 
@@ -130,9 +178,18 @@ def trust_markdown(summary: dict, command: str = "") -> str:
              "Generated by `python -m semvps.evaluate.trust_report` from `semvps evaluate` runs; do not edit by hand.", ""]
     if command:
         lines += [f"Runs: {command}", ""]
-    lines += ["Reproduce: `semvps evaluate --scenario all --queries 20 --seed S --methods combined,paper-likelihood,gnss "
-              "--out RUN_S` for S = 0 and 1 (resumable), then `python -m semvps.evaluate.trust_report RUN_0 RUN_1 --out "
-              "docs/evaluation-trust.md`.", ""]
+    lines += ["Reproduce (resumable runs):", ""]
+    seeds = ", ".join(str(k) for k in summary)
+    done = []
+    for s in summary.values():
+        for r in s.get("runs", []):
+            key = (tuple(r["methods"]), r["n_queries"])
+            if r["methods"] and key not in done:
+                done.append(key)
+    for methods, n in done:
+        lines.append(f"    semvps evaluate --scenario all --queries {n} --seed S --methods {','.join(methods)} --out RUN_S")
+    lines += ["", f"for S = {seeds} (one folder per line), then `python -m semvps.evaluate.trust_report` with every folder "
+              "and `--out docs/evaluation-trust.md` (the runs of one seed are merged).", ""]
     lines += ["Every method is `semvps.Localizer.localize` (the path of `semvps localize`) on the same queries of "
               "`docs/evaluation.md`'s set-up (the synthetic scenes' *reality* matched against their *model*, GNSS and "
               "compass errors not clipped to the search, honest stated accuracies). `combined` is the default `auto` "
@@ -159,6 +216,14 @@ def trust_markdown(summary: dict, command: str = "") -> str:
                              f"{_f(oe.get('mean'))} | {_f(oe.get('p95'))} | {_f(oe.get('max'))} | {_f(oe.get('within_5m'), pct=True)} | "
                              f"{_f(c.get('coverage_68'), pct=True)} | {_f(c.get('median_radius_68_m'), 2)} | "
                              f"{_f(c.get('median_spread_m'), 1)} | {_f(c['mean_time_s'], 1)} |")
+        lines.append("")
+        lines += [f"Why `combined` answers were `low_confidence` (seed {seed}; one answer may give several reasons):", "",
+                  "| scenario | `low_confidence` | " + " | ".join(k for k, _ in REASON_KINDS) + " |",
+                  "|---|---|" + "---|" * len(REASON_KINDS)]
+        for sc, g in s["scenarios"].items():
+            rz = (g["methods"].get("combined") or {}).get("reasons")
+            if rz:
+                lines.append(f"| {sc} | {rz['low_confidence']} | " + " | ".join(str(rz[k]) for k, _ in REASON_KINDS) + " |")
         lines.append("")
     return "\n".join(lines) + "\n"
 
