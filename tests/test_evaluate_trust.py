@@ -57,7 +57,8 @@ def test_runs_of_one_seed_merge_and_the_reasons_are_counted(tmp_path):
     opt = []
     for r in a:  # the same queries, another method run later
         o = json.loads(json.dumps(r))
-        o["methods"] = {"optimistic": dict(o["methods"]["combined"], horizontal_error_m=2.0 * o["methods"]["combined"]["horizontal_error_m"])}
+        c = o["methods"]["combined"]
+        o["methods"] = {"optimistic": dict(c, horizontal_error_m=2.0 * c["horizontal_error_m"])}
         opt.append(o)
     d0o = _run(tmp_path, "s0-opt", 0, opt)
     for d, ms in ((d0, ["combined", "gnss"]), (d0o, ["optimistic"])):
