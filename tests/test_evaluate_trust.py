@@ -78,5 +78,9 @@ def test_runs_of_one_seed_merge_and_the_reasons_are_counted(tmp_path):
     bad[0]["truth"] = {"yaw_deg": 99.0}
     with pytest.raises(ValueError, match="different queries"):
         tr.summarize_trust([tr.load_run(d0), tr.load_run(_run(tmp_path, "s0-bad", 0, bad))])
-    with pytest.raises(ValueError, match=r"method\(s\) \['combined'\] in two runs"):
-        tr.summarize_trust([tr.load_run(d0), tr.load_run(d0)])
+    # the same method in two runs (evaluate always runs combined): kept once when it agrees ...
+    assert tr.summarize_trust([tr.load_run(d0), tr.load_run(d0)])[0]["scenarios"]["street"]["n"] == 2
+    other = json.loads(json.dumps(a))
+    other[1]["methods"]["combined"]["status"] = "ok"
+    with pytest.raises(ValueError, match=r"method\(s\) \['combined'\] answered differently in two runs"):
+        tr.summarize_trust([tr.load_run(d0), tr.load_run(_run(tmp_path, "s0-other", 0, other))])

@@ -74,10 +74,16 @@ def _method(recs: list[dict], m: str) -> dict:
     return out
 
 
+def _answer(m: dict) -> tuple:
+    """What must agree when one method of one query is in two runs (``evaluate`` always runs ``combined``)."""
+    return (m.get("pose"), m.get("horizontal_error_m"), m.get("yaw_error_deg"), m.get("status"), m.get("reason"))
+
+
 def merge_runs(runs: list[tuple[dict, list[dict]]]) -> list[tuple[dict, list[dict]]]:
     """Runs of one seed as one: the methods of several run folders on the same queries (a
     method run later, e.g. ``--methods optimistic --out RUN_S_OPT``).  A query drawn differently
-    (another truth), other settings, or one method of one query in two runs is an error."""
+    (another truth), other settings, or one method of one query answering differently in two
+    runs (the engine is deterministic) is an error."""
     by_seed: dict[int, tuple[dict, dict]] = {}
     for cfg, recs in runs:
         seed = int(cfg.get("seed", 0))
@@ -98,10 +104,11 @@ def merge_runs(runs: list[tuple[dict, list[dict]]]) -> list[tuple[dict, list[dic
                 continue
             if r.get("truth") != merged[key].get("truth"):
                 raise ValueError(f"seed {seed}, {key[0]} #{key[1]}: the runs drew different queries (another truth)")
-            both = set(r["methods"]) & set(merged[key]["methods"]) - {"gnss"}
-            if both:
-                raise ValueError(f"seed {seed}, {key[0]} #{key[1]}: method(s) {sorted(both)} in two runs")
-            merged[key]["methods"].update(r["methods"])
+            both = set(r["methods"]) & set(merged[key]["methods"])
+            differ = sorted(m for m in both if _answer(r["methods"][m]) != _answer(merged[key]["methods"][m]))
+            if differ:  # the engine is deterministic: the same method on the same query gives the same answer
+                raise ValueError(f"seed {seed}, {key[0]} #{key[1]}: method(s) {differ} answered differently in two runs")
+            merged[key]["methods"].update({m: v for m, v in r["methods"].items() if m not in both})
     return [(cfg, [recs[k] for k in sorted(recs, key=lambda k: (SCENARIOS.index(k[0]) if k[0] in SCENARIOS else 99, k[1]))])
             for cfg, recs in by_seed.values()]
 
