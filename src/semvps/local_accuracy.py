@@ -31,6 +31,7 @@ look-alikes visible.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 
@@ -124,7 +125,8 @@ def disc_probability(cov_m2: np.ndarray, radius_m: np.ndarray) -> np.ndarray:
     return np.clip(a * (f * w).sum(axis=-1), 0.0, 1.0)
 
 
-def _legendre() -> tuple[np.ndarray, np.ndarray]:
+@functools.lru_cache(maxsize=1)
+def _legendre() -> tuple[np.ndarray, np.ndarray]:  # computed once, on first use
     return np.polynomial.legendre.leggauss(_N_NODES)
 
 

@@ -403,10 +403,15 @@ class Uncertainty:
     basin: dict | None = None  # semvps.pipeline.precision.BasinPrecision.to_json() and the basin's share
     second_basin: dict | None = None  # second_basin(): the best other refined basin (share, offset_m, distance_m)
 
+    @property
+    def status_spread_m(self) -> float:
+        """The radius the status reads: ``spread_m``, or ``horizontal_accuracy_m`` where no basin was measured apart."""
+        return self.horizontal_accuracy_m if self.spread_m is None else self.spread_m
+
     def to_json(self) -> dict:
         return {
             "horizontal_accuracy_m": self.horizontal_accuracy_m,
-            "spread_m": self.horizontal_accuracy_m if self.spread_m is None else self.spread_m,
+            "spread_m": self.status_spread_m,
             "yaw_accuracy_deg": self.yaw_accuracy_deg,
             "posterior": {
                 "mean_position_local_m": self.mean_position_m,

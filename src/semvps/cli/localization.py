@@ -68,9 +68,8 @@ def demo(
     out_console.print(f"estimate WGS84: {lat:.7f}, {lon:.7f}, h {h:.2f} m ({est.crs}); status {est.status} {est.reason}")
     if est.uncertainty is not None:
         u = est.uncertainty
-        spread = u.horizontal_accuracy_m if u.spread_m is None else u.spread_m
         out_console.print(f"accuracy (68 %): horizontal {u.horizontal_accuracy_m:.2f} m, yaw {u.yaw_accuracy_deg:.2f}° "
-                          f"(the posterior's spread, which the status reads: {spread:.2f} m)")
+                          f"(the posterior's spread, which the status reads: {u.status_spread_m:.2f} m)")
     out_console.print(f"scores: dice {est.scores['dice']:.3f}  jaccard {est.scores['jaccard']:.3f}  bf {est.scores['bf']:.3f}  "
                       f"likelihood {est.scores['likelihood']:.4f}; {est.candidates_evaluated} candidates in "
                       f"{est.timing_s['total_s']:.1f} s")

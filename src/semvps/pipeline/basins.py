@@ -101,6 +101,11 @@ FINE_GRID_MAX_GAIN = 1.4
 FINE_GRID_BASINS_FACTOR = 2
 
 
+def _on_canyon_grid(stage: SearchStage) -> bool:
+    """Whether a search ran on a grid finer than 1 m (the canyon grid, 0.25 m)."""
+    return float(stage.result.candidates.spacing_m) < 1.0 - 1e-9
+
+
 def find_basins(result: SearchResult, n: int, *, density: PriorDensity | None = None, beta: float = 4.0,
                 sep_steps: int = 2, sep_deg: float = 5.0, max_gain: float = MAX_REFINE_GAIN) -> list[tuple[int, int]]:
     """Up to ``n`` (position index, rotation index) starts of distinct modes, best first; with
@@ -218,9 +223,8 @@ def refine_and_pick(caster: RayCaster, stage: SearchStage, *, rule: str, n_basin
         owner: list[SearchStage] = []
         for st in (stage, *also):
             # distinct basins lie BASIN_SEPARATION_M apart whatever the grid (the canyon grid's steps are 0.25 m)
-            spacing = float(st.result.candidates.spacing_m)
-            sep = max(2, int(math.ceil(BASIN_SEPARATION_M / spacing - 1e-9)))
-            fine = spacing < 1.0 - 1e-9  # the canyon grid: look-alike modes along a street fill n_basins
+            sep = max(2, int(math.ceil(BASIN_SEPARATION_M / float(st.result.candidates.spacing_m) - 1e-9)))
+            fine = _on_canyon_grid(st)  # look-alike modes along a street fill n_basins there
             starts = find_basins(st.result, max(1, int(n_basins)) * (FINE_GRID_BASINS_FACTOR if fine else 1), density=density,
                                  beta=beta, sep_steps=sep, max_gain=FINE_GRID_MAX_GAIN if fine else MAX_REFINE_GAIN)
             got = refine_basins(caster, st, starts, density=density, beta=beta, refine=refine,
@@ -231,13 +235,9 @@ def refine_and_pick(caster: RayCaster, stage: SearchStage, *, rule: str, n_basin
             # could still win: between close walls 1° of roll costs the true basin ~2 % of its likelihood,
             # as much as separates it from a look-alike
             top = max(b.log_posterior for b in basins)
-
-            def polish_floor(st: SearchStage) -> float:
-                fine = float(st.result.candidates.spacing_m) < 1.0 - 1e-9
-                return top - beta * math.log(FINE_GRID_MAX_GAIN if fine else MAX_POLISH_GAIN)
-
+            floor = {False: top - beta * math.log(MAX_POLISH_GAIN), True: top - beta * math.log(FINE_GRID_MAX_GAIN)}
             basins = [polish_tilt(caster, st, b, density=density, beta=beta, bf_threshold_px=bf_threshold_px)
-                      if b.log_posterior >= polish_floor(st) else b for b, st in zip(basins, owner)]
+                      if b.log_posterior >= floor[_on_canyon_grid(st)] else b for b, st in zip(basins, owner)]
     else:  # the paper's rule: the likelihood's argmax, the winner alone refined in x, y, yaw
         starts = find_basins(stage.result, 1, density=None)
         basins = refine_basins(caster, stage, starts, density=density, beta=beta, refine=refine,

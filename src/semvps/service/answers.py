@@ -83,7 +83,7 @@ def response(engine, prep, res, timing: dict[str, float]) -> dict:
     if getattr(res, "uncertainty", None) is not None:  # the posterior's (semvps.uncertainty), calibrated
         u = res.uncertainty
         acc.update(horizontal_m=u.horizontal_accuracy_m, yaw_deg=u.yaw_accuracy_deg,
-                   spread_m=u.horizontal_accuracy_m if u.spread_m is None else u.spread_m,
+                   spread_m=u.status_spread_m,
                    method=("the refined basin's measured precision mixed with the posterior (likelihood^beta x GNSS prior), "
                            "semvps.local_accuracy; the status reads spread_m" if u.basin else
                            "posterior (likelihood^beta x GNSS prior), semvps.uncertainty"))

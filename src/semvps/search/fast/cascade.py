@@ -34,11 +34,11 @@ def _mode_bests(lp: np.ndarray, lr: np.ndarray, ll: np.ndarray, grid_ij: np.ndar
     """Flat ids of the best candidate (its best tilt) of each of up to ``n`` distinct (position,
     yaw) modes of a level's values (non-maximum suppression within ``radius_steps`` and ``yaw_deg``)."""
     yi = lr // S_.TP
-    best: dict[tuple[int, int], int] = {}
-    for i in np.argsort(-ll, kind="stable"):
-        best.setdefault((int(lp[i]), int(yi[i])), int(i))
-    NR = S_.c.n_rotations
-    out = [best[h] for h in _nms(lp, yi, ll, grid_ij, S_.offsets, n, radius_steps, yaw_deg)]
+    NR, NY = S_.c.n_rotations, int(yi.max()) + 1
+    order = np.argsort(-ll, kind="stable")
+    uk, first = np.unique(lp[order].astype(np.int64) * NY + yi[order], return_index=True)  # each (position, yaw)'s best
+    best = dict(zip(uk.tolist(), order[first].tolist()))
+    out = [best[int(p_) * NY + int(y_)] for p_, y_ in _nms(lp, yi, ll, grid_ij, S_.offsets, n, radius_steps, yaw_deg)]
     return np.array([int(lp[i]) * NR + int(lr[i]) for i in out], np.int64)
 
 
