@@ -232,16 +232,16 @@ def _two_peaks(share2: float, offset_steps: int, n: int = 8):
 @pytest.mark.parametrize("share2,status", [(0.19, "ok"), (0.21, "low_confidence")])
 def test_second_mode_share_threshold_through_the_posterior(share2, status):
     """The share is the mass within one grid step of the second maximum: here exactly ``share2``."""
-    u = unc.estimate_uncertainty(_two_peaks(share2, 4), [0.0, 0.0], disagreement=0.0)
+    u = unc.estimate_uncertainty(_two_peaks(share2, 6), [0.0, 0.0], disagreement=0.0, ok_max_accuracy_m=None)
     assert u.second_mode_share == pytest.approx(share2, abs=1e-9)
-    assert u.second_mode_offset_m == pytest.approx([4.0, 0.0])
+    assert u.second_mode_offset_m == pytest.approx([6.0, 0.0])
     assert u.status == status, u.reason
     assert u.map_share == pytest.approx(1 - share2, abs=1e-9)
 
 
 @pytest.mark.parametrize("steps,counted", [(3, False), (4, True)])
 def test_second_mode_must_lie_more_than_3_steps_away(steps, counted):
-    u = unc.estimate_uncertainty(_two_peaks(0.4, steps), [0.0, 0.0], disagreement=0.0)
+    u = unc.estimate_uncertainty(_two_peaks(0.4, steps), [0.0, 0.0], disagreement=0.0, ok_max_accuracy_m=None)
     assert (u.second_mode_share > 0.2) == counted
     assert u.status == ("low_confidence" if counted else "ok"), u.reason
     sm = unc.second_mode(_two_peaks(0.4, steps), separation_steps=steps - 1)

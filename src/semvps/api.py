@@ -305,7 +305,9 @@ class Localizer:
         res = self._run(q, kw, plan, cfg, density, progress, caster, panoramas)
         report = SearchReport(plan.region.to_json(), levels=_level_stats(res.search), grid=_grid(res))
         lik_best = res.search.best_pose if cfg.pick == "posterior" else None
-        why = stage_plan.escalation_reason(res.grid_pose or res.pose, res.status, res.reason, plan, lik_best) if plan.escalate else ""
+        sm = None if res.uncertainty is None else float(res.uncertainty.second_mode_share)
+        why = (stage_plan.escalation_reason(res.grid_pose or res.pose, res.status, res.reason, plan, lik_best, second_mode_share=sm)
+               if plan.escalate else "")
         bigger = stage_plan.escalated_plan(plan, cfg) if why else None
         if bigger is not None:
             try:
@@ -441,7 +443,8 @@ class Localizer:
         res = stage_judge.judge(caster, st, chosen, density, temperature=cfg.temperature or DEFAULT_TEMPERATURE,
                                 ok_max_accuracy_m=cfg.ok_max_accuracy_m, ok_max_yaw_accuracy_deg=cfg.ok_max_yaw_accuracy_deg,
                                 geo=self.geo, preset_name=str(plan.preset.name), scorer=cfg.scorer, others=others,
-                                local_accuracy=cfg.local_accuracy, bf_threshold_px=cfg.bf_threshold_px)
+                                local_accuracy=cfg.local_accuracy, bf_threshold_px=cfg.bf_threshold_px,
+                                region_prior_mass=stage_plan.region_prior_mass(plan, density))
         res.db_coverage = coverage
         res.grid_reason = plan.grid_reason
         return res

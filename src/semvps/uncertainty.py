@@ -71,6 +71,9 @@ __all__ = [
     "MULTIMODAL_SHARE",
     "OK_MAX_ACCURACY_M",
     "OK_MAX_YAW_ACCURACY_DEG",
+    "OK_MIN_REGION_PRIOR_MASS",
+    "REGION_REASON",
+    "region_prior_mass",
     "R68_PER_SIGMA",
     "Posterior",
     "Uncertainty",
@@ -121,6 +124,14 @@ OK_MAX_ACCURACY_M = 5.0
 #: posteriors, the grid's second mode at 19 % of the mass); every ``ok`` answer of the evaluation
 #: (163 of 240, ``auto`` and ``paper-likelihood``, seeds 0 and 1) had at most 7.4°.
 OK_MAX_YAW_ACCURACY_DEG = 15.0
+#: ``ok`` only when the searched region holds at least this share of the stated prior (its GNSS
+#: Gaussian x its compass von Mises; :func:`region_prior_mass`): a fixed region (the paper's 40 m /
+#: ±30°, an app's own) smaller than the prior cannot promise the truth is inside it, and a look-alike
+#: inside wins.  The ``auto`` region holds 99 % x 99.7 % by construction.  On the evaluation the
+#: paper's fixed region labelled answers 42-61 m off ``ok`` (docs/evaluation-trust.md).
+OK_MIN_REGION_PRIOR_MASS = 0.95
+#: The words of the status reason for a region that holds too little of the prior.
+REGION_REASON = "search region"
 #: 68 % radius of a circular 2-D Gaussian in units of its per-axis sigma: sqrt(-2 ln 0.32).
 R68_PER_SIGMA = math.sqrt(-2.0 * math.log(1.0 - 0.68))
 #: Sub-samples per grid-cell side used to spread a candidate's mass over its cell.
@@ -352,14 +363,43 @@ def second_basin(xy_m, log_weight, estimate_xy_m, answer_index: int,
     return {"share": share, "offset_m": [float(off[0]), float(off[1])], "distance_m": float(d[j]), "index": j}
 
 
+def region_prior_mass(prior_xy_m, sigma_m: float | None, centre_xy_m, radius_m: float, *,
+                      prior_yaw_deg: float | None = None, yaw_sigma_deg: float | None = None,
+                      centre_yaw_deg: float | None = None, yaw_range_deg: float = 180.0) -> float:
+    """The share of a stated prior inside a search region: the GNSS Gaussian (``sigma_m`` per axis,
+    around ``prior_xy_m``) in the disc of ``radius_m`` around ``centre_xy_m`` (a non-central
+    chi-square with 2 degrees of freedom) times the compass's von Mises (``kappa = 1 / sigma²``, the
+    prior density's) in ``centre_yaw_deg ± yaw_range_deg``.  An unstated part (None) counts as 1."""
+    from scipy.stats import chi2, ncx2, vonmises
+
+    p = 1.0
+    if sigma_m is not None and sigma_m > 0:
+        d = float(np.hypot(*(np.asarray(prior_xy_m, float)[:2] - np.asarray(centre_xy_m, float)[:2])))
+        x = (float(radius_m) / float(sigma_m)) ** 2
+        nc = (d / float(sigma_m)) ** 2
+        p *= float(chi2.cdf(x, 2) if nc < 1e-12 else ncx2.cdf(x, 2, nc))
+    if (yaw_sigma_deg is not None and prior_yaw_deg is not None and yaw_range_deg < 180.0 and yaw_sigma_deg > 0):
+        kappa = 1.0 / math.radians(float(yaw_sigma_deg)) ** 2
+        c = 0.0 if centre_yaw_deg is None else float(centre_yaw_deg) - float(prior_yaw_deg)
+        c = math.radians((c + 180.0) % 360.0 - 180.0)
+        h = math.radians(float(yaw_range_deg))
+        p *= float(vonmises.cdf(c + h, kappa) - vonmises.cdf(c - h, kappa))
+    return float(min(1.0, max(0.0, p)))
+
+
 def status_rule(*, has_candidates: bool, valid_pixels: int, disagreement: float | None,
                 second_mode_share: float | None, disagreement_threshold: float = DISAGREEMENT_THRESHOLD,
                 multimodal_share: float = MULTIMODAL_SHARE, horizontal_accuracy_m: float | None = None,
                 ok_max_accuracy_m: float | None = OK_MAX_ACCURACY_M, yaw_accuracy_deg: float | None = None,
-                ok_max_yaw_accuracy_deg: float | None = None, second_basin: dict | None = None) -> tuple[str, str]:
+                ok_max_yaw_accuracy_deg: float | None = None, second_basin: dict | None = None,
+                second_mode_distance_m: float | None = None, region_prior_mass: float | None = None,
+                ok_min_region_prior_mass: float = OK_MIN_REGION_PRIOR_MASS) -> tuple[str, str]:
     """``(status, reason)``: ``failed`` / ``low_confidence`` / ``ok`` (see the module docs).
     ``second_basin``: :func:`second_basin` of the refined basins (a share above
-    ``multimodal_share`` is a second mode too)."""
+    ``multimodal_share`` is a second mode too).  ``second_mode_distance_m``: the grid's second
+    mode's distance from the answer; one no farther than ``ok_max_accuracy_m`` keeps the
+    promise whichever is the truth (None: it counts at any distance).  ``region_prior_mass``:
+    the share of the stated prior that the searched region holds (:func:`region_prior_mass`)."""
     if not has_candidates:
         return "failed", "no candidate positions (inside buildings or off the model)"
     if valid_pixels <= 0:
@@ -367,7 +407,8 @@ def status_rule(*, has_candidates: bool, valid_pixels: int, disagreement: float 
     reasons = []
     if disagreement is not None and disagreement > disagreement_threshold:
         reasons.append(f"best candidate disagrees with the query on {disagreement:.0%} of pixels (> {disagreement_threshold:.0%})")
-    if second_mode_share is not None and second_mode_share > multimodal_share:
+    mode_far = second_mode_distance_m is None or ok_max_accuracy_m is None or second_mode_distance_m > ok_max_accuracy_m
+    if second_mode_share is not None and second_mode_share > multimodal_share and mode_far:
         reasons.append(f"multi-modal posterior: a second mode holds {second_mode_share:.0%} of the mass (> {multimodal_share:.0%})")
     if second_basin is not None and second_basin["share"] > multimodal_share:
         reasons.append(f"a {SECOND_BASIN_REASON} {second_basin['distance_m']:.0f} m away holds {second_basin['share']:.0%} of its "
@@ -376,6 +417,9 @@ def status_rule(*, has_candidates: bool, valid_pixels: int, disagreement: float 
         reasons.append(f"posterior spread (its 68 % radius) {horizontal_accuracy_m:.1f} m is above {ok_max_accuracy_m:g} m")
     if ok_max_yaw_accuracy_deg is not None and yaw_accuracy_deg is not None and not yaw_accuracy_deg <= ok_max_yaw_accuracy_deg:
         reasons.append(f"yaw accuracy {yaw_accuracy_deg:.1f}° is above {ok_max_yaw_accuracy_deg:g}°")
+    if region_prior_mass is not None and not region_prior_mass >= ok_min_region_prior_mass:
+        reasons.append(f"the {REGION_REASON} holds only {region_prior_mass:.0%} of the stated prior "
+                       f"(< {ok_min_region_prior_mass:.0%}): the truth may lie outside it")
     if reasons:
         return "low_confidence", "; ".join(reasons)
     return "ok", ""
@@ -402,6 +446,7 @@ class Uncertainty:
     spread_m: float | None = None
     basin: dict | None = None  # semvps.pipeline.precision.BasinPrecision.to_json() and the basin's share
     second_basin: dict | None = None  # second_basin(): the best other refined basin (share, offset_m, distance_m)
+    region_prior_mass: float | None = None  # region_prior_mass(): the share of the stated prior the region holds
 
     @property
     def status_spread_m(self) -> float:
@@ -426,6 +471,7 @@ class Uncertainty:
             "disagreement": self.disagreement,
             **({"basin": self.basin} if self.basin is not None else {}),
             **({"second_basin": self.second_basin} if self.second_basin is not None else {}),
+            **({"region_prior_mass": self.region_prior_mass} if self.region_prior_mass is not None else {}),
         }
 
 
@@ -435,7 +481,8 @@ def estimate_uncertainty(post: Posterior, estimate_xy_m, *, disagreement: float 
                          multimodal_share: float = MULTIMODAL_SHARE,
                          ok_max_accuracy_m: float | None = OK_MAX_ACCURACY_M,
                          ok_max_yaw_accuracy_deg: float | None = None, basin_covariance_m2=None,
-                         accuracy_post: Posterior | None = None, second_basin: dict | None = None) -> Uncertainty:
+                         accuracy_post: Posterior | None = None, second_basin: dict | None = None,
+                         region_prior_mass: float | None = None) -> Uncertainty:
     """Accuracies, posterior moments and status of a reported position ``estimate_xy_m``.
 
     The status reads the spread of ``post`` (its 68 % radius around the estimate).  With a
@@ -456,18 +503,20 @@ def estimate_uncertainty(post: Posterior, estimate_xy_m, *, disagreement: float 
     ystd = circular_std_deg(yaws, yw)
     yacc = float(math.hypot(ystd, post.yaw_step_deg / math.sqrt(12.0)))
     sm = second_mode(post)
+    mode_d = None if sm["index"] is None else float(np.hypot(*(post.positions_m[sm["index"], :2] - np.asarray(estimate_xy_m, float)[:2])))
     status, reason = status_rule(has_candidates=True, valid_pixels=valid_pixels, disagreement=disagreement,
                                  second_mode_share=sm["share"], disagreement_threshold=disagreement_threshold,
                                  multimodal_share=multimodal_share, horizontal_accuracy_m=spread, ok_max_accuracy_m=ok_max_accuracy_m,
                                  yaw_accuracy_deg=yacc, ok_max_yaw_accuracy_deg=ok_max_yaw_accuracy_deg,
-                                 second_basin=second_basin)
+                                 second_basin=second_basin, second_mode_distance_m=mode_d,
+                                 region_prior_mass=region_prior_mass)
     return Uncertainty(
         horizontal_accuracy_m=r, yaw_accuracy_deg=yacc,
         mean_position_m=[float(v) for v in post.mean_m()],
         covariance_m2=[[float(v) for v in row] for row in post.covariance_m2()],
         map_share=sm["first"]["share"], second_mode_share=sm["share"], second_mode_offset_m=sm["offset_m"],
         temperature=post.temperature, status=status, reason=reason, disagreement=disagreement, spread_m=spread, basin=basin,
-        second_basin=second_basin,
+        second_basin=second_basin, region_prior_mass=region_prior_mass,
     )
 
 

@@ -53,6 +53,8 @@ METHODS: dict[str, Method] = {m.name: m for m in (
            config="paper-likelihood"),
     Method("paper-imu", "combined, paper's fixed space (40 m, ±30°)", ("dice", "jaccard", "bf"), config="paper-imu"),
     Method("optimistic", "combined, stated accuracy 2x too optimistic", ("dice", "jaccard", "bf"), accuracy_scale=0.5),
+    Method("optimistic-likelihood", "the paper's pick, stated accuracy 2x too optimistic", ("dice", "jaccard", "bf"),
+           config="paper-likelihood", accuracy_scale=0.5),
     Method("dice", "Dice only", ("dice",), config="dice"),
     Method("jaccard", "Jaccard only", ("jaccard",), config="jaccard"),
     Method("bf", "BF only", ("bf",), config="bf"),

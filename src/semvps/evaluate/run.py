@@ -430,7 +430,7 @@ def recompute_uncertainty(rec: dict, run_dir: str | Path, temperature: float, pr
     sb = basins_second(basins, answer, density, temperature, DEFAULT_CONFIG.ok_max_accuracy_m)
     u = unc.estimate_uncertainty(post, arr["estimate_xy_m"], disagreement=c.get("disagreement"),
                                  ok_max_yaw_accuracy_deg=unc.OK_MAX_YAW_ACCURACY_DEG, basin_covariance_m2=cov, accuracy_post=acc,
-                                 second_basin=sb)
+                                 second_basin=sb, region_prior_mass=(c.get("uncertainty") or {}).get("region_prior_mass"))
     if u.basin is not None and (c.get("uncertainty") or {}).get("basin"):
         u.basin = {**c["uncertainty"]["basin"], **u.basin}
     c = dict(c, uncertainty=u.to_json(), status=u.status, reason=u.reason,

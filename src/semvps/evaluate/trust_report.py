@@ -115,7 +115,8 @@ def merge_runs(runs: list[tuple[dict, list[dict]]]) -> list[tuple[dict, list[dic
 
 #: Kinds of ``low_confidence`` reasons (words of :func:`semvps.uncertainty.status_rule`).
 REASON_KINDS = (("disagreement", "disagrees with the query"), ("second mode", "multi-modal posterior"),
-                ("second basin", "refined basin"), ("spread", "68 % radius"), ("yaw accuracy", "yaw accuracy"))
+                ("second basin", "refined basin"), ("spread", "68 % radius"), ("yaw accuracy", "yaw accuracy"),
+                ("region", "search region"))
 
 
 def _reasons(rs: list[dict]) -> dict:
@@ -173,6 +174,14 @@ def _goal_lines(seed: int, s: dict) -> list[str]:
                    f"{_f(w5, pct=True)} within 5 m, the largest {_f(mx)} m (goal ≥ 95 % and none beyond 15 m: "
                    f"{'met' if trust else '**missed**'}); 68 % radius coverage {_f(cov, pct=True)} "
                    f"(goal 60-76 %: {'met' if cov_met else '**missed**'}).")
+        opt, today = g["methods"].get("optimistic"), g["methods"].get("optimistic-likelihood")
+        if opt and today:  # a prior stated 2x too optimistically: the posterior's pick against the paper's, same prior
+            om, tm = opt["error"]["mean"], today["error"]["mean"]
+            ok_o, ok_t = (opt.get("ok_error") or {}).get("within_5m"), (today.get("ok_error") or {}).get("within_5m")
+            not_worse = om is not None and tm is not None and om <= tm
+            out.append(f"  - stated accuracy 2x too optimistic: mean {_f(om)} m against the paper's pick's {_f(tm)} m with the "
+                       f"same prior (goal: not worse: {'met' if not_worse else '**missed**'}); `ok` within 5 m "
+                       f"{_f(ok_o, pct=True)} against {_f(ok_t, pct=True)}.")
     if yaws:
         ym = sum(y * n for y, n in yaws) / sum(n for _, n in yaws)
         out.append(f"- seed {seed}, yaw: mean |error| {_f(ym, 1)}° over all queries (goal ≤ {GOAL_YAW_MEAN_DEG:g}°: "
@@ -202,7 +211,8 @@ def trust_markdown(summary: dict, command: str = "") -> str:
               "compass errors not clipped to the search, honest stated accuracies). `combined` is the default `auto` "
               "configuration (the posterior's maximum over refined basins); `paper-likelihood` the same with the paper's "
               "pick (the likelihood's argmax, eq. 21); `paper-imu` the paper's fixed 40 m / ±30° space; `optimistic` "
-              "`auto` with a prior that states half its true errors; `gnss` the prior itself.", "",
+              "`auto` with a prior that states half its true errors (`optimistic-likelihood`: the paper's pick with that "
+              "prior); `gnss` the prior itself.", "",
               "The 68 % radius is what an answer reports (`horizontal_accuracy_m`: for a refined answer its basin's "
               "measured precision mixed with the other candidates' mass, `semvps.local_accuracy`); the *spread* is the "
               "status posterior's own 68 % radius (temperature 24), which `ok` reads (at most 5 m).", "", "## Goals", ""]

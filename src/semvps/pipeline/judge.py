@@ -9,8 +9,10 @@ The posterior is the tempered likelihood times the prior's density
 ``ok`` only for a unimodal posterior, a match that agrees with the query and a spread (the
 posterior's own 68 % radius) of at most
 ``Config.ok_max_accuracy_m`` and a yaw accuracy of at most ``Config.ok_max_yaw_accuracy_deg``,
-and no other refined basin farther than that (:func:`basins_second`) holding more than a fifth
-of its and the answer's posterior mass.
+no other refined basin farther than that (:func:`basins_second`) holding more than a fifth
+of its and the answer's posterior mass (the grid's second mode counts only farther than that
+too: a nearer one keeps the promise whichever is the truth), and a searched region that holds
+at least 95 % of the stated prior.
 """
 
 from __future__ import annotations
@@ -56,12 +58,14 @@ def basins_second(basins: list[dict], answer_index: int, density: PriorDensity, 
 def judge(caster: RayCaster, stage: SearchStage, chosen: Pick, density: PriorDensity, *, temperature: float,
           ok_max_accuracy_m: float, geo: GeoFrame | None, preset_name: str, scorer: str,
           ok_max_yaw_accuracy_deg: float | None = None, others: tuple[SearchStage, ...] = (),
-          local_accuracy: bool = True, bf_threshold_px: float | None = None) -> LocalizationResult:
+          local_accuracy: bool = True, bf_threshold_px: float | None = None,
+          region_prior_mass: float | None = None) -> LocalizationResult:
     """The :class:`~semvps.localize.LocalizationResult` of a picked pose.  The search's
     likelihood first takes the exact values the ``others`` searches found at its nodes
     (:func:`~semvps.pipeline.basins.with_exact_values`).  ``local_accuracy``: the 68 % radius
     of a refined answer from its basin's measured precision (:mod:`.precision`), else the
-    posterior's spread."""
+    posterior's spread.  ``region_prior_mass``: the share of the stated prior the searched region
+    holds (:func:`~semvps.pipeline.plan.region_prior_mass`; ``ok`` needs 95 %)."""
     scene = caster.scene
     if others:
         stage.result.likelihood = with_exact_values(stage.result, tuple(o.result for o in others))
@@ -87,7 +91,7 @@ def judge(caster: RayCaster, stage: SearchStage, chosen: Pick, density: PriorDen
         ok_max_yaw_accuracy_deg=ok_max_yaw_accuracy_deg,
         basin_covariance_m2=None if precision is None else precision.covariance_m2,
         accuracy_post=None if precision is None else search_posterior(stage, density, ACCURACY_TEMPERATURE),
-        second_basin=sb)
+        second_basin=sb, region_prior_mass=region_prior_mass)
     if precision is not None:
         unc.basin = {**(unc.basin or {}), **precision.to_json()}
     s = best.scores

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import uncertainty as unc
 from ..frames import Pose, wrap_deg
 from ..localize import LocalizeError, check_prior
 from ..render import RayCaster
@@ -23,7 +24,7 @@ from ..uncertainty import SECOND_BASIN_REASON
 from .config import Config, Prior
 
 __all__ = ["Plan", "auto_preset", "region_and_preset", "make_plan", "plan_candidates", "plan_candidates_with_coverage",
-           "canyon_plan", "escalation_reason", "escalated_plan"]
+           "canyon_plan", "region_prior_mass", "escalation_reason", "escalated_plan"]
 
 
 @dataclass(frozen=True)
@@ -149,13 +150,27 @@ def _region_inside_db(db, centre: Pose, preset: SearchPreset) -> bool:
     return bool(np.all(area.contains(xy)))
 
 
-def escalation_reason(grid_pose: Pose, status: str, reason: str, plan: Plan, likelihood_best: Pose | None = None) -> str:
+def region_prior_mass(plan: Plan, density) -> float:
+    """The share of the stated prior (``density``: a
+    :class:`~semvps.pipeline.prior_density.PriorDensity`, its Gaussian and von Mises parts) that
+    the plan's region holds (:func:`semvps.uncertainty.region_prior_mass`)."""
+    c = plan.prior_pose
+    return unc.region_prior_mass(density.xy_m, density.sigma_m, c.position_m[:2], plan.region.radius_m,
+                                 prior_yaw_deg=density.yaw_deg, yaw_sigma_deg=density.yaw_sigma_deg,
+                                 centre_yaw_deg=c.yaw_deg, yaw_range_deg=plan.region.yaw_range_deg)
+
+
+def escalation_reason(grid_pose: Pose, status: str, reason: str, plan: Plan, likelihood_best: Pose | None = None,
+                      second_mode_share: float | None = None) -> str:
     """Why an answer is not to be trusted as it stands ('' when it is): the best grid pose on
     the rim of the disc or of the yaw range, or a low-confidence match (a wide 68 % radius
     alone does not escalate: a bigger region cannot narrow it).  ``likelihood_best``: the
     likelihood's own best grid pose, when the answer is the posterior's: on the rim, it
     escalates too (a prior stated too optimistically holds the pick inside the disc while
-    the match points beyond it)."""
+    the match points beyond it).  ``second_mode_share``: the grid posterior's second mode
+    (:func:`semvps.uncertainty.second_mode`); above the status's share it escalates at any
+    distance (the status counts it only beyond ``ok_max_accuracy_m``: the search still looks
+    wider when its grid is multi-modal); None: read from the status reason."""
     prior_pose, preset = plan.prior_pose, plan.preset
     reasons = []
     poses = [("best", grid_pose)] + ([("the likelihood's best", likelihood_best)] if likelihood_best is not None else [])
@@ -173,8 +188,11 @@ def escalation_reason(grid_pose: Pose, status: str, reason: str, plan: Plan, lik
         # a wide 68 % radius or yaw accuracy alone does not escalate: a bigger region cannot narrow it;
         # nor does a second refined basin (both lie inside the region: a bigger one cannot tell them apart)
         match_reasons = [r for r in reason.split("; ") if r and "68 % radius" not in r and "yaw accuracy" not in r
-                         and SECOND_BASIN_REASON not in r]
+                         and SECOND_BASIN_REASON not in r and unc.REGION_REASON not in r
+                         and (second_mode_share is None or "multi-modal" not in r)]
         reasons.extend(match_reasons)
+    if second_mode_share is not None and second_mode_share > unc.MULTIMODAL_SHARE:
+        reasons.append(f"multi-modal posterior: a second mode holds {second_mode_share:.0%} of the mass (> {unc.MULTIMODAL_SHARE:.0%})")
     return "; ".join(reasons)
 
 
