@@ -63,8 +63,13 @@ def test_the_paper_region_with_a_foliage_prior_is_low_confidence_and_auto_is_not
     want *= vonmises.cdf(math.radians(30.0), 1.0 / math.radians(ys) ** 2) - vonmises.cdf(-math.radians(30.0), 1.0 / math.radians(ys) ** 2)
     assert paper.region.radius_m == 40.0 and paper.region.yaw_range_deg == 30.0
     assert m == pytest.approx(want, rel=1e-9) and m < 0.7
+    # within reach of the ok promise (5 m, 15°): the disc of 45 m and ±45°, as the judge asks
+    kappa = 1.0 / math.radians(ys) ** 2
+    reach = (1.0 - math.exp(-0.5 * (45.0 / s) ** 2)) * (vonmises.cdf(math.radians(45.0), kappa) - vonmises.cdf(-math.radians(45.0), kappa))
+    m = P.region_prior_mass(paper, density, 5.0, 15.0)
+    assert m == pytest.approx(reach, rel=1e-9) and 0.8 < m < 0.9
     auto = P.make_plan(prior, pose, Config())
-    assert P.region_prior_mass(auto, density) >= 0.98
+    assert P.region_prior_mass(auto, density) >= 0.98 and P.region_prior_mass(auto, density, 5.0, 15.0) > 0.99
     kw = dict(has_candidates=True, valid_pixels=100, disagreement=0.1, second_mode_share=0.0, horizontal_accuracy_m=1.0)
     status, reason = unc.status_rule(**kw, region_prior_mass=m)
     assert status == "low_confidence" and unc.REGION_REASON in reason and f"{m:.0%}" in reason
@@ -109,6 +114,7 @@ def test_the_search_still_escalates_on_a_near_second_mode():
 
 def test_the_readme_states_the_region_rule():
     text = " ".join(Path(__file__).resolve().parents[1].joinpath("README.md").read_text().split())
-    m = re.search(r"holds at least (\d+) % of the stated prior", text)
+    m = re.search(r"at least (\d+) % of the stated prior \(its GNSS Gaussian times its compass von Mises", text)
     assert m and float(m.group(1)) / 100 == unc.OK_MIN_REGION_PRIOR_MASS
     assert re.search(r"second mode counts only farther than `ok_max_accuracy_m`", text)
+    assert "its disc widened by `ok_max_accuracy_m` and its yaw range by `ok_max_yaw_accuracy_deg`" in text

@@ -444,7 +444,8 @@ class Localizer:
                                 ok_max_accuracy_m=cfg.ok_max_accuracy_m, ok_max_yaw_accuracy_deg=cfg.ok_max_yaw_accuracy_deg,
                                 geo=self.geo, preset_name=str(plan.preset.name), scorer=cfg.scorer, others=others,
                                 local_accuracy=cfg.local_accuracy, bf_threshold_px=cfg.bf_threshold_px,
-                                region_prior_mass=stage_plan.region_prior_mass(plan, density))
+                                region_prior_mass=stage_plan.region_prior_mass(plan, density, cfg.ok_max_accuracy_m,
+                                                                               cfg.ok_max_yaw_accuracy_deg))
         res.db_coverage = coverage
         res.grid_reason = plan.grid_reason
         return res

@@ -124,11 +124,13 @@ OK_MAX_ACCURACY_M = 5.0
 #: posteriors, the grid's second mode at 19 % of the mass); every ``ok`` answer of the evaluation
 #: (163 of 240, ``auto`` and ``paper-likelihood``, seeds 0 and 1) had at most 7.4°.
 OK_MAX_YAW_ACCURACY_DEG = 15.0
-#: ``ok`` only when the searched region holds at least this share of the stated prior (its GNSS
-#: Gaussian x its compass von Mises; :func:`region_prior_mass`): a fixed region (the paper's 40 m /
-#: ±30°, an app's own) smaller than the prior cannot promise the truth is inside it, and a look-alike
-#: inside wins.  The ``auto`` region holds 99 % x 99.7 % by construction.  On the evaluation the
-#: paper's fixed region labelled answers 42-61 m off ``ok`` (docs/evaluation-trust.md).
+#: ``ok`` only when at least this share of the stated prior (its GNSS Gaussian x its compass von
+#: Mises; :func:`region_prior_mass`) lies within reach of the searched region: its disc widened by
+#: ``ok_max_accuracy_m`` and its yaw range by ``ok_max_yaw_accuracy_deg`` (a truth that near can still
+#: be within the promise of an answer inside).  A fixed region (the paper's 40 m / ±30°, an app's own)
+#: smaller than the prior cannot promise more, and a look-alike inside wins: on the evaluation the
+#: paper's fixed region labelled answers 42-61 m off ``ok`` (docs/evaluation-trust.md).  The ``auto``
+#: region (2.01x the stated accuracy, 3x the compass's) holds over 99 %.
 OK_MIN_REGION_PRIOR_MASS = 0.95
 #: The words of the status reason for a region that holds too little of the prior.
 REGION_REASON = "search region"

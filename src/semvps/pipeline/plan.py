@@ -150,14 +150,17 @@ def _region_inside_db(db, centre: Pose, preset: SearchPreset) -> bool:
     return bool(np.all(area.contains(xy)))
 
 
-def region_prior_mass(plan: Plan, density) -> float:
+def region_prior_mass(plan: Plan, density, margin_m: float = 0.0, margin_deg: float = 0.0) -> float:
     """The share of the stated prior (``density``: a
-    :class:`~semvps.pipeline.prior_density.PriorDensity`, its Gaussian and von Mises parts) that
-    the plan's region holds (:func:`semvps.uncertainty.region_prior_mass`)."""
+    :class:`~semvps.pipeline.prior_density.PriorDensity`, its Gaussian and von Mises parts)
+    within reach of the plan's region: its disc widened by ``margin_m`` and its yaw range by
+    ``margin_deg`` (the judge passes the ``ok`` promise's bounds: a truth that near the region
+    can still lie within them of an answer inside it); :func:`semvps.uncertainty.region_prior_mass`."""
     c = plan.prior_pose
-    return unc.region_prior_mass(density.xy_m, density.sigma_m, c.position_m[:2], plan.region.radius_m,
+    yaw_range = min(180.0, float(plan.region.yaw_range_deg) + float(margin_deg))
+    return unc.region_prior_mass(density.xy_m, density.sigma_m, c.position_m[:2], plan.region.radius_m + float(margin_m),
                                  prior_yaw_deg=density.yaw_deg, yaw_sigma_deg=density.yaw_sigma_deg,
-                                 centre_yaw_deg=c.yaw_deg, yaw_range_deg=plan.region.yaw_range_deg)
+                                 centre_yaw_deg=c.yaw_deg, yaw_range_deg=yaw_range)
 
 
 def escalation_reason(grid_pose: Pose, status: str, reason: str, plan: Plan, likelihood_best: Pose | None = None,
