@@ -58,21 +58,25 @@ def test_runs_of_one_seed_merge_and_the_reasons_are_counted(tmp_path):
     for r in a:  # the same queries, another method run later
         o = json.loads(json.dumps(r))
         c = o["methods"]["combined"]
-        o["methods"] = {"optimistic": dict(c, horizontal_error_m=2.0 * c["horizontal_error_m"])}
+        o["methods"] = {"optimistic": dict(c, horizontal_error_m=2.0 * c["horizontal_error_m"]),
+                        "optimistic-likelihood": dict(c, horizontal_error_m=3.0 * c["horizontal_error_m"])}
         opt.append(o)
     d0o = _run(tmp_path, "s0-opt", 0, opt)
-    for d, ms in ((d0, ["combined", "gnss"]), (d0o, ["optimistic"])):
+    for d, ms in ((d0, ["combined", "gnss"]), (d0o, ["optimistic", "optimistic-likelihood"])):
         cfg = json.loads((d / "config.json").read_text())
         (d / "config.json").write_text(json.dumps({**cfg, "methods": ms}))
     s = tr.summarize_trust([tr.load_run(d0), tr.load_run(d0o)])
-    assert list(s) == [0] and s[0]["methods"] == ["combined", "optimistic", "gnss"]
+    assert list(s) == [0] and s[0]["methods"] == ["combined", "optimistic", "optimistic-likelihood", "gnss"]
     g = s[0]["scenarios"]["street"]
     assert g["n"] == 2 and g["methods"]["optimistic"]["error"]["mean"] == pytest.approx(30.5)
     rz = g["methods"]["combined"]["reasons"]
     assert rz["low_confidence"] == 1 and rz["second basin"] == 1 and rz["spread"] == 1 and rz["second mode"] == 0
     md = tr.trust_markdown(s)
-    assert "--methods combined,gnss --out RUN_S" in md and "--methods optimistic --out RUN_S" in md
-    assert "| street | 1 | 0 | 0 | 1 | 1 | 0 |" in md
+    assert "--methods combined,gnss --out RUN_S" in md and "--methods optimistic,optimistic-likelihood --out RUN_S" in md
+    assert "| street | 1 | 0 | 0 | 1 | 1 | 0 | 0 |" in md
+    # the optimistic prior: the posterior's pick (mean 30.5 m) against the paper's with the same prior (45.75 m)
+    assert ("stated accuracy 2x too optimistic: mean 30.50 m against the paper's pick's 45.75 m with the same prior "
+            "(goal: not worse: met)") in md
     # another truth for the same query, or the same method twice: an error that says so
     bad = json.loads(json.dumps(opt))
     bad[0]["truth"] = {"yaw_deg": 99.0}

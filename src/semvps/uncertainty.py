@@ -45,14 +45,17 @@ Status rule (:func:`status_rule`):
   :data:`DISAGREEMENT_THRESHOLD` of the common valid pixels (the paper, §4.4: positioning
   breaks down beyond 20-25 % segmentation error and the method should then be disabled),
   or the posterior is multi-modal: a second local maximum of the position marginal more
-  than :data:`MODE_SEPARATION_STEPS` grid steps from the first holds more than
-  :data:`MULTIMODAL_SHARE` of the mass (within one grid step around it), or another refined
+  than :data:`MODE_SEPARATION_STEPS` grid steps from the first and (where the caller says how
+  far it is: the engine's single answers) more than :data:`OK_MAX_ACCURACY_M` from the answer
+  holds more than :data:`MULTIMODAL_SHARE` of the mass (within one grid step around it), or another refined
   basin more than :data:`OK_MAX_ACCURACY_M` away holds more than that share of its
   and the answer's mass (:func:`second_basin`: the refined peaks, which the grid under-samples
   between close walls), or the spread
   (the posterior's 68 % radius) is above :data:`OK_MAX_ACCURACY_M` (``Config.ok_max_accuracy_m``), or (where the caller gives
   the bound: the engine's single answers) the yaw accuracy is above
-  :data:`OK_MAX_YAW_ACCURACY_DEG` (``Config.ok_max_yaw_accuracy_deg``);
+  :data:`OK_MAX_YAW_ACCURACY_DEG` (``Config.ok_max_yaw_accuracy_deg``), or (where given) less
+  than :data:`OK_MIN_REGION_PRIOR_MASS` of the stated prior lies within reach of the searched
+  region (:func:`region_prior_mass`);
 * ``ok`` otherwise.
 """
 
