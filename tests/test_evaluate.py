@@ -147,6 +147,8 @@ def test_tiny_run_records(tiny_run):
         assert c["inside_68"] == (c["horizontal_error_m"] <= u["horizontal_accuracy_m"])
         status, _ = status_rule(has_candidates=True, valid_pixels=1, disagreement=c["disagreement"],
                                 second_mode_share=u["posterior"]["second_mode_share"],
+                                second_mode_distance_m=u["posterior"].get("second_mode_distance_m"),
+                                region_prior_mass=u.get("region_prior_mass"),
                                 horizontal_accuracy_m=u["spread_m"])  # the status reads the spread
         assert c["status"] == u["status"] == status, c
         if u.get("basin"):  # a refined answer: the reported radius is the basin's, never the spread by accident

@@ -398,7 +398,8 @@ def test_reasons_and_json_exactly():
     assert js == {"horizontal_accuracy_m": u.horizontal_accuracy_m, "spread_m": u.spread_m, "yaw_accuracy_deg": u.yaw_accuracy_deg,
                   "posterior": {"mean_position_local_m": u.mean_position_m, "covariance_m2": u.covariance_m2,
                                 "map_share": u.map_share, "second_mode_share": u.second_mode_share,
-                                "second_mode_offset_m": u.second_mode_offset_m, "temperature": u.temperature},
+                                "second_mode_offset_m": u.second_mode_offset_m, "second_mode_distance_m": 5.0,
+                                "temperature": u.temperature},
                   "status": u.status, "reason": u.reason, "disagreement": 0.1}
 
 

@@ -452,6 +452,8 @@ class Uncertainty:
     basin: dict | None = None  # semvps.pipeline.precision.BasinPrecision.to_json() and the basin's share
     second_basin: dict | None = None  # second_basin(): the best other refined basin (share, offset_m, distance_m)
     region_prior_mass: float | None = None  # region_prior_mass(): the share of the stated prior the region holds
+    #: the grid's second mode's distance from the reported position (what the status compares with the ok radius)
+    second_mode_distance_m: float | None = None
 
     @property
     def status_spread_m(self) -> float:
@@ -469,6 +471,7 @@ class Uncertainty:
                 "map_share": self.map_share,
                 "second_mode_share": self.second_mode_share,
                 "second_mode_offset_m": self.second_mode_offset_m,
+                **({"second_mode_distance_m": self.second_mode_distance_m} if self.second_mode_distance_m is not None else {}),
                 "temperature": self.temperature,
             },
             "status": self.status,
@@ -521,7 +524,7 @@ def estimate_uncertainty(post: Posterior, estimate_xy_m, *, disagreement: float 
         covariance_m2=[[float(v) for v in row] for row in post.covariance_m2()],
         map_share=sm["first"]["share"], second_mode_share=sm["share"], second_mode_offset_m=sm["offset_m"],
         temperature=post.temperature, status=status, reason=reason, disagreement=disagreement, spread_m=spread, basin=basin,
-        second_basin=second_basin, region_prior_mass=region_prior_mass,
+        second_basin=second_basin, region_prior_mass=region_prior_mass, second_mode_distance_m=mode_d,
     )
 
 

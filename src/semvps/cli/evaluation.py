@@ -21,7 +21,9 @@ def evaluate(
         "auto", help="configuration of the combined method (auto: region from the stated accuracy; paper-imu: the paper's fixed space)",
     ),
     out: Path = typer.Option(Path("out/evaluation"), help="run folder (resumable: finished queries are kept)"),
-    methods: str = typer.Option("all", help="all | comma-separated combined,dice,jaccard,bf,skyline,gnss"),
+    methods: str = typer.Option("all", help="all (every method but optimistic-likelihood) | comma-separated names of "
+                                              "combined,paper-likelihood,paper-imu,optimistic,optimistic-likelihood,dice,jaccard,bf,"
+                                              "skyline,gnss"),
     search: str = typer.Option("auto", help="auto (fast if available) | fast | exact"),
     params: Optional[Path] = typer.Option(None, help="likelihood params JSON from `semvps calibrate` (default: paper Table I)"),
     temperature: Optional[float] = typer.Option(None, help="posterior temperature (default: the params file's, else built in)"),

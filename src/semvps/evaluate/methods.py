@@ -32,7 +32,7 @@ from ..likelihood import PAPER_TABLE_I, SATURATED, LikelihoodParams, single_metr
 from ..search.panoramas import SkylinePanoramas  # noqa: F401 (re-exported)
 from ..search.exact import SearchResult
 
-__all__ = ["METHODS", "VPS_METHODS", "ALL_METHODS", "Method", "SearchFn", "SkylinePanoramas", "single_metric_params",
+__all__ = ["METHODS", "VPS_METHODS", "ALL_METHODS", "DEFAULT_METHODS", "Method", "SearchFn", "SkylinePanoramas", "single_metric_params",
            "fast_available", "resolve_search", "fast_search_fn", "exact_search_fn", "check_methods"]
 
 @dataclass(frozen=True)
@@ -62,6 +62,9 @@ METHODS: dict[str, Method] = {m.name: m for m in (
     Method("gnss", "GNSS/IMU prior (NMEA)", None),
 )}
 ALL_METHODS: tuple[str, ...] = tuple(METHODS)
+#: what ``semvps evaluate --methods all`` (the default) runs: every method but
+#: ``optimistic-likelihood``, the trust report's comparison for the optimistic prior (named to run it)
+DEFAULT_METHODS: tuple[str, ...] = tuple(m for m in METHODS if m != "optimistic-likelihood")
 VPS_METHODS: tuple[str, ...] = ("combined", "paper-likelihood", "paper-imu", "optimistic", "dice", "jaccard", "bf", "skyline")
 
 

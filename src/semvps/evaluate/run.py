@@ -38,7 +38,7 @@ from ..likelihood import PAPER_TABLE_I, LikelihoodParams, likelihood
 from ..local_accuracy import ACCURACY_TEMPERATURE
 from ..metrics import QueryScorer
 from .. import uncertainty as unc
-from .methods import METHODS, check_methods
+from .methods import DEFAULT_METHODS, METHODS, check_methods
 from .noise import parse_noise, segmentation_errors
 from .scenarios import PAPER_CAMERA, SCENARIOS, EvalQuery, draw_query, query_rng
 
@@ -317,7 +317,7 @@ def evaluate(
         raise ValueError(f"query_source must be 'reality' or 'model', got {query_source!r}")
     if int(n_queries) < 1:
         raise ValueError(f"n_queries must be >= 1, got {n_queries}")
-    methods = check_methods(methods if methods is not None else METHODS)
+    methods = check_methods(methods if methods is not None else DEFAULT_METHODS)
     nz = parse_noise(noise)
     if isinstance(params, (str, Path)):
         path = Path(params)
