@@ -30,6 +30,10 @@ def _tiny_prior_errors(mp) -> None:
     mp.setattr(U, "GNSS_MEAN_M", 0.6)
     mp.setattr(U, "YAW_MEAN_ABS_DEG", 1.5)
     mp.setattr(U, "TILT_STD_DEG", 0.3)
+    # ... stated as honestly (68 %: 1.06x the mean GNSS error, 1.25x the mean |yaw error|): with the
+    # study's 8.6 m / 25° the tiny region would hold too little of the prior for an ``ok``
+    mp.setattr(U, "STATED_ACCURACY_M", 0.64)
+    mp.setattr(U, "STATED_YAW_ACCURACY_DEG", 1.9)
 
 
 @pytest.fixture(scope="module")
