@@ -76,6 +76,9 @@ def test_the_paper_region_with_a_foliage_prior_is_low_confidence_and_auto_is_not
     assert unc.status_rule(**kw, region_prior_mass=P.region_prior_mass(auto, density))[0] == "ok"
     assert unc.status_rule(**kw, region_prior_mass=0.95)[0] == "ok"
     assert unc.status_rule(**kw, region_prior_mass=0.949)[0] == "low_confidence"
+    # a caller's own region (a track's predicted one, centred on its prediction): not weighed against this prior
+    given = P.make_plan(prior, pose, Config(), search_region=(pose, get_preset("tiny")))
+    assert given.given and P.region_prior_mass(given, density, 5.0, 15.0) is None and not paper.given
     # a bigger region of the same kind cannot help what the app fixed: the reason does not escalate
     inside = Pose((3.0, 0.0, 1.5), 92.0, 0.0, 0.0)
     assert P.escalation_reason(inside, status, reason, paper, second_mode_share=0.0) == ""

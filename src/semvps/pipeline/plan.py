@@ -40,6 +40,9 @@ class Plan:
     altitude_m: float | None = None
     #: why the grid is finer than the configuration's (the canyon grid; '' when it is not)
     grid_reason: str = ""
+    #: the caller's own region (``search_region``, e.g. a track's predicted one), not made from the prior:
+    #: the status does not weigh it against the prior's stated accuracy (:func:`region_prior_mass`)
+    given: bool = False
 
 
 def auto_preset(region: rg.Region, config: Config) -> SearchPreset:
@@ -67,7 +70,8 @@ def make_plan(prior: Prior, prior_pose: Pose, config: Config,
     if search_region is not None:
         pose, preset = search_region
         alt = float(pose.position_m[2]) if altitude is not None else None
-        return Plan(pose, rg.Region(preset.radius_m, preset.yaw_range_deg, f"given region {preset.name}"), preset, False, alt)
+        return Plan(pose, rg.Region(preset.radius_m, preset.yaw_range_deg, f"given region {preset.name}"), preset, False, alt,
+                    given=True)
     region, preset = region_and_preset(prior, config)
     if preset.altitude == "prior" and not prior.has_height:
         raise LocalizeError(f"configuration {config.name!r} (preset {preset.name}) takes the camera height from the "
@@ -130,7 +134,8 @@ def canyon_plan(caster: RayCaster, plan: Plan, candidates: CandidateSet, config:
         return None
     why = (f"canyon grid {float(fine):g} m: {100 * share:.0f} % of the {plan.preset.spacing_m:g} m grid's nodes have a wall "
            f"within {config.canyon_wall_m:g} m")
-    return Plan(plan.prior_pose, plan.region, plan.preset.with_(spacing_m=float(fine)), plan.escalate, plan.altitude_m, why)
+    return Plan(plan.prior_pose, plan.region, plan.preset.with_(spacing_m=float(fine)), plan.escalate, plan.altitude_m, why,
+                plan.given)
 
 
 def _region_inside_db(db, centre: Pose, preset: SearchPreset) -> bool:
@@ -150,12 +155,16 @@ def _region_inside_db(db, centre: Pose, preset: SearchPreset) -> bool:
     return bool(np.all(area.contains(xy)))
 
 
-def region_prior_mass(plan: Plan, density, margin_m: float = 0.0, margin_deg: float = 0.0) -> float:
+def region_prior_mass(plan: Plan, density, margin_m: float = 0.0, margin_deg: float = 0.0) -> float | None:
     """The share of the stated prior (``density``: a
     :class:`~semvps.pipeline.prior_density.PriorDensity`, its Gaussian and von Mises parts)
     within reach of the plan's region: its disc widened by ``margin_m`` and its yaw range by
     ``margin_deg`` (the judge passes the ``ok`` promise's bounds: a truth that near the region
-    can still lie within them of an answer inside it); :func:`semvps.uncertainty.region_prior_mass`."""
+    can still lie within them of an answer inside it); :func:`semvps.uncertainty.region_prior_mass`.
+    None for a caller's own region (``plan.given``: a track's predicted region comes from the
+    track's posterior, not from this prior)."""
+    if plan.given:
+        return None
     c = plan.prior_pose
     yaw_range = min(180.0, float(plan.region.yaw_range_deg) + float(margin_deg))
     return unc.region_prior_mass(density.xy_m, density.sigma_m, c.position_m[:2], plan.region.radius_m + float(margin_m),
