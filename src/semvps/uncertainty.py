@@ -85,6 +85,7 @@ __all__ = [
     "radius_containing",
     "circular_std_deg",
     "second_mode",
+    "multimodal_reason",
     "second_basin",
     "SECOND_BASIN_REASON",
     "status_rule",
@@ -375,14 +376,14 @@ def region_prior_mass(prior_xy_m, sigma_m: float | None, centre_xy_m, radius_m: 
     around ``prior_xy_m``) in the disc of ``radius_m`` around ``centre_xy_m`` (a non-central
     chi-square with 2 degrees of freedom) times the compass's von Mises (``kappa = 1 / sigma²``, the
     prior density's) in ``centre_yaw_deg ± yaw_range_deg``.  An unstated part (None) counts as 1."""
-    from scipy.stats import chi2, ncx2, vonmises
+    from scipy.stats import ncx2, vonmises
 
     p = 1.0
     if sigma_m is not None and sigma_m > 0:
         d = float(np.hypot(*(np.asarray(prior_xy_m, float)[:2] - np.asarray(centre_xy_m, float)[:2])))
         x = (float(radius_m) / float(sigma_m)) ** 2
         nc = (d / float(sigma_m)) ** 2
-        p *= float(chi2.cdf(x, 2) if nc < 1e-12 else ncx2.cdf(x, 2, nc))
+        p *= -math.expm1(-0.5 * x) if nc < 1e-12 else float(ncx2.cdf(x, 2, nc))  # centred: the Rayleigh CDF
     if (yaw_sigma_deg is not None and prior_yaw_deg is not None and yaw_range_deg < 180.0 and yaw_sigma_deg > 0):
         kappa = 1.0 / math.radians(float(yaw_sigma_deg)) ** 2
         c = 0.0 if centre_yaw_deg is None else float(centre_yaw_deg) - float(prior_yaw_deg)
@@ -390,6 +391,11 @@ def region_prior_mass(prior_xy_m, sigma_m: float | None, centre_xy_m, radius_m: 
         h = math.radians(float(yaw_range_deg))
         p *= float(vonmises.cdf(c + h, kappa) - vonmises.cdf(c - h, kappa))
     return float(min(1.0, max(0.0, p)))
+
+
+def multimodal_reason(share: float, threshold: float = MULTIMODAL_SHARE) -> str:
+    """The words of the grid's second mode as a reason (the status's and the escalation's)."""
+    return f"multi-modal posterior: a second mode holds {share:.0%} of the mass (> {threshold:.0%})"
 
 
 def status_rule(*, has_candidates: bool, valid_pixels: int, disagreement: float | None,
@@ -414,7 +420,7 @@ def status_rule(*, has_candidates: bool, valid_pixels: int, disagreement: float 
         reasons.append(f"best candidate disagrees with the query on {disagreement:.0%} of pixels (> {disagreement_threshold:.0%})")
     mode_far = second_mode_distance_m is None or ok_max_accuracy_m is None or second_mode_distance_m > ok_max_accuracy_m
     if second_mode_share is not None and second_mode_share > multimodal_share and mode_far:
-        reasons.append(f"multi-modal posterior: a second mode holds {second_mode_share:.0%} of the mass (> {multimodal_share:.0%})")
+        reasons.append(multimodal_reason(second_mode_share, multimodal_share))
     if second_basin is not None and second_basin["share"] > multimodal_share:
         reasons.append(f"a {SECOND_BASIN_REASON} {second_basin['distance_m']:.0f} m away holds {second_basin['share']:.0%} of its "
                        f"and the answer's posterior mass (> {multimodal_share:.0%})")

@@ -204,7 +204,7 @@ def escalation_reason(grid_pose: Pose, status: str, reason: str, plan: Plan, lik
                          and (second_mode_share is None or "multi-modal" not in r)]
         reasons.extend(match_reasons)
     if second_mode_share is not None and second_mode_share > unc.MULTIMODAL_SHARE:
-        reasons.append(f"multi-modal posterior: a second mode holds {second_mode_share:.0%} of the mass (> {unc.MULTIMODAL_SHARE:.0%})")
+        reasons.append(unc.multimodal_reason(second_mode_share))
     return "; ".join(reasons)
 
 
