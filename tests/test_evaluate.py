@@ -163,6 +163,40 @@ def test_tiny_run_records(tiny_run):
     assert len(load_run(d).records) == 2
 
 
+def test_a_run_grows_by_the_methods_its_records_lack(tmp_path):
+    """Asking a run for more methods runs only those on each stored query and adds them to its
+    record: the stored methods are kept as they were (not re-run), the new ones are those a
+    fresh run of all of them gives (the same query, the same engine)."""
+    d = tmp_path / "grow"
+    first = evaluate(scenarios=("street",), n_queries=1, seed=0, preset=TINY, out_dir=d, pano_res_deg=0.5, n_heatmaps=0,
+                     methods=("combined", "gnss"))
+    assert set(first.records[0]["methods"]) == {"combined", "gnss"}
+    t_first = first.records[0]["timing_s"]["total_s"]
+    grown = evaluate(scenarios=("street",), n_queries=1, seed=0, preset=TINY, out_dir=d, pano_res_deg=0.5, n_heatmaps=0,
+                     methods=("dice", "skyline"))
+    rec = grown.records[0]
+    assert list(rec["methods"]) == ["combined", "dice", "skyline", "gnss"]  # METHODS' order
+    assert rec["methods"]["combined"] == json.loads(json.dumps(first.records[0]["methods"]["combined"]))  # kept, not re-run
+    assert rec["timing_s"]["total_s"] > t_first
+    assert json.loads((d / "config.json").read_text())["methods"] == ["combined", "dice", "skyline", "gnss"]
+    fresh = evaluate(scenarios=("street",), n_queries=1, seed=0, preset=TINY, out_dir=tmp_path / "fresh", pano_res_deg=0.5,
+                     n_heatmaps=0, methods=("dice", "skyline")).records[0]
+    for m in ("dice", "skyline"):
+        assert rec["methods"][m]["pose"] == fresh["methods"][m]["pose"], m
+    # nothing left to add: the records are kept as they are
+    again = evaluate(scenarios=("street",), n_queries=1, seed=0, preset=TINY, out_dir=d, pano_res_deg=0.5, n_heatmaps=0,
+                     methods=("combined", "dice"))
+    assert again.records[0] == rec
+    # a record whose stored query is not this run's draw is refused, naming it
+    p = d / "records" / "street-000.json"
+    bad = json.loads(p.read_text())
+    bad["truth"]["yaw_deg"] += 1.0
+    p.write_text(json.dumps(bad))
+    with pytest.raises(ValueError, match="street-000.*differs"):
+        evaluate(scenarios=("street",), n_queries=1, seed=0, preset=TINY, out_dir=d, pano_res_deg=0.5, n_heatmaps=0,
+                 methods=("bf",))
+
+
 def test_report_has_table_iii_and_vi_layout(tiny_run, tmp_path):
     from semvps.evaluate.calibrate import calibrate_runs
     from semvps.evaluate.montecarlo import montecarlo

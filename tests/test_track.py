@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -142,7 +143,13 @@ def test_track_smoothing_beats_gnss_and_runs_with_unknown_yaw_offset(walk, tmp_p
         assert sm["fused"] in ("kalman", "kalman-without-frame", "single"), sm
         if sm["fused"] != "single":
             want = status_rule(has_candidates=True, valid_pixels=1, disagreement=f.single.disagreement,
-                               second_mode_share=sm["second_mode_share"], horizontal_accuracy_m=sm["horizontal_accuracy_m"])
+                               second_mode_share=sm["second_mode_share"], horizontal_accuracy_m=sm["horizontal_accuracy_m"],
+                               second_mode_distance_m=sm["second_mode_distance_m"])
+            mode_xy = sm["second_mode_position_local_m"]  # the distance is the fused position's own
+            assert (mode_xy is None) == (sm["second_mode_distance_m"] is None)
+            if mode_xy is not None:
+                assert sm["second_mode_distance_m"] == pytest.approx(
+                    math.hypot(mode_xy[0] - sm["position_local_m"][0], mode_xy[1] - sm["position_local_m"][1]))
             assert (f.status, sm["status"]) == (want[0], want[0]), (sm, want)
     js = res.to_json()
     assert js["mode"] == "smoothed" and len(js["frames"]) == 5 and json.dumps(js)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from semvps.track.filter import FrameObservation
 from semvps.track.fuse import (GATE_CHI2, UNINFORMATIVE_VAR_M2, Measurement, kalman_chain, motion_noise,
@@ -180,3 +181,41 @@ def test_study_markdown_pools_the_coverage_over_frames():
     assert "smoothed 80 % of 40 frames" in md and "<= the single frames' on every case" in md
     md = sequences_markdown({"a": case(10, 0.5, 1.0, 2.0)})
     assert "above the single frames' on: a" in md
+
+
+def _grid_dict(second_xy, share):
+    """A frame's grid estimate as :func:`semvps.track.run.grid_estimate` gives it, its grid's
+    second mode at ``second_xy`` holding ``share`` of the mass."""
+    return {"position_local_m": [0.0, 0.0, 1.5], "yaw_deg": 10.0, "refined": True, "horizontal_accuracy_m": 0.8,
+            "yaw_accuracy_deg": 0.5, "status": "ok", "reason": "", "second_mode_share": share,
+            "second_mode_distance_m": None if second_xy is None else float(np.hypot(*second_xy)),
+            "second_mode_position_local_m": None if second_xy is None else list(second_xy)}
+
+
+@pytest.mark.parametrize("second_xy, share, status", [
+    ((3.0, 0.0), 0.3, "ok"),  # 3 m from the fused position: within the 5 m promise either way
+    ((4.0, 3.0), 0.3, "ok"),  # 5 m: still within it
+    ((6.0, 0.0), 0.3, "low_confidence"),  # 6 m: the second mode may be the truth
+    ((0.0, 9.0), 0.3, "low_confidence"),
+    ((9.0, 0.0), 0.1, "ok"),  # far but small (<= 20 %)
+    (None, 0.0, "ok"),
+])
+def test_fused_status_counts_the_grid_second_mode_beyond_the_ok_radius_only(second_xy, share, status):
+    """The track's fused status follows the single photo's rule: the grid's second mode counts only
+    farther than ``ok_max_accuracy_m`` from the reported (fused) position."""
+    from semvps.track.fused import fused_estimate
+    from semvps.track.run import TrackOptions
+
+    answer = {"position_local_m": [0.0, 0.0, 1.5], "yaw_deg": 10.0, "horizontal_accuracy_m": 0.8, "status": "ok",
+              "disagreement": 0.1}
+    m = Measurement(np.zeros(2), np.eye(2) * 0.25, None, None, "refined")
+    cov = np.eye(2) * 0.25  # a 68 % radius of 0.75 m: the spread does not decide
+    out = fused_estimate(_grid_dict(second_xy, share), answer, m, np.zeros(2), cov, True, TrackOptions(), 5.0)
+    assert out["fused"] == "kalman" and out["status"] == status, out
+    if second_xy is not None:
+        assert out["second_mode_distance_m"] == pytest.approx(math.hypot(*second_xy))
+        assert ("second mode" in out["reason"]) == (status != "ok")
+    # the same grid mode seen from a fused position 4 m nearer it is within the promise
+    if second_xy == (6.0, 0.0):
+        out = fused_estimate(_grid_dict(second_xy, share), answer, m, np.array([4.0, 0.0]), cov, True, TrackOptions(), 5.0)
+        assert out["status"] == "ok" and out["second_mode_distance_m"] == pytest.approx(2.0)

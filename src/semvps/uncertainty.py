@@ -460,6 +460,9 @@ class Uncertainty:
     region_prior_mass: float | None = None  # region_prior_mass(): the share of the stated prior the region holds
     #: the grid's second mode's distance from the reported position (what the status compares with the ok radius)
     second_mode_distance_m: float | None = None
+    #: the grid's second mode's position (local frame, x y): a later estimate at another position
+    #: (the track's fused one) measures its own distance from it
+    second_mode_xy_m: list[float] | None = None
 
     @property
     def status_spread_m(self) -> float:
@@ -517,7 +520,8 @@ def estimate_uncertainty(post: Posterior, estimate_xy_m, *, disagreement: float 
     ystd = circular_std_deg(yaws, yw)
     yacc = float(math.hypot(ystd, post.yaw_step_deg / math.sqrt(12.0)))
     sm = second_mode(post)
-    mode_d = None if sm["index"] is None else float(np.hypot(*(post.positions_m[sm["index"], :2] - np.asarray(estimate_xy_m, float)[:2])))
+    mode_xy = None if sm["index"] is None else [float(v) for v in post.positions_m[sm["index"], :2]]
+    mode_d = None if mode_xy is None else float(np.hypot(*(np.asarray(mode_xy) - np.asarray(estimate_xy_m, float)[:2])))
     status, reason = status_rule(has_candidates=True, valid_pixels=valid_pixels, disagreement=disagreement,
                                  second_mode_share=sm["share"], disagreement_threshold=disagreement_threshold,
                                  multimodal_share=multimodal_share, horizontal_accuracy_m=spread, ok_max_accuracy_m=ok_max_accuracy_m,
@@ -531,6 +535,7 @@ def estimate_uncertainty(post: Posterior, estimate_xy_m, *, disagreement: float 
         map_share=sm["first"]["share"], second_mode_share=sm["share"], second_mode_offset_m=sm["offset_m"],
         temperature=post.temperature, status=status, reason=reason, disagreement=disagreement, spread_m=spread, basin=basin,
         second_basin=second_basin, region_prior_mass=region_prior_mass, second_mode_distance_m=mode_d,
+        second_mode_xy_m=mode_xy,
     )
 
 

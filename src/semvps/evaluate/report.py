@@ -340,11 +340,15 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
         f"panorama-space scoring, exact re-ranking of the top {pr.get('top_k', 16)} on {cfg['pano_res_deg']:g}° panoramas), "
         f"sub-grid refinement {'on' if pr.get('refine', True) else 'off'}, escalation {'on' if pr.get('escalate') else 'off'}; "
         f"pitch/roll from the IMU; likelihood parameters: {cfg['params'].get('source')}. The prior states honest 68 % "
-        "accuracies (the scenario's GNSS error scale; the compass's ~25°), except in the *2x too optimistic* column, whose "
+        "accuracies (the scenario's GNSS error scale; the compass's ~25°), except in the *2x too optimistic* columns, whose "
         "prior states half of them.")
+    add(_pick_words(pr.get("name", "auto")))
     if cfg.get("preset_note"):
         add(f"- **Note:** {cfg['preset_note']}.")
-    add("- Methods, all on the same queries and candidate sets: combined (eq. 20); Dice, Jaccard, BF only (each its own "
+    add("- Methods, all on the same queries and candidate sets: combined (eq. 20, the default `auto`); the paper's pick "
+        "(`paper-likelihood`: the likelihood's argmax, eq. 21, the winner alone refined, everything else as `auto`); the "
+        "paper's fixed space (`paper-imu`); `auto` with a prior stated 2x too optimistically (and, where run, the paper's pick "
+        "with it); Dice, Jaccard, BF only (each its own "
         "search with the other two CDFs saturated to 1, so every stage of the fast search, including its exact top-K re-ranking, "
         "ranks by that metric alone); skyline matching [21] (query and candidate panoramas mapped to sky / non-sky, 2 classes, "
         "eq. 20 with Table I on the 2-class scores); the GNSS/IMU prior itself.")
@@ -394,10 +398,9 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
     add("")
     add("A positive gap when right means the exact truth scores clearly higher than the best grid candidate: the 1 m / 1° "
         "grid and the IMU's tilt limit the accuracy of correct matches, and where the peak is narrow (close walls: the "
-        "alley) a repetitive facade elsewhere can outscore every grid candidate near the truth. Sub-grid refinement "
-        "(`semvps.search.refine`, on in this run) polishes only the best grid candidates, so it cannot recover a truth "
-        "whose neighbourhood the grid did not rank near the top: refining more starts (with pitch / roll) or a finer grid "
-        "where walls are close are the next steps.")
+        "alley) a repetitive facade elsewhere can outscore every grid candidate near the truth. The `auto` pick refines "
+        "several distinct basins (with pitch and roll) and searches canyons on a 0.25 m grid as well, so such a truth can "
+        "still win after refinement; a truth whose neighbourhood the search did not keep among its basins cannot.")
     add("")
     L.extend(_updates_section(run_dir, img))
     from .materials import load_materials_study, materials_markdown
@@ -425,8 +428,9 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
     add("")
     add(table_vi_markdown(summary))
     add("")
-    add("The pitch and roll of every candidate are the IMU's (paper §4.3 / §4.5 recommend it), so the VPS "
-        "θ / φ columns equal the IMU's by construction; ψ is the estimated yaw (1° grid) against the continuous truth.")
+    add("The grid's candidates carry the IMU's pitch and roll (paper §4.3 / §4.5 recommend it); the `auto` pick polishes "
+        "the refined basins that could still win in pitch and roll too (±3° around the IMU's), so its θ / φ columns may "
+        "differ from the IMU's; ψ is the refined yaw against the continuous truth.")
     add("")
     add("## Table I: calibration of the Gaussians (eq. 19)")
     add("")
@@ -456,11 +460,14 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
     add("")
     add("## Uncertainty: posterior, 68 % radius, yaw accuracy, status")
     add("")
-    add("Posterior over the candidates ∝ likelihood^β × N(xy | GNSS fix, σ²), σ from the stated horizontal accuracy (for the "
-        "evaluation: the 68 % radius of the scenario's GNSS error law). The 68 % radius is the smallest circle around the "
-        "reported position holding 68 % of the posterior mass (each candidate's mass spread over its grid cell); yaw "
-        "accuracy is the circular standard deviation of the yaw marginal (with the 1° grid's quantisation). See "
-        "`semvps.uncertainty` for why a temperature β is needed (the raw product of CDFs is nearly flat over ~10⁵ candidates).")
+    add("Posterior over the candidates ∝ likelihood^β × the prior's density (the GNSS Gaussian whose 68 % radius is the "
+        "stated accuracy and the compass's von Mises, each mixed with a broad floor: `semvps.pipeline.prior_density`). Its "
+        "*spread* is the smallest circle around the reported position holding 68 % of its mass (each candidate's mass spread "
+        "over its grid cell) at the temperature β below; the status reads it. The *68 % radius* an answer reports "
+        "(`horizontal_accuracy_m`) is, for a refined answer, its basin's measured precision mixed with the other candidates' "
+        "mass (`semvps.local_accuracy`); yaw accuracy is the circular standard deviation of the yaw marginal (with the "
+        "grid's quantisation). See `semvps.uncertainty` for why a temperature β is needed (the raw product of CDFs is "
+        "nearly flat over ~10⁵ candidates).")
     add("")
     if tfit:
         add(f"Temperature fit (`semvps calibrate`): β = {tfit['temperature']:g} gives coverage {_f(tfit['coverage'], pct=True)} over "
@@ -482,10 +489,15 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
             f"{_f(c.get('ok', {}).get('mean'))} | {_f(c.get('not_ok', {}).get('mean'))} | {_f(c.get('ok_precision_5m'), pct=True)} | "
             f"{_f(c.get('bad_flagged_5m'), pct=True)} |")
     add("")
-    add(f"Status rule: `failed` without candidates or valid query pixels; `low_confidence` when the best candidate disagrees "
-        f"with the query on more than {unc.DISAGREEMENT_THRESHOLD:.0%} of the pixels (the paper's 20-25 %, §4.4) or a second "
-        f"posterior mode more than {unc.MODE_SEPARATION_STEPS} grid steps away holds more than {unc.MULTIMODAL_SHARE:.0%} of the mass; "
-        "`ok` otherwise.")
+    add(f"Status rule (`semvps.uncertainty.status_rule`): `failed` without candidates or valid query pixels; `low_confidence` "
+        f"when the best candidate disagrees with the query on more than {unc.DISAGREEMENT_THRESHOLD:.0%} of the pixels (the "
+        f"paper's 20-25 %, §4.4), a second mode of the grid's posterior (more than {unc.MODE_SEPARATION_STEPS} m away and "
+        f"farther than the `ok` radius from the answer) or another refined basin farther than that holds more than "
+        f"{unc.MULTIMODAL_SHARE:.0%} of the mass, the spread is above `Config.ok_max_accuracy_m` "
+        f"({unc.OK_MAX_ACCURACY_M:g} m), the yaw accuracy above `Config.ok_max_yaw_accuracy_deg`, or the searched region "
+        f"holds less than {unc.OK_MIN_REGION_PRIOR_MASS:.0%} of the stated prior within reach; `ok` otherwise.")
+    add("")
+    L.extend(_trust_section(run.records))
     add("")
     add("## Monte-Carlo: segmentation error vs positioning error (§4.4, Fig. 6)")
     add("")
@@ -560,6 +572,51 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
     return p
 
 
+def _pick_words(config_name: str) -> str:
+    """The Set-up line on how ``config_name`` picks its answer (its own values)."""
+    from ..api import get_config
+    from ..localize import LocalizeError
+
+    try:
+        c = get_config(config_name)
+    except LocalizeError:  # a preset of the caller's own, not a named configuration
+        return f"- Pick: as configuration `{config_name}` sets it (not one of `semvps.CONFIGS`)."
+    if c.pick != "posterior":
+        return "- Pick: the likelihood's argmax (the paper's eq. 21), the winner alone refined below the grid."
+    canyon = (f" Where at least {c.canyon_share:.0%} of the region's grid nodes have a wall within {c.canyon_wall_m:g} m (a "
+              f"canyon), the region is searched on a {c.canyon_spacing_m:g} m grid as well and the basins of both grids "
+              "compete." if c.canyon_spacing_m else "")
+    return (f"- Pick (`{c.name}`): the posterior's maximum, likelihood^{c.pick_temperature:g} × the prior's density, over up "
+            f"to {c.basins} distinct basins of the search (non-maximum suppression in position and yaw), each refined "
+            "below the grid in x, y and yaw, and those that could still win polished in pitch and roll." + canyon)
+
+
+def _trust_section(records: list[dict]) -> list[str]:
+    """The status per method and scenario: the share ``ok``, the errors of the ``ok`` answers, the
+    68 % radius' coverage (:mod:`.trust_report`'s figures for this one run)."""
+    from .trust_report import SCENARIOS as TRUST_SCENARIOS, _method
+
+    names = [m for m in ("combined", "paper-likelihood", "paper-imu", "optimistic", "optimistic-likelihood")
+             if any(m in r["methods"] for r in records)]
+    L = ["### Status per method: can an app trust `ok`?", "",
+         "The share of `ok` answers, how far off the `ok` answers are, and how often the reported 68 % radius holds the "
+         "truth. Two seeds, the goals and the reasons of `low_confidence`: "
+         "[`evaluation-trust.md`](evaluation-trust.md).", "",
+         "| scenario | method | `ok` | `ok`: mean (m) | `ok`: p95 (m) | `ok`: max (m) | `ok` within 5 m | all: mean (m) | "
+         "68 % coverage | median 68 % radius (m) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for sc in TRUST_SCENARIOS:
+        rs = [r for r in records if r["scenario"] == sc]
+        for m in names:
+            if not any(m in r["methods"] for r in rs):
+                continue
+            c = _method(rs, m)
+            oe = c["ok_error"]
+            L.append(f"| {sc} | {METHODS[m].label} | {_f(c['ok_share'], pct=True)} | {_f(oe['mean'])} | {_f(oe['p95'])} | "
+                     f"{_f(oe['max'])} | {_f(oe['within_5m'], pct=True)} | {_f(c['error']['mean'])} | "
+                     f"{_f(c['coverage_68'], pct=True)} | {_f(c['median_radius_68_m'])} |")
+    return L + [""]
+
+
 def _updates_section(run_dir: str | Path, img: Path) -> list[str]:
     """The model-update section: the studies stored in ``run_dir`` (one per scenario), side by
     side when there are several, the first in detail, every plan copied to ``img``."""
@@ -615,12 +672,14 @@ def _caveats(summary: dict, mc: dict | None) -> list[str]:
                        f"{', '.join(_f(gm[m]['mean']) for m in ('dice', 'jaccard', 'bf', 'skyline') if METHODS[m].label in better)} m).")
     st = g["all"]["combined"]
     if st.get("ok", {}).get("mean") is not None:
-        out.append(f"- **status**: `ok` results still average {_f(st['ok']['mean'])} m "
-                   f"({_f(st.get('ok_precision_5m'), pct=True)} within 5 m); "
-                   f"the rule flags {_f(st.get('bad_flagged_5m'), pct=True)} of the errors above 5 m. Confidently wrong matches (a compact "
-                   "posterior at a repetitive facade in the alley, or around a wrong place when the truth is outside the disc) "
-                   "pass both tests; in the foliage scene the trees of reality alone make correct matches disagree on 25-35 % "
-                   "of the pixels, so the paper's disagreement threshold flags most of them.")
+        prec = st.get("ok_precision_5m")
+        out.append(f"- **status**: `ok` answers average {_f(st['ok']['mean'])} m ({_f(prec, pct=True)} within 5 m); the rule "
+                   f"flags {_f(st.get('bad_flagged_5m'), pct=True)} of the errors above 5 m"
+                   + (". Confidently wrong matches (a compact posterior at a repetitive facade, or around a wrong place when "
+                      "the truth is outside the region) pass it." if prec is not None and prec < 0.95 else
+                      ". The price is caution: correct answers between look-alikes (the alley's repeated facades, a second "
+                      "basin holding more than 20 % of the mass) are `low_confidence` too (the reasons: "
+                      "[`evaluation-trust.md`](evaluation-trust.md))."))
     cov = g["all"]["combined"].get("coverage_68")
     if cov is not None and not (0.60 <= cov <= 0.76):
         out.append(f"- **68 % radius**: coverage {_f(cov, pct=True)} is outside 60-76 % at this run's temperature.")

@@ -16,7 +16,9 @@ per query (``RUN/records/<scenario>-<index>.json``):
 The combined method's likelihood array goes to ``RUN/arrays/<scenario>-<index>.npz``
 (float32 log-likelihood ``(P, NR)``, positions, grid, yaws) so that :mod:`.calibrate` can
 refit the posterior temperature without searching again.  The run is resumable: records
-already in ``RUN`` with the same configuration are kept (``overwrite=True`` redoes them).
+already in ``RUN`` with the same configuration are kept (``overwrite=True`` redoes them), and
+a run asked for methods its records lack runs only those on each query and adds them to its
+record (the run's methods are then the union: a study can grow one method at a time).
 """
 
 from __future__ import annotations
@@ -262,6 +264,21 @@ def _run_query(q: EvalQuery, *, loc, base, methods, params: LikelihoodParams, ru
     return rec
 
 
+def _merge_methods(rec: dict, new: dict) -> dict:
+    """``rec`` with ``new``'s methods (the same query's record, other methods) added, in METHODS'
+    order; the query's total time is the sum of both runs'."""
+    same = lambda k: json.loads(json.dumps(new.get(k))) == rec.get(k)  # noqa: E731  (as stored: lists, not tuples)
+    if not (same("truth") and same("prior")):
+        raise ValueError(f"{record_name(rec['scenario'], rec['index'])}: the stored record's query differs from this run's "
+                         "draw (truth or prior): use another folder or overwrite=True")
+    both = {**rec["methods"], **new["methods"]}
+    out = dict(rec)
+    out["methods"] = {m: both[m] for m in (*[m for m in METHODS if m in both], *[m for m in both if m not in METHODS])}
+    out["timing_s"] = {**rec.get("timing_s", {}),
+                       "total_s": float(rec.get("timing_s", {}).get("total_s", 0.0)) + float(new["timing_s"]["total_s"])}
+    return out
+
+
 def _draw(city, sc, i, seed, model_rc, real_rc, working_width_px, query_source, nz) -> EvalQuery:
     """Query ``i`` of scenario ``sc`` with the run's noise applied (``q.ideal_query`` keeps the undistorted labels)."""
     q = draw_query(city, sc, i, seed=int(seed), model_caster=model_rc, reality_caster=real_rc,
@@ -336,7 +353,11 @@ def evaluate(
     cfg = _config(scenarios, n_queries, seed, nz, base, methods, base.scorer, params, temperature, working_width_px,
                   pano_res_deg, PAPER_CAMERA, note, query_source)
     cfg["machine"] = {"python": platform.python_version(), "platform": platform.platform(), "processor": platform.machine()}
-    check_resume(run_dir / "config.json", cfg, _RESUME_KEYS, overwrite=overwrite, where=run_dir, what="a run")
+    old_cfg = None if overwrite or not (run_dir / "config.json").exists() else json.loads((run_dir / "config.json").read_text())
+    if old_cfg is not None:  # methods may grow: the run's methods are the union, in METHODS' order
+        cfg["methods"] = [m for m in METHODS if m in set(old_cfg.get("methods", ())) | set(methods)]
+        check_resume(run_dir / "config.json", {**cfg, "methods": old_cfg.get("methods")}, _RESUME_KEYS, overwrite=overwrite,
+                     where=run_dir, what="a run")
     (run_dir / "records").mkdir(parents=True, exist_ok=True)
     atomic_write_json(run_dir / "config.json", cfg)
     total = len(scenarios) * int(n_queries)
@@ -354,10 +375,17 @@ def evaluate(
                     if stored_t != temperature:
                         rec = recompute_uncertainty(rec, run_dir, temperature)
                         atomic_write_json(path, rec)
+                    missing = [m for m in methods if m not in rec.get("methods", {})]
+                    if missing:  # the methods this record lacks, on the same query, added to it
+                        q = _draw(city, sc, i, seed, model_rc, real_rc, working_width_px, query_source, nz)
+                        new = _run_query(q, loc=loc, base=base, methods=missing, params=params, run_dir=run_dir, plots=plots,
+                                         city_model=city.model, n_heatmaps=n_heatmaps)
+                        rec = _merge_methods(rec, new)
+                        atomic_write_json(path, rec)
                     records.append(rec)
                     done += 1
                     if progress:
-                        progress(done, total, f"{sc} #{i} (kept)")
+                        progress(done, total, f"{sc} #{i} ({'added ' + ', '.join(missing) if missing else 'kept'})")
                     continue
                 q = _draw(city, sc, i, seed, model_rc, real_rc, working_width_px, query_source, nz)
                 noise_info = {"spec": str(nz)}

@@ -183,7 +183,8 @@ def fused_estimate(grid: dict | None, answer: dict | None, m: Measurement, xy, c
         c = np.asarray(cov, float) * opt.covariance_scale
         return {"position_local_m": [float(xy[0]), float(xy[1]), float(entry[1][2])], "yaw_deg": float(yaw_deg),
                 "refined": False, "horizontal_accuracy_m": float(radius68_m(c)), "yaw_accuracy_deg": float("nan"),
-                "status": "low_confidence", "second_mode_share": None, "fused": "kalman-unobserved",
+                "status": "low_confidence", "second_mode_share": None, "second_mode_distance_m": None,
+                "second_mode_position_local_m": None, "fused": "kalman-unobserved",
                 "reason": "no answer of its own: placed by the motion model, its neighbours and the GNSS",
                 "covariance_m2": [[float(v) for v in row] for row in c]}
     out = dict(grid)
@@ -197,11 +198,15 @@ def fused_estimate(grid: dict | None, answer: dict | None, m: Measurement, xy, c
     z = float(answer["position_local_m"][2]) if (answer is not None and m.source == "refined") else float(grid["position_local_m"][2])
     c = np.asarray(cov, float) * opt.covariance_scale
     r = radius68_m(c)
+    # the grid's second mode counts as the single photo's does: only beyond the ok radius, here
+    # from the fused position (a mode that near keeps the promise whichever is the truth)
+    mode_xy = grid.get("second_mode_position_local_m")
+    mode_d = None if mode_xy is None else float(np.hypot(float(mode_xy[0]) - float(xy[0]), float(mode_xy[1]) - float(xy[1])))
     status, reason = status_rule(has_candidates=True, valid_pixels=1,
                                  disagreement=None if answer is None else float(answer["disagreement"]),
                                  second_mode_share=grid.get("second_mode_share"), horizontal_accuracy_m=r,
-                                 ok_max_accuracy_m=ok_max_accuracy_m)
+                                 ok_max_accuracy_m=ok_max_accuracy_m, second_mode_distance_m=mode_d)
     out.update(position_local_m=[float(xy[0]), float(xy[1]), z], fused="kalman" if used else "kalman-without-frame",
-               horizontal_accuracy_m=float(r), status=status, reason=reason,
+               horizontal_accuracy_m=float(r), status=status, reason=reason, second_mode_distance_m=mode_d,
                covariance_m2=[[float(v) for v in row] for row in c])
     return out

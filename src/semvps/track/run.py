@@ -185,7 +185,8 @@ def grid_estimate(w, o: FrameObservation, temperature: float, refined: Pose | No
             xyz, yaw, snapped = rp, float(refined.yaw_deg), True
     return {"position_local_m": [float(v) for v in xyz], "yaw_deg": float(yaw), "refined": snapped,
             "horizontal_accuracy_m": float(unc.horizontal_accuracy_m), "yaw_accuracy_deg": float(unc.yaw_accuracy_deg),
-            "status": unc.status, "reason": unc.reason, "second_mode_share": float(unc.second_mode_share)}
+            "status": unc.status, "reason": unc.reason, "second_mode_share": float(unc.second_mode_share),
+            "second_mode_distance_m": unc.second_mode_distance_m, "second_mode_position_local_m": unc.second_mode_xy_m}
 
 
 def track(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: str | Intrinsics | None = None, *,
