@@ -312,8 +312,11 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
     add("")
     L.extend(_goal_lines(summary, mc.breakdown if mc else None))
     c_all = g["all"]["combined"]
-    add(f"- Posterior: the 68 % radius holds the truth in {_f(c_all.get('coverage_68'), pct=True)} of all queries at the "
-        f"temperature β = {cfg.get('temperature'):g} used in this run (well calibrated: 60-76 %).")
+    add(f"- Posterior: the reported 68 % radius (`horizontal_accuracy_m`; for a refined answer its basin's measured "
+        f"precision, `semvps.local_accuracy`) holds the truth in {_f(c_all.get('coverage_68'), pct=True)} of all queries "
+        "(well calibrated: 60-76 %).")
+    add(f"- One seed ({cfg['seed']}) here; both seeds, the `ok` promise per scenario and the goals they meet or miss: "
+        "[`evaluation-trust.md`](evaluation-trust.md).")
     add(f"- Truth outside the search space (a failure no matcher can avoid): {_f(g['all']['truth_outside_search_space'], pct=True)} "
         f"of the queries ({_f(g['all']['truth_outside_disc'], pct=True)} outside the combined method's final search disc, "
         f"{_f(g['all']['truth_outside_yaw_range'], pct=True)} outside its yaw range; {_region_words(pr)}).")
@@ -473,7 +476,10 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
         add(f"Temperature fit (`semvps calibrate`): β = {tfit['temperature']:g} gives coverage {_f(tfit['coverage'], pct=True)} over "
             f"{tfit['n_queries']} queries (held-out, two-fold by query index: {_f(tfit.get('heldout_coverage'), pct=True)}); the β "
             f"minimising the negative log posterior density at the truth is {tfit['nll_optimal_temperature']:g}. This run's "
-            f"records use β = {cfg.get('temperature'):g}.")
+            f"records use β = {cfg.get('temperature'):g}. The fit is of the grid posterior's own 68 % circle (the *spread*): "
+            "the status reads the spread at this low β on purpose (a look-alike keeps mass there, and `ok` needs it within "
+            "5 m), so it is far wider than the error; the radius an answer reports is measured apart (its coverage is the "
+            "table's first column).")
         add("")
         add("![coverage vs temperature](img/eval-coverage.png)")
         add("")
