@@ -20,7 +20,8 @@ def evaluate(
     preset: str = typer.Option(
         "auto", help="configuration of the combined method (auto: region from the stated accuracy; paper-imu: the paper's fixed space)",
     ),
-    out: Path = typer.Option(Path("out/evaluation"), help="run folder (resumable: finished queries are kept; the methods a kept query lacks are run and added)"),
+    out: Path = typer.Option(Path("out/evaluation"), help="run folder (resumable: finished queries are kept; "
+                                                        "the methods a kept query lacks are run and added)"),
     methods: str = typer.Option("all", help="all (every method but optimistic-likelihood) | comma-separated names of "
                                               "combined,paper-likelihood,paper-imu,optimistic,optimistic-likelihood,dice,jaccard,bf,"
                                               "skyline,gnss"),
