@@ -135,7 +135,7 @@ def test_track_smoothing_beats_gnss_and_runs_with_unknown_yaw_offset(walk, tmp_p
     assert abs(odo["scale"] - truth_scale) <= 2.0 * odo["scale_sd"], odo
     assert odo["used"] and abs(((odo["yaw_offset_deg"] - seq.vio_yaw_offset_deg) + 180) % 360 - 180) < 6.0
     assert res.filter["frames_predicted_region"] >= 2
-    # each fused pose's status is the single-photo rule on its own numbers (radius, modes, agreement)
+    # each fused pose's status is the single-photo rule on its own numbers (radius, modes, agreement, yaw accuracy)
     from semvps.uncertainty import status_rule
 
     for f in res.frames:
@@ -144,7 +144,8 @@ def test_track_smoothing_beats_gnss_and_runs_with_unknown_yaw_offset(walk, tmp_p
         if sm["fused"] != "single":
             want = status_rule(has_candidates=True, valid_pixels=1, disagreement=f.single.disagreement,
                                second_mode_share=sm["second_mode_share"], horizontal_accuracy_m=sm["horizontal_accuracy_m"],
-                               second_mode_distance_m=sm["second_mode_distance_m"])
+                               second_mode_distance_m=sm["second_mode_distance_m"], yaw_accuracy_deg=sm["yaw_accuracy_deg"],
+                               ok_max_yaw_accuracy_deg=semvps.Config().ok_max_yaw_accuracy_deg)
             mode_xy = sm["second_mode_position_local_m"]  # the distance is the fused position's own
             assert (mode_xy is None) == (sm["second_mode_distance_m"] is None)
             if mode_xy is not None:

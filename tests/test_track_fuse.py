@@ -219,3 +219,50 @@ def test_fused_status_counts_the_grid_second_mode_beyond_the_ok_radius_only(seco
     if second_xy == (6.0, 0.0):
         out = fused_estimate(_grid_dict(second_xy, share), answer, m, np.array([4.0, 0.0]), cov, True, TrackOptions(), 5.0)
         assert out["status"] == "ok" and out["second_mode_distance_m"] == pytest.approx(2.0)
+
+
+@pytest.mark.parametrize("yaw_acc, bound, status", [(0.5, 15.0, "ok"), (14.0, 15.0, "ok"), (40.0, 15.0, "low_confidence"),
+                                                    (40.0, 45.0, "ok")])
+def test_fused_status_reads_the_yaw_accuracy_as_the_single_photos_rule(yaw_acc, bound, status):
+    """The fusion moves the position only: the fused estimate's yaw and yaw accuracy are the grid's,
+    and its status reads that accuracy against ``ok_max_yaw_accuracy_deg`` (``Config``'s, 15° by
+    default) as a single photo's status does: a tight position with a yaw uncertain by 40° is not ok."""
+    from semvps.track.fused import fused_estimate
+    from semvps.track.run import TrackOptions
+
+    answer = {"position_local_m": [0.0, 0.0, 1.5], "yaw_deg": 10.0, "horizontal_accuracy_m": 0.8, "status": "ok",
+              "disagreement": 0.1}
+    m = Measurement(np.zeros(2), np.eye(2) * 0.25, None, None, "refined")
+    grid = {**_grid_dict(None, 0.0), "yaw_accuracy_deg": yaw_acc}
+    out = fused_estimate(grid, answer, m, np.zeros(2), np.eye(2) * 0.25, True, TrackOptions(), 5.0, ok_max_yaw_accuracy_deg=bound)
+    assert out["fused"] == "kalman" and out["status"] == status, out
+    assert out["yaw_accuracy_deg"] == yaw_acc
+    assert ("yaw accuracy" in out["reason"]) == (status != "ok")
+    if status != "ok":
+        assert f"yaw accuracy {yaw_acc:.1f}° is above {bound:g}°" in out["reason"]
+
+
+def test_grid_estimate_of_a_yaw_spread_marginal_is_low_confidence():
+    """A frame's grid estimate (:func:`semvps.track.run.grid_estimate`, what the online filter and the
+    smoother report before the fusion) from a marginal concentrated at one position but spread evenly
+    over ±40° of yaw: a circular std of ~23°, so ``low_confidence`` naming the yaw; the same
+    position with the yaw at one node is ``ok``."""
+    from semvps.track.run import grid_estimate
+
+    xs = np.arange(-5.0, 6.0)
+    pos = np.array([(x, y, 1.5) for x in xs for y in xs])
+    ij = np.array([(int(x), int(y)) for x in xs for y in xs])
+    yaws = np.arange(-90.0, 91.0, 1.0)
+    o = FrameObservation(0, pos, yaws, np.zeros((len(pos), len(yaws))), 1.0, 1.0, ij, {"disagreement": 0.05})
+    at = int(np.flatnonzero((pos[:, 0] == 0) & (pos[:, 1] == 0))[0])
+    spread = np.zeros((len(pos), len(yaws)))
+    spread[at, np.abs(yaws) <= 40.0] = 1.0
+    g = grid_estimate(spread / spread.sum(), o, 1.0)
+    # the uniform distribution's circular std over ±40°, with the 1° grid's quantisation
+    assert g["yaw_accuracy_deg"] == pytest.approx(23.4, abs=1.0)
+    assert g["status"] == "low_confidence" and "yaw accuracy" in g["reason"], g
+    assert grid_estimate(spread / spread.sum(), o, 1.0, ok_max_yaw_accuracy_deg=30.0)["status"] == "ok"
+    sharp = np.zeros_like(spread)
+    sharp[at, int(np.flatnonzero(yaws == 0.0)[0])] = 1.0
+    g = grid_estimate(sharp, o, 1.0)
+    assert g["status"] == "ok" and g["yaw_accuracy_deg"] < 1.0, g

@@ -119,6 +119,7 @@ class OnlineTrack:
         self._pairs: list[tuple[float, float]] = []
         self.state_bytes = 0  # measured_bytes of the filter's state (alpha, the last grid, the chain, the pairs)
         self.ok_max_accuracy_m: float | None = None  # the status rule's bound (None: semvps.uncertainty's default)
+        self.ok_max_yaw_accuracy_deg: float | None = None  # ... and its yaw bound (None: the default)
         self.n_frames = 0
 
     @property
@@ -143,15 +144,17 @@ class OnlineTrack:
         return np.asarray(xy, float), 1.51 * sd, float(yaw), float(ystd)
 
     def update(self, result, t_s: float, *, odometry=None, yaw_deg: float | None = None,
-               gnss_xy=None, gnss_accuracy_m: float | None = None, ok_max_accuracy_m: float | None = None) -> dict:
+               gnss_xy=None, gnss_accuracy_m: float | None = None, ok_max_accuracy_m: float | None = None,
+               ok_max_yaw_accuracy_deg: float | None = None) -> dict:
         """Add one frame's search result; returns its filtered estimate (local frame), by the rule of
         ``semvps track --online``: the grid filter's estimate snapped to the frame's refined answer
         (:func:`semvps.track.run.grid_estimate`), then the continuous fusion's forward filter over the
         session's window (:func:`semvps.track.fused.fuse_chain`, :func:`~semvps.track.fused.fused_estimate`).
-        ``ok_max_accuracy_m``: the status rule's bound (the search config's; None: the default)."""
+        ``ok_max_accuracy_m`` / ``ok_max_yaw_accuracy_deg``: the status rule's bounds (the search
+        config's; None: the session's, else the defaults)."""
         from ..track.fused import frame_answer, frame_measurement, fuse_chain, fused_estimate
         from ..track.run import grid_estimate, observation_from, refined_pose
-        from ..uncertainty import OK_MAX_ACCURACY_M, sigma_from_accuracy
+        from ..uncertainty import sigma_from_accuracy
 
         if self.frames and t_s < self.frames[-1].t_s:
             raise ValueError(f"t_s {t_s:g} goes back in time (the last frame was at {self.frames[-1].t_s:g} s)")
@@ -159,7 +162,9 @@ class OnlineTrack:
             raise OverflowError(f"the session holds its maximum of {self.max_frames} frames: start a new one")
         if ok_max_accuracy_m is not None:
             self.ok_max_accuracy_m = float(ok_max_accuracy_m)
-        ok_max = float(self.ok_max_accuracy_m if self.ok_max_accuracy_m is not None else OK_MAX_ACCURACY_M)
+        if ok_max_yaw_accuracy_deg is not None:
+            self.ok_max_yaw_accuracy_deg = float(ok_max_yaw_accuracy_deg)
+        ok_max, ok_yaw = self._ok_max(), self._ok_max_yaw()
         opt = self.options
         measured = {"position_local_m": [float(v) for v in result.pose.position_m], "yaw_deg": float(result.pose.yaw_deg),
                     "status": result.status}
@@ -189,7 +194,7 @@ class OnlineTrack:
                     "restart": restart}
         # the grid filter (semvps track's forward step on the same grid), its estimate snapped to the refined answer
         self._alpha, _, _ = self._forward(self._alpha, self._last_obs_full, full, step, self.params.kidnap)
-        grid = grid_estimate(self._alpha, full, self.temperature, rp, ok_max)
+        grid = grid_estimate(self._alpha, full, self.temperature, rp, ok_max, ok_yaw)
         # the continuous fusion: the forward Kalman filter over the window's measurements (track.fused)
         m = frame_measurement(full, grid, kept.answer, opt.fuse_temperature)
         self._chain.append({"xy": m.xy, "cov": m.cov, "gnss_xy": m.gnss_xy, "gnss_var_m2": m.gnss_var_m2,
@@ -204,7 +209,8 @@ class OnlineTrack:
         # window starts from it when this frame is the window's first)
         self._chain[-1].update(used=used, post_xy=np.asarray(ch.filtered_xy[-1], float).copy(),
                                post_cov=np.asarray(ch.filtered_cov[-1], float).copy())
-        est = fused_estimate(grid, kept.answer, m, ch.filtered_xy[-1], ch.filtered_cov[-1], used, opt, ok_max)
+        est = fused_estimate(grid, kept.answer, m, ch.filtered_xy[-1], ch.filtered_cov[-1], used, opt, ok_max,
+                             ok_max_yaw_accuracy_deg=ok_yaw)
         est["from"] = "filter"
         kept.filtered = est
         kept.obs = self._stored(full)
@@ -226,7 +232,7 @@ class OnlineTrack:
         from ..track.run import grid_estimate
 
         theta = self._theta_now()
-        ok_max = self._ok_max()
+        ok_max, ok_yaw = self._ok_max(), self._ok_max_yaw()
         grids: dict[int, dict] = {}
         base = self.n_frames - len(self.frames)  # frame number of self.frames[0]
         grid_work = 0  # the grid smoothers' arrays, summed over the stretches (what smoother_work_bytes reserves)
@@ -249,7 +255,7 @@ class OnlineTrack:
             for i, g in zip(idx, fb.smoothed):
                 k = self.frames[i]
                 rp = None if k.refined is None else Pose(tuple(k.refined[:3]), float(k.refined[3]))
-                grids[base + i] = grid_estimate(g, k.obs, self.temperature, rp, ok_max)
+                grids[base + i] = grid_estimate(g, k.obs, self.temperature, rp, ok_max, ok_yaw)
                 k.smoothed = {**grids[base + i], "from": "smoother"}
                 self._measure(k)
         live = [e for e in self._chain if e["n"] in grids]
@@ -262,7 +268,7 @@ class OnlineTrack:
             for t, e in enumerate(self._chain):
                 k = self.frames[e["n"] - base]
                 est = fused_estimate(grids[e["n"]], k.answer, meas[t], ch.smoothed_xy[t], ch.smoothed_cov[t],
-                                     bool(ch.used[t]), self.options, ok_max)
+                                     bool(ch.used[t]), self.options, ok_max, ok_max_yaw_accuracy_deg=ok_yaw)
                 k.smoothed = {**est, "from": "smoother"}
                 self._measure(k)
         return [{"t_s": k.t_s, "measured": k.measured, "filtered": k.filtered,
@@ -334,6 +340,12 @@ class OnlineTrack:
         from ..uncertainty import OK_MAX_ACCURACY_M
 
         return float(self.ok_max_accuracy_m if self.ok_max_accuracy_m is not None else OK_MAX_ACCURACY_M)
+
+    def _ok_max_yaw(self) -> float:
+        from ..uncertainty import OK_MAX_YAW_ACCURACY_DEG
+
+        v = getattr(self, "ok_max_yaw_accuracy_deg", None)  # a session stored before the field had none
+        return float(v if v is not None else OK_MAX_YAW_ACCURACY_DEG)
 
     def _chain_measurements(self, keep_drops: bool = True) -> list:
         """The fused chain's measurements; with ``keep_drops`` a frame the forward filter dropped (its

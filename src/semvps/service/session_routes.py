@@ -88,7 +88,8 @@ def register(app, *, engine, sessions, learner, run, negotiate, auth: list, erro
                     res = engine.localize(prep, cancel, deadline)
                     try:
                         est = s.tracker.update(res, body.t_s, odometry=odom, yaw_deg=prep.prior.yaw_deg, gnss_xy=gnss_xy,
-                                               gnss_accuracy_m=gnss_acc, ok_max_accuracy_m=float(prep.config.ok_max_accuracy_m))
+                                               gnss_accuracy_m=gnss_acc, ok_max_accuracy_m=float(prep.config.ok_max_accuracy_m),
+                                               ok_max_yaw_accuracy_deg=float(prep.config.ok_max_yaw_accuracy_deg))
                     except ValueError as e:
                         raise ServiceError(422, "invalid_t_s", str(e)) from None
                     except OverflowError as e:

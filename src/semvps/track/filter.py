@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..frames import wrap_deg
-from ..uncertainty import OK_MAX_ACCURACY_M, Posterior, estimate_uncertainty
+from ..uncertainty import OK_MAX_ACCURACY_M, OK_MAX_YAW_ACCURACY_DEG, Posterior, estimate_uncertainty
 from .motion import MotionParams, Step
 
 __all__ = ["FrameObservation", "MotionParams", "FilterOutput", "forward_backward", "predict_moments", "estimate_from",
@@ -166,10 +166,12 @@ def predict_moments(w: np.ndarray, o: FrameObservation, step: Step) -> tuple[np.
 
 
 def estimate_from(w: np.ndarray, o: FrameObservation, *, local_radius_m: float = 2.5, local_yaw_deg: float = 6.0,
-                  temperature: float = 1.0, disagreement: float | None = None, ok_max_accuracy_m: float = OK_MAX_ACCURACY_M):
+                  temperature: float = 1.0, disagreement: float | None = None, ok_max_accuracy_m: float = OK_MAX_ACCURACY_M,
+                  ok_max_yaw_accuracy_deg: float = OK_MAX_YAW_ACCURACY_DEG):
     """A pose from a marginal: the MAP mode's local mean (sub-grid, not blurred across modes).
     ``disagreement``: the frame's best match's share of disagreeing pixels (the status rule's
-    "agreeing"; None: not judged).
+    "agreeing"; None: not judged).  ``ok_max_accuracy_m`` / ``ok_max_yaw_accuracy_deg``: the
+    status rule's bounds on the 68 % radius and the yaw accuracy (the single photo's).
 
     Returns ``(xyz (3,), yaw_deg, Uncertainty)``."""
     pw = w.sum(axis=1)
@@ -183,5 +185,6 @@ def estimate_from(w: np.ndarray, o: FrameObservation, *, local_radius_m: float =
     z = np.sum(yw[yn] * np.exp(1j * np.radians(o.yaw_deg[yn])))
     yaw = float(np.degrees(np.angle(z)))
     post = Posterior(w, o.positions_m, o.yaw_deg, o.grid_ij, o.spacing_m, o.yaw_step_deg, temperature)
-    unc = estimate_uncertainty(post, xyz[:2], disagreement=disagreement, ok_max_accuracy_m=ok_max_accuracy_m)
+    unc = estimate_uncertainty(post, xyz[:2], disagreement=disagreement, ok_max_accuracy_m=ok_max_accuracy_m,
+                               ok_max_yaw_accuracy_deg=ok_max_yaw_accuracy_deg)
     return xyz, yaw, unc

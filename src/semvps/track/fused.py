@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..frames import wrap_deg
-from ..uncertainty import status_rule
+from ..uncertainty import OK_MAX_YAW_ACCURACY_DEG, status_rule
 from .filter import FrameObservation
 from .fuse import FUSE_TEMPERATURE, GATE_CHI2, WINDOW_M, Measurement, kalman_chain, motion_noise, odometry_jacobians, \
     radius68_m, vision_measurement
@@ -128,7 +128,8 @@ def fuse_track(state: _TrackState, opt: TrackOptions, steps: list, fit: dict, *,
         fo = outs[fi]
         grid = obs[e].extras["grid_online"] if isinstance(e, int) else None
         fo.online = fused_estimate(grid, frame_answer(fo.single), m_on[t], ch.filtered_xy[t], ch.filtered_cov[t], bool(ch.used[t]),
-                                opt, state.ok_max_accuracy_m, _unobserved_yaw(state, ents, t, "online"), e)
+                                opt, state.ok_max_accuracy_m, _unobserved_yaw(state, ents, t, "online"), e,
+                                ok_max_yaw_accuracy_deg=state.ok_max_yaw_accuracy_deg)
         if online or not isinstance(e, int):
             fo.status, fo.reason = fo.online["status"], fo.online["reason"]
     info["online_dropped"] = int(sum(1 for m, u in zip(m_on, ch.used) if m.xy is not None and not u))
@@ -146,7 +147,7 @@ def fuse_track(state: _TrackState, opt: TrackOptions, steps: list, fit: dict, *,
         fo = outs[fi]
         fo.smoothed = fused_estimate(fo.smoothed if isinstance(e, int) else None, frame_answer(fo.single), m_sm[t], ch.smoothed_xy[t],
                                   ch.smoothed_cov[t], bool(ch.used[t]), opt, state.ok_max_accuracy_m,
-                                  _unobserved_yaw(state, ents, t, "smoothed"), e)
+                                  _unobserved_yaw(state, ents, t, "smoothed"), e, ok_max_yaw_accuracy_deg=state.ok_max_yaw_accuracy_deg)
         fo.status, fo.reason = fo.smoothed["status"], fo.smoothed["reason"]
     info["smoothed_dropped"] = int(sum(1 for m, u in zip(m_sm, ch.used) if m.xy is not None and not u))
     info["sources"] = {k: sum(1 for m in m_sm if m.source == k) for k in ("refined", "grid", "none")}
@@ -171,10 +172,13 @@ def _unobserved_yaw(state: _TrackState, ents, t: int, which: str) -> float | Non
 
 
 def fused_estimate(grid: dict | None, answer: dict | None, m: Measurement, xy, cov, used: bool, opt: TrackOptions,
-                   ok_max_accuracy_m: float, yaw_deg: float | None = None, entry=None) -> dict | None:
+                   ok_max_accuracy_m: float, yaw_deg: float | None = None, entry=None, *,
+                   ok_max_yaw_accuracy_deg: float | None = OK_MAX_YAW_ACCURACY_DEG) -> dict | None:
     """A frame's reported estimate (``answer``: :func:`frame_answer` of its own result): the fused
     Gaussian's mean and 68 % radius, its status by
-    :func:`semvps.uncertainty.status_rule`; the frame's own answer where the track disagreed with
+    :func:`semvps.uncertainty.status_rule` (the fused 68 % radius against ``ok_max_accuracy_m``,
+    the grid's yaw accuracy against ``ok_max_yaw_accuracy_deg``: the fusion moves the position
+    only); the frame's own answer where the track disagreed with
     it (its vision measurement gated out) and that answer is ``ok``.  An unobserved frame
     (``grid`` None: its search failed) gets the chain's estimate, at best ``low_confidence``."""
     if grid is None:
@@ -205,7 +209,8 @@ def fused_estimate(grid: dict | None, answer: dict | None, m: Measurement, xy, c
     status, reason = status_rule(has_candidates=True, valid_pixels=1,
                                  disagreement=None if answer is None else float(answer["disagreement"]),
                                  second_mode_share=grid.get("second_mode_share"), horizontal_accuracy_m=r,
-                                 ok_max_accuracy_m=ok_max_accuracy_m, second_mode_distance_m=mode_d)
+                                 ok_max_accuracy_m=ok_max_accuracy_m, second_mode_distance_m=mode_d,
+                                 yaw_accuracy_deg=grid.get("yaw_accuracy_deg"), ok_max_yaw_accuracy_deg=ok_max_yaw_accuracy_deg)
     out.update(position_local_m=[float(xy[0]), float(xy[1]), z], fused="kalman" if used else "kalman-without-frame",
                horizontal_accuracy_m=float(r), status=status, reason=reason, second_mode_distance_m=mode_d,
                covariance_m2=[[float(v) for v in row] for row in c])

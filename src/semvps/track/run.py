@@ -27,7 +27,7 @@ from ..frames import Pose, wrap_deg
 from ..localize import LocalizeError
 from ..query import Query
 from ..search.candidates import SearchPreset
-from ..uncertainty import sigma_from_accuracy
+from ..uncertainty import OK_MAX_ACCURACY_M, OK_MAX_YAW_ACCURACY_DEG, sigma_from_accuracy
 from .filter import FrameObservation, estimate_from, forward_backward, forward_step, predict_moments
 from .frames import Frame, FramesError, read_frames
 from .fuse import COVARIANCE_SCALE, FUSE_TEMPERATURE, ROBUST_D2
@@ -171,13 +171,14 @@ def refined_pose(res) -> Pose | None:
 
 
 def grid_estimate(w, o: FrameObservation, temperature: float, refined: Pose | None = None,
-                  ok_max_accuracy_m: float = 5.0) -> dict:
+                  ok_max_accuracy_m: float = OK_MAX_ACCURACY_M, ok_max_yaw_accuracy_deg: float = OK_MAX_YAW_ACCURACY_DEG) -> dict:
     """A frame's estimate from the grid filter's marginal ``w`` (:func:`~.filter.estimate_from`),
     snapped to the frame's own refined pose ``refined`` (:func:`refined_pose`) when that lies
     within :data:`SNAP_M` / :data:`SNAP_DEG` of it (the filter picks the mode, refinement its
     sub-grid optimum).  Shared by :func:`observe` / :func:`finish` and the service's sessions."""
     dis = o.extras.get("disagreement")
-    xyz, yaw, unc = estimate_from(w, o, temperature=temperature, disagreement=dis, ok_max_accuracy_m=ok_max_accuracy_m)
+    xyz, yaw, unc = estimate_from(w, o, temperature=temperature, disagreement=dis, ok_max_accuracy_m=ok_max_accuracy_m,
+                                  ok_max_yaw_accuracy_deg=ok_max_yaw_accuracy_deg)
     snapped = False
     if refined is not None:
         rp = np.asarray(refined.position_m, float)
@@ -306,7 +307,7 @@ def observe(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: 
         steps.append(step)
         vels.append(vel)
         out.online = grid_estimate(alpha, o, opt.temperature, refined_pose(res) if opt.snap_refined else None,
-                                   float(cfg.ok_max_accuracy_m))
+                                   float(cfg.ok_max_accuracy_m), float(cfg.ok_max_yaw_accuracy_deg))
         o.extras["grid_online"] = out.online
         history.append((f.t_s, velocity_point(out.online["position_local_m"], res.pose.position_m, res.status)))
         out.status, out.reason = out.online["status"], out.online["reason"]
@@ -317,7 +318,8 @@ def observe(localizer: Localizer, frames: Sequence[Frame] | str | Path, camera: 
         if progress:
             progress(fi + 1, len(frames))
     state = _TrackState(outs, obs, obs_frames, steps, vels, pairs_world, pairs_odom, theta, inflation, per_frame_s,
-                        t_all, scene, localizer.geo, float(cfg.ok_max_accuracy_m), unobserved, frames)
+                        t_all, scene, localizer.geo, float(cfg.ok_max_accuracy_m), unobserved, frames,
+                        float(cfg.ok_max_yaw_accuracy_deg))
     return state
 
 
@@ -338,9 +340,10 @@ class _TrackState:
     t_all: float
     scene: object
     geo: object
-    ok_max_accuracy_m: float = 5.0
+    ok_max_accuracy_m: float = OK_MAX_ACCURACY_M
     unobserved: list = field(default_factory=list)  # (frame index, prior xyz, GNSS sigma): searched, no answer
     frames: list = field(default_factory=list)  # every input frame
+    ok_max_yaw_accuracy_deg: float = OK_MAX_YAW_ACCURACY_DEG
 
 
 def finish(state: _TrackState, opt: TrackOptions, *, online: bool = False) -> TrackResult:
@@ -376,7 +379,7 @@ def finish(state: _TrackState, opt: TrackOptions, *, online: bool = False) -> Tr
         for o, g in zip(obs, fb.smoothed):
             fo = outs[o.frame_index]
             fo.smoothed = grid_estimate(g, o, opt.temperature, refined_pose(fo.single) if opt.snap_refined else None,
-                                        state.ok_max_accuracy_m)
+                                        state.ok_max_accuracy_m, state.ok_max_yaw_accuracy_deg)
             fo.status, fo.reason = fo.smoothed["status"], fo.smoothed["reason"]
     fusion = None
     if obs and opt.fuse:
