@@ -137,3 +137,27 @@ def test_the_redis_state_carries_the_fused_chain(walks):
     assert len(got) == n
     for a, b in zip(a_ref, got):
         assert a["position_local_m"] == b["position_local_m"] and a["status"] == b["status"]
+
+
+def test_a_session_status_reads_the_yaw_bound_it_was_given(walks):
+    """The session's status is the single photo's rule, yaw accuracy included: under a yaw bound no
+    grid can meet (0.001°) no answer is ``ok`` and each names the yaw; the bound given with the first
+    frame holds for the later ones (the route passes the search config's with every frame)."""
+    city, seq, res, gnss = walks[True]
+    tr = OnlineTrack(gnss_correlation_s=OPT.gnss_correlation_s)
+    answers = []
+    for n, (f, fo) in enumerate(zip(seq.frames, res.frames)):
+        bound = {"ok_max_yaw_accuracy_deg": 1e-3} if n == 0 else {}
+        answers.append(tr.update(fo.single, f.t_s, odometry=f.odom, yaw_deg=f.yaw_deg, gnss_xy=gnss[f.index],
+                                 gnss_accuracy_m=f.accuracy_m, ok_max_accuracy_m=FAST.ok_max_accuracy_m, **bound))
+    fused = [a for a in answers if a.get("fused") in ("kalman", "kalman-without-frame")]
+    assert len(fused) >= 3
+    for a in fused:
+        assert a["status"] == "low_confidence" and "yaw accuracy" in a["reason"] and "above 0.001°" in a["reason"], a
+    assert all(a["status"] != "ok" for a in answers if a.get("fused") != "single")
+    for k in tr.track():
+        if k["smoothed"].get("fused") in ("kalman", "kalman-without-frame"):
+            assert k["smoothed"]["status"] == "low_confidence" and "yaw accuracy" in k["smoothed"]["reason"]
+    # the default bound (15°) leaves the same walk's fused answers as semvps track --online gives them
+    _, plain = _replay(seq, res, gnss)
+    assert [a["status"] for a in plain] == [fo.online["status"] for fo in res.frames]
