@@ -304,3 +304,19 @@ def test_stored_arrays_reproduce_the_judges_radius_and_the_calibration_reads_the
     # the calibration fits the status posterior's temperature: its coverage is the spread's
     assert row["inside"] == [bool(x["methods"]["combined"]["horizontal_error_m"] <= x["methods"]["combined"]["uncertainty"]["spread_m"])
                              for x in recs]
+
+
+def test_a_record_regrown_with_combined_takes_its_search_fields_from_the_new_run():
+    """Growing a record by ``combined`` (after an engine change its stored ``combined`` was dropped)
+    takes the fields its search gives (region reach, candidates, near-truth) from the new run; growing
+    by another method keeps the record's."""
+    from semvps.evaluate.run import _COMBINED_FIELDS, _merge_methods
+
+    q = {"truth": {"position_local_m": [1.0, 2.0, 1.5]}, "prior": {"position_local_m": [0.0, 0.0, 1.5]}, "scenario": "street", "index": 0}
+    old = {**q, "methods": {"gnss": {"x": 1}}, "timing_s": {"total_s": 1.0}, **{k: "old" for k in _COMBINED_FIELDS}}
+    new = {**q, "methods": {"combined": {"x": 2}}, "timing_s": {"total_s": 2.0}, **{k: "new" for k in _COMBINED_FIELDS}}
+    got = _merge_methods(old, new)
+    assert list(got["methods"]) == ["combined", "gnss"] and got["timing_s"]["total_s"] == 3.0
+    assert all(got[k] == "new" for k in _COMBINED_FIELDS)
+    other = {**new, "methods": {"paper-imu": {"x": 3}}}
+    assert all(_merge_methods(old, other)[k] == "old" for k in _COMBINED_FIELDS)

@@ -256,3 +256,24 @@ def test_report_section_shows_every_stored_scenario(study, foliage, tmp_path):
     (solo / "updates" / f"street-{CITY_SEED}.json").write_text(json.dumps(study[1]))
     assert "\n".join(_updates_section(solo, img)).startswith(f"{U.TITLE}\n\n{U.updates_markdown(study[1])}")
     assert _updates_section(tmp_path / "empty", img) == []
+
+
+def test_a_run_folders_note_on_a_study_is_printed_under_its_heading(study, tmp_path):
+    """``report-notes.json`` in a run folder puts a reader's note under a stored study's heading (e.g.
+    that the study predates an engine change); a folder without one renders as before; a file that
+    is not a JSON object of notes is refused naming it."""
+    from semvps.evaluate.report import REPORT_NOTES, _study_note, _updates_section
+
+    run = tmp_path / "run"
+    (run / "updates").mkdir(parents=True)
+    (run / "updates" / f"street-{CITY_SEED}.json").write_text(json.dumps(study[1]))
+    img = tmp_path / "img"
+    img.mkdir()
+    plain = "\n".join(_updates_section(run, img))
+    (run / REPORT_NOTES).write_text(json.dumps({"updates": "made with the engine of commit abc, not re-run."}))
+    noted = "\n".join(_updates_section(run, img))
+    assert noted == plain.replace(f"{U.TITLE}\n\n", f"{U.TITLE}\n\n> **Note.** made with the engine of commit abc, not re-run.\n\n", 1)
+    assert _study_note(run, "sequences") == []
+    (run / REPORT_NOTES).write_text("[1, 2]")
+    with pytest.raises(ValueError, match=REPORT_NOTES):
+        _study_note(run, "updates")

@@ -129,8 +129,9 @@ def test_configs_and_the_readme_agree_on_the_pick_and_the_ok_rule():
     assert f"`Config.basins` = {cfg.basins}" in sec
     from semvps.pipeline import basins as B
 
-    assert f"non-maximum suppression: {B.BASIN_SEPARATION_M:g} m" in sec and f"40 x ln {B.MAX_POLISH_GAIN:g} of the best" in sec
-    assert f"40 x ln {B.MAX_REFINE_GAIN:g}" in sec and cfg.pick_temperature == 40
+    beta = f"{cfg.pick_temperature:g}"
+    assert f"non-maximum suppression: {B.BASIN_SEPARATION_M:g} m" in sec and f"{beta} x ln {B.MAX_POLISH_GAIN:g} of the best" in sec
+    assert f"{beta} x ln {B.MAX_REFINE_GAIN:g}" in sec and f"{beta} x ln {B.FINE_GRID_MAX_GAIN:g}" in sec
     assert f"`Config.canyon_share` = {cfg.canyon_share * 100:g} %" in sec
     assert f"`Config.canyon_wall_m`\n  = {cfg.canyon_wall_m:g} m" in sec or f"`Config.canyon_wall_m` = {cfg.canyon_wall_m:g} m" in sec
     assert f"`Config.canyon_spacing_m` = {cfg.canyon_spacing_m:g} m" in sec

@@ -411,13 +411,15 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
 
     mat_dir = Path(run_dir) / "materials"
     if (mat_dir / "config.json").exists():
-        add(materials_markdown(load_materials_study(mat_dir)))
+        md = materials_markdown(load_materials_study(mat_dir)).split("\n", 1)  # its heading, then the note
+        L.extend([md[0], "", *_study_note(run_dir, "materials"), *(md[1:] or [])])
         add("")
 
     seqs = load_sequences(run_dir)
     if seqs:
         add("## Sequences: single frames vs online filter vs smoother (`semvps evaluate --sequences`)")
         add("")
+        L.extend(_study_note(run_dir, "sequences"))
         add("Synthetic walks and a photo burst (`semvps.evaluate.sequences`, reality ≠ model): VIO with an unknown yaw offset, "
             "~3 % scale error and heading drift; GNSS with a slowly varying canyon bias (Gauss-Markov, 30 s); IMU yaw bias. "
             "Every frame is localized by `Localizer.localize` (`auto`); the sequence by `semvps.track.track` (an HMM over "
@@ -623,6 +625,23 @@ def _trust_section(records: list[dict]) -> list[str]:
     return L + [""]
 
 
+#: A run folder's notes on its stored studies (``{"sequences" | "updates" | "materials": text}``),
+#: printed under the study's heading: what a reader must know that the study's own files do not
+#: say (e.g. that it was made before an engine change and not re-run).
+REPORT_NOTES = "report-notes.json"
+
+
+def _study_note(run_dir: str | Path, key: str) -> list[str]:
+    p = Path(run_dir) / REPORT_NOTES
+    if not p.exists():
+        return []
+    try:
+        text = json.loads(p.read_text()).get(key)
+    except (json.JSONDecodeError, AttributeError) as e:
+        raise ValueError(f"{p}: not a JSON object of notes ({e})") from None
+    return [f"> **Note.** {text}", ""] if text else []
+
+
 def _updates_section(run_dir: str | Path, img: Path) -> list[str]:
     """The model-update section: the studies stored in ``run_dir`` (one per scenario), side by
     side when there are several, the first in detail, every plan copied to ``img``."""
@@ -631,7 +650,7 @@ def _updates_section(run_dir: str | Path, img: Path) -> list[str]:
     upds = [u for u in (load_updates(run_dir, scenario=s) for s in SCENARIOS) if u]
     if not upds:
         return []
-    L = [TITLE, ""]
+    L = [TITLE, "", *_study_note(run_dir, "updates")]
     several = len(upds) > 1
     if several:
         L += ["One study per synthetic scenario, each on its own city and street (the same phone, query seed and decision "

@@ -264,15 +264,23 @@ def _run_query(q: EvalQuery, *, loc, base, methods, params: LikelihoodParams, ru
     return rec
 
 
+#: A record's fields that the combined method's search gives (its region and candidates).
+_COMBINED_FIELDS = ("truth_in_disc", "truth_in_yaw_range", "truth_in_search_space", "n_positions", "n_candidates",
+                    "nearest_candidate_m", "near_truth")
+
+
 def _merge_methods(rec: dict, new: dict) -> dict:
     """``rec`` with ``new``'s methods (the same query's record, other methods) added, in METHODS'
-    order; the query's total time is the sum of both runs'."""
+    order (with ``combined``, the fields its search gives too); the query's total time is the sum
+    of both runs'."""
     same = lambda k: json.loads(json.dumps(new.get(k))) == rec.get(k)  # noqa: E731  (as stored: lists, not tuples)
     if not (same("truth") and same("prior")):
         raise ValueError(f"{record_name(rec['scenario'], rec['index'])}: the stored record's query differs from this run's "
                          "draw (truth or prior): use another folder or overwrite=True")
     both = {**rec["methods"], **new["methods"]}
     out = dict(rec)
+    if "combined" in new["methods"]:  # the fields the combined method's search gives come with it
+        out.update({k: new[k] for k in _COMBINED_FIELDS if k in new})
     out["methods"] = {m: both[m] for m in (*[m for m in METHODS if m in both], *[m for m in both if m not in METHODS])}
     out["timing_s"] = {**rec.get("timing_s", {}),
                        "total_s": float(rec.get("timing_s", {}).get("total_s", 0.0)) + float(new["timing_s"]["total_s"])}
