@@ -137,13 +137,11 @@ class Config:
     #: Refined likelihoods of distinct basins differ by a few per cent where the match is clear:
     #: at 4, a 3 m nearer prior outweighed a 10 % better match (the demo); at 16, a prior 38 m
     #: nearer (GNSS 51 m off, stated 43 m) and 40° of compass outweighed 0.92 against 0.80
-    #: (foliage). At 40 the prior still outweighed clear matches: foliage seed 1 #2 picked a basin
-    #: 44.8 m off at 0.921 over the true one at 0.951 (a 1.4-nat prior gap), seed 0 #0 and #10
-    #: 4.5 and 6.0 m off over basins 1.4 and 1.3 m off.  At 120 the prior decides only between
-    #: basins within ~3 % (e^(3.6/120) = 1.03 for a 3.6-nat prior gap): re-picking the stored
-    #: basins of the evaluation's seed 0 at 40, 60, 80, 120 gave foliage means of 2.10, 1.94,
-    #: 1.94, 1.71 m and left street and alley unchanged (seed 1, held out: 3.45, 1.25, 1.20, 1.20 m).
-    pick_temperature: float = 120.0
+    #: (foliage). At 40 the prior decides between basins whose likelihoods differ by less than
+    #: ~10 %, as between look-alike places (e^(3.6/40) = 1.09 for a 3.6-nat prior gap).
+    #: 120 re-picked the stored basins better (foliage seed 0: 2.10 -> 1.71 m, seed 1: 3.45 -> 1.20 m;
+    #: street and alley unchanged): a candidate default, pending the full two-seed re-evaluation.
+    pick_temperature: float = 40.0
     #: a prior or an answer farther than this from every building surface is ``failed``
     #: (nothing to match: the ground added around a model reaches ~1 km beyond it)
     max_building_distance_m: float = 50.0
