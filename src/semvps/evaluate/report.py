@@ -412,7 +412,7 @@ def write_report(run_dir: str | Path, *, montecarlo_dir: str | Path | None = Non
     mat_dir = Path(run_dir) / "materials"
     if (mat_dir / "config.json").exists():
         md = materials_markdown(load_materials_study(mat_dir)).split("\n", 1)  # its heading, then the note
-        L.extend([md[0], "", *_study_note(run_dir, "materials"), *(md[1:] or [])])
+        L.extend([md[0], "", *_study_note(run_dir, "materials"), *md[1:]])
         add("")
 
     seqs = load_sequences(run_dir)

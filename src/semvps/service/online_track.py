@@ -164,7 +164,7 @@ class OnlineTrack:
             self.ok_max_accuracy_m = float(ok_max_accuracy_m)
         if ok_max_yaw_accuracy_deg is not None:
             self.ok_max_yaw_accuracy_deg = float(ok_max_yaw_accuracy_deg)
-        ok_max, ok_yaw = self._ok_max(), self._ok_max_yaw()
+        ok_max, ok_yaw = self._ok_bounds()
         opt = self.options
         measured = {"position_local_m": [float(v) for v in result.pose.position_m], "yaw_deg": float(result.pose.yaw_deg),
                     "status": result.status}
@@ -232,7 +232,7 @@ class OnlineTrack:
         from ..track.run import grid_estimate
 
         theta = self._theta_now()
-        ok_max, ok_yaw = self._ok_max(), self._ok_max_yaw()
+        ok_max, ok_yaw = self._ok_bounds()
         grids: dict[int, dict] = {}
         base = self.n_frames - len(self.frames)  # frame number of self.frames[0]
         grid_work = 0  # the grid smoothers' arrays, summed over the stretches (what smoother_work_bytes reserves)
@@ -336,16 +336,12 @@ class OnlineTrack:
         self._measure(kept)
         self.state_bytes = measured_bytes([self._alpha, self._last_obs_full, self._chain, self._pairs])
 
-    def _ok_max(self) -> float:
-        from ..uncertainty import OK_MAX_ACCURACY_M
+    def _ok_bounds(self) -> tuple[float, float]:
+        """The status rule's bounds: (68 % radius m, yaw accuracy °), the session's or the defaults."""
+        from ..uncertainty import OK_MAX_ACCURACY_M, OK_MAX_YAW_ACCURACY_DEG
 
-        return float(self.ok_max_accuracy_m if self.ok_max_accuracy_m is not None else OK_MAX_ACCURACY_M)
-
-    def _ok_max_yaw(self) -> float:
-        from ..uncertainty import OK_MAX_YAW_ACCURACY_DEG
-
-        v = getattr(self, "ok_max_yaw_accuracy_deg", None)  # a session stored before the field had none
-        return float(v if v is not None else OK_MAX_YAW_ACCURACY_DEG)
+        m, deg = self.ok_max_accuracy_m, getattr(self, "ok_max_yaw_accuracy_deg", None)  # a session stored before the field had none
+        return float(OK_MAX_ACCURACY_M if m is None else m), float(OK_MAX_YAW_ACCURACY_DEG if deg is None else deg)
 
     def _chain_measurements(self, keep_drops: bool = True) -> list:
         """The fused chain's measurements; with ``keep_drops`` a frame the forward filter dropped (its
