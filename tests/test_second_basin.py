@@ -99,11 +99,13 @@ def test_mode_bests_takes_the_best_of_each_mode_not_the_best_of_one():
 def test_the_readme_states_the_canyon_grid_s_basins_and_modes():
     from pathlib import Path
 
+    from semvps import DEFAULT_CONFIG
     from semvps.pipeline.basins import FINE_GRID_BASINS_FACTOR, FINE_GRID_MAX_GAIN
 
     text = " ".join((Path(__file__).resolve().parents[1] / "README.md").read_text().split())
     assert FINE_GRID_BASINS_FACTOR == 2 and "twice `Config.basins` are refined" in text
-    assert f"those within 40 x ln {FINE_GRID_MAX_GAIN:g} of the best" in text
+    beta = DEFAULT_CONFIG.pick_temperature
+    assert f"those within {beta:g} x ln {FINE_GRID_MAX_GAIN:g} of the best" in text
     assert f"the best of {FINE_GRID_MODES} distinct modes 1 m apart" in text
     assert f"the best of {FINE_GRID_MODES // 2} of them are re-scored exactly" in text
     assert "no other refined basin more than `ok_max_accuracy_m` away with more than 20 %" in text

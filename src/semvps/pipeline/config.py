@@ -139,9 +139,10 @@ class Config:
     #: nearer (GNSS 51 m off, stated 43 m) and 40° of compass outweighed 0.92 against 0.80
     #: (foliage). At 40 the prior decides between basins whose likelihoods differ by less than
     #: ~10 %, as between look-alike places (e^(3.6/40) = 1.09 for a 3.6-nat prior gap).
-    #: 120 re-picked the stored basins better (foliage seed 0: 2.10 -> 1.71 m, seed 1: 3.45 -> 1.20 m;
-    #: street and alley unchanged): a candidate default, pending the full two-seed re-evaluation.
-    pick_temperature: float = 40.0
+    #: At 120 (e^(3.6/120) = 1.03) the match decides more often: through the whole evaluation,
+    #: foliage went from 2.10 to 1.71 m (seed 0) and from 3.45 to 1.20 m (seed 1), street and
+    #: alley unchanged (docs/evaluation.md).
+    pick_temperature: float = 120.0
     #: a prior or an answer farther than this from every building surface is ``failed``
     #: (nothing to match: the ground added around a model reaches ~1 km beyond it)
     max_building_distance_m: float = 50.0
