@@ -88,3 +88,29 @@ def test_runs_of_one_seed_merge_and_the_reasons_are_counted(tmp_path):
     other[1]["methods"]["combined"]["status"] = "ok"
     with pytest.raises(ValueError, match=r"method\(s\) \['combined'\] answered differently in two runs"):
         tr.summarize_trust([tr.load_run(d0), tr.load_run(_run(tmp_path, "s0-other", 0, other))])
+
+
+def test_the_basin_weights_section_reads_the_records_basins(tmp_path):
+    """Two basins of equal likelihood, equally far from the stated position, one of them at the
+    truth: P(right) = 1/2 at every temperature, so every NLL is log 2; a record without basins adds
+    nothing, one whose basins all miss the truth is left out."""
+    import math
+
+    def with_basins(i, xys, truth):
+        r = _rec("alley", i, 0.1, "low_confidence", True)
+        r.update(truth={"position_local_m": [*truth, 1.5]}, prior_accuracy_m=20.0, prior_yaw_accuracy_deg=25.0,
+                 prior={"position_local_m": [0.0, 0.0, 1.5], "yaw_deg": 0.0, "pitch_deg": 0.0, "roll_deg": 0.0})
+        r["methods"]["combined"]["basins"] = [{"position_local_m": [x, y, 1.5], "yaw_deg": 0.0, "likelihood": 0.9}
+                                              for x, y in xys]
+        return r
+
+    recs = [with_basins(0, [(10.0, 0.0), (-10.0, 0.0)], (10.0, 0.5)), with_basins(1, [(30.0, 0.0), (-30.0, 0.0)], (0.0, 0.0)),
+            _rec("alley", 2, 0.1, "ok", True)]
+    s = tr.summarize_trust([tr.load_run(_run(tmp_path, "s0", 0, recs))])
+    c = s[0]["basin_calibration"]
+    assert c["n"] == 1 and c["missed"] == 1 and c["status_temperature"] == 24.0
+    assert c["status_nll"] == pytest.approx(math.log(2)) and c["fitted_nll"] == pytest.approx(math.log(2))
+    md = tr.trust_markdown(s)
+    assert "## Are the status's basin weights calibrated?" in md and "| 0 | 1 | 1 | 0.693 (T = 24) |" in md
+    no_basins = tr.summarize_trust([tr.load_run(_run(tmp_path, "s1", 1, [_rec("street", 0, 0.2, "ok", True)]))])
+    assert no_basins[1]["basin_calibration"] is None and "basin weights calibrated" not in tr.trust_markdown(no_basins)
