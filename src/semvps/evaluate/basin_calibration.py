@@ -16,15 +16,16 @@ exact likelihood), with the prior density the engine's judge used (``run.record_
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["BasinSample", "samples_from_records", "mean_nll", "fit_temperature", "TEMPERATURE_GRID"]
+__all__ = ["BasinSample", "samples_from_records", "mean_nll", "fit_temperature", "temperature_grid"]
 
-#: The temperatures a fit tries (log-spaced, 3 to 960: the status's 24 and the pick's 120 among them).
-TEMPERATURE_GRID = tuple(float(t) for t in np.unique(np.round(np.geomspace(3.0, 960.0, 41), 1)).tolist() + [24.0, 120.0])
+
+def temperature_grid() -> tuple[float, ...]:
+    """The temperatures a fit tries: 41 log-spaced from 3 to 960, with the status's 24 and the pick's 120."""
+    return tuple(sorted(set(np.round(np.geomspace(3.0, 960.0, 41), 1).tolist()) | {24.0, 120.0}))
 
 
 @dataclass(frozen=True)
@@ -34,8 +35,6 @@ class BasinSample:
     log_likelihood: np.ndarray
     log_prior: np.ndarray
     right: np.ndarray  # bool: within radius_m of the truth
-    scenario: str = ""
-    index: int = -1
 
 
 def samples_from_records(recs: list[dict], *, method: str = "combined", radius_m: float = 5.0,
@@ -59,17 +58,13 @@ def samples_from_records(recs: list[dict], *, method: str = "combined", radius_m
             continue
         lnl = np.log(np.clip(np.array([float(b["likelihood"]) for b in bs]), 1e-300, None))
         lp = np.array([dens.log_pose(np.asarray(b["position_local_m"], float), float(b["yaw_deg"])) for b in bs])
-        out.append(BasinSample(lnl, lp, right, str(r.get("scenario", "")), int(r.get("index", -1))))
+        out.append(BasinSample(lnl, lp, right))
     return out, missed
 
 
 def _log_right(s: BasinSample, temperature: float) -> float:
     w = float(temperature) * s.log_likelihood + s.log_prior
-    top = float(w.max())
-    lse_all = top + math.log(float(np.exp(w - top).sum()))
-    wr = w[s.right]
-    top_r = float(wr.max())
-    return top_r + math.log(float(np.exp(wr - top_r).sum())) - lse_all
+    return float(np.logaddexp.reduce(w[s.right]) - np.logaddexp.reduce(w))
 
 
 def mean_nll(samples: list[BasinSample], temperature: float) -> float:
@@ -79,9 +74,10 @@ def mean_nll(samples: list[BasinSample], temperature: float) -> float:
     return float(-np.mean([_log_right(s, temperature) for s in samples]))
 
 
-def fit_temperature(samples: list[BasinSample], grid=TEMPERATURE_GRID) -> tuple[float, dict[float, float]]:
-    """The temperature of ``grid`` with the lowest :func:`mean_nll`, and the NLL at every one."""
+def fit_temperature(samples: list[BasinSample], grid=None) -> tuple[float, dict[float, float]]:
+    """The temperature of ``grid`` (default :func:`temperature_grid`) with the lowest :func:`mean_nll`,
+    and the NLL at every one."""
     if not samples:
         raise ValueError("fit_temperature: no answer with a refined basin near the truth")
-    table = {float(t): mean_nll(samples, t) for t in sorted(set(grid))}
+    table = {float(t): mean_nll(samples, t) for t in sorted(set(grid or temperature_grid()))}
     return min(table, key=table.get), table

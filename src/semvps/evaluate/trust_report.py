@@ -130,7 +130,7 @@ def _basin_calibration(recs: list[dict], cfg: dict) -> dict | None:
     the NLL of the right basins at the status's temperature, at the pick's and at the fitted one."""
     from ..api import DEFAULT_CONFIG
     from ..uncertainty import DEFAULT_TEMPERATURE
-    from .basin_calibration import TEMPERATURE_GRID, fit_temperature, mean_nll, samples_from_records
+    from .basin_calibration import fit_temperature, mean_nll, samples_from_records
 
     samples, missed = samples_from_records(recs, prior_floor=DEFAULT_CONFIG.prior_floor)
     if not samples:
@@ -140,7 +140,7 @@ def _basin_calibration(recs: list[dict], cfg: dict) -> dict | None:
     best, table = fit_temperature(samples)
     return {"n": len(samples), "missed": missed, "status_temperature": t_status, "status_nll": mean_nll(samples, t_status),
             "pick_temperature": t_pick, "pick_nll": mean_nll(samples, t_pick), "fitted_temperature": best,
-            "fitted_nll": table[best], "at_grid_edge": best in (min(TEMPERATURE_GRID), max(TEMPERATURE_GRID))}
+            "fitted_nll": table[best], "at_grid_edge": best in (min(table), max(table))}
 
 
 def summarize_trust(runs: list[tuple[dict, list[dict]]]) -> dict:
